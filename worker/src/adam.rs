@@ -1,0 +1,125 @@
+//! Adam on a flat parameter buffer, with its whole state exposed so a
+//! checkpoint can restore it exactly.
+//!
+//! It is candle-nn's `AdamW` update with `weight_decay` 0 by default
+//! (`ParamsAdamW::default()` has 0.01, which the spec does not have).
+//! candle-nn keeps its moments and step count private, so they could not
+//! be checkpointed; this keeps them in plain buffers.
+
+use serde::{Deserialize, Serialize};
+
+/// Adam hyperparameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AdamParams {
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator epsilon.
+    pub eps: f64,
+    /// Decoupled weight decay (0 for the spec).
+    pub weight_decay: f64,
+}
+
+/// Adam's state for one parameter buffer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Adam {
+    /// Hyperparameters.
+    pub params: AdamParams,
+    /// Steps taken.
+    pub t: u64,
+    /// First moments.
+    pub m: Vec<f32>,
+    /// Second moments.
+    pub v: Vec<f32>,
+}
+
+/// A gradient that was NaN or infinite: the update is refused.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("non-finite gradient at parameter {index}")]
+pub struct NonFinite {
+    /// Index of the first bad gradient in the flat layout.
+    pub index: usize,
+}
+
+impl Adam {
+    /// Fresh state for `n` parameters.
+    pub fn new(params: AdamParams, n: usize) -> Self {
+        Self { params, t: 0, m: vec![0.0; n], v: vec![0.0; n] }
+    }
+
+    /// One step: `theta *= 1 - lr*wd`, then the bias-corrected Adam update.
+    /// Nothing changes if a gradient is not finite.
+    pub fn step(&mut self, theta: &mut [f32], grad: &[f32]) -> Result<(), NonFinite> {
+        if let Some(index) = grad.iter().position(|g| !g.is_finite()) {
+            return Err(NonFinite { index });
+        }
+        let p = self.params;
+        self.t += 1;
+        let t = self.t as i32;
+        let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
+        let c1 = (1.0 / (1.0 - p.beta1.powi(t))) as f32;
+        let c2 = (1.0 / (1.0 - p.beta2.powi(t))) as f32;
+        let (lr, eps) = (p.lr as f32, p.eps as f32);
+        let decay = 1.0 - (p.lr * p.weight_decay) as f32;
+        for (((th, g), m), v) in theta.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            let m_hat = *m * c1;
+            let v_hat = *v * c2;
+            *th = *th * decay - lr * m_hat / (v_hat.sqrt() + eps);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(weight_decay: f64) -> AdamParams {
+        AdamParams { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay }
+    }
+
+    #[test]
+    fn first_steps_by_hand_without_weight_decay() {
+        let mut adam = Adam::new(params(0.0), 2);
+        let mut theta = [1.0f32, -2.0];
+        // Step 1: m_hat = g, v_hat = g^2, so each parameter moves by lr * sign(g).
+        adam.step(&mut theta, &[0.5, -4.0]).unwrap();
+        assert!((theta[0] - 0.9).abs() < 1e-6 && (theta[1] - -1.9).abs() < 1e-6, "{theta:?}");
+        // Step 2 with g = 0.5 again: m = 0.095, m_hat = 0.5; v_hat = 0.25: again lr.
+        adam.step(&mut theta, &[0.5, 0.0]).unwrap();
+        assert!((theta[0] - 0.8).abs() < 1e-5, "{theta:?}");
+        // Second parameter, g = 0: m = 0.9 * -0.4 = -0.36 -> m_hat = -0.36 / 0.19;
+        // v = 0.999 * 0.016 -> v_hat = 0.015984 / 0.001999; move = 0.1 * m_hat / sqrt(v_hat).
+        let m_hat = -0.36f64 / 0.19;
+        let v_hat = 0.015984f64 / (1.0 - 0.999f64.powi(2));
+        let want = -1.9 - 0.1 * m_hat / v_hat.sqrt();
+        assert!((f64::from(theta[1]) - want).abs() < 1e-5, "{} vs {want}", theta[1]);
+        assert_eq!(adam.t, 2);
+    }
+
+    #[test]
+    fn weight_decay_is_off_by_default_and_decoupled_when_on() {
+        // Zero gradient: plain Adam leaves parameters alone ...
+        let mut adam = Adam::new(params(0.0), 1);
+        let mut theta = [3.0f32];
+        adam.step(&mut theta, &[0.0]).unwrap();
+        assert_eq!(theta[0], 3.0);
+        // ... AdamW with decay 0.01 shrinks them by lr * wd = 0.1%.
+        let mut adamw = Adam::new(params(0.01), 1);
+        adamw.step(&mut theta, &[0.0]).unwrap();
+        assert!((theta[0] - 3.0 * 0.999).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_non_finite_gradient_is_refused_and_changes_nothing() {
+        let mut adam = Adam::new(params(0.0), 2);
+        let mut theta = [1.0f32, 1.0];
+        assert_eq!(adam.step(&mut theta, &[0.1, f32::NAN]), Err(NonFinite { index: 1 }));
+        assert_eq!((theta, adam.t), ([1.0, 1.0], 0));
+    }
+}

@@ -1,0 +1,255 @@
+//! The DDPG agent (spec section 7): actor, critic, their targets, two Adam
+//! optimizers, the replay memory and the agent's own RNG.
+//!
+//! One update is: the critic regresses on `r + gamma (1 - terminated)
+//! Q'(s', mu'(s'))` (targets are only ever run forward, never
+//! differentiated); the actor follows `dQ/du` through the freshly updated
+//! critic, of which only the input gradient is formed; both targets move by
+//! `tau`. Actions live in the actor's tanh space `u in [-1, 1]`; the env gets
+//! `a = mid + half * u`, so `u = ±1` are exactly `a_max` and `a_min`.
+
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use sim_core::{EnvConfig, STATE_DIM};
+
+use crate::adam::{Adam, AdamParams, NonFinite};
+use crate::config::DdpgConfig;
+use crate::mlp::Mlp;
+use crate::replay::{Replay, Transition};
+
+/// Scale of the output layers' initial weights (DDPG paper).
+const FINAL_INIT: f32 = 3e-3;
+
+/// Why an update failed.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// A loss or gradient became NaN or infinite: training diverged.
+    #[error("training diverged: {what} is not finite")]
+    Diverged {
+        /// What went bad.
+        what: String,
+    },
+    /// candle failed (a bug, not a condition of training).
+    #[error("tensor computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Losses of one update.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UpdateStats {
+    /// Mean squared TD error.
+    pub critic_loss: f32,
+    /// `-mean Q(s, mu(s))`.
+    pub actor_loss: f32,
+}
+
+/// The agent and everything an exact checkpoint needs from it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ddpg {
+    /// Hyperparameters.
+    pub cfg: DdpgConfig,
+    /// The policy network `s -> pre-tanh u`.
+    pub actor: Mlp,
+    /// The value network `(s, u) -> Q`.
+    pub critic: Mlp,
+    /// Target of the actor.
+    pub actor_target: Mlp,
+    /// Target of the critic.
+    pub critic_target: Mlp,
+    /// Optimizer of the actor.
+    pub actor_opt: Adam,
+    /// Optimizer of the critic.
+    pub critic_opt: Adam,
+    /// Replay memory.
+    pub replay: Replay,
+    /// Exploration noise and batch sampling.
+    pub rng: ChaCha8Rng,
+    /// `(a_max + a_min) / 2` and `(a_max - a_min) / 2` of the merging vehicle.
+    pub action_map: (f64, f64),
+}
+
+impl Ddpg {
+    /// A fresh agent; every weight comes from `seed`, drawn in a fixed order.
+    pub fn new(cfg: DdpgConfig, env: &EnvConfig, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let [h1, h2] = cfg.hidden;
+        let actor = Mlp::init([STATE_DIM, h1, h2, 1], FINAL_INIT, &mut rng);
+        let critic = Mlp::init([STATE_DIM + 1, h1, h2, 1], FINAL_INIT, &mut rng);
+        let adam =
+            |lr| AdamParams { lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: cfg.weight_decay };
+        let m = &env.merger;
+        Self {
+            actor_opt: Adam::new(adam(cfg.actor_lr), actor.params().len()),
+            critic_opt: Adam::new(adam(cfg.critic_lr), critic.params().len()),
+            actor_target: actor.clone(),
+            critic_target: critic.clone(),
+            actor,
+            critic,
+            replay: Replay::new(cfg.replay_capacity),
+            rng,
+            action_map: ((m.a_max + m.a_min) / 2.0, (m.a_max - m.a_min) / 2.0),
+            cfg,
+        }
+    }
+
+    /// The deterministic policy's `u = tanh(actor(s))`.
+    pub fn policy(&self, s: &[f32; STATE_DIM]) -> f32 {
+        let mut z = [0f32];
+        self.actor.forward_one(s, &mut z);
+        z[0].tanh()
+    }
+
+    /// The exploring policy: `u` plus Gaussian noise, clipped to [-1, 1].
+    pub fn explore(&mut self, s: &[f32; STATE_DIM]) -> f32 {
+        let u = self.policy(s);
+        let noise = match Normal::new(0.0, self.cfg.noise_std) {
+            Ok(n) => n.sample(&mut self.rng) as f32,
+            Err(_) => 0.0, // validated non-negative and finite: unreachable
+        };
+        (u + noise).clamp(-1.0, 1.0)
+    }
+
+    /// Maps `u` onto the merging vehicle's acceleration range.
+    pub fn accel(&self, u: f32) -> f64 {
+        self.action_map.0 + self.action_map.1 * f64::from(u)
+    }
+
+    /// Stores a transition and, once a batch is available, runs one update.
+    pub fn observe(&mut self, t: &Transition, dev: &Device) -> Result<Option<UpdateStats>, AgentError> {
+        self.replay.push(t);
+        if self.replay.len() < self.cfg.batch_size {
+            return Ok(None);
+        }
+        self.update(dev).map(Some)
+    }
+
+    /// One gradient update of critic and actor, then the soft updates.
+    pub fn update(&mut self, dev: &Device) -> Result<UpdateStats, AgentError> {
+        let n = self.cfg.batch_size;
+        let b = self.replay.sample(n, self.cfg.gamma as f32, &mut self.rng, dev)?;
+
+        // Critic target, forward only.
+        let (z_next, _) = self.actor_target.layers(dev)?.forward(&b.s_next)?;
+        let sa_next = Tensor::cat(&[&b.s_next, &z_next.tanh()?], 1)?;
+        let (q_next, _) = self.critic_target.layers(dev)?.forward(&sa_next)?;
+        let y = q_next.mul(&b.discount)?.add(&b.r)?;
+
+        // Critic step on the mean squared TD error.
+        let critic = self.critic.layers(dev)?;
+        let (q, cache) = critic.forward(&Tensor::cat(&[&b.s, &b.u], 1)?)?;
+        let td: Vec<f32> = q.sub(&y)?.flatten_all()?.to_vec1()?;
+        let critic_loss = td.iter().map(|e| e * e).sum::<f32>() / n as f32;
+        finite("critic loss", critic_loss)?;
+        let d_q: Vec<f32> = td.iter().map(|e| 2.0 * e / n as f32).collect();
+        let grad: Vec<f32> = critic.param_grads(&cache, &Tensor::from_vec(d_q, (n, 1), dev)?)?.to_vec1()?;
+        self.critic_opt.step(self.critic.params_mut(), &grad).map_err(|e| diverged("critic gradient", e))?;
+
+        // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
+        let actor = self.actor.layers(dev)?;
+        let (z, actor_cache) = actor.forward(&b.s)?;
+        let u = z.tanh()?;
+        let critic = self.critic.layers(dev)?;
+        let (q_pi, q_cache) = critic.forward(&Tensor::cat(&[&b.s, &u], 1)?)?;
+        let q_pi: Vec<f32> = q_pi.flatten_all()?.to_vec1()?;
+        let actor_loss = -q_pi.iter().sum::<f32>() / n as f32;
+        finite("actor loss", actor_loss)?;
+        let ones = Tensor::from_vec(vec![1f32; n], (n, 1), dev)?;
+        let dq_du: Vec<f32> = critic.input_grad(&q_cache, &ones)?.narrow(1, STATE_DIM, 1)?.flatten_all()?.to_vec1()?;
+        let u: Vec<f32> = u.flatten_all()?.to_vec1()?;
+        // dL/dz = -(1/n) dQ/du * (1 - u^2).
+        let d_z: Vec<f32> = dq_du.iter().zip(&u).map(|(g, u)| -g * (1.0 - u * u) / n as f32).collect();
+        let grad: Vec<f32> = actor.param_grads(&actor_cache, &Tensor::from_vec(d_z, (n, 1), dev)?)?.to_vec1()?;
+        self.actor_opt.step(self.actor.params_mut(), &grad).map_err(|e| diverged("actor gradient", e))?;
+
+        let tau = self.cfg.tau as f32;
+        self.actor_target.soft_update(&self.actor, tau);
+        self.critic_target.soft_update(&self.critic, tau);
+        Ok(UpdateStats { critic_loss, actor_loss })
+    }
+}
+
+fn finite(what: &str, v: f32) -> Result<(), AgentError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(AgentError::Diverged { what: format!("{what} ({v})") })
+    }
+}
+
+fn diverged(what: &str, e: NonFinite) -> AgentError {
+    AgentError::Diverged { what: format!("{what} ({e})") }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn agent(seed: u64) -> Ddpg {
+        let cfg = DdpgConfig { batch_size: 4, replay_capacity: 100, ..DdpgConfig::default() };
+        Ddpg::new(cfg, &EnvConfig::default(), seed)
+    }
+
+    fn transition(k: usize, terminated: bool) -> Transition {
+        let x = (k as f32 * 0.37).sin();
+        Transition {
+            s: [x; STATE_DIM],
+            u: x,
+            r: 0.1 * x,
+            terminated: f32::from(u8::from(terminated)),
+            s_next: [-x; STATE_DIM],
+        }
+    }
+
+    #[test]
+    fn actions_stay_in_bounds_and_map_onto_the_acceleration_range() {
+        let mut a = agent(1);
+        assert!((a.accel(1.0) - 2.6).abs() < 1e-12 && (a.accel(-1.0) + 4.5).abs() < 1e-12);
+        for k in 0..200 {
+            let s = [(k as f32 - 100.0) * 0.3; STATE_DIM];
+            let u = a.explore(&s);
+            assert!((-1.0..=1.0).contains(&u) && (-1.0..=1.0).contains(&a.policy(&s)));
+        }
+    }
+
+    #[test]
+    fn updates_start_with_a_full_batch_and_move_targets_by_tau() {
+        let dev = Device::Cpu;
+        let mut a = agent(2);
+        for k in 0..3 {
+            assert!(a.observe(&transition(k, false), &dev).unwrap().is_none());
+        }
+        let before = (a.actor_target.clone(), a.critic.clone());
+        let stats = a.observe(&transition(3, true), &dev).unwrap().expect("a batch is available");
+        assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_finite());
+        assert_ne!(a.critic, before.1);
+        // target' = (1 - tau) target + tau actor'.
+        let (t0, t1, online) = (before.0.params()[5], a.actor_target.params()[5], a.actor.params()[5]);
+        assert!((t1 - (0.999 * t0 + 0.001 * online)).abs() < 1e-9);
+        assert_eq!((a.actor_opt.t, a.critic_opt.t), (1, 1));
+    }
+
+    #[test]
+    fn terminal_transitions_do_not_bootstrap() {
+        // All transitions terminal with r = 0.5: the critic target is exactly
+        // 0.5 whatever Q' says, so the first TD errors are Q - 0.5.
+        let dev = Device::Cpu;
+        let mut a = agent(3);
+        for k in 0..4 {
+            a.replay.push(&Transition { r: 0.5, ..transition(k, true) });
+        }
+        let b = a.replay.sample(4, 0.99, &mut a.rng.clone(), &dev).unwrap();
+        let d: Vec<f32> = b.discount.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(d.iter().all(|&d| d == 0.0));
+        // Initial Q is ~0 (output layer in ±3e-3): loss close to 0.25.
+        let stats = a.update(&dev).unwrap();
+        assert!((stats.critic_loss - 0.25).abs() < 0.08, "{}", stats.critic_loss);
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_agent() {
+        assert_eq!(agent(5), agent(5));
+        assert_ne!(agent(5).actor, agent(6).actor);
+    }
+}

@@ -1,0 +1,240 @@
+//! Exact, incremental checkpoints of a training job on disk.
+//!
+//! Layout under the checkpoint directory:
+//! - `replay-<start>-<end>.safetensors`: the transitions pushed at indices
+//!   `start..end`, one tensor per column. Each checkpoint writes only the
+//!   rows added since the previous one; the replay is rebuilt by replaying
+//!   the chunks in order.
+//! - `ckpt-<step>/nets.safetensors`: the four networks and both optimizers'
+//!   moments, as flat `f32` tensors.
+//! - `ckpt-<step>/state.json`: everything else (spec, counters, Adam steps,
+//!   the agent's RNG, the whole env with its RNG, the current observation,
+//!   the training records), with floats written to round-trip exactly.
+//! - `LATEST`: the name of the newest complete checkpoint, replaced
+//!   atomically (write, fsync, rename) only after that checkpoint is whole,
+//!   so a crash mid-write leaves the previous one in force.
+
+use std::collections::HashMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sim_core::{MergeEnv, Observation, STATE_DIM};
+
+use crate::agent::Ddpg;
+use crate::config::JobSpec;
+use crate::mlp::Mlp;
+use crate::replay::ReplayChunk;
+use crate::runner::EpisodeRecord;
+
+/// Format version of `state.json`; a different one is refused.
+pub(crate) const FORMAT: u32 = 1;
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file could not be read or written.
+    #[error("checkpoint I/O on {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// There is no complete checkpoint in the directory.
+    #[error("no checkpoint in {0} (no LATEST file)")]
+    Missing(PathBuf),
+    /// A file is not what this version writes.
+    #[error("checkpoint {path} is corrupt or incompatible: {reason}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// The non-tensor part of a checkpoint.
+#[derive(Serialize, Deserialize)]
+pub(crate) struct State {
+    pub format: u32,
+    pub spec: JobSpec,
+    pub step: u64,
+    pub actor_adam_t: u64,
+    pub critic_adam_t: u64,
+    pub agent_rng: ChaCha8Rng,
+    pub env: MergeEnv,
+    pub obs: Option<Observation>,
+    pub records: Vec<EpisodeRecord>,
+    pub replay_pushed: u64,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_owned(), source }
+}
+
+fn corrupt(path: &Path, reason: impl ToString) -> CheckpointError {
+    CheckpointError::Corrupt { path: path.to_owned(), reason: reason.to_string() }
+}
+
+fn flat(v: &[f32]) -> candle_core::Result<Tensor> {
+    Tensor::from_slice(v, v.len(), &Device::Cpu)
+}
+
+fn save_tensors(map: &HashMap<String, Tensor>, path: &Path) -> Result<(), CheckpointError> {
+    candle_core::safetensors::save(map, path).map_err(|e| corrupt(path, e))
+}
+
+fn column(map: &HashMap<String, Tensor>, name: &str, path: &Path) -> Result<Vec<f32>, CheckpointError> {
+    let t = map.get(name).ok_or_else(|| corrupt(path, format!("tensor `{name}` is missing")))?;
+    t.flatten_all().and_then(|t| t.to_vec1()).map_err(|e| corrupt(path, e))
+}
+
+/// Writes a checkpoint of `agent` and `state` into `dir`, then points
+/// `LATEST` at it. Only the replay rows pushed since `state`'s previous
+/// checkpoint (`since`) are written.
+pub(crate) fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), CheckpointError> {
+    fs::create_dir_all(dir).map_err(io(dir))?;
+    let chunk = agent.replay.chunk_since(since);
+    let end = agent.replay.pushed();
+    if end > chunk.start {
+        let path = dir.join(format!("replay-{:012}-{:012}.safetensors", chunk.start, end));
+        let map: candle_core::Result<HashMap<String, Tensor>> = [
+            ("s", &chunk.s),
+            ("u", &chunk.u),
+            ("r", &chunk.r),
+            ("terminated", &chunk.terminated),
+            ("s_next", &chunk.s_next),
+        ]
+        .into_iter()
+        .map(|(k, v)| Ok((k.to_owned(), flat(v)?)))
+        .collect();
+        save_tensors(&map.map_err(|e| corrupt(&path, e))?, &path)?;
+    }
+
+    let name = format!("ckpt-{:012}", state.step);
+    let ckpt = dir.join(&name);
+    fs::create_dir_all(&ckpt).map_err(io(&ckpt))?;
+    let nets = ckpt.join("nets.safetensors");
+    let map: candle_core::Result<HashMap<String, Tensor>> = [
+        ("actor", agent.actor.params()),
+        ("critic", agent.critic.params()),
+        ("actor_target", agent.actor_target.params()),
+        ("critic_target", agent.critic_target.params()),
+        ("actor_adam_m", &agent.actor_opt.m),
+        ("actor_adam_v", &agent.actor_opt.v),
+        ("critic_adam_m", &agent.critic_opt.m),
+        ("critic_adam_v", &agent.critic_opt.v),
+    ]
+    .into_iter()
+    .map(|(k, v)| Ok((k.to_owned(), flat(v)?)))
+    .collect();
+    save_tensors(&map.map_err(|e| corrupt(&nets, e))?, &nets)?;
+    let state_path = ckpt.join("state.json");
+    let json = serde_json::to_vec(state).map_err(|e| corrupt(&state_path, e))?;
+    write_synced(&state_path, &json)?;
+
+    let tmp = dir.join("LATEST.tmp");
+    write_synced(&tmp, name.as_bytes())?;
+    let latest = dir.join("LATEST");
+    fs::rename(&tmp, &latest).map_err(io(&latest))
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut f = fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+/// Loads the newest complete checkpoint in `dir`.
+pub(crate) fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
+    let latest = dir.join("LATEST");
+    if !latest.exists() {
+        return Err(CheckpointError::Missing(dir.to_owned()));
+    }
+    let name = fs::read_to_string(&latest).map_err(io(&latest))?;
+    let ckpt = dir.join(name.trim());
+    let state_path = ckpt.join("state.json");
+    let bytes = fs::read(&state_path).map_err(io(&state_path))?;
+    let state: State = serde_json::from_slice(&bytes).map_err(|e| corrupt(&state_path, e))?;
+    if state.format != FORMAT {
+        return Err(corrupt(&state_path, format!("format {} (this worker reads {FORMAT})", state.format)));
+    }
+
+    let mut agent = Ddpg::new(state.spec.ddpg.clone(), &state.spec.env_config(), 0);
+    let nets_path = ckpt.join("nets.safetensors");
+    let nets = candle_core::safetensors::load(&nets_path, &Device::Cpu).map_err(|e| corrupt(&nets_path, e))?;
+    let net = |name: &str, like: &Mlp| -> Result<Mlp, CheckpointError> {
+        Mlp::from_params(like.dims(), column(&nets, name, &nets_path)?)
+            .ok_or_else(|| corrupt(&nets_path, format!("`{name}` has the wrong size")))
+    };
+    agent.actor = net("actor", &agent.actor)?;
+    agent.critic = net("critic", &agent.critic)?;
+    agent.actor_target = net("actor_target", &agent.actor)?;
+    agent.critic_target = net("critic_target", &agent.critic)?;
+    let moments = |name: &str, n: usize| -> Result<Vec<f32>, CheckpointError> {
+        let v = column(&nets, name, &nets_path)?;
+        if v.len() == n {
+            Ok(v)
+        } else {
+            Err(corrupt(&nets_path, format!("`{name}` has the wrong size")))
+        }
+    };
+    agent.actor_opt.m = moments("actor_adam_m", agent.actor.params().len())?;
+    agent.actor_opt.v = moments("actor_adam_v", agent.actor.params().len())?;
+    agent.critic_opt.m = moments("critic_adam_m", agent.critic.params().len())?;
+    agent.critic_opt.v = moments("critic_adam_v", agent.critic.params().len())?;
+    agent.actor_opt.t = state.actor_adam_t;
+    agent.critic_opt.t = state.critic_adam_t;
+    agent.rng = state.agent_rng.clone();
+
+    for (path, start, end) in replay_chunks(dir)? {
+        if end > state.replay_pushed {
+            continue; // written by a later checkpoint that never completed
+        }
+        let map = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| corrupt(&path, e))?;
+        let chunk = ReplayChunk {
+            start,
+            s: column(&map, "s", &path)?,
+            u: column(&map, "u", &path)?,
+            r: column(&map, "r", &path)?,
+            terminated: column(&map, "terminated", &path)?,
+            s_next: column(&map, "s_next", &path)?,
+        };
+        if chunk.u.len() as u64 != end - start || chunk.s.len() != chunk.u.len() * STATE_DIM {
+            return Err(corrupt(&path, "row count does not match the file name"));
+        }
+        if !agent.replay.apply(&chunk) {
+            return Err(corrupt(&path, "replay chunk does not follow the previous one"));
+        }
+    }
+    if agent.replay.pushed() != state.replay_pushed {
+        return Err(corrupt(
+            dir,
+            format!("replay holds {} pushes, expected {}", agent.replay.pushed(), state.replay_pushed),
+        ));
+    }
+    Ok((agent, state))
+}
+
+/// The replay chunk files in `dir`, sorted by start.
+fn replay_chunks(dir: &Path) -> Result<Vec<(PathBuf, u64, u64)>, CheckpointError> {
+    let mut out = Vec::new();
+    for entry in fs::read_dir(dir).map_err(io(dir))? {
+        let path = entry.map_err(io(dir))?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
+        let Some(range) = name.strip_prefix("replay-").and_then(|n| n.strip_suffix(".safetensors")) else {
+            continue;
+        };
+        let parsed = range.split_once('-').and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)));
+        let Some((start, end)) = parsed else {
+            return Err(corrupt(&path, "replay chunk name is not replay-<start>-<end>.safetensors"));
+        };
+        out.push((path, start, end));
+    }
+    out.sort_by_key(|&(_, start, _)| start);
+    Ok(out)
+}

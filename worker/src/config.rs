@@ -1,0 +1,222 @@
+//! The DDPG hyperparameters (spec section 7) and the spec of one
+//! `(w_j, seed)` job. Defaults are the study's values.
+
+use serde::{Deserialize, Serialize};
+use sim_core::EnvConfig;
+
+/// Why a job or DDPG config was rejected; `field` names the offending value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SpecError {
+    /// A DDPG or job field is out of range.
+    #[error("invalid job spec: `{field}` = {value}: {reason}")]
+    Invalid {
+        /// Dotted path of the field.
+        field: &'static str,
+        /// The rejected value.
+        value: String,
+        /// What it must satisfy.
+        reason: &'static str,
+    },
+    /// The env config is invalid.
+    #[error(transparent)]
+    Env(#[from] sim_core::ConfigError),
+}
+
+/// DDPG hyperparameters (spec 7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DdpgConfig {
+    /// Hidden layer widths of both networks (64, 64).
+    pub hidden: [usize; 2],
+    /// Actor learning rate (1e-4).
+    pub actor_lr: f64,
+    /// Critic learning rate (1e-3).
+    pub critic_lr: f64,
+    /// Adam weight decay: 0, deliberately (candle's `ParamsAdamW` default is 0.01).
+    pub weight_decay: f64,
+    /// Adam first-moment decay (0.9).
+    pub beta1: f64,
+    /// Adam second-moment decay (0.999).
+    pub beta2: f64,
+    /// Adam epsilon (1e-8).
+    pub eps: f64,
+    /// Soft target update coefficient (0.001).
+    pub tau: f64,
+    /// Discount (0.99).
+    pub gamma: f64,
+    /// Mini-batch size (128).
+    pub batch_size: usize,
+    /// Replay memory capacity in transitions (1,500,000).
+    pub replay_capacity: usize,
+    /// Std of the Gaussian exploration noise in the actor's [-1, 1] output space (0.02).
+    pub noise_std: f64,
+}
+
+impl Default for DdpgConfig {
+    fn default() -> Self {
+        Self {
+            hidden: [64, 64],
+            actor_lr: 1e-4,
+            critic_lr: 1e-3,
+            weight_decay: 0.0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            tau: 0.001,
+            gamma: 0.99,
+            batch_size: 128,
+            replay_capacity: 1_500_000,
+            noise_std: 0.02,
+        }
+    }
+}
+
+fn invalid(field: &'static str, value: impl ToString, reason: &'static str) -> SpecError {
+    SpecError::Invalid { field, value: value.to_string(), reason }
+}
+
+fn unit_interval(field: &'static str, v: f64, open_top: bool) -> Result<(), SpecError> {
+    let ok = v.is_finite() && v >= 0.0 && if open_top { v < 1.0 } else { v <= 1.0 };
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(field, v, if open_top { "must be in [0, 1)" } else { "must be in [0, 1]" }))
+    }
+}
+
+fn positive(field: &'static str, v: f64) -> Result<(), SpecError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(field, v, "must be a finite number greater than zero"))
+    }
+}
+
+impl DdpgConfig {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        if self.hidden.contains(&0) {
+            return Err(invalid("ddpg.hidden", format!("{:?}", self.hidden), "widths must be at least 1"));
+        }
+        positive("ddpg.actor_lr", self.actor_lr)?;
+        positive("ddpg.critic_lr", self.critic_lr)?;
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return Err(invalid("ddpg.weight_decay", self.weight_decay, "must not be negative"));
+        }
+        unit_interval("ddpg.beta1", self.beta1, true)?;
+        unit_interval("ddpg.beta2", self.beta2, true)?;
+        positive("ddpg.eps", self.eps)?;
+        unit_interval("ddpg.tau", self.tau, false)?;
+        unit_interval("ddpg.gamma", self.gamma, false)?;
+        if self.batch_size == 0 {
+            return Err(invalid("ddpg.batch_size", 0, "must be at least 1"));
+        }
+        if self.replay_capacity < self.batch_size {
+            return Err(invalid("ddpg.replay_capacity", self.replay_capacity, "must hold at least one batch"));
+        }
+        if !(self.noise_std.is_finite() && self.noise_std >= 0.0) {
+            return Err(invalid("ddpg.noise_std", self.noise_std, "must not be negative"));
+        }
+        Ok(())
+    }
+}
+
+/// One `(w_j, seed)` job: train for `train_steps` control steps, then test
+/// the deterministic policy for `test_steps`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// Jerk weight of the reward (overrides `env.reward.w_j`).
+    pub w_j: f64,
+    /// The job's seed: every RNG of the job derives from it.
+    pub seed: u64,
+    /// Training budget in control steps (1.5M in the study).
+    pub train_steps: u64,
+    /// Test budget in control steps (1.5M in the study).
+    pub test_steps: u64,
+    /// Training steps between two checkpoints.
+    pub checkpoint_every: u64,
+    /// DDPG hyperparameters.
+    #[serde(default)]
+    pub ddpg: DdpgConfig,
+    /// The environment.
+    #[serde(default)]
+    pub env: EnvConfig,
+}
+
+impl JobSpec {
+    /// The study's budgets for `(w_j, seed)`: 1.5M + 1.5M steps.
+    pub fn study(w_j: f64, seed: u64) -> Self {
+        Self {
+            w_j,
+            seed,
+            train_steps: 1_500_000,
+            test_steps: 1_500_000,
+            checkpoint_every: 100_000,
+            ddpg: DdpgConfig::default(),
+            env: EnvConfig::default(),
+        }
+    }
+
+    /// The env config with this job's `w_j`.
+    pub fn env_config(&self) -> EnvConfig {
+        let mut env = self.env.clone();
+        env.reward.w_j = self.w_j;
+        env
+    }
+
+    /// Checks the budgets, the DDPG config and the env config.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        if !(self.w_j.is_finite() && self.w_j >= 0.0) {
+            return Err(invalid("w_j", self.w_j, "must be a finite number >= 0"));
+        }
+        if self.train_steps == 0 {
+            return Err(invalid("train_steps", 0, "must be at least 1"));
+        }
+        if self.test_steps == 0 {
+            return Err(invalid("test_steps", 0, "must be at least 1"));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(invalid("checkpoint_every", 0, "must be at least 1"));
+        }
+        self.ddpg.validate()?;
+        self.env_config().validate()?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_study() {
+        let d = DdpgConfig::default();
+        assert_eq!((d.actor_lr, d.critic_lr, d.weight_decay), (1e-4, 1e-3, 0.0));
+        assert_eq!((d.tau, d.gamma, d.batch_size, d.replay_capacity), (0.001, 0.99, 128, 1_500_000));
+        assert_eq!((d.noise_std, d.hidden), (0.02, [64, 64]));
+        let j = JobSpec::study(0.00075, 3);
+        assert_eq!((j.train_steps, j.test_steps), (1_500_000, 1_500_000));
+        assert_eq!(j.env_config().reward.w_j, 0.00075);
+        j.validate().unwrap();
+    }
+
+    #[test]
+    fn bad_specs_name_the_field() {
+        let field = |j: JobSpec| match j.validate() {
+            Err(SpecError::Invalid { field, .. }) => field.to_string(),
+            Err(SpecError::Env(e)) => e.field.to_string(),
+            Ok(()) => panic!("accepted"),
+        };
+        assert_eq!(field(JobSpec::study(-1.0, 1)), "w_j");
+        assert_eq!(field(JobSpec::study(f64::NAN, 1)), "w_j");
+        assert_eq!(field(JobSpec { train_steps: 0, ..JobSpec::study(0.0, 1) }), "train_steps");
+        assert_eq!(field(JobSpec { test_steps: 0, ..JobSpec::study(0.0, 1) }), "test_steps");
+        let mut j = JobSpec::study(0.0, 1);
+        j.ddpg.tau = 2.0;
+        assert_eq!(field(j), "ddpg.tau");
+        let mut j = JobSpec::study(0.0, 1);
+        j.env.dt = -0.1;
+        assert_eq!(field(j), "dt");
+    }
+}

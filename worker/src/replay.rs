@@ -1,0 +1,243 @@
+//! The replay memory: a ring buffer of transitions in flat `f32` columns.
+//!
+//! Columns rather than a `Vec` of structs, because a mini-batch is then one
+//! gather per column and one `Tensor::from_vec` per column. Pushes only ever
+//! append or overwrite the oldest row, so the rows added since any earlier
+//! moment are a contiguous run of push indices: that is what makes
+//! checkpoints incremental.
+
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use sim_core::STATE_DIM;
+
+/// One transition.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    /// Normalised state.
+    pub s: [f32; STATE_DIM],
+    /// Action in the actor's [-1, 1] space.
+    pub u: f32,
+    /// Reward.
+    pub r: f32,
+    /// 1 if the transition ended the episode for the critic (not a timeout).
+    pub terminated: f32,
+    /// Normalised next state.
+    pub s_next: [f32; STATE_DIM],
+}
+
+/// A sampled mini-batch, as tensors.
+pub struct Batch {
+    /// `B × STATE_DIM`.
+    pub s: Tensor,
+    /// `B × 1`.
+    pub u: Tensor,
+    /// `B × 1`.
+    pub r: Tensor,
+    /// `gamma * (1 - terminated)`, `B × 1`.
+    pub discount: Tensor,
+    /// `B × STATE_DIM`.
+    pub s_next: Tensor,
+}
+
+/// The ring buffer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Replay {
+    capacity: usize,
+    /// Transitions ever pushed; the next row written is `pushed % capacity`.
+    pushed: u64,
+    s: Vec<f32>,
+    u: Vec<f32>,
+    r: Vec<f32>,
+    terminated: Vec<f32>,
+    s_next: Vec<f32>,
+}
+
+/// Columns of a run of consecutive pushes, for checkpoints.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayChunk {
+    /// Push index of the first row.
+    pub start: u64,
+    /// States, `len × STATE_DIM`.
+    pub s: Vec<f32>,
+    /// Actions.
+    pub u: Vec<f32>,
+    /// Rewards.
+    pub r: Vec<f32>,
+    /// Terminal flags.
+    pub terminated: Vec<f32>,
+    /// Next states, `len × STATE_DIM`.
+    pub s_next: Vec<f32>,
+}
+
+impl Replay {
+    /// An empty memory. Storage grows as transitions arrive, up to `capacity`.
+    pub fn new(capacity: usize) -> Self {
+        Self { capacity, pushed: 0, s: vec![], u: vec![], r: vec![], terminated: vec![], s_next: vec![] }
+    }
+
+    /// Transitions held.
+    pub fn len(&self) -> usize {
+        (self.pushed as usize).min(self.capacity)
+    }
+
+    /// Whether it holds nothing.
+    pub fn is_empty(&self) -> bool {
+        self.pushed == 0
+    }
+
+    /// Transitions ever pushed.
+    pub fn pushed(&self) -> u64 {
+        self.pushed
+    }
+
+    /// Adds a transition, overwriting the oldest one when full.
+    pub fn push(&mut self, t: &Transition) {
+        let row = (self.pushed % self.capacity as u64) as usize;
+        if row == self.u.len() {
+            self.s.extend_from_slice(&t.s);
+            self.u.push(t.u);
+            self.r.push(t.r);
+            self.terminated.push(t.terminated);
+            self.s_next.extend_from_slice(&t.s_next);
+        } else {
+            self.s[row * STATE_DIM..(row + 1) * STATE_DIM].copy_from_slice(&t.s);
+            self.u[row] = t.u;
+            self.r[row] = t.r;
+            self.terminated[row] = t.terminated;
+            self.s_next[row * STATE_DIM..(row + 1) * STATE_DIM].copy_from_slice(&t.s_next);
+        }
+        self.pushed += 1;
+    }
+
+    /// Samples `n` rows uniformly with replacement.
+    pub fn sample(&self, n: usize, gamma: f32, rng: &mut ChaCha8Rng, dev: &Device) -> candle_core::Result<Batch> {
+        let len = self.len();
+        let mut s = Vec::with_capacity(n * STATE_DIM);
+        let mut s_next = Vec::with_capacity(n * STATE_DIM);
+        let mut u = Vec::with_capacity(n);
+        let mut r = Vec::with_capacity(n);
+        let mut discount = Vec::with_capacity(n);
+        for _ in 0..n {
+            let i = rng.random_range(0..len);
+            s.extend_from_slice(&self.s[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            s_next.extend_from_slice(&self.s_next[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            u.push(self.u[i]);
+            r.push(self.r[i]);
+            discount.push(gamma * (1.0 - self.terminated[i]));
+        }
+        Ok(Batch {
+            s: Tensor::from_vec(s, (n, STATE_DIM), dev)?,
+            u: Tensor::from_vec(u, (n, 1), dev)?,
+            r: Tensor::from_vec(r, (n, 1), dev)?,
+            discount: Tensor::from_vec(discount, (n, 1), dev)?,
+            s_next: Tensor::from_vec(s_next, (n, STATE_DIM), dev)?,
+        })
+    }
+
+    /// The rows pushed at indices `from..pushed`. Those older than the
+    /// capacity are gone, so `from` is raised to the oldest row held.
+    pub fn chunk_since(&self, from: u64) -> ReplayChunk {
+        let start = from.max(self.pushed.saturating_sub(self.capacity as u64));
+        let mut c = ReplayChunk { start, s: vec![], u: vec![], r: vec![], terminated: vec![], s_next: vec![] };
+        for k in start..self.pushed {
+            let i = (k % self.capacity as u64) as usize;
+            c.s.extend_from_slice(&self.s[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            c.s_next.extend_from_slice(&self.s_next[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            c.u.push(self.u[i]);
+            c.r.push(self.r[i]);
+            c.terminated.push(self.terminated[i]);
+        }
+        c
+    }
+
+    /// Replays a chunk's pushes. Chunks must arrive in push order with no
+    /// hole; `false` (and no change) otherwise.
+    pub fn apply(&mut self, c: &ReplayChunk) -> bool {
+        let n = c.u.len();
+        let shapes_ok =
+            c.s.len() == n * STATE_DIM && c.s_next.len() == n * STATE_DIM && c.r.len() == n && c.terminated.len() == n;
+        if !shapes_ok {
+            return false;
+        }
+        if c.start > self.pushed {
+            // Rows in between were never seen: fine only if the chunk alone
+            // fills the whole ring (the checkpoint gap exceeded the capacity).
+            if n < self.capacity {
+                return false;
+            }
+            let cap = self.capacity;
+            self.s.resize(cap * STATE_DIM, 0.0);
+            self.s_next.resize(cap * STATE_DIM, 0.0);
+            self.u.resize(cap, 0.0);
+            self.r.resize(cap, 0.0);
+            self.terminated.resize(cap, 0.0);
+            self.pushed = c.start;
+        }
+        if c.start + n as u64 <= self.pushed {
+            return true; // nothing new
+        }
+        let skip = (self.pushed - c.start) as usize;
+        for k in skip..n {
+            let mut t = Transition {
+                s: [0.0; STATE_DIM],
+                u: c.u[k],
+                r: c.r[k],
+                terminated: c.terminated[k],
+                s_next: [0.0; STATE_DIM],
+            };
+            t.s.copy_from_slice(&c.s[k * STATE_DIM..(k + 1) * STATE_DIM]);
+            t.s_next.copy_from_slice(&c.s_next[k * STATE_DIM..(k + 1) * STATE_DIM]);
+            self.push(&t);
+        }
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn tr(k: usize) -> Transition {
+        let x = k as f32;
+        Transition { s: [x; STATE_DIM], u: x, r: -x, terminated: (k % 2) as f32, s_next: [x + 0.5; STATE_DIM] }
+    }
+
+    #[test]
+    fn ring_overwrites_oldest_and_batches_have_column_shapes() {
+        let mut rb = Replay::new(3);
+        for k in 0..5 {
+            rb.push(&tr(k));
+        }
+        assert_eq!((rb.len(), rb.pushed()), (3, 5));
+        assert_eq!(rb.u, vec![3.0, 4.0, 2.0]);
+        let b = rb.sample(8, 0.99, &mut ChaCha8Rng::seed_from_u64(1), &Device::Cpu).unwrap();
+        assert_eq!((b.s.dims(), b.u.dims(), b.discount.dims()), (&[8, STATE_DIM][..], &[8, 1][..], &[8, 1][..]));
+        let u: Vec<f32> = b.u.flatten_all().unwrap().to_vec1().unwrap();
+        let d: Vec<f32> = b.discount.flatten_all().unwrap().to_vec1().unwrap();
+        for (u, d) in u.iter().zip(d) {
+            // Odd k terminated: discount 0; even k: gamma.
+            assert_eq!(d, if *u as usize % 2 == 1 { 0.0 } else { 0.99 });
+        }
+    }
+
+    #[test]
+    fn chunks_rebuild_the_same_buffer() {
+        let mut rb = Replay::new(4);
+        let mut copy = Replay::new(4);
+        let mut mark = 0;
+        for k in 0..11 {
+            rb.push(&tr(k));
+            if k % 3 == 2 {
+                assert!(copy.apply(&rb.chunk_since(mark)));
+                mark = rb.pushed();
+            }
+        }
+        assert!(copy.apply(&rb.chunk_since(mark)));
+        assert_eq!(copy, rb);
+        // A hole is refused.
+        let mut fresh = Replay::new(4);
+        assert!(!fresh.apply(&rb.chunk_since(9)));
+    }
+}

@@ -1,0 +1,265 @@
+//! One `(w_j, seed)` job: train DDPG on sim-core for `train_steps` control
+//! steps, checkpointing every `checkpoint_every`, then test the
+//! deterministic policy for `test_steps` on an env seeded apart.
+//!
+//! Every RNG of the job (agent, training env, test env) is derived from the
+//! job's seed, and everything they and the learner hold is in the
+//! checkpoint, so a resumed job ends bit-identical to an uninterrupted one.
+//! The test phase is never checkpointed: it is deterministic and quick, and
+//! restarts from the final training checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sim_core::{EpisodeMetrics, MergeEnv, MergeSide, Observation, Outcome, RunAccumulator, RunMetrics, TraceRow};
+
+use crate::agent::{AgentError, Ddpg};
+use crate::checkpoint::{self, CheckpointError, State};
+use crate::config::{JobSpec, SpecError};
+use crate::replay::Transition;
+
+/// How often progress is reported, in control steps.
+const PROGRESS_EVERY: u64 = 1000;
+/// Episodes averaged in the progress report's recent return.
+const RECENT: usize = 100;
+
+/// Why a job did not produce metrics.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// The spec is invalid.
+    #[error(transparent)]
+    Spec(#[from] SpecError),
+    /// Training diverged; this is a result of the seed, not an infrastructure failure.
+    #[error("diverged at training step {step}: {source}")]
+    Diverged {
+        /// The control step at which it happened.
+        step: u64,
+        /// What went non-finite.
+        source: AgentError,
+    },
+    /// A checkpoint could not be written or read.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// A resumed checkpoint belongs to another job.
+    #[error("checkpoint in {dir} is for another job: {reason}")]
+    Mismatch {
+        /// The checkpoint directory.
+        dir: PathBuf,
+        /// What differs.
+        reason: String,
+    },
+}
+
+/// One training episode: the study's training curve.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Training step at which it ended.
+    pub end_step: u64,
+    /// Undiscounted return.
+    pub episode_return: f64,
+    /// Control steps.
+    pub length: u32,
+    /// How it ended.
+    pub outcome: Outcome,
+}
+
+/// What a job reports as it runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Progress {
+    /// Training.
+    Train {
+        /// Steps done.
+        step: u64,
+        /// Budget.
+        total: u64,
+        /// Episodes finished.
+        episodes: u64,
+        /// Mean return of the last episodes, if any.
+        recent_return: Option<f64>,
+    },
+    /// Testing.
+    Test {
+        /// Steps done.
+        step: u64,
+        /// Budget.
+        total: u64,
+        /// Episodes finished.
+        episodes: u64,
+    },
+}
+
+/// A finished job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobOutput {
+    /// Section 8 metrics over the test episodes.
+    pub metrics: RunMetrics,
+    /// Per-episode training records.
+    pub records: Vec<EpisodeRecord>,
+    /// Representative test episodes: `merge_ahead`, `merge_behind`, `collision`
+    /// (the first of each, where one happened).
+    pub traces: Traces,
+}
+
+/// Named per-step traces of representative episodes.
+pub type Traces = Vec<(String, Vec<TraceRow>)>;
+
+/// Seeds of the job's RNGs, derived from the job seed.
+struct Seeds {
+    agent: u64,
+    train_env: u64,
+    test_env: u64,
+}
+
+impl Seeds {
+    fn of(seed: u64) -> Self {
+        let mut r = ChaCha8Rng::seed_from_u64(seed);
+        Self { agent: r.next_u64(), train_env: r.next_u64(), test_env: r.next_u64() }
+    }
+}
+
+/// Runs a job. With `checkpoints`, checkpoints go there, and with `resume`
+/// the job continues from the newest one in it.
+pub fn run_job(
+    spec: &JobSpec,
+    checkpoints: Option<&Path>,
+    resume: bool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<JobOutput, JobError> {
+    spec.validate()?;
+    let dev = Device::Cpu;
+    let seeds = Seeds::of(spec.seed);
+    let (mut agent, mut st) = match (resume, checkpoints) {
+        (true, Some(dir)) => {
+            let (agent, st) = checkpoint::load(dir)?;
+            if st.spec != *spec {
+                let reason = format!(
+                    "stored w_j {} seed {}, asked w_j {} seed {} (or budgets/configs differ)",
+                    st.spec.w_j, st.spec.seed, spec.w_j, spec.seed
+                );
+                return Err(JobError::Mismatch { dir: dir.to_owned(), reason });
+            }
+            (agent, st)
+        }
+        _ => {
+            let agent = Ddpg::new(spec.ddpg.clone(), &spec.env_config(), seeds.agent);
+            let env = MergeEnv::new(spec.env_config(), seeds.train_env).map_err(SpecError::from)?;
+            let st = State {
+                format: checkpoint::FORMAT,
+                spec: spec.clone(),
+                step: 0,
+                actor_adam_t: 0,
+                critic_adam_t: 0,
+                agent_rng: agent.rng.clone(),
+                env,
+                obs: None,
+                records: Vec::new(),
+                replay_pushed: 0,
+            };
+            (agent, st)
+        }
+    };
+
+    let cfg = spec.env_config();
+    while st.step < spec.train_steps {
+        let obs = match st.obs {
+            Some(o) => o,
+            None => st.env.reset(),
+        };
+        let s = obs.normalized(&cfg);
+        let u = agent.explore(&s);
+        let r = st.env.step(agent.accel(u));
+        let t = Transition {
+            s,
+            u,
+            r: r.reward.total() as f32,
+            terminated: f32::from(u8::from(r.outcome.is_some_and(Outcome::is_terminal))),
+            s_next: r.obs.normalized(&cfg),
+        };
+        agent.observe(&t, &dev).map_err(|source| JobError::Diverged { step: st.step + 1, source })?;
+        st.step += 1;
+        st.obs = Some(r.obs);
+        if let Some(e) = r.episode {
+            st.obs = None;
+            st.records.push(EpisodeRecord {
+                end_step: st.step,
+                episode_return: e.episode_return,
+                length: e.steps,
+                outcome: e.outcome,
+            });
+        }
+        if st.step % PROGRESS_EVERY == 0 || st.step == spec.train_steps {
+            let recent = &st.records[st.records.len().saturating_sub(RECENT)..];
+            let recent_return = (!recent.is_empty())
+                .then(|| recent.iter().map(|r| r.episode_return).sum::<f64>() / recent.len() as f64);
+            progress(Progress::Train {
+                step: st.step,
+                total: spec.train_steps,
+                episodes: st.records.len() as u64,
+                recent_return,
+            });
+        }
+        if let Some(dir) = checkpoints {
+            if st.step % spec.checkpoint_every == 0 || st.step == spec.train_steps {
+                let since = st.replay_pushed;
+                st.actor_adam_t = agent.actor_opt.t;
+                st.critic_adam_t = agent.critic_opt.t;
+                st.agent_rng = agent.rng.clone();
+                st.replay_pushed = agent.replay.pushed();
+                checkpoint::save(dir, &agent, &st, since)?;
+            }
+        }
+    }
+
+    let (metrics, traces) = test(&agent, spec, seeds.test_env, progress)?;
+    Ok(JobOutput { metrics, records: st.records, traces })
+}
+
+/// Runs the deterministic policy for `test_steps` control steps. An episode
+/// still running when the budget ends is not counted.
+fn test(
+    agent: &Ddpg,
+    spec: &JobSpec,
+    seed: u64,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(RunMetrics, Traces), JobError> {
+    let cfg = spec.env_config();
+    let mut env = MergeEnv::new(cfg.clone(), seed).map_err(SpecError::from)?;
+    env.set_trace(true);
+    let mut run = RunAccumulator::default();
+    let mut traces = Traces::new();
+    let mut obs: Option<Observation> = None;
+    for step in 1..=spec.test_steps {
+        let o = match obs {
+            Some(o) => o,
+            None => env.reset(),
+        };
+        let r = env.step(agent.accel(agent.policy(&o.normalized(&cfg))));
+        obs = Some(r.obs);
+        if let Some(e) = r.episode {
+            obs = None;
+            run.add(&e);
+            if let Some(name) = representative(&e) {
+                if !traces.iter().any(|(n, _)| n == name) {
+                    traces.push((name.to_owned(), env.trace().map(<[TraceRow]>::to_vec).unwrap_or_default()));
+                }
+            }
+        }
+        if step % PROGRESS_EVERY == 0 || step == spec.test_steps {
+            progress(Progress::Test { step, total: spec.test_steps, episodes: run.metrics().episodes });
+        }
+    }
+    Ok((run.metrics(), traces))
+}
+
+/// The trace name an episode stands for, if it is of a kind we keep.
+fn representative(e: &EpisodeMetrics) -> Option<&'static str> {
+    match (e.outcome, e.merge) {
+        (Outcome::Collision, _) => Some("collision"),
+        (_, Some(MergeSide::Ahead)) => Some("merge_ahead"),
+        (_, Some(MergeSide::Behind)) => Some("merge_behind"),
+        _ => None,
+    }
+}
