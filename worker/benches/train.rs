@@ -1,1 +1,134 @@
-fn main() {}
+//! Worker benchmarks, single-threaded (`RAYON_NUM_THREADS=1` is forced):
+//! - training throughput: env steps per second with one update per step;
+//! - the cost of one DDPG update alone;
+//! - test throughput: deterministic batch-1 policy plus env;
+//! - checkpoint write time and size with a full 1.5M-transition replay.
+//!
+//! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the last).
+
+use std::time::Instant;
+
+use candle_core::Device;
+use sim_core::{EnvConfig, MergeEnv, STATE_DIM};
+use worker::agent::Ddpg;
+use worker::replay::Transition;
+use worker::{run_job, DdpgConfig, JobSpec};
+
+fn main() {
+    // SAFETY: set before any thread exists; rayon reads it when its pool starts.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    let args: Vec<String> = std::env::args().collect();
+    let full = args.iter().any(|a| a == "--bench");
+    let dev = Device::Cpu;
+
+    // One update, in isolation, on a replay of random-looking transitions.
+    let env_cfg = EnvConfig::default();
+    let mut agent = Ddpg::new(DdpgConfig::default(), &env_cfg, 1);
+    for k in 0..10_000 {
+        let x = (k as f32 * 0.013).sin();
+        let s = std::array::from_fn(|i| x * (i as f32 + 1.0) * 0.1);
+        agent.replay.push(&Transition { s, u: x, r: -0.01 * x, terminated: f32::from(u8::from(k % 80 == 0)), s_next: s });
+    }
+    let n = if full { 5000 } else { 50 };
+    for _ in 0..n / 10 {
+        agent.update(&dev).expect("update");
+    }
+    let t = Instant::now();
+    for _ in 0..n {
+        agent.update(&dev).expect("update");
+    }
+    let update_us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    println!("ddpg update (batch 128, 64x64 nets): {update_us:.1} us");
+
+    // Whole training steps through the job runner, test phase excluded.
+    let steps = if full { 40_000 } else { 500 };
+    let spec = JobSpec { train_steps: steps, test_steps: 1, checkpoint_every: steps, ..JobSpec::study(0.0, 1) };
+    let t = Instant::now();
+    run_job(&spec, None, false, &mut |_| {}).expect("job");
+    let secs = t.elapsed().as_secs_f64();
+    println!("training: {steps} steps in {secs:.2} s = {:.0} steps/s (one update per step)", steps as f64 / secs);
+
+    // Deterministic policy plus env, as in the test phase.
+    let steps = if full { 2_000_000 } else { 10_000 };
+    let mut env = MergeEnv::new(env_cfg.clone(), 2).expect("valid");
+    let mut obs = env.reset();
+    let t = Instant::now();
+    for _ in 0..steps {
+        let u = agent.policy(&obs.normalized(&env_cfg));
+        let r = env.step(agent.accel(u));
+        obs = if r.outcome.is_some() { env.reset() } else { r.obs };
+    }
+    let secs = t.elapsed().as_secs_f64();
+    println!("test: {steps} steps in {secs:.2} s = {:.0} steps/s (batch-1 policy + env)", steps as f64 / secs);
+
+    if full && !args.iter().any(|a| a == "--skip-checkpoint") {
+        checkpoint_bench();
+    }
+}
+
+/// A 1.5M-transition replay checkpointed twice: the first checkpoint
+/// writes it all, the next one only the 100k transitions added since.
+fn checkpoint_bench() {
+    use worker::checkpoint::{self, State, FORMAT};
+    let dir = std::env::temp_dir().join(format!("worker-ckpt-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let spec = JobSpec::study(0.0, 1);
+    let mut agent = Ddpg::new(spec.ddpg.clone(), &spec.env_config(), 1);
+    let push = |agent: &mut Ddpg, n: u64| {
+        for k in 0..n {
+            let x = (k as f32 * 0.013).sin();
+            let s = [x; STATE_DIM];
+            agent.replay.push(&Transition { s, u: x, r: x, terminated: 0.0, s_next: s });
+        }
+    };
+    let mut env = MergeEnv::new(spec.env_config(), 1).expect("valid");
+    let obs = Some(env.reset());
+    let mut state = State {
+        format: FORMAT,
+        spec: spec.clone(),
+        step: 0,
+        actor_adam_t: 0,
+        critic_adam_t: 0,
+        agent_rng: agent.rng.clone(),
+        env,
+        obs,
+        records: Vec::new(),
+        replay_pushed: 0,
+    };
+    for (label, n) in [("full, 1.5M transitions", 1_500_000u64), ("incremental, +100k", 100_000)] {
+        push(&mut agent, n);
+        let since = state.replay_pushed;
+        state.step += n;
+        state.replay_pushed = agent.replay.pushed();
+        let before = size(&dir);
+        let t = Instant::now();
+        checkpoint::save(&dir, &agent, &state, since).expect("checkpoint");
+        let secs = t.elapsed().as_secs_f64();
+        let mb = (size(&dir) - before) as f64 / 1e6;
+        println!("checkpoint {label}: {secs:.3} s, {mb:.1} MB written");
+    }
+    let t = Instant::now();
+    let (restored, _) = checkpoint::load(&dir).expect("load");
+    println!("checkpoint load (1.6M transitions): {:.3} s", t.elapsed().as_secs_f64());
+    assert_eq!(restored.replay, agent.replay);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn size(dir: &std::path::Path) -> u64 {
+    walk(dir).iter().map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0)).sum()
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = vec![];
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(walk(&p));
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out
+}

@@ -64,14 +64,30 @@ impl Adam {
         let c2 = (1.0 / (1.0 - p.beta2.powi(t))) as f32;
         let (lr, eps) = (p.lr as f32, p.eps as f32);
         let decay = 1.0 - (p.lr * p.weight_decay) as f32;
-        for (((th, g), m), v) in theta.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            let m_hat = *m * c1;
-            let v_hat = *v * c2;
-            *th = *th * decay - lr * m_hat / (v_hat.sqrt() + eps);
+        let n = theta.len();
+        assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: buffer sizes differ");
+        let (m, v, g) = (&mut self.m[..n], &mut self.v[..n], &grad[..n]);
+        for i in 0..n {
+            // Moments decay geometrically towards subnormal floats, whose
+            // arithmetic is some 100 times slower; below TINY they move a
+            // parameter by less than 1e-20 anyway, so they are flushed.
+            m[i] = flush(b1 * m[i] + (1.0 - b1) * g[i]);
+            v[i] = flush(b2 * v[i] + (1.0 - b2) * g[i] * g[i]);
+            theta[i] = theta[i] * decay - lr * (m[i] * c1) / ((v[i] * c2).sqrt() + eps);
         }
         Ok(())
+    }
+}
+
+/// Moments smaller than this are zeroed (see [`Adam::step`]).
+const TINY: f32 = 1e-30;
+
+#[inline]
+fn flush(x: f32) -> f32 {
+    if x.abs() < TINY {
+        0.0
+    } else {
+        x
     }
 }
 

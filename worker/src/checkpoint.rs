@@ -31,7 +31,7 @@ use crate::replay::ReplayChunk;
 use crate::runner::EpisodeRecord;
 
 /// Format version of `state.json`; a different one is refused.
-pub(crate) const FORMAT: u32 = 1;
+pub const FORMAT: u32 = 1;
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -58,17 +58,27 @@ pub enum CheckpointError {
 }
 
 /// The non-tensor part of a checkpoint.
-#[derive(Serialize, Deserialize)]
-pub(crate) struct State {
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct State {
+    /// [`FORMAT`] of the writer.
     pub format: u32,
+    /// The job.
     pub spec: JobSpec,
+    /// Training steps done.
     pub step: u64,
+    /// The actor optimizer's step count.
     pub actor_adam_t: u64,
+    /// The critic optimizer's step count.
     pub critic_adam_t: u64,
+    /// The agent's RNG (noise and sampling).
     pub agent_rng: ChaCha8Rng,
+    /// The training env, its RNG and its running episode included.
     pub env: MergeEnv,
+    /// The observation the next step acts on, `None` between episodes.
     pub obs: Option<Observation>,
+    /// Training records so far.
     pub records: Vec<EpisodeRecord>,
+    /// Replay pushes covered by this checkpoint.
     pub replay_pushed: u64,
 }
 
@@ -96,7 +106,7 @@ fn column(map: &HashMap<String, Tensor>, name: &str, path: &Path) -> Result<Vec<
 /// Writes a checkpoint of `agent` and `state` into `dir`, then points
 /// `LATEST` at it. Only the replay rows pushed since `state`'s previous
 /// checkpoint (`since`) are written.
-pub(crate) fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), CheckpointError> {
+pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), CheckpointError> {
     fs::create_dir_all(dir).map_err(io(dir))?;
     let chunk = agent.replay.chunk_since(since);
     let end = agent.replay.pushed();
@@ -150,7 +160,7 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 }
 
 /// Loads the newest complete checkpoint in `dir`.
-pub(crate) fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
+pub fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
     let latest = dir.join("LATEST");
     if !latest.exists() {
         return Err(CheckpointError::Missing(dir.to_owned()));

@@ -26,15 +26,21 @@ pub struct Mlp {
     params: Vec<f32>,
 }
 
-/// A net's parameters as candle tensors, views into one flat tensor.
+/// A net's parameters as candle tensors, views into one flat tensor. Since
+/// each `b_k` follows its `W_k`, `[W_k; b_k]` is one `(in+1) × out` matrix,
+/// and a layer is `[x, 1] @ [W; b]`: one matmul, no broadcast add, and its
+/// gradient `[x, 1]^T @ dz` gives `dW` and `db` at once.
 pub struct Layers {
+    /// `[W_k; b_k]`, `(in_k + 1) × out_k`.
+    wb: [Tensor; 3],
+    /// `W_k` alone, `in_k × out_k`, for the input gradients.
     w: [Tensor; 3],
-    b: [Tensor; 3],
 }
 
-/// What a forward pass keeps for the backward pass.
+/// What a forward pass keeps for the backward pass: each layer's input with
+/// its ones column, and the hidden activations.
 pub struct Cache {
-    x: Tensor,
+    inputs: [Tensor; 3],
     h1: Tensor,
     h2: Tensor,
 }
@@ -91,18 +97,17 @@ impl Mlp {
     pub fn layers(&self, dev: &Device) -> candle_core::Result<Layers> {
         let flat = Tensor::from_slice(&self.params, self.params.len(), dev)?;
         let mut off = 0;
+        let mut wb = Vec::with_capacity(3);
         let mut w = Vec::with_capacity(3);
-        let mut b = Vec::with_capacity(3);
         for k in 0..3 {
             let (i, o) = (self.dims[k], self.dims[k + 1]);
-            w.push(flat.narrow(0, off, i * o)?.reshape((i, o))?);
-            off += i * o;
-            b.push(flat.narrow(0, off, o)?);
-            off += o;
+            let m = flat.narrow(0, off, (i + 1) * o)?.reshape((i + 1, o))?;
+            w.push(m.narrow(0, 0, i)?);
+            wb.push(m);
+            off += (i + 1) * o;
         }
-        let [w0, w1, w2]: [Tensor; 3] = w.try_into().expect("three layers");
-        let [b0, b1, b2]: [Tensor; 3] = b.try_into().expect("three layers");
-        Ok(Layers { w: [w0, w1, w2], b: [b0, b1, b2] })
+        let three = |v: Vec<Tensor>| -> [Tensor; 3] { v.try_into().expect("three layers") };
+        Ok(Layers { wb: three(wb), w: three(w) })
     }
 
     /// Batch-1 forward pass on the CPU, straight from the flat buffer.
@@ -136,24 +141,32 @@ impl Mlp {
 impl Layers {
     /// Batched forward pass: `x` is `B × in`, the result `B × out`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<(Tensor, Cache)> {
-        let h1 = x.matmul(&self.w[0])?.broadcast_add(&self.b[0])?.relu()?;
-        let h2 = h1.matmul(&self.w[1])?.broadcast_add(&self.b[1])?.relu()?;
-        let out = h2.matmul(&self.w[2])?.broadcast_add(&self.b[2])?;
-        Ok((out, Cache { x: x.clone(), h1, h2 }))
+        let ones = Tensor::ones((x.dim(0)?, 1), DType::F32, x.device())?;
+        let x0 = Tensor::cat(&[x, &ones], 1)?;
+        let h1 = x0.matmul(&self.wb[0])?.relu()?;
+        let x1 = Tensor::cat(&[&h1, &ones], 1)?;
+        let h2 = x1.matmul(&self.wb[1])?.relu()?;
+        let x2 = Tensor::cat(&[&h2, &ones], 1)?;
+        let out = x2.matmul(&self.wb[2])?;
+        Ok((out, Cache { inputs: [x0, x1, x2], h1, h2 }))
+    }
+
+    /// The hidden-layer gradients `dz2`, `dz1` from `d_out`.
+    fn hidden_grads(&self, cache: &Cache, d_out: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let dz2 = relu_grad(&cache.h2, &d_out.matmul(&self.w[2].t()?)?)?;
+        let dz1 = relu_grad(&cache.h1, &dz2.matmul(&self.w[1].t()?)?)?;
+        Ok((dz2, dz1))
     }
 
     /// Backward pass from `d_out = dL/d(out)` (`B × out`): the gradient of
     /// every parameter in the flat layout, as one tensor.
     pub fn param_grads(&self, cache: &Cache, d_out: &Tensor) -> candle_core::Result<Tensor> {
-        let dz2 = relu_grad(&cache.h2, &d_out.matmul(&self.w[2].t()?)?)?;
-        let dz1 = relu_grad(&cache.h1, &dz2.matmul(&self.w[1].t()?)?)?;
+        let (dz2, dz1) = self.hidden_grads(cache, d_out)?;
+        let [x0, x1, x2] = &cache.inputs;
         let parts = [
-            cache.x.t()?.matmul(&dz1)?.flatten_all()?,
-            dz1.sum(0)?,
-            cache.h1.t()?.matmul(&dz2)?.flatten_all()?,
-            dz2.sum(0)?,
-            cache.h2.t()?.matmul(d_out)?.flatten_all()?,
-            d_out.sum(0)?,
+            x0.t()?.matmul(&dz1)?.flatten_all()?,
+            x1.t()?.matmul(&dz2)?.flatten_all()?,
+            x2.t()?.matmul(d_out)?.flatten_all()?,
         ];
         Tensor::cat(&parts, 0)
     }
@@ -161,15 +174,22 @@ impl Layers {
     /// Backward pass to the input only (`B × in`), for the actor's gradient
     /// through the critic: no parameter gradients are formed.
     pub fn input_grad(&self, cache: &Cache, d_out: &Tensor) -> candle_core::Result<Tensor> {
-        let dz2 = relu_grad(&cache.h2, &d_out.matmul(&self.w[2].t()?)?)?;
-        let dz1 = relu_grad(&cache.h1, &dz2.matmul(&self.w[1].t()?)?)?;
+        let (_, dz1) = self.hidden_grads(cache, d_out)?;
         dz1.matmul(&self.w[0].t()?)
     }
 }
 
-/// `d_h * 1[h > 0]`, ReLU's derivative expressed through its output.
+/// `d_h * 1[h > 0]`, ReLU's derivative expressed through its output. Done
+/// on the CPU: candle's comparison, cast and `where_cond` cost 15 to 50 µs
+/// on a 128 × 64 batch, the loop about one.
 fn relu_grad(h: &Tensor, d_h: &Tensor) -> candle_core::Result<Tensor> {
-    d_h.mul(&h.gt(0f32)?.to_dtype(DType::F32)?)
+    let h_v: Vec<f32> = h.flatten_all()?.to_vec1()?;
+    let mut g: Vec<f32> = d_h.flatten_all()?.to_vec1()?;
+    // Branch-free: the mask pattern is random, so a branch mispredicts.
+    for (g, &h) in g.iter_mut().zip(&h_v) {
+        *g *= f32::from(u8::from(h > 0.0));
+    }
+    Tensor::from_vec(g, d_h.shape(), d_h.device())
 }
 
 #[cfg(test)]
