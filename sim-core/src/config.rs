@@ -131,7 +131,8 @@ pub struct EpisodeConfig {
 pub struct SensingConfig {
     /// Sensing radius; also where virtual vehicles are placed, m (200).
     pub radius: f64,
-    /// Normalisation of positions for the network (our choice: d / 100).
+    /// Normalisation of the merging vehicle's `d` for the network (our
+    /// choice: d_m / 100; neighbours are relative to it, over `radius`).
     pub d_scale: f64,
     /// Normalisation of speeds for the network (our choice: v / 29.06).
     pub v_scale: f64,

@@ -100,16 +100,30 @@ impl Observation {
         ]
     }
 
-    /// The state the network sees (spec 5, our choice): each position over
-    /// `sensing.d_scale`, each speed over `sensing.v_scale`, the acceleration
-    /// over `sensing.a_scale`. With the defaults every value lies roughly in
-    /// [-3, 3]; the order of values is that of [`Observation::to_array`].
+    /// The state the network sees (spec 5, our choice): the same 11 values
+    /// in the same order, through an invertible affine map, so nothing is
+    /// lost. The neighbours' positions are taken relative to the merging
+    /// vehicle and divided by the sensing radius, so they lie in [-1, 1]
+    /// and the net need not learn to subtract; `d_m` is divided by
+    /// `sensing.d_scale`, each speed by `sensing.v_scale` and `a_m` by
+    /// `sensing.a_scale`.
     pub fn normalized(&self, cfg: &EnvConfig) -> [f32; STATE_DIM] {
         let s = &cfg.sensing;
-        let (dd, vv) = (1.0 / s.d_scale, 1.0 / s.v_scale);
-        let scale = [dd, vv, dd, vv, dd, vv, 1.0 / s.a_scale, dd, vv, dd, vv];
-        let raw = self.to_array();
-        std::array::from_fn(|i| (raw[i] * scale[i]) as f32)
+        let rel = |d: f64| ((d - self.m.d) / s.radius) as f32;
+        let v = |v: f64| (v / s.v_scale) as f32;
+        [
+            rel(self.p2.d),
+            v(self.p2.v),
+            rel(self.p1.d),
+            v(self.p1.v),
+            (self.m.d / s.d_scale) as f32,
+            v(self.m.v),
+            (self.m.a / s.a_scale) as f32,
+            rel(self.f1.d),
+            v(self.f1.v),
+            rel(self.f2.d),
+            v(self.f2.v),
+        ]
     }
 
     /// Bumper-to-bumper gap from the merging vehicle to `p1`, m.
@@ -151,9 +165,10 @@ mod tests {
         assert_eq!((o.p1.id, o.p2.id, o.f1.id, o.f2.id), (Some(2), Some(1), Some(3), Some(4)));
         assert_eq!(o.to_array(), [-60.0, 21.0, 10.0, 22.0, 40.0, 25.0, 0.5, 60.0, 23.0, 90.0, 24.0]);
         let n = o.normalized(&EnvConfig::default());
-        assert_eq!(n[0], -0.6);
+        // p2 is 100 m ahead: (-60 - 40) / 200; f1 is 20 m behind: 20 / 200.
+        assert_eq!((n[0], n[2], n[7], n[9]), (-0.5, -0.15, 0.1, 0.25));
+        assert_eq!((n[4], n[6]), (0.4, (0.5 / 4.5) as f32));
         assert_eq!(n[1], (21.0 / 29.06) as f32);
-        assert_eq!(n[6], (0.5 / 4.5) as f32);
     }
 
     #[test]

@@ -27,7 +27,13 @@ fn main() {
     for k in 0..10_000 {
         let x = (k as f32 * 0.013).sin();
         let s = std::array::from_fn(|i| x * (i as f32 + 1.0) * 0.1);
-        agent.replay.push(&Transition { s, u: x, r: -0.01 * x, terminated: f32::from(u8::from(k % 80 == 0)), s_next: s });
+        agent.replay.push(&Transition {
+            s,
+            u: x,
+            r: -0.01 * x,
+            terminated: f32::from(u8::from(k % 80 == 0)),
+            s_next: s,
+        });
     }
     let n = if full { 5000 } else { 50 };
     for _ in 0..n / 10 {
