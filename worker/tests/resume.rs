@@ -72,3 +72,14 @@ fn same_seed_same_metrics_different_seed_different() {
     assert_eq!(a, b);
     assert_ne!(a.metrics, c.metrics);
 }
+
+#[test]
+fn divergence_is_an_error_naming_the_step_not_a_panic() {
+    let mut s = spec(0.0, 1);
+    s.ddpg.critic_lr = 1e30;
+    s.ddpg.actor_lr = 1e30;
+    match run_job(&s, None, false, &mut |_| {}) {
+        Err(worker::JobError::Diverged { step, .. }) => assert!((128..=2000).contains(&step), "step {step}"),
+        other => panic!("expected divergence, got {other:?}"),
+    }
+}
