@@ -20,4 +20,5 @@ pub mod replay;
 pub mod runner;
 
 pub use config::{DdpgConfig, JobSpec, SpecError};
-pub use runner::{run_job, EpisodeRecord, JobError, JobOutput, Progress};
+pub use runner::{run_job, run_job_until, EpisodeRecord, JobError, JobOutput, Progress};
+pub mod join;

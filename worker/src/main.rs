@@ -20,6 +20,27 @@ struct Cli {
 enum Command {
     /// Train and test one (w_j, seed) job locally.
     Train(TrainArgs),
+    /// Lease and run jobs from a coordinator until there is no more work.
+    Join(JoinArgs),
+}
+
+#[derive(clap::Args)]
+struct JoinArgs {
+    /// Coordinator URL.
+    #[arg(long, env = "COORDINATOR_URL", default_value = "http://127.0.0.1:50051")]
+    coordinator: String,
+    /// File holding the coordinator's bearer token.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// Jobs to run at once, each on its own thread.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Keep waiting for work when every sweep is finished.
+    #[arg(long)]
+    wait: bool,
+    /// Local directory for checkpoints.
+    #[arg(long, default_value = "worker-data")]
+    work_dir: PathBuf,
 }
 
 #[derive(clap::Args)]
@@ -57,6 +78,13 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     match cli.command {
+        Command::Join(args) => match join(args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                ExitCode::from(1)
+            }
+        },
         Command::Train(args) => match train(args) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
@@ -73,6 +101,50 @@ fn main() -> ExitCode {
             }
         },
     }
+}
+
+fn join(args: JoinArgs) -> anyhow::Result<()> {
+    if args.jobs == 0 {
+        anyhow::bail!("--jobs must be at least 1");
+    }
+    let token = match &args.token_file {
+        Some(p) => Some(
+            std::fs::read_to_string(p)
+                .with_context(|| format!("reading token file {}", p.display()))?
+                .trim()
+                .to_owned(),
+        ),
+        None => None,
+    };
+    let opts = worker::join::JoinOptions {
+        url: args.coordinator,
+        token,
+        jobs: args.jobs,
+        wait: args.wait,
+        work_dir: args.work_dir,
+    };
+    let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    rt.block_on(async move {
+        let (tx, rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            let sigterm = async {
+                match term.as_mut() {
+                    Some(t) => {
+                        t.recv().await;
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = sigterm => {}
+            }
+            tracing::info!("shutting down: checkpointing and releasing leases");
+            let _ = tx.send(true);
+        });
+        worker::join::join(opts, rx).await
+    })
 }
 
 fn train(args: TrainArgs) -> anyhow::Result<()> {
@@ -99,6 +171,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
                 recent_return.map_or("-".into(), |r| format!("{r:.3}"))
             ));
         }
+        Progress::Checkpointed { step, .. } => tracing::debug!(step, "checkpoint written"),
         Progress::Test { step, episodes, .. } => {
             bar.set_prefix("test");
             bar.set_position(spec.train_steps + step);

@@ -9,6 +9,7 @@
 //! restarts from the final training checkpoint.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::Device;
 use rand::{RngCore, SeedableRng};
@@ -43,6 +44,13 @@ pub enum JobError {
     /// A checkpoint could not be written or read.
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    /// The job was asked to stop (lease revoked or worker shutting down);
+    /// a checkpoint of `step` was written if checkpoints are on.
+    #[error("stopped at training step {step}")]
+    Stopped {
+        /// Training steps done.
+        step: u64,
+    },
     /// A resumed checkpoint belongs to another job.
     #[error("checkpoint in {dir} is for another job: {reason}")]
     Mismatch {
@@ -79,6 +87,13 @@ pub enum Progress {
         episodes: u64,
         /// Mean return of the last episodes, if any.
         recent_return: Option<f64>,
+    },
+    /// A checkpoint was written and is complete on disk.
+    Checkpointed {
+        /// Its training step (the `ckpt-<step>` directory).
+        step: u64,
+        /// Replay pushes it covers: chunks ending past this are not part of it.
+        replay_pushed: u64,
     },
     /// Testing.
     Test {
@@ -127,6 +142,18 @@ pub fn run_job(
     checkpoints: Option<&Path>,
     resume: bool,
     progress: &mut dyn FnMut(Progress),
+) -> Result<JobOutput, JobError> {
+    run_job_until(spec, checkpoints, resume, progress, &AtomicBool::new(false))
+}
+
+/// [`run_job`], stopping early with [`JobError::Stopped`] once `stop` is
+/// set; a stop during training first writes a checkpoint.
+pub fn run_job_until(
+    spec: &JobSpec,
+    checkpoints: Option<&Path>,
+    resume: bool,
+    progress: &mut dyn FnMut(Progress),
+    stop: &AtomicBool,
 ) -> Result<JobOutput, JobError> {
     spec.validate()?;
     let dev = Device::Cpu;
@@ -201,19 +228,24 @@ pub fn run_job(
                 recent_return,
             });
         }
+        let stopping = stop.load(Ordering::Relaxed);
         if let Some(dir) = checkpoints {
-            if st.step % spec.checkpoint_every == 0 || st.step == spec.train_steps {
+            if stopping || st.step % spec.checkpoint_every == 0 || st.step == spec.train_steps {
                 let since = st.replay_pushed;
                 st.actor_adam_t = agent.actor_opt.t;
                 st.critic_adam_t = agent.critic_opt.t;
                 st.agent_rng = agent.rng.clone();
                 st.replay_pushed = agent.replay.pushed();
                 checkpoint::save(dir, &agent, &st, since)?;
+                progress(Progress::Checkpointed { step: st.step, replay_pushed: st.replay_pushed });
             }
+        }
+        if stopping {
+            return Err(JobError::Stopped { step: st.step });
         }
     }
 
-    let (metrics, traces) = test(&agent, spec, seeds.test_env, progress)?;
+    let (metrics, traces) = test(&agent, spec, seeds.test_env, progress, stop)?;
     Ok(JobOutput { metrics, records: st.records, traces })
 }
 
@@ -224,6 +256,7 @@ fn test(
     spec: &JobSpec,
     seed: u64,
     progress: &mut dyn FnMut(Progress),
+    stop: &AtomicBool,
 ) -> Result<(RunMetrics, Traces), JobError> {
     let cfg = spec.env_config();
     let mut env = MergeEnv::new(cfg.clone(), seed).map_err(SpecError::from)?;
@@ -246,6 +279,9 @@ fn test(
                     traces.push((name.to_owned(), env.trace().map(<[TraceRow]>::to_vec).unwrap_or_default()));
                 }
             }
+        }
+        if step % PROGRESS_EVERY == 0 && stop.load(Ordering::Relaxed) {
+            return Err(JobError::Stopped { step: spec.train_steps });
         }
         if step % PROGRESS_EVERY == 0 || step == spec.test_steps {
             progress(Progress::Test { step, total: spec.test_steps, episodes: run.metrics().episodes });

@@ -1,0 +1,91 @@
+//! The transport: `run(listener, ..., shutdown)` serves the coordinator
+//! service (behind the bearer-token check when a token is set), the
+//! standard health service and reflection, and expires leases on a timer.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use proto::v1::coordinator_server::CoordinatorServer;
+use subtle::ConstantTimeEq;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::{Request, Status};
+
+use crate::service::{now_ms, Service};
+use crate::state::Coordinator;
+
+/// Largest gRPC message, either way: checkpoints are streamed in 1 MiB
+/// pieces and results are a few MiB, so 64 MiB bounds abuse with room.
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Server options.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Bearer token every coordinator RPC must carry, if any.
+    pub token: Option<String>,
+    /// How often workers heartbeat, ms.
+    pub heartbeat_ms: u64,
+}
+
+/// Checks `authorization: Bearer <token>` in constant time.
+#[derive(Clone)]
+struct Auth(Option<Arc<Vec<u8>>>);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(want) = &self.0 else { return Ok(req) };
+        let got =
+            req.metadata().get("authorization").and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+        match got {
+            Some(got) if bool::from(got.as_bytes().ct_eq(want)) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
+            None => Err(Status::unauthenticated("missing bearer token (authorization: Bearer ...)")),
+        }
+    }
+}
+
+/// Serves until `shutdown` resolves.
+pub async fn run(
+    listener: TcpListener,
+    state: Arc<Coordinator>,
+    opts: Options,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<CoordinatorServer<Service>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    let ticker = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(Duration::from_millis(250));
+            loop {
+                every.tick().await;
+                let s = state.clone();
+                match tokio::task::spawn_blocking(move || s.tick(now_ms())).await {
+                    Ok(Ok(n)) if n > 0 => tracing::info!(expired = n, "leases expired"),
+                    Ok(Err(e)) => tracing::error!(error = %e, "lease expiry failed"),
+                    _ => {}
+                }
+            }
+        })
+    };
+
+    let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
+    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let result = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
+        .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await;
+    ticker.abort();
+    state.store().flush()?;
+    result?;
+    Ok(())
+}

@@ -1,0 +1,379 @@
+//! The coordinator's state: the job table in memory, written through to the
+//! store on every transition, plus the worker registry. Every method takes
+//! the current time, so the whole scheduler runs in tests without a clock
+//! or a socket; the gRPC service is a thin adapter over it.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use worker::JobSpec;
+
+use crate::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::store::{JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
+use crate::sweep::{SweepError, SweepFile};
+use crate::table::{Completion, Job, JobState, JobTable, Millis, TableError};
+
+/// Why a request was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum CoordError {
+    /// Malformed input; names the field.
+    #[error("invalid `{field}`: {reason}")]
+    Invalid {
+        /// The field.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A sweep file was refused.
+    #[error(transparent)]
+    Sweep(#[from] SweepError),
+    /// The worker speaks another protocol version.
+    #[error("protocol version {got} is not supported (this coordinator speaks {want})")]
+    Version {
+        /// The worker's.
+        got: u32,
+        /// Ours.
+        want: u32,
+    },
+    /// A report from an attempt that does not hold the job.
+    #[error(transparent)]
+    Table(#[from] TableError),
+    /// Unknown worker or sweep.
+    #[error("unknown {what} `{id}`")]
+    NotFound {
+        /// What kind of thing.
+        what: &'static str,
+        /// Its id.
+        id: String,
+    },
+    /// The store failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// The answer to a lease request.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LeaseReply {
+    /// A job to run.
+    Job {
+        /// The job row after leasing.
+        job: Job,
+        /// Its spec.
+        spec: Box<JobSpec>,
+        /// Whether a checkpoint exists to resume from.
+        has_checkpoint: bool,
+    },
+    /// Nothing to do now; leased jobs may come back.
+    Wait,
+    /// Every job is final.
+    Done,
+}
+
+/// One progress report inside a heartbeat.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeaseProgress {
+    /// The job.
+    pub job: JobId,
+    /// The reporter's attempt.
+    pub attempt: Attempt,
+    /// Steps done (training then test).
+    pub step: u64,
+    /// Steps in all.
+    pub total: u64,
+}
+
+/// A status snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    /// `(sweep id, name, cancelled)`.
+    pub sweeps: Vec<(SweepId, String, bool)>,
+    /// Jobs with their `(w_j, seed)`.
+    pub jobs: Vec<(Job, f64, u64)>,
+    /// Workers heard from within three lease times.
+    pub workers_alive: u32,
+}
+
+struct Inner {
+    table: JobTable,
+    specs: HashMap<JobId, JobSpec>,
+    workers: HashMap<WorkerId, WorkerRecord>,
+    next_worker: u64,
+}
+
+/// The coordinator's state.
+pub struct Coordinator {
+    store: Store,
+    inner: Mutex<Inner>,
+    /// Lease time to live, ms.
+    pub lease_ttl: Millis,
+}
+
+impl Coordinator {
+    /// Loads everything from `store`; live leases get a fresh `lease_ttl`
+    /// from `now`, so workers that outlived a coordinator restart keep them.
+    pub fn open(store: Store, lease_ttl: Millis, now: Millis) -> Result<Self, CoordError> {
+        let mut table = JobTable::from_jobs(store.jobs()?);
+        table.regrace(now, lease_ttl);
+        store.put_jobs(table.jobs())?;
+        let mut specs = HashMap::new();
+        for sweep in store.sweeps()? {
+            for (i, spec) in sweep.jobs.iter().enumerate() {
+                specs.insert(JobId::of(&sweep.id, i), spec.clone());
+            }
+        }
+        let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
+        let next_worker = workers.len() as u64 + 1;
+        let inner = Mutex::new(Inner { table, specs, workers, next_worker });
+        store.event(&format!("coordinator started at {now}"))?;
+        Ok(Self { store, inner, lease_ttl })
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        // A panic while holding the lock cannot leave the table half-updated
+        // (each transition is one assignment), so poisoning is ignored.
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The store, for read-only queries.
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// Validates and stores a sweep; idempotent for the same content.
+    pub fn submit(&self, toml_text: &str) -> Result<(SweepId, usize, bool), CoordError> {
+        let sweep = SweepFile::parse(toml_text)?.into_sweep()?;
+        let mut inner = self.lock();
+        if self.store.sweep(&sweep.id)?.is_some() {
+            return Ok((sweep.id, sweep.jobs.len(), false));
+        }
+        let jobs: Vec<Job> = (0..sweep.jobs.len())
+            .map(|i| Job {
+                id: JobId::of(&sweep.id, i),
+                sweep: sweep.id.clone(),
+                state: JobState::Queued,
+                attempt: Attempt(0),
+                failures: 0,
+                max_attempts: sweep.file.max_attempts,
+                reasons: vec![],
+                progress: (0, sweep.jobs[i].train_steps + sweep.jobs[i].test_steps),
+            })
+            .collect();
+        self.store.put_sweep(&sweep, &jobs)?;
+        for (job, spec) in jobs.iter().zip(&sweep.jobs) {
+            inner.specs.insert(job.id.clone(), spec.clone());
+            inner.table.insert(job.clone());
+        }
+        self.store.event(&format!("sweep {} submitted: {} jobs", sweep.id, jobs.len()))?;
+        Ok((sweep.id, jobs.len(), true))
+    }
+
+    /// Registers a worker speaking `protocol_version`.
+    pub fn register(
+        &self,
+        protocol_version: u32,
+        hostname: &str,
+        slots: u32,
+        now: Millis,
+    ) -> Result<WorkerId, CoordError> {
+        if protocol_version != proto::PROTOCOL_VERSION {
+            return Err(CoordError::Version { got: protocol_version, want: proto::PROTOCOL_VERSION });
+        }
+        if slots == 0 {
+            return Err(CoordError::Invalid { field: "slots".into(), reason: "must be at least 1".into() });
+        }
+        let mut inner = self.lock();
+        let id = WorkerId(format!("w{:04}-{}", inner.next_worker, sanitize(hostname)));
+        inner.next_worker += 1;
+        let rec = WorkerRecord { id: id.clone(), hostname: hostname.to_owned(), slots, last_seen: now };
+        self.store.put_worker(&rec)?;
+        inner.workers.insert(id.clone(), rec);
+        Ok(id)
+    }
+
+    fn touch(&self, inner: &mut Inner, worker: &WorkerId, now: Millis) -> Result<(), CoordError> {
+        let w = inner
+            .workers
+            .get_mut(worker)
+            .ok_or_else(|| CoordError::NotFound { what: "worker", id: worker.0.clone() })?;
+        w.last_seen = now;
+        Ok(())
+    }
+
+    /// Renews the worker's leases; returns those it must stop.
+    pub fn heartbeat(
+        &self,
+        worker: &WorkerId,
+        leases: &[LeaseProgress],
+        now: Millis,
+    ) -> Result<Vec<(JobId, Attempt)>, CoordError> {
+        let mut inner = self.lock();
+        self.touch(&mut inner, worker, now)?;
+        let mut revoked = Vec::new();
+        let mut changed = Vec::new();
+        for l in leases {
+            match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
+                Ok(()) => changed.push(l.job.clone()),
+                Err(_) => revoked.push((l.job.clone(), l.attempt)),
+            }
+        }
+        self.store.put_jobs(changed.iter().filter_map(|id| inner.table.get(id)))?;
+        Ok(revoked)
+    }
+
+    /// Leases the next queued job to `worker`.
+    pub fn lease(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
+        let mut inner = self.lock();
+        self.touch(&mut inner, worker, now)?;
+        let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
+            return Ok(if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done });
+        };
+        self.store.put_jobs([&job])?;
+        let spec = inner
+            .specs
+            .get(&job.id)
+            .cloned()
+            .map(Box::new)
+            .ok_or_else(|| CoordError::NotFound { what: "job spec", id: job.id.0.clone() })?;
+        let has_checkpoint = self.store.checkpoint(&job.id)?.is_some();
+        self.store.event(&format!("job {} attempt {} leased to {worker}", job.id, job.attempt))?;
+        Ok(LeaseReply::Job { job, spec, has_checkpoint })
+    }
+
+    /// Stores a checkpoint uploaded by the lease holder.
+    pub fn put_checkpoint(
+        &self,
+        worker: &WorkerId,
+        job: &JobId,
+        attempt: Attempt,
+        step: u64,
+        files: &[(String, Vec<u8>)],
+    ) -> Result<(), CoordError> {
+        let inner = self.lock();
+        let row = inner.table.check(job, worker, attempt)?.clone();
+        self.store.put_checkpoint(&row, step, files)?;
+        Ok(())
+    }
+
+    /// The newest checkpoint, for the lease holder resuming the job.
+    pub fn checkpoint(
+        &self,
+        worker: &WorkerId,
+        job: &JobId,
+        attempt: Attempt,
+    ) -> Result<Option<StoredCheckpoint>, CoordError> {
+        let inner = self.lock();
+        inner.table.check(job, worker, attempt)?;
+        Ok(self.store.checkpoint(job)?)
+    }
+
+    /// Records a job's result, exactly once.
+    pub fn complete(
+        &self,
+        worker: &WorkerId,
+        job: &JobId,
+        attempt: Attempt,
+        result: &JobResult,
+    ) -> Result<Completion, CoordError> {
+        let mut inner = self.lock();
+        let done = inner.table.complete(job, worker, attempt)?;
+        if done == Completion::Recorded {
+            let row =
+                inner.table.get(job).cloned().ok_or_else(|| CoordError::NotFound { what: "job", id: job.0.clone() })?;
+            self.store.put_result(&row, result)?;
+            self.store.event(&format!("job {job} attempt {attempt} succeeded"))?;
+        }
+        Ok(done)
+    }
+
+    /// Records a failed attempt.
+    pub fn fail(
+        &self,
+        worker: &WorkerId,
+        job: &JobId,
+        attempt: Attempt,
+        reason: &str,
+        diverged: bool,
+    ) -> Result<(), CoordError> {
+        let mut inner = self.lock();
+        inner.table.fail(job, worker, attempt, reason, diverged)?;
+        self.store.put_jobs(inner.table.get(job))?;
+        self.store.event(&format!("job {job} attempt {attempt} failed: {reason}"))?;
+        Ok(())
+    }
+
+    /// The holder gives a job back.
+    pub fn release(&self, worker: &WorkerId, job: &JobId, attempt: Attempt) -> Result<(), CoordError> {
+        let mut inner = self.lock();
+        inner.table.release(job, worker, attempt)?;
+        self.store.put_jobs(inner.table.get(job))?;
+        Ok(())
+    }
+
+    /// Cancels a sweep's open jobs.
+    pub fn cancel(&self, sweep: &SweepId) -> Result<usize, CoordError> {
+        let mut inner = self.lock();
+        if self.store.sweep(sweep)?.is_none() {
+            return Err(CoordError::NotFound { what: "sweep", id: sweep.0.clone() });
+        }
+        let touched = inner.table.cancel(sweep);
+        self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
+        self.store.event(&format!("sweep {sweep} cancelled: {} open jobs closed", touched.len()))?;
+        Ok(touched.len())
+    }
+
+    /// Expires leases past their time.
+    pub fn tick(&self, now: Millis) -> Result<usize, CoordError> {
+        let mut inner = self.lock();
+        let touched = inner.table.expire(now);
+        if !touched.is_empty() {
+            self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
+            for id in &touched {
+                self.store.event(&format!("job {id}: lease expired"))?;
+            }
+        }
+        Ok(touched.len())
+    }
+
+    /// Sweeps, jobs and live workers, optionally for one sweep.
+    pub fn snapshot(&self, sweep: Option<&SweepId>, now: Millis) -> Result<Snapshot, CoordError> {
+        let inner = self.lock();
+        let sweeps: Vec<_> = self
+            .store
+            .sweeps()?
+            .into_iter()
+            .filter(|s| sweep.is_none_or(|id| &s.id == id))
+            .map(|s| {
+                let cancelled =
+                    inner.table.jobs().any(|j| j.sweep == s.id && j.reasons.last().is_some_and(|r| r == "cancelled"));
+                (s.id, s.file.name, cancelled)
+            })
+            .collect();
+        if let Some(id) = sweep {
+            if sweeps.is_empty() {
+                return Err(CoordError::NotFound { what: "sweep", id: id.0.clone() });
+            }
+        }
+        let jobs = inner
+            .table
+            .jobs()
+            .filter(|j| sweep.is_none_or(|id| &j.sweep == id))
+            .map(|j| {
+                let (w_j, seed) = inner.specs.get(&j.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
+                (j.clone(), w_j, seed)
+            })
+            .collect();
+        let horizon = 3 * self.lease_ttl;
+        let workers_alive =
+            inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
+        Ok(Snapshot { sweeps, jobs, workers_alive })
+    }
+}
+
+fn sanitize(host: &str) -> String {
+    let s: String = host.chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').take(32).collect();
+    if s.is_empty() {
+        "host".into()
+    } else {
+        s
+    }
+}

@@ -1,0 +1,199 @@
+//! Sweep files (TOML): a `w_j` list times seeds, budgets and optional
+//! `[ddpg]` / `[env]` overrides. The whole file is validated before anything
+//! is stored; every error names the field.
+//!
+//! Resubmission is idempotent: the sweep id is a hash of the canonical
+//! (parsed and re-serialised) sweep, so the same content gives the same id
+//! and the coordinator answers with the stored sweep instead of a copy.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use worker::{DdpgConfig, JobSpec};
+
+use crate::ids::SweepId;
+
+/// Why a sweep file was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SweepError {
+    /// Not valid TOML, or an unknown or mistyped key (the message names it).
+    #[error("sweep file: {0}")]
+    Parse(String),
+    /// A value is out of range.
+    #[error("sweep file: `{field}`: {reason}")]
+    Invalid {
+        /// The field.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// `seeds = [1, 2, 3]` or `seeds = 3` (meaning 1, 2, 3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Seeds {
+    /// Explicit seeds.
+    List(Vec<u64>),
+    /// Seeds 1 to n.
+    Count(u64),
+}
+
+/// A sweep file as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    /// A human name.
+    pub name: String,
+    /// The jerk weights.
+    pub w_j: Vec<f64>,
+    /// The seeds of every `w_j`.
+    pub seeds: Seeds,
+    /// Training steps per job.
+    pub train_steps: u64,
+    /// Test steps per job.
+    pub test_steps: u64,
+    /// Training steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Failed attempts after which a job is given up.
+    #[serde(default = "default_max_attempts")]
+    pub max_attempts: u32,
+    /// DDPG overrides.
+    #[serde(default)]
+    pub ddpg: DdpgConfig,
+    /// Env overrides.
+    #[serde(default)]
+    pub env: sim_core::EnvConfig,
+}
+
+fn default_max_attempts() -> u32 {
+    3
+}
+
+/// A validated sweep: its id and its jobs in grid order (`w_j` major).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sweep {
+    /// Content hash.
+    pub id: SweepId,
+    /// The file, canonical.
+    pub file: SweepFile,
+    /// One spec per `(w_j, seed)`.
+    pub jobs: Vec<JobSpec>,
+}
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> SweepError {
+    SweepError::Invalid { field: field.into(), reason: reason.into() }
+}
+
+impl SweepFile {
+    /// Parses TOML; unknown keys are errors.
+    pub fn parse(text: &str) -> Result<Self, SweepError> {
+        toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))
+    }
+
+    /// The seeds as a list.
+    pub fn seed_list(&self) -> Vec<u64> {
+        match &self.seeds {
+            Seeds::List(v) => v.clone(),
+            Seeds::Count(n) => (1..=*n).collect(),
+        }
+    }
+
+    /// Validates everything and expands the grid.
+    pub fn into_sweep(self) -> Result<Sweep, SweepError> {
+        if self.name.trim().is_empty() {
+            return Err(invalid("name", "must not be empty"));
+        }
+        for (i, w) in self.w_j.iter().enumerate() {
+            if !(w.is_finite() && *w >= 0.0) {
+                return Err(invalid(format!("w_j[{i}]"), format!("{w} is not a finite number >= 0")));
+            }
+        }
+        let seeds = self.seed_list();
+        if self.w_j.is_empty() || seeds.is_empty() {
+            return Err(invalid(if self.w_j.is_empty() { "w_j" } else { "seeds" }, "the grid is empty"));
+        }
+        for (field, v) in [
+            ("train_steps", self.train_steps),
+            ("test_steps", self.test_steps),
+            ("checkpoint_every", self.checkpoint_every),
+        ] {
+            if v == 0 {
+                return Err(invalid(field, "must be at least 1"));
+            }
+        }
+        if self.max_attempts == 0 {
+            return Err(invalid("max_attempts", "must be at least 1"));
+        }
+        let mut jobs = Vec::with_capacity(self.w_j.len() * seeds.len());
+        for &w_j in &self.w_j {
+            for &seed in &seeds {
+                if jobs.iter().any(|j: &JobSpec| j.w_j == w_j && j.seed == seed) {
+                    return Err(invalid("w_j/seeds", format!("duplicate pair (w_j {w_j}, seed {seed})")));
+                }
+                let spec = JobSpec {
+                    w_j,
+                    seed,
+                    train_steps: self.train_steps,
+                    test_steps: self.test_steps,
+                    checkpoint_every: self.checkpoint_every,
+                    ddpg: self.ddpg.clone(),
+                    env: self.env.clone(),
+                };
+                spec.validate().map_err(|e| match e {
+                    worker::SpecError::Invalid { field, value, reason } => invalid(field, format!("{value}: {reason}")),
+                    worker::SpecError::Env(e) => {
+                        invalid(format!("env.{}", e.field), format!("{}: {}", e.value, e.reason))
+                    }
+                })?;
+                jobs.push(spec);
+            }
+        }
+        let canonical = serde_json::to_vec(&self).map_err(|e| SweepError::Parse(e.to_string()))?;
+        let hash = Sha256::digest(&canonical);
+        let id = SweepId(hash.iter().take(6).map(|b| format!("{b:02x}")).collect());
+        Ok(Sweep { id, file: self, jobs })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const OK: &str = r#"
+name = "t"
+w_j = [0.0, 0.00075]
+seeds = 2
+train_steps = 1000
+test_steps = 500
+checkpoint_every = 250
+"#;
+
+    fn err(text: &str) -> String {
+        SweepFile::parse(text).and_then(SweepFile::into_sweep).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn grid_and_stable_ids() {
+        let s = SweepFile::parse(OK).unwrap().into_sweep().unwrap();
+        assert_eq!(s.jobs.len(), 4);
+        assert_eq!((s.jobs[1].w_j, s.jobs[1].seed, s.jobs[2].w_j), (0.0, 2, 0.00075));
+        assert_eq!(s.file.max_attempts, 3);
+        let again = SweepFile::parse(&format!("# a comment\n{OK}")).unwrap().into_sweep().unwrap();
+        assert_eq!(again.id, s.id, "same content, same id");
+        let other = SweepFile::parse(&OK.replace("seeds = 2", "seeds = [1, 2, 3]")).unwrap().into_sweep().unwrap();
+        assert_ne!(other.id, s.id);
+    }
+
+    #[test]
+    fn every_error_names_its_field() {
+        assert!(err(&format!("{OK}\nbogus = 1")).contains("bogus"));
+        assert!(err(&OK.replace("[0.0, 0.00075]", "[0.0, -0.1]")).contains("w_j[1]"));
+        assert!(err(&OK.replace("[0.0, 0.00075]", "[0.0, nan]")).contains("w_j[1]"));
+        assert!(err(&OK.replace("[0.0, 0.00075]", "[0.0, 0.0]")).contains("duplicate"));
+        assert!(err(&OK.replace("train_steps = 1000", "train_steps = 0")).contains("train_steps"));
+        assert!(err(&OK.replace("[0.0, 0.00075]", "[]")).contains("empty"));
+        assert!(err(&format!("{OK}\n[ddpg]\ntau = 5.0")).contains("ddpg.tau"));
+        assert!(err(&format!("{OK}\n[env]\ndt = -1.0")).contains("env.dt"));
+        assert!(err(&format!("{OK}\n[ddpg]\ntaux = 5.0")).contains("taux"));
+    }
+}
