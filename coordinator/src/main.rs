@@ -77,6 +77,12 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
     },
+    /// The coordinator's event log, oldest first.
+    Events {
+        /// The data directory of a stopped coordinator.
+        #[arg(long)]
+        data: PathBuf,
+    },
     /// Cancel a sweep's open jobs.
     Cancel {
         /// The sweep id.
@@ -141,10 +147,7 @@ fn read_token(path: &Option<PathBuf>) -> anyhow::Result<Option<String>> {
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_env_filter(log_filter()).init();
     match run(Cli::parse()).await {
         Ok(code) => code,
         Err(e) => {
@@ -193,6 +196,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Export { sweep, format, data } => {
             let store = Store::open(&data).with_context(|| format!("opening data directory {}", data.display()))?;
             print!("{}", view::export(&store, sweep.map(SweepId).as_ref(), &format)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Events { data } => {
+            let store = Store::open(&data).with_context(|| format!("opening data directory {}", data.display()))?;
+            for e in store.events()? {
+                println!("{e}");
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Cancel { sweep, conn } => {
@@ -265,4 +275,12 @@ async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<pb::StatusRe
     }
     let req = pb::StatusRequest { sweep_id: sweep.unwrap_or_default().to_owned() };
     Ok(client(conn).await?.status(req).await?.into_inner())
+}
+
+/// `RUST_LOG` if set and non-empty, else `info`.
+fn log_filter() -> tracing_subscriber::EnvFilter {
+    match std::env::var("RUST_LOG") {
+        Ok(s) if !s.trim().is_empty() => tracing_subscriber::EnvFilter::new(s),
+        _ => tracing_subscriber::EnvFilter::new("info"),
+    }
 }

@@ -2,6 +2,11 @@
 //! store on every transition, plus the worker registry. Every method takes
 //! the current time, so the whole scheduler runs in tests without a clock
 //! or a socket; the gRPC service is a thin adapter over it.
+//!
+//! Every transition that matters after a crash (submit, register, lease,
+//! checkpoint, result, failure, release, expiry, cancel) is flushed to disk
+//! before it is acknowledged. Heartbeats are not: a lost renewal is harmless,
+//! since a restart gives every live lease a fresh grace period.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -164,6 +169,7 @@ impl Coordinator {
             inner.table.insert(job.clone());
         }
         self.store.event(&format!("sweep {} submitted: {} jobs", sweep.id, jobs.len()))?;
+        self.store.flush()?;
         Ok((sweep.id, jobs.len(), true))
     }
 
@@ -186,6 +192,7 @@ impl Coordinator {
         inner.next_worker += 1;
         let rec = WorkerRecord { id: id.clone(), hostname: hostname.to_owned(), slots, last_seen: now };
         self.store.put_worker(&rec)?;
+        self.store.flush()?;
         inner.workers.insert(id.clone(), rec);
         Ok(id)
     }
@@ -236,6 +243,7 @@ impl Coordinator {
             .ok_or_else(|| CoordError::NotFound { what: "job spec", id: job.id.0.clone() })?;
         let has_checkpoint = self.store.checkpoint(&job.id)?.is_some();
         self.store.event(&format!("job {} attempt {} leased to {worker}", job.id, job.attempt))?;
+        self.store.flush()?;
         Ok(LeaseReply::Job { job, spec, has_checkpoint })
     }
 
@@ -251,6 +259,7 @@ impl Coordinator {
         let inner = self.lock();
         let row = inner.table.check(job, worker, attempt)?.clone();
         self.store.put_checkpoint(&row, step, files)?;
+        self.store.flush()?;
         Ok(())
     }
 
@@ -281,6 +290,7 @@ impl Coordinator {
                 inner.table.get(job).cloned().ok_or_else(|| CoordError::NotFound { what: "job", id: job.0.clone() })?;
             self.store.put_result(&row, result)?;
             self.store.event(&format!("job {job} attempt {attempt} succeeded"))?;
+            self.store.flush()?;
         }
         Ok(done)
     }
@@ -298,6 +308,7 @@ impl Coordinator {
         inner.table.fail(job, worker, attempt, reason, diverged)?;
         self.store.put_jobs(inner.table.get(job))?;
         self.store.event(&format!("job {job} attempt {attempt} failed: {reason}"))?;
+        self.store.flush()?;
         Ok(())
     }
 
@@ -306,6 +317,7 @@ impl Coordinator {
         let mut inner = self.lock();
         inner.table.release(job, worker, attempt)?;
         self.store.put_jobs(inner.table.get(job))?;
+        self.store.flush()?;
         Ok(())
     }
 
@@ -318,6 +330,7 @@ impl Coordinator {
         let touched = inner.table.cancel(sweep);
         self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
         self.store.event(&format!("sweep {sweep} cancelled: {} open jobs closed", touched.len()))?;
+        self.store.flush()?;
         Ok(touched.len())
     }
 
@@ -330,6 +343,7 @@ impl Coordinator {
             for id in &touched {
                 self.store.event(&format!("job {id}: lease expired"))?;
             }
+            self.store.flush()?;
         }
         Ok(touched.len())
     }

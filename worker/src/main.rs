@@ -72,10 +72,7 @@ struct TrainArgs {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
-        .init();
+    tracing_subscriber::fmt().with_writer(std::io::stderr).with_env_filter(log_filter()).init();
     let cli = Cli::parse();
     match cli.command {
         Command::Join(args) => match join(args) {
@@ -204,4 +201,12 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `RUST_LOG` if set and non-empty, else `info`.
+fn log_filter() -> tracing_subscriber::EnvFilter {
+    match std::env::var("RUST_LOG") {
+        Ok(s) if !s.trim().is_empty() => tracing_subscriber::EnvFilter::new(s),
+        _ => tracing_subscriber::EnvFilter::new("info"),
+    }
 }

@@ -1,0 +1,322 @@
+//! End to end: the real `coordinator` and `worker` binaries on ephemeral
+//! loopback ports, real sled directories, processes killed with SIGKILL,
+//! stopped with SIGSTOP. Every wait polls a condition with a deadline.
+//!
+//! The `worker` binary is found next to `coordinator` in the target
+//! directory; `cargo test --workspace` builds both.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const COORDINATOR: &str = env!("CARGO_BIN_EXE_coordinator");
+
+fn worker_bin() -> PathBuf {
+    let p = Path::new(COORDINATOR).with_file_name("worker");
+    assert!(p.exists(), "{} is missing: run `cargo test --workspace` (or `cargo build -p worker`)", p.display());
+    p
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Polls `cond` until it holds, or panics after `limit`.
+fn wait_until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+struct Coordinator {
+    child: Child,
+    url: String,
+    port: u16,
+    data: PathBuf,
+}
+
+impl Coordinator {
+    fn start(data: &Path, port: u16, extra: &[&str]) -> Self {
+        let mut child = Command::new(COORDINATOR)
+            .args(["serve", "--listen", &format!("127.0.0.1:{port}"), "--data", data.to_str().unwrap()])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("coordinator starts");
+        let stderr = child.stderr.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if let Some(addr) = line.strip_prefix("listening on ") {
+                    let _ = tx.send(addr.to_owned());
+                }
+            }
+        });
+        let addr = rx.recv_timeout(Duration::from_secs(30)).expect("coordinator reports its address");
+        let port = addr.rsplit(':').next().unwrap().parse().unwrap();
+        Self { child, url: format!("http://{addr}"), port, data: data.to_owned() }
+    }
+
+    fn cli(&self, args: &[&str]) -> Output {
+        Command::new(COORDINATOR).args(args).args(["--coordinator", &self.url]).output().unwrap()
+    }
+
+    fn status(&self) -> Value {
+        let o = self.cli(&["status", "--json"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    }
+
+    fn kill(mut self) -> (PathBuf, u16) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+        (self.data.clone(), self.port)
+    }
+}
+
+impl Drop for Coordinator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn join(url: &str, work: &Path, log: &Path) -> Child {
+    Command::new(worker_bin())
+        .args(["join", "--coordinator", url, "--work-dir", work.to_str().unwrap()])
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap()
+}
+
+fn exited_ok(child: &mut Child, limit: Duration) {
+    let mut status = None;
+    wait_until("a worker to exit", limit, || {
+        status = child.try_wait().unwrap();
+        status.is_some()
+    });
+    assert!(status.unwrap().success(), "worker exited with {status:?}");
+}
+
+/// `worker train` for `(w_j, seed)` with the budgets of `sweep`.
+fn reference(w_j: &str, seed: &str, budgets: [&str; 3]) -> Value {
+    let o = Command::new(worker_bin())
+        .args(["train", "--wj", w_j, "--seed", seed, "--train-steps", budgets[0], "--test-steps", budgets[1]])
+        .args(["--checkpoint-every", budgets[2], "--json"])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// Stored results by `(w_j, seed)`, read from a stopped coordinator's store.
+fn export(data: &Path) -> Vec<(f64, u64, Value)> {
+    let o = Command::new(COORDINATOR)
+        .args(["export", "--format", "json", "--data", data.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Value = serde_json::from_slice(&o.stdout).unwrap();
+    rows.as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["w_j"].as_f64().unwrap(), r["seed"].as_u64().unwrap(), r["metrics"].clone()))
+        .collect()
+}
+
+fn job_field(status: &Value, key: &str) -> Vec<Value> {
+    status["jobs"].as_array().unwrap().iter().map(|j| j[key].clone()).collect()
+}
+
+const CI_BUDGETS: [&str; 3] = ["3000", "1000", "1000"];
+
+#[test]
+fn two_workers_finish_a_2x2_sweep_with_worker_train_metrics() {
+    let dir = tmp("2x2");
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let ci = root().join("examples/ci.toml");
+    let o = c.cli(&["submit", ci.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Resubmitting is idempotent.
+    let again = c.cli(&["submit", ci.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&again.stdout).contains("already stored"));
+
+    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
+    exited_ok(&mut a, Duration::from_secs(300));
+    exited_ok(&mut b, Duration::from_secs(300));
+    let status = c.status();
+    assert_eq!(
+        status["counts"]["succeeded"],
+        4,
+        "{status}\n{}",
+        std::fs::read_to_string(dir.join("a.log")).unwrap() + &std::fs::read_to_string(dir.join("b.log")).unwrap()
+    );
+    let (data, _) = c.kill();
+
+    let rows = export(&data);
+    assert_eq!(rows.len(), 4);
+    for (w_j, seed, metrics) in rows {
+        let want = reference(&w_j.to_string(), &seed.to_string(), CI_BUDGETS);
+        assert_eq!(metrics, want, "w_j {w_j} seed {seed}");
+    }
+}
+
+/// A one-job sweep long enough to be interrupted between checkpoints.
+fn long_sweep(dir: &Path) -> PathBuf {
+    let path = dir.join("long.toml");
+    std::fs::write(
+        &path,
+        "name = \"long\"\nw_j = [0.00075]\nseeds = [3]\ntrain_steps = 16000\ntest_steps = 1000\ncheckpoint_every = 2000\n",
+    )
+    .unwrap();
+    path
+}
+
+const LONG_BUDGETS: [&str; 3] = ["16000", "1000", "2000"];
+
+fn step_of(c: &Coordinator) -> u64 {
+    job_field(&c.status(), "step")[0].as_u64().unwrap()
+}
+
+#[test]
+fn a_worker_killed_mid_job_is_resumed_elsewhere_bit_identically() {
+    let dir = tmp("killed");
+    let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "1s"]);
+    let o = c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]);
+    assert!(o.status.success());
+    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    wait_until("two checkpoints' worth of progress", Duration::from_secs(300), || step_of(&c) >= 5000);
+    a.kill().unwrap(); // SIGKILL
+    a.wait().unwrap();
+    assert!(step_of(&c) < 16000, "killed too late");
+
+    let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
+    exited_ok(&mut b, Duration::from_secs(300));
+    let status = c.status();
+    assert_eq!(job_field(&status, "state")[0], "succeeded", "{status}");
+    assert_eq!(job_field(&status, "attempt")[0], 2);
+    let log = std::fs::read_to_string(dir.join("b.log")).unwrap();
+    assert!(log.contains("resuming from the coordinator's checkpoint"), "{log}");
+    let (data, _) = c.kill();
+    let rows = export(&data);
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0].2, reference("0.00075", "3", LONG_BUDGETS));
+}
+
+#[test]
+fn a_coordinator_killed_and_restarted_loses_nothing_and_counts_nothing_twice() {
+    let dir = tmp("restart");
+    let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
+    let ci = root().join("examples/ci.toml");
+    assert!(c.cli(&["submit", ci.to_str().unwrap()]).status.success());
+    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
+    wait_until("some progress", Duration::from_secs(120), || {
+        job_field(&c.status(), "step").iter().any(|s| s.as_u64().unwrap() > 0)
+    });
+    let (data, port) = c.kill(); // SIGKILL
+    let c = Coordinator::start(&data, port, &["--lease-ttl", "2s"]);
+    exited_ok(&mut a, Duration::from_secs(300));
+    exited_ok(&mut b, Duration::from_secs(300));
+    let status = c.status();
+    assert_eq!(status["counts"]["succeeded"], 4, "{status}");
+    let (data, _) = c.kill();
+    let rows = export(&data);
+    assert_eq!(rows.len(), 4, "exactly one result per job");
+    let (w_j, seed, metrics) = &rows[0];
+    assert_eq!(metrics, &reference(&w_j.to_string(), &seed.to_string(), CI_BUDGETS));
+}
+
+#[test]
+fn a_zombie_worker_is_fenced_and_the_result_comes_from_the_new_attempt() {
+    let dir = tmp("zombie");
+    let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "1s"]);
+    assert!(c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]).status.success());
+    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
+    let pid = a.id().to_string();
+    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    // The lease expires; a second worker takes attempt 2.
+    let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
+    wait_until("attempt 2", Duration::from_secs(60), || job_field(&c.status(), "attempt")[0] == 2);
+    assert!(Command::new("kill").args(["-CONT", &pid]).status().unwrap().success());
+    exited_ok(&mut b, Duration::from_secs(300));
+    exited_ok(&mut a, Duration::from_secs(120));
+    let status = c.status();
+    assert_eq!(job_field(&status, "state")[0], "succeeded");
+    assert_eq!(job_field(&status, "attempt")[0], 2, "the zombie never got the job back");
+    let (data, _) = c.kill();
+    let rows = export(&data);
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0].2, reference("0.00075", "3", LONG_BUDGETS));
+}
+
+#[test]
+fn bad_input_is_refused_and_changes_nothing() {
+    let dir = tmp("bad");
+    std::fs::write(dir.join("token"), "s3cret\n").unwrap();
+    std::fs::write(dir.join("wrong"), "guess\n").unwrap();
+    let c = Coordinator::start(&dir.join("data"), 0, &["--token-file", dir.join("token").to_str().unwrap()]);
+    let token = ["--token-file", dir.join("token").to_str().unwrap()].map(str::to_owned);
+    let wrong = ["--token-file", dir.join("wrong").to_str().unwrap()].map(str::to_owned);
+    let ci = root().join("examples/ci.toml");
+
+    for (args, needle) in [(vec![], "missing bearer token"), (wrong.to_vec(), "wrong bearer token")] {
+        let mut a = vec!["submit".to_owned(), ci.to_str().unwrap().to_owned()];
+        a.extend(args);
+        let o = c.cli(&a.iter().map(String::as_str).collect::<Vec<_>>());
+        assert_eq!(o.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("Unauthenticated") || err.contains(needle), "{err}");
+    }
+
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, std::fs::read_to_string(&ci).unwrap().replace("[0.0, 0.015]", "[0.0, -0.015]")).unwrap();
+    let o = c.cli(&["submit", bad.to_str().unwrap(), &token[0], &token[1]]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("w_j[1]"), "{err}");
+
+    let huge = dir.join("huge.toml");
+    std::fs::write(&huge, format!("# {}\n", "x".repeat(70 << 20))).unwrap();
+    let o = c.cli(&["submit", huge.to_str().unwrap(), &token[0], &token[1]]);
+    assert!(!o.status.success(), "a 70 MB request is rejected");
+
+    let o = c.cli(&["status", "--json", &token[0], &token[1]]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let status: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(status["sweeps"].as_array().unwrap().len(), 0, "nothing was stored: {status}");
+
+    // A stray directory is refused as a data directory.
+    let stray = dir.join("stray");
+    std::fs::create_dir_all(&stray).unwrap();
+    std::fs::write(stray.join("notes.txt"), "mine").unwrap();
+    let o = Command::new(COORDINATOR)
+        .args(["serve", "--listen", "127.0.0.1:0", "--data", stray.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a coordinator data directory"));
+    assert_eq!(std::fs::read_to_string(stray.join("notes.txt")).unwrap(), "mine");
+}
