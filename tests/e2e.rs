@@ -320,3 +320,119 @@ fn bad_input_is_refused_and_changes_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("not a coordinator data directory"));
     assert_eq!(std::fs::read_to_string(stray.join("notes.txt")).unwrap(), "mine");
 }
+
+#[test]
+fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
+    let dir = tmp("tls");
+    // A CA and a leaf certificate for localhost signed by it (rustls
+    // refuses a self-signed CA certificate as the server's own).
+    std::fs::write(dir.join("ext"), "subjectAltName=DNS:localhost,IP:127.0.0.1\n").unwrap();
+    let d = |f: &str| dir.join(f).to_str().unwrap().to_owned();
+    let steps: [Vec<String>; 3] = [
+        [
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "1",
+            "-subj",
+            "/CN=test-ca",
+            "-keyout",
+            &d("ca.key"),
+            "-out",
+            &d("ca.pem"),
+        ]
+        .map(str::to_owned)
+        .to_vec(),
+        [
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-subj",
+            "/CN=localhost",
+            "-keyout",
+            &d("key.pem"),
+            "-out",
+            &d("req.csr"),
+        ]
+        .map(str::to_owned)
+        .to_vec(),
+        [
+            "x509",
+            "-req",
+            "-days",
+            "1",
+            "-CAcreateserial",
+            "-in",
+            &d("req.csr"),
+            "-CA",
+            &d("ca.pem"),
+            "-CAkey",
+            &d("ca.key"),
+            "-out",
+            &d("cert.pem"),
+            "-extfile",
+            &d("ext"),
+        ]
+        .map(str::to_owned)
+        .to_vec(),
+    ];
+    for args in steps {
+        let ok = Command::new("openssl").args(&args).stderr(Stdio::null()).stdout(Stdio::null()).status();
+        assert!(ok.expect("openssl runs").success(), "openssl {args:?}");
+    }
+    std::fs::write(dir.join("token"), "t0ken").unwrap();
+    let p = |f: &str| dir.join(f).to_str().unwrap().to_owned();
+    let c = Coordinator::start(
+        &dir.join("data"),
+        0,
+        &["--token-file", &p("token"), "--tls-cert", &p("cert.pem"), "--tls-key", &p("key.pem")],
+    );
+    let https = format!("https://localhost:{}", c.port);
+    let ci = root().join("examples/ci.toml");
+    let o = Command::new(COORDINATOR)
+        .args(["submit", ci.to_str().unwrap(), "--coordinator", &https, "--tls-ca", &p("ca.pem")])
+        .args(["--token-file", &p("token")])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Plain HTTP/2 against the TLS port does not get through.
+    let plain = Command::new(COORDINATOR)
+        .args(["status", "--coordinator", &format!("http://127.0.0.1:{}", c.port), "--token-file", &p("token")])
+        .output()
+        .unwrap();
+    assert!(!plain.status.success());
+
+    // The standard health service answers without a token (for probes).
+    let health =
+        Command::new(COORDINATOR).args(["health", "--coordinator", &https, "--tls-ca", &p("ca.pem")]).output().unwrap();
+    assert!(health.status.success(), "{}", String::from_utf8_lossy(&health.stderr));
+    assert!(String::from_utf8_lossy(&health.stdout).contains("SERVING"));
+
+    // Without a token, a non-loopback address is refused.
+    let o = Command::new(COORDINATOR).args(["serve", "--listen", "0.0.0.0:0", "--data", &p("data2")]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--token-file"));
+}
+
+#[test]
+fn sigterm_checkpoints_and_releases_and_the_job_resumes_elsewhere() {
+    let dir = tmp("sigterm");
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    assert!(c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]).status.success());
+    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
+    assert!(Command::new("kill").args(["-TERM", &a.id().to_string()]).status().unwrap().success());
+    exited_ok(&mut a, Duration::from_secs(60));
+    let status = c.status();
+    assert_eq!(job_field(&status, "state")[0], "queued", "released, not failed: {status}");
+    let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
+    exited_ok(&mut b, Duration::from_secs(300));
+    let log = std::fs::read_to_string(dir.join("b.log")).unwrap();
+    assert!(log.contains("resuming from the coordinator's checkpoint"), "{log}");
+    let (data, _) = c.kill();
+    assert_eq!(export(&data)[0].2, reference("0.00075", "3", LONG_BUDGETS));
+}

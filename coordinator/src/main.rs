@@ -83,6 +83,11 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
     },
+    /// Ask the standard gRPC health service (no token needed).
+    Health {
+        #[command(flatten)]
+        conn: Conn,
+    },
     /// Cancel a sweep's open jobs.
     Cancel {
         /// The sweep id.
@@ -109,6 +114,12 @@ struct ServeArgs {
     /// Allow a non-loopback address without a token.
     #[arg(long)]
     insecure: bool,
+    /// PEM certificate chain: serve TLS (with --tls-key).
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -122,6 +133,9 @@ struct Conn {
     /// Read a stopped coordinator's data directory instead of connecting.
     #[arg(long)]
     data: Option<PathBuf>,
+    /// PEM CA certificate to trust for an https:// coordinator.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
 }
 
 fn parse_duration(s: &str) -> Result<Duration, String> {
@@ -205,6 +219,15 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Health { conn } => {
+            let mut client = tonic_health::pb::health_client::HealthClient::new(channel(&conn).await?);
+            let service = "mergesweep.v1.Coordinator".to_owned();
+            let r = client.check(tonic_health::pb::HealthCheckRequest { service }).await?.into_inner();
+            let status = tonic_health::pb::health_check_response::ServingStatus::try_from(r.status)
+                .map_or("UNKNOWN", |s| s.as_str_name());
+            println!("{status}");
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Cancel { sweep, conn } => {
             client(&conn).await?.cancel_sweep(pb::CancelRequest { sweep_id: sweep.clone() }).await?;
             println!("sweep {sweep} cancelled");
@@ -231,7 +254,14 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     let shutdown = async {
         let _ = tokio::signal::ctrl_c().await;
     };
-    let opts = Options { token, heartbeat_ms: (ttl / 3).max(50) };
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some((
+            std::fs::read(c).with_context(|| format!("reading --tls-cert {}", c.display()))?,
+            std::fs::read(k).with_context(|| format!("reading --tls-key {}", k.display()))?,
+        )),
+        _ => None,
+    };
+    let opts = Options { token, heartbeat_ms: (ttl / 3).max(50), tls };
     server::run(listener, state, opts, shutdown).await
 }
 
@@ -251,21 +281,27 @@ impl tonic::service::Interceptor for BearerToken {
 }
 
 async fn client(conn: &Conn) -> anyhow::Result<Client> {
-    if conn.data.is_some() {
-        bail!("this command needs a running coordinator; --data only reads status and jobs");
-    }
     let token = read_token(&conn.token_file)?
         .map(|t| format!("Bearer {t}").parse())
         .transpose()
         .context("token is not a valid header value")?;
-    let channel = Channel::from_shared(conn.coordinator.clone())
-        .with_context(|| format!("bad coordinator URL `{}`", conn.coordinator))?
-        .connect()
-        .await
-        .with_context(|| format!("connecting to {}", conn.coordinator))?;
-    Ok(CoordinatorClient::with_interceptor(channel, BearerToken(token))
+    Ok(CoordinatorClient::with_interceptor(channel(conn).await?, BearerToken(token))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+async fn channel(conn: &Conn) -> anyhow::Result<Channel> {
+    if conn.data.is_some() {
+        bail!("this command needs a running coordinator; --data only reads status and jobs");
+    }
+    let mut endpoint = Channel::from_shared(conn.coordinator.clone())
+        .with_context(|| format!("bad coordinator URL `{}`", conn.coordinator))?;
+    if let Some(ca) = &conn.tls_ca {
+        let pem = std::fs::read(ca).with_context(|| format!("reading --tls-ca {}", ca.display()))?;
+        let tls = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(pem));
+        endpoint = endpoint.tls_config(tls).context("TLS configuration")?;
+    }
+    endpoint.connect().await.with_context(|| format!("connecting to {}", conn.coordinator))
 }
 
 async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<pb::StatusResponse> {

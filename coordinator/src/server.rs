@@ -26,6 +26,8 @@ pub struct Options {
     pub token: Option<String>,
     /// How often workers heartbeat, ms.
     pub heartbeat_ms: u64,
+    /// PEM certificate chain and private key: serve TLS (rustls) when set.
+    pub tls: Option<(Vec<u8>, Vec<u8>)>,
 }
 
 /// Checks `authorization: Bearer <token>` in constant time.
@@ -78,7 +80,12 @@ pub async fn run(
     let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let result = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some((cert, key)) = &opts.tls {
+        let identity = tonic::transport::Identity::from_pem(cert, key);
+        builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+    }
+    let result = builder
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))

@@ -45,6 +45,8 @@ pub struct JoinOptions {
     pub wait: bool,
     /// Where local checkpoints go.
     pub work_dir: PathBuf,
+    /// PEM CA certificate to trust for an https:// coordinator.
+    pub tls_ca: Option<Vec<u8>>,
 }
 
 type Client = CoordinatorClient<InterceptedService<Channel, Bearer>>;

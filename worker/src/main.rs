@@ -41,6 +41,9 @@ struct JoinArgs {
     /// Local directory for checkpoints.
     #[arg(long, default_value = "worker-data")]
     work_dir: PathBuf,
+    /// PEM CA certificate to trust for an https:// coordinator.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -113,12 +116,17 @@ fn join(args: JoinArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
+    let tls_ca = match &args.tls_ca {
+        Some(p) => Some(std::fs::read(p).with_context(|| format!("reading --tls-ca {}", p.display()))?),
+        None => None,
+    };
     let opts = worker::join::JoinOptions {
         url: args.coordinator,
         token,
         jobs: args.jobs,
         wait: args.wait,
         work_dir: args.work_dir,
+        tls_ca,
     };
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
