@@ -9,7 +9,7 @@ use std::time::Duration;
 use proto::v1::coordinator_server::CoordinatorServer;
 use subtle::ConstantTimeEq;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Status};
 
 use crate::service::{now_ms, Service};
@@ -89,7 +89,9 @@ pub async fn run(
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        // Without TCP_NODELAY, a small response that follows another waits
+        // out the peer's delayed ACK (some 40 ms).
+        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), shutdown)
         .await;
     ticker.abort();
     state.store().flush()?;

@@ -119,8 +119,8 @@ impl Rpc for Service {
             }
             leases.push(LeaseProgress { job: job.job, attempt: job.attempt, step: l.step, total: l.total });
         }
-        let w = worker.clone();
-        let revoked = self.call(move |s| s.heartbeat(&w, &leases, now_ms())).await?;
+        // Memory only (no I/O): run inline rather than on the blocking pool.
+        let revoked = self.state.heartbeat(&worker, &leases, now_ms()).map_err(status_of)?;
         let revoked = revoked.iter().map(|(j, a)| pb_ref(&worker, j, *a)).collect();
         Ok(Response::new(pb::HeartbeatResponse { revoked }))
     }

@@ -3,10 +3,14 @@
 //! the current time, so the whole scheduler runs in tests without a clock
 //! or a socket; the gRPC service is a thin adapter over it.
 //!
-//! Every transition that matters after a crash (submit, register, lease,
-//! checkpoint, result, failure, release, expiry, cancel) is flushed to disk
-//! before it is acknowledged. Heartbeats are not: a lost renewal is harmless,
-//! since a restart gives every live lease a fresh grace period.
+//! Every transition that matters after a crash (submit, register,
+//! checkpoint, result, failure, release, expiry, cancel, and a "done"
+//! answer) is flushed to disk before it is acknowledged, outside the table's
+//! lock, so concurrent requests share one fsync. Heartbeats and leases are
+//! not flushed: a lost renewal is harmless, since a restart gives every live
+//! lease a fresh grace period, and a lost lease only means the job is queued
+//! again; its worker learns at its next heartbeat that the lease is gone and
+//! stops, and no result ever depends on an unflushed lease.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -103,6 +107,8 @@ struct Inner {
     specs: HashMap<JobId, JobSpec>,
     workers: HashMap<WorkerId, WorkerRecord>,
     next_worker: u64,
+    /// Jobs whose progress changed in memory only (heartbeats).
+    dirty: std::collections::HashSet<JobId>,
 }
 
 /// The coordinator's state.
@@ -128,7 +134,7 @@ impl Coordinator {
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
         let next_worker = workers.len() as u64 + 1;
-        let inner = Mutex::new(Inner { table, specs, workers, next_worker });
+        let inner = Mutex::new(Inner { table, specs, workers, next_worker, dirty: Default::default() });
         store.event(&format!("coordinator started at {now}"))?;
         Ok(Self { store, inner, lease_ttl })
     }
@@ -169,6 +175,7 @@ impl Coordinator {
             inner.table.insert(job.clone());
         }
         self.store.event(&format!("sweep {} submitted: {} jobs", sweep.id, jobs.len()))?;
+        drop(inner);
         self.store.flush()?;
         Ok((sweep.id, jobs.len(), true))
     }
@@ -192,8 +199,9 @@ impl Coordinator {
         inner.next_worker += 1;
         let rec = WorkerRecord { id: id.clone(), hostname: hostname.to_owned(), slots, last_seen: now };
         self.store.put_worker(&rec)?;
-        self.store.flush()?;
         inner.workers.insert(id.clone(), rec);
+        drop(inner);
+        self.store.flush()?;
         Ok(id)
     }
 
@@ -206,7 +214,8 @@ impl Coordinator {
         Ok(())
     }
 
-    /// Renews the worker's leases; returns those it must stop.
+    /// Renews the worker's leases; returns those it must stop. Only memory
+    /// changes: the renewed rows are written by the next [`Coordinator::tick`].
     pub fn heartbeat(
         &self,
         worker: &WorkerId,
@@ -216,14 +225,14 @@ impl Coordinator {
         let mut inner = self.lock();
         self.touch(&mut inner, worker, now)?;
         let mut revoked = Vec::new();
-        let mut changed = Vec::new();
         for l in leases {
             match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
-                Ok(()) => changed.push(l.job.clone()),
+                Ok(()) => {
+                    inner.dirty.insert(l.job.clone());
+                }
                 Err(_) => revoked.push((l.job.clone(), l.attempt)),
             }
         }
-        self.store.put_jobs(changed.iter().filter_map(|id| inner.table.get(id)))?;
         Ok(revoked)
     }
 
@@ -232,7 +241,12 @@ impl Coordinator {
         let mut inner = self.lock();
         self.touch(&mut inner, worker, now)?;
         let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
-            return Ok(if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done });
+            let reply = if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done };
+            drop(inner);
+            // "Done" may rest on a completion another request has not made
+            // durable yet: flush before a worker exits on it.
+            self.store.flush()?;
+            return Ok(reply);
         };
         self.store.put_jobs([&job])?;
         let spec = inner
@@ -242,8 +256,7 @@ impl Coordinator {
             .map(Box::new)
             .ok_or_else(|| CoordError::NotFound { what: "job spec", id: job.id.0.clone() })?;
         let has_checkpoint = self.store.checkpoint(&job.id)?.is_some();
-        self.store.event(&format!("job {} attempt {} leased to {worker}", job.id, job.attempt))?;
-        self.store.flush()?;
+        tracing::debug!(job = %job.id, attempt = %job.attempt, %worker, "leased");
         Ok(LeaseReply::Job { job, spec, has_checkpoint })
     }
 
@@ -259,6 +272,7 @@ impl Coordinator {
         let inner = self.lock();
         let row = inner.table.check(job, worker, attempt)?.clone();
         self.store.put_checkpoint(&row, step, files)?;
+        drop(inner);
         self.store.flush()?;
         Ok(())
     }
@@ -290,6 +304,7 @@ impl Coordinator {
                 inner.table.get(job).cloned().ok_or_else(|| CoordError::NotFound { what: "job", id: job.0.clone() })?;
             self.store.put_result(&row, result)?;
             self.store.event(&format!("job {job} attempt {attempt} succeeded"))?;
+            drop(inner);
             self.store.flush()?;
         }
         Ok(done)
@@ -308,6 +323,7 @@ impl Coordinator {
         inner.table.fail(job, worker, attempt, reason, diverged)?;
         self.store.put_jobs(inner.table.get(job))?;
         self.store.event(&format!("job {job} attempt {attempt} failed: {reason}"))?;
+        drop(inner);
         self.store.flush()?;
         Ok(())
     }
@@ -317,6 +333,7 @@ impl Coordinator {
         let mut inner = self.lock();
         inner.table.release(job, worker, attempt)?;
         self.store.put_jobs(inner.table.get(job))?;
+        drop(inner);
         self.store.flush()?;
         Ok(())
     }
@@ -330,19 +347,23 @@ impl Coordinator {
         let touched = inner.table.cancel(sweep);
         self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
         self.store.event(&format!("sweep {sweep} cancelled: {} open jobs closed", touched.len()))?;
+        drop(inner);
         self.store.flush()?;
         Ok(touched.len())
     }
 
-    /// Expires leases past their time.
+    /// Expires leases past their time, and writes the rows heartbeats
+    /// changed since the last tick (without a flush).
     pub fn tick(&self, now: Millis) -> Result<usize, CoordError> {
         let mut inner = self.lock();
         let touched = inner.table.expire(now);
+        let dirty: Vec<JobId> = inner.dirty.drain().collect();
+        self.store.put_jobs(dirty.iter().chain(&touched).filter_map(|id| inner.table.get(id)))?;
         if !touched.is_empty() {
-            self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
             for id in &touched {
                 self.store.event(&format!("job {id}: lease expired"))?;
             }
+            drop(inner);
             self.store.flush()?;
         }
         Ok(touched.len())

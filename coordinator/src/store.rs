@@ -9,6 +9,8 @@
 //! version, is refused before anything is written to it.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
@@ -95,9 +97,20 @@ pub struct JobResult {
     pub traces_json: String,
 }
 
+/// Group commit: writes bump `written`; a flush makes everything written
+/// before it started durable, so a writer whose write is already covered by
+/// a finished (or running) flush does not fsync again.
+#[derive(Default)]
+struct Durability {
+    written: AtomicU64,
+    durable: AtomicU64,
+    flushing: Mutex<()>,
+}
+
 /// The store.
 #[derive(Clone)]
 pub struct Store {
+    sync: Arc<Durability>,
     db: sled::Db,
     meta: sled::Tree,
     sweeps: sled::Tree,
@@ -154,6 +167,7 @@ impl Store {
             }
         }
         Ok(Self {
+            sync: Arc::default(),
             sweeps: db.open_tree("sweeps")?,
             jobs: db.open_tree("jobs")?,
             workers: db.open_tree("workers")?,
@@ -175,6 +189,7 @@ impl Store {
             }
             Ok(())
         })?;
+        self.wrote();
         Ok(())
     }
 
@@ -193,19 +208,20 @@ impl Store {
         self.jobs.iter().values().map(|v| dec("jobs", &v?)).collect()
     }
 
-    /// Writes job rows.
+    /// Writes job rows. Each row stands alone, so they are plain inserts: a
+    /// sled batch takes a tree-wide lock that waits for running flushes.
     pub fn put_jobs<'a>(&self, jobs: impl IntoIterator<Item = &'a Job>) -> Result<(), StoreError> {
-        let mut batch = sled::Batch::default();
         for job in jobs {
-            batch.insert(job.id.0.as_bytes(), enc(job));
+            self.jobs.insert(job.id.0.as_bytes(), enc(job))?;
         }
-        self.jobs.apply_batch(batch)?;
+        self.wrote();
         Ok(())
     }
 
     /// Writes a worker.
     pub fn put_worker(&self, w: &WorkerRecord) -> Result<(), StoreError> {
         self.workers.insert(w.id.0.as_bytes(), enc(w))?;
+        self.wrote();
         Ok(())
     }
 
@@ -235,6 +251,7 @@ impl Store {
             j.insert(id.as_bytes(), enc(job))?;
             Ok(())
         })?;
+        self.wrote();
         Ok(())
     }
 
@@ -270,6 +287,7 @@ impl Store {
             j.insert(job.id.0.as_bytes(), enc(job))?;
             Ok(())
         })?;
+        self.wrote();
         Ok(())
     }
 
@@ -282,6 +300,7 @@ impl Store {
     pub fn event(&self, text: &str) -> Result<(), StoreError> {
         let id = self.db.generate_id()?;
         self.events.insert(id.to_be_bytes(), text.as_bytes())?;
+        self.wrote();
         Ok(())
     }
 
@@ -290,9 +309,24 @@ impl Store {
         self.events.iter().values().map(|v| Ok(String::from_utf8_lossy(&v?).into_owned())).collect()
     }
 
-    /// Flushes to disk.
+    fn wrote(&self) {
+        self.sync.written.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// Makes every write so far durable (fsync), sharing one flush among
+    /// concurrent callers.
     pub fn flush(&self) -> Result<(), StoreError> {
+        let target = self.sync.written.load(Ordering::SeqCst);
+        if self.sync.durable.load(Ordering::SeqCst) >= target {
+            return Ok(());
+        }
+        let _one_at_a_time = self.sync.flushing.lock().unwrap_or_else(|p| p.into_inner());
+        if self.sync.durable.load(Ordering::SeqCst) >= target {
+            return Ok(()); // the flush we waited for covered our write
+        }
+        let covered = self.sync.written.load(Ordering::SeqCst);
         self.db.flush()?;
+        self.sync.durable.fetch_max(covered, Ordering::SeqCst);
         Ok(())
     }
 

@@ -9,7 +9,7 @@
 //! `max_attempts` times. A completion is recorded once; a retried report of
 //! the same attempt is acknowledged without effect.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
@@ -114,21 +114,49 @@ impl JobState {
     }
 }
 
-/// All jobs, by id (ids sort in submission then grid order).
+/// All jobs, by id (ids sort in submission then grid order), with indexes
+/// of the queued and the leased ones, so leasing and expiry cost
+/// O(log n) and O(leased) rather than a scan of every job.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct JobTable {
     jobs: BTreeMap<JobId, Job>,
+    queued: BTreeSet<JobId>,
+    leased: BTreeSet<JobId>,
 }
 
 impl JobTable {
     /// A table holding `jobs`.
     pub fn from_jobs(jobs: impl IntoIterator<Item = Job>) -> Self {
-        Self { jobs: jobs.into_iter().map(|j| (j.id.clone(), j)).collect() }
+        let mut t = Self::default();
+        for job in jobs {
+            t.insert(job);
+        }
+        t
     }
 
-    /// Adds a queued job (no-op if it exists).
+    /// Adds a job (no-op if it exists).
     pub fn insert(&mut self, job: Job) {
-        self.jobs.entry(job.id.clone()).or_insert(job);
+        if self.jobs.contains_key(&job.id) {
+            return;
+        }
+        let id = job.id.clone();
+        self.jobs.insert(id.clone(), job);
+        self.reindex(&id);
+    }
+
+    /// Puts `id` in the index its state belongs to.
+    fn reindex(&mut self, id: &JobId) {
+        self.queued.remove(id);
+        self.leased.remove(id);
+        match self.jobs.get(id).map(|j| &j.state) {
+            Some(JobState::Queued) => {
+                self.queued.insert(id.clone());
+            }
+            Some(JobState::Leased { .. }) => {
+                self.leased.insert(id.clone());
+            }
+            _ => {}
+        }
     }
 
     /// A job.
@@ -143,7 +171,7 @@ impl JobTable {
 
     /// Whether a job is queued or leased.
     pub fn any_open(&self) -> bool {
-        self.jobs.values().any(|j| !j.state.is_final())
+        !self.queued.is_empty() || !self.leased.is_empty()
     }
 
     fn job_mut(&mut self, id: &JobId) -> Result<&mut Job, TableError> {
@@ -152,10 +180,13 @@ impl JobTable {
 
     /// Leases the first queued job to `worker` until `now + ttl`.
     pub fn lease(&mut self, worker: &WorkerId, now: Millis, ttl: Millis) -> Option<Job> {
-        let job = self.jobs.values_mut().find(|j| j.state == JobState::Queued)?;
+        let id = self.queued.first()?.clone();
+        let job = self.jobs.get_mut(&id)?;
         job.attempt = Attempt(job.attempt.0 + 1);
         job.state = JobState::Leased { worker: worker.clone(), attempt: job.attempt, lease_until: now + ttl };
-        Some(job.clone())
+        let out = job.clone();
+        self.reindex(&id);
+        Some(out)
     }
 
     /// Checks that `(worker, attempt)` holds the job's lease now.
@@ -203,6 +234,7 @@ impl JobTable {
         let job = self.job_mut(id)?;
         job.state = JobState::Succeeded { attempt };
         job.progress.0 = job.progress.1;
+        self.reindex(id);
         Ok(Completion::Recorded)
     }
 
@@ -224,6 +256,7 @@ impl JobTable {
         } else {
             Self::count_failure(job);
         }
+        self.reindex(id);
         Ok(())
     }
 
@@ -232,6 +265,7 @@ impl JobTable {
     pub fn release(&mut self, id: &JobId, worker: &WorkerId, attempt: Attempt) -> Result<(), TableError> {
         self.check(id, worker, attempt)?;
         self.job_mut(id)?.state = JobState::Queued;
+        self.reindex(id);
         Ok(())
     }
 
@@ -244,14 +278,18 @@ impl JobTable {
     /// Expires every lease past its time; returns the jobs it touched.
     pub fn expire(&mut self, now: Millis) -> Vec<JobId> {
         let mut touched = Vec::new();
-        for job in self.jobs.values_mut() {
+        for id in &self.leased {
+            let Some(job) = self.jobs.get_mut(id) else { continue };
             if let JobState::Leased { worker, attempt, lease_until } = &job.state {
                 if *lease_until < now {
                     job.reasons.push(format!("attempt {attempt} on {worker}: lease expired"));
                     Self::count_failure(job);
-                    touched.push(job.id.clone());
+                    touched.push(id.clone());
                 }
             }
+        }
+        for id in &touched {
+            self.reindex(id);
         }
         touched
     }
@@ -273,6 +311,9 @@ impl JobTable {
             job.reasons.push("cancelled".to_owned());
             job.state = JobState::Failed { diverged: false };
             touched.push(job.id.clone());
+        }
+        for id in &touched {
+            self.reindex(id);
         }
         touched
     }

@@ -1,0 +1,164 @@
+//! The coordinator under load: N simulated workers (default 1,000) in one
+//! load-generator process, each on its own connection, heartbeat once a
+//! second and lease and complete tiny jobs, against a real server on
+//! loopback with a real sled directory. Reports RPC latency percentiles,
+//! errors, and the rate of durable (flushed) sled transitions.
+//!
+//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS]`.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use coordinator::server::{self, Options};
+use coordinator::service::now_ms;
+use coordinator::state::Coordinator;
+use coordinator::store::Store;
+use proto::v1 as pb;
+use proto::v1::coordinator_client::CoordinatorClient;
+use tokio::sync::Mutex;
+
+#[derive(Default)]
+struct Samples {
+    heartbeat: Vec<u64>,
+    lease: Vec<u64>,
+    complete: Vec<u64>,
+    errors: u64,
+}
+
+fn pct(v: &mut [u64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_unstable();
+    let i = ((v.len() as f64 - 1.0) * p).round() as usize;
+    v[i] as f64 / 1000.0
+}
+
+fn sweep_toml(jobs: usize) -> String {
+    let w: Vec<String> = (0..jobs).map(|i| format!("{}", i as f64 * 1e-6)).collect();
+    format!(
+        "name = \"load\"\nw_j = [{}]\nseeds = 1\ntrain_steps = 1\ntest_steps = 1\ncheckpoint_every = 1\n",
+        w.join(", ")
+    )
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let full = std::env::args().any(|a| a == "--bench");
+    let workers: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(if full { 1000 } else { 20 });
+    let seconds: u64 = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(if full { 20 } else { 2 });
+
+    let dir = std::env::temp_dir().join(format!("coordinator-load-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let state = Arc::new(Coordinator::open(Store::open(&dir)?, 15_000, now_ms())?);
+    let (_, jobs, _) = state.submit(&sweep_toml(workers * seconds as usize))?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(server::run(
+        listener,
+        state.clone(),
+        Options { token: None, heartbeat_ms: 1000, tls: None },
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+
+    let samples = Arc::new(Mutex::new(Samples::default()));
+    let deadline = Instant::now() + Duration::from_secs(seconds);
+    let metrics = serde_json::to_string(&sim_core::RunMetrics::default())?;
+    let mut tasks = Vec::new();
+    for k in 0..workers {
+        let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut mine = Samples::default();
+            // Spread connects and the workers' schedules over the first second.
+            tokio::time::sleep(Duration::from_millis((k as u64 * 1000) / workers as u64)).await;
+            let mut c = match CoordinatorClient::connect(url).await {
+                Ok(c) => c,
+                Err(e) => {
+                    eprintln!("connect: {e}");
+                    samples.lock().await.errors += 1;
+                    return;
+                }
+            };
+            let req = pb::RegisterRequest {
+                protocol_version: proto::PROTOCOL_VERSION,
+                hostname: format!("load{k}"),
+                slots: 1,
+            };
+            let reg = match c.register(req).await {
+                Ok(r) => r.into_inner(),
+                Err(e) => {
+                    eprintln!("register: {e}");
+                    samples.lock().await.errors += 1;
+                    return;
+                }
+            };
+            let mut held: Option<pb::JobRef> = None;
+            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            while Instant::now() < deadline {
+                tick.tick().await;
+                let t = Instant::now();
+                let leases =
+                    held.iter().map(|j| pb::LeaseProgress { job: Some(j.clone()), ..Default::default() }).collect();
+                let r = c.heartbeat(pb::HeartbeatRequest { worker_id: reg.worker_id.clone(), leases }).await;
+                mine.heartbeat.push(t.elapsed().as_micros() as u64);
+                mine.errors += u64::from(r.is_err());
+                if let Some(job) = held.take() {
+                    let t = Instant::now();
+                    let req = pb::CompleteRequest {
+                        job: Some(job),
+                        metrics_json: metrics.clone(),
+                        records_json: "[]".into(),
+                        traces_json: "[]".into(),
+                    };
+                    let r = c.complete(req).await;
+                    mine.complete.push(t.elapsed().as_micros() as u64);
+                    mine.errors += u64::from(r.is_err());
+                }
+                let t = Instant::now();
+                let r = c.lease(pb::LeaseRequest { worker_id: reg.worker_id.clone() }).await;
+                mine.lease.push(t.elapsed().as_micros() as u64);
+                match r.map(|r| r.into_inner().reply) {
+                    Ok(Some(pb::lease_response::Reply::Job(j))) => held = j.job,
+                    Ok(_) => {}
+                    Err(_) => mine.errors += 1,
+                }
+            }
+            let mut s = samples.lock().await;
+            s.heartbeat.extend(mine.heartbeat);
+            s.lease.extend(mine.lease);
+            s.complete.extend(mine.complete);
+            s.errors += mine.errors;
+        }));
+    }
+    let start = Instant::now();
+    for t in tasks {
+        t.await?;
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let _ = stop_tx.send(());
+    server.await??;
+
+    let mut s = Arc::try_unwrap(samples).map_err(|_| anyhow::anyhow!("samples still shared"))?.into_inner();
+    let total = s.heartbeat.len() + s.lease.len() + s.complete.len();
+    let mut all: Vec<u64> = s.heartbeat.iter().chain(&s.lease).chain(&s.complete).copied().collect();
+    let durable = s.lease.len() + s.complete.len();
+    println!("coordinator load: {workers} workers, {seconds} s, {jobs} jobs submitted, {total} RPCs in {elapsed:.1} s, {} errors", s.errors);
+    for (name, v) in
+        [("heartbeat", &mut s.heartbeat), ("lease", &mut s.lease), ("complete", &mut s.complete), ("all", &mut all)]
+    {
+        println!(
+            "  {name:<9} n={:<6} p50 {:>7.2} ms  p99 {:>7.2} ms  max {:>7.2} ms",
+            v.len(),
+            pct(v, 0.5),
+            pct(v, 0.99),
+            pct(v, 1.0)
+        );
+    }
+    println!("  durable transitions (lease + complete, each flushed): {:.0}/s", durable as f64 / elapsed);
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
