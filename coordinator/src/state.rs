@@ -100,6 +100,8 @@ pub struct Snapshot {
     pub jobs: Vec<(Job, f64, u64)>,
     /// Workers heard from within three lease times.
     pub workers_alive: u32,
+    /// Seconds to finish at the rate seen since the coordinator started.
+    pub eta_seconds: Option<f64>,
 }
 
 struct Inner {
@@ -109,6 +111,8 @@ struct Inner {
     next_worker: u64,
     /// Jobs whose progress changed in memory only (heartbeats).
     dirty: std::collections::HashSet<JobId>,
+    /// When this process opened the store, and the steps done by then.
+    opened: (Millis, u64),
 }
 
 /// The coordinator's state.
@@ -134,7 +138,9 @@ impl Coordinator {
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
         let next_worker = workers.len() as u64 + 1;
-        let inner = Mutex::new(Inner { table, specs, workers, next_worker, dirty: Default::default() });
+        let done: u64 = table.jobs().map(|j| j.progress.0.min(j.progress.1)).sum();
+        let inner =
+            Mutex::new(Inner { table, specs, workers, next_worker, dirty: Default::default(), opened: (now, done) });
         store.event(&format!("coordinator started at {now}"))?;
         Ok(Self { store, inner, lease_ttl })
     }
@@ -400,7 +406,17 @@ impl Coordinator {
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
             inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
-        Ok(Snapshot { sweeps, jobs, workers_alive })
+        let (mut done, mut left) = (0u64, 0u64);
+        for j in inner.table.jobs() {
+            done += j.progress.0.min(j.progress.1);
+            if !j.state.is_final() {
+                left += j.progress.1.saturating_sub(j.progress.0);
+            }
+        }
+        let (t0, done0) = inner.opened;
+        let rate = done.saturating_sub(done0) as f64 / (now.saturating_sub(t0).max(1) as f64 / 1000.0);
+        let eta_seconds = (rate > 0.0).then(|| left as f64 / rate);
+        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds })
     }
 }
 

@@ -42,6 +42,7 @@ pub fn to_pb(s: &Snapshot) -> pb::StatusResponse {
             })
             .collect(),
         workers_alive: s.workers_alive,
+        eta_seconds: s.eta_seconds.unwrap_or(-1.0),
     }
 }
 
@@ -77,7 +78,7 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<pb::StatusRe
             (s.id, s.file.name, cancelled)
         })
         .collect();
-    Ok(to_pb(&Snapshot { sweeps, jobs, workers_alive: 0 }))
+    Ok(to_pb(&Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None }))
 }
 
 /// Counts of jobs by state.
@@ -99,7 +100,13 @@ pub fn status_text(s: &pb::StatusResponse) -> String {
     out += &format!("jobs: {}; workers alive: {}\n", counts.join(", "), s.workers_alive);
     let (done, total): (u64, u64) = s.jobs.iter().fold((0, 0), |(d, t), j| (d + j.step.min(j.total), t + j.total));
     if total > 0 {
-        out += &format!("progress: {:.1}% of {} steps\n", 100.0 * done as f64 / total as f64, total);
+        out += &format!("progress: {:.1}% of {} steps", 100.0 * done as f64 / total as f64, total);
+        let open = s.jobs.iter().any(|j| j.state == "queued" || j.state == "leased");
+        if open && s.eta_seconds >= 0.0 {
+            let secs = s.eta_seconds.round() as u64;
+            out += &format!("; eta {}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60);
+        }
+        out += "\n";
     }
     out
 }
@@ -132,6 +139,7 @@ pub fn to_json(s: &pb::StatusResponse) -> serde_json::Value {
         "sweeps": s.sweeps.iter().map(|w| serde_json::json!({"sweep_id": w.sweep_id, "name": w.name, "cancelled": w.cancelled})).collect::<Vec<_>>(),
         "counts": counts(s).into_iter().collect::<HashMap<_, _>>(),
         "workers_alive": s.workers_alive,
+        "eta_seconds": (s.eta_seconds >= 0.0).then_some(s.eta_seconds),
         "jobs": s.jobs.iter().map(|j| serde_json::json!({
             "job_id": j.job_id, "sweep_id": j.sweep_id, "w_j": j.w_j, "seed": j.seed, "state": j.state,
             "attempt": j.attempt, "worker_id": j.worker_id, "step": j.step, "total": j.total, "detail": j.detail,
