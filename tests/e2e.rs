@@ -148,6 +148,13 @@ fn job_field(status: &Value, key: &str) -> Vec<Value> {
     status["jobs"].as_array().unwrap().iter().map(|j| j[key].clone()).collect()
 }
 
+/// Sends `sig` to a child process.
+fn signal(pid: libc::pid_t, sig: libc::c_int) {
+    // SAFETY: kill(2) with a pid of our own child and a valid signal number.
+    let rc = unsafe { libc::kill(pid, sig) };
+    assert_eq!(rc, 0, "kill({pid}, {sig}) failed");
+}
+
 const CI_BUDGETS: [&str; 3] = ["3000", "1000", "1000"];
 
 #[test]
@@ -255,12 +262,12 @@ fn a_zombie_worker_is_fenced_and_the_result_comes_from_the_new_attempt() {
     assert!(c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]).status.success());
     let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
     wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
-    let pid = a.id().to_string();
-    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    let pid = a.id() as libc::pid_t;
+    signal(pid, libc::SIGSTOP);
     // The lease expires; a second worker takes attempt 2.
     let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
     wait_until("attempt 2", Duration::from_secs(60), || job_field(&c.status(), "attempt")[0] == 2);
-    assert!(Command::new("kill").args(["-CONT", &pid]).status().unwrap().success());
+    signal(pid, libc::SIGCONT);
     exited_ok(&mut b, Duration::from_secs(300));
     exited_ok(&mut a, Duration::from_secs(120));
     let status = c.status();
@@ -425,7 +432,7 @@ fn sigterm_checkpoints_and_releases_and_the_job_resumes_elsewhere() {
     assert!(c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]).status.success());
     let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
     wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
-    assert!(Command::new("kill").args(["-TERM", &a.id().to_string()]).status().unwrap().success());
+    signal(a.id() as libc::pid_t, libc::SIGTERM);
     exited_ok(&mut a, Duration::from_secs(60));
     let status = c.status();
     assert_eq!(job_field(&status, "state")[0], "queued", "released, not failed: {status}");
