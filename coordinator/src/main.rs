@@ -4,23 +4,27 @@
 //! store (`--data DIR`).
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
+use coordinator::aggregate::METRICS;
+use coordinator::client::{self, channel, client, read_token, Conn};
 use coordinator::ids::SweepId;
-use coordinator::server::{self, Options, MAX_MESSAGE_BYTES};
+use coordinator::local::{self, LocalOptions};
+use coordinator::report::{self, Format};
+use coordinator::results::{self, Detail, SweepData};
+use coordinator::server::{self, Options};
+use coordinator::stats::{self, Bootstrap};
+use coordinator::{plot};
 use coordinator::service::now_ms;
 use coordinator::state::Coordinator;
 use coordinator::store::Store;
 use coordinator::view;
 use proto::v1 as pb;
-use proto::v1::coordinator_client::CoordinatorClient;
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::Channel;
 
 #[derive(Parser)]
 #[command(name = "coordinator", version, about = "Runs and queries (w_j, seed) sweeps")]
@@ -65,17 +69,76 @@ enum Command {
         #[command(flatten)]
         conn: Conn,
     },
-    /// Every finished run's metrics, one row per (w_j, seed).
+    /// Every run's metrics, one row per (w_j, seed); unfinished runs have
+    /// empty metrics.
     Export {
-        /// Only this sweep.
+        /// The sweep (default: the only one stored).
         #[arg(long)]
         sweep: Option<String>,
         /// csv or json.
-        #[arg(long, default_value = "json")]
-        format: String,
-        /// The data directory of a stopped coordinator.
+        #[arg(long, value_enum, default_value = "json")]
+        format: Format,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// The multi-seed results: per-w_j IQMs with bootstrap CIs, the front,
+    /// attainment surfaces and hypervolumes.
+    Pareto {
+        /// The sweep (default: the only one stored).
         #[arg(long)]
+        sweep: Option<String>,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+        #[command(flatten)]
+        boot: BootArgs,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Mann–Whitney probability that a metric is lower at w_j A than at B:
+    /// P(X < Y) + P(X = Y) / 2 over seeds.
+    Compare {
+        /// The sweep (default: the only one stored).
+        #[arg(long)]
+        sweep: Option<String>,
+        /// A metric name, e.g. avg_jerk or collision_rate.
+        #[arg(long, default_value = "avg_jerk")]
+        metric: String,
+        /// w_j of X.
+        a: f64,
+        /// w_j of Y.
+        b: f64,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Draw the sweep's figures as SVG and PNG.
+    Plot {
+        /// The sweep (default: the only one stored).
+        #[arg(long)]
+        sweep: Option<String>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        boot: BootArgs,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Run a whole sweep on this machine: a coordinator and in-process
+    /// workers. Ctrl-C stops cleanly; running it again resumes.
+    Sweep {
+        /// The sweep file (TOML).
+        file: PathBuf,
+        /// Jobs run at once (default: the number of cores).
+        #[arg(long)]
+        local_workers: Option<usize>,
+        /// Data directory: store/, work/ and plots/.
+        #[arg(long, default_value = "mergesweep-data")]
         data: PathBuf,
+        /// Lease time to live, e.g. 15s.
+        #[arg(long, default_value = "15s", value_parser = parse_duration)]
+        lease_ttl: Duration,
+        #[command(flatten)]
+        boot: BootArgs,
     },
     /// The coordinator's event log, oldest first.
     Events {
@@ -95,6 +158,33 @@ enum Command {
         #[command(flatten)]
         conn: Conn,
     },
+}
+
+/// Bootstrap settings of the aggregation.
+#[derive(Args)]
+struct BootArgs {
+    /// Bootstrap resamples.
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    reps: u64,
+    /// Confidence level of the intervals, in (0, 1).
+    #[arg(long, default_value_t = 0.95, value_parser = parse_level)]
+    level: f64,
+    /// Seed of the bootstrap resampling.
+    #[arg(long, default_value_t = 0)]
+    boot_seed: u64,
+}
+
+impl BootArgs {
+    fn bootstrap(&self) -> Bootstrap {
+        Bootstrap { reps: self.reps as usize, level: self.level, seed: self.boot_seed }
+    }
+}
+
+fn parse_level(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v < 1.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a confidence level strictly between 0 and 1")),
+    }
 }
 
 #[derive(Args)]
@@ -122,22 +212,6 @@ struct ServeArgs {
     tls_key: Option<PathBuf>,
 }
 
-#[derive(Args)]
-struct Conn {
-    /// Coordinator URL.
-    #[arg(long, env = "COORDINATOR_URL", default_value = "http://127.0.0.1:50051")]
-    coordinator: String,
-    /// File holding the bearer token.
-    #[arg(long)]
-    token_file: Option<PathBuf>,
-    /// Read a stopped coordinator's data directory instead of connecting.
-    #[arg(long)]
-    data: Option<PathBuf>,
-    /// PEM CA certificate to trust for an https:// coordinator.
-    #[arg(long)]
-    tls_ca: Option<PathBuf>,
-}
-
 fn parse_duration(s: &str) -> Result<Duration, String> {
     let (num, unit) = s.find(|c: char| !c.is_ascii_digit()).map_or((s, "s"), |i| s.split_at(i));
     let n: u64 = num.parse().map_err(|_| format!("`{s}` is not a duration like 15s or 500ms"))?;
@@ -147,16 +221,6 @@ fn parse_duration(s: &str) -> Result<Duration, String> {
         "m" => Ok(Duration::from_secs(60 * n)),
         _ => Err(format!("`{s}`: unit must be ms, s or m")),
     }
-}
-
-fn read_token(path: &Option<PathBuf>) -> anyhow::Result<Option<String>> {
-    let Some(p) = path else { return Ok(None) };
-    let t = std::fs::read_to_string(p).with_context(|| format!("reading token file {}", p.display()))?;
-    let t = t.trim().to_owned();
-    if t.is_empty() {
-        bail!("token file {} is empty", p.display());
-    }
-    Ok(Some(t))
 }
 
 #[tokio::main]
@@ -207,10 +271,42 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Export { sweep, format, data } => {
-            let store = Store::open(&data).with_context(|| format!("opening data directory {}", data.display()))?;
-            print!("{}", view::export(&store, sweep.map(SweepId).as_ref(), &format)?);
+        Command::Export { sweep, format, conn } => {
+            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+            print!("{}", report::export(&data, format)?);
             Ok(ExitCode::SUCCESS)
+        }
+        Command::Pareto { sweep, format, boot, conn } => {
+            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+            print!("{}", report::pareto(&aggregate(&data, &boot), format)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Compare { sweep, metric, a, b, conn } => {
+            let Some(read) = METRICS.iter().find(|(n, _)| *n == metric).map(|(_, f)| *f) else {
+                let names: Vec<&str> = METRICS.iter().map(|(n, _)| *n).collect();
+                bail!("unknown metric `{metric}`; one of: {}", names.join(", "));
+            };
+            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+            let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
+                if !data.grid.contains(&w) {
+                    bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
+                }
+                Ok(data.runs.iter().filter(|r| r.run.w_j == w).filter_map(|r| r.run.metrics.as_ref().map(read)).collect())
+            };
+            let (x, y) = (sample(a)?, sample(b)?);
+            let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
+            println!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Plot { sweep, out, boot, conn } => {
+            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
+            for f in plot::plot_all(&data, &aggregate(&data, &boot), &out)? {
+                println!("{}", f.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Sweep { file, local_workers, data, lease_ttl, boot } => {
+            local_sweep(&file, local_workers, &data, lease_ttl, &boot).await
         }
         Command::Events { data } => {
             let store = Store::open(&data).with_context(|| format!("opening data directory {}", data.display()))?;
@@ -233,6 +329,49 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("sweep {sweep} cancelled");
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+fn aggregate(data: &SweepData, boot: &BootArgs) -> coordinator::aggregate::Report {
+    coordinator::aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), boot.bootstrap())
+}
+
+async fn local_sweep(
+    file: &Path,
+    workers: Option<usize>,
+    data: &Path,
+    lease_ttl: Duration,
+    boot: &BootArgs,
+) -> anyhow::Result<ExitCode> {
+    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let workers = match workers {
+        Some(0) => bail!("--local-workers must be at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let opts = LocalOptions {
+        data: data.to_owned(),
+        workers,
+        lease_ttl_ms: (lease_ttl.as_millis() as u64).max(100),
+        progress: true,
+    };
+    let stop = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    let outcome = local::run_local(&text, &opts, stop).await?;
+    let store = Store::open(&local::store_dir(data))?;
+    let runs = results::from_store(&store, Some(&outcome.sweep), Detail::Full)?;
+    drop(store);
+    let report = aggregate(&runs, boot);
+    print!("{}", report::pareto_table(&report));
+    let out = data.join("plots");
+    let files = plot::plot_all(&runs, &report, &out)?;
+    eprintln!("{} figures in {}", files.len() / 2, out.display());
+    if outcome.complete {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!("interrupted: run the same command again to resume");
+        Ok(ExitCode::from(130))
     }
 }
 
@@ -263,45 +402,6 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     };
     let opts = Options { token, heartbeat_ms: (ttl / 3).max(50), tls };
     server::run(listener, state, opts, shutdown).await
-}
-
-type Client = CoordinatorClient<InterceptedService<Channel, BearerToken>>;
-
-/// Adds the bearer token to every request.
-#[derive(Clone)]
-struct BearerToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
-
-impl tonic::service::Interceptor for BearerToken {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = &self.0 {
-            req.metadata_mut().insert("authorization", t.clone());
-        }
-        Ok(req)
-    }
-}
-
-async fn client(conn: &Conn) -> anyhow::Result<Client> {
-    let token = read_token(&conn.token_file)?
-        .map(|t| format!("Bearer {t}").parse())
-        .transpose()
-        .context("token is not a valid header value")?;
-    Ok(CoordinatorClient::with_interceptor(channel(conn).await?, BearerToken(token))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES))
-}
-
-async fn channel(conn: &Conn) -> anyhow::Result<Channel> {
-    if conn.data.is_some() {
-        bail!("this command needs a running coordinator; --data only reads status and jobs");
-    }
-    let mut endpoint = Channel::from_shared(conn.coordinator.clone())
-        .with_context(|| format!("bad coordinator URL `{}`", conn.coordinator))?;
-    if let Some(ca) = &conn.tls_ca {
-        let pem = std::fs::read(ca).with_context(|| format!("reading --tls-ca {}", ca.display()))?;
-        let tls = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(pem));
-        endpoint = endpoint.tls_config(tls).context("TLS configuration")?;
-    }
-    endpoint.connect().await.with_context(|| format!("connecting to {}", conn.coordinator))
 }
 
 async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<pb::StatusResponse> {

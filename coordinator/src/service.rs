@@ -12,6 +12,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::results::Detail;
 use crate::state::{CoordError, Coordinator, LeaseProgress, LeaseReply};
 use crate::store::JobResult;
 use crate::table::TableError;
@@ -249,5 +250,16 @@ impl Rpc for Service {
         required("sweep_id", &id)?;
         self.call(move |s| s.cancel(&SweepId(id))).await?;
         Ok(Response::new(pb::Ack {}))
+    }
+
+    type ResultsStream = Pin<Box<dyn Stream<Item = Result<pb::RunResult, Status>> + Send>>;
+
+    async fn results(&self, req: Request<pb::ResultsRequest>) -> Result<Response<Self::ResultsStream>, Status> {
+        let req = req.into_inner();
+        let filter = (!req.sweep_id.is_empty()).then_some(SweepId(req.sweep_id));
+        let detail = if req.full { Detail::Full } else { Detail::Metrics };
+        let data = self.call(move |s| s.results(filter.as_ref(), detail)).await?;
+        let msgs = crate::results::to_pb(&data);
+        Ok(Response::new(Box::pin(tokio_stream::iter(msgs.into_iter().map(Ok)))))
     }
 }

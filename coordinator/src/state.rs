@@ -18,6 +18,7 @@ use std::sync::Mutex;
 use worker::JobSpec;
 
 use crate::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::results::{self, Detail, SweepData};
 use crate::store::{JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
 use crate::sweep::{SweepError, SweepFile};
 use crate::table::{Completion, Job, JobState, JobTable, Millis, TableError};
@@ -373,6 +374,14 @@ impl Coordinator {
             self.store.flush()?;
         }
         Ok(touched.len())
+    }
+
+    /// A sweep's runs as stored, with their states from the live table.
+    pub fn results(&self, sweep: Option<&SweepId>, detail: Detail) -> Result<SweepData, CoordError> {
+        let sweeps = self.store.sweeps()?;
+        let chosen = results::pick(&sweeps, sweep)?;
+        let jobs: Vec<Job> = self.lock().table.jobs().filter(|j| j.sweep == chosen.id).cloned().collect();
+        results::collect(&self.store, chosen, &jobs, detail)
     }
 
     /// Sweeps, jobs and live workers, optionally for one sweep.

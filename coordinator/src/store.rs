@@ -119,7 +119,26 @@ pub struct Store {
     checkpoints: sled::Tree,
     replay: sled::Tree,
     results: sled::Tree,
+    records: sled::Tree,
+    traces: sled::Tree,
     events: sled::Tree,
+}
+
+/// A `results` value: the metrics alone, so that queries of a sweep's front
+/// never decode training records. Stores written before records had trees
+/// of their own keep them here too.
+#[derive(Serialize, Deserialize)]
+struct StoredResult {
+    metrics: sim_core::RunMetrics,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    records: Option<Vec<worker::EpisodeRecord>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    traces_json: Option<String>,
+}
+
+#[derive(Deserialize)]
+struct MetricsOnly {
+    metrics: sim_core::RunMetrics,
 }
 
 fn enc<T: Serialize>(v: &T) -> Vec<u8> {
@@ -174,6 +193,8 @@ impl Store {
             checkpoints: db.open_tree("checkpoints")?,
             replay: db.open_tree("replay")?,
             results: db.open_tree("results")?,
+            records: db.open_tree("records")?,
+            traces: db.open_tree("traces")?,
             events: db.open_tree("events")?,
             meta,
             db,
@@ -280,20 +301,44 @@ impl Store {
         Ok(Some(StoredCheckpoint { step, files }))
     }
 
-    /// Records a result together with its job's new state.
+    /// Records a result together with its job's new state: metrics,
+    /// training records and traces in their own trees, in one transaction.
     pub fn put_result(&self, job: &Job, result: &JobResult) -> Result<(), StoreError> {
-        (&self.results, &self.jobs).transaction(|(r, j)| {
-            r.insert(job.id.0.as_bytes(), enc(result))?;
-            j.insert(job.id.0.as_bytes(), enc(job))?;
+        let key = job.id.0.as_bytes();
+        let metrics = enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None });
+        let records = enc(&result.records);
+        (&self.results, &self.records, &self.traces, &self.jobs).transaction(|(r, rec, t, j)| {
+            r.insert(key, metrics.as_slice())?;
+            rec.insert(key, records.as_slice())?;
+            t.insert(key, result.traces_json.as_bytes())?;
+            j.insert(key, enc(job))?;
             Ok(())
         })?;
         self.wrote();
         Ok(())
     }
 
-    /// A job's result.
+    /// A job's result, records and traces included.
     pub fn result(&self, job: &JobId) -> Result<Option<JobResult>, StoreError> {
-        self.results.get(job.0.as_bytes())?.map(|v| dec("results", &v)).transpose()
+        let key = job.0.as_bytes();
+        let Some(stored) = self.results.get(key)?.map(|v| dec::<StoredResult>("results", &v)).transpose()? else {
+            return Ok(None);
+        };
+        let records = match self.records.get(key)? {
+            Some(v) => dec("records", &v)?,
+            None => stored.records.unwrap_or_default(),
+        };
+        let traces_json = match self.traces.get(key)? {
+            Some(v) => String::from_utf8(v.to_vec())
+                .map_err(|e| StoreError::Corrupt { tree: "traces", reason: e.to_string() })?,
+            None => stored.traces_json.unwrap_or_default(),
+        };
+        Ok(Some(JobResult { metrics: stored.metrics, records, traces_json }))
+    }
+
+    /// A job's test metrics alone: what aggregation reads.
+    pub fn metrics(&self, job: &JobId) -> Result<Option<sim_core::RunMetrics>, StoreError> {
+        Ok(self.results.get(job.0.as_bytes())?.map(|v| dec::<MetricsOnly>("results", &v)).transpose()?.map(|m| m.metrics))
     }
 
     /// Appends to the event log.

@@ -1,0 +1,375 @@
+//! Multi-seed aggregation of a sweep: per-`w_j` statistics of every
+//! section 8 metric, the Pareto fronts of collision rate against average
+//! jerk, attainment surfaces, hypervolumes and probabilities of
+//! improvement. Pure: it takes the runs as read from wherever they are
+//! stored and returns a [`Report`], whose JSON form is the stable output of
+//! `coordinator pareto --format json` (documented in the README).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use sim_core::RunMetrics;
+
+use crate::pareto::{self, Point};
+use crate::stats::{self, Bootstrap, Estimator, Summary};
+
+/// Version tag of the report's JSON layout.
+pub const SCHEMA: &str = "mergesweep.pareto/1";
+
+/// Reads one metric of a run.
+pub type Read = fn(&RunMetrics) -> f64;
+
+/// The metrics aggregated, with how to read each from a run.
+pub const METRICS: [(&str, Read); 11] = [
+    ("collision_rate", |m| m.collision_rate),
+    ("avg_jerk", |m| m.avg_jerk),
+    ("success_rate", |m| m.success_rate),
+    ("stop_rate", |m| m.stop_rate),
+    ("timeout_rate", |m| m.timeout_rate),
+    ("avg_accel", |m| m.avg_accel),
+    ("avg_velocity", |m| m.avg_velocity),
+    ("merge_ahead_rate", |m| m.merge_ahead_rate),
+    ("merge_behind_rate", |m| m.merge_behind_rate),
+    ("multi_order_change_rate", |m| m.multi_order_change_rate),
+    ("avg_return", |m| m.avg_return),
+];
+
+/// The hypervolume reference point: the worst collision rate (1) and the
+/// largest mean |jerk| an action sequence can reach, `(a_max - a_min) / dt
+/// = (2.6 + 4.5) / 0.1 = 71 m/s³` (spec section 3). Every run lies inside.
+pub const REFERENCE: Point = Point { x: 1.0, y: 71.0 };
+
+/// Bootstrap stream of the hypervolume summary; `w_j` groups use their
+/// index in the grid.
+const HYPERVOLUME_STREAM: u64 = 1 << 32;
+
+/// Where a run stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    /// Finished with metrics.
+    Succeeded,
+    /// Training diverged: a property of the seed, counted, never averaged.
+    Diverged,
+    /// Failed past its attempts, or cancelled.
+    Failed,
+    /// Queued or running.
+    Pending,
+}
+
+/// One `(w_j, seed)` run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Run {
+    /// Its `w_j`.
+    pub w_j: f64,
+    /// Its seed.
+    pub seed: u64,
+    /// Its state.
+    pub state: RunState,
+    /// Test metrics, for a succeeded run.
+    pub metrics: Option<RunMetrics>,
+}
+
+/// The summary of one `w_j` over its seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Group {
+    /// The weight.
+    pub w_j: f64,
+    /// Runs in the grid at this weight.
+    pub seeds: usize,
+    /// Runs that finished with metrics.
+    pub succeeded: usize,
+    /// Runs that diverged.
+    pub diverged: usize,
+    /// Runs that failed.
+    pub failed: usize,
+    /// Runs not finished yet.
+    pub pending: usize,
+    /// Whether the IQM point is on the front of the IQM points.
+    pub on_front: bool,
+    /// Per metric of [`METRICS`], over the succeeded seeds; empty when none
+    /// has succeeded.
+    pub metrics: BTreeMap<String, Summary>,
+    /// Mann–Whitney `P(X < Y) + ½ P(X = Y)` of collision rate and average
+    /// jerk, X at this weight and Y at the grid's first (baseline) weight.
+    pub p_improve: Option<Improvement>,
+}
+
+/// Probabilities of improvement over the baseline weight.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Improvement {
+    /// The baseline `w_j`.
+    pub baseline: f64,
+    /// P(collision rate here < baseline's).
+    pub collision_rate: f64,
+    /// P(average jerk here < baseline's).
+    pub avg_jerk: f64,
+}
+
+/// A point of a front, with the weight it came from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FrontPoint {
+    /// The weight.
+    pub w_j: f64,
+    /// Collision rate.
+    pub x: f64,
+    /// Average jerk.
+    pub y: f64,
+}
+
+/// One seed's front over its weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeedFront {
+    /// The seed.
+    pub seed: u64,
+    /// Weights of this seed that have finished.
+    pub runs: usize,
+    /// Its non-dominated points, by ascending collision rate.
+    pub front: Vec<FrontPoint>,
+    /// Hypervolume against [`REFERENCE`].
+    pub hypervolume: f64,
+}
+
+/// One attainment surface.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Surface {
+    /// `best`, `q25`, `median`, `q75` or `worst`.
+    pub name: String,
+    /// Level k: attained by at least k of the seeds' fronts.
+    pub k: usize,
+    /// Minimal points, by ascending collision rate.
+    pub points: Vec<Point>,
+}
+
+/// The aggregate of one sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// [`SCHEMA`].
+    pub schema: String,
+    /// The sweep's id.
+    pub sweep_id: String,
+    /// The sweep's name.
+    pub name: String,
+    /// Whether every run is final.
+    pub complete: bool,
+    /// Bootstrap settings used.
+    pub bootstrap: Bootstrap,
+    /// Hypervolume reference point.
+    pub reference: Point,
+    /// Per weight, in grid order.
+    pub groups: Vec<Group>,
+    /// The front of the per-weight IQM points.
+    pub iqm_front: Vec<FrontPoint>,
+    /// Per seed, in ascending seed order.
+    pub seed_fronts: Vec<SeedFront>,
+    /// Attainment surfaces across the seeds' fronts.
+    pub attainment: Vec<Surface>,
+    /// Hypervolume over seeds.
+    pub hypervolume: Option<Summary>,
+}
+
+/// Summaries of several equal-length samples sharing bootstrap resamples.
+fn summarise(boot: &Bootstrap, stream: u64, samples: &[Vec<f64>]) -> Option<Vec<Summary>> {
+    let refs: Vec<&[f64]> = samples.iter().map(Vec::as_slice).collect();
+    let ci = boot.intervals(stream, &refs, &[Estimator::Mean, Estimator::Iqm])?;
+    samples.iter().zip(ci.chunks(2)).map(|(s, c)| Summary::of(s, c[0], c[1])).collect()
+}
+
+fn metric(runs: &[&Run], read: fn(&RunMetrics) -> f64) -> Vec<f64> {
+    runs.iter().filter_map(|r| r.metrics.as_ref()).map(read).collect()
+}
+
+/// Aggregates `runs`; `grid` gives the weights' order.
+pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Bootstrap) -> Report {
+    let done = |r: &&Run| r.state == RunState::Succeeded && r.metrics.is_some();
+    let mut groups: Vec<Group> = grid
+        .iter()
+        .enumerate()
+        .map(|(i, &w_j)| {
+            let all: Vec<&Run> = runs.iter().filter(|r| r.w_j == w_j).collect();
+            let ok: Vec<&Run> = all.iter().copied().filter(done).collect();
+            let count = |s| all.iter().filter(|r| r.state == s).count();
+            let samples: Vec<Vec<f64>> = METRICS.iter().map(|(_, read)| metric(&ok, *read)).collect();
+            let metrics = summarise(&boot, i as u64, &samples)
+                .map(|s| METRICS.iter().map(|(n, _)| n.to_string()).zip(s).collect())
+                .unwrap_or_default();
+            Group {
+                w_j,
+                seeds: all.len(),
+                succeeded: ok.len(),
+                diverged: count(RunState::Diverged),
+                failed: count(RunState::Failed),
+                pending: count(RunState::Pending),
+                on_front: false,
+                metrics,
+                p_improve: None,
+            }
+        })
+        .collect();
+
+    let by_w = |w: f64, read: fn(&RunMetrics) -> f64| -> Vec<f64> {
+        metric(&runs.iter().filter(|r| r.w_j == w).filter(done).collect::<Vec<_>>(), read)
+    };
+    if let Some(&base) = grid.first() {
+        let (bc, bj) = (by_w(base, METRICS[0].1), by_w(base, METRICS[1].1));
+        for g in &mut groups {
+            let c = stats::prob_less(&by_w(g.w_j, METRICS[0].1), &bc);
+            let j = stats::prob_less(&by_w(g.w_j, METRICS[1].1), &bj);
+            if let (Some(collision_rate), Some(avg_jerk)) = (c, j) {
+                g.p_improve = Some(Improvement { baseline: base, collision_rate, avg_jerk });
+            }
+        }
+    }
+
+    let iqm_point = |g: &Group| {
+        Some(FrontPoint { w_j: g.w_j, x: g.metric("collision_rate")?.iqm, y: g.metric("avg_jerk")?.iqm })
+    };
+    let iqm_points: Vec<FrontPoint> = groups.iter().filter_map(iqm_point).collect();
+    let flags = pareto::nondominated(&iqm_points.iter().map(|p| Point { x: p.x, y: p.y }).collect::<Vec<_>>());
+    for (p, on) in iqm_points.iter().zip(&flags) {
+        if let Some(g) = groups.iter_mut().find(|g| g.w_j == p.w_j) {
+            g.on_front = *on;
+        }
+    }
+    let iqm_front = tagged_front(&iqm_points);
+
+    let mut seeds: Vec<u64> = runs.iter().filter(done).map(|r| r.seed).collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    let seed_fronts: Vec<SeedFront> = seeds
+        .iter()
+        .map(|&seed| {
+            let points: Vec<FrontPoint> = runs
+                .iter()
+                .filter(|r| r.seed == seed)
+                .filter(done)
+                .filter_map(|r| r.metrics.as_ref().map(|m| FrontPoint { w_j: r.w_j, x: m.collision_rate, y: m.avg_jerk }))
+                .collect();
+            let front = tagged_front(&points);
+            let plain: Vec<Point> = front.iter().map(|p| Point { x: p.x, y: p.y }).collect();
+            SeedFront { seed, runs: points.len(), hypervolume: pareto::hypervolume(&plain, REFERENCE), front }
+        })
+        .collect();
+
+    let fronts: Vec<Vec<Point>> =
+        seed_fronts.iter().map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }).collect()).collect();
+    let attainment = [("best", 0.0), ("q25", 0.25), ("median", 0.5), ("q75", 0.75), ("worst", 1.0)]
+        .iter()
+        .filter(|_| !fronts.is_empty())
+        .map(|&(name, p)| {
+            let k = pareto::level(p, fronts.len());
+            Surface { name: name.into(), k, points: pareto::attainment(&fronts, k) }
+        })
+        .collect();
+    let hv: Vec<f64> = seed_fronts.iter().map(|s| s.hypervolume).collect();
+    let hypervolume = summarise(&boot, HYPERVOLUME_STREAM, &[hv]).and_then(|mut v| v.pop());
+
+    Report {
+        schema: SCHEMA.into(),
+        sweep_id: sweep_id.into(),
+        name: name.into(),
+        complete: runs.iter().all(|r| r.state != RunState::Pending),
+        bootstrap: boot,
+        reference: REFERENCE,
+        groups,
+        iqm_front,
+        seed_fronts,
+        attainment,
+        hypervolume,
+    }
+}
+
+/// The non-dominated subset of `points`, by ascending `x`, keeping weights.
+fn tagged_front(points: &[FrontPoint]) -> Vec<FrontPoint> {
+    let plain: Vec<Point> = points.iter().map(|p| Point { x: p.x, y: p.y }).collect();
+    pareto::front(&plain)
+        .into_iter()
+        .filter_map(|f| points.iter().find(|p| p.x == f.x && p.y == f.y).copied())
+        .collect()
+}
+
+impl Group {
+    /// The summary of a metric by name.
+    pub fn metric(&self, name: &str) -> Option<&Summary> {
+        self.metrics.get(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(w_j: f64, seed: u64, state: RunState, xy: Option<(f64, f64)>) -> Run {
+        let metrics = xy.map(|(x, y)| RunMetrics { collision_rate: x, avg_jerk: y, ..RunMetrics::default() });
+        Run { w_j, seed, state, metrics }
+    }
+
+    /// Three weights, three seeds; one diverged, one failed, one pending.
+    fn sweep() -> Report {
+        use RunState::*;
+        let runs = vec![
+            run(0.0, 1, Succeeded, Some((0.1, 5.0))),
+            run(0.0, 2, Succeeded, Some((0.2, 6.0))),
+            run(0.0, 3, Succeeded, Some((0.3, 7.0))),
+            run(0.01, 1, Succeeded, Some((0.3, 2.0))),
+            run(0.01, 2, Succeeded, Some((0.4, 3.0))),
+            run(0.01, 3, Diverged, None),
+            run(0.02, 1, Pending, None),
+            run(0.02, 2, Failed, None),
+            run(0.02, 3, Succeeded, Some((0.5, 4.0))),
+        ];
+        report("s", "t", &[0.0, 0.01, 0.02], &runs, Bootstrap { reps: 500, level: 0.95, seed: 1 })
+    }
+
+    #[test]
+    fn groups_count_and_summarise_by_hand() {
+        let r = sweep();
+        assert!(!r.complete);
+        let g: Vec<(usize, usize, usize, usize, bool)> =
+            r.groups.iter().map(|g| (g.succeeded, g.diverged, g.failed, g.pending, g.on_front)).collect();
+        // IQM points (0.2, 6), (0.35, 2.5), (0.5, 4): the last is dominated.
+        assert_eq!(g, vec![(3, 0, 0, 0, true), (2, 1, 0, 0, true), (1, 0, 1, 1, false)]);
+        let c = r.groups[1].metric("collision_rate").unwrap();
+        assert!((c.iqm - 0.35).abs() < 1e-12 && (c.median - 0.35).abs() < 1e-12);
+        assert_eq!((c.min, c.max, c.n), (0.3, 0.4, 2));
+        assert_eq!(r.groups[0].metric("avg_jerk").unwrap().iqm, 6.0);
+        assert_eq!(r.groups[2].metric("avg_jerk").unwrap().std, None);
+        assert_eq!(r.iqm_front.iter().map(|p| p.w_j).collect::<Vec<_>>(), vec![0.0, 0.01]);
+    }
+
+    #[test]
+    fn improvement_over_the_baseline_by_hand() {
+        let r = sweep();
+        let p = r.groups[1].p_improve.unwrap();
+        // Collisions (0.3, 0.4) against (0.1, 0.2, 0.3): one tie of six pairs.
+        assert!((p.collision_rate - 1.0 / 12.0).abs() < 1e-12);
+        assert_eq!(p.avg_jerk, 1.0);
+        assert_eq!(r.groups[0].p_improve.unwrap().avg_jerk, 0.5);
+    }
+
+    #[test]
+    fn seed_fronts_hypervolumes_and_surfaces_by_hand() {
+        let r = sweep();
+        let hv: Vec<f64> = r.seed_fronts.iter().map(|s| s.hypervolume).collect();
+        // Seed 1: 0.2 * (71 - 5) + 0.7 * (71 - 2); seed 2: 0.2 * 65 + 0.6 * 68;
+        // seed 3: 0.2 * 64 + 0.5 * 67.
+        for (got, want) in hv.iter().zip([61.5, 53.8, 46.3]) {
+            assert!((got - want).abs() < 1e-9, "{hv:?}");
+        }
+        let h = r.hypervolume.as_ref().unwrap();
+        assert!((h.iqm - 161.6 / 3.0).abs() < 1e-9 && h.iqm_ci.lo <= h.iqm && h.iqm <= h.iqm_ci.hi);
+        let levels: Vec<(&str, usize)> = r.attainment.iter().map(|s| (s.name.as_str(), s.k)).collect();
+        assert_eq!(levels, vec![("best", 1), ("q25", 1), ("median", 2), ("q75", 3), ("worst", 3)]);
+        let median: Vec<(f64, f64)> = r.attainment[2].points.iter().map(|p| (p.x, p.y)).collect();
+        assert_eq!(median, vec![(0.2, 6.0), (0.4, 3.0)]);
+    }
+
+    #[test]
+    fn an_empty_sweep_reports_nothing_but_its_shape() {
+        let runs = vec![run(0.0, 1, RunState::Pending, None)];
+        let r = report("s", "t", &[0.0], &runs, Bootstrap::default());
+        assert!(r.groups[0].metrics.is_empty() && r.seed_fronts.is_empty() && r.attainment.is_empty());
+        assert_eq!(r.hypervolume, None);
+        assert_eq!(r.groups[0].pending, 1);
+    }
+}

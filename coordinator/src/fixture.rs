@@ -1,0 +1,110 @@
+//! Synthetic stored sweeps for tests and benchmarks of the queries: a real
+//! store written through the real [`Coordinator`] (submit, register, lease,
+//! complete), with metrics, training records and traces drawn from a
+//! seeded RNG so that no training is needed.
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sim_core::trace::{TracePoint, TraceRow};
+use sim_core::{Outcome, RunMetrics};
+use worker::EpisodeRecord;
+
+use crate::ids::SweepId;
+use crate::state::{CoordError, Coordinator, LeaseReply};
+use crate::store::{JobResult, Store};
+
+/// What to store.
+#[derive(Debug, Clone)]
+pub struct Fixture {
+    /// The weights.
+    pub grid: Vec<f64>,
+    /// Seeds per weight.
+    pub seeds: u64,
+    /// Training records per run.
+    pub records: usize,
+    /// Trace rows per representative episode.
+    pub trace_rows: usize,
+    /// Runs left unfinished: the last `pending` jobs in job order.
+    pub pending: usize,
+    /// Runs marked diverged, just before the pending ones.
+    pub diverged: usize,
+}
+
+/// Synthetic metrics of `(w_j, seed)`: jerk falls and collisions rise with
+/// `w_j`, plus seed noise, as in the study.
+pub fn metrics(w_j: f64, rng: &mut ChaCha8Rng) -> RunMetrics {
+    let collision_rate = (0.01 + 4.0 * w_j + rng.random_range(0.0..0.02)).min(1.0);
+    let stop_rate = rng.random_range(0.0..0.05);
+    RunMetrics {
+        episodes: 300,
+        collision_rate,
+        success_rate: (1.0 - collision_rate - stop_rate).max(0.0),
+        stop_rate,
+        timeout_rate: 0.0,
+        avg_jerk: 5.0 / (1.0 + 300.0 * w_j) + rng.random_range(0.0..0.8),
+        avg_accel: 1.0 + rng.random_range(0.0..0.3),
+        avg_velocity: 22.0 + rng.random_range(0.0..3.0),
+        merge_ahead_rate: rng.random_range(0.5..1.0),
+        merge_behind_rate: rng.random_range(0.0..0.5),
+        multi_order_change_rate: rng.random_range(0.0..0.05),
+        avg_return: -50.0 + rng.random_range(0.0..40.0),
+    }
+}
+
+fn trace(rows: usize, rng: &mut ChaCha8Rng) -> Vec<TraceRow> {
+    let p = |d: f64, v: f64| TracePoint { d, v, a: 0.0 };
+    (0..rows)
+        .map(|i| {
+            let t = i as f64 * 0.1;
+            TraceRow {
+                t,
+                m: TracePoint { d: 100.0 - 24.0 * t, v: 24.0, a: rng.random_range(-1.0..1.0) },
+                p1: p(90.0 - 22.0 * t, 22.0),
+                p2: p(60.0 - 22.0 * t, 22.0),
+                f1: p(120.0 - 22.0 * t, 22.0),
+                f2: p(150.0 - 22.0 * t, 22.0),
+                jerk: rng.random_range(-5.0..5.0),
+            }
+        })
+        .collect()
+}
+
+/// Writes the fixture's sweep into a new store in `dir` and returns its id.
+pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
+    let grid: Vec<String> = f.grid.iter().map(|w| format!("{w:?}")).collect();
+    let toml = format!(
+        "name = \"fixture\"\nw_j = [{}]\nseeds = {}\ntrain_steps = 1000\ntest_steps = 100\ncheckpoint_every = 500\nmax_attempts = 1\n",
+        grid.join(", "),
+        f.seeds
+    );
+    let state = Coordinator::open(Store::open(dir)?, 60_000, 0)?;
+    let (id, jobs, _) = state.submit(&toml)?;
+    let worker = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    for i in 0..jobs.saturating_sub(f.pending) {
+        let LeaseReply::Job { job, spec, .. } = state.lease(&worker, 1)? else { break };
+        if i + f.diverged >= jobs.saturating_sub(f.pending) {
+            state.fail(&worker, &job.id, job.attempt, "diverged at step 500", true)?;
+            continue;
+        }
+        let records: Vec<EpisodeRecord> = (0..f.records)
+            .map(|k| EpisodeRecord {
+                end_step: 150 * (k as u64 + 1),
+                episode_return: -80.0 + 70.0 * (k as f64 / f.records.max(1) as f64) + rng.random_range(-10.0..10.0),
+                length: 150,
+                outcome: if rng.random_bool(0.9) { Outcome::Success } else { Outcome::Collision },
+            })
+            .collect();
+        let traces = vec![("merge_ahead".to_owned(), trace(f.trace_rows, &mut rng))];
+        let result = JobResult {
+            metrics: metrics(spec.w_j, &mut rng),
+            records,
+            traces_json: serde_json::to_string(&traces).unwrap_or_default(),
+        };
+        state.complete(&worker, &job.id, job.attempt, &result)?;
+    }
+    state.store().flush()?;
+    Ok(id)
+}

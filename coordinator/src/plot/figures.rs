@@ -1,0 +1,370 @@
+//! The four figures, drawn on any plotters backend.
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use sim_core::trace::{TracePoint, TraceRow};
+
+use super::{Drawn, Figure, FONT};
+use crate::aggregate::{Report, RunState};
+use crate::pareto::Point;
+use crate::results::SweepData;
+
+/// Episodes in the moving average of the training curves.
+pub const SMOOTHING: usize = 50;
+/// Most points drawn per training curve.
+const CURVE_POINTS: usize = 400;
+
+/// The study's panels: metric key and axis label.
+const PANELS: [(&str, &str); 9] = [
+    ("collision_rate", "collision rate"),
+    ("avg_jerk", "average |jerk| (m/s³)"),
+    ("avg_accel", "average |a| (m/s²)"),
+    ("avg_velocity", "average speed (m/s)"),
+    ("merge_behind_rate", "merge-behind rate"),
+    ("merge_ahead_rate", "merge-ahead rate"),
+    ("stop_rate", "stop rate"),
+    ("multi_order_change_rate", "order changed more than once"),
+    ("success_rate", "success rate"),
+];
+
+fn color(i: usize) -> RGBColor {
+    let (r, g, b) = Palette99::pick(i).rgb();
+    RGBColor(r, g, b)
+}
+
+/// A padded axis range covering `values`.
+fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = if hi > lo { 0.08 * (hi - lo) } else { 0.5 * lo.abs().max(0.01) };
+    (lo - pad, hi + pad)
+}
+
+/// A trailing moving average over `window` values.
+pub fn smooth(values: &[f64], window: usize) -> Vec<f64> {
+    let w = window.max(1);
+    let mut sum = 0.0;
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            sum += v;
+            if i >= w {
+                sum -= values[i - w];
+            }
+            sum / (i + 1).min(w) as f64
+        })
+        .collect()
+}
+
+/// The representative episode of `w_j`: from the finished seed whose
+/// average jerk is nearest the median of that weight's seeds, its first
+/// merge-ahead trace (else merge-behind, else collision). Returns the seed,
+/// the trace's name and its rows.
+pub fn representative(data: &SweepData, w_j: f64) -> Option<(u64, String, &[TraceRow])> {
+    let mut runs: Vec<_> = data
+        .runs
+        .iter()
+        .filter(|r| r.run.w_j == w_j && r.run.state == RunState::Succeeded && !r.traces.is_empty())
+        .filter_map(|r| r.run.metrics.as_ref().map(|m| (m.avg_jerk, r)))
+        .collect();
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.run.seed.cmp(&b.1.run.seed)));
+    let (_, run) = runs.get(runs.len().checked_sub(1)? / 2)?;
+    ["merge_ahead", "merge_behind", "collision"]
+        .iter()
+        .find_map(|want| run.traces.iter().find(|(n, rows)| n == want && !rows.is_empty()))
+        .map(|(n, rows)| (run.run.seed, n.clone(), rows.as_slice()))
+}
+
+/// Metric-vs-`w_j` panels.
+pub(super) struct Metrics<'a> {
+    pub data: &'a SweepData,
+    pub report: &'a Report,
+}
+
+impl Figure for Metrics<'_> {
+    fn size(&self) -> (u32, u32) {
+        (1500, 1200)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE)?;
+        let title = format!(
+            "{}: metrics vs w_j (IQM with {:.0}% bootstrap band; dots are seeds)",
+            self.report.name,
+            100.0 * self.report.bootstrap.level
+        );
+        let body = root.titled(&title, (FONT, 24))?;
+        let grid = &self.data.grid;
+        let n = grid.len();
+        let seeds: Vec<u64> = self.report.seed_fronts.iter().map(|s| s.seed).collect();
+        for (area, (key, label)) in body.split_evenly((3, 3)).iter().zip(PANELS) {
+            let read = crate::aggregate::METRICS.iter().find(|(k, _)| *k == key).map(|(_, f)| *f);
+            let Some(read) = read else { continue };
+            let dots: Vec<(f64, f64, usize)> = self
+                .data
+                .runs
+                .iter()
+                .filter_map(|r| {
+                    let i = grid.iter().position(|w| *w == r.run.w_j)?;
+                    let k = seeds.iter().position(|s| *s == r.run.seed).unwrap_or(0);
+                    let jitter = (k as f64 - (seeds.len() as f64 - 1.0) / 2.0) * 0.06;
+                    r.run.metrics.as_ref().map(|m| (i as f64 + jitter, read(m), k))
+                })
+                .collect();
+            let band: Vec<(f64, f64, f64, f64)> = (0..n)
+                .filter_map(|i| {
+                    let s = self.report.groups.get(i)?.metric(key)?;
+                    Some((i as f64, s.iqm_ci.lo, s.iqm_ci.hi, s.iqm))
+                })
+                .collect();
+            let (y0, y1) = span(dots.iter().map(|d| d.1).chain(band.iter().flat_map(|b| [b.1, b.2])));
+            let mut chart = ChartBuilder::on(area)
+                .caption(label, (FONT, 18))
+                .margin(10)
+                .x_label_area_size(32)
+                .y_label_area_size(56)
+                .build_cartesian_2d(-0.5..(n as f64 - 0.5), y0..y1)?;
+            let tick = |x: &f64| {
+                let i = x.round();
+                match grid.get(i as usize) {
+                    Some(w) if (x - i).abs() < 1e-6 && i >= 0.0 => format!("{w}"),
+                    _ => String::new(),
+                }
+            };
+            chart.configure_mesh().x_labels(n.max(2)).x_label_formatter(&tick).x_desc("w_j").draw()?;
+            if band.len() > 1 {
+                let poly: Vec<(f64, f64)> =
+                    band.iter().map(|b| (b.0, b.2)).chain(band.iter().rev().map(|b| (b.0, b.1))).collect();
+                chart.draw_series(std::iter::once(Polygon::new(poly, BLUE.mix(0.18).filled())))?;
+            }
+            chart.draw_series(dots.iter().map(|&(x, y, k)| Circle::new((x, y), 3, color(k).mix(0.7).filled())))?;
+            chart.draw_series(LineSeries::new(band.iter().map(|b| (b.0, b.3)), BLUE.stroke_width(2)))?;
+            chart.draw_series(band.iter().map(|b| Circle::new((b.0, b.3), 4, BLUE.filled())))?;
+        }
+        Ok(())
+    }
+}
+
+/// A minimisation staircase through `points` (ascending `x`), closed at
+/// the plot's top and right edges.
+fn staircase(points: &[Point], xmax: f64, ymax: f64) -> Vec<(f64, f64)> {
+    let mut v = Vec::with_capacity(2 * points.len() + 1);
+    if let Some(first) = points.first() {
+        v.push((first.x, ymax));
+    }
+    for (i, p) in points.iter().enumerate() {
+        v.push((p.x, p.y));
+        v.push((points.get(i + 1).map_or(xmax, |n| n.x), p.y));
+    }
+    v
+}
+
+/// Per-seed fronts and attainment surfaces.
+pub(super) struct Pareto<'a> {
+    pub report: &'a Report,
+}
+
+impl Figure for Pareto<'_> {
+    fn size(&self) -> (u32, u32) {
+        (1100, 850)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE)?;
+        let r = self.report;
+        let all: Vec<Point> = r
+            .seed_fronts
+            .iter()
+            .flat_map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }))
+            .chain(r.iqm_front.iter().map(|p| Point { x: p.x, y: p.y }))
+            .collect();
+        let (x0, x1) = span(all.iter().map(|p| p.x).chain([0.0]));
+        let (y0, y1) = span(all.iter().map(|p| p.y));
+        let title = format!("{}: collision rate vs average jerk over {} seeds", r.name, r.seed_fronts.len());
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, (FONT, 24))
+            .margin(16)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(x0.max(-0.01)..x1, y0..y1)?;
+        chart.configure_mesh().x_desc("collision rate").y_desc("average |jerk| (m/s³)").draw()?;
+        let surface = |name: &str| r.attainment.iter().find(|s| s.name == name).map(|s| s.points.as_slice());
+        if let (Some(q25), Some(q75)) = (surface("q25"), surface("q75")) {
+            let mut poly = staircase(q25, x1, y1);
+            poly.extend(staircase(q75, x1, y1).into_iter().rev());
+            chart
+                .draw_series(std::iter::once(Polygon::new(poly, BLACK.mix(0.12).filled())))?
+                .label("25–75% attainment band")
+                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], BLACK.mix(0.12).filled()));
+        }
+        for (k, s) in r.seed_fronts.iter().enumerate() {
+            let pts: Vec<Point> = s.front.iter().map(|p| Point { x: p.x, y: p.y }).collect();
+            let c = color(k);
+            chart
+                .draw_series(LineSeries::new(staircase(&pts, x1, y1), c.mix(0.8).stroke_width(1)))?
+                .label(format!("seed {}", s.seed))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+            chart.draw_series(pts.iter().map(|p| Circle::new((p.x, p.y), 3, c.filled())))?;
+        }
+        if let Some(median) = surface("median") {
+            chart
+                .draw_series(LineSeries::new(staircase(median, x1, y1), BLACK.stroke_width(3)))?
+                .label("median attainment surface")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(3)));
+        }
+        chart
+            .draw_series(r.iqm_front.iter().map(|p| Cross::new((p.x, p.y), 6, RED.stroke_width(2))))?
+            .label("IQM over seeds (on the front)")
+            .legend(|(x, y)| Cross::new((x + 8, y), 5, RED.stroke_width(2)));
+        chart.draw_series(r.iqm_front.iter().map(|p| Text::new(format!(" w_j={}", p.w_j), (p.x, p.y), (FONT, 14))))?;
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        Ok(())
+    }
+}
+
+/// Smoothed training return per seed, one panel per `w_j`.
+pub(super) struct Training<'a> {
+    pub data: &'a SweepData,
+}
+
+impl Figure for Training<'_> {
+    fn size(&self) -> (u32, u32) {
+        let cols = (self.data.grid.len() as f64).sqrt().ceil().max(1.0) as u32;
+        (500 * cols, 380 * self.data.grid.len().div_ceil(cols as usize).max(1) as u32 + 40)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE)?;
+        let title = format!("{}: training return per episode ({SMOOTHING}-episode moving average)", self.data.name);
+        let body = root.titled(&title, (FONT, 22))?;
+        let n = self.data.grid.len();
+        let cols = (n as f64).sqrt().ceil().max(1.0) as usize;
+        let areas = body.split_evenly((n.div_ceil(cols).max(1), cols));
+        let mut seeds: Vec<u64> = self.data.runs.iter().map(|r| r.run.seed).collect();
+        seeds.sort_unstable();
+        seeds.dedup();
+        for (area, &w_j) in areas.iter().zip(&self.data.grid) {
+            let curves: Vec<(usize, Vec<(f64, f64)>)> = self
+                .data
+                .runs
+                .iter()
+                .filter(|r| r.run.w_j == w_j && !r.records.is_empty())
+                .map(|r| {
+                    let ret: Vec<f64> = r.records.iter().map(|e| e.episode_return).collect();
+                    let sm = smooth(&ret, SMOOTHING);
+                    let every = r.records.len().div_ceil(CURVE_POINTS).max(1);
+                    let pts = r.records.iter().zip(sm).step_by(every).map(|(e, y)| (e.end_step as f64, y)).collect();
+                    (seeds.iter().position(|s| *s == r.run.seed).unwrap_or(0), pts)
+                })
+                .collect();
+            let (x0, x1) = span(curves.iter().flat_map(|c| c.1.iter().map(|p| p.0)).chain([0.0]));
+            let (y0, y1) = span(curves.iter().flat_map(|c| c.1.iter().map(|p| p.1)));
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("w_j = {w_j}"), (FONT, 18))
+                .margin(10)
+                .x_label_area_size(32)
+                .y_label_area_size(56)
+                .build_cartesian_2d(x0.max(0.0)..x1, y0..y1)?;
+            chart.configure_mesh().x_desc("training step").y_desc("return").x_labels(5).draw()?;
+            for (k, pts) in curves {
+                let c = color(k);
+                chart
+                    .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
+                    .label(format!("seed {}", seeds.get(k).copied().unwrap_or_default()))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+            }
+            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        }
+        Ok(())
+    }
+}
+
+/// One representative episode.
+pub(super) struct Episode<'a> {
+    pub w_j: f64,
+    pub seed: u64,
+    pub name: String,
+    pub rows: &'a [TraceRow],
+}
+
+impl Figure for Episode<'_> {
+    fn size(&self) -> (u32, u32) {
+        (1200, 900)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE)?;
+        let title = format!("representative episode ({}) of w_j = {}, seed {}", self.name, self.w_j, self.seed);
+        let body = root.titled(&title, (FONT, 22))?;
+        type Read = fn(&TracePoint) -> f64;
+        let panels: [(&str, Read); 3] =
+            [("d: distance to merge point (m)", |p| p.d), ("v (m/s)", |p| p.v), ("a (m/s²)", |p| p.a)];
+        let areas = body.split_evenly((2, 2));
+        let t: Vec<f64> = self.rows.iter().map(|r| r.t).collect();
+        let (t0, t1) = span(t.iter().copied());
+        type Vehicle = fn(&TraceRow) -> TracePoint;
+        let vehicles: [(&str, Vehicle, RGBColor); 3] =
+            [("m", |r| r.m, RED), ("p1", |r| r.p1, BLUE), ("f1", |r| r.f1, RGBColor(0, 140, 0))];
+        for (area, (label, read)) in areas.iter().zip(panels) {
+            let (y0, y1) = span(self.rows.iter().flat_map(|r| vehicles.map(|v| read(&(v.1)(r)))));
+            let mut chart = ChartBuilder::on(area)
+                .caption(label, (FONT, 18))
+                .margin(10)
+                .x_label_area_size(32)
+                .y_label_area_size(56)
+                .build_cartesian_2d(t0..t1, y0..y1)?;
+            chart.configure_mesh().x_desc("t (s)").draw()?;
+            for (name, get, c) in vehicles {
+                chart
+                    .draw_series(LineSeries::new(self.rows.iter().map(|r| (r.t, read(&get(r)))), c.stroke_width(2)))?
+                    .label(name)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+            }
+            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        }
+        if let Some(area) = areas.get(3) {
+            let (y0, y1) = span(self.rows.iter().map(|r| r.jerk));
+            let mut chart = ChartBuilder::on(area)
+                .caption("jerk of m (m/s³)", (FONT, 18))
+                .margin(10)
+                .x_label_area_size(32)
+                .y_label_area_size(56)
+                .build_cartesian_2d(t0..t1, y0..y1)?;
+            chart.configure_mesh().x_desc("t (s)").draw()?;
+            chart.draw_series(LineSeries::new(self.rows.iter().map(|r| (r.t, r.jerk)), RED.stroke_width(2)))?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_by_hand() {
+        assert_eq!(smooth(&[1.0, 3.0, 5.0, 7.0], 2), vec![1.0, 2.0, 4.0, 6.0]);
+        assert_eq!(smooth(&[2.0, 4.0], 10), vec![2.0, 3.0]);
+    }
+
+    #[test]
+    fn staircase_closes_at_the_edges() {
+        let p = [Point { x: 0.1, y: 5.0 }, Point { x: 0.3, y: 2.0 }];
+        assert_eq!(staircase(&p, 1.0, 9.0), vec![(0.1, 9.0), (0.1, 5.0), (0.3, 5.0), (0.3, 2.0), (1.0, 2.0)]);
+    }
+}
