@@ -182,21 +182,26 @@ fn metric(runs: &[&Run], read: fn(&RunMetrics) -> f64) -> Vec<f64> {
 /// Aggregates `runs`; `grid` gives the weights' order.
 pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Bootstrap) -> Report {
     let done = |r: &&Run| r.state == RunState::Succeeded && r.metrics.is_some();
+    let members: Vec<Vec<&Run>> = grid.iter().map(|&w| runs.iter().filter(|r| r.w_j == w).collect()).collect();
+    // Each weight's bootstrap has its own RNG stream, so spreading weights
+    // over threads leaves every interval unchanged.
+    let summaries = par_map(&members, |i, all| {
+        let ok: Vec<&Run> = all.iter().copied().filter(done).collect();
+        let samples: Vec<Vec<f64>> = METRICS.iter().map(|(_, read)| metric(&ok, *read)).collect();
+        summarise(&boot, i as u64, &samples)
+    });
     let mut groups: Vec<Group> = grid
         .iter()
-        .enumerate()
-        .map(|(i, &w_j)| {
-            let all: Vec<&Run> = runs.iter().filter(|r| r.w_j == w_j).collect();
-            let ok: Vec<&Run> = all.iter().copied().filter(done).collect();
+        .zip(&members)
+        .zip(summaries)
+        .map(|((&w_j, all), summary)| {
             let count = |s| all.iter().filter(|r| r.state == s).count();
-            let samples: Vec<Vec<f64>> = METRICS.iter().map(|(_, read)| metric(&ok, *read)).collect();
-            let metrics = summarise(&boot, i as u64, &samples)
-                .map(|s| METRICS.iter().map(|(n, _)| n.to_string()).zip(s).collect())
-                .unwrap_or_default();
+            let metrics =
+                summary.map(|s| METRICS.iter().map(|(n, _)| n.to_string()).zip(s).collect()).unwrap_or_default();
             Group {
                 w_j,
                 seeds: all.len(),
-                succeeded: ok.len(),
+                succeeded: all.iter().copied().filter(done).count(),
                 diverged: count(RunState::Diverged),
                 failed: count(RunState::Failed),
                 pending: count(RunState::Pending),
@@ -277,6 +282,23 @@ pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Boot
         attainment,
         hypervolume,
     }
+}
+
+/// `f` over `items` on up to as many threads as there are cores, in order.
+fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(usize, &T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(items.len()).max(1);
+    let per = items.len().div_ceil(threads).max(1);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = items
+            .chunks(per)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let f = &f;
+                s.spawn(move || chunk.iter().enumerate().map(|(k, t)| f(c * per + k, t)).collect::<Vec<R>>())
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
+    })
 }
 
 /// The non-dominated subset of `points`, by ascending `x`, keeping weights.

@@ -110,15 +110,26 @@ impl Bootstrap {
         rng.set_stream(stream);
         let reps = self.reps.max(1);
         let mut stats = vec![Vec::with_capacity(reps); samples.len() * estimators.len()];
-        let (mut idx, mut buf) = (vec![0usize; n], vec![0.0; n]);
+        // A resample is a count per seed. Each sample's seeds are sorted by
+        // value once, so the resample's trimmed mean is a linear walk over
+        // the counts in that order, with no sort per resample.
+        let orders: Vec<Vec<usize>> = samples
+            .iter()
+            .map(|x| {
+                let mut o: Vec<usize> = (0..n).collect();
+                o.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+                o
+            })
+            .collect();
+        let mut counts = vec![0usize; n];
         for _ in 0..reps {
-            idx.iter_mut().for_each(|i| *i = rng.random_range(0..n));
-            for (k, sample) in samples.iter().enumerate() {
-                buf.iter_mut().zip(&idx).for_each(|(b, &i)| *b = sample[i]);
+            counts.iter_mut().for_each(|c| *c = 0);
+            (0..n).for_each(|_| counts[rng.random_range(0..n)] += 1);
+            for (k, (x, order)) in samples.iter().zip(&orders).enumerate() {
                 for (e, est) in estimators.iter().enumerate() {
                     let v = match est {
-                        Estimator::Mean => buf.iter().sum::<f64>() / n as f64,
-                        Estimator::Iqm => iqm_in_place(&mut buf).unwrap_or(f64::NAN),
+                        Estimator::Mean => x.iter().zip(&counts).map(|(v, &c)| v * c as f64).sum::<f64>() / n as f64,
+                        Estimator::Iqm => iqm_of_counts(x, order, &counts),
                     };
                     stats[k * estimators.len() + e].push(v);
                 }
@@ -128,15 +139,41 @@ impl Bootstrap {
         Some(
             stats
                 .into_iter()
-                .map(|mut s| {
-                    s.sort_unstable_by(f64::total_cmp);
-                    Interval {
-                        lo: quantile_sorted(&s, tail).unwrap_or(f64::NAN),
-                        hi: quantile_sorted(&s, 1.0 - tail).unwrap_or(f64::NAN),
-                    }
-                })
+                .map(|mut s| Interval { lo: quantile_select(&mut s, tail), hi: quantile_select(&mut s, 1.0 - tail) })
                 .collect(),
         )
+    }
+}
+
+/// The IQM of the multiset holding `x[i]` `counts[i]` times, where `order`
+/// sorts `x` and the counts add up to `x.len()`: a walk in value order that
+/// keeps the positions `[n/4, n - n/4)`.
+fn iqm_of_counts(x: &[f64], order: &[usize], counts: &[usize]) -> f64 {
+    let n = x.len();
+    let (cut, keep) = (n / 4, n - 2 * (n / 4));
+    let (mut pos, mut sum) = (0, 0.0);
+    for &i in order {
+        let (from, to) = (pos.max(cut), (pos + counts[i]).min(cut + keep));
+        if to > from {
+            sum += x[i] * (to - from) as f64;
+        }
+        pos += counts[i];
+    }
+    sum / keep as f64
+}
+
+/// [`quantile_sorted`] of an unsorted sample in linear time: selects the two
+/// order statistics it interpolates between (reordering `v`).
+pub fn quantile_select(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let h = (v.len() - 1) as f64 * q.clamp(0.0, 1.0);
+    let (lo, frac) = (h.floor() as usize, h - h.floor());
+    let (_, &mut at, above) = v.select_nth_unstable_by(lo, f64::total_cmp);
+    match above.iter().copied().min_by(f64::total_cmp) {
+        Some(next) if frac > 0.0 => at + frac * (next - at),
+        _ => at,
     }
 }
 
@@ -217,6 +254,11 @@ mod tests {
         assert_eq!(mean(&[]), None);
         // Type 7: h = 3 * 0.25 = 0.75 between 1 and 2.
         assert_eq!(quantile_sorted(&[1.0, 2.0, 3.0, 4.0], 0.25), Some(1.75));
+        for q in [0.0, 0.025, 0.25, 0.5, 0.9, 0.975, 1.0] {
+            let mut v = vec![4.0, 1.0, 9.0, 3.0, 3.0, 7.0, 0.5];
+            let want = quantile_sorted(&sorted(&v), q).unwrap();
+            assert_eq!(quantile_select(&mut v, q), want, "q = {q}");
+        }
     }
 
     #[test]
@@ -262,6 +304,21 @@ mod tests {
         assert!(a[0].lo <= mean(&x).unwrap() && mean(&x).unwrap() <= a[0].hi);
         assert_ne!(a, b.intervals(6, &[&x, &y], &[Estimator::Mean, Estimator::Iqm]).unwrap());
         assert_eq!(b.intervals(0, &[&x, &[1.0]], &[Estimator::Mean]), None);
+    }
+
+    #[test]
+    fn iqm_of_counts_equals_the_iqm_of_the_resample() {
+        let x: [f64; 9] = [5.0, -1.0, 3.0, 3.0, 8.0, 0.5, 2.0, 9.0, 4.0];
+        let mut order: Vec<usize> = (0..x.len()).collect();
+        order.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..200 {
+            let mut counts = vec![0; x.len()];
+            (0..x.len()).for_each(|_| counts[rng.random_range(0..x.len())] += 1);
+            let resample: Vec<f64> = counts.iter().enumerate().flat_map(|(i, &c)| std::iter::repeat_n(x[i], c)).collect();
+            let (a, b) = (iqm_of_counts(&x, &order, &counts), iqm(&resample).unwrap());
+            assert!((a - b).abs() < 1e-12, "{counts:?}: {a} vs {b}");
+        }
     }
 
     #[test]
