@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+mod queries;
+
 const COORDINATOR: &str = env!("CARGO_BIN_EXE_coordinator");
 
 fn worker_bin() -> PathBuf {
@@ -140,6 +142,7 @@ fn export(data: &Path) -> Vec<(f64, u64, Value)> {
     rows.as_array()
         .unwrap()
         .iter()
+        .filter(|r| !r["metrics"].is_null())
         .map(|r| (r["w_j"].as_f64().unwrap(), r["seed"].as_u64().unwrap(), r["metrics"].clone()))
         .collect()
 }

@@ -19,6 +19,7 @@ use tokio::sync::watch;
 use worker::join::{join, JoinOptions};
 
 use crate::ids::SweepId;
+use crate::results::{Detail, SweepData};
 use crate::server::{self, Options};
 use crate::service::now_ms;
 use crate::state::Coordinator;
@@ -39,12 +40,14 @@ pub struct LocalOptions {
 }
 
 /// How a local sweep ended.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct LocalOutcome {
     /// The sweep.
     pub sweep: SweepId,
     /// Whether every run is final (false after an interruption).
     pub complete: bool,
+    /// Its runs as stored at the end, records and traces included.
+    pub results: SweepData,
 }
 
 /// Where the store of a local sweep lives.
@@ -76,6 +79,8 @@ pub async fn run_local(
 
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("binding a loopback port")?;
     let url = format!("http://{}", listener.local_addr()?);
+    // Other terminals can watch it: `coordinator status --coordinator URL`.
+    eprintln!("local coordinator on {url}");
     let (server_stop_tx, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server_opts = Options { token: None, heartbeat_ms: (opts.lease_ttl_ms / 3).max(50), tls: None };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
@@ -114,7 +119,8 @@ pub async fn run_local(
     served.context("server task panicked")?.context("local coordinator")?;
     state.store().flush()?;
     let complete = state.snapshot(Some(&sweep), now_ms())?.jobs.iter().all(|(j, ..)| j.state.is_final());
-    Ok(LocalOutcome { sweep, complete })
+    let results = state.results(Some(&sweep), Detail::Full)?;
+    Ok(LocalOutcome { sweep, complete, results })
 }
 
 /// One bar for the whole sweep and one per running job.

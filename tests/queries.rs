@@ -1,0 +1,164 @@
+//! The result queries (`pareto`, `export`, `compare`, `plot`) on a stored
+//! sweep, read from a data directory and from a running coordinator, and
+//! the one-command local sweep with its interruption and resume.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use coordinator::fixture::{self, Fixture};
+use coordinator::report::{EXPORT_COLUMNS, PARETO_COLUMNS};
+use serde_json::Value;
+
+use super::{export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
+
+fn ok(args: &[&str]) -> String {
+    let o = Command::new(COORDINATOR).args(args).output().unwrap();
+    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout).unwrap()
+}
+
+/// Width and height from a PNG's IHDR chunk, after checking its signature.
+fn png_size(bytes: &[u8]) -> (u32, u32) {
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "not a PNG");
+    assert_eq!(&bytes[12..16], b"IHDR");
+    let be = |b: &[u8]| u32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+    (be(&bytes[16..20]), be(&bytes[20..24]))
+}
+
+#[test]
+fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
+    let dir = tmp("queries");
+    let data = dir.join("data");
+    let fx = Fixture { grid: vec![0.0, 0.00075, 0.015], seeds: 3, records: 400, trace_rows: 120, pending: 1, diverged: 1 };
+    fixture::write(&data, &fx).unwrap();
+    let d = data.to_str().unwrap();
+
+    let json: Value = serde_json::from_str(&ok(&["pareto", "--format", "json", "--data", d])).unwrap();
+    assert_eq!(json["schema"], "mergesweep.pareto/1");
+    assert_eq!(json["complete"], false);
+    let groups = json["groups"].as_array().unwrap();
+    assert_eq!(groups.len(), 3);
+    // Job order is w_j-major: the last job pending, the one before diverged.
+    assert_eq!((groups[2]["succeeded"].as_u64(), groups[2]["diverged"].as_u64()), (Some(1), Some(1)));
+    assert_eq!(groups[2]["pending"], 1);
+    let c = &groups[0]["metrics"]["collision_rate"];
+    for key in ["n", "mean", "median", "iqm", "std", "min", "max", "mean_ci", "iqm_ci"] {
+        assert!(!c[key].is_null(), "{key} missing in {c}");
+    }
+    assert!(c["iqm_ci"]["lo"].as_f64() <= c["iqm"].as_f64() && c["iqm"].as_f64() <= c["iqm_ci"]["hi"].as_f64());
+    let names: Vec<&str> = json["attainment"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["best", "q25", "median", "q75", "worst"]);
+    assert_eq!(json["seed_fronts"].as_array().unwrap().len(), 3);
+
+    let csv = ok(&["pareto", "--format", "csv", "--data", d]);
+    let mut lines = csv.lines();
+    assert_eq!(lines.next().unwrap(), PARETO_COLUMNS.join(","));
+    assert_eq!(lines.clone().filter(|l| l.starts_with("summary,")).count(), 3 * 11);
+    assert!(lines.any(|l| l.starts_with("attainment,")));
+
+    let table = ok(&["pareto", "--data", d]);
+    assert!(table.contains("partial") && table.contains("1 pending") && table.contains("1 diverged"), "{table}");
+    assert!(table.contains("attainment surfaces over 3 seed fronts"), "{table}");
+
+    let export = ok(&["export", "--format", "csv", "--data", d]);
+    assert_eq!(export.lines().next().unwrap(), EXPORT_COLUMNS.join(","));
+    assert_eq!(export.lines().count(), 1 + 9);
+    assert_eq!(export.lines().filter(|l| l.contains(",pending,")).count(), 1);
+
+    let p = ok(&["compare", "--metric", "avg_jerk", "0.015", "0", "--data", d]);
+    assert!(p.starts_with("P(avg_jerk at w_j 0.015 < at w_j 0) = "), "{p}");
+    let bad = Command::new(COORDINATOR).args(["compare", "--metric", "nope", "0", "0", "--data", d]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown metric `nope`"));
+    let bad = Command::new(COORDINATOR).args(["pareto", "--sweep", "zzz", "--data", d]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown sweep `zzz`"));
+
+    let out = dir.join("plots");
+    let files = ok(&["plot", "--out", out.to_str().unwrap(), "--data", d]);
+    for name in ["metrics", "pareto", "training", "episode-0", "episode-1", "episode-2"] {
+        assert!(files.contains(&format!("{name}.svg")) && files.contains(&format!("{name}.png")), "{files}");
+        let svg = std::fs::read_to_string(out.join(format!("{name}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && svg.contains("<text"), "{name}.svg");
+        let (w, h) = png_size(&std::fs::read(out.join(format!("{name}.png"))).unwrap());
+        assert!(w >= 500 && h >= 400, "{name}.png is {w}x{h}");
+    }
+    assert_eq!(png_size(&std::fs::read(out.join("metrics.png")).unwrap()), (1500, 1200));
+
+    // A running coordinator answers the same queries over gRPC, identically.
+    let c = Coordinator::start(&data, 0, &[]);
+    let over_rpc = c.cli(&["pareto", "--format", "json"]);
+    assert!(over_rpc.status.success(), "{}", String::from_utf8_lossy(&over_rpc.stderr));
+    assert_eq!(serde_json::from_slice::<Value>(&over_rpc.stdout).unwrap(), json);
+    let rpc_plot = c.cli(&["plot", "--out", dir.join("rpc-plots").to_str().unwrap()]);
+    assert!(rpc_plot.status.success(), "{}", String::from_utf8_lossy(&rpc_plot.stderr));
+    assert_eq!(
+        std::fs::read(dir.join("rpc-plots/training.svg")).unwrap(),
+        std::fs::read(out.join("training.svg")).unwrap()
+    );
+}
+
+/// Starts `coordinator sweep`, returning the child and its coordinator URL.
+fn local_sweep(file: &str, data: &std::path::Path) -> (std::process::Child, String) {
+    let mut child = Command::new(COORDINATOR)
+        .args(["sweep", file, "--local-workers", "2", "--lease-ttl", "2s", "--reps", "2000", "--data"])
+        .arg(data)
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(url) = line.strip_prefix("local coordinator on ") {
+                let _ = tx.send(url.to_owned());
+            }
+        }
+    });
+    let url = rx.recv_timeout(Duration::from_secs(60)).expect("the local sweep reports its coordinator");
+    (child, url)
+}
+
+#[test]
+fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results() {
+    let dir = tmp("local");
+    let data = dir.join("data");
+    let ci = root().join("examples/ci.toml");
+    let ci = ci.to_str().unwrap();
+
+    // Interrupt once a checkpoint exists, as Ctrl-C would.
+    let (child, url) = local_sweep(ci, &data);
+    wait_until("a job to pass its first checkpoint", Duration::from_secs(300), || {
+        let o = Command::new(COORDINATOR).args(["status", "--json", "--coordinator", &url]).output().unwrap();
+        let s: Value = serde_json::from_slice(&o.stdout).unwrap_or(Value::Null);
+        s["jobs"].as_array().is_some_and(|j| j.iter().any(|j| j["step"].as_u64() >= Some(1000)))
+    });
+    signal(child.id() as libc::pid_t, libc::SIGINT);
+    let first = child.wait_with_output().unwrap();
+    let code = first.status.code();
+    // 130: interrupted; 0 only if the last job finished meanwhile.
+    assert!(code == Some(130) || code == Some(0), "exit {code:?}");
+
+    let (child, _) = local_sweep(ci, &data);
+    let done = child.wait_with_output().unwrap();
+    assert!(done.status.success(), "exit {:?}", done.status);
+    let table = String::from_utf8(done.stdout).unwrap();
+    assert!(table.contains("4 runs, 4 succeeded") && table.contains("attainment surfaces"), "{table}");
+    for f in ["metrics.png", "pareto.svg", "training.png", "episode-1.svg"] {
+        assert!(data.join("plots").join(f).exists(), "{f} missing");
+    }
+    // A third run has nothing left to do and prints the same table.
+    let (child, _) = local_sweep(ci, &data);
+    let again = child.wait_with_output().unwrap();
+    assert_eq!(String::from_utf8(again.stdout).unwrap(), table);
+
+    // Interrupted and resumed, every run equals an uninterrupted `worker train`.
+    let rows = export(&data.join("store"));
+    assert_eq!(rows.len(), 4);
+    for (w_j, seed, metrics) in rows {
+        assert_eq!(metrics, reference(&w_j.to_string(), &seed.to_string(), CI_BUDGETS), "w_j {w_j} seed {seed}");
+    }
+}
