@@ -31,7 +31,8 @@ fn png_size(bytes: &[u8]) -> (u32, u32) {
 fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
     let dir = tmp("queries");
     let data = dir.join("data");
-    let fx = Fixture { grid: vec![0.0, 0.00075, 0.015], seeds: 3, records: 400, trace_rows: 120, pending: 1, diverged: 1 };
+    let fx =
+        Fixture { grid: vec![0.0, 0.00075, 0.015], seeds: 3, records: 400, trace_rows: 120, pending: 1, diverged: 1 };
     fixture::write(&data, &fx).unwrap();
     let d = data.to_str().unwrap();
 

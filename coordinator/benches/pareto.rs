@@ -28,7 +28,11 @@ fn main() -> anyhow::Result<()> {
     let fx = Fixture { grid, seeds: 10, records: 10_000, trace_rows: 600, pending: 0, diverged: 0 };
     let id = fixture::write(&dir, &fx)?;
     let size: u64 = walk(&dir);
-    println!("stored 100 runs x 10,000 records in {:.1} s ({:.0} MB on disk)", t.elapsed().as_secs_f64(), size as f64 / 1e6);
+    println!(
+        "stored 100 runs x 10,000 records in {:.1} s ({:.0} MB on disk)",
+        t.elapsed().as_secs_f64(),
+        size as f64 / 1e6
+    );
 
     let (mut open, mut read, mut agg) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..10 {

@@ -226,9 +226,8 @@ pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Boot
         }
     }
 
-    let iqm_point = |g: &Group| {
-        Some(FrontPoint { w_j: g.w_j, x: g.metric("collision_rate")?.iqm, y: g.metric("avg_jerk")?.iqm })
-    };
+    let iqm_point =
+        |g: &Group| Some(FrontPoint { w_j: g.w_j, x: g.metric("collision_rate")?.iqm, y: g.metric("avg_jerk")?.iqm });
     let iqm_points: Vec<FrontPoint> = groups.iter().filter_map(iqm_point).collect();
     let flags = pareto::nondominated(&iqm_points.iter().map(|p| Point { x: p.x, y: p.y }).collect::<Vec<_>>());
     for (p, on) in iqm_points.iter().zip(&flags) {
@@ -248,7 +247,9 @@ pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Boot
                 .iter()
                 .filter(|r| r.seed == seed)
                 .filter(done)
-                .filter_map(|r| r.metrics.as_ref().map(|m| FrontPoint { w_j: r.w_j, x: m.collision_rate, y: m.avg_jerk }))
+                .filter_map(|r| {
+                    r.metrics.as_ref().map(|m| FrontPoint { w_j: r.w_j, x: m.collision_rate, y: m.avg_jerk })
+                })
                 .collect();
             let front = tagged_front(&points);
             let plain: Vec<Point> = front.iter().map(|p| Point { x: p.x, y: p.y }).collect();

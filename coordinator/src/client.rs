@@ -96,7 +96,8 @@ pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) ->
     if let Some(dir) = &conn.data {
         return Ok(results::from_store(&open_store(dir)?, sweep, detail)?);
     }
-    let req = pb::ResultsRequest { sweep_id: sweep.map(|s| s.0.clone()).unwrap_or_default(), full: detail == Detail::Full };
+    let req =
+        pb::ResultsRequest { sweep_id: sweep.map(|s| s.0.clone()).unwrap_or_default(), full: detail == Detail::Full };
     let mut stream = client(&Conn { data: None, ..conn.clone() }).await?.results(req).await?.into_inner();
     let mut msgs = Vec::new();
     while let Some(m) = stream.message().await? {

@@ -3,6 +3,7 @@
 //! (`--coordinator URL`, or `COORDINATOR_URL`) or read a stopped one's
 //! store (`--data DIR`).
 
+use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -15,13 +16,13 @@ use coordinator::aggregate::METRICS;
 use coordinator::client::{self, channel, client, read_token, Conn};
 use coordinator::ids::SweepId;
 use coordinator::local::{self, LocalOptions};
+use coordinator::plot;
 use coordinator::report::{self, Format};
 use coordinator::results::{Detail, SweepData};
 use coordinator::server::{self, Options};
-use coordinator::stats::{self, Bootstrap};
-use coordinator::{plot};
 use coordinator::service::now_ms;
 use coordinator::state::Coordinator;
+use coordinator::stats::{self, Bootstrap};
 use coordinator::store::Store;
 use coordinator::view;
 use proto::v1 as pb;
@@ -225,8 +226,15 @@ fn parse_duration(s: &str) -> Result<Duration, String> {
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_writer(std::io::stderr).with_env_filter(log_filter()).init();
-    match run(Cli::parse()).await {
+    let cli = Cli::parse();
+    // The local sweep draws progress bars: log only warnings unless asked.
+    let default = if matches!(cli.command, Command::Sweep { .. }) { "warn" } else { "info" };
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_env_filter(log_filter(default))
+        .init();
+    match run(cli).await {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -291,7 +299,12 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 if !data.grid.contains(&w) {
                     bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
                 }
-                Ok(data.runs.iter().filter(|r| r.run.w_j == w).filter_map(|r| r.run.metrics.as_ref().map(read)).collect())
+                Ok(data
+                    .runs
+                    .iter()
+                    .filter(|r| r.run.w_j == w)
+                    .filter_map(|r| r.run.metrics.as_ref().map(read))
+                    .collect())
             };
             let (x, y) = (sample(a)?, sample(b)?);
             let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
@@ -411,10 +424,10 @@ async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<pb::StatusRe
     Ok(client(conn).await?.status(req).await?.into_inner())
 }
 
-/// `RUST_LOG` if set and non-empty, else `info`.
-fn log_filter() -> tracing_subscriber::EnvFilter {
+/// `RUST_LOG` if set and non-empty, else `default`.
+fn log_filter(default: &str) -> tracing_subscriber::EnvFilter {
     match std::env::var("RUST_LOG") {
         Ok(s) if !s.trim().is_empty() => tracing_subscriber::EnvFilter::new(s),
-        _ => tracing_subscriber::EnvFilter::new("info"),
+        _ => tracing_subscriber::EnvFilter::new(default),
     }
 }

@@ -116,11 +116,8 @@ mod tests {
 
     #[test]
     fn attainment_surfaces_of_three_runs_by_hand() {
-        let fronts = vec![
-            pts(&[(0.0, 3.0), (1.0, 1.0)]),
-            pts(&[(0.5, 2.0), (2.0, 0.5)]),
-            pts(&[(1.0, 2.5), (3.0, 0.0)]),
-        ];
+        let fronts =
+            vec![pts(&[(0.0, 3.0), (1.0, 1.0)]), pts(&[(0.5, 2.0), (2.0, 0.5)]), pts(&[(1.0, 2.5), (3.0, 0.0)])];
         // Level 1: the front of the union.
         let union: Vec<Point> = fronts.iter().flatten().copied().collect();
         assert_eq!(attainment(&fronts, 1), front(&union));

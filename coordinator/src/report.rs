@@ -150,7 +150,8 @@ pub fn pareto_table(r: &Report) -> String {
         if r.complete { "" } else { " (partial: figures cover finished runs only)" }
     );
     out += &format!(
-        "IQM over seeds [{:.0}% bootstrap CI, {} resamples]; * marks the front of the IQM points; P = P(X < X at w_j {})\n",
+        "IQM over seeds [{:.0}% bootstrap CI, {} resamples]; * = on the front of the IQM points; \
+         P(coll), P(jerk) = P(X < Y) + P(X = Y)/2 over seed pairs, Y at w_j {}\n",
         100.0 * r.bootstrap.level,
         r.bootstrap.reps,
         r.groups.first().map_or("-".into(), |g| g.w_j.to_string()),
@@ -162,11 +163,18 @@ pub fn pareto_table(r: &Report) -> String {
     }
     out += &format!("{:>7} {:>7} notes\n", "P(coll)", "P(jerk)");
     for g in &r.groups {
-        out += &format!("{:>9} {:>5} {:>1} ", g.w_j, format!("{}/{}", g.succeeded, g.seeds), if g.on_front { "*" } else { "" });
+        out += &format!(
+            "{:>9} {:>5} {:>1} ",
+            g.w_j,
+            format!("{}/{}", g.succeeded, g.seeds),
+            if g.on_front { "*" } else { "" }
+        );
         for (name, d) in cols {
             out += &format!("{:<24} ", cell(g.metric(name), d));
         }
-        let p = |f: fn(&crate::aggregate::Improvement) -> f64| g.p_improve.as_ref().map_or("-".into(), |i| format!("{:.2}", f(i)));
+        let p = |f: fn(&crate::aggregate::Improvement) -> f64| {
+            g.p_improve.as_ref().map_or("-".into(), |i| format!("{:.2}", f(i)))
+        };
         out += &format!("{:>7} {:>7} {}\n", p(|i| i.collision_rate), p(|i| i.avg_jerk), notes(g));
     }
     out += &format!(
@@ -196,7 +204,8 @@ pub fn pareto_table(r: &Report) -> String {
 /// Every run's metrics, one row per `(w_j, seed)`, unfinished runs
 /// included with empty metrics.
 pub fn export(data: &SweepData, format: Format) -> Result<String, CoordError> {
-    let state = |s: RunState| serde_json::to_value(s).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+    let state =
+        |s: RunState| serde_json::to_value(s).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
     match format {
         Format::Json => Ok(serde_json::Value::Array(
             data.runs

@@ -58,10 +58,9 @@ impl SweepData {
 /// The sweep a query is about: `wanted`, or the only one stored.
 pub fn pick<'a>(sweeps: &'a [Sweep], wanted: Option<&SweepId>) -> Result<&'a Sweep, CoordError> {
     match wanted {
-        Some(id) => sweeps.iter().find(|s| &s.id == id).ok_or_else(|| CoordError::NotFound {
-            what: "sweep",
-            id: id.0.clone(),
-        }),
+        Some(id) => {
+            sweeps.iter().find(|s| &s.id == id).ok_or_else(|| CoordError::NotFound { what: "sweep", id: id.0.clone() })
+        }
         None => match sweeps {
             [one] => Ok(one),
             [] => Err(CoordError::NotFound { what: "sweep", id: "(none stored yet)".into() }),
@@ -143,9 +142,22 @@ pub fn to_pb(data: &SweepData) -> Vec<pb::RunResult> {
             w_j: r.run.w_j,
             seed: r.run.seed,
             state: state_name(r.run.state).into(),
-            metrics_json: r.run.metrics.as_ref().map(|m| serde_json::to_string(m).unwrap_or_default()).unwrap_or_default(),
-            records_json: if r.records.is_empty() { String::new() } else { serde_json::to_string(&r.records).unwrap_or_default() },
-            traces_json: if r.traces.is_empty() { String::new() } else { serde_json::to_string(&r.traces).unwrap_or_default() },
+            metrics_json: r
+                .run
+                .metrics
+                .as_ref()
+                .map(|m| serde_json::to_string(m).unwrap_or_default())
+                .unwrap_or_default(),
+            records_json: if r.records.is_empty() {
+                String::new()
+            } else {
+                serde_json::to_string(&r.records).unwrap_or_default()
+            },
+            traces_json: if r.traces.is_empty() {
+                String::new()
+            } else {
+                serde_json::to_string(&r.traces).unwrap_or_default()
+            },
         })
         .collect()
 }
@@ -154,7 +166,8 @@ fn json<T: serde::de::DeserializeOwned + Default>(what: &str, job: &str, text: &
     if text.is_empty() {
         return Ok(T::default());
     }
-    serde_json::from_str(text).map_err(|e| CoordError::Invalid { field: format!("{what} of {job}"), reason: e.to_string() })
+    serde_json::from_str(text)
+        .map_err(|e| CoordError::Invalid { field: format!("{what} of {job}"), reason: e.to_string() })
 }
 
 /// Rebuilds a sweep from the messages of the `Results` RPC.
@@ -169,13 +182,18 @@ pub fn from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
             "failed" => RunState::Failed,
             "pending" => RunState::Pending,
             other => {
-                return Err(CoordError::Invalid { field: "state".into(), reason: format!("unknown run state `{other}`") })
+                return Err(CoordError::Invalid {
+                    field: "state".into(),
+                    reason: format!("unknown run state `{other}`"),
+                })
             }
         };
         let metrics = (!m.metrics_json.is_empty())
             .then(|| {
-                serde_json::from_str(&m.metrics_json)
-                    .map_err(|e| CoordError::Invalid { field: format!("metrics of {}", m.job_id), reason: e.to_string() })
+                serde_json::from_str(&m.metrics_json).map_err(|e| CoordError::Invalid {
+                    field: format!("metrics of {}", m.job_id),
+                    reason: e.to_string(),
+                })
             })
             .transpose()?;
         runs.push(RunData {

@@ -315,7 +315,8 @@ mod tests {
         for _ in 0..200 {
             let mut counts = vec![0; x.len()];
             (0..x.len()).for_each(|_| counts[rng.random_range(0..x.len())] += 1);
-            let resample: Vec<f64> = counts.iter().enumerate().flat_map(|(i, &c)| std::iter::repeat_n(x[i], c)).collect();
+            let resample: Vec<f64> =
+                counts.iter().enumerate().flat_map(|(i, &c)| std::iter::repeat_n(x[i], c)).collect();
             let (a, b) = (iqm_of_counts(&x, &order, &counts), iqm(&resample).unwrap());
             assert!((a - b).abs() < 1e-12, "{counts:?}: {a} vs {b}");
         }

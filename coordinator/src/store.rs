@@ -338,7 +338,12 @@ impl Store {
 
     /// A job's test metrics alone: what aggregation reads.
     pub fn metrics(&self, job: &JobId) -> Result<Option<sim_core::RunMetrics>, StoreError> {
-        Ok(self.results.get(job.0.as_bytes())?.map(|v| dec::<MetricsOnly>("results", &v)).transpose()?.map(|m| m.metrics))
+        Ok(self
+            .results
+            .get(job.0.as_bytes())?
+            .map(|v| dec::<MetricsOnly>("results", &v))
+            .transpose()?
+            .map(|m| m.metrics))
     }
 
     /// Appends to the event log.

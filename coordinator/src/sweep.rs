@@ -159,6 +159,25 @@ impl SweepFile {
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_presets_in_examples_are_valid_sweeps() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        let load = |name: &str| {
+            let text = std::fs::read_to_string(dir.join(name)).unwrap();
+            SweepFile::parse(&text).and_then(SweepFile::into_sweep).unwrap()
+        };
+        let quick = load("quick.toml");
+        assert_eq!(quick.file.w_j, vec![0.0, 0.00075, 0.015]);
+        assert_eq!(quick.jobs.len(), 9);
+        let paper = load("paper.toml");
+        // Spec section 9's default grid, 10 seeds, 1.5M + 1.5M steps.
+        let grid = [0.0, 0.00025, 0.0005, 0.00075, 0.001, 0.0025, 0.005, 0.0075, 0.01, 0.015];
+        assert_eq!(paper.file.w_j, grid);
+        assert_eq!(paper.jobs.len(), 100);
+        assert!(paper.jobs.iter().all(|j| j.train_steps == 1_500_000 && j.test_steps == 1_500_000));
+        assert_eq!(load("ci.toml").jobs.len(), 4);
+    }
+
     const OK: &str = r#"
 name = "t"
 w_j = [0.0, 0.00075]

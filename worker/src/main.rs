@@ -75,7 +75,11 @@ struct TrainArgs {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_writer(std::io::stderr).with_env_filter(log_filter()).init();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_env_filter(log_filter())
+        .init();
     let cli = Cli::parse();
     match cli.command {
         Command::Join(args) => match join(args) {

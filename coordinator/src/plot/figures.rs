@@ -34,7 +34,8 @@ fn color(i: usize) -> RGBColor {
 
 /// A padded axis range covering `values`.
 fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+    let (lo, hi) =
+        values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
     if !lo.is_finite() {
         return (0.0, 1.0);
     }
@@ -277,7 +278,14 @@ impl Figure for Training<'_> {
                 .x_label_area_size(32)
                 .y_label_area_size(56)
                 .build_cartesian_2d(x0.max(0.0)..x1, y0..y1)?;
-            chart.configure_mesh().x_desc("training step").y_desc("return").x_labels(5).draw()?;
+            let steps = |x: &f64| if *x >= 1000.0 { format!("{:.0}k", x / 1000.0) } else { format!("{x:.0}") };
+            chart
+                .configure_mesh()
+                .x_desc("training step")
+                .y_desc("return")
+                .x_labels(5)
+                .x_label_formatter(&steps)
+                .draw()?;
             for (k, pts) in curves {
                 let c = color(k);
                 chart

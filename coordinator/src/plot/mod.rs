@@ -74,7 +74,8 @@ fn register_font() {
 
 /// Writes `name.svg` and `name.png` in `dir`.
 fn write<F: Figure>(dir: &Path, name: &str, fig: &F) -> Result<Vec<PathBuf>, PlotError> {
-    let draw_err = |path: &Path, e: Box<dyn Error>| PlotError::Draw { path: path.display().to_string(), reason: e.to_string() };
+    let draw_err =
+        |path: &Path, e: Box<dyn Error>| PlotError::Draw { path: path.display().to_string(), reason: e.to_string() };
     let svg = dir.join(format!("{name}.svg"));
     {
         let root = SVGBackend::new(&svg, fig.size()).into_drawing_area();
