@@ -437,3 +437,7 @@ fn sanitize(host: &str) -> String {
         s
     }
 }
+
+#[cfg(test)]
+#[path = "state_tests.rs"]
+mod tests;

@@ -385,3 +385,49 @@ impl Store {
         Ok(self.meta.get("format")?.map(|v| String::from_utf8_lossy(&v).into_owned()))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::table::JobState;
+
+    fn job() -> Job {
+        Job {
+            id: JobId("abc-0000".into()),
+            sweep: SweepId("abc".into()),
+            state: JobState::Succeeded { attempt: crate::ids::Attempt(1) },
+            attempt: crate::ids::Attempt(1),
+            failures: 0,
+            max_attempts: 3,
+            reasons: vec![],
+            progress: (10, 10),
+        }
+    }
+
+    #[test]
+    fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
+        let d = std::env::temp_dir().join(format!("store-{}-results", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        let s = Store::open(&d).unwrap();
+        let record =
+            worker::EpisodeRecord { end_step: 9, episode_return: -1.5, length: 9, outcome: sim_core::Outcome::Stop };
+        let r = JobResult {
+            metrics: sim_core::RunMetrics { episodes: 3, avg_jerk: 2.5, ..Default::default() },
+            records: vec![record],
+            traces_json: "[[\"collision\",[]]]".into(),
+        };
+        s.put_result(&job(), &r).unwrap();
+        assert_eq!(s.result(&job().id).unwrap(), Some(r.clone()));
+        assert_eq!(s.metrics(&job().id).unwrap(), Some(r.metrics));
+        // The `results` value holds the metrics alone.
+        let raw = s.results.get(job().id.0.as_bytes()).unwrap().unwrap();
+        assert!(!String::from_utf8_lossy(&raw).contains("records"));
+        assert_eq!(s.result(&JobId("abc-0001".into())).unwrap(), None);
+
+        // A value of the first layout: everything in `results`.
+        let old = JobId("old-0000".into());
+        s.results.insert(old.0.as_bytes(), serde_json::to_vec(&r).unwrap()).unwrap();
+        assert_eq!(s.result(&old).unwrap(), Some(r.clone()));
+        assert_eq!(s.metrics(&old).unwrap(), Some(r.metrics));
+    }
+}
