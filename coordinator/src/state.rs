@@ -61,6 +61,9 @@ pub enum CoordError {
     Store(#[from] StoreError),
 }
 
+/// Heartbeat-dirty rows written per lock acquisition by [`Coordinator::tick`].
+const DIRTY_BATCH: usize = 32;
+
 /// The answer to a lease request.
 #[derive(Debug, Clone, PartialEq)]
 pub enum LeaseReply {
@@ -364,8 +367,17 @@ impl Coordinator {
     pub fn tick(&self, now: Millis) -> Result<usize, CoordError> {
         let mut inner = self.lock();
         let touched = inner.table.expire(now);
-        let dirty: Vec<JobId> = inner.dirty.drain().collect();
-        self.store.put_jobs(dirty.iter().chain(&touched).filter_map(|id| inner.table.get(id)))?;
+        let dirty: Vec<JobId> = inner.dirty.drain().filter(|id| !touched.contains(id)).collect();
+        self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
+        // Heartbeat-renewed rows only carry progress for status readers, and
+        // there can be thousands: write them a few at a time, taking the
+        // lock afresh for each batch (so each row is current when written)
+        // instead of stalling every RPC for the whole batch.
+        for batch in dirty.chunks(DIRTY_BATCH) {
+            drop(inner);
+            inner = self.lock();
+            self.store.put_jobs(batch.iter().filter_map(|id| inner.table.get(id)))?;
+        }
         if !touched.is_empty() {
             for id in &touched {
                 self.store.event(&format!("job {id}: lease expired"))?;
