@@ -7,7 +7,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, ChildStderr, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -43,6 +43,20 @@ fn wait_until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
     }
 }
 
+/// The rest of the first line of `stderr` that starts with `prefix` (an
+/// address a process announces); stderr keeps being drained afterwards.
+fn announced(stderr: ChildStderr, prefix: &'static str) -> String {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(rest) = line.strip_prefix(prefix) {
+                let _ = tx.send(rest.to_owned());
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no `{prefix}` line within 60 s"))
+}
+
 struct Coordinator {
     child: Child,
     url: String,
@@ -60,16 +74,7 @@ impl Coordinator {
             .stdout(Stdio::null())
             .spawn()
             .expect("coordinator starts");
-        let stderr = child.stderr.take().unwrap();
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                if let Some(addr) = line.strip_prefix("listening on ") {
-                    let _ = tx.send(addr.to_owned());
-                }
-            }
-        });
-        let addr = rx.recv_timeout(Duration::from_secs(30)).expect("coordinator reports its address");
+        let addr = announced(child.stderr.take().unwrap(), "listening on ");
         let port = addr.rsplit(':').next().unwrap().parse().unwrap();
         Self { child, url: format!("http://{addr}"), port, data: data.to_owned() }
     }

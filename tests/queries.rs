@@ -2,16 +2,14 @@
 //! sweep, read from a data directory and from a running coordinator, and
 //! the one-command local sweep with its interruption and resume.
 
-use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
-use std::sync::mpsc;
 use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
 use coordinator::report::{EXPORT_COLUMNS, PARETO_COLUMNS};
 use serde_json::Value;
 
-use super::{export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
+use super::{announced, export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
 
 fn ok(args: &[&str]) -> String {
     let o = Command::new(COORDINATOR).args(args).output().unwrap();
@@ -110,16 +108,7 @@ fn local_sweep(file: &str, data: &std::path::Path) -> (std::process::Child, Stri
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(url) = line.strip_prefix("local coordinator on ") {
-                let _ = tx.send(url.to_owned());
-            }
-        }
-    });
-    let url = rx.recv_timeout(Duration::from_secs(60)).expect("the local sweep reports its coordinator");
+    let url = announced(child.stderr.take().unwrap(), "local coordinator on ");
     (child, url)
 }
 

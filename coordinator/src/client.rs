@@ -6,9 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::Args;
+use proto::auth::BearerToken;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
-use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 use crate::ids::SweepId;
@@ -45,28 +45,12 @@ pub fn read_token(path: &Option<PathBuf>) -> anyhow::Result<Option<String>> {
 }
 
 /// A gRPC client that sends the bearer token.
-pub type Client = CoordinatorClient<InterceptedService<Channel, BearerToken>>;
-
-/// Adds the bearer token to every request.
-#[derive(Clone)]
-pub struct BearerToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
-
-impl tonic::service::Interceptor for BearerToken {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = &self.0 {
-            req.metadata_mut().insert("authorization", t.clone());
-        }
-        Ok(req)
-    }
-}
+pub type Client = proto::auth::Client<Channel>;
 
 /// Connects to the coordinator named by `conn`.
 pub async fn client(conn: &Conn) -> anyhow::Result<Client> {
-    let token = read_token(&conn.token_file)?
-        .map(|t| format!("Bearer {t}").parse())
-        .transpose()
-        .context("token is not a valid header value")?;
-    Ok(CoordinatorClient::with_interceptor(channel(conn).await?, BearerToken(token))
+    let token = BearerToken::new(read_token(&conn.token_file)?.as_deref()).context("reading --token-file")?;
+    Ok(CoordinatorClient::with_interceptor(channel(conn).await?, token)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
 }

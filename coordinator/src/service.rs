@@ -19,8 +19,6 @@ use crate::table::TableError;
 
 /// Largest checkpoint accepted in one upload.
 pub const MAX_CHECKPOINT_BYTES: usize = 1 << 30;
-/// Size of the data pieces of a checkpoint download.
-pub const CHUNK_BYTES: usize = 1 << 20;
 
 /// Milliseconds since the epoch.
 pub fn now_ms() -> u64 {
@@ -187,21 +185,8 @@ impl Rpc for Service {
             .call(move |s| s.checkpoint(&w, &j, a))
             .await?
             .ok_or_else(|| Status::not_found(format!("job {} has no checkpoint", job.job)))?;
-        let mut chunks = Vec::new();
-        let n = ckpt.files.len();
-        for (i, (name, data)) in ckpt.files.into_iter().enumerate() {
-            let pieces: Vec<&[u8]> = if data.is_empty() { vec![&[][..]] } else { data.chunks(CHUNK_BYTES).collect() };
-            let last_piece = pieces.len() - 1;
-            for (k, piece) in pieces.into_iter().enumerate() {
-                chunks.push(Ok(pb::CheckpointChunk {
-                    job: (chunks.is_empty()).then(|| pb_ref(&job.worker, &job.job, job.attempt)),
-                    step: ckpt.step,
-                    file: name.clone(),
-                    data: piece.to_vec(),
-                    last: i + 1 == n && k == last_piece,
-                }));
-            }
-        }
+        let chunks = proto::checkpoint_chunks(pb_ref(&job.worker, &job.job, job.attempt), ckpt.step, &ckpt.files);
+        let chunks: Vec<Result<pb::CheckpointChunk, Status>> = chunks.into_iter().map(Ok).collect();
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
     }
 

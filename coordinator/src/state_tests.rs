@@ -14,8 +14,19 @@ fn dir(name: &str) -> std::path::PathBuf {
     d
 }
 
+/// Opens the store in `d`, waiting (up to 10 s) for a previous handle's
+/// background threads to release sled's file lock.
 fn open(d: &std::path::Path, now: Millis) -> Coordinator {
-    Coordinator::open(Store::open(d).unwrap(), 1_000, now).unwrap()
+    let start = std::time::Instant::now();
+    loop {
+        match Store::open(d) {
+            Ok(store) => return Coordinator::open(store, 1_000, now).unwrap(),
+            Err(_) if start.elapsed() < std::time::Duration::from_secs(10) => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            Err(e) => panic!("opening {}: {e}", d.display()),
+        }
+    }
 }
 
 fn result(collisions: f64) -> JobResult {

@@ -16,11 +16,11 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
+use proto::auth::BearerToken;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
 use rand::Rng;
 use tokio::sync::{mpsc, watch};
-use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 use tonic::{Code, Status};
 
@@ -29,8 +29,6 @@ use crate::JobSpec;
 
 /// Largest gRPC message either way (results of long runs are a few MiB).
 const MAX_MESSAGE_BYTES: usize = 64 << 20;
-/// Pieces of an uploaded file.
-const PIECE: usize = 1 << 20;
 
 /// How to join.
 #[derive(Debug, Clone)]
@@ -49,20 +47,7 @@ pub struct JoinOptions {
     pub tls_ca: Option<Vec<u8>>,
 }
 
-type Client = CoordinatorClient<InterceptedService<Channel, Bearer>>;
-
-/// Adds the bearer token to every request.
-#[derive(Clone)]
-struct Bearer(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
-
-impl tonic::service::Interceptor for Bearer {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, Status> {
-        if let Some(t) = &self.0 {
-            req.metadata_mut().insert("authorization", t.clone());
-        }
-        Ok(req)
-    }
-}
+type Client = proto::auth::Client<Channel>;
 
 /// A job this worker holds.
 struct Held {
@@ -108,17 +93,12 @@ where
 }
 
 async fn connect(opts: &JoinOptions) -> anyhow::Result<Client> {
-    let token = opts
-        .token
-        .as_ref()
-        .map(|t| format!("Bearer {t}").parse())
-        .transpose()
-        .context("token is not a valid header value")?;
+    let token = BearerToken::new(opts.token.as_deref()).context("the bearer token")?;
     // A lazy channel reconnects by itself after the coordinator restarts.
     let channel = Channel::from_shared(opts.url.clone())
         .with_context(|| format!("bad coordinator URL `{}`", opts.url))?
         .connect_lazy();
-    Ok(CoordinatorClient::with_interceptor(channel, Bearer(token))
+    Ok(CoordinatorClient::with_interceptor(channel, token)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
 }
@@ -382,22 +362,7 @@ fn checkpoint_files(dir: &Path, step: u64, from: u64, to: u64) -> anyhow::Result
 }
 
 async fn upload(mut client: Client, job: pb::JobRef, step: u64, files: Vec<(String, Vec<u8>)>) -> Result<(), Status> {
-    let mut chunks = Vec::new();
-    let n = files.len();
-    for (i, (name, data)) in files.into_iter().enumerate() {
-        let pieces: Vec<Vec<u8>> =
-            if data.is_empty() { vec![vec![]] } else { data.chunks(PIECE).map(<[u8]>::to_vec).collect() };
-        let last_piece = pieces.len() - 1;
-        for (k, piece) in pieces.into_iter().enumerate() {
-            chunks.push(pb::CheckpointChunk {
-                job: chunks.is_empty().then(|| job.clone()),
-                step,
-                file: name.clone(),
-                data: piece,
-                last: i + 1 == n && k == last_piece,
-            });
-        }
-    }
+    let chunks = proto::checkpoint_chunks(job, step, &files);
     client.upload_checkpoint(tokio_stream::iter(chunks)).await.map(|_| ())
 }
 
