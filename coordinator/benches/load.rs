@@ -4,7 +4,10 @@
 //! loopback with a real sled directory. Reports RPC latency percentiles,
 //! errors, and the rate of durable (flushed) sled transitions.
 //!
-//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS]`.
+//! The server is the real `coordinator serve` binary in its own process, as
+//! deployed; `--in-process` runs it on the load generator's runtime instead.
+//!
+//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process]`.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -16,6 +19,14 @@ use coordinator::store::Store;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
 use tokio::sync::Mutex;
+
+/// The coordinator under test.
+enum Server {
+    /// On this process's runtime (`--in-process`).
+    InProcess(tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<anyhow::Result<()>>),
+    /// `coordinator serve` as its own process (the default).
+    Process(std::process::Child),
+}
 
 #[derive(Default)]
 struct Samples {
@@ -51,19 +62,44 @@ async fn main() -> anyhow::Result<()> {
 
     let dir = std::env::temp_dir().join(format!("coordinator-load-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let state = Arc::new(Coordinator::open(Store::open(&dir)?, 15_000, now_ms())?);
-    let (_, jobs, _) = state.submit(&sweep_toml(workers * seconds as usize))?;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let url = format!("http://{}", listener.local_addr()?);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(server::run(
-        listener,
-        state.clone(),
-        Options { token: None, heartbeat_ms: 1000, tls: None },
-        async {
+    let sweep = sweep_toml(workers * seconds as usize);
+    let in_process = std::env::args().any(|a| a == "--in-process");
+    let (url, server, jobs) = if in_process {
+        let state = Arc::new(Coordinator::open(Store::open(&dir)?, 15_000, now_ms())?);
+        let (_, jobs, _) = state.submit(&sweep)?;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let url = format!("http://{}", listener.local_addr()?);
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let opts = Options { token: None, heartbeat_ms: 1000, tls: None };
+        let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;
-        },
-    ));
+        }));
+        (url, Server::InProcess(stop_tx, task), jobs)
+    } else {
+        // The real `coordinator serve` in its own process, as deployed.
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_coordinator"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--data"])
+            .arg(&dir)
+            .env("RUST_LOG", "warn")
+            .stderr(std::process::Stdio::piped())
+            .spawn()?;
+        let stderr = child.stderr.take().ok_or_else(|| anyhow::anyhow!("no stderr"))?;
+        let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stderr));
+        let addr = loop {
+            match lines.next() {
+                Some(line) => match line?.strip_prefix("listening on ") {
+                    Some(a) => break a.to_owned(),
+                    None => continue,
+                },
+                None => anyhow::bail!("coordinator exited before listening"),
+            }
+        };
+        std::thread::spawn(move || lines.for_each(drop));
+        let url = format!("http://{addr}");
+        let mut c = CoordinatorClient::connect(url.clone()).await?;
+        let jobs = c.submit_sweep(pb::SubmitRequest { sweep_toml: sweep }).await?.into_inner().jobs as usize;
+        (url, Server::Process(child), jobs)
+    };
 
     let samples = Arc::new(Mutex::new(Samples::default()));
     let deadline = Instant::now() + Duration::from_secs(seconds);
@@ -139,8 +175,16 @@ async fn main() -> anyhow::Result<()> {
         t.await?;
     }
     let elapsed = start.elapsed().as_secs_f64();
-    let _ = stop_tx.send(());
-    server.await??;
+    match server {
+        Server::InProcess(stop, task) => {
+            let _ = stop.send(());
+            task.await??;
+        }
+        Server::Process(mut child) => {
+            child.kill()?;
+            child.wait()?;
+        }
+    }
 
     let mut s = Arc::try_unwrap(samples).map_err(|_| anyhow::anyhow!("samples still shared"))?.into_inner();
     let total = s.heartbeat.len() + s.lease.len() + s.complete.len();
