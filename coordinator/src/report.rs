@@ -172,8 +172,10 @@ pub fn pareto_table(r: &Report) -> String {
         for (name, d) in cols {
             out += &format!("{:<24} ", cell(g.metric(name), d));
         }
-        let p = |f: fn(&crate::aggregate::Improvement) -> f64| {
-            g.p_improve.as_ref().map_or("-".into(), |i| format!("{:.2}", f(i)))
+        let p = |f: fn(&crate::aggregate::Improvement) -> f64| match &g.p_improve {
+            Some(i) if i.baseline == g.w_j => "base".to_owned(),
+            Some(i) => format!("{:.2}", f(i)),
+            None => "-".to_owned(),
         };
         out += &format!("{:>7} {:>7} {}\n", p(|i| i.collision_rate), p(|i| i.avg_jerk), notes(g));
     }

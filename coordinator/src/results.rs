@@ -63,7 +63,7 @@ pub fn pick<'a>(sweeps: &'a [Sweep], wanted: Option<&SweepId>) -> Result<&'a Swe
         }
         None => match sweeps {
             [one] => Ok(one),
-            [] => Err(CoordError::NotFound { what: "sweep", id: "(none stored yet)".into() }),
+            [] => Err(CoordError::Invalid { field: "sweep".into(), reason: "no sweep is stored yet".into() }),
             many => Err(CoordError::Invalid {
                 field: "sweep".into(),
                 reason: format!(
