@@ -58,7 +58,7 @@ pub async fn client(conn: &Conn) -> anyhow::Result<Client> {
 /// A channel to the coordinator named by `conn`, TLS included.
 pub async fn channel(conn: &Conn) -> anyhow::Result<Channel> {
     if conn.data.is_some() {
-        bail!("this command needs a running coordinator; --data only reads status and jobs");
+        bail!("this command needs a running coordinator; --data serves status, jobs, pareto, export, compare and plot");
     }
     let mut endpoint = Channel::from_shared(conn.coordinator.clone())
         .with_context(|| format!("bad coordinator URL `{}`", conn.coordinator))?;

@@ -97,7 +97,7 @@ pub async fn run_local(
         tls_ca: None,
     };
     let mut workers = tokio::spawn(join(join_opts, shutdown_rx));
-    let bars = Bars::new(opts.progress);
+    let mut bars = Bars::new(opts.progress);
     let mut stop = Box::pin(stop);
     let mut tick = tokio::time::interval(Duration::from_millis(500));
     let joined = loop {
@@ -127,7 +127,7 @@ pub async fn run_local(
 struct Bars {
     multi: MultiProgress,
     total: ProgressBar,
-    jobs: std::sync::Mutex<HashMap<String, ProgressBar>>,
+    jobs: HashMap<String, ProgressBar>,
 }
 
 impl Bars {
@@ -140,13 +140,13 @@ impl Bars {
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> ");
         let total = multi.add(ProgressBar::new(0).with_style(style).with_prefix("sweep"));
-        Self { multi, total, jobs: std::sync::Mutex::new(HashMap::new()) }
+        Self { multi, total, jobs: HashMap::new() }
     }
 
-    fn update(&self, state: &Coordinator, sweep: &SweepId) {
+    fn update(&mut self, state: &Coordinator, sweep: &SweepId) {
         let Ok(snap) = state.snapshot(Some(sweep), now_ms()) else { return };
         let (mut done, mut all, mut finished) = (0, 0, 0);
-        let mut jobs = self.jobs.lock().unwrap_or_else(|p| p.into_inner());
+        let jobs = &mut self.jobs;
         for (job, w_j, seed) in &snap.jobs {
             let (step, total) = job.progress;
             done += step.min(total);
@@ -177,7 +177,7 @@ impl Bars {
     }
 
     fn finish(&self) {
-        for bar in self.jobs.lock().unwrap_or_else(|p| p.into_inner()).values() {
+        for bar in self.jobs.values() {
             bar.finish_and_clear();
         }
         self.total.finish();

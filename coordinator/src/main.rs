@@ -1,7 +1,8 @@
-//! The `coordinator` binary: `serve`, and the client subcommands `submit`,
-//! `status`, `jobs` and `cancel`, which talk to a running coordinator
-//! (`--coordinator URL`, or `COORDINATOR_URL`) or read a stopped one's
-//! store (`--data DIR`).
+//! The `coordinator` binary: `serve`; `sweep`, the whole product on one
+//! machine; and the client subcommands (`submit`, `status`, `jobs`,
+//! `cancel`, `health`, and the result queries `pareto`, `export`, `compare`
+//! and `plot`), which talk to a running coordinator (`--coordinator URL`, or
+//! `COORDINATOR_URL`) or read a stopped one's store (`--data DIR`).
 
 use std::io::IsTerminal;
 use std::net::SocketAddr;

@@ -2,6 +2,8 @@
 //! the `Results` RPC, in the same shape. Queries only read what is stored,
 //! so they work on a partly finished sweep and after a restart.
 
+use std::collections::HashMap;
+
 use proto::v1 as pb;
 use worker::runner::Traces;
 use worker::EpisodeRecord;
@@ -88,10 +90,11 @@ fn run_state(state: &JobState) -> RunState {
 /// Reads `sweep`'s runs; `jobs` gives their current states (the live table
 /// when a coordinator serves, the stored rows otherwise).
 pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Result<SweepData, CoordError> {
+    let states: HashMap<&JobId, RunState> = jobs.iter().map(|j| (&j.id, run_state(&j.state))).collect();
     let mut runs = Vec::with_capacity(sweep.jobs.len());
     for (i, spec) in sweep.jobs.iter().enumerate() {
         let job_id = JobId::of(&sweep.id, i);
-        let mut state = jobs.iter().find(|j| j.id == job_id).map_or(RunState::Pending, |j| run_state(&j.state));
+        let mut state = states.get(&job_id).copied().unwrap_or(RunState::Pending);
         let (metrics, records, traces) = match (state, detail) {
             (RunState::Succeeded, Detail::Metrics) => (store.metrics(&job_id)?, vec![], vec![]),
             (RunState::Succeeded, Detail::Full) => match store.result(&job_id)? {
