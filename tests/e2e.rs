@@ -210,6 +210,15 @@ fn long_sweep(dir: &Path) -> PathBuf {
 
 const LONG_BUDGETS: [&str; 3] = ["16000", "1000", "2000"];
 
+/// Stops `c` and checks that the long sweep's one stored result equals an
+/// uninterrupted `worker train`.
+fn assert_long_sweep_matches_worker_train(c: Coordinator) {
+    let (data, _) = c.kill();
+    let rows = export(&data);
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0].2, reference("0.00075", "3", LONG_BUDGETS));
+}
+
 fn step_of(c: &Coordinator) -> u64 {
     job_field(&c.status(), "step")[0].as_u64().unwrap()
 }
@@ -235,10 +244,7 @@ fn a_worker_killed_mid_job_is_resumed_elsewhere_bit_identically() {
     assert!(job_field(&status, "attempt")[0].as_u64().unwrap() >= 2);
     let log = std::fs::read_to_string(dir.join("b.log")).unwrap();
     assert!(log.contains("resuming from the coordinator's checkpoint"), "{log}");
-    let (data, _) = c.kill();
-    let rows = export(&data);
-    assert_eq!(rows.len(), 1);
-    assert_eq!(rows[0].2, reference("0.00075", "3", LONG_BUDGETS));
+    assert_long_sweep_matches_worker_train(c);
 }
 
 #[test]
@@ -283,10 +289,7 @@ fn a_zombie_worker_is_fenced_and_the_result_comes_from_the_new_attempt() {
     let status = c.status();
     assert_eq!(job_field(&status, "state")[0], "succeeded");
     assert!(job_field(&status, "attempt")[0].as_u64().unwrap() >= 2, "the zombie's attempt 1 was superseded");
-    let (data, _) = c.kill();
-    let rows = export(&data);
-    assert_eq!(rows.len(), 1);
-    assert_eq!(rows[0].2, reference("0.00075", "3", LONG_BUDGETS));
+    assert_long_sweep_matches_worker_train(c);
 }
 
 #[test]
@@ -450,6 +453,5 @@ fn sigterm_checkpoints_and_releases_and_the_job_resumes_elsewhere() {
     exited_ok(&mut b, Duration::from_secs(300));
     let log = std::fs::read_to_string(dir.join("b.log")).unwrap();
     assert!(log.contains("resuming from the coordinator's checkpoint"), "{log}");
-    let (data, _) = c.kill();
-    assert_eq!(export(&data)[0].2, reference("0.00075", "3", LONG_BUDGETS));
+    assert_long_sweep_matches_worker_train(c);
 }

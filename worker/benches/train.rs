@@ -75,7 +75,7 @@ fn main() {
 /// A 1.5M-transition replay checkpointed twice: the first checkpoint
 /// writes it all, the next one only the 100k transitions added since.
 fn checkpoint_bench() {
-    use worker::checkpoint::{self, State, FORMAT};
+    use worker::checkpoint::{self, State};
     let dir = std::env::temp_dir().join(format!("worker-ckpt-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let spec = JobSpec::study(0.0, 1);
@@ -89,18 +89,7 @@ fn checkpoint_bench() {
     };
     let mut env = MergeEnv::new(spec.env_config(), 1).expect("valid");
     let obs = Some(env.reset());
-    let mut state = State {
-        format: FORMAT,
-        spec: spec.clone(),
-        step: 0,
-        actor_adam_t: 0,
-        critic_adam_t: 0,
-        agent_rng: agent.rng.clone(),
-        env,
-        obs,
-        records: Vec::new(),
-        replay_pushed: 0,
-    };
+    let mut state = State { obs, ..State::fresh(&spec, agent.rng.clone(), env) };
     for (label, n) in [("full, 1.5M transitions", 1_500_000u64), ("incremental, +100k", 100_000)] {
         push(&mut agent, n);
         let since = state.replay_pushed;

@@ -82,6 +82,25 @@ pub struct State {
     pub replay_pushed: u64,
 }
 
+impl State {
+    /// The state of a job that has not trained yet: step 0, no records,
+    /// between episodes.
+    pub fn fresh(spec: &JobSpec, agent_rng: ChaCha8Rng, env: MergeEnv) -> Self {
+        Self {
+            format: FORMAT,
+            spec: spec.clone(),
+            step: 0,
+            actor_adam_t: 0,
+            critic_adam_t: 0,
+            agent_rng,
+            env,
+            obs: None,
+            records: Vec::new(),
+            replay_pushed: 0,
+        }
+    }
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_owned(), source }
 }

@@ -173,18 +173,7 @@ pub fn run_job_until(
         _ => {
             let agent = Ddpg::new(spec.ddpg.clone(), &spec.env_config(), seeds.agent);
             let env = MergeEnv::new(spec.env_config(), seeds.train_env).map_err(SpecError::from)?;
-            let st = State {
-                format: checkpoint::FORMAT,
-                spec: spec.clone(),
-                step: 0,
-                actor_adam_t: 0,
-                critic_adam_t: 0,
-                agent_rng: agent.rng.clone(),
-                env,
-                obs: None,
-                records: Vec::new(),
-                replay_pushed: 0,
-            };
+            let st = State::fresh(spec, agent.rng.clone(), env);
             (agent, st)
         }
     };
