@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
-use coordinator::report::{EXPORT_COLUMNS, PARETO_COLUMNS};
+use coordinator::output::pareto::{EXPORT_COLUMNS, PARETO_COLUMNS};
 use serde_json::Value;
 
 use super::{announced, export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};

@@ -12,10 +12,10 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use coordinator::server::{self, Options};
-use coordinator::service::now_ms;
-use coordinator::state::Coordinator;
-use coordinator::store::Store;
+use coordinator::rpc::server::{self, Options};
+use coordinator::rpc::service::now_ms;
+use coordinator::sched::scheduler::Coordinator;
+use coordinator::sched::store::Store;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
 use tokio::sync::Mutex;

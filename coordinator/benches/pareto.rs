@@ -9,12 +9,12 @@
 use std::process::Command;
 use std::time::Instant;
 
-use coordinator::aggregate;
+use coordinator::analysis::aggregate;
+use coordinator::analysis::stats::Bootstrap;
 use coordinator::fixture::{self, Fixture};
-use coordinator::report::{self, Format};
-use coordinator::results::{self, Detail};
-use coordinator::stats::Bootstrap;
-use coordinator::store::Store;
+use coordinator::output::pareto::{self as report, Format};
+use coordinator::sched::runs::{self as results, Detail};
+use coordinator::sched::store::Store;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);

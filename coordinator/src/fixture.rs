@@ -11,9 +11,9 @@ use sim_core::trace::{TracePoint, TraceRow};
 use sim_core::{Outcome, RunMetrics};
 use worker::EpisodeRecord;
 
-use crate::ids::SweepId;
-use crate::state::{CoordError, Coordinator, LeaseReply};
-use crate::store::{JobResult, Store};
+use crate::sched::ids::SweepId;
+use crate::sched::scheduler::{CoordError, Coordinator, LeaseReply};
+use crate::sched::store::{JobResult, Store};
 
 /// What to store.
 #[derive(Debug, Clone)]

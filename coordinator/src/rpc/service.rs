@@ -11,11 +11,11 @@ use proto::v1::{self as pb, lease_response::Reply};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::ids::{Attempt, JobId, SweepId, WorkerId};
-use crate::results::Detail;
-use crate::state::{CoordError, Coordinator, LeaseProgress, LeaseReply};
-use crate::store::JobResult;
-use crate::table::TableError;
+use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::sched::jobs::TableError;
+use crate::sched::runs::Detail;
+use crate::sched::scheduler::{CoordError, Coordinator, LeaseProgress, LeaseReply};
+use crate::sched::store::JobResult;
 
 /// Largest checkpoint accepted in one upload.
 pub const MAX_CHECKPOINT_BYTES: usize = 1 << 30;
@@ -227,7 +227,7 @@ impl Rpc for Service {
         let id = req.into_inner().sweep_id;
         let filter = (!id.is_empty()).then_some(SweepId(id));
         let snap = self.call(move |s| s.snapshot(filter.as_ref(), now_ms())).await?;
-        Ok(Response::new(crate::view::to_pb(&snap)))
+        Ok(Response::new(crate::output::status::to_pb(&snap)))
     }
 
     async fn cancel_sweep(&self, req: Request<pb::CancelRequest>) -> Result<Response<pb::Ack>, Status> {
@@ -244,7 +244,7 @@ impl Rpc for Service {
         let filter = (!req.sweep_id.is_empty()).then_some(SweepId(req.sweep_id));
         let detail = if req.full { Detail::Full } else { Detail::Metrics };
         let data = self.call(move |s| s.results(filter.as_ref(), detail)).await?;
-        let msgs = crate::results::to_pb(&data);
+        let msgs = crate::sched::runs::to_pb(&data);
         Ok(Response::new(Box::pin(tokio_stream::iter(msgs.into_iter().map(Ok)))))
     }
 }

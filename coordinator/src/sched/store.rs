@@ -15,9 +15,9 @@ use std::sync::{Arc, Mutex};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
 
-use crate::ids::{JobId, SweepId, WorkerId};
-use crate::sweep::Sweep;
-use crate::table::Job;
+use crate::sched::ids::{JobId, SweepId, WorkerId};
+use crate::sched::jobs::Job;
+use crate::sched::sweep_file::Sweep;
 
 /// What this build writes in `meta/format`.
 pub const FORMAT: &str = "mergesweep-coordinator/1";
@@ -389,14 +389,14 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::table::JobState;
+    use crate::sched::jobs::JobState;
 
     fn job() -> Job {
         Job {
             id: JobId("abc-0000".into()),
             sweep: SweepId("abc".into()),
-            state: JobState::Succeeded { attempt: crate::ids::Attempt(1) },
-            attempt: crate::ids::Attempt(1),
+            state: JobState::Succeeded { attempt: crate::sched::ids::Attempt(1) },
+            attempt: crate::sched::ids::Attempt(1),
             failures: 0,
             max_attempts: 3,
             reasons: vec![],

@@ -5,9 +5,9 @@ use plotters::prelude::*;
 use sim_core::trace::{TracePoint, TraceRow};
 
 use super::{Drawn, Figure, FONT};
-use crate::aggregate::{Report, RunState};
-use crate::pareto::Point;
-use crate::results::SweepData;
+use crate::analysis::aggregate::{Report, RunState};
+use crate::analysis::pareto::Point;
+use crate::sched::runs::SweepData;
 
 /// Episodes in the moving average of the training curves.
 pub const SMOOTHING: usize = 50;
@@ -105,7 +105,7 @@ impl Figure for Metrics<'_> {
         let n = grid.len();
         let seeds: Vec<u64> = self.report.seed_fronts.iter().map(|s| s.seed).collect();
         for (area, (key, label)) in body.split_evenly((3, 3)).iter().zip(PANELS) {
-            let read = crate::aggregate::METRICS.iter().find(|(k, _)| *k == key).map(|(_, f)| *f);
+            let read = crate::analysis::aggregate::METRICS.iter().find(|(k, _)| *k == key).map(|(_, f)| *f);
             let Some(read) = read else { continue };
             let dots: Vec<(f64, f64, usize)> = self
                 .data

@@ -8,12 +8,12 @@ use proto::v1 as pb;
 use worker::runner::Traces;
 use worker::EpisodeRecord;
 
-use crate::aggregate::{Run, RunState};
-use crate::ids::{JobId, SweepId};
-use crate::state::CoordError;
-use crate::store::Store;
-use crate::sweep::Sweep;
-use crate::table::{Job, JobState};
+use crate::analysis::aggregate::{Run, RunState};
+use crate::sched::ids::{JobId, SweepId};
+use crate::sched::jobs::{Job, JobState};
+use crate::sched::scheduler::CoordError;
+use crate::sched::store::Store;
+use crate::sched::sweep_file::Sweep;
 
 /// How much of each run to read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -51,7 +51,7 @@ pub struct SweepData {
 }
 
 impl SweepData {
-    /// The runs alone, for [`crate::aggregate::report`].
+    /// The runs alone, for [`crate::analysis::aggregate::report`].
     pub fn plain_runs(&self) -> Vec<Run> {
         self.runs.iter().map(|r| r.run.clone()).collect()
     }

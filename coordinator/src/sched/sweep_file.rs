@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use worker::{DdpgConfig, JobSpec};
 
-use crate::ids::SweepId;
+use crate::sched::ids::SweepId;
 
 /// Why a sweep file was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -18,13 +18,13 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tokio::sync::watch;
 use worker::join::{join, JoinOptions};
 
-use crate::ids::SweepId;
-use crate::results::{Detail, SweepData};
-use crate::server::{self, Options};
-use crate::service::now_ms;
-use crate::state::Coordinator;
-use crate::store::Store;
-use crate::table::JobState;
+use crate::rpc::server::{self, Options};
+use crate::rpc::service::now_ms;
+use crate::sched::ids::SweepId;
+use crate::sched::jobs::JobState;
+use crate::sched::runs::{Detail, SweepData};
+use crate::sched::scheduler::Coordinator;
+use crate::sched::store::Store;
 
 /// How to run a local sweep.
 #[derive(Debug, Clone)]

@@ -11,10 +11,10 @@ use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
 
-use crate::ids::SweepId;
-use crate::results::{self, Detail, SweepData};
-use crate::server::MAX_MESSAGE_BYTES;
-use crate::store::Store;
+use crate::rpc::server::MAX_MESSAGE_BYTES;
+use crate::sched::ids::SweepId;
+use crate::sched::runs::{self, Detail, SweepData};
+use crate::sched::store::Store;
 
 /// Where a client subcommand gets its answers.
 #[derive(Args, Debug, Clone)]
@@ -78,7 +78,7 @@ pub fn open_store(dir: &std::path::Path) -> anyhow::Result<Store> {
 /// A sweep's runs, from `--data` or over the `Results` RPC.
 pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
     if let Some(dir) = &conn.data {
-        return Ok(results::from_store(&open_store(dir)?, sweep, detail)?);
+        return Ok(runs::from_store(&open_store(dir)?, sweep, detail)?);
     }
     let req =
         pb::ResultsRequest { sweep_id: sweep.map(|s| s.0.clone()).unwrap_or_default(), full: detail == Detail::Full };
@@ -87,5 +87,5 @@ pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) ->
     while let Some(m) = stream.message().await? {
         msgs.push(m);
     }
-    Ok(results::from_pb(msgs)?)
+    Ok(runs::from_pb(msgs)?)
 }

@@ -20,8 +20,8 @@ use std::sync::Once;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::aggregate::Report;
-use crate::results::SweepData;
+use crate::analysis::aggregate::Report;
+use crate::sched::runs::SweepData;
 
 pub use figures::{representative, smooth, SMOOTHING};
 

@@ -13,19 +13,19 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
-use coordinator::aggregate::METRICS;
-use coordinator::client::{self, channel, client, read_token, Conn};
-use coordinator::ids::SweepId;
-use coordinator::local::{self, LocalOptions};
-use coordinator::plot;
-use coordinator::report::{self, Format};
-use coordinator::results::{Detail, SweepData};
-use coordinator::server::{self, Options};
-use coordinator::service::now_ms;
-use coordinator::state::Coordinator;
-use coordinator::stats::{self, Bootstrap};
-use coordinator::store::Store;
-use coordinator::view;
+use coordinator::analysis::aggregate::METRICS;
+use coordinator::analysis::stats::{self, Bootstrap};
+use coordinator::local_sweep::{self as local, LocalOptions};
+use coordinator::output::pareto::{self as report, Format};
+use coordinator::output::plot;
+use coordinator::output::status as view;
+use coordinator::rpc::client::{self, channel, client, read_token, Conn};
+use coordinator::rpc::server::{self, Options};
+use coordinator::rpc::service::now_ms;
+use coordinator::sched::ids::SweepId;
+use coordinator::sched::runs::{Detail, SweepData};
+use coordinator::sched::scheduler::Coordinator;
+use coordinator::sched::store::Store;
 use proto::v1 as pb;
 
 #[derive(Parser)]
@@ -346,8 +346,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     }
 }
 
-fn aggregate(data: &SweepData, boot: &BootArgs) -> coordinator::aggregate::Report {
-    coordinator::aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), boot.bootstrap())
+fn aggregate(data: &SweepData, boot: &BootArgs) -> coordinator::analysis::aggregate::Report {
+    coordinator::analysis::aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), boot.bootstrap())
 }
 
 async fn local_sweep(

@@ -5,10 +5,10 @@ use std::collections::HashMap;
 
 use proto::v1 as pb;
 
-use crate::ids::{JobId, SweepId};
-use crate::state::{CoordError, Snapshot};
-use crate::store::Store;
-use crate::table::JobState;
+use crate::sched::ids::{JobId, SweepId};
+use crate::sched::jobs::JobState;
+use crate::sched::scheduler::{CoordError, Snapshot};
+use crate::sched::store::Store;
 
 /// The snapshot on the wire.
 pub fn to_pb(s: &Snapshot) -> pb::StatusResponse {

@@ -2,10 +2,10 @@
 //! `export`'s one row per run. Column layouts are documented in the README
 //! and kept stable.
 
-use crate::aggregate::{Group, Report, RunState, METRICS};
-use crate::results::SweepData;
-use crate::state::CoordError;
-use crate::stats::Summary;
+use crate::analysis::aggregate::{Group, Report, RunState, METRICS};
+use crate::analysis::stats::Summary;
+use crate::sched::runs::SweepData;
+use crate::sched::scheduler::CoordError;
 
 /// Output formats of the queries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -172,7 +172,7 @@ pub fn pareto_table(r: &Report) -> String {
         for (name, d) in cols {
             out += &format!("{:<24} ", cell(g.metric(name), d));
         }
-        let p = |f: fn(&crate::aggregate::Improvement) -> f64| match &g.p_improve {
+        let p = |f: fn(&crate::analysis::aggregate::Improvement) -> f64| match &g.p_improve {
             Some(i) if i.baseline == g.w_j => "base".to_owned(),
             Some(i) => format!("{:.2}", f(i)),
             None => "-".to_owned(),

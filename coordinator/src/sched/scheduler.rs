@@ -17,11 +17,11 @@ use std::sync::Mutex;
 
 use worker::JobSpec;
 
-use crate::ids::{Attempt, JobId, SweepId, WorkerId};
-use crate::results::{self, Detail, SweepData};
-use crate::store::{JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
-use crate::sweep::{SweepError, SweepFile};
-use crate::table::{Completion, Job, JobState, JobTable, Millis, TableError};
+use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::sched::jobs::{Completion, Job, JobState, JobTable, Millis, TableError};
+use crate::sched::runs::{self, Detail, SweepData};
+use crate::sched::store::{JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
+use crate::sched::sweep_file::{SweepError, SweepFile};
 
 /// Why a request was refused.
 #[derive(Debug, thiserror::Error)]
@@ -391,9 +391,9 @@ impl Coordinator {
     /// A sweep's runs as stored, with their states from the live table.
     pub fn results(&self, sweep: Option<&SweepId>, detail: Detail) -> Result<SweepData, CoordError> {
         let sweeps = self.store.sweeps()?;
-        let chosen = results::pick(&sweeps, sweep)?;
+        let chosen = runs::pick(&sweeps, sweep)?;
         let jobs: Vec<Job> = self.lock().table.jobs().filter(|j| j.sweep == chosen.id).cloned().collect();
-        results::collect(&self.store, chosen, &jobs, detail)
+        runs::collect(&self.store, chosen, &jobs, detail)
     }
 
     /// Sweeps, jobs and live workers, optionally for one sweep.
@@ -451,5 +451,5 @@ fn sanitize(host: &str) -> String {
 }
 
 #[cfg(test)]
-#[path = "state_tests.rs"]
+#[path = "scheduler_tests.rs"]
 mod tests;

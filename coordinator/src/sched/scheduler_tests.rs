@@ -2,8 +2,8 @@
 //! protocol versions, cancellation, and result queries across a restart.
 
 use super::*;
-use crate::aggregate::RunState;
-use crate::store::JobResult;
+use crate::analysis::aggregate::RunState;
+use crate::sched::store::JobResult;
 
 const SWEEP: &str =
     "name = \"t\"\nw_j = [0.0, 0.01]\nseeds = 2\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n";
@@ -93,5 +93,5 @@ fn results_of_a_partial_sweep_survive_a_restart() {
     let states: Vec<RunState> = data.runs.iter().map(|r| r.run.state).collect();
     assert_eq!(states, [RunState::Succeeded, RunState::Pending, RunState::Pending, RunState::Pending]);
     assert_eq!(data.runs[0].run.metrics.unwrap().collision_rate, 0.75);
-    assert_eq!(crate::results::from_store(c.store(), Some(&sweep), Detail::Metrics).unwrap().runs.len(), 4);
+    assert_eq!(crate::sched::runs::from_store(c.store(), Some(&sweep), Detail::Metrics).unwrap().runs.len(), 4);
 }

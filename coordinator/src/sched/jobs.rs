@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
-use crate::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 
 /// Milliseconds since the Unix epoch.
 pub type Millis = u64;

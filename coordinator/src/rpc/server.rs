@@ -12,8 +12,8 @@ use tokio::net::TcpListener;
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Status};
 
-use crate::service::{now_ms, Service};
-use crate::state::Coordinator;
+use crate::rpc::service::{now_ms, Service};
+use crate::sched::scheduler::Coordinator;
 
 /// Largest gRPC message, either way: checkpoints are streamed in 1 MiB
 /// pieces and results are a few MiB, so 64 MiB bounds abuse with room.

@@ -10,8 +10,8 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use sim_core::RunMetrics;
 
-use crate::pareto::{self, Point};
-use crate::stats::{self, Bootstrap, Estimator, Summary};
+use crate::analysis::pareto::{self, Point};
+use crate::analysis::stats::{self, Bootstrap, Estimator, Summary};
 
 /// Version tag of the report's JSON layout.
 pub const SCHEMA: &str = "mergesweep.pareto/1";

@@ -1,0 +1,6 @@
+//! Pure statistics over runs: per-`w_j` summaries, fronts, attainment
+//! surfaces and hypervolumes. Depends on nothing else in the crate.
+
+pub mod aggregate;
+pub mod pareto;
+pub mod stats;

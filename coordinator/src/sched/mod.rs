@@ -1,0 +1,10 @@
+//! Jobs and their lifecycle: typed ids, the job state machine, sweep files,
+//! the sled store, and the scheduler that writes the table through to the
+//! store. Names no protobuf or tonic type.
+
+pub mod ids;
+pub mod jobs;
+pub mod runs;
+pub mod scheduler;
+pub mod store;
+pub mod sweep_file;
