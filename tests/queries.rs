@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
-use coordinator::output::pareto::{EXPORT_COLUMNS, PARETO_COLUMNS};
+use coordinator::output::pareto::{export_columns, PARETO_COLUMNS};
 use serde_json::Value;
 
 use super::{announced, export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
@@ -62,7 +62,7 @@ fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
     assert!(table.contains("attainment surfaces over 3 seed fronts"), "{table}");
 
     let export = ok(&["export", "--format", "csv", "--data", d]);
-    assert_eq!(export.lines().next().unwrap(), EXPORT_COLUMNS.join(","));
+    assert_eq!(export.lines().next().unwrap(), export_columns().join(","));
     assert_eq!(export.lines().count(), 1 + 9);
     assert_eq!(export.lines().filter(|l| l.contains(",pending,")).count(), 1);
 

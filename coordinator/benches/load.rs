@@ -13,9 +13,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use coordinator::rpc::server::{self, Options};
-use coordinator::rpc::service::now_ms;
-use coordinator::sched::scheduler::Coordinator;
+use coordinator::sched::jobs::now_ms;
 use coordinator::sched::store::Store;
+use coordinator::Scheduler;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
 use tokio::sync::Mutex;
@@ -65,8 +65,8 @@ async fn main() -> anyhow::Result<()> {
     let sweep = sweep_toml(workers * seconds as usize);
     let in_process = std::env::args().any(|a| a == "--in-process");
     let (url, server, jobs) = if in_process {
-        let state = Arc::new(Coordinator::open(Store::open(&dir)?, 15_000, now_ms())?);
-        let (_, jobs, _) = state.submit(&sweep)?;
+        let state = Arc::new(Scheduler::open(Store::open(&dir)?, 15_000, now_ms())?);
+        let jobs = state.submit(&sweep)?.jobs;
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let url = format!("http://{}", listener.local_addr()?);
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

@@ -1,5 +1,5 @@
 //! Synthetic stored sweeps for tests and benchmarks of the queries: a real
-//! store written through the real [`Coordinator`] (submit, register, lease,
+//! store written through the real [`Scheduler`] (submit, register, lease,
 //! complete), with metrics, training records and traces drawn from a
 //! seeded RNG so that no training is needed.
 
@@ -11,8 +11,10 @@ use sim_core::trace::{TracePoint, TraceRow};
 use sim_core::{Outcome, RunMetrics};
 use worker::EpisodeRecord;
 
+use crate::sched::error::CoordError;
 use crate::sched::ids::SweepId;
-use crate::sched::scheduler::{CoordError, Coordinator, LeaseReply};
+use crate::sched::requests::{LeaseRef, LeaseReply};
+use crate::sched::scheduler::Scheduler;
 use crate::sched::store::{JobResult, Store};
 
 /// What to store.
@@ -79,14 +81,16 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
         grid.join(", "),
         f.seeds
     );
-    let state = Coordinator::open(Store::open(dir)?, 60_000, 0)?;
-    let (id, jobs, _) = state.submit(&toml)?;
+    let state = Scheduler::open(Store::open(dir)?, 60_000, 0)?;
+    let submitted = state.submit(&toml)?;
+    let (id, jobs) = (submitted.sweep, submitted.jobs);
     let worker = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     for i in 0..jobs.saturating_sub(f.pending) {
         let LeaseReply::Job { job, spec, .. } = state.lease(&worker, 1)? else { break };
+        let by = LeaseRef { worker: worker.clone(), job: job.id.clone(), attempt: job.attempt };
         if i + f.diverged >= jobs.saturating_sub(f.pending) {
-            state.fail(&worker, &job.id, job.attempt, "diverged at step 500", true)?;
+            state.fail(&by, "diverged at step 500", true)?;
             continue;
         }
         let records: Vec<EpisodeRecord> = (0..f.records)
@@ -103,7 +107,7 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
             records,
             traces_json: serde_json::to_string(&traces).unwrap_or_default(),
         };
-        state.complete(&worker, &job.id, job.attempt, &result)?;
+        state.complete(&by, &result)?;
     }
     state.store().flush()?;
     Ok(id)

@@ -19,11 +19,11 @@ use tokio::sync::watch;
 use worker::join::{join, JoinOptions};
 
 use crate::rpc::server::{self, Options};
-use crate::rpc::service::now_ms;
 use crate::sched::ids::SweepId;
-use crate::sched::jobs::JobState;
+use crate::sched::jobs::{now_ms, Phase};
+use crate::sched::requests::LeaseRef;
 use crate::sched::runs::{Detail, SweepData};
-use crate::sched::scheduler::Coordinator;
+use crate::sched::scheduler::Scheduler;
 use crate::sched::store::Store;
 
 /// How to run a local sweep.
@@ -65,15 +65,16 @@ pub async fn run_local(
     std::fs::create_dir_all(&opts.data).with_context(|| format!("creating {}", opts.data.display()))?;
     let store_path = store_dir(&opts.data);
     let store = Store::open(&store_path).with_context(|| format!("opening {}", store_path.display()))?;
-    let state = Arc::new(Coordinator::open(store, opts.lease_ttl_ms, now_ms())?);
-    let (sweep, jobs, created) = state.submit(toml_text)?;
-    tracing::info!(%sweep, jobs, resumed = !created, "local sweep");
+    let state = Arc::new(Scheduler::open(store, opts.lease_ttl_ms, now_ms())?);
+    let submitted = state.submit(toml_text)?;
+    let sweep = submitted.sweep;
+    tracing::info!(%sweep, jobs = submitted.jobs, resumed = !submitted.created, "local sweep");
     // The sled lock makes this process the directory's only user, so any
     // lease still held is left from an interrupted run: requeue it now
     // rather than after its time to live.
-    for (job, ..) in state.snapshot(Some(&sweep), now_ms())?.jobs {
-        if let JobState::Leased { worker, attempt, .. } = &job.state {
-            state.release(worker, &job.id, *attempt)?;
+    for job in state.snapshot(Some(&sweep), now_ms())?.jobs {
+        if let (Phase::Leased, Some(worker)) = (job.phase, job.worker) {
+            state.release(&LeaseRef { worker, job: job.id, attempt: job.attempt })?;
         }
     }
 
@@ -118,7 +119,7 @@ pub async fn run_local(
     joined.context("worker task panicked")?.context("local workers")?;
     served.context("server task panicked")?.context("local coordinator")?;
     state.store().flush()?;
-    let complete = state.snapshot(Some(&sweep), now_ms())?.jobs.iter().all(|(j, ..)| j.state.is_final());
+    let complete = !state.snapshot(Some(&sweep), now_ms())?.any_open();
     let results = state.results(Some(&sweep), Detail::Full)?;
     Ok(LocalOutcome { sweep, complete, results })
 }
@@ -143,21 +144,21 @@ impl Bars {
         Self { multi, total, jobs: HashMap::new() }
     }
 
-    fn update(&mut self, state: &Coordinator, sweep: &SweepId) {
+    fn update(&mut self, state: &Scheduler, sweep: &SweepId) {
         let Ok(snap) = state.snapshot(Some(sweep), now_ms()) else { return };
         let (mut done, mut all, mut finished) = (0, 0, 0);
         let jobs = &mut self.jobs;
-        for (job, w_j, seed) in &snap.jobs {
-            let (step, total) = job.progress;
+        for job in &snap.jobs {
+            let (step, total) = (job.step, job.total);
             done += step.min(total);
             all += total;
-            finished += usize::from(job.state.is_final());
-            let leased = matches!(job.state, JobState::Leased { .. });
+            finished += usize::from(!job.phase.is_open());
+            let leased = job.phase == Phase::Leased;
             match (jobs.get(&job.id.0), leased) {
                 (Some(bar), true) => bar.set_position(step),
                 (None, true) => {
                     let bar = self.multi.add(ProgressBar::new(total).with_style(self.total.style()));
-                    bar.set_prefix(format!("w_j={w_j} seed={seed}"));
+                    bar.set_prefix(format!("w_j={} seed={}", job.w_j, job.seed));
                     bar.set_position(step);
                     jobs.insert(job.id.0.clone(), bar);
                 }

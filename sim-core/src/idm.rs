@@ -71,8 +71,9 @@ impl Idm {
         (v + self.dt * acc).max(0.0)
     }
 
-    /// The IDM acceleration of the continuous model (not the SUMO step): used
-    /// for equilibrium checks and for choosing insertion speeds.
+    /// The IDM acceleration of the continuous model (not the SUMO step).
+    /// Neither the step nor insertion uses it: it is here for equilibrium
+    /// checks, as in this module's tests.
     pub fn acceleration(&self, v: f64, v0: f64, headway: f64, leader: Option<Leader>) -> f64 {
         let interaction = leader.map_or(0.0, |l| {
             let s_star = self.s0 + (v * headway + v * (v - l.speed) / self.two_sqrt_ab).max(0.0);

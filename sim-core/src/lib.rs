@@ -33,7 +33,7 @@ pub mod traffic;
 
 pub use config::{ConfigError, EnvConfig};
 pub use env::{MergeEnv, StepResult};
-pub use metrics::{EpisodeAccumulator, EpisodeMetrics, MergeSide, RunAccumulator, RunMetrics};
+pub use metrics::{metric, EpisodeAccumulator, EpisodeMetrics, MergeSide, Metric, RunAccumulator, RunMetrics, METRICS};
 pub use observation::{Kinematics, Observation, Sensed, STATE_DIM};
 pub use reward::{Outcome, RewardParts};
 pub use trace::{TraceRow, TRACE_COLUMNS};

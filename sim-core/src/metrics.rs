@@ -182,6 +182,58 @@ impl RunAccumulator {
     }
 }
 
+/// One section 8 metric of a run: its name (as in JSON, CSV and on the
+/// command line), how people read it, its unit, and how to read it from
+/// [`RunMetrics`]. [`METRICS`] is the one list every output uses.
+#[derive(Debug, Clone, Copy)]
+pub struct Metric {
+    /// Field name in [`RunMetrics`] and in every output.
+    pub name: &'static str,
+    /// Words for axis labels.
+    pub label: &'static str,
+    /// Unit, empty for rates.
+    pub unit: &'static str,
+    /// Reads it from a run.
+    pub read: fn(&RunMetrics) -> f64,
+}
+
+impl Metric {
+    /// `label (unit)`, or the label alone when there is no unit.
+    pub fn axis_label(&self) -> String {
+        if self.unit.is_empty() {
+            self.label.to_owned()
+        } else {
+            format!("{} ({})", self.label, self.unit)
+        }
+    }
+}
+
+/// Every per-run metric, in [`RunMetrics`] field order (`episodes` is a
+/// count, not a metric, and is not listed).
+pub const METRICS: [Metric; 11] = [
+    Metric { name: "collision_rate", label: "collision rate", unit: "", read: |m| m.collision_rate },
+    Metric { name: "success_rate", label: "success rate", unit: "", read: |m| m.success_rate },
+    Metric { name: "stop_rate", label: "stop rate", unit: "", read: |m| m.stop_rate },
+    Metric { name: "timeout_rate", label: "timeout rate", unit: "", read: |m| m.timeout_rate },
+    Metric { name: "avg_jerk", label: "average |jerk|", unit: "m/s³", read: |m| m.avg_jerk },
+    Metric { name: "avg_accel", label: "average |a|", unit: "m/s²", read: |m| m.avg_accel },
+    Metric { name: "avg_velocity", label: "average speed", unit: "m/s", read: |m| m.avg_velocity },
+    Metric { name: "merge_ahead_rate", label: "merge-ahead rate", unit: "", read: |m| m.merge_ahead_rate },
+    Metric { name: "merge_behind_rate", label: "merge-behind rate", unit: "", read: |m| m.merge_behind_rate },
+    Metric {
+        name: "multi_order_change_rate",
+        label: "order changed more than once",
+        unit: "",
+        read: |m| m.multi_order_change_rate,
+    },
+    Metric { name: "avg_return", label: "average return", unit: "", read: |m| m.avg_return },
+];
+
+/// The metric called `name`.
+pub fn metric(name: &str) -> Option<&'static Metric> {
+    METRICS.iter().find(|m| m.name == name)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -226,5 +278,37 @@ mod tests {
         assert_eq!((m.collision_rate, m.success_rate, m.stop_rate, m.timeout_rate), (0.25, 0.5, 0.25, 0.0));
         assert_eq!((m.merge_ahead_rate, m.merge_behind_rate, m.multi_order_change_rate), (0.5, 0.25, 0.25));
         assert_eq!((m.avg_jerk, m.avg_accel, m.avg_velocity, m.avg_return), (3.0, 1.0, 25.0, 0.5));
+    }
+
+    #[test]
+    fn the_metric_table_lists_every_field_in_order_and_reads_it() {
+        // Distinct values, so a reader of the wrong field is caught.
+        let m = RunMetrics {
+            episodes: 7,
+            collision_rate: 1.0,
+            success_rate: 2.0,
+            stop_rate: 3.0,
+            timeout_rate: 4.0,
+            avg_jerk: 5.0,
+            avg_accel: 6.0,
+            avg_velocity: 7.0,
+            merge_ahead_rate: 8.0,
+            merge_behind_rate: 9.0,
+            multi_order_change_rate: 10.0,
+            avg_return: 11.0,
+        };
+        let json = serde_json::to_value(m).unwrap();
+        let fields: Vec<&str> =
+            json.as_object().unwrap().keys().map(String::as_str).filter(|k| *k != "episodes").collect();
+        let mut names: Vec<&str> = METRICS.iter().map(|m| m.name).collect();
+        names.sort_unstable();
+        assert_eq!(fields, names, "serde_json sorts keys; every field is in the table");
+        for (i, metric) in METRICS.iter().enumerate() {
+            assert_eq!((metric.read)(&m), (i + 1) as f64, "{}", metric.name);
+            assert_eq!(json[metric.name], (i + 1) as f64, "{} is the field of that name", metric.name);
+        }
+        assert_eq!(metric("avg_jerk").unwrap().axis_label(), "average |jerk| (m/s³)");
+        assert_eq!(metric("collision_rate").unwrap().axis_label(), "collision rate");
+        assert!(metric("episodes").is_none());
     }
 }

@@ -13,6 +13,10 @@
 //! - `LATEST`: the name of the newest complete checkpoint, replaced
 //!   atomically (write, fsync, rename) only after that checkpoint is whole,
 //!   so a crash mid-write leaves the previous one in force.
+//!
+//! This module is the one owner of that layout: `worker join` uploads with
+//! [`files_since`] and installs a downloaded checkpoint with [`install`],
+//! and the coordinator's store checks names with [`FileKind::of`].
 
 use std::collections::HashMap;
 use std::fs;
@@ -27,11 +31,84 @@ use sim_core::{MergeEnv, Observation, STATE_DIM};
 use crate::agent::Ddpg;
 use crate::config::JobSpec;
 use crate::mlp::Mlp;
+use crate::record::EpisodeRecord;
 use crate::replay::ReplayChunk;
-use crate::runner::EpisodeRecord;
 
 /// Format version of `state.json`; a different one is refused.
 pub const FORMAT: u32 = 1;
+
+/// The file naming the newest complete checkpoint.
+pub const LATEST: &str = "LATEST";
+/// The networks and optimizer moments, inside a `ckpt-<step>` directory.
+pub const NETS_FILE: &str = "nets.safetensors";
+/// Everything else, inside a `ckpt-<step>` directory.
+pub const STATE_FILE: &str = "state.json";
+/// The prefix of replay chunk files.
+const REPLAY_PREFIX: &str = "replay-";
+
+/// The directory of the checkpoint of `step`.
+pub fn ckpt_dir_name(step: u64) -> String {
+    format!("ckpt-{step:012}")
+}
+
+/// The file of the replay rows pushed at `start..end`.
+pub fn replay_file_name(start: u64, end: u64) -> String {
+    format!("{REPLAY_PREFIX}{start:012}-{end:012}.safetensors")
+}
+
+/// What a checkpoint file is, told from its name relative to the
+/// checkpoint directory. Only names this module writes are recognised, so
+/// a name with a path in it (`..`, `/`) is none of these.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FileKind {
+    /// `replay-<start>-<end>.safetensors`.
+    Replay {
+        /// First push index.
+        start: u64,
+        /// One past the last.
+        end: u64,
+    },
+    /// `ckpt-<step>/nets.safetensors`.
+    Nets {
+        /// Its step.
+        step: u64,
+    },
+    /// `ckpt-<step>/state.json`.
+    State {
+        /// Its step.
+        step: u64,
+    },
+}
+
+impl FileKind {
+    /// The kind of `name`, if it is a name this module writes.
+    pub fn of(name: &str) -> Option<Self> {
+        if let Some(range) = name.strip_prefix(REPLAY_PREFIX).and_then(|n| n.strip_suffix(".safetensors")) {
+            let (a, b) = range.split_once('-')?;
+            let (start, end) = (a.parse().ok()?, b.parse().ok()?);
+            return (replay_file_name(start, end) == name && start < end).then_some(Self::Replay { start, end });
+        }
+        let (dir, base) = name.split_once('/')?;
+        let step = dir.strip_prefix("ckpt-")?.parse().ok()?;
+        if ckpt_dir_name(step) != dir {
+            return None;
+        }
+        match base {
+            NETS_FILE => Some(Self::Nets { step }),
+            STATE_FILE => Some(Self::State { step }),
+            _ => None,
+        }
+    }
+
+    /// The name of a file of this kind.
+    pub fn name(self) -> String {
+        match self {
+            Self::Replay { start, end } => replay_file_name(start, end),
+            Self::Nets { step } => format!("{}/{NETS_FILE}", ckpt_dir_name(step)),
+            Self::State { step } => format!("{}/{STATE_FILE}", ckpt_dir_name(step)),
+        }
+    }
+}
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -130,7 +207,7 @@ pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), C
     let chunk = agent.replay.chunk_since(since);
     let end = agent.replay.pushed();
     if end > chunk.start {
-        let path = dir.join(format!("replay-{:012}-{:012}.safetensors", chunk.start, end));
+        let path = dir.join(replay_file_name(chunk.start, end));
         let map: candle_core::Result<HashMap<String, Tensor>> = [
             ("s", &chunk.s),
             ("u", &chunk.u),
@@ -144,10 +221,9 @@ pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), C
         save_tensors(&map.map_err(|e| corrupt(&path, e))?, &path)?;
     }
 
-    let name = format!("ckpt-{:012}", state.step);
-    let ckpt = dir.join(&name);
+    let ckpt = dir.join(ckpt_dir_name(state.step));
     fs::create_dir_all(&ckpt).map_err(io(&ckpt))?;
-    let nets = ckpt.join("nets.safetensors");
+    let nets = ckpt.join(NETS_FILE);
     let map: candle_core::Result<HashMap<String, Tensor>> = [
         ("actor", agent.actor.params()),
         ("critic", agent.critic.params()),
@@ -162,14 +238,87 @@ pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), C
     .map(|(k, v)| Ok((k.to_owned(), flat(v)?)))
     .collect();
     save_tensors(&map.map_err(|e| corrupt(&nets, e))?, &nets)?;
-    let state_path = ckpt.join("state.json");
+    let state_path = ckpt.join(STATE_FILE);
     let json = serde_json::to_vec(state).map_err(|e| corrupt(&state_path, e))?;
     write_synced(&state_path, &json)?;
+    point_latest(dir, state.step)
+}
 
-    let tmp = dir.join("LATEST.tmp");
-    write_synced(&tmp, name.as_bytes())?;
-    let latest = dir.join("LATEST");
+/// Points `LATEST` at the checkpoint of `step`, atomically: a reader sees
+/// the previous checkpoint or this one, never a torn name.
+fn point_latest(dir: &Path, step: u64) -> Result<(), CheckpointError> {
+    let tmp = dir.join(format!("{LATEST}.tmp"));
+    write_synced(&tmp, ckpt_dir_name(step).as_bytes())?;
+    let latest = dir.join(LATEST);
     fs::rename(&tmp, &latest).map_err(io(&latest))
+}
+
+/// The files of the checkpoint of `step` in `dir`, as `(name relative to
+/// dir, bytes)`: the replay chunks lying inside pushes `from..to`, in
+/// order, then the nets and the state. This is what a worker uploads.
+pub fn files_since(dir: &Path, step: u64, from: u64, to: u64) -> Result<Vec<(String, Vec<u8>)>, CheckpointError> {
+    let mut files = Vec::new();
+    for (path, start, end) in replay_chunks(dir)? {
+        if start >= from && end <= to {
+            let bytes = fs::read(&path).map_err(io(&path))?;
+            files.push((FileKind::Replay { start, end }.name(), bytes));
+        }
+    }
+    for kind in [FileKind::Nets { step }, FileKind::State { step }] {
+        let path = dir.join(kind.name());
+        files.push((kind.name(), fs::read(&path).map_err(io(&path))?));
+    }
+    Ok(files)
+}
+
+/// Why a set of file names is not one checkpoint.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum LayoutError {
+    /// A name this layout does not write, or of another step.
+    #[error("`{name}` is not a file of the checkpoint of step {step}")]
+    Foreign {
+        /// The name.
+        name: String,
+        /// The checkpoint's step.
+        step: u64,
+    },
+    /// The nets or the state is missing.
+    #[error("the checkpoint of step {0} lacks its {NETS_FILE} or {STATE_FILE}")]
+    Incomplete(u64),
+}
+
+/// Checks that `names` are one checkpoint of `step`: replay chunks, and
+/// the nets and state of that step. Any other name (one with a path in it
+/// included) is refused.
+pub fn check_files<'a>(step: u64, names: impl IntoIterator<Item = &'a str>) -> Result<(), LayoutError> {
+    let mut has = (false, false);
+    for name in names {
+        match FileKind::of(name) {
+            Some(FileKind::Replay { .. }) => {}
+            Some(FileKind::Nets { step: s }) if s == step => has.0 = true,
+            Some(FileKind::State { step: s }) if s == step => has.1 = true,
+            _ => return Err(LayoutError::Foreign { name: name.to_owned(), step }),
+        }
+    }
+    if has != (true, true) {
+        return Err(LayoutError::Incomplete(step));
+    }
+    Ok(())
+}
+
+/// Installs a checkpoint received as `(name, bytes)` files into `dir` and
+/// points `LATEST` at `step`, after every file is written and synced. Only
+/// names of this layout are accepted, so nothing is written outside `dir`.
+pub fn install(dir: &Path, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CheckpointError> {
+    check_files(step, files.iter().map(|(name, _)| name.as_str())).map_err(|e| corrupt(dir, e))?;
+    for (name, bytes) in files {
+        let path = dir.join(name);
+        if let Some(parent) = path.parent() {
+            fs::create_dir_all(parent).map_err(io(parent))?;
+        }
+        write_synced(&path, bytes)?;
+    }
+    point_latest(dir, step)
 }
 
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
@@ -180,13 +329,13 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 
 /// Loads the newest complete checkpoint in `dir`.
 pub fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
-    let latest = dir.join("LATEST");
+    let latest = dir.join(LATEST);
     if !latest.exists() {
         return Err(CheckpointError::Missing(dir.to_owned()));
     }
     let name = fs::read_to_string(&latest).map_err(io(&latest))?;
     let ckpt = dir.join(name.trim());
-    let state_path = ckpt.join("state.json");
+    let state_path = ckpt.join(STATE_FILE);
     let bytes = fs::read(&state_path).map_err(io(&state_path))?;
     let state: State = serde_json::from_slice(&bytes).map_err(|e| corrupt(&state_path, e))?;
     if state.format != FORMAT {
@@ -194,7 +343,7 @@ pub fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
     }
 
     let mut agent = Ddpg::new(state.spec.ddpg.clone(), &state.spec.env_config(), 0);
-    let nets_path = ckpt.join("nets.safetensors");
+    let nets_path = ckpt.join(NETS_FILE);
     let nets = candle_core::safetensors::load(&nets_path, &Device::Cpu).map_err(|e| corrupt(&nets_path, e))?;
     let net = |name: &str, like: &Mlp| -> Result<Mlp, CheckpointError> {
         Mlp::from_params(like.dims(), column(&nets, name, &nets_path)?)
@@ -255,15 +404,69 @@ fn replay_chunks(dir: &Path) -> Result<Vec<(PathBuf, u64, u64)>, CheckpointError
     for entry in fs::read_dir(dir).map_err(io(dir))? {
         let path = entry.map_err(io(dir))?.path();
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
-        let Some(range) = name.strip_prefix("replay-").and_then(|n| n.strip_suffix(".safetensors")) else {
+        if !name.starts_with(REPLAY_PREFIX) {
             continue;
-        };
-        let parsed = range.split_once('-').and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)));
-        let Some((start, end)) = parsed else {
+        }
+        let Some(FileKind::Replay { start, end }) = FileKind::of(name) else {
             return Err(corrupt(&path, "replay chunk name is not replay-<start>-<end>.safetensors"));
         };
         out.push((path, start, end));
     }
     out.sort_by_key(|&(_, start, _)| start);
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_names_of_this_layout_are_recognised() {
+        assert_eq!(
+            FileKind::of("replay-000000000000-000000000128.safetensors"),
+            Some(FileKind::Replay { start: 0, end: 128 })
+        );
+        assert_eq!(FileKind::of("ckpt-000000002000/nets.safetensors"), Some(FileKind::Nets { step: 2000 }));
+        assert_eq!(FileKind::of("ckpt-000000002000/state.json"), Some(FileKind::State { step: 2000 }));
+        for bad in [
+            "replay-0-1/../../../../x.safetensors",
+            "replay-0-1.safetensors",
+            "replay-000000000005-000000000005.safetensors",
+            "ckpt-2000/nets.safetensors",
+            "ckpt-000000002000/../nets.safetensors",
+            "/ckpt-000000002000/state.json",
+            "ckpt-000000002000/other.json",
+            "LATEST",
+            "",
+        ] {
+            assert_eq!(FileKind::of(bad), None, "{bad}");
+        }
+        for kind in [FileKind::Replay { start: 3, end: 9 }, FileKind::Nets { step: 7 }, FileKind::State { step: 7 }] {
+            assert_eq!(FileKind::of(&kind.name()), Some(kind));
+        }
+    }
+
+    #[test]
+    fn install_writes_the_files_points_latest_and_refuses_foreign_names() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("ckpt");
+        let files = vec![
+            (replay_file_name(0, 4), vec![1, 2]),
+            (FileKind::Nets { step: 40 }.name(), vec![3]),
+            (FileKind::State { step: 40 }.name(), b"{}".to_vec()),
+        ];
+        install(&dir, 40, &files).unwrap();
+        assert_eq!(fs::read_to_string(dir.join(LATEST)).unwrap(), "ckpt-000000000040");
+        assert_eq!(files_since(&dir, 40, 0, 4).unwrap(), files);
+        assert_eq!(files_since(&dir, 40, 4, 8).unwrap(), files[1..].to_vec(), "chunks outside the range are left out");
+
+        let escape = vec![("replay-0-1/../../../../x.safetensors".to_owned(), vec![0])];
+        assert!(matches!(install(&dir, 40, &escape), Err(CheckpointError::Corrupt { .. })));
+        let wrong_step =
+            vec![(FileKind::Nets { step: 41 }.name(), vec![3]), (FileKind::State { step: 41 }.name(), vec![])];
+        assert!(install(&dir, 40, &wrong_step).is_err());
+        assert!(install(&dir, 40, &files[..2]).is_err(), "a checkpoint without its state");
+        assert_eq!(fs::read_to_string(dir.join(LATEST)).unwrap(), "ckpt-000000000040", "refusals change nothing");
+        assert!(!tmp.path().join("x.safetensors").exists());
+    }
 }

@@ -24,11 +24,9 @@ use tokio::sync::{mpsc, watch};
 use tonic::transport::Channel;
 use tonic::{Code, Status};
 
+use crate::checkpoint;
 use crate::runner::{run_job_until, JobError, Progress};
 use crate::JobSpec;
-
-/// Largest gRPC message either way (results of long runs are a few MiB).
-const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
 /// How to join.
 #[derive(Debug, Clone)]
@@ -99,8 +97,8 @@ async fn connect(opts: &JoinOptions) -> anyhow::Result<Client> {
         .with_context(|| format!("bad coordinator URL `{}`", opts.url))?
         .connect_lazy();
     Ok(CoordinatorClient::with_interceptor(channel, token)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
 }
 
 /// Joins the coordinator until there is no more work (or, with `wait`,
@@ -321,7 +319,7 @@ async fn upload_loop(
     let mut sent_until = 0u64;
     let mut result = Ok(());
     while let Some((step, pushed)) = rx.recv().await {
-        let files = match checkpoint_files(&dir, step, sent_until, pushed) {
+        let files = match checkpoint::files_since(&dir, step, sent_until, pushed) {
             Ok(f) => f,
             Err(e) => {
                 tracing::error!(job = %job.job_id, "reading checkpoint {step}: {e:#}");
@@ -341,26 +339,6 @@ async fn upload_loop(
     result
 }
 
-fn checkpoint_files(dir: &Path, step: u64, from: u64, to: u64) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
-    let mut files = Vec::new();
-    let mut names: Vec<String> =
-        std::fs::read_dir(dir)?.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
-    names.sort();
-    for name in names {
-        let Some(range) = name.strip_prefix("replay-").and_then(|n| n.strip_suffix(".safetensors")) else { continue };
-        let Some((a, b)) = range.split_once('-') else { continue };
-        let (a, b): (u64, u64) = (a.parse()?, b.parse()?);
-        if a >= from && b <= to {
-            files.push((name.clone(), std::fs::read(dir.join(&name))?));
-        }
-    }
-    for base in ["nets.safetensors", "state.json"] {
-        let rel = format!("ckpt-{step:012}/{base}");
-        files.push((rel.clone(), std::fs::read(dir.join(&rel)).with_context(|| format!("reading {rel}"))?));
-    }
-    Ok(files)
-}
-
 async fn upload(mut client: Client, job: pb::JobRef, step: u64, files: Vec<(String, Vec<u8>)>) -> Result<(), Status> {
     let chunks = proto::checkpoint_chunks(job, step, &files);
     client.upload_checkpoint(tokio_stream::iter(chunks)).await.map(|_| ())
@@ -373,26 +351,16 @@ async fn download(client: &Client, job: &pb::JobRef, dir: &Path) -> anyhow::Resu
     })
     .await
     .context("downloading the checkpoint")?;
-    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
-    let mut step = 0;
+    let mut chunks = proto::ChunkAssembler::new(proto::MAX_CHECKPOINT_BYTES);
     while let Some(chunk) = stream.message().await? {
-        step = chunk.step;
-        match files.last_mut() {
-            Some((name, data)) if *name == chunk.file => data.extend_from_slice(&chunk.data),
-            _ => files.push((chunk.file, chunk.data.to_vec())),
-        }
+        chunks.push(chunk)?;
     }
-    for (name, data) in files {
-        if name.contains("..") || name.starts_with('/') {
-            anyhow::bail!("coordinator sent a bad checkpoint file name `{name}`");
-        }
-        let path = dir.join(&name);
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent)?;
-        }
-        std::fs::write(&path, data).with_context(|| format!("writing {}", path.display()))?;
-    }
-    std::fs::write(dir.join("LATEST"), format!("ckpt-{step:012}"))?;
+    let ckpt = chunks.finish()?;
+    let (dir, step) = (dir.to_owned(), ckpt.step);
+    tokio::task::spawn_blocking(move || checkpoint::install(&dir, step, &ckpt.files))
+        .await
+        .context("checkpoint install panicked")?
+        .context("installing the coordinator's checkpoint")?;
     tracing::info!(job = %job.job_id, step, "resuming from the coordinator's checkpoint");
     Ok(())
 }

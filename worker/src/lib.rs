@@ -7,18 +7,22 @@
 //! - [`replay`]: the replay memory in flat columns.
 //! - [`agent`]: DDPG itself.
 //! - [`runner`]: one `(w_j, seed)` job, train then test.
-//! - [`checkpoint`]: exact, incremental checkpoints on disk.
+//! - [`record`]: training records and test traces.
+//! - [`checkpoint`]: exact, incremental checkpoints on disk, and their layout.
 //! - [`output`]: the files a local job writes.
+//! - [`join`]: the gRPC client that leases and runs jobs.
 
 pub mod adam;
 pub mod agent;
 pub mod checkpoint;
 pub mod config;
+pub mod join;
 pub mod mlp;
 pub mod output;
+pub mod record;
 pub mod replay;
 pub mod runner;
 
 pub use config::{DdpgConfig, JobSpec, SpecError};
-pub use runner::{run_job, run_job_until, EpisodeRecord, JobError, JobOutput, Progress};
-pub mod join;
+pub use record::{EpisodeRecord, Traces};
+pub use runner::{run_job, run_job_until, JobError, JobOutput, Progress};

@@ -75,11 +75,7 @@ struct TrainArgs {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(log_filter())
-        .init();
+    proto::cli::init_logging("info");
     let cli = Cli::parse();
     match cli.command {
         Command::Join(args) => match join(args) {
@@ -111,15 +107,7 @@ fn join(args: JoinArgs) -> anyhow::Result<()> {
     if args.jobs == 0 {
         anyhow::bail!("--jobs must be at least 1");
     }
-    let token = match &args.token_file {
-        Some(p) => Some(
-            std::fs::read_to_string(p)
-                .with_context(|| format!("reading token file {}", p.display()))?
-                .trim()
-                .to_owned(),
-        ),
-        None => None,
-    };
+    let token = args.token_file.as_deref().map(proto::auth::read_token_file).transpose()?;
     let tls_ca = match &args.tls_ca {
         Some(p) => Some(std::fs::read(p).with_context(|| format!("reading --tls-ca {}", p.display()))?),
         None => None,
@@ -197,28 +185,11 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(m)?);
     } else {
         println!("w_j {} seed {}: {} test episodes", spec.w_j, spec.seed, m.episodes);
-        for (name, v) in [
-            ("collision_rate", m.collision_rate),
-            ("success_rate", m.success_rate),
-            ("stop_rate", m.stop_rate),
-            ("timeout_rate", m.timeout_rate),
-            ("avg_jerk", m.avg_jerk),
-            ("avg_accel", m.avg_accel),
-            ("avg_velocity", m.avg_velocity),
-            ("merge_ahead_rate", m.merge_ahead_rate),
-            ("merge_behind_rate", m.merge_behind_rate),
-            ("multi_order_change_rate", m.multi_order_change_rate),
-        ] {
-            println!("  {name:<24} {v:.4}");
+        // The return is the training signal, not a test metric: it is in
+        // the JSON, not in this table.
+        for metric in sim_core::METRICS.iter().filter(|m| m.name != "avg_return") {
+            println!("  {:<24} {:.4}", metric.name, (metric.read)(m));
         }
     }
     Ok(())
-}
-
-/// `RUST_LOG` if set and non-empty, else `info`.
-fn log_filter() -> tracing_subscriber::EnvFilter {
-    match std::env::var("RUST_LOG") {
-        Ok(s) if !s.trim().is_empty() => tracing_subscriber::EnvFilter::new(s),
-        _ => tracing_subscriber::EnvFilter::new("info"),
-    }
 }

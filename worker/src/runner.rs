@@ -14,12 +14,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use candle_core::Device;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 use sim_core::{EpisodeMetrics, MergeEnv, MergeSide, Observation, Outcome, RunAccumulator, RunMetrics, TraceRow};
 
 use crate::agent::{AgentError, Ddpg};
 use crate::checkpoint::{self, CheckpointError, State};
 use crate::config::{JobSpec, SpecError};
+use crate::record::{EpisodeRecord, Traces};
 use crate::replay::Transition;
 
 /// How often progress is reported, in control steps.
@@ -59,19 +59,6 @@ pub enum JobError {
         /// What differs.
         reason: String,
     },
-}
-
-/// One training episode: the study's training curve.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    /// Training step at which it ended.
-    pub end_step: u64,
-    /// Undiscounted return.
-    pub episode_return: f64,
-    /// Control steps.
-    pub length: u32,
-    /// How it ended.
-    pub outcome: Outcome,
 }
 
 /// What a job reports as it runs.
@@ -117,9 +104,6 @@ pub struct JobOutput {
     /// (the first of each, where one happened).
     pub traces: Traces,
 }
-
-/// Named per-step traces of representative episodes.
-pub type Traces = Vec<(String, Vec<TraceRow>)>;
 
 /// Seeds of the job's RNGs, derived from the job seed.
 struct Seeds {

@@ -6,33 +6,26 @@
 //! `coordinator pareto --format json` (documented in the README).
 
 use std::collections::BTreeMap;
+use std::sync::LazyLock;
 
 use serde::{Deserialize, Serialize};
-use sim_core::RunMetrics;
+use sim_core::{Metric, RunMetrics};
 
-use crate::analysis::pareto::{self, Point};
-use crate::analysis::stats::{self, Bootstrap, Estimator, Summary};
+use super::pareto::{self, Point};
+use super::stats::{self, Bootstrap, Estimator, Summary};
 
 /// Version tag of the report's JSON layout.
 pub const SCHEMA: &str = "mergesweep.pareto/1";
 
-/// Reads one metric of a run.
-pub type Read = fn(&RunMetrics) -> f64;
+/// The two objectives of the front: collision rate (x) and average jerk (y).
+pub const OBJECTIVES: [&str; 2] = ["collision_rate", "avg_jerk"];
 
-/// The metrics aggregated, with how to read each from a run.
-pub const METRICS: [(&str, Read); 11] = [
-    ("collision_rate", |m| m.collision_rate),
-    ("avg_jerk", |m| m.avg_jerk),
-    ("success_rate", |m| m.success_rate),
-    ("stop_rate", |m| m.stop_rate),
-    ("timeout_rate", |m| m.timeout_rate),
-    ("avg_accel", |m| m.avg_accel),
-    ("avg_velocity", |m| m.avg_velocity),
-    ("merge_ahead_rate", |m| m.merge_ahead_rate),
-    ("merge_behind_rate", |m| m.merge_behind_rate),
-    ("multi_order_change_rate", |m| m.multi_order_change_rate),
-    ("avg_return", |m| m.avg_return),
-];
+/// The metrics aggregated, in report order: the [`OBJECTIVES`], then the
+/// rest of [`sim_core::METRICS`] in its order.
+pub static METRICS: LazyLock<Vec<&'static Metric>> = LazyLock::new(|| {
+    let objectives = OBJECTIVES.iter().filter_map(|name| sim_core::metric(name));
+    objectives.chain(sim_core::METRICS.iter().filter(|m| !OBJECTIVES.contains(&m.name))).collect()
+});
 
 /// The hypervolume reference point: the worst collision rate (1) and the
 /// largest mean |jerk| an action sequence can reach, `(a_max - a_min) / dt
@@ -43,7 +36,8 @@ pub const REFERENCE: Point = Point { x: 1.0, y: 71.0 };
 /// index in the grid.
 const HYPERVOLUME_STREAM: u64 = 1 << 32;
 
-/// Where a run stands.
+/// Where a run stands. Its names ([`RunState::as_str`]) are those of the
+/// JSON outputs, the `Results` RPC and the CSV.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RunState {
@@ -55,6 +49,33 @@ pub enum RunState {
     Failed,
     /// Queued or running.
     Pending,
+}
+
+/// A name that is no [`RunState`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown run state `{0}`")]
+pub struct UnknownRunState(pub String);
+
+impl RunState {
+    /// Every state.
+    pub const ALL: [RunState; 4] = [RunState::Succeeded, RunState::Diverged, RunState::Failed, RunState::Pending];
+
+    /// Its name, as serde writes it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunState::Succeeded => "succeeded",
+            RunState::Diverged => "diverged",
+            RunState::Failed => "failed",
+            RunState::Pending => "pending",
+        }
+    }
+}
+
+impl std::str::FromStr for RunState {
+    type Err = UnknownRunState;
+    fn from_str(s: &str) -> Result<Self, UnknownRunState> {
+        RunState::ALL.into_iter().find(|r| r.as_str() == s).ok_or_else(|| UnknownRunState(s.to_owned()))
+    }
 }
 
 /// One `(w_j, seed)` run.
@@ -87,7 +108,7 @@ pub struct Group {
     pub pending: usize,
     /// Whether the IQM point is on the front of the IQM points.
     pub on_front: bool,
-    /// Per metric of [`METRICS`], over the succeeded seeds; empty when none
+    /// Per metric of [`struct@METRICS`], over the succeeded seeds; empty when none
     /// has succeeded.
     pub metrics: BTreeMap<String, Summary>,
     /// Mann–Whitney `P(X < Y) + ½ P(X = Y)` of collision rate and average
@@ -179,97 +200,19 @@ fn metric(runs: &[&Run], read: fn(&RunMetrics) -> f64) -> Vec<f64> {
     runs.iter().filter_map(|r| r.metrics.as_ref()).map(read).collect()
 }
 
+fn succeeded(r: &&Run) -> bool {
+    r.state == RunState::Succeeded && r.metrics.is_some()
+}
+
 /// Aggregates `runs`; `grid` gives the weights' order.
 pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Bootstrap) -> Report {
-    let done = |r: &&Run| r.state == RunState::Succeeded && r.metrics.is_some();
-    let members: Vec<Vec<&Run>> = grid.iter().map(|&w| runs.iter().filter(|r| r.w_j == w).collect()).collect();
-    // Each weight's bootstrap has its own RNG stream, so spreading weights
-    // over threads leaves every interval unchanged.
-    let summaries = par_map(&members, |i, all| {
-        let ok: Vec<&Run> = all.iter().copied().filter(done).collect();
-        let samples: Vec<Vec<f64>> = METRICS.iter().map(|(_, read)| metric(&ok, *read)).collect();
-        summarise(&boot, i as u64, &samples)
-    });
-    let mut groups: Vec<Group> = grid
-        .iter()
-        .zip(&members)
-        .zip(summaries)
-        .map(|((&w_j, all), summary)| {
-            let count = |s| all.iter().filter(|r| r.state == s).count();
-            let metrics =
-                summary.map(|s| METRICS.iter().map(|(n, _)| n.to_string()).zip(s).collect()).unwrap_or_default();
-            Group {
-                w_j,
-                seeds: all.len(),
-                succeeded: all.iter().copied().filter(done).count(),
-                diverged: count(RunState::Diverged),
-                failed: count(RunState::Failed),
-                pending: count(RunState::Pending),
-                on_front: false,
-                metrics,
-                p_improve: None,
-            }
-        })
-        .collect();
-
-    let by_w = |w: f64, read: fn(&RunMetrics) -> f64| -> Vec<f64> {
-        metric(&runs.iter().filter(|r| r.w_j == w).filter(done).collect::<Vec<_>>(), read)
-    };
-    if let Some(&base) = grid.first() {
-        let (bc, bj) = (by_w(base, METRICS[0].1), by_w(base, METRICS[1].1));
-        for g in &mut groups {
-            let c = stats::prob_less(&by_w(g.w_j, METRICS[0].1), &bc);
-            let j = stats::prob_less(&by_w(g.w_j, METRICS[1].1), &bj);
-            if let (Some(collision_rate), Some(avg_jerk)) = (c, j) {
-                g.p_improve = Some(Improvement { baseline: base, collision_rate, avg_jerk });
-            }
-        }
-    }
-
-    let iqm_point =
-        |g: &Group| Some(FrontPoint { w_j: g.w_j, x: g.metric("collision_rate")?.iqm, y: g.metric("avg_jerk")?.iqm });
-    let iqm_points: Vec<FrontPoint> = groups.iter().filter_map(iqm_point).collect();
-    let flags = pareto::nondominated(&iqm_points.iter().map(|p| Point { x: p.x, y: p.y }).collect::<Vec<_>>());
-    for (p, on) in iqm_points.iter().zip(&flags) {
-        if let Some(g) = groups.iter_mut().find(|g| g.w_j == p.w_j) {
-            g.on_front = *on;
-        }
-    }
-    let iqm_front = tagged_front(&iqm_points);
-
-    let mut seeds: Vec<u64> = runs.iter().filter(done).map(|r| r.seed).collect();
-    seeds.sort_unstable();
-    seeds.dedup();
-    let seed_fronts: Vec<SeedFront> = seeds
-        .iter()
-        .map(|&seed| {
-            let points: Vec<FrontPoint> = runs
-                .iter()
-                .filter(|r| r.seed == seed)
-                .filter(done)
-                .filter_map(|r| {
-                    r.metrics.as_ref().map(|m| FrontPoint { w_j: r.w_j, x: m.collision_rate, y: m.avg_jerk })
-                })
-                .collect();
-            let front = tagged_front(&points);
-            let plain: Vec<Point> = front.iter().map(|p| Point { x: p.x, y: p.y }).collect();
-            SeedFront { seed, runs: points.len(), hypervolume: pareto::hypervolume(&plain, REFERENCE), front }
-        })
-        .collect();
-
-    let fronts: Vec<Vec<Point>> =
-        seed_fronts.iter().map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }).collect()).collect();
-    let attainment = [("best", 0.0), ("q25", 0.25), ("median", 0.5), ("q75", 0.75), ("worst", 1.0)]
-        .iter()
-        .filter(|_| !fronts.is_empty())
-        .map(|&(name, p)| {
-            let k = pareto::level(p, fronts.len());
-            Surface { name: name.into(), k, points: pareto::attainment(&fronts, k) }
-        })
-        .collect();
+    let mut groups = groups(grid, runs, &boot);
+    improvements(&mut groups, grid, runs);
+    let iqm_front = mark_front(&mut groups);
+    let seed_fronts = seed_fronts(runs);
+    let attainment = attainment(&seed_fronts);
     let hv: Vec<f64> = seed_fronts.iter().map(|s| s.hypervolume).collect();
     let hypervolume = summarise(&boot, HYPERVOLUME_STREAM, &[hv]).and_then(|mut v| v.pop());
-
     Report {
         schema: SCHEMA.into(),
         sweep_id: sweep_id.into(),
@@ -283,6 +226,108 @@ pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Boot
         attainment,
         hypervolume,
     }
+}
+
+/// One group per weight: counts and the summary of every metric.
+fn groups(grid: &[f64], runs: &[Run], boot: &Bootstrap) -> Vec<Group> {
+    let members: Vec<Vec<&Run>> = grid.iter().map(|&w| runs.iter().filter(|r| r.w_j == w).collect()).collect();
+    // Each weight's bootstrap has its own RNG stream, so spreading weights
+    // over threads leaves every interval unchanged.
+    let summaries = par_map(&members, |i, all| {
+        let ok: Vec<&Run> = all.iter().copied().filter(succeeded).collect();
+        let samples: Vec<Vec<f64>> = METRICS.iter().map(|m| metric(&ok, m.read)).collect();
+        summarise(boot, i as u64, &samples)
+    });
+    grid.iter()
+        .zip(&members)
+        .zip(summaries)
+        .map(|((&w_j, all), summary)| {
+            let count = |s| all.iter().filter(|r| r.state == s).count();
+            let metrics =
+                summary.map(|s| METRICS.iter().map(|m| m.name.to_string()).zip(s).collect()).unwrap_or_default();
+            Group {
+                w_j,
+                seeds: all.len(),
+                succeeded: all.iter().copied().filter(succeeded).count(),
+                diverged: count(RunState::Diverged),
+                failed: count(RunState::Failed),
+                pending: count(RunState::Pending),
+                on_front: false,
+                metrics,
+                p_improve: None,
+            }
+        })
+        .collect()
+}
+
+/// Each group's probabilities of improving on the grid's first weight.
+fn improvements(groups: &mut [Group], grid: &[f64], runs: &[Run]) {
+    let Some(&base) = grid.first() else { return };
+    let (collisions, jerk) = (METRICS[0].read, METRICS[1].read);
+    let by_w = |w: f64, read: fn(&RunMetrics) -> f64| -> Vec<f64> {
+        metric(&runs.iter().filter(|r| r.w_j == w).filter(succeeded).collect::<Vec<_>>(), read)
+    };
+    let (bc, bj) = (by_w(base, collisions), by_w(base, jerk));
+    for g in groups {
+        let c = stats::prob_less(&by_w(g.w_j, collisions), &bc);
+        let j = stats::prob_less(&by_w(g.w_j, jerk), &bj);
+        if let (Some(collision_rate), Some(avg_jerk)) = (c, j) {
+            g.p_improve = Some(Improvement { baseline: base, collision_rate, avg_jerk });
+        }
+    }
+}
+
+/// Marks the groups whose IQM point is on the front of the IQM points, and
+/// returns that front.
+fn mark_front(groups: &mut [Group]) -> Vec<FrontPoint> {
+    let iqm_point =
+        |g: &Group| Some(FrontPoint { w_j: g.w_j, x: g.metric(OBJECTIVES[0])?.iqm, y: g.metric(OBJECTIVES[1])?.iqm });
+    let iqm_points: Vec<FrontPoint> = groups.iter().filter_map(iqm_point).collect();
+    let flags = pareto::nondominated(&iqm_points.iter().map(|p| Point { x: p.x, y: p.y }).collect::<Vec<_>>());
+    for (p, on) in iqm_points.iter().zip(&flags) {
+        if let Some(g) = groups.iter_mut().find(|g| g.w_j == p.w_j) {
+            g.on_front = *on;
+        }
+    }
+    tagged_front(&iqm_points)
+}
+
+/// Every seed's front over its finished weights, in ascending seed order.
+fn seed_fronts(runs: &[Run]) -> Vec<SeedFront> {
+    let mut seeds: Vec<u64> = runs.iter().filter(succeeded).map(|r| r.seed).collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    seeds
+        .iter()
+        .map(|&seed| {
+            let points: Vec<FrontPoint> = runs
+                .iter()
+                .filter(|r| r.seed == seed)
+                .filter(succeeded)
+                .filter_map(|r| {
+                    r.metrics.as_ref().map(|m| FrontPoint { w_j: r.w_j, x: m.collision_rate, y: m.avg_jerk })
+                })
+                .collect();
+            let front = tagged_front(&points);
+            let plain: Vec<Point> = front.iter().map(|p| Point { x: p.x, y: p.y }).collect();
+            SeedFront { seed, runs: points.len(), hypervolume: pareto::hypervolume(&plain, REFERENCE), front }
+        })
+        .collect()
+}
+
+/// The best, quartile, median and worst attainment surfaces of the seeds'
+/// fronts (none without a front).
+fn attainment(seed_fronts: &[SeedFront]) -> Vec<Surface> {
+    let fronts: Vec<Vec<Point>> =
+        seed_fronts.iter().map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }).collect()).collect();
+    [("best", 0.0), ("q25", 0.25), ("median", 0.5), ("q75", 0.75), ("worst", 1.0)]
+        .iter()
+        .filter(|_| !fronts.is_empty())
+        .map(|&(name, p)| {
+            let k = pareto::level(p, fronts.len());
+            Surface { name: name.into(), k, points: pareto::attainment(&fronts, k) }
+        })
+        .collect()
 }
 
 /// `f` over `items` on up to as many threads as there are cores, in order.

@@ -1,14 +1,24 @@
-//! The query outputs: the `pareto` report as a table, CSV or JSON, and
-//! `export`'s one row per run. Column layouts are documented in the README
-//! and kept stable.
+//! The query outputs: the `pareto` report ([`Report`]) as a table, CSV or
+//! JSON, and `export`'s one row per run. Column layouts are documented in
+//! the README and kept stable.
 
-use crate::analysis::aggregate::{Group, Report, RunState, METRICS};
+use crate::analysis::aggregate::{Group, Improvement, Report, RunState, METRICS};
 use crate::analysis::stats::Summary;
 use crate::sched::runs::SweepData;
-use crate::sched::scheduler::CoordError;
+
+/// Why an output could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// The format does not apply to this output.
+    #[error("invalid `format`: {0}")]
+    Format(&'static str),
+    /// CSV writing failed.
+    #[error("invalid `csv`: {0}")]
+    Csv(String),
+}
 
 /// Output formats of the queries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     /// Aligned text for people.
     Table,
@@ -24,36 +34,24 @@ pub const PARETO_COLUMNS: [&str; 21] = [
     "max", "on_front", "diverged", "failed", "pending", "surface", "x", "y",
 ];
 
-/// Columns of `export --format csv`.
-pub const EXPORT_COLUMNS: [&str; 17] = [
-    "sweep_id",
-    "job_id",
-    "w_j",
-    "seed",
-    "state",
-    "episodes",
-    "collision_rate",
-    "success_rate",
-    "stop_rate",
-    "timeout_rate",
-    "avg_jerk",
-    "avg_accel",
-    "avg_velocity",
-    "merge_ahead_rate",
-    "merge_behind_rate",
-    "multi_order_change_rate",
-    "avg_return",
-];
+/// The leading columns of `export --format csv`; one column per metric of
+/// [`sim_core::METRICS`] follows, in that order ([`export_columns`]).
+const EXPORT_KEYS: [&str; 6] = ["sweep_id", "job_id", "w_j", "seed", "state", "episodes"];
 
-fn csv_text(header: &[&str], rows: Vec<Vec<String>>) -> Result<String, CoordError> {
+/// Columns of `export --format csv`.
+pub fn export_columns() -> Vec<&'static str> {
+    EXPORT_KEYS.iter().copied().chain(sim_core::METRICS.iter().map(|m| m.name)).collect()
+}
+
+fn csv_text(header: &[&str], rows: Vec<Vec<String>>) -> Result<String, OutputError> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    let bad = |e: csv::Error| CoordError::Invalid { field: "csv".into(), reason: e.to_string() };
+    let bad = |e: csv::Error| OutputError::Csv(e.to_string());
     w.write_record(header).map_err(bad)?;
     for r in rows {
         w.write_record(&r).map_err(bad)?;
     }
-    let bytes = w.into_inner().map_err(|e| CoordError::Invalid { field: "csv".into(), reason: e.to_string() })?;
-    String::from_utf8(bytes).map_err(|e| CoordError::Invalid { field: "csv".into(), reason: e.to_string() })
+    let bytes = w.into_inner().map_err(|e| OutputError::Csv(e.to_string()))?;
+    String::from_utf8(bytes).map_err(|e| OutputError::Csv(e.to_string()))
 }
 
 fn opt(v: Option<f64>) -> String {
@@ -61,14 +59,14 @@ fn opt(v: Option<f64>) -> String {
 }
 
 /// The report in `format`.
-pub fn pareto(r: &Report, format: Format) -> Result<String, CoordError> {
+pub fn pareto(r: &Report, format: Format) -> Result<String, OutputError> {
     match format {
         Format::Json => Ok(serde_json::to_string_pretty(r).unwrap_or_default() + "\n"),
         Format::Table => Ok(pareto_table(r)),
         Format::Csv => {
             let mut rows = Vec::new();
             for g in &r.groups {
-                for (name, _) in METRICS {
+                for name in METRICS.iter().map(|m| m.name) {
                     let s = g.metric(name);
                     let f = |get: fn(&Summary) -> f64| s.map(|s| get(s).to_string()).unwrap_or_default();
                     rows.push(vec![
@@ -172,7 +170,7 @@ pub fn pareto_table(r: &Report) -> String {
         for (name, d) in cols {
             out += &format!("{:<24} ", cell(g.metric(name), d));
         }
-        let p = |f: fn(&crate::analysis::aggregate::Improvement) -> f64| match &g.p_improve {
+        let p = |f: fn(&Improvement) -> f64| match &g.p_improve {
             Some(i) if i.baseline == g.w_j => "base".to_owned(),
             Some(i) => format!("{:.2}", f(i)),
             None => "-".to_owned(),
@@ -205,9 +203,8 @@ pub fn pareto_table(r: &Report) -> String {
 
 /// Every run's metrics, one row per `(w_j, seed)`, unfinished runs
 /// included with empty metrics.
-pub fn export(data: &SweepData, format: Format) -> Result<String, CoordError> {
-    let state =
-        |s: RunState| serde_json::to_value(s).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
+    let state = |s: RunState| s.as_str().to_owned();
     match format {
         Format::Json => Ok(serde_json::Value::Array(
             data.runs
@@ -220,9 +217,7 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, CoordError> {
         )
         .to_string()
             + "\n"),
-        Format::Table => {
-            Err(CoordError::Invalid { field: "format".into(), reason: "export writes csv or json, not a table".into() })
-        }
+        Format::Table => Err(OutputError::Format("export writes csv or json, not a table")),
         Format::Csv => {
             let rows = data
                 .runs
@@ -233,17 +228,14 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, CoordError> {
                     match &r.run.metrics {
                         Some(m) => {
                             row.push(m.episodes.to_string());
-                            for name in &EXPORT_COLUMNS[6..] {
-                                let read = METRICS.iter().find(|(n, _)| n == name).map(|(_, f)| *f);
-                                row.push(read.map(|f| f(m).to_string()).unwrap_or_default());
-                            }
+                            row.extend(sim_core::METRICS.iter().map(|metric| (metric.read)(m).to_string()));
                         }
-                        None => row.resize(EXPORT_COLUMNS.len(), String::new()),
+                        None => row.resize(EXPORT_KEYS.len() + sim_core::METRICS.len(), String::new()),
                     }
                     row
                 })
                 .collect();
-            csv_text(&EXPORT_COLUMNS, rows)
+            csv_text(&export_columns(), rows)
         }
     }
 }

@@ -1,91 +1,143 @@
-//! Client side of the user subcommands: connecting to a coordinator (with
-//! its bearer token and TLS), or reading a stopped one's data directory,
-//! and fetching a sweep's runs either way.
+//! The client side of the user subcommands: connecting to a coordinator
+//! (bearer token and TLS), and fetching a status snapshot or a sweep's runs
+//! over gRPC, converted to the same domain types a store read gives.
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context};
-use clap::Args;
-use proto::auth::BearerToken;
+use proto::auth::{BearerToken, InvalidToken, TokenFileError};
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
 
-use crate::rpc::server::MAX_MESSAGE_BYTES;
+use super::convert;
+use crate::sched::error::CoordError;
 use crate::sched::ids::SweepId;
-use crate::sched::runs::{self, Detail, SweepData};
-use crate::sched::store::Store;
+use crate::sched::requests::Submitted;
+use crate::sched::runs::{Detail, SweepData};
+use crate::sched::snapshot::Snapshot;
 
-/// Where a client subcommand gets its answers.
-#[derive(Args, Debug, Clone)]
-pub struct Conn {
-    /// Coordinator URL.
-    #[arg(long, env = "COORDINATOR_URL", default_value = "http://127.0.0.1:50051")]
-    pub coordinator: String,
-    /// File holding the bearer token.
-    #[arg(long)]
+/// Where a coordinator is and how to reach it.
+#[derive(Debug, Clone)]
+pub struct Endpoint {
+    /// Its URL, `http://` or `https://`.
+    pub url: String,
+    /// File holding the bearer token, if it wants one.
     pub token_file: Option<PathBuf>,
-    /// Read a stopped coordinator's data directory instead of connecting.
-    #[arg(long)]
-    pub data: Option<PathBuf>,
-    /// PEM CA certificate to trust for an https:// coordinator.
-    #[arg(long)]
+    /// PEM CA certificate to trust for an `https://` coordinator.
     pub tls_ca: Option<PathBuf>,
 }
 
-/// Reads a bearer token file (trimmed; an empty file is an error).
-pub fn read_token(path: &Option<PathBuf>) -> anyhow::Result<Option<String>> {
-    let Some(p) = path else { return Ok(None) };
-    let t = std::fs::read_to_string(p).with_context(|| format!("reading token file {}", p.display()))?;
-    let t = t.trim().to_owned();
-    if t.is_empty() {
-        bail!("token file {} is empty", p.display());
-    }
-    Ok(Some(t))
+/// Why a client request failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The token file was refused.
+    #[error(transparent)]
+    TokenFile(#[from] TokenFileError),
+    /// The token cannot be sent.
+    #[error("reading --token-file")]
+    Token(#[source] InvalidToken),
+    /// The URL does not parse.
+    #[error("bad coordinator URL `{url}`")]
+    Url {
+        /// The URL.
+        url: String,
+        /// Why.
+        #[source]
+        source: tonic::codegen::http::uri::InvalidUri,
+    },
+    /// The CA file could not be read.
+    #[error("reading --tls-ca {}", path.display())]
+    Ca {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The TLS settings were refused.
+    #[error("TLS configuration")]
+    Tls(#[source] tonic::transport::Error),
+    /// No connection.
+    #[error("connecting to {url}")]
+    Connect {
+        /// The URL.
+        url: String,
+        /// Why.
+        #[source]
+        source: tonic::transport::Error,
+    },
+    /// The coordinator refused the request.
+    #[error(transparent)]
+    Rpc(#[from] tonic::Status),
+    /// The answer does not convert.
+    #[error(transparent)]
+    Answer(#[from] CoordError),
 }
 
 /// A gRPC client that sends the bearer token.
 pub type Client = proto::auth::Client<Channel>;
 
-/// Connects to the coordinator named by `conn`.
-pub async fn client(conn: &Conn) -> anyhow::Result<Client> {
-    let token = BearerToken::new(read_token(&conn.token_file)?.as_deref()).context("reading --token-file")?;
-    Ok(CoordinatorClient::with_interceptor(channel(conn).await?, token)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES))
-}
-
-/// A channel to the coordinator named by `conn`, TLS included.
-pub async fn channel(conn: &Conn) -> anyhow::Result<Channel> {
-    if conn.data.is_some() {
-        bail!("this command needs a running coordinator; --data serves status, jobs, pareto, export, compare and plot");
-    }
-    let mut endpoint = Channel::from_shared(conn.coordinator.clone())
-        .with_context(|| format!("bad coordinator URL `{}`", conn.coordinator))?;
-    if let Some(ca) = &conn.tls_ca {
-        let pem = std::fs::read(ca).with_context(|| format!("reading --tls-ca {}", ca.display()))?;
+/// A channel to the coordinator at `ep`, TLS included.
+pub async fn channel(ep: &Endpoint) -> Result<Channel, ClientError> {
+    let mut endpoint =
+        Channel::from_shared(ep.url.clone()).map_err(|source| ClientError::Url { url: ep.url.clone(), source })?;
+    if let Some(ca) = &ep.tls_ca {
+        let pem = std::fs::read(ca).map_err(|source| ClientError::Ca { path: ca.clone(), source })?;
         let tls = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(pem));
-        endpoint = endpoint.tls_config(tls).context("TLS configuration")?;
+        endpoint = endpoint.tls_config(tls).map_err(ClientError::Tls)?;
     }
-    endpoint.connect().await.with_context(|| format!("connecting to {}", conn.coordinator))
+    endpoint.connect().await.map_err(|source| ClientError::Connect { url: ep.url.clone(), source })
 }
 
-/// Opens the data directory of a stopped coordinator.
-pub fn open_store(dir: &std::path::Path) -> anyhow::Result<Store> {
-    Store::open(dir).with_context(|| format!("opening data directory {}", dir.display()))
+/// Connects to the coordinator at `ep`, with its token.
+pub async fn connect(ep: &Endpoint) -> Result<Client, ClientError> {
+    let token = ep.token_file.as_deref().map(proto::auth::read_token_file).transpose()?;
+    let token = BearerToken::new(token.as_deref()).map_err(ClientError::Token)?;
+    Ok(CoordinatorClient::with_interceptor(channel(ep).await?, token)
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
 }
 
-/// A sweep's runs, from `--data` or over the `Results` RPC.
-pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
-    if let Some(dir) = &conn.data {
-        return Ok(runs::from_store(&open_store(dir)?, sweep, detail)?);
-    }
+/// A status snapshot, optionally of one sweep.
+pub async fn status(client: &mut Client, sweep: Option<&SweepId>) -> Result<Snapshot, ClientError> {
+    let req = pb::StatusRequest { sweep_id: sweep.map(|s| s.0.clone()).unwrap_or_default() };
+    Ok(convert::status_from_pb(client.status(req).await?.into_inner())?)
+}
+
+/// A sweep's runs over the `Results` RPC.
+pub async fn sweep_data(
+    client: &mut Client,
+    sweep: Option<&SweepId>,
+    detail: Detail,
+) -> Result<SweepData, ClientError> {
     let req =
         pb::ResultsRequest { sweep_id: sweep.map(|s| s.0.clone()).unwrap_or_default(), full: detail == Detail::Full };
-    let mut stream = client(&Conn { data: None, ..conn.clone() }).await?.results(req).await?.into_inner();
+    let mut stream = client.results(req).await?.into_inner();
     let mut msgs = Vec::new();
     while let Some(m) = stream.message().await? {
         msgs.push(m);
     }
-    Ok(runs::from_pb(msgs)?)
+    Ok(convert::runs_from_pb(msgs)?)
+}
+
+/// Submits a sweep file's text.
+pub async fn submit(client: &mut Client, toml_text: String) -> Result<Submitted, ClientError> {
+    let r = client.submit_sweep(pb::SubmitRequest { sweep_toml: toml_text }).await?.into_inner();
+    Ok(Submitted { sweep: SweepId(r.sweep_id), jobs: r.jobs as usize, created: r.created })
+}
+
+/// Cancels a sweep's open jobs.
+pub async fn cancel(client: &mut Client, sweep: &SweepId) -> Result<(), ClientError> {
+    client.cancel_sweep(pb::CancelRequest { sweep_id: sweep.0.clone() }).await?;
+    Ok(())
+}
+
+/// The standard health service's answer for the coordinator service, by
+/// name (`SERVING`, ...). Needs no token.
+pub async fn health(ep: &Endpoint) -> Result<&'static str, ClientError> {
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+    let mut client = HealthClient::new(channel(ep).await?);
+    let service = "mergesweep.v1.Coordinator".to_owned();
+    let r = client.check(HealthCheckRequest { service }).await?.into_inner();
+    Ok(ServingStatus::try_from(r.status).map_or("UNKNOWN", |s| s.as_str_name()))
 }

@@ -12,12 +12,9 @@ use tokio::net::TcpListener;
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Status};
 
-use crate::rpc::service::{now_ms, Service};
-use crate::sched::scheduler::Coordinator;
-
-/// Largest gRPC message, either way: checkpoints are streamed in 1 MiB
-/// pieces and results are a few MiB, so 64 MiB bounds abuse with room.
-pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+use super::service::Service;
+use crate::sched::jobs::now_ms;
+use crate::sched::scheduler::Scheduler;
 
 /// Server options.
 #[derive(Debug, Clone)]
@@ -50,7 +47,7 @@ impl tonic::service::Interceptor for Auth {
 /// Serves until `shutdown` resolves.
 pub async fn run(
     listener: TcpListener,
-    state: Arc<Coordinator>,
+    state: Arc<Scheduler>,
     opts: Options,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
@@ -78,8 +75,8 @@ pub async fn run(
 
     let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
     let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     let mut builder = tonic::transport::Server::builder();
     if let Some((cert, key)) = &opts.tls {
         let identity = tonic::transport::Identity::from_pem(cert, key);

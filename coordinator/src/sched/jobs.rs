@@ -1,7 +1,8 @@
 //! The job table: every job's lifecycle as a plain state machine, with time
 //! passed in and no I/O, so it is tested without a socket or a clock.
 //!
-//! `Queued → Leased { worker, attempt, lease_until } → Succeeded | Failed`.
+//! `Queued → Leased { worker, attempt, lease_until } → Succeeded | Failed`,
+//! and any open job `→ Cancelled`.
 //! Each lease gets a new, higher attempt number, and every report must
 //! carry the current one: that fences zombie workers, whose late reports are
 //! refused and change nothing. A lease that is not renewed expires; the job
@@ -10,6 +11,7 @@
 //! the same attempt is acknowledged without effect.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 
@@ -17,6 +19,11 @@ use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 
 /// Milliseconds since the Unix epoch.
 pub type Millis = u64;
+
+/// The clock, for the callers of this time-passed-in state machine.
+pub fn now_ms() -> Millis {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
 
 /// Where a job is in its lifecycle.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,6 +49,64 @@ pub enum JobState {
         /// True when training diverged (a result of the seed).
         diverged: bool,
     },
+    /// Closed by cancelling its sweep before it finished.
+    Cancelled,
+}
+
+/// A job state by name alone: what status views show and count, and the
+/// one source of those names. A cancelled job shows as `failed` (its
+/// reason says `cancelled`), as it always has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Phase {
+    /// Waiting for a worker.
+    Queued,
+    /// Held by a worker.
+    Leased,
+    /// Finished with metrics.
+    Succeeded,
+    /// Given up, or cancelled.
+    Failed,
+    /// Training diverged.
+    Diverged,
+}
+
+/// A name that is no [`Phase`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown job state `{0}`")]
+pub struct UnknownPhase(pub String);
+
+impl Phase {
+    /// Every phase, in the order status views list them.
+    pub const ALL: [Phase; 5] = [Phase::Queued, Phase::Leased, Phase::Succeeded, Phase::Failed, Phase::Diverged];
+
+    /// Its name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Queued => "queued",
+            Phase::Leased => "leased",
+            Phase::Succeeded => "succeeded",
+            Phase::Failed => "failed",
+            Phase::Diverged => "diverged",
+        }
+    }
+
+    /// Queued or leased: the job may still run.
+    pub fn is_open(self) -> bool {
+        matches!(self, Phase::Queued | Phase::Leased)
+    }
+}
+
+impl std::str::FromStr for Phase {
+    type Err = UnknownPhase;
+    fn from_str(s: &str) -> Result<Self, UnknownPhase> {
+        Phase::ALL.into_iter().find(|p| p.as_str() == s).ok_or_else(|| UnknownPhase(s.to_owned()))
+    }
+}
+
+impl std::fmt::Display for Phase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
 }
 
 /// One job's row.
@@ -64,6 +129,9 @@ pub struct Job {
     /// Latest reported progress: (steps done, budget).
     pub progress: (u64, u64),
 }
+
+/// The reason a cancelled job records.
+pub const CANCELLED: &str = "cancelled";
 
 /// Why a transition was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -97,20 +165,20 @@ pub enum Completion {
 }
 
 impl JobState {
-    /// The state's name.
-    pub fn name(&self) -> &'static str {
+    /// The state by name.
+    pub fn phase(&self) -> Phase {
         match self {
-            JobState::Queued => "queued",
-            JobState::Leased { .. } => "leased",
-            JobState::Succeeded { .. } => "succeeded",
-            JobState::Failed { diverged: true } => "diverged",
-            JobState::Failed { diverged: false } => "failed",
+            JobState::Queued => Phase::Queued,
+            JobState::Leased { .. } => Phase::Leased,
+            JobState::Succeeded { .. } => Phase::Succeeded,
+            JobState::Failed { diverged: true } => Phase::Diverged,
+            JobState::Failed { diverged: false } | JobState::Cancelled => Phase::Failed,
         }
     }
 
-    /// Succeeded or failed.
+    /// Succeeded, failed or cancelled.
     pub fn is_final(&self) -> bool {
-        matches!(self, JobState::Succeeded { .. } | JobState::Failed { .. })
+        !self.phase().is_open()
     }
 }
 
@@ -132,6 +200,21 @@ impl JobTable {
             t.insert(job);
         }
         t
+    }
+
+    /// Rows written before cancellation had a state of its own say
+    /// `Failed` with the reason [`CANCELLED`]: gives them their state.
+    /// Returns the rows changed.
+    pub fn upgrade_cancelled(&mut self) -> Vec<JobId> {
+        let mut touched = Vec::new();
+        for job in self.jobs.values_mut() {
+            if job.state == (JobState::Failed { diverged: false }) && job.reasons.last().is_some_and(|r| r == CANCELLED)
+            {
+                job.state = JobState::Cancelled;
+                touched.push(job.id.clone());
+            }
+        }
+        touched
     }
 
     /// Adds a job (no-op if it exists).
@@ -199,7 +282,7 @@ impl JobTable {
                 attempt,
                 worker: worker.clone(),
                 current: job.attempt,
-                state: other.name(),
+                state: other.phase().as_str(),
             }),
         }
     }
@@ -308,8 +391,8 @@ impl JobTable {
     pub fn cancel(&mut self, sweep: &SweepId) -> Vec<JobId> {
         let mut touched = Vec::new();
         for job in self.jobs.values_mut().filter(|j| &j.sweep == sweep && !j.state.is_final()) {
-            job.reasons.push("cancelled".to_owned());
-            job.state = JobState::Failed { diverged: false };
+            job.reasons.push(CANCELLED.to_owned());
+            job.state = JobState::Cancelled;
             touched.push(job.id.clone());
         }
         for id in &touched {
@@ -419,5 +502,32 @@ mod tests {
         assert_eq!(t.cancel(&SweepId::from("s")).len(), 2);
         assert!(!t.any_open());
         assert!(t.lease(&w("a"), 0, TTL).is_none());
+        let phases: Vec<Phase> = t.jobs().map(|j| j.state.phase()).collect();
+        assert_eq!(phases, [Phase::Succeeded, Phase::Failed, Phase::Failed], "cancelled jobs show as failed");
+        assert!(t.jobs().skip(1).all(|j| j.state == JobState::Cancelled && j.reasons == [CANCELLED]));
+    }
+
+    #[test]
+    fn rows_cancelled_before_the_state_existed_are_upgraded() {
+        let mut t = table(3, 3);
+        let rows: Vec<Job> = t.jobs().cloned().collect();
+        let mut old = rows.clone();
+        old[0].state = JobState::Failed { diverged: false };
+        old[0].reasons = vec![CANCELLED.into()];
+        old[1].state = JobState::Failed { diverged: false };
+        old[1].reasons = vec!["attempt 3 on w: lease expired".into()];
+        let mut t2 = JobTable::from_jobs(old);
+        assert_eq!(t2.upgrade_cancelled(), vec![rows[0].id.clone()]);
+        assert_eq!(t2.get(&rows[0].id).unwrap().state, JobState::Cancelled);
+        assert_eq!(t2.get(&rows[1].id).unwrap().state, JobState::Failed { diverged: false });
+        assert!(t.upgrade_cancelled().is_empty());
+    }
+
+    #[test]
+    fn phase_names_round_trip() {
+        for p in Phase::ALL {
+            assert_eq!(p.as_str().parse::<Phase>(), Ok(p));
+        }
+        assert_eq!("cancelled".parse::<Phase>(), Err(UnknownPhase("cancelled".into())));
     }
 }

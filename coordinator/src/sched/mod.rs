@@ -2,9 +2,12 @@
 //! the sled store, and the scheduler that writes the table through to the
 //! store. Names no protobuf or tonic type.
 
+pub mod error;
 pub mod ids;
 pub mod jobs;
+pub mod requests;
 pub mod runs;
 pub mod scheduler;
+pub mod snapshot;
 pub mod store;
 pub mod sweep_file;

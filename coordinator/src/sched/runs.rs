@@ -1,19 +1,18 @@
-//! A sweep's runs as the queries see them: read from a store, or sent over
-//! the `Results` RPC, in the same shape. Queries only read what is stored,
-//! so they work on a partly finished sweep and after a restart.
+//! A sweep's runs as the queries see them ([`SweepData`]): read from a
+//! store here, or rebuilt by `rpc` from the `Results` RPC, in the same
+//! shape. Queries only read what is stored, so they work on a partly
+//! finished sweep and after a restart.
 
 use std::collections::HashMap;
 
-use proto::v1 as pb;
-use worker::runner::Traces;
-use worker::EpisodeRecord;
+use worker::{EpisodeRecord, Traces};
 
+use super::error::CoordError;
+use super::ids::{JobId, SweepId};
+use super::jobs::{Job, JobState, Phase};
+use super::store::Store;
+use super::sweep_file::Sweep;
 use crate::analysis::aggregate::{Run, RunState};
-use crate::sched::ids::{JobId, SweepId};
-use crate::sched::jobs::{Job, JobState};
-use crate::sched::scheduler::CoordError;
-use crate::sched::store::Store;
-use crate::sched::sweep_file::Sweep;
 
 /// How much of each run to read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -79,11 +78,11 @@ pub fn pick<'a>(sweeps: &'a [Sweep], wanted: Option<&SweepId>) -> Result<&'a Swe
 }
 
 fn run_state(state: &JobState) -> RunState {
-    match state {
-        JobState::Succeeded { .. } => RunState::Succeeded,
-        JobState::Failed { diverged: true } => RunState::Diverged,
-        JobState::Failed { diverged: false } => RunState::Failed,
-        JobState::Queued | JobState::Leased { .. } => RunState::Pending,
+    match state.phase() {
+        Phase::Succeeded => RunState::Succeeded,
+        Phase::Diverged => RunState::Diverged,
+        Phase::Failed => RunState::Failed,
+        Phase::Queued | Phase::Leased => RunState::Pending,
     }
 }
 
@@ -122,89 +121,4 @@ pub fn from_store(store: &Store, wanted: Option<&SweepId>, detail: Detail) -> Re
     let sweeps = store.sweeps()?;
     let sweep = pick(&sweeps, wanted)?;
     collect(store, sweep, &store.jobs()?, detail)
-}
-
-fn state_name(s: RunState) -> &'static str {
-    match s {
-        RunState::Succeeded => "succeeded",
-        RunState::Diverged => "diverged",
-        RunState::Failed => "failed",
-        RunState::Pending => "pending",
-    }
-}
-
-/// The runs on the wire, one message each.
-pub fn to_pb(data: &SweepData) -> Vec<pb::RunResult> {
-    data.runs
-        .iter()
-        .map(|r| pb::RunResult {
-            sweep_id: data.id.0.clone(),
-            sweep_name: data.name.clone(),
-            grid: data.grid.clone(),
-            job_id: r.job_id.0.clone(),
-            w_j: r.run.w_j,
-            seed: r.run.seed,
-            state: state_name(r.run.state).into(),
-            metrics_json: r
-                .run
-                .metrics
-                .as_ref()
-                .map(|m| serde_json::to_string(m).unwrap_or_default())
-                .unwrap_or_default(),
-            records_json: if r.records.is_empty() {
-                String::new()
-            } else {
-                serde_json::to_string(&r.records).unwrap_or_default()
-            },
-            traces_json: if r.traces.is_empty() {
-                String::new()
-            } else {
-                serde_json::to_string(&r.traces).unwrap_or_default()
-            },
-        })
-        .collect()
-}
-
-fn json<T: serde::de::DeserializeOwned + Default>(what: &str, job: &str, text: &str) -> Result<T, CoordError> {
-    if text.is_empty() {
-        return Ok(T::default());
-    }
-    serde_json::from_str(text)
-        .map_err(|e| CoordError::Invalid { field: format!("{what} of {job}"), reason: e.to_string() })
-}
-
-/// Rebuilds a sweep from the messages of the `Results` RPC.
-pub fn from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
-    let first = msgs.first().ok_or_else(|| CoordError::NotFound { what: "runs of sweep", id: String::new() })?;
-    let (id, name, grid) = (SweepId(first.sweep_id.clone()), first.sweep_name.clone(), first.grid.clone());
-    let mut runs = Vec::with_capacity(msgs.len());
-    for m in msgs {
-        let state = match m.state.as_str() {
-            "succeeded" => RunState::Succeeded,
-            "diverged" => RunState::Diverged,
-            "failed" => RunState::Failed,
-            "pending" => RunState::Pending,
-            other => {
-                return Err(CoordError::Invalid {
-                    field: "state".into(),
-                    reason: format!("unknown run state `{other}`"),
-                })
-            }
-        };
-        let metrics = (!m.metrics_json.is_empty())
-            .then(|| {
-                serde_json::from_str(&m.metrics_json).map_err(|e| CoordError::Invalid {
-                    field: format!("metrics of {}", m.job_id),
-                    reason: e.to_string(),
-                })
-            })
-            .transpose()?;
-        runs.push(RunData {
-            records: json("records", &m.job_id, &m.records_json)?,
-            traces: json("traces", &m.job_id, &m.traces_json)?,
-            job_id: JobId(m.job_id),
-            run: Run { w_j: m.w_j, seed: m.seed, state, metrics },
-        });
-    }
-    Ok(SweepData { id, name, grid, runs })
 }

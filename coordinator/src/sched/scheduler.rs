@@ -1,7 +1,7 @@
-//! The coordinator's state: the job table in memory, written through to the
-//! store on every transition, plus the worker registry. Every method takes
-//! the current time, so the whole scheduler runs in tests without a clock
-//! or a socket; the gRPC service is a thin adapter over it.
+//! The scheduler: the job table in memory, written through to the store on
+//! every transition, plus the worker registry. Every method takes the
+//! current time, so the whole scheduler runs in tests without a clock or a
+//! socket; the gRPC service is a thin adapter over it.
 //!
 //! Every transition that matters after a crash (submit, register,
 //! checkpoint, result, failure, release, expiry, cancel, and a "done"
@@ -11,148 +11,114 @@
 //! lease a fresh grace period, and a lost lease only means the job is queued
 //! again; its worker learns at its next heartbeat that the lease is gone and
 //! stops, and no result ever depends on an unflushed lease.
+//!
+//! Lock discipline: the table lock guards memory only, and no store call
+//! runs under it. A transition changes memory under the table lock, then
+//! takes the write lock before releasing the table lock and writes its rows
+//! under the write lock alone ([`Scheduler::write_behind`]): rows reach the
+//! store in the order their transitions happened, while heartbeats (memory
+//! only) never wait on the store. Checkpoint bytes take neither lock: they
+//! are staged under their attempt, and only the small head that points at
+//! them is committed, after the attempt is checked again.
 
-use std::collections::HashMap;
-use std::sync::Mutex;
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::sync::{Mutex, MutexGuard};
 
-use worker::JobSpec;
+use worker::{checkpoint, JobSpec};
 
-use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
-use crate::sched::jobs::{Completion, Job, JobState, JobTable, Millis, TableError};
-use crate::sched::runs::{self, Detail, SweepData};
-use crate::sched::store::{JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
-use crate::sched::sweep_file::{SweepError, SweepFile};
+use super::error::CoordError;
+use super::ids::{Attempt, JobId, SweepId, WorkerId};
+use super::jobs::{Completion, Job, JobState, JobTable, Millis};
+use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
+use super::runs::{self, Detail, SweepData};
+use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
+use super::store::{CheckpointHead, JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
+use super::sweep_file::SweepFile;
 
-/// Why a request was refused.
-#[derive(Debug, thiserror::Error)]
-pub enum CoordError {
-    /// Malformed input; names the field.
-    #[error("invalid `{field}`: {reason}")]
-    Invalid {
-        /// The field.
-        field: String,
-        /// What is wrong.
-        reason: String,
-    },
-    /// A sweep file was refused.
-    #[error(transparent)]
-    Sweep(#[from] SweepError),
-    /// The worker speaks another protocol version.
-    #[error("protocol version {got} is not supported (this coordinator speaks {want})")]
-    Version {
-        /// The worker's.
-        got: u32,
-        /// Ours.
-        want: u32,
-    },
-    /// A report from an attempt that does not hold the job.
-    #[error(transparent)]
-    Table(#[from] TableError),
-    /// Unknown worker or sweep.
-    #[error("unknown {what} `{id}`")]
-    NotFound {
-        /// What kind of thing.
-        what: &'static str,
-        /// Its id.
-        id: String,
-    },
-    /// The store failed.
-    #[error(transparent)]
-    Store(#[from] StoreError),
-}
-
-/// Heartbeat-dirty rows written per lock acquisition by [`Coordinator::tick`].
+/// Heartbeat-dirty rows written per write-lock acquisition by
+/// [`Scheduler::tick`].
 const DIRTY_BATCH: usize = 32;
-
-/// The answer to a lease request.
-#[derive(Debug, Clone, PartialEq)]
-pub enum LeaseReply {
-    /// A job to run.
-    Job {
-        /// The job row after leasing.
-        job: Job,
-        /// Its spec.
-        spec: Box<JobSpec>,
-        /// Whether a checkpoint exists to resume from.
-        has_checkpoint: bool,
-    },
-    /// Nothing to do now; leased jobs may come back.
-    Wait,
-    /// Every job is final.
-    Done,
-}
-
-/// One progress report inside a heartbeat.
-#[derive(Debug, Clone, PartialEq)]
-pub struct LeaseProgress {
-    /// The job.
-    pub job: JobId,
-    /// The reporter's attempt.
-    pub attempt: Attempt,
-    /// Steps done (training then test).
-    pub step: u64,
-    /// Steps in all.
-    pub total: u64,
-}
-
-/// A status snapshot.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Snapshot {
-    /// `(sweep id, name, cancelled)`.
-    pub sweeps: Vec<(SweepId, String, bool)>,
-    /// Jobs with their `(w_j, seed)`.
-    pub jobs: Vec<(Job, f64, u64)>,
-    /// Workers heard from within three lease times.
-    pub workers_alive: u32,
-    /// Seconds to finish at the rate seen since the coordinator started.
-    pub eta_seconds: Option<f64>,
-}
 
 struct Inner {
     table: JobTable,
     specs: HashMap<JobId, JobSpec>,
+    /// Sweep names by id, for snapshots.
+    sweeps: BTreeMap<SweepId, String>,
+    /// Each job's committed checkpoint.
+    heads: HashMap<JobId, CheckpointHead>,
     workers: HashMap<WorkerId, WorkerRecord>,
     next_worker: u64,
     /// Jobs whose progress changed in memory only (heartbeats).
-    dirty: std::collections::HashSet<JobId>,
+    dirty: HashSet<JobId>,
     /// When this process opened the store, and the steps done by then.
     opened: (Millis, u64),
 }
 
-/// The coordinator's state.
-pub struct Coordinator {
+/// The scheduler's state.
+pub struct Scheduler {
     store: Store,
     inner: Mutex<Inner>,
+    /// Taken before the table lock is released, held while the rows of a
+    /// transition are written: see the module docs.
+    writes: Mutex<()>,
     /// Lease time to live, ms.
     pub lease_ttl: Millis,
 }
 
-impl Coordinator {
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding a lock cannot leave the table half-updated
+    // (each transition is one assignment), so poisoning is ignored.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn not_found(what: &'static str, id: &str) -> CoordError {
+    CoordError::NotFound { what, id: id.to_owned() }
+}
+
+impl Scheduler {
     /// Loads everything from `store`; live leases get a fresh `lease_ttl`
     /// from `now`, so workers that outlived a coordinator restart keep them.
     pub fn open(store: Store, lease_ttl: Millis, now: Millis) -> Result<Self, CoordError> {
         let mut table = JobTable::from_jobs(store.jobs()?);
         table.regrace(now, lease_ttl);
+        table.upgrade_cancelled();
         store.put_jobs(table.jobs())?;
-        let mut specs = HashMap::new();
+        let (mut specs, mut sweeps) = (HashMap::new(), BTreeMap::new());
         for sweep in store.sweeps()? {
             for (i, spec) in sweep.jobs.iter().enumerate() {
                 specs.insert(JobId::of(&sweep.id, i), spec.clone());
+            }
+            sweeps.insert(sweep.id, sweep.file.name);
+        }
+        let mut heads = HashMap::new();
+        for job in table.jobs() {
+            if let Some(head) = store.checkpoint_head(&job.id)? {
+                heads.insert(job.id.clone(), head);
             }
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
         let next_worker = workers.len() as u64 + 1;
         let done: u64 = table.jobs().map(|j| j.progress.0.min(j.progress.1)).sum();
         let inner =
-            Mutex::new(Inner { table, specs, workers, next_worker, dirty: Default::default(), opened: (now, done) });
+            Inner { table, specs, sweeps, heads, workers, next_worker, dirty: HashSet::new(), opened: (now, done) };
         store.event(&format!("coordinator started at {now}"))?;
-        Ok(Self { store, inner, lease_ttl })
+        Ok(Self { store, inner: Mutex::new(inner), writes: Mutex::new(()), lease_ttl })
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
-        // A panic while holding the lock cannot leave the table half-updated
-        // (each transition is one assignment), so poisoning is ignored.
-        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        lock(&self.inner)
+    }
+
+    /// Releases the table lock and runs `write` on the store in transition
+    /// order: the write lock is taken before `inner` is dropped.
+    fn write_behind<T>(
+        &self,
+        inner: MutexGuard<'_, Inner>,
+        write: impl FnOnce(&Store) -> Result<T, StoreError>,
+    ) -> Result<T, CoordError> {
+        let _order = lock(&self.writes);
+        drop(inner);
+        Ok(write(&self.store)?)
     }
 
     /// The store, for read-only queries.
@@ -161,12 +127,8 @@ impl Coordinator {
     }
 
     /// Validates and stores a sweep; idempotent for the same content.
-    pub fn submit(&self, toml_text: &str) -> Result<(SweepId, usize, bool), CoordError> {
+    pub fn submit(&self, toml_text: &str) -> Result<Submitted, CoordError> {
         let sweep = SweepFile::parse(toml_text)?.into_sweep()?;
-        let mut inner = self.lock();
-        if self.store.sweep(&sweep.id)?.is_some() {
-            return Ok((sweep.id, sweep.jobs.len(), false));
-        }
         let jobs: Vec<Job> = (0..sweep.jobs.len())
             .map(|i| Job {
                 id: JobId::of(&sweep.id, i),
@@ -179,15 +141,23 @@ impl Coordinator {
                 progress: (0, sweep.jobs[i].train_steps + sweep.jobs[i].test_steps),
             })
             .collect();
-        self.store.put_sweep(&sweep, &jobs)?;
-        for (job, spec) in jobs.iter().zip(&sweep.jobs) {
-            inner.specs.insert(job.id.clone(), spec.clone());
-            inner.table.insert(job.clone());
+        let n = jobs.len();
+        let known = self.lock().sweeps.contains_key(&sweep.id);
+        // The store decides "new" in one transaction, so two racing
+        // submissions of one sweep store its jobs once.
+        let created = !known && self.store.put_sweep_if_new(&sweep, &jobs)?;
+        if created {
+            let mut inner = self.lock();
+            for (job, spec) in jobs.into_iter().zip(&sweep.jobs) {
+                inner.specs.insert(job.id.clone(), spec.clone());
+                inner.table.insert(job);
+            }
+            inner.sweeps.insert(sweep.id.clone(), sweep.file.name.clone());
+            drop(inner);
+            self.store.event(&format!("sweep {} submitted: {n} jobs", sweep.id))?;
         }
-        self.store.event(&format!("sweep {} submitted: {} jobs", sweep.id, jobs.len()))?;
-        drop(inner);
         self.store.flush()?;
-        Ok((sweep.id, jobs.len(), true))
+        Ok(Submitted { sweep: sweep.id, jobs: n, created })
     }
 
     /// Registers a worker speaking `protocol_version`.
@@ -208,24 +178,21 @@ impl Coordinator {
         let id = WorkerId(format!("w{:04}-{}", inner.next_worker, sanitize(hostname)));
         inner.next_worker += 1;
         let rec = WorkerRecord { id: id.clone(), hostname: hostname.to_owned(), slots, last_seen: now };
-        self.store.put_worker(&rec)?;
-        inner.workers.insert(id.clone(), rec);
+        inner.workers.insert(id.clone(), rec.clone());
         drop(inner);
+        self.store.put_worker(&rec)?;
         self.store.flush()?;
         Ok(id)
     }
 
-    fn touch(&self, inner: &mut Inner, worker: &WorkerId, now: Millis) -> Result<(), CoordError> {
-        let w = inner
-            .workers
-            .get_mut(worker)
-            .ok_or_else(|| CoordError::NotFound { what: "worker", id: worker.0.clone() })?;
+    fn touch(inner: &mut Inner, worker: &WorkerId, now: Millis) -> Result<(), CoordError> {
+        let w = inner.workers.get_mut(worker).ok_or_else(|| not_found("worker", &worker.0))?;
         w.last_seen = now;
         Ok(())
     }
 
     /// Renews the worker's leases; returns those it must stop. Only memory
-    /// changes: the renewed rows are written by the next [`Coordinator::tick`].
+    /// changes: the renewed rows are written by the next [`Scheduler::tick`].
     pub fn heartbeat(
         &self,
         worker: &WorkerId,
@@ -233,7 +200,7 @@ impl Coordinator {
         now: Millis,
     ) -> Result<Vec<(JobId, Attempt)>, CoordError> {
         let mut inner = self.lock();
-        self.touch(&mut inner, worker, now)?;
+        Self::touch(&mut inner, worker, now)?;
         let mut revoked = Vec::new();
         for l in leases {
             match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
@@ -249,7 +216,7 @@ impl Coordinator {
     /// Leases the next queued job to `worker`.
     pub fn lease(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
         let mut inner = self.lock();
-        self.touch(&mut inner, worker, now)?;
+        Self::touch(&mut inner, worker, now)?;
         let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
             let reply = if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done };
             drop(inner);
@@ -258,106 +225,112 @@ impl Coordinator {
             self.store.flush()?;
             return Ok(reply);
         };
-        self.store.put_jobs([&job])?;
-        let spec = inner
-            .specs
-            .get(&job.id)
-            .cloned()
-            .map(Box::new)
-            .ok_or_else(|| CoordError::NotFound { what: "job spec", id: job.id.0.clone() })?;
-        let has_checkpoint = self.store.checkpoint(&job.id)?.is_some();
+        let spec = inner.specs.get(&job.id).cloned().map(Box::new).ok_or_else(|| not_found("job spec", &job.id.0));
+        let has_checkpoint = inner.heads.contains_key(&job.id);
+        let row = job.clone();
+        self.write_behind(inner, |s| s.put_jobs([&row]))?;
         tracing::debug!(job = %job.id, attempt = %job.attempt, %worker, "leased");
-        Ok(LeaseReply::Job { job, spec, has_checkpoint })
+        Ok(LeaseReply::Job { job, spec: spec?, has_checkpoint })
     }
 
-    /// Stores a checkpoint uploaded by the lease holder.
-    pub fn put_checkpoint(
-        &self,
-        worker: &WorkerId,
-        job: &JobId,
-        attempt: Attempt,
-        step: u64,
-        files: &[(String, Vec<u8>)],
-    ) -> Result<(), CoordError> {
+    /// Stores a checkpoint uploaded by the lease holder: its bytes are
+    /// staged under the attempt with no lock held, then the head that
+    /// points at them is committed if the attempt still holds the lease.
+    pub fn put_checkpoint(&self, by: &LeaseRef, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
+        checkpoint::check_files(step, files.iter().map(|(name, _)| name.as_str()))
+            .map_err(|e| CoordError::Invalid { field: "file".into(), reason: e.to_string() })?;
+        self.lock().table.check(&by.job, &by.worker, by.attempt)?;
+        self.store.stage_checkpoint(&by.job, by.attempt, files)?;
         let inner = self.lock();
-        let row = inner.table.check(job, worker, attempt)?.clone();
-        self.store.put_checkpoint(&row, step, files)?;
-        drop(inner);
+        let row = match inner.table.check(&by.job, &by.worker, by.attempt) {
+            Ok(row) => row.clone(),
+            Err(e) => {
+                // Superseded while its bytes were written: nothing points
+                // at them, and nobody else writes this attempt's keys.
+                drop(inner);
+                self.store.discard_checkpoint(&by.job, Some(by.attempt))?;
+                return Err(e.into());
+            }
+        };
+        let head = CheckpointHead { attempt: Some(by.attempt), step };
+        let mut inner = inner;
+        let before = inner.heads.insert(by.job.clone(), head);
+        self.write_behind(inner, |s| s.commit_checkpoint(&row, head))?;
         self.store.flush()?;
+        // The new head is durable: the files it replaced can go (a crash
+        // before this leaves them unreferenced, never dangling).
+        if let Some(old) = before.filter(|old| old.attempt != head.attempt) {
+            self.store.discard_checkpoint(&by.job, old.attempt)?;
+        }
         Ok(())
     }
 
     /// The newest checkpoint, for the lease holder resuming the job.
-    pub fn checkpoint(
-        &self,
-        worker: &WorkerId,
-        job: &JobId,
-        attempt: Attempt,
-    ) -> Result<Option<StoredCheckpoint>, CoordError> {
-        let inner = self.lock();
-        inner.table.check(job, worker, attempt)?;
-        Ok(self.store.checkpoint(job)?)
+    pub fn checkpoint(&self, by: &LeaseRef) -> Result<Option<StoredCheckpoint>, CoordError> {
+        let head = {
+            let inner = self.lock();
+            inner.table.check(&by.job, &by.worker, by.attempt)?;
+            inner.heads.get(&by.job).copied()
+        };
+        // Only the holder commits a new head, and it downloads before it
+        // trains, so these files stay put while they are read.
+        Ok(head.map(|h| self.store.checkpoint_files(&by.job, h)).transpose()?)
     }
 
     /// Records a job's result, exactly once.
-    pub fn complete(
-        &self,
-        worker: &WorkerId,
-        job: &JobId,
-        attempt: Attempt,
-        result: &JobResult,
-    ) -> Result<Completion, CoordError> {
+    pub fn complete(&self, by: &LeaseRef, result: &JobResult) -> Result<Completion, CoordError> {
+        let encoded = Store::encode_result(result);
         let mut inner = self.lock();
-        let done = inner.table.complete(job, worker, attempt)?;
+        let done = inner.table.complete(&by.job, &by.worker, by.attempt)?;
         if done == Completion::Recorded {
-            let row =
-                inner.table.get(job).cloned().ok_or_else(|| CoordError::NotFound { what: "job", id: job.0.clone() })?;
-            self.store.put_result(&row, result)?;
-            self.store.event(&format!("job {job} attempt {attempt} succeeded"))?;
-            drop(inner);
+            let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
+            let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
+            self.write_behind(inner, |s| {
+                s.put_result(&row, &encoded)?;
+                s.event(&event)
+            })?;
             self.store.flush()?;
         }
         Ok(done)
     }
 
     /// Records a failed attempt.
-    pub fn fail(
-        &self,
-        worker: &WorkerId,
-        job: &JobId,
-        attempt: Attempt,
-        reason: &str,
-        diverged: bool,
-    ) -> Result<(), CoordError> {
+    pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool) -> Result<(), CoordError> {
         let mut inner = self.lock();
-        inner.table.fail(job, worker, attempt, reason, diverged)?;
-        self.store.put_jobs(inner.table.get(job))?;
-        self.store.event(&format!("job {job} attempt {attempt} failed: {reason}"))?;
-        drop(inner);
+        inner.table.fail(&by.job, &by.worker, by.attempt, reason, diverged)?;
+        let row = inner.table.get(&by.job).cloned();
+        let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
+        self.write_behind(inner, |s| {
+            s.put_jobs(row.as_ref())?;
+            s.event(&event)
+        })?;
         self.store.flush()?;
         Ok(())
     }
 
     /// The holder gives a job back.
-    pub fn release(&self, worker: &WorkerId, job: &JobId, attempt: Attempt) -> Result<(), CoordError> {
+    pub fn release(&self, by: &LeaseRef) -> Result<(), CoordError> {
         let mut inner = self.lock();
-        inner.table.release(job, worker, attempt)?;
-        self.store.put_jobs(inner.table.get(job))?;
-        drop(inner);
+        inner.table.release(&by.job, &by.worker, by.attempt)?;
+        let row = inner.table.get(&by.job).cloned();
+        self.write_behind(inner, |s| s.put_jobs(row.as_ref()))?;
         self.store.flush()?;
         Ok(())
     }
 
-    /// Cancels a sweep's open jobs.
+    /// Cancels a sweep's open jobs; returns how many were closed.
     pub fn cancel(&self, sweep: &SweepId) -> Result<usize, CoordError> {
         let mut inner = self.lock();
-        if self.store.sweep(sweep)?.is_none() {
-            return Err(CoordError::NotFound { what: "sweep", id: sweep.0.clone() });
+        if !inner.sweeps.contains_key(sweep) {
+            return Err(not_found("sweep", &sweep.0));
         }
         let touched = inner.table.cancel(sweep);
-        self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
-        self.store.event(&format!("sweep {sweep} cancelled: {} open jobs closed", touched.len()))?;
-        drop(inner);
+        let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+        let event = format!("sweep {sweep} cancelled: {} open jobs closed", touched.len());
+        self.write_behind(inner, |s| {
+            s.put_jobs(&rows)?;
+            s.event(&event)
+        })?;
         self.store.flush()?;
         Ok(touched.len())
     }
@@ -368,21 +341,19 @@ impl Coordinator {
         let mut inner = self.lock();
         let touched = inner.table.expire(now);
         let dirty: Vec<JobId> = inner.dirty.drain().filter(|id| !touched.contains(id)).collect();
-        self.store.put_jobs(touched.iter().filter_map(|id| inner.table.get(id)))?;
+        let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+        self.write_behind(inner, |s| {
+            s.put_jobs(&rows)?;
+            touched.iter().try_for_each(|id| s.event(&format!("job {id}: lease expired")))
+        })?;
         // Heartbeat-renewed rows only carry progress for status readers, and
-        // there can be thousands: write them a few at a time, taking the
-        // lock afresh for each batch (so each row is current when written)
-        // instead of stalling every RPC for the whole batch.
+        // there can be thousands: a few at a time, each row as it is now.
         for batch in dirty.chunks(DIRTY_BATCH) {
-            drop(inner);
-            inner = self.lock();
-            self.store.put_jobs(batch.iter().filter_map(|id| inner.table.get(id)))?;
+            let inner = self.lock();
+            let rows: Vec<Job> = batch.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+            self.write_behind(inner, |s| s.put_jobs(&rows))?;
         }
         if !touched.is_empty() {
-            for id in &touched {
-                self.store.event(&format!("job {id}: lease expired"))?;
-            }
-            drop(inner);
             self.store.flush()?;
         }
         Ok(touched.len())
@@ -396,32 +367,32 @@ impl Coordinator {
         runs::collect(&self.store, chosen, &jobs, detail)
     }
 
-    /// Sweeps, jobs and live workers, optionally for one sweep.
+    /// Sweeps, jobs and live workers, optionally for one sweep; from memory.
     pub fn snapshot(&self, sweep: Option<&SweepId>, now: Millis) -> Result<Snapshot, CoordError> {
         let inner = self.lock();
-        let sweeps: Vec<_> = self
-            .store
-            .sweeps()?
-            .into_iter()
-            .filter(|s| sweep.is_none_or(|id| &s.id == id))
-            .map(|s| {
-                let cancelled =
-                    inner.table.jobs().any(|j| j.sweep == s.id && j.reasons.last().is_some_and(|r| r == "cancelled"));
-                (s.id, s.file.name, cancelled)
-            })
-            .collect();
         if let Some(id) = sweep {
-            if sweeps.is_empty() {
-                return Err(CoordError::NotFound { what: "sweep", id: id.0.clone() });
+            if !inner.sweeps.contains_key(id) {
+                return Err(not_found("sweep", &id.0));
             }
         }
+        let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
+        let sweeps = inner
+            .sweeps
+            .iter()
+            .filter(|(id, _)| wanted(id))
+            .map(|(id, name)| SweepStatus {
+                id: id.clone(),
+                name: name.clone(),
+                cancelled: snapshot::cancelled(id, inner.table.jobs()),
+            })
+            .collect();
         let jobs = inner
             .table
             .jobs()
-            .filter(|j| sweep.is_none_or(|id| &j.sweep == id))
+            .filter(|j| wanted(&j.sweep))
             .map(|j| {
                 let (w_j, seed) = inner.specs.get(&j.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
-                (j.clone(), w_j, seed)
+                JobStatus::of(j, w_j, seed)
             })
             .collect();
         let horizon = 3 * self.lease_ttl;

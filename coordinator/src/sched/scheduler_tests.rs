@@ -3,24 +3,27 @@
 
 use super::*;
 use crate::analysis::aggregate::RunState;
+use crate::sched::jobs::TableError;
 use crate::sched::store::JobResult;
 
 const SWEEP: &str =
     "name = \"t\"\nw_j = [0.0, 0.01]\nseeds = 2\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n";
 
-fn dir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("state-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn dir() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}
+
+fn by(w: &WorkerId, job: &Job) -> LeaseRef {
+    LeaseRef { worker: w.clone(), job: job.id.clone(), attempt: job.attempt }
 }
 
 /// Opens the store in `d`, waiting (up to 10 s) for a previous handle's
 /// background threads to release sled's file lock.
-fn open(d: &std::path::Path, now: Millis) -> Coordinator {
+fn open(d: &std::path::Path, now: Millis) -> Scheduler {
     let start = std::time::Instant::now();
     loop {
         match Store::open(d) {
-            Ok(store) => return Coordinator::open(store, 1_000, now).unwrap(),
+            Ok(store) => return Scheduler::open(store, 1_000, now).unwrap(),
             Err(_) if start.elapsed() < std::time::Duration::from_secs(10) => {
                 std::thread::sleep(std::time::Duration::from_millis(20));
             }
@@ -39,8 +42,8 @@ fn result(collisions: f64) -> JobResult {
 
 #[test]
 fn a_worker_of_another_protocol_version_is_refused_and_not_stored() {
-    let d = dir("version");
-    let c = open(&d, 0);
+    let d = dir();
+    let c = open(d.path(), 0);
     let e = c.register(proto::PROTOCOL_VERSION + 1, "h", 1, 0).unwrap_err();
     assert!(matches!(e, CoordError::Version { got, want } if got == want + 1 && want == proto::PROTOCOL_VERSION));
     assert!(c.store().workers().unwrap().is_empty());
@@ -49,24 +52,24 @@ fn a_worker_of_another_protocol_version_is_refused_and_not_stored() {
 
 #[test]
 fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
-    let d = dir("cancel");
-    let c = open(&d, 0);
-    let (sweep, n, _) = c.submit(SWEEP).unwrap();
+    let d = dir();
+    let c = open(d.path(), 0);
+    let Submitted { sweep, jobs: n, .. } = c.submit(SWEEP).unwrap();
     assert_eq!(n, 4);
     let w = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    c.complete(&w, &first.id, first.attempt, &result(0.25)).unwrap();
+    c.complete(&by(&w, &first), &result(0.25)).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
 
     assert_eq!(c.cancel(&sweep).unwrap(), 3, "the leased job and the two queued ones");
     let progress = LeaseProgress { job: running.id.clone(), attempt: running.attempt, step: 5, total: 110 };
     assert_eq!(c.heartbeat(&w, &[progress], 3).unwrap(), vec![(running.id.clone(), running.attempt)]);
     assert_eq!(c.lease(&w, 4).unwrap(), LeaseReply::Done);
-    let late = c.complete(&w, &running.id, running.attempt, &result(0.5));
+    let late = c.complete(&by(&w, &running), &result(0.5));
     assert!(late.is_err(), "a cancelled attempt cannot report");
 
     let snap = c.snapshot(Some(&sweep), 5).unwrap();
-    assert!(snap.sweeps[0].2, "marked cancelled");
+    assert!(snap.sweeps[0].cancelled, "marked cancelled");
     let data = c.results(Some(&sweep), Detail::Metrics).unwrap();
     let states: Vec<RunState> = data.runs.iter().map(|r| r.run.state).collect();
     assert_eq!(states, [RunState::Succeeded, RunState::Failed, RunState::Failed, RunState::Failed]);
@@ -76,17 +79,17 @@ fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
 
 #[test]
 fn results_of_a_partial_sweep_survive_a_restart() {
-    let d = dir("restart");
+    let d = dir();
     let sweep = {
-        let c = open(&d, 0);
-        let (sweep, ..) = c.submit(SWEEP).unwrap();
+        let c = open(d.path(), 0);
+        let sweep = c.submit(SWEEP).unwrap().sweep;
         let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
         let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-        c.complete(&w, &job.id, job.attempt, &result(0.75)).unwrap();
+        c.complete(&by(&w, &job), &result(0.75)).unwrap();
         let LeaseReply::Job { .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
         sweep
     };
-    let c = open(&d, 10);
+    let c = open(d.path(), 10);
     let data = c.results(None, Detail::Full).unwrap();
     assert_eq!(data.id, sweep);
     assert_eq!(data.grid, vec![0.0, 0.01]);
@@ -94,4 +97,79 @@ fn results_of_a_partial_sweep_survive_a_restart() {
     assert_eq!(states, [RunState::Succeeded, RunState::Pending, RunState::Pending, RunState::Pending]);
     assert_eq!(data.runs[0].run.metrics.unwrap().collision_rate, 0.75);
     assert_eq!(crate::sched::runs::from_store(c.store(), Some(&sweep), Detail::Metrics).unwrap().runs.len(), 4);
+}
+
+fn ckpt(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
+    use worker::checkpoint::{replay_file_name, FileKind};
+    vec![
+        (replay_file_name(0, step), vec![tag; 8]),
+        (FileKind::Nets { step }.name(), vec![tag; 3]),
+        (FileKind::State { step }.name(), vec![tag; 2]),
+    ]
+}
+
+#[test]
+fn checkpoints_of_a_superseded_attempt_are_refused_and_a_new_attempt_replaces_the_old_files() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job: first, has_checkpoint, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    assert!(!has_checkpoint);
+    c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
+    assert_eq!(c.checkpoint(&by(&w, &first)).unwrap().unwrap().files, ckpt(50, 1));
+
+    // The lease expires; the job is leased again, with its checkpoint.
+    assert_eq!(c.tick(1 + 10_000).unwrap(), 1);
+    let LeaseReply::Job { job: second, has_checkpoint, .. } = c.lease(&w, 10_001).unwrap() else { panic!("no job") };
+    assert_eq!((second.id.clone(), has_checkpoint), (first.id.clone(), true));
+    let late = c.put_checkpoint(&by(&w, &first), 100, &ckpt(100, 9));
+    assert!(matches!(late, Err(CoordError::Table(TableError::Stale { .. }))), "{late:?}");
+    assert_eq!(c.checkpoint(&by(&w, &second)).unwrap().unwrap().files, ckpt(50, 1), "the zombie changed nothing");
+
+    c.put_checkpoint(&by(&w, &second), 100, &ckpt(100, 2)).unwrap();
+    assert_eq!(c.checkpoint(&by(&w, &second)).unwrap().unwrap().files, ckpt(100, 2));
+    drop(c);
+    let c = open(d.path(), 20_000);
+    assert_eq!(c.store().checkpoint(&second.id).unwrap().unwrap().files, ckpt(100, 2), "the head survives a restart");
+}
+
+#[test]
+fn checkpoint_files_outside_the_layout_are_refused_before_anything_is_stored() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let mut escape = ckpt(50, 1);
+    escape[0].0 = "replay-0-1/../../../../x.safetensors".into();
+    let mut wrong_step = ckpt(50, 1);
+    wrong_step[1].0 = worker::checkpoint::FileKind::Nets { step: 49 }.name();
+    for files in [escape, wrong_step, ckpt(50, 1)[..2].to_vec()] {
+        let e = c.put_checkpoint(&by(&w, &job), 50, &files).unwrap_err();
+        assert!(matches!(&e, CoordError::Invalid { field, .. } if field == "file"), "{e}");
+    }
+    assert_eq!(c.store().checkpoint(&job.id).unwrap(), None);
+}
+
+#[test]
+fn heartbeats_and_snapshots_do_not_wait_for_store_writes() {
+    let d = dir();
+    let c = std::sync::Arc::new(open(d.path(), 0));
+    c.submit(SWEEP).unwrap();
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    // Hold the write lock, as a slow store write would.
+    let writing = lock(&c.writes);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let c2 = c.clone();
+    std::thread::spawn(move || {
+        let beat = LeaseProgress { job: job.id.clone(), attempt: job.attempt, step: 7, total: 110 };
+        let revoked = c2.heartbeat(&w, &[beat], 2).unwrap();
+        let step = c2.snapshot(None, 3).unwrap().jobs[0].step;
+        let _ = tx.send((revoked, step));
+    });
+    let got = rx.recv_timeout(std::time::Duration::from_secs(10)).expect("the heartbeat waited on the write lock");
+    assert_eq!(got, (vec![], 7));
+    drop(writing);
 }

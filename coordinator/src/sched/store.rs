@@ -5,6 +5,14 @@
 //! `events` (an append-only log). Writes that must land together, such as a
 //! sweep with its jobs or a result with its job's state, are one transaction.
 //!
+//! A checkpoint is written in two steps, so that its bytes never wait on
+//! (or hold up) the job table: its files are staged under the uploading
+//! attempt, `<job>/a<attempt>/<file>` in `replay` and `checkpoints`, and then
+//! `<job>/head` (attempt and step) is committed with the job row. Readers
+//! follow the head, so a staged checkpoint that is never committed (a
+//! superseded attempt) is never read. Stores of the first layout (files
+//! under `<job>/`, the step in `<job>/step`) are still read.
+//!
 //! A directory that is not a coordinator store, or is one of another format
 //! version, is refused before anything is written to it.
 
@@ -13,9 +21,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
-use sled::transaction::{ConflictableTransactionError, TransactionError, Transactional};
+use sled::transaction::{TransactionError, Transactional};
+use worker::checkpoint::{self, FileKind};
 
-use crate::sched::ids::{JobId, SweepId, WorkerId};
+use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
 use crate::sched::sweep_file::Sweep;
 
@@ -86,6 +95,24 @@ pub struct StoredCheckpoint {
     pub files: Vec<(String, Vec<u8>)>,
 }
 
+/// Where a job's committed checkpoint is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CheckpointHead {
+    /// The attempt whose staged files it is; `None` in a store of the first
+    /// layout, whose files have no attempt in their keys.
+    pub attempt: Option<Attempt>,
+    /// Its training step.
+    pub step: u64,
+}
+
+/// A result encoded for the store, done before any lock is taken.
+#[derive(Debug, Clone)]
+pub struct EncodedResult {
+    metrics: Vec<u8>,
+    records: Vec<u8>,
+    traces: Vec<u8>,
+}
+
 /// The result of a finished job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JobResult {
@@ -112,7 +139,6 @@ struct Durability {
 pub struct Store {
     sync: Arc<Durability>,
     db: sled::Db,
-    meta: sled::Tree,
     sweeps: sled::Tree,
     jobs: sled::Tree,
     workers: sled::Tree,
@@ -147,10 +173,6 @@ fn enc<T: Serialize>(v: &T) -> Vec<u8> {
 
 fn dec<T: DeserializeOwned>(tree: &'static str, bytes: &[u8]) -> Result<T, StoreError> {
     serde_json::from_slice(bytes).map_err(|e| StoreError::Corrupt { tree, reason: e.to_string() })
-}
-
-fn abort(e: StoreError) -> ConflictableTransactionError<StoreError> {
-    ConflictableTransactionError::Abort(e)
 }
 
 impl Store {
@@ -196,22 +218,27 @@ impl Store {
             records: db.open_tree("records")?,
             traces: db.open_tree("traces")?,
             events: db.open_tree("events")?,
-            meta,
             db,
         })
     }
 
-    /// Stores a new sweep and its jobs together.
-    pub fn put_sweep(&self, sweep: &Sweep, jobs: &[Job]) -> Result<(), StoreError> {
-        (&self.sweeps, &self.jobs).transaction(|(s, j)| {
-            s.insert(sweep.id.0.as_bytes(), enc(sweep))?;
-            for job in jobs {
-                j.insert(job.id.0.as_bytes(), enc(job))?;
+    /// Stores a sweep and its jobs together, unless the sweep is stored
+    /// already (then nothing is written: its jobs may have moved on).
+    /// Returns whether it was new.
+    pub fn put_sweep_if_new(&self, sweep: &Sweep, jobs: &[Job]) -> Result<bool, StoreError> {
+        let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
+        let created = (&self.sweeps, &self.jobs).transaction(|(s, j)| {
+            if s.get(sweep.id.0.as_bytes())?.is_some() {
+                return Ok(false);
             }
-            Ok(())
+            s.insert(sweep.id.0.as_bytes(), value.as_slice())?;
+            for (job, row) in jobs.iter().zip(&rows) {
+                j.insert(job.id.0.as_bytes(), row.as_slice())?;
+            }
+            Ok(true)
         })?;
         self.wrote();
-        Ok(())
+        Ok(created)
     }
 
     /// A sweep.
@@ -251,67 +278,128 @@ impl Store {
         self.workers.iter().values().map(|v| dec("workers", &v?)).collect()
     }
 
-    /// Stores a checkpoint: the new replay chunks and the newest nets and
-    /// state, replacing the previous ones, with the job row, atomically.
-    pub fn put_checkpoint(&self, job: &Job, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), StoreError> {
-        let id = &job.id.0;
-        (&self.checkpoints, &self.replay, &self.jobs).transaction(|(c, r, j)| {
-            for (name, bytes) in files {
-                if name.starts_with("replay-") {
-                    r.insert(format!("{id}/{name}").as_bytes(), bytes.as_slice())?;
-                } else {
-                    let Some(base) = name.rsplit('/').next().filter(|b| *b == "nets.safetensors" || *b == "state.json")
-                    else {
-                        let reason = format!("unexpected checkpoint file `{name}`");
-                        return Err(abort(StoreError::Corrupt { tree: "checkpoints", reason }));
-                    };
-                    c.insert(format!("{id}/{base}").as_bytes(), bytes.as_slice())?;
-                }
-            }
-            c.insert(format!("{id}/step").as_bytes(), step.to_be_bytes().to_vec())?;
-            j.insert(id.as_bytes(), enc(job))?;
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
-    }
-
-    /// A job's newest checkpoint, if any.
-    pub fn checkpoint(&self, job: &JobId) -> Result<Option<StoredCheckpoint>, StoreError> {
+    /// A job's committed checkpoint, if any.
+    pub fn checkpoint_head(&self, job: &JobId) -> Result<Option<CheckpointHead>, StoreError> {
         let id = &job.0;
+        if let Some(v) = self.checkpoints.get(format!("{id}/head"))? {
+            return dec("checkpoints", &v).map(Some);
+        }
         let Some(step) = self.checkpoints.get(format!("{id}/step"))? else { return Ok(None) };
         let step = u64::from_be_bytes(
             step.as_ref()
                 .try_into()
                 .map_err(|_| StoreError::Corrupt { tree: "checkpoints", reason: format!("bad step of {id}") })?,
         );
+        Ok(Some(CheckpointHead { attempt: None, step }))
+    }
+
+    /// Stages the files of `attempt`'s checkpoint, in one transaction: the
+    /// replay chunks, the nets and the state. Nothing reads them until
+    /// [`Store::commit_checkpoint`]. `files` are `(name, bytes)` with names
+    /// of the worker's layout, checked by the caller.
+    pub fn stage_checkpoint(
+        &self,
+        job: &JobId,
+        attempt: Attempt,
+        files: &[(String, Vec<u8>)],
+    ) -> Result<(), StoreError> {
+        let scope = scope(job, Some(attempt));
+        (&self.checkpoints, &self.replay).transaction(|(c, r)| {
+            for (name, bytes) in files {
+                let tree = if is_replay(name) { r } else { c };
+                tree.insert(format!("{scope}{name}").as_bytes(), bytes.as_slice())?;
+            }
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// Points the job at a staged checkpoint, with its row, atomically.
+    pub fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
+        let id = &job.id.0;
+        let (head, row) = (enc(&head), enc(job));
+        (&self.checkpoints, &self.jobs).transaction(|(c, j)| {
+            c.insert(format!("{id}/head").as_bytes(), head.as_slice())?;
+            j.insert(id.as_bytes(), row.as_slice())?;
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// Deletes the files of one attempt's checkpoints (`None`: those of the
+    /// first layout): a superseded head, or staged files never committed.
+    pub fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
+        let scope = scope(job, attempt);
+        let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
+        for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
+            self.replay.remove(key?)?;
+        }
+        if attempt.is_some() {
+            for key in self.checkpoints.scan_prefix(scope.as_bytes()).keys() {
+                self.checkpoints.remove(key?)?;
+            }
+        } else {
+            for base in ["step", checkpoint::NETS_FILE, checkpoint::STATE_FILE] {
+                self.checkpoints.remove(format!("{scope}{base}").as_bytes())?;
+            }
+        }
+        self.wrote();
+        Ok(())
+    }
+
+    /// The files of the checkpoint `head` of `job`: replay chunks in order,
+    /// then the nets and the state, named as the worker writes them.
+    pub fn checkpoint_files(&self, job: &JobId, head: CheckpointHead) -> Result<StoredCheckpoint, StoreError> {
+        let scope = scope(job, head.attempt);
+        let replay_prefix = if head.attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
         let mut files = Vec::new();
-        for kv in self.replay.scan_prefix(format!("{id}/")) {
+        for kv in self.replay.scan_prefix(replay_prefix.as_bytes()) {
             let (k, v) = kv?;
-            let name = String::from_utf8_lossy(&k[id.len() + 1..]).into_owned();
+            files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), v.to_vec()));
+        }
+        let step = head.step;
+        for kind in [FileKind::Nets { step }, FileKind::State { step }] {
+            let name = kind.name();
+            // The first layout keyed the nets and state by their base name.
+            let key = match head.attempt {
+                Some(_) => format!("{scope}{name}"),
+                None => format!("{scope}{}", name.rsplit('/').next().unwrap_or_default()),
+            };
+            let v = self.checkpoints.get(key.as_bytes())?.ok_or_else(|| StoreError::Corrupt {
+                tree: "checkpoints",
+                reason: format!("checkpoint {step} of {job} has no {name}"),
+            })?;
             files.push((name, v.to_vec()));
         }
-        for base in ["nets.safetensors", "state.json"] {
-            let v = self.checkpoints.get(format!("{id}/{base}"))?.ok_or_else(|| StoreError::Corrupt {
-                tree: "checkpoints",
-                reason: format!("{id} has a step but no {base}"),
-            })?;
-            files.push((format!("ckpt-{step:012}/{base}"), v.to_vec()));
+        Ok(StoredCheckpoint { step, files })
+    }
+
+    /// A job's newest checkpoint, if any.
+    pub fn checkpoint(&self, job: &JobId) -> Result<Option<StoredCheckpoint>, StoreError> {
+        self.checkpoint_head(job)?.map(|head| self.checkpoint_files(job, head)).transpose()
+    }
+
+    /// Encodes a result for [`Store::put_result`].
+    pub fn encode_result(result: &JobResult) -> EncodedResult {
+        EncodedResult {
+            metrics: enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None }),
+            records: enc(&result.records),
+            traces: result.traces_json.as_bytes().to_vec(),
         }
-        Ok(Some(StoredCheckpoint { step, files }))
     }
 
     /// Records a result together with its job's new state: metrics,
     /// training records and traces in their own trees, in one transaction.
-    pub fn put_result(&self, job: &Job, result: &JobResult) -> Result<(), StoreError> {
+    pub fn put_result(&self, job: &Job, result: &EncodedResult) -> Result<(), StoreError> {
         let key = job.id.0.as_bytes();
-        let metrics = enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None });
-        let records = enc(&result.records);
+        let row = enc(job);
         (&self.results, &self.records, &self.traces, &self.jobs).transaction(|(r, rec, t, j)| {
-            r.insert(key, metrics.as_slice())?;
-            rec.insert(key, records.as_slice())?;
-            t.insert(key, result.traces_json.as_bytes())?;
-            j.insert(key, enc(job))?;
+            r.insert(key, result.metrics.as_slice())?;
+            rec.insert(key, result.records.as_slice())?;
+            t.insert(key, result.traces.as_slice())?;
+            j.insert(key, row.as_slice())?;
             Ok(())
         })?;
         self.wrote();
@@ -379,11 +467,19 @@ impl Store {
         self.sync.durable.fetch_max(covered, Ordering::SeqCst);
         Ok(())
     }
+}
 
-    /// Whether `meta` was written by us (for tests).
-    pub fn format(&self) -> Result<Option<String>, StoreError> {
-        Ok(self.meta.get("format")?.map(|v| String::from_utf8_lossy(&v).into_owned()))
+/// The key prefix of an attempt's checkpoint files (`None`: the first
+/// layout's).
+fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
+    match attempt {
+        Some(a) => format!("{job}/a{:06}/", a.0),
+        None => format!("{job}/"),
     }
+}
+
+fn is_replay(name: &str) -> bool {
+    matches!(FileKind::of(name), Some(FileKind::Replay { .. }))
 }
 
 #[cfg(test)]
@@ -395,8 +491,8 @@ mod tests {
         Job {
             id: JobId("abc-0000".into()),
             sweep: SweepId("abc".into()),
-            state: JobState::Succeeded { attempt: crate::sched::ids::Attempt(1) },
-            attempt: crate::sched::ids::Attempt(1),
+            state: JobState::Succeeded { attempt: Attempt(1) },
+            attempt: Attempt(1),
             failures: 0,
             max_attempts: 3,
             reasons: vec![],
@@ -406,9 +502,8 @@ mod tests {
 
     #[test]
     fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
-        let d = std::env::temp_dir().join(format!("store-{}-results", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        let s = Store::open(&d).unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let s = Store::open(d.path()).unwrap();
         let record =
             worker::EpisodeRecord { end_step: 9, episode_return: -1.5, length: 9, outcome: sim_core::Outcome::Stop };
         let r = JobResult {
@@ -416,7 +511,7 @@ mod tests {
             records: vec![record],
             traces_json: "[[\"collision\",[]]]".into(),
         };
-        s.put_result(&job(), &r).unwrap();
+        s.put_result(&job(), &Store::encode_result(&r)).unwrap();
         assert_eq!(s.result(&job().id).unwrap(), Some(r.clone()));
         assert_eq!(s.metrics(&job().id).unwrap(), Some(r.metrics));
         // The `results` value holds the metrics alone.
@@ -429,5 +524,55 @@ mod tests {
         s.results.insert(old.0.as_bytes(), serde_json::to_vec(&r).unwrap()).unwrap();
         assert_eq!(s.result(&old).unwrap(), Some(r.clone()));
         assert_eq!(s.metrics(&old).unwrap(), Some(r.metrics));
+    }
+
+    fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
+        vec![
+            (checkpoint::replay_file_name(0, 5), vec![tag; 5]),
+            (checkpoint::replay_file_name(5, 9), vec![tag; 4]),
+            (FileKind::Nets { step }.name(), vec![tag, 1]),
+            (FileKind::State { step }.name(), vec![tag, 2]),
+        ]
+    }
+
+    #[test]
+    fn staged_checkpoints_are_read_only_once_committed_and_discarded_by_attempt() {
+        let d = tempfile::tempdir().unwrap();
+        let s = Store::open(d.path()).unwrap();
+        let j = job();
+        s.stage_checkpoint(&j.id, Attempt(1), &files(20, 1)).unwrap();
+        assert_eq!(s.checkpoint(&j.id).unwrap(), None, "staged, not committed");
+        let head = CheckpointHead { attempt: Some(Attempt(1)), step: 20 };
+        s.commit_checkpoint(&j, head).unwrap();
+        assert_eq!(s.checkpoint_head(&j.id).unwrap(), Some(head));
+        assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 20, files: files(20, 1) }));
+
+        // A later attempt stages and commits; the old files go.
+        s.stage_checkpoint(&j.id, Attempt(2), &files(30, 2)).unwrap();
+        s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(2)), step: 30 }).unwrap();
+        s.discard_checkpoint(&j.id, Some(Attempt(1))).unwrap();
+        assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 30, files: files(30, 2) }));
+        assert_eq!(s.replay.len() + s.checkpoints.len(), 2 + 3, "attempt 2's files and its head");
+    }
+
+    #[test]
+    fn checkpoints_of_the_first_layout_are_read_and_discarded() {
+        let d = tempfile::tempdir().unwrap();
+        let s = Store::open(d.path()).unwrap();
+        let id = job().id;
+        let want = files(20, 7);
+        for (name, bytes) in &want {
+            match FileKind::of(name) {
+                Some(FileKind::Replay { .. }) => s.replay.insert(format!("{id}/{name}"), bytes.as_slice()),
+                _ => s.checkpoints.insert(format!("{id}/{}", name.rsplit('/').next().unwrap()), bytes.as_slice()),
+            }
+            .unwrap();
+        }
+        s.checkpoints.insert(format!("{id}/step"), 20u64.to_be_bytes().to_vec()).unwrap();
+        assert_eq!(s.checkpoint_head(&id).unwrap(), Some(CheckpointHead { attempt: None, step: 20 }));
+        assert_eq!(s.checkpoint(&id).unwrap(), Some(StoredCheckpoint { step: 20, files: want }));
+        s.discard_checkpoint(&id, None).unwrap();
+        assert_eq!(s.checkpoint(&id).unwrap(), None);
+        assert_eq!(s.replay.len() + s.checkpoints.len(), 0);
     }
 }

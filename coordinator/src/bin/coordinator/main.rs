@@ -2,250 +2,60 @@
 //! machine; and the client subcommands (`submit`, `status`, `jobs`,
 //! `cancel`, `health`, and the result queries `pareto`, `export`, `compare`
 //! and `plot`), which talk to a running coordinator (`--coordinator URL`, or
-//! `COORDINATOR_URL`) or read a stopped one's store (`--data DIR`).
+//! `COORDINATOR_URL`) or read a stopped one's store (`--data DIR`). Flags
+//! are in [`args`]; everything else is the library's.
 
-use std::io::IsTerminal;
-use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+mod args;
+
+use std::path::Path;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use clap::{Args, Parser, Subcommand};
-use coordinator::analysis::aggregate::METRICS;
-use coordinator::analysis::stats::{self, Bootstrap};
-use coordinator::local_sweep::{self as local, LocalOptions};
-use coordinator::output::pareto::{self as report, Format};
-use coordinator::output::plot;
-use coordinator::output::status as view;
-use coordinator::rpc::client::{self, channel, client, read_token, Conn};
+use args::{BootArgs, Cli, Command, Conn, ServeArgs};
+use clap::Parser;
+use coordinator::analysis::aggregate::{self, Report};
+use coordinator::analysis::stats;
+use coordinator::local_sweep::{self, LocalOptions};
+use coordinator::output::{pareto, plot, status as view};
+use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::server::{self, Options};
-use coordinator::rpc::service::now_ms;
 use coordinator::sched::ids::SweepId;
-use coordinator::sched::runs::{Detail, SweepData};
-use coordinator::sched::scheduler::Coordinator;
+use coordinator::sched::jobs::now_ms;
+use coordinator::sched::runs::{self, Detail, SweepData};
+use coordinator::sched::snapshot::{self, Snapshot};
 use coordinator::sched::store::Store;
-use proto::v1 as pb;
-
-#[derive(Parser)]
-#[command(name = "coordinator", version, about = "Runs and queries (w_j, seed) sweeps")]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
-
-#[derive(Subcommand)]
-enum Command {
-    /// Serve the coordinator.
-    Serve(ServeArgs),
-    /// Validate and submit a sweep file.
-    Submit {
-        /// The sweep file (TOML).
-        file: PathBuf,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Jobs by state, progress and workers alive.
-    Status {
-        /// Only this sweep.
-        #[arg(long)]
-        sweep: Option<String>,
-        /// One JSON object.
-        #[arg(long)]
-        json: bool,
-        /// Redraw every 2 s until every job is final.
-        #[arg(long)]
-        watch: bool,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Every job with its state, attempt, worker and last reason.
-    Jobs {
-        /// Only this sweep.
-        #[arg(long)]
-        sweep: Option<String>,
-        /// One JSON object.
-        #[arg(long)]
-        json: bool,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Every run's metrics, one row per (w_j, seed); unfinished runs have
-    /// empty metrics.
-    Export {
-        /// The sweep (default: the only one stored).
-        #[arg(long)]
-        sweep: Option<String>,
-        /// csv or json.
-        #[arg(long, value_enum, default_value = "json")]
-        format: Format,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// The multi-seed results: per-w_j IQMs with bootstrap CIs, the front,
-    /// attainment surfaces and hypervolumes.
-    Pareto {
-        /// The sweep (default: the only one stored).
-        #[arg(long)]
-        sweep: Option<String>,
-        #[arg(long, value_enum, default_value = "table")]
-        format: Format,
-        #[command(flatten)]
-        boot: BootArgs,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Mann–Whitney probability that a metric is lower at w_j A than at B:
-    /// P(X < Y) + P(X = Y) / 2 over seeds.
-    Compare {
-        /// The sweep (default: the only one stored).
-        #[arg(long)]
-        sweep: Option<String>,
-        /// A metric name, e.g. avg_jerk or collision_rate.
-        #[arg(long, default_value = "avg_jerk")]
-        metric: String,
-        /// w_j of X.
-        a: f64,
-        /// w_j of Y.
-        b: f64,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Draw the sweep's figures as SVG and PNG.
-    Plot {
-        /// The sweep (default: the only one stored).
-        #[arg(long)]
-        sweep: Option<String>,
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
-        #[command(flatten)]
-        boot: BootArgs,
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Run a whole sweep on this machine: a coordinator and in-process
-    /// workers. Ctrl-C stops cleanly; running it again resumes.
-    Sweep {
-        /// The sweep file (TOML).
-        file: PathBuf,
-        /// Jobs run at once (default: the number of cores).
-        #[arg(long)]
-        local_workers: Option<usize>,
-        /// Data directory: store/, work/ and plots/.
-        #[arg(long, default_value = "mergesweep-data")]
-        data: PathBuf,
-        /// Lease time to live, e.g. 15s.
-        #[arg(long, default_value = "15s", value_parser = parse_duration)]
-        lease_ttl: Duration,
-        #[command(flatten)]
-        boot: BootArgs,
-    },
-    /// The coordinator's event log, oldest first.
-    Events {
-        /// The data directory of a stopped coordinator.
-        #[arg(long)]
-        data: PathBuf,
-    },
-    /// Ask the standard gRPC health service (no token needed).
-    Health {
-        #[command(flatten)]
-        conn: Conn,
-    },
-    /// Cancel a sweep's open jobs.
-    Cancel {
-        /// The sweep id.
-        sweep: String,
-        #[command(flatten)]
-        conn: Conn,
-    },
-}
-
-/// Bootstrap settings of the aggregation.
-#[derive(Args)]
-struct BootArgs {
-    /// Bootstrap resamples.
-    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
-    reps: u64,
-    /// Confidence level of the intervals, in (0, 1).
-    #[arg(long, default_value_t = 0.95, value_parser = parse_level)]
-    level: f64,
-    /// Seed of the bootstrap resampling.
-    #[arg(long, default_value_t = 0)]
-    boot_seed: u64,
-}
-
-impl BootArgs {
-    fn bootstrap(&self) -> Bootstrap {
-        Bootstrap { reps: self.reps as usize, level: self.level, seed: self.boot_seed }
-    }
-}
-
-fn parse_level(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(v) if v > 0.0 && v < 1.0 => Ok(v),
-        _ => Err(format!("`{s}` is not a confidence level strictly between 0 and 1")),
-    }
-}
-
-#[derive(Args)]
-struct ServeArgs {
-    /// Address to listen on.
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    listen: SocketAddr,
-    /// Data directory (sled).
-    #[arg(long)]
-    data: PathBuf,
-    /// File holding the bearer token clients must send.
-    #[arg(long)]
-    token_file: Option<PathBuf>,
-    /// Lease time to live, e.g. 15s or 1500ms.
-    #[arg(long, default_value = "15s", value_parser = parse_duration)]
-    lease_ttl: Duration,
-    /// Allow a non-loopback address without a token.
-    #[arg(long)]
-    insecure: bool,
-    /// PEM certificate chain: serve TLS (with --tls-key).
-    #[arg(long, requires = "tls_key")]
-    tls_cert: Option<PathBuf>,
-    /// PEM private key of --tls-cert.
-    #[arg(long, requires = "tls_cert")]
-    tls_key: Option<PathBuf>,
-}
-
-fn parse_duration(s: &str) -> Result<Duration, String> {
-    let (num, unit) = s.find(|c: char| !c.is_ascii_digit()).map_or((s, "s"), |i| s.split_at(i));
-    let n: u64 = num.parse().map_err(|_| format!("`{s}` is not a duration like 15s or 500ms"))?;
-    match unit {
-        "ms" => Ok(Duration::from_millis(n)),
-        "s" => Ok(Duration::from_secs(n)),
-        "m" => Ok(Duration::from_secs(60 * n)),
-        _ => Err(format!("`{s}`: unit must be ms, s or m")),
-    }
-}
+use coordinator::Scheduler;
 
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
     // The local sweep draws progress bars: log only warnings unless asked.
     let default = if matches!(cli.command, Command::Sweep { .. }) { "warn" } else { "info" };
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_env_filter(log_filter(default))
-        .init();
+    proto::cli::init_logging(default);
     match run(cli).await {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            let code = e.downcast_ref::<tonic::Status>().map_or(1, |s| match s.code() {
-                tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated => 2,
-                _ => 1,
-            });
-            ExitCode::from(code)
+            ExitCode::from(exit_code(&e))
         }
     }
+}
+
+/// 2 for a refusal of what the user asked (bad input, unknown sweep, no
+/// credentials), 1 for anything else.
+fn exit_code(e: &anyhow::Error) -> u8 {
+    let status = e.chain().find_map(|c| {
+        c.downcast_ref::<tonic::Status>().or_else(|| match c.downcast_ref::<ClientError>() {
+            Some(ClientError::Rpc(s)) => Some(s),
+            _ => None,
+        })
+    });
+    status.map_or(1, |s| match s.code() {
+        tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated => 2,
+        _ => 1,
+    })
 }
 
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
@@ -253,9 +63,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Serve(a) => serve(a).await.map(|()| ExitCode::SUCCESS),
         Command::Submit { file, conn } => {
             let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-            let r = client(&conn).await?.submit_sweep(pb::SubmitRequest { sweep_toml: text }).await?.into_inner();
+            let r = client::submit(&mut connect(&conn).await?, text).await?;
             let what = if r.created { "submitted" } else { "already stored (resubmission is idempotent)" };
-            println!("sweep {} {what}: {} jobs", r.sweep_id, r.jobs);
+            println!("sweep {} {what}: {} jobs", r.sweep, r.jobs);
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { sweep, json, watch, conn } => loop {
@@ -265,8 +75,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             } else {
                 print!("{}", view::status_text(&s));
             }
-            let open = s.jobs.iter().any(|j| j.state == "queued" || j.state == "leased");
-            if !watch || !open {
+            if !watch || !s.any_open() {
                 return Ok(ExitCode::SUCCESS);
             }
             tokio::time::sleep(Duration::from_secs(2)).await;
@@ -274,28 +83,28 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Jobs { sweep, json, conn } => {
             let s = status(&conn, sweep.as_deref()).await?;
             if json {
-                println!("{}", view::to_json(&s)["jobs"]);
+                println!("{}", view::jobs_json(&s));
             } else {
                 print!("{}", view::jobs_text(&s));
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Export { sweep, format, conn } => {
-            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            print!("{}", report::export(&data, format)?);
+            let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+            print!("{}", pareto::export(&data, format.into())?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Pareto { sweep, format, boot, conn } => {
-            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            print!("{}", report::pareto(&aggregate(&data, &boot), format)?);
+            let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+            print!("{}", pareto::pareto(&aggregate(&data, &boot), format.into())?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { sweep, metric, a, b, conn } => {
-            let Some(read) = METRICS.iter().find(|(n, _)| *n == metric).map(|(_, f)| *f) else {
-                let names: Vec<&str> = METRICS.iter().map(|(n, _)| *n).collect();
+            let Some(read) = aggregate::METRICS.iter().find(|m| m.name == metric).map(|m| m.read) else {
+                let names: Vec<&str> = aggregate::METRICS.iter().map(|m| m.name).collect();
                 bail!("unknown metric `{metric}`; one of: {}", names.join(", "));
             };
-            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+            let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
             let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
                 if !data.grid.contains(&w) {
                     bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
@@ -313,7 +122,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Plot { sweep, out, boot, conn } => {
-            let data = client::sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
+            let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
             for f in plot::plot_all(&data, &aggregate(&data, &boot), &out)? {
                 println!("{}", f.display());
             }
@@ -323,31 +132,26 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             local_sweep(&file, local_workers, &data, lease_ttl, &boot).await
         }
         Command::Events { data } => {
-            let store = Store::open(&data).with_context(|| format!("opening data directory {}", data.display()))?;
-            for e in store.events()? {
+            for e in open_store(&data)?.events()? {
                 println!("{e}");
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Health { conn } => {
-            let mut client = tonic_health::pb::health_client::HealthClient::new(channel(&conn).await?);
-            let service = "mergesweep.v1.Coordinator".to_owned();
-            let r = client.check(tonic_health::pb::HealthCheckRequest { service }).await?.into_inner();
-            let status = tonic_health::pb::health_check_response::ServingStatus::try_from(r.status)
-                .map_or("UNKNOWN", |s| s.as_str_name());
-            println!("{status}");
+            no_data(&conn)?;
+            println!("{}", client::health(&conn.endpoint()).await?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Cancel { sweep, conn } => {
-            client(&conn).await?.cancel_sweep(pb::CancelRequest { sweep_id: sweep.clone() }).await?;
+            client::cancel(&mut connect(&conn).await?, &SweepId(sweep.clone())).await?;
             println!("sweep {sweep} cancelled");
             Ok(ExitCode::SUCCESS)
         }
     }
 }
 
-fn aggregate(data: &SweepData, boot: &BootArgs) -> coordinator::analysis::aggregate::Report {
-    coordinator::analysis::aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), boot.bootstrap())
+fn aggregate(data: &SweepData, boot: &BootArgs) -> Report {
+    aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), boot.bootstrap())
 }
 
 async fn local_sweep(
@@ -372,10 +176,10 @@ async fn local_sweep(
     let stop = async {
         let _ = tokio::signal::ctrl_c().await;
     };
-    let outcome = local::run_local(&text, &opts, stop).await?;
+    let outcome = local_sweep::run_local(&text, &opts, stop).await?;
     let runs = outcome.results;
     let report = aggregate(&runs, boot);
-    print!("{}", report::pareto_table(&report));
+    print!("{}", pareto::pareto_table(&report));
     let out = data.join("plots");
     let files = plot::plot_all(&runs, &report, &out)?;
     eprintln!("{} figures in {}", files.len() / 2, out.display());
@@ -388,7 +192,7 @@ async fn local_sweep(
 }
 
 async fn serve(a: ServeArgs) -> anyhow::Result<()> {
-    let token = read_token(&a.token_file)?;
+    let token = a.token_file.as_deref().map(proto::auth::read_token_file).transpose()?;
     if !a.listen.ip().is_loopback() && token.is_none() && !a.insecure {
         bail!("refusing to serve on non-loopback {} without --token-file (pass --insecure to override)", a.listen);
     }
@@ -396,8 +200,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     if ttl < 100 {
         bail!("--lease-ttl must be at least 100ms");
     }
-    let store = Store::open(&a.data).with_context(|| format!("opening data directory {}", a.data.display()))?;
-    let state = Arc::new(Coordinator::open(store, ttl, now_ms())?);
+    let state = Arc::new(Scheduler::open(open_store(&a.data)?, ttl, now_ms())?);
     let listener = tokio::net::TcpListener::bind(a.listen).await.with_context(|| format!("binding {}", a.listen))?;
     // Tests and scripts read the bound address (useful with port 0).
     tracing::info!(addr = %listener.local_addr()?, data = %a.data.display(), "coordinator listening");
@@ -416,19 +219,36 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     server::run(listener, state, opts, shutdown).await
 }
 
-async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<pb::StatusResponse> {
-    if let Some(dir) = &conn.data {
-        let store = Store::open(dir).with_context(|| format!("opening data directory {}", dir.display()))?;
-        return Ok(view::from_store(&store, sweep.map(SweepId::from).as_ref())?);
-    }
-    let req = pb::StatusRequest { sweep_id: sweep.unwrap_or_default().to_owned() };
-    Ok(client(conn).await?.status(req).await?.into_inner())
+fn open_store(dir: &Path) -> anyhow::Result<Store> {
+    Store::open(dir).with_context(|| format!("opening data directory {}", dir.display()))
 }
 
-/// `RUST_LOG` if set and non-empty, else `default`.
-fn log_filter(default: &str) -> tracing_subscriber::EnvFilter {
-    match std::env::var("RUST_LOG") {
-        Ok(s) if !s.trim().is_empty() => tracing_subscriber::EnvFilter::new(s),
-        _ => tracing_subscriber::EnvFilter::new(default),
+/// Refuses `--data` for the subcommands that need a running coordinator.
+fn no_data(conn: &Conn) -> anyhow::Result<()> {
+    if conn.data.is_some() {
+        bail!("this command needs a running coordinator; --data serves status, jobs, pareto, export, compare and plot");
     }
+    Ok(())
+}
+
+async fn connect(conn: &Conn) -> anyhow::Result<client::Client> {
+    no_data(conn)?;
+    Ok(client::connect(&conn.endpoint()).await?)
+}
+
+/// A status snapshot, from `--data` or over gRPC.
+async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<Snapshot> {
+    let sweep = sweep.map(SweepId::from);
+    if let Some(dir) = &conn.data {
+        return Ok(snapshot::from_store(&open_store(dir)?, sweep.as_ref())?);
+    }
+    Ok(client::status(&mut connect(conn).await?, sweep.as_ref()).await?)
+}
+
+/// A sweep's runs, from `--data` or over gRPC.
+async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
+    if let Some(dir) = &conn.data {
+        return Ok(runs::from_store(&open_store(dir)?, sweep, detail)?);
+    }
+    Ok(client::sweep_data(&mut connect(conn).await?, sweep, detail).await?)
 }

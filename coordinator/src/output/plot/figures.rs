@@ -14,17 +14,18 @@ pub const SMOOTHING: usize = 50;
 /// Most points drawn per training curve.
 const CURVE_POINTS: usize = 400;
 
-/// The study's panels: metric key and axis label.
-const PANELS: [(&str, &str); 9] = [
-    ("collision_rate", "collision rate"),
-    ("avg_jerk", "average |jerk| (m/s³)"),
-    ("avg_accel", "average |a| (m/s²)"),
-    ("avg_velocity", "average speed (m/s)"),
-    ("merge_behind_rate", "merge-behind rate"),
-    ("merge_ahead_rate", "merge-ahead rate"),
-    ("stop_rate", "stop rate"),
-    ("multi_order_change_rate", "order changed more than once"),
-    ("success_rate", "success rate"),
+/// The study's panels, by metric name (labels and units come from
+/// [`sim_core::METRICS`]).
+const PANELS: [&str; 9] = [
+    "collision_rate",
+    "avg_jerk",
+    "avg_accel",
+    "avg_velocity",
+    "merge_behind_rate",
+    "merge_ahead_rate",
+    "stop_rate",
+    "multi_order_change_rate",
+    "success_rate",
 ];
 
 fn color(i: usize) -> RGBColor {
@@ -104,9 +105,9 @@ impl Figure for Metrics<'_> {
         let grid = &self.data.grid;
         let n = grid.len();
         let seeds: Vec<u64> = self.report.seed_fronts.iter().map(|s| s.seed).collect();
-        for (area, (key, label)) in body.split_evenly((3, 3)).iter().zip(PANELS) {
-            let read = crate::analysis::aggregate::METRICS.iter().find(|(k, _)| *k == key).map(|(_, f)| *f);
-            let Some(read) = read else { continue };
+        for (area, key) in body.split_evenly((3, 3)).iter().zip(PANELS) {
+            let Some(metric) = sim_core::metric(key) else { continue };
+            let (read, label) = (metric.read, metric.axis_label());
             let dots: Vec<(f64, f64, usize)> = self
                 .data
                 .runs
@@ -126,7 +127,7 @@ impl Figure for Metrics<'_> {
                 .collect();
             let (y0, y1) = span(dots.iter().map(|d| d.1).chain(band.iter().flat_map(|b| [b.1, b.2])));
             let mut chart = ChartBuilder::on(area)
-                .caption(label, (FONT, 18))
+                .caption(&label, (FONT, 18))
                 .margin(10)
                 .x_label_area_size(32)
                 .y_label_area_size(56)

@@ -1,0 +1,244 @@
+//! Every conversion between protobuf messages and the scheduler's domain
+//! types, and the one mapping of [`CoordError`] to a gRPC status. A missing
+//! or malformed field is `invalid_argument`, named.
+
+use proto::v1 as pb;
+use tonic::Status;
+
+use crate::analysis::aggregate::{Run, RunState};
+use crate::sched::error::CoordError;
+use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::sched::jobs::TableError;
+use crate::sched::requests::{LeaseRef, LeaseReply};
+use crate::sched::runs::{RunData, SweepData};
+use crate::sched::snapshot::{JobStatus, Snapshot, SweepStatus};
+use crate::sched::store::JobResult;
+
+/// Maps every coordinator error to its gRPC status.
+pub fn status_of(e: CoordError) -> Status {
+    match &e {
+        CoordError::Invalid { .. } | CoordError::Sweep(_) => Status::invalid_argument(e.to_string()),
+        CoordError::Version { .. } | CoordError::Table(TableError::Stale { .. }) => {
+            Status::failed_precondition(e.to_string())
+        }
+        CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Status::not_found(e.to_string()),
+        CoordError::Store(_) => Status::internal(e.to_string()),
+    }
+}
+
+fn invalid(field: impl Into<String>, reason: impl ToString) -> CoordError {
+    CoordError::Invalid { field: field.into(), reason: reason.to_string() }
+}
+
+/// `Err(invalid_argument)` naming `field` when `v` is empty.
+pub fn required(field: &str, v: &str) -> Result<(), Status> {
+    if v.is_empty() {
+        Err(Status::invalid_argument(format!("`{field}` is required")))
+    } else {
+        Ok(())
+    }
+}
+
+/// A job reference with every field present.
+pub fn lease_ref(r: Option<pb::JobRef>) -> Result<LeaseRef, Status> {
+    let r = r.ok_or_else(|| Status::invalid_argument("`job` is required"))?;
+    required("job.worker_id", &r.worker_id)?;
+    required("job.job_id", &r.job_id)?;
+    if r.attempt == 0 {
+        return Err(Status::invalid_argument("`job.attempt` must be at least 1"));
+    }
+    Ok(LeaseRef { worker: WorkerId(r.worker_id), job: JobId(r.job_id), attempt: Attempt(r.attempt) })
+}
+
+/// A job reference on the wire.
+pub fn pb_ref(worker: &WorkerId, job: &JobId, attempt: Attempt) -> pb::JobRef {
+    pb::JobRef { worker_id: worker.0.clone(), job_id: job.0.clone(), attempt: attempt.0 }
+}
+
+/// A lease answer on the wire.
+pub fn lease_reply(worker: &WorkerId, reply: LeaseReply) -> Result<pb::LeaseResponse, Status> {
+    use pb::lease_response::Reply;
+    let reply = match reply {
+        LeaseReply::Job { job, spec, has_checkpoint } => Reply::Job(pb::LeasedJob {
+            job: Some(pb_ref(worker, &job.id, job.attempt)),
+            spec_json: serde_json::to_string(&spec).map_err(|e| Status::internal(e.to_string()))?,
+            has_checkpoint,
+        }),
+        LeaseReply::Wait => Reply::Wait(pb::Empty {}),
+        LeaseReply::Done => Reply::Done(pb::Empty {}),
+    };
+    Ok(pb::LeaseResponse { reply: Some(reply) })
+}
+
+/// The result a worker reports.
+pub fn job_result(r: pb::CompleteRequest) -> Result<(LeaseRef, JobResult), Status> {
+    let by = lease_ref(r.job)?;
+    let bad = |field: &str, e: serde_json::Error| Status::invalid_argument(format!("`{field}` is not valid: {e}"));
+    let result = JobResult {
+        metrics: serde_json::from_str(&r.metrics_json).map_err(|e| bad("metrics_json", e))?,
+        records: serde_json::from_str(&r.records_json).map_err(|e| bad("records_json", e))?,
+        traces_json: r.traces_json,
+    };
+    Ok((by, result))
+}
+
+/// The snapshot on the wire.
+pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
+    pb::StatusResponse {
+        sweeps: s
+            .sweeps
+            .iter()
+            .map(|w| pb::SweepStatus { sweep_id: w.id.0.clone(), name: w.name.clone(), cancelled: w.cancelled })
+            .collect(),
+        jobs: s
+            .jobs
+            .iter()
+            .map(|j| pb::JobStatus {
+                job_id: j.id.0.clone(),
+                sweep_id: j.sweep.0.clone(),
+                w_j: j.w_j,
+                seed: j.seed,
+                state: j.phase.as_str().to_owned(),
+                attempt: j.attempt.0,
+                worker_id: j.worker.as_ref().map(|w| w.0.clone()).unwrap_or_default(),
+                step: j.step,
+                total: j.total,
+                detail: j.detail.clone(),
+            })
+            .collect(),
+        workers_alive: s.workers_alive,
+        eta_seconds: s.eta_seconds.unwrap_or(-1.0),
+    }
+}
+
+/// A snapshot from the wire; an unknown state name is refused.
+pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
+    let sweeps = s
+        .sweeps
+        .into_iter()
+        .map(|w| SweepStatus { id: SweepId(w.sweep_id), name: w.name, cancelled: w.cancelled })
+        .collect();
+    let jobs = s
+        .jobs
+        .into_iter()
+        .map(|j| {
+            Ok(JobStatus {
+                phase: j.state.parse().map_err(|e| invalid("jobs.state", e))?,
+                id: JobId(j.job_id),
+                sweep: SweepId(j.sweep_id),
+                w_j: j.w_j,
+                seed: j.seed,
+                attempt: Attempt(j.attempt),
+                worker: (!j.worker_id.is_empty()).then_some(WorkerId(j.worker_id)),
+                step: j.step,
+                total: j.total,
+                detail: j.detail,
+            })
+        })
+        .collect::<Result<_, CoordError>>()?;
+    let eta_seconds = (s.eta_seconds >= 0.0).then_some(s.eta_seconds);
+    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds })
+}
+
+fn to_json<T: serde::Serialize>(v: &T, empty: bool) -> String {
+    if empty {
+        String::new()
+    } else {
+        serde_json::to_string(v).unwrap_or_default()
+    }
+}
+
+/// The runs on the wire, one message each.
+pub fn runs_to_pb(data: &SweepData) -> Vec<pb::RunResult> {
+    data.runs
+        .iter()
+        .map(|r| pb::RunResult {
+            sweep_id: data.id.0.clone(),
+            sweep_name: data.name.clone(),
+            grid: data.grid.clone(),
+            job_id: r.job_id.0.clone(),
+            w_j: r.run.w_j,
+            seed: r.run.seed,
+            state: r.run.state.as_str().into(),
+            metrics_json: r.run.metrics.as_ref().map(|m| to_json(m, false)).unwrap_or_default(),
+            records_json: to_json(&r.records, r.records.is_empty()),
+            traces_json: to_json(&r.traces, r.traces.is_empty()),
+        })
+        .collect()
+}
+
+fn json<T: serde::de::DeserializeOwned + Default>(what: &str, job: &str, text: &str) -> Result<T, CoordError> {
+    if text.is_empty() {
+        return Ok(T::default());
+    }
+    serde_json::from_str(text).map_err(|e| invalid(format!("{what} of {job}"), e))
+}
+
+/// Rebuilds a sweep from the messages of the `Results` RPC.
+pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
+    let first = msgs.first().ok_or_else(|| CoordError::NotFound { what: "runs of sweep", id: String::new() })?;
+    let (id, name, grid) = (SweepId(first.sweep_id.clone()), first.sweep_name.clone(), first.grid.clone());
+    let mut runs = Vec::with_capacity(msgs.len());
+    for m in msgs {
+        let state: RunState = m.state.parse().map_err(|e| invalid("state", e))?;
+        let metrics = (!m.metrics_json.is_empty())
+            .then(|| serde_json::from_str(&m.metrics_json).map_err(|e| invalid(format!("metrics of {}", m.job_id), e)))
+            .transpose()?;
+        runs.push(RunData {
+            records: json("records", &m.job_id, &m.records_json)?,
+            traces: json("traces", &m.job_id, &m.traces_json)?,
+            job_id: JobId(m.job_id),
+            run: Run { w_j: m.w_j, seed: m.seed, state, metrics },
+        });
+    }
+    Ok(SweepData { id, name, grid, runs })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sched::jobs::Phase;
+
+    #[test]
+    fn a_snapshot_survives_the_wire_and_an_unknown_state_is_refused() {
+        let snap = Snapshot {
+            sweeps: vec![SweepStatus { id: SweepId("s".into()), name: "n".into(), cancelled: true }],
+            jobs: vec![JobStatus {
+                id: JobId("s-0000".into()),
+                sweep: SweepId("s".into()),
+                w_j: 0.015,
+                seed: 3,
+                phase: Phase::Leased,
+                attempt: Attempt(2),
+                worker: Some(WorkerId("w1".into())),
+                step: 5,
+                total: 10,
+                detail: "attempt 1 on w0: lease expired".into(),
+            }],
+            workers_alive: 1,
+            eta_seconds: None,
+        };
+        assert_eq!(status_from_pb(status_to_pb(&snap)).unwrap(), snap);
+        let mut wire = status_to_pb(&snap);
+        wire.jobs[0].state = "cancelled".into();
+        assert!(matches!(status_from_pb(wire), Err(CoordError::Invalid { field, .. }) if field == "jobs.state"));
+    }
+
+    #[test]
+    fn runs_survive_the_wire() {
+        let run = |state, metrics| RunData {
+            job_id: JobId("s-0000".into()),
+            run: Run { w_j: 0.5, seed: 1, state, metrics },
+            records: vec![],
+            traces: vec![],
+        };
+        let m = sim_core::RunMetrics { episodes: 2, avg_jerk: 1.25, ..Default::default() };
+        let data = SweepData {
+            id: SweepId("s".into()),
+            name: "n".into(),
+            grid: vec![0.5],
+            runs: vec![run(RunState::Succeeded, Some(m)), run(RunState::Pending, None)],
+        };
+        assert_eq!(runs_from_pb(runs_to_pb(&data)).unwrap(), data);
+    }
+}

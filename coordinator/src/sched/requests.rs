@@ -1,0 +1,61 @@
+//! The scheduler's requests and answers, in domain types: what `rpc`
+//! converts protobuf messages into and out of.
+
+use worker::JobSpec;
+
+use super::ids::{Attempt, JobId, SweepId, WorkerId};
+use super::jobs::Job;
+
+/// The answer to a lease request.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LeaseReply {
+    /// A job to run.
+    Job {
+        /// The job row after leasing.
+        job: Job,
+        /// Its spec.
+        spec: Box<JobSpec>,
+        /// Whether a checkpoint exists to resume from.
+        has_checkpoint: bool,
+    },
+    /// Nothing to do now; leased jobs may come back.
+    Wait,
+    /// Every job is final.
+    Done,
+}
+
+/// One progress report inside a heartbeat.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeaseProgress {
+    /// The job.
+    pub job: JobId,
+    /// The reporter's attempt.
+    pub attempt: Attempt,
+    /// Steps done (training then test).
+    pub step: u64,
+    /// Steps in all.
+    pub total: u64,
+}
+
+/// What a submission did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Submitted {
+    /// The sweep's id.
+    pub sweep: SweepId,
+    /// Its jobs.
+    pub jobs: usize,
+    /// False when the same sweep was stored already.
+    pub created: bool,
+}
+
+/// A report's claim to hold a job's lease: checked on every report, so
+/// that a superseded attempt changes nothing.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LeaseRef {
+    /// The reporting worker.
+    pub worker: WorkerId,
+    /// The job.
+    pub job: JobId,
+    /// The reporter's attempt.
+    pub attempt: Attempt,
+}

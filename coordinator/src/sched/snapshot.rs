@@ -1,0 +1,132 @@
+//! Status as the scheduler sees it, in domain types: sweeps, jobs by
+//! phase, workers alive and an ETA. The live scheduler builds it from
+//! memory; [`from_store`] builds it from a stopped coordinator's store.
+//! `rpc` carries it over the wire and `output` renders it.
+
+use std::collections::HashMap;
+
+use super::error::CoordError;
+use super::ids::{Attempt, JobId, SweepId, WorkerId};
+use super::jobs::{Job, JobState, JobTable, Phase};
+use super::store::Store;
+
+/// One sweep in a snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepStatus {
+    /// Its id.
+    pub id: SweepId,
+    /// Its name.
+    pub name: String,
+    /// Whether it was cancelled.
+    pub cancelled: bool,
+}
+
+/// One job in a snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobStatus {
+    /// Its id.
+    pub id: JobId,
+    /// Its sweep.
+    pub sweep: SweepId,
+    /// Its weight.
+    pub w_j: f64,
+    /// Its seed.
+    pub seed: u64,
+    /// Its state by name.
+    pub phase: Phase,
+    /// Its latest attempt (0 before the first lease).
+    pub attempt: Attempt,
+    /// The worker holding it, while leased.
+    pub worker: Option<WorkerId>,
+    /// Steps done (training then test).
+    pub step: u64,
+    /// Steps in all.
+    pub total: u64,
+    /// The reason of its latest failed attempt, if any.
+    pub detail: String,
+}
+
+impl JobStatus {
+    /// The status of `job`, whose grid point is `(w_j, seed)`.
+    pub fn of(job: &Job, w_j: f64, seed: u64) -> Self {
+        Self {
+            id: job.id.clone(),
+            sweep: job.sweep.clone(),
+            w_j,
+            seed,
+            phase: job.state.phase(),
+            attempt: job.attempt,
+            worker: match &job.state {
+                JobState::Leased { worker, .. } => Some(worker.clone()),
+                _ => None,
+            },
+            step: job.progress.0,
+            total: job.progress.1,
+            detail: job.reasons.last().cloned().unwrap_or_default(),
+        }
+    }
+}
+
+/// A status snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    /// Sweeps, in id order.
+    pub sweeps: Vec<SweepStatus>,
+    /// Jobs, in id order.
+    pub jobs: Vec<JobStatus>,
+    /// Workers heard from within three lease times.
+    pub workers_alive: u32,
+    /// Seconds to finish at the rate seen since the coordinator started.
+    pub eta_seconds: Option<f64>,
+}
+
+impl Snapshot {
+    /// Jobs per phase, every phase listed.
+    pub fn counts(&self) -> Vec<(Phase, usize)> {
+        Phase::ALL.iter().map(|&p| (p, self.jobs.iter().filter(|j| j.phase == p).count())).collect()
+    }
+
+    /// Whether a job may still run.
+    pub fn any_open(&self) -> bool {
+        self.jobs.iter().any(|j| j.phase.is_open())
+    }
+}
+
+/// Whether any of `jobs` of `sweep` was cancelled.
+pub(crate) fn cancelled<'a>(sweep: &SweepId, mut jobs: impl Iterator<Item = &'a Job>) -> bool {
+    jobs.any(|j| &j.sweep == sweep && j.state == JobState::Cancelled)
+}
+
+/// A snapshot of a store no coordinator is serving, read without writing.
+pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, CoordError> {
+    let sweeps = store.sweeps()?;
+    if let Some(id) = sweep {
+        if !sweeps.iter().any(|s| &s.id == id) {
+            return Err(CoordError::NotFound { what: "sweep", id: id.0.clone() });
+        }
+    }
+    let mut points = HashMap::new();
+    for s in &sweeps {
+        for (i, spec) in s.jobs.iter().enumerate() {
+            points.insert(JobId::of(&s.id, i), (spec.w_j, spec.seed));
+        }
+    }
+    // In memory only: older rows say "failed" for a cancelled job.
+    let mut table = JobTable::from_jobs(store.jobs()?);
+    table.upgrade_cancelled();
+    let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
+    let jobs = table
+        .jobs()
+        .filter(|j| wanted(&j.sweep))
+        .map(|j| {
+            let (w_j, seed) = points.get(&j.id).copied().unwrap_or((f64::NAN, 0));
+            JobStatus::of(j, w_j, seed)
+        })
+        .collect();
+    let sweeps = sweeps
+        .into_iter()
+        .filter(|s| wanted(&s.id))
+        .map(|s| SweepStatus { cancelled: cancelled(&s.id, table.jobs()), id: s.id, name: s.file.name })
+        .collect();
+    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None })
+}

@@ -1,0 +1,82 @@
+//! Bearer-token authentication on the client side, shared by the
+//! `coordinator` client subcommands and `worker join`, and the one rule for
+//! token files that both binaries (and `coordinator serve`) apply.
+
+use std::path::{Path, PathBuf};
+
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::interceptor::InterceptedService;
+
+/// A coordinator client whose every request carries the token.
+pub type Client<T> = crate::v1::coordinator_client::CoordinatorClient<InterceptedService<T, BearerToken>>;
+
+/// Adds `authorization: Bearer <token>` to every request (nothing when
+/// there is no token).
+#[derive(Clone, Debug, Default)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+/// The token cannot be sent as an HTTP header value.
+#[derive(Debug, thiserror::Error)]
+#[error("the token is not a valid header value (printable ASCII only)")]
+pub struct InvalidToken;
+
+impl BearerToken {
+    /// The interceptor for `token`.
+    pub fn new(token: Option<&str>) -> Result<Self, InvalidToken> {
+        token.map(|t| format!("Bearer {t}").parse().map_err(|_| InvalidToken)).transpose().map(Self)
+    }
+}
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(t) = &self.0 {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// Why a token file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenFileError {
+    /// It could not be read.
+    #[error("reading token file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// It holds nothing but whitespace: a token that authenticates nobody.
+    #[error("token file {} is empty", .0.display())]
+    Empty(PathBuf),
+}
+
+/// Reads a bearer token file, trimmed. An empty file is refused, by the
+/// server and by every client alike.
+pub fn read_token_file(path: &Path) -> Result<String, TokenFileError> {
+    let text =
+        std::fs::read_to_string(path).map_err(|source| TokenFileError::Read { path: path.to_owned(), source })?;
+    let token = text.trim();
+    if token.is_empty() {
+        return Err(TokenFileError::Empty(path.to_owned()));
+    }
+    Ok(token.to_owned())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_files_are_trimmed_and_an_empty_one_is_refused() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
+        let (good, empty) = (dir.join("good"), dir.join("empty"));
+        std::fs::write(&good, "  s3cret\n").unwrap();
+        std::fs::write(&empty, " \n\t").unwrap();
+        assert_eq!(read_token_file(&good).unwrap(), "s3cret");
+        assert!(matches!(read_token_file(&empty), Err(TokenFileError::Empty(_))));
+        assert!(matches!(read_token_file(&dir.join("missing")), Err(TokenFileError::Read { .. })));
+    }
+}

@@ -1,0 +1,165 @@
+//! Checkpoints on the wire, both ways: a checkpoint's files cut into
+//! [`CHUNK_BYTES`] stream messages ([`checkpoint_chunks`]), and those
+//! messages put back together with a size limit ([`ChunkAssembler`]).
+
+use crate::v1;
+
+/// Size of the data pieces a checkpoint is streamed in, both ways.
+pub const CHUNK_BYTES: usize = 1 << 20;
+
+/// Largest checkpoint either side accepts in one stream: the coordinator on
+/// upload, a worker on download (so whatever was stored comes back).
+pub const MAX_CHECKPOINT_BYTES: usize = 1 << 30;
+
+/// The chunk stream of a checkpoint: every file in order, cut into
+/// [`CHUNK_BYTES`] pieces (an empty file is one empty piece), the job on the
+/// first chunk only and `last` on the final one.
+pub fn checkpoint_chunks(job: v1::JobRef, step: u64, files: &[(String, Vec<u8>)]) -> Vec<v1::CheckpointChunk> {
+    let mut chunks = Vec::new();
+    for (i, (name, data)) in files.iter().enumerate() {
+        let pieces: Vec<&[u8]> = if data.is_empty() { vec![&[][..]] } else { data.chunks(CHUNK_BYTES).collect() };
+        let last_piece = pieces.len() - 1;
+        for (k, piece) in pieces.into_iter().enumerate() {
+            chunks.push(v1::CheckpointChunk {
+                job: chunks.is_empty().then(|| job.clone()),
+                step,
+                file: name.clone(),
+                data: piece.to_vec(),
+                last: i + 1 == files.len() && k == last_piece,
+            });
+        }
+    }
+    chunks
+}
+
+/// Why a chunk stream does not make a checkpoint.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ChunkError {
+    /// More bytes than the receiver accepts.
+    #[error("checkpoint larger than {limit} bytes")]
+    TooLarge {
+        /// The receiver's limit.
+        limit: usize,
+    },
+    /// A chunk names no file.
+    #[error("`file` is required")]
+    NoFileName,
+    /// A chunk came after the one marked `last`.
+    #[error("checkpoint stream goes on after its `last` chunk")]
+    AfterLast,
+    /// The stream held no chunk at all.
+    #[error("empty checkpoint upload")]
+    Empty,
+    /// The stream ended before a chunk marked `last`: cut short.
+    #[error("checkpoint upload ended without `last`")]
+    Incomplete,
+}
+
+/// A checkpoint put back together.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Assembled {
+    /// The job, from the first chunk.
+    pub job: Option<v1::JobRef>,
+    /// The training step, from the first chunk.
+    pub step: u64,
+    /// `(file name, bytes)` in stream order.
+    pub files: Vec<(String, Vec<u8>)>,
+}
+
+/// Puts a chunk stream back together, refusing it as soon as it passes
+/// `limit` bytes (before the bytes are kept).
+#[derive(Debug)]
+pub struct ChunkAssembler {
+    limit: usize,
+    total: usize,
+    first: Option<(Option<v1::JobRef>, u64)>,
+    files: Vec<(String, Vec<u8>)>,
+    last: bool,
+}
+
+impl ChunkAssembler {
+    /// An assembler that accepts at most `limit` data bytes.
+    pub fn new(limit: usize) -> Self {
+        Self { limit, total: 0, first: None, files: Vec::new(), last: false }
+    }
+
+    /// Adds one chunk; returns whether it was the last.
+    pub fn push(&mut self, chunk: v1::CheckpointChunk) -> Result<bool, ChunkError> {
+        if self.last {
+            return Err(ChunkError::AfterLast);
+        }
+        if chunk.file.is_empty() {
+            return Err(ChunkError::NoFileName);
+        }
+        self.total = self.total.saturating_add(chunk.data.len());
+        if self.total > self.limit {
+            return Err(ChunkError::TooLarge { limit: self.limit });
+        }
+        self.first.get_or_insert((chunk.job, chunk.step));
+        match self.files.last_mut() {
+            Some((name, data)) if *name == chunk.file => data.extend_from_slice(&chunk.data),
+            _ => self.files.push((chunk.file, chunk.data)),
+        }
+        self.last = chunk.last;
+        Ok(chunk.last)
+    }
+
+    /// The checkpoint, once its `last` chunk has arrived.
+    pub fn finish(self) -> Result<Assembled, ChunkError> {
+        let (job, step) = self.first.ok_or(ChunkError::Empty)?;
+        if !self.last {
+            return Err(ChunkError::Incomplete);
+        }
+        Ok(Assembled { job, step, files: self.files })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job() -> v1::JobRef {
+        v1::JobRef { worker_id: "w".into(), job_id: "j".into(), attempt: 2 }
+    }
+
+    #[test]
+    fn checkpoints_are_cut_into_pieces_with_the_job_first_and_last_marked() {
+        let files = vec![("a".to_owned(), vec![7u8; CHUNK_BYTES + 3]), ("b".to_owned(), vec![])];
+        let c = checkpoint_chunks(job(), 9, &files);
+        let shape: Vec<(&str, usize, bool, bool)> =
+            c.iter().map(|c| (c.file.as_str(), c.data.len(), c.job.is_some(), c.last)).collect();
+        assert_eq!(shape, [("a", CHUNK_BYTES, true, false), ("a", 3, false, false), ("b", 0, false, true)]);
+        assert!(c.iter().all(|c| c.step == 9) && c[0].job == Some(job()));
+    }
+
+    #[test]
+    fn chunks_reassemble_into_the_files_they_were_cut_from() {
+        let files =
+            vec![("a".to_owned(), (0..=255u8).cycle().take(2 * CHUNK_BYTES + 5).collect()), ("b".to_owned(), vec![])];
+        let mut asm = ChunkAssembler::new(usize::MAX);
+        let chunks = checkpoint_chunks(job(), 4, &files);
+        let n = chunks.len();
+        for (i, c) in chunks.into_iter().enumerate() {
+            assert_eq!(asm.push(c).unwrap(), i + 1 == n);
+        }
+        assert_eq!(asm.finish().unwrap(), Assembled { job: Some(job()), step: 4, files });
+    }
+
+    #[test]
+    fn streams_that_are_too_big_cut_short_empty_or_unnamed_are_refused() {
+        let mut chunks = checkpoint_chunks(job(), 1, &[("a".to_owned(), vec![1; 10])]);
+        let mut small = ChunkAssembler::new(9);
+        assert_eq!(small.push(chunks[0].clone()), Err(ChunkError::TooLarge { limit: 9 }));
+        assert_eq!(ChunkAssembler::new(100).finish(), Err(ChunkError::Empty));
+        let mut cut = ChunkAssembler::new(100);
+        chunks[0].last = false;
+        cut.push(chunks[0].clone()).unwrap();
+        assert_eq!(cut.finish(), Err(ChunkError::Incomplete));
+        let mut after = ChunkAssembler::new(100);
+        chunks[0].last = true;
+        after.push(chunks[0].clone()).unwrap();
+        assert_eq!(after.push(chunks[0].clone()), Err(ChunkError::AfterLast));
+        chunks[0].file.clear();
+        assert_eq!(ChunkAssembler::new(100).push(chunks[0].clone()), Err(ChunkError::NoFileName));
+    }
+}
