@@ -5,169 +5,21 @@
 //! The `worker` binary is found next to `coordinator` in the target
 //! directory; `cargo test --workspace` builds both.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStderr, Command, Output, Stdio};
-use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 use serde_json::Value;
 
 mod queries;
+mod util;
 
-const COORDINATOR: &str = env!("CARGO_BIN_EXE_coordinator");
-
-fn worker_bin() -> PathBuf {
-    let p = Path::new(COORDINATOR).with_file_name("worker");
-    assert!(p.exists(), "{} is missing: run `cargo test --workspace` (or `cargo build -p worker`)", p.display());
-    p
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("e2e-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// Polls `cond` until it holds, or panics after `limit`.
-fn wait_until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !cond() {
-        assert!(start.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-/// The rest of the first line of `stderr` that starts with `prefix` (an
-/// address a process announces); stderr keeps being drained afterwards.
-fn announced(stderr: ChildStderr, prefix: &'static str) -> String {
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(rest) = line.strip_prefix(prefix) {
-                let _ = tx.send(rest.to_owned());
-            }
-        }
-    });
-    rx.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no `{prefix}` line within 60 s"))
-}
-
-struct Coordinator {
-    child: Child,
-    url: String,
-    port: u16,
-    data: PathBuf,
-}
-
-impl Coordinator {
-    fn start(data: &Path, port: u16, extra: &[&str]) -> Self {
-        let mut child = Command::new(COORDINATOR)
-            .args(["serve", "--listen", &format!("127.0.0.1:{port}"), "--data", data.to_str().unwrap()])
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stderr(Stdio::piped())
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("coordinator starts");
-        let addr = announced(child.stderr.take().unwrap(), "listening on ");
-        let port = addr.rsplit(':').next().unwrap().parse().unwrap();
-        Self { child, url: format!("http://{addr}"), port, data: data.to_owned() }
-    }
-
-    fn cli(&self, args: &[&str]) -> Output {
-        Command::new(COORDINATOR).args(args).args(["--coordinator", &self.url]).output().unwrap()
-    }
-
-    fn status(&self) -> Value {
-        let o = self.cli(&["status", "--json"]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        serde_json::from_slice(&o.stdout).unwrap()
-    }
-
-    fn kill(mut self) -> (PathBuf, u16) {
-        self.child.kill().unwrap();
-        self.child.wait().unwrap();
-        (self.data.clone(), self.port)
-    }
-}
-
-impl Drop for Coordinator {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn join(url: &str, work: &Path, log: &Path) -> Child {
-    Command::new(worker_bin())
-        .args(["join", "--coordinator", url, "--work-dir", work.to_str().unwrap()])
-        .env("RAYON_NUM_THREADS", "1")
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(log).unwrap())
-        .spawn()
-        .unwrap()
-}
-
-fn exited_ok(child: &mut Child, limit: Duration) {
-    let mut status = None;
-    wait_until("a worker to exit", limit, || {
-        status = child.try_wait().unwrap();
-        status.is_some()
-    });
-    assert!(status.unwrap().success(), "worker exited with {status:?}");
-}
-
-/// `worker train` for `(w_j, seed)` with the budgets of `sweep`.
-fn reference(w_j: &str, seed: &str, budgets: [&str; 3]) -> Value {
-    let o = Command::new(worker_bin())
-        .args(["train", "--wj", w_j, "--seed", seed, "--train-steps", budgets[0], "--test-steps", budgets[1]])
-        .args(["--checkpoint-every", budgets[2], "--json"])
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    serde_json::from_slice(&o.stdout).unwrap()
-}
-
-/// Stored results by `(w_j, seed)`, read from a stopped coordinator's store.
-fn export(data: &Path) -> Vec<(f64, u64, Value)> {
-    let o = Command::new(COORDINATOR)
-        .args(["export", "--format", "json", "--data", data.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let rows: Value = serde_json::from_slice(&o.stdout).unwrap();
-    rows.as_array()
-        .unwrap()
-        .iter()
-        .filter(|r| !r["metrics"].is_null())
-        .map(|r| (r["w_j"].as_f64().unwrap(), r["seed"].as_u64().unwrap(), r["metrics"].clone()))
-        .collect()
-}
-
-fn job_field(status: &Value, key: &str) -> Vec<Value> {
-    status["jobs"].as_array().unwrap().iter().map(|j| j[key].clone()).collect()
-}
-
-/// Sends `sig` to a child process.
-fn signal(pid: libc::pid_t, sig: libc::c_int) {
-    // SAFETY: kill(2) with a pid of our own child and a valid signal number.
-    let rc = unsafe { libc::kill(pid, sig) };
-    assert_eq!(rc, 0, "kill({pid}, {sig}) failed");
-}
-
-const CI_BUDGETS: [&str; 3] = ["3000", "1000", "1000"];
+use util::*;
 
 #[test]
 fn two_workers_finish_a_2x2_sweep_with_worker_train_metrics() {
-    let dir = tmp("2x2");
+    let tmp_dir = tmp("2x2");
+    let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &[]);
     let ci = root().join("examples/ci.toml");
     let o = c.cli(&["submit", ci.to_str().unwrap()]);
@@ -225,9 +77,10 @@ fn step_of(c: &Coordinator) -> u64 {
 
 #[test]
 fn a_worker_killed_mid_job_is_resumed_elsewhere_bit_identically() {
-    let dir = tmp("killed");
+    let tmp_dir = tmp("killed");
+    let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
-    let o = c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]);
+    let o = c.cli(&["submit", long_sweep(dir).to_str().unwrap()]);
     assert!(o.status.success());
     let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
     wait_until("two checkpoints' worth of progress", Duration::from_secs(300), || step_of(&c) >= 5000);
@@ -249,7 +102,8 @@ fn a_worker_killed_mid_job_is_resumed_elsewhere_bit_identically() {
 
 #[test]
 fn a_coordinator_killed_and_restarted_loses_nothing_and_counts_nothing_twice() {
-    let dir = tmp("restart");
+    let tmp_dir = tmp("restart");
+    let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
     let ci = root().join("examples/ci.toml");
     assert!(c.cli(&["submit", ci.to_str().unwrap()]).status.success());
@@ -273,9 +127,10 @@ fn a_coordinator_killed_and_restarted_loses_nothing_and_counts_nothing_twice() {
 
 #[test]
 fn a_zombie_worker_is_fenced_and_the_result_comes_from_the_new_attempt() {
-    let dir = tmp("zombie");
+    let tmp_dir = tmp("zombie");
+    let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
-    assert!(c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]).status.success());
+    assert!(c.cli(&["submit", long_sweep(dir).to_str().unwrap()]).status.success());
     let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
     wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
     let pid = a.id() as libc::pid_t;
@@ -294,7 +149,8 @@ fn a_zombie_worker_is_fenced_and_the_result_comes_from_the_new_attempt() {
 
 #[test]
 fn bad_input_is_refused_and_changes_nothing() {
-    let dir = tmp("bad");
+    let tmp_dir = tmp("bad");
+    let dir = tmp_dir.path();
     std::fs::write(dir.join("token"), "s3cret\n").unwrap();
     std::fs::write(dir.join("wrong"), "guess\n").unwrap();
     let c = Coordinator::start(&dir.join("data"), 0, &["--token-file", dir.join("token").to_str().unwrap()]);
@@ -343,7 +199,8 @@ fn bad_input_is_refused_and_changes_nothing() {
 
 #[test]
 fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
-    let dir = tmp("tls");
+    let tmp_dir = tmp("tls");
+    let dir = tmp_dir.path();
     // A CA and a leaf certificate for localhost signed by it (rustls
     // refuses a self-signed CA certificate as the server's own).
     std::fs::write(dir.join("ext"), "subjectAltName=DNS:localhost,IP:127.0.0.1\n").unwrap();
@@ -440,9 +297,10 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
 
 #[test]
 fn sigterm_checkpoints_and_releases_and_the_job_resumes_elsewhere() {
-    let dir = tmp("sigterm");
+    let tmp_dir = tmp("sigterm");
+    let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &[]);
-    assert!(c.cli(&["submit", long_sweep(&dir).to_str().unwrap()]).status.success());
+    assert!(c.cli(&["submit", long_sweep(dir).to_str().unwrap()]).status.success());
     let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
     wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
     signal(a.id() as libc::pid_t, libc::SIGTERM);

@@ -9,7 +9,7 @@ use coordinator::fixture::{self, Fixture};
 use coordinator::output::pareto::{export_columns, PARETO_COLUMNS};
 use serde_json::Value;
 
-use super::{announced, export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
+use crate::util::{announced, export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
 
 fn ok(args: &[&str]) -> String {
     let o = Command::new(COORDINATOR).args(args).output().unwrap();
@@ -27,7 +27,8 @@ fn png_size(bytes: &[u8]) -> (u32, u32) {
 
 #[test]
 fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
-    let dir = tmp("queries");
+    let tmp_dir = tmp("queries");
+    let dir = tmp_dir.path();
     let data = dir.join("data");
     let fx =
         Fixture { grid: vec![0.0, 0.00075, 0.015], seeds: 3, records: 400, trace_rows: 120, pending: 1, diverged: 1 };
@@ -114,7 +115,8 @@ fn local_sweep(file: &str, data: &std::path::Path) -> (std::process::Child, Stri
 
 #[test]
 fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results() {
-    let dir = tmp("local");
+    let tmp_dir = tmp("local");
+    let dir = tmp_dir.path();
     let data = dir.join("data");
     let ci = root().join("examples/ci.toml");
     let ci = ci.to_str().unwrap();

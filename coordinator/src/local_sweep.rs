@@ -51,7 +51,7 @@ pub struct LocalOutcome {
 }
 
 /// Where the store of a local sweep lives.
-pub fn store_dir(data: &Path) -> PathBuf {
+fn store_dir(data: &Path) -> PathBuf {
     data.join("store")
 }
 

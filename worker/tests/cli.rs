@@ -1,16 +1,15 @@
 //! `worker train` as a user runs it: real processes, real files, SIGKILL.
 
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 const WORKER: &str = env!("CARGO_BIN_EXE_worker");
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("worker-cli-{}-{name}", std::process::id()));
-    let _ = fs::remove_dir_all(&d);
-    d
+/// A fresh temporary directory, removed when the guard drops.
+fn tmp(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("worker-cli-{name}-")).tempdir().unwrap()
 }
 
 fn train(args: &[&str]) -> Output {
@@ -48,7 +47,8 @@ fn json_has_the_documented_keys_and_two_processes_agree() {
 
 #[test]
 fn out_writes_metrics_training_curve_traces_and_checkpoints() {
-    let dir = tmp("out");
+    let dir_tmp = tmp("out");
+    let dir = dir_tmp.path();
     let o = train(&[&SMALL[..], &["--out", dir.to_str().unwrap()]].concat());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let table = String::from_utf8_lossy(&o.stdout);
@@ -61,7 +61,6 @@ fn out_writes_metrics_training_curve_traces_and_checkpoints() {
     let traces: Vec<_> = fs::read_dir(dir.join("traces")).unwrap().collect();
     assert!(!traces.is_empty());
     assert_eq!(fs::read_to_string(dir.join("checkpoints/LATEST")).unwrap(), "ckpt-000000003000");
-    let _ = fs::remove_dir_all(&dir);
 }
 
 fn wait_for(path: &Path, limit: Duration) {
@@ -79,7 +78,8 @@ fn killed_with_sigkill_and_resumed_gives_identical_metrics() {
         ["--wj", "0.0", "--seed", "5", "--train-steps", "20000", "--test-steps", "2000", "--checkpoint-every", "4000"];
     let reference = metrics(&train(&[&args[..], &["--json"]].concat()));
 
-    let dir = tmp("killed");
+    let dir_tmp = tmp("killed");
+    let dir = dir_tmp.path();
     let mut child = Command::new(WORKER)
         .arg("train")
         .args(args)
@@ -97,7 +97,6 @@ fn killed_with_sigkill_and_resumed_gives_identical_metrics() {
 
     let resumed = metrics(&train(&[&args[..], &["--resume", dir.to_str().unwrap(), "--json"]].concat()));
     assert_eq!(resumed, reference);
-    let _ = fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -115,7 +114,8 @@ fn bad_flags_exit_2_with_a_message_naming_the_problem() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(needle), "{args:?}: {err}");
     }
-    let missing = tmp("missing");
+    let missing_tmp = tmp("missing");
+    let missing = missing_tmp.path();
     let o = train(&["--wj", "0", "--seed", "1", "--resume", missing.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no checkpoint"));

@@ -2,7 +2,7 @@
 //! checkpoints ends bit-identical to the uninterrupted run.
 
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use worker::{run_job, JobOutput, JobSpec};
 
@@ -10,10 +10,9 @@ fn spec(w_j: f64, seed: u64) -> JobSpec {
     JobSpec { train_steps: 2000, test_steps: 3000, checkpoint_every: 500, ..JobSpec::study(w_j, seed) }
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("worker-resume-{}-{name}", std::process::id()));
-    let _ = fs::remove_dir_all(&d);
-    d
+/// A fresh temporary directory, removed when the guard drops.
+fn tmp(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("worker-resume-{name}-")).tempdir().unwrap()
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -36,32 +35,32 @@ fn run(spec: &JobSpec, dir: Option<&Path>, resume: bool) -> JobOutput {
 #[test]
 fn resuming_from_any_checkpoint_is_bit_identical() {
     let s = spec(0.005, 4);
-    let full_dir = tmp("full");
-    let full = run(&s, Some(&full_dir), false);
+    let full_dir_tmp = tmp("full");
+    let full_dir = full_dir_tmp.path();
+    let full = run(&s, Some(full_dir), false);
     assert!(full.metrics.episodes > 10 && !full.records.is_empty());
     // Checkpointing itself changes nothing.
     assert_eq!(run(&s, None, false), full);
 
     for k in [500u64, 1000, 1500, 2000] {
-        let dir = tmp(&format!("from-{k}"));
-        copy_dir(&full_dir, &dir);
+        let dir_tmp = tmp(&format!("from-{k}"));
+        let dir = dir_tmp.path();
+        copy_dir(full_dir, dir);
         fs::write(dir.join("LATEST"), format!("ckpt-{k:012}")).unwrap();
-        let resumed = run(&s, Some(&dir), true);
+        let resumed = run(&s, Some(dir), true);
         assert_eq!(resumed, full, "resumed from step {k}");
-        let _ = fs::remove_dir_all(&dir);
     }
-    let _ = fs::remove_dir_all(&full_dir);
 }
 
 #[test]
 fn a_checkpoint_of_another_job_is_refused() {
-    let dir = tmp("other");
-    run(&spec(0.0, 1), Some(&dir), false);
-    let err = run_job(&spec(0.0, 2), Some(&dir), true, &mut |_| {}).unwrap_err();
+    let dir_tmp = tmp("other");
+    let dir = dir_tmp.path();
+    run(&spec(0.0, 1), Some(dir), false);
+    let err = run_job(&spec(0.0, 2), Some(dir), true, &mut |_| {}).unwrap_err();
     assert!(err.to_string().contains("another job"), "{err}");
-    let missing = run_job(&spec(0.0, 1), Some(&tmp("none")), true, &mut |_| {}).unwrap_err();
+    let missing = run_job(&spec(0.0, 1), Some(tmp("none").path()), true, &mut |_| {}).unwrap_err();
     assert!(missing.to_string().contains("no checkpoint"), "{missing}");
-    let _ = fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -1,9 +1,9 @@
 //! The gRPC layer, the only one that names protobuf types: conversions
-//! ([`convert`]), the service and its transport ([`service`],
+//! ([`convert`]), the service and its transport (`service`,
 //! [`server::run`]), and the client side of the user subcommands
 //! ([`client`]).
 
 pub mod client;
 pub mod convert;
 pub mod server;
-pub mod service;
+mod service;

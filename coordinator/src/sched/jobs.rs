@@ -186,7 +186,7 @@ impl JobState {
 /// of the queued and the leased ones, so leasing and expiry cost
 /// O(log n) and O(leased) rather than a scan of every job.
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct JobTable {
+pub(crate) struct JobTable {
     jobs: BTreeMap<JobId, Job>,
     queued: BTreeSet<JobId>,
     leased: BTreeSet<JobId>,

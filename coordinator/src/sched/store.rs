@@ -107,7 +107,7 @@ pub struct CheckpointHead {
 
 /// A result encoded for the store, done before any lock is taken.
 #[derive(Debug, Clone)]
-pub struct EncodedResult {
+pub(crate) struct EncodedResult {
     metrics: Vec<u8>,
     records: Vec<u8>,
     traces: Vec<u8>,
@@ -225,7 +225,7 @@ impl Store {
     /// Stores a sweep and its jobs together, unless the sweep is stored
     /// already (then nothing is written: its jobs may have moved on).
     /// Returns whether it was new.
-    pub fn put_sweep_if_new(&self, sweep: &Sweep, jobs: &[Job]) -> Result<bool, StoreError> {
+    pub(crate) fn put_sweep_if_new(&self, sweep: &Sweep, jobs: &[Job]) -> Result<bool, StoreError> {
         let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
         let created = (&self.sweeps, &self.jobs).transaction(|(s, j)| {
             if s.get(sweep.id.0.as_bytes())?.is_some() {
@@ -267,7 +267,7 @@ impl Store {
     }
 
     /// Writes a worker.
-    pub fn put_worker(&self, w: &WorkerRecord) -> Result<(), StoreError> {
+    pub(crate) fn put_worker(&self, w: &WorkerRecord) -> Result<(), StoreError> {
         self.workers.insert(w.id.0.as_bytes(), enc(w))?;
         self.wrote();
         Ok(())
@@ -297,7 +297,7 @@ impl Store {
     /// replay chunks, the nets and the state. Nothing reads them until
     /// [`Store::commit_checkpoint`]. `files` are `(name, bytes)` with names
     /// of the worker's layout, checked by the caller.
-    pub fn stage_checkpoint(
+    pub(crate) fn stage_checkpoint(
         &self,
         job: &JobId,
         attempt: Attempt,
@@ -316,7 +316,7 @@ impl Store {
     }
 
     /// Points the job at a staged checkpoint, with its row, atomically.
-    pub fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
+    pub(crate) fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
         let id = &job.id.0;
         let (head, row) = (enc(&head), enc(job));
         (&self.checkpoints, &self.jobs).transaction(|(c, j)| {
@@ -330,7 +330,7 @@ impl Store {
 
     /// Deletes the files of one attempt's checkpoints (`None`: those of the
     /// first layout): a superseded head, or staged files never committed.
-    pub fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
+    pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
         let scope = scope(job, attempt);
         let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
         for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
@@ -382,7 +382,7 @@ impl Store {
     }
 
     /// Encodes a result for [`Store::put_result`].
-    pub fn encode_result(result: &JobResult) -> EncodedResult {
+    pub(crate) fn encode_result(result: &JobResult) -> EncodedResult {
         EncodedResult {
             metrics: enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None }),
             records: enc(&result.records),
@@ -392,7 +392,7 @@ impl Store {
 
     /// Records a result together with its job's new state: metrics,
     /// training records and traces in their own trees, in one transaction.
-    pub fn put_result(&self, job: &Job, result: &EncodedResult) -> Result<(), StoreError> {
+    pub(crate) fn put_result(&self, job: &Job, result: &EncodedResult) -> Result<(), StoreError> {
         let key = job.id.0.as_bytes();
         let row = enc(job);
         (&self.results, &self.records, &self.traces, &self.jobs).transaction(|(r, rec, t, j)| {
@@ -435,7 +435,7 @@ impl Store {
     }
 
     /// Appends to the event log.
-    pub fn event(&self, text: &str) -> Result<(), StoreError> {
+    pub(crate) fn event(&self, text: &str) -> Result<(), StoreError> {
         let id = self.db.generate_id()?;
         self.events.insert(id.to_be_bytes(), text.as_bytes())?;
         self.wrote();

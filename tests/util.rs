@@ -1,0 +1,159 @@
+//! Helpers shared by the end-to-end tests: the binaries, temporary
+//! directories, polling with a deadline, a `coordinator serve` process,
+//! `worker join` and `worker train` processes, and stored results.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStderr, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+pub const COORDINATOR: &str = env!("CARGO_BIN_EXE_coordinator");
+
+pub fn worker_bin() -> PathBuf {
+    let p = Path::new(COORDINATOR).with_file_name("worker");
+    assert!(p.exists(), "{} is missing: run `cargo test --workspace` (or `cargo build -p worker`)", p.display());
+    p
+}
+
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A fresh temporary directory, removed when the guard drops.
+pub fn tmp(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("e2e-{name}-")).tempdir().unwrap()
+}
+
+/// Polls `cond` until it holds, or panics after `limit`.
+pub fn wait_until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The rest of the first line of `stderr` that starts with `prefix` (an
+/// address a process announces); stderr keeps being drained afterwards.
+pub fn announced(stderr: ChildStderr, prefix: &'static str) -> String {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(rest) = line.strip_prefix(prefix) {
+                let _ = tx.send(rest.to_owned());
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no `{prefix}` line within 60 s"))
+}
+
+pub struct Coordinator {
+    pub child: Child,
+    pub url: String,
+    pub port: u16,
+    pub data: PathBuf,
+}
+
+impl Coordinator {
+    pub fn start(data: &Path, port: u16, extra: &[&str]) -> Self {
+        let mut child = Command::new(COORDINATOR)
+            .args(["serve", "--listen", &format!("127.0.0.1:{port}"), "--data", data.to_str().unwrap()])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("coordinator starts");
+        let addr = announced(child.stderr.take().unwrap(), "listening on ");
+        let port = addr.rsplit(':').next().unwrap().parse().unwrap();
+        Self { child, url: format!("http://{addr}"), port, data: data.to_owned() }
+    }
+
+    pub fn cli(&self, args: &[&str]) -> Output {
+        Command::new(COORDINATOR).args(args).args(["--coordinator", &self.url]).output().unwrap()
+    }
+
+    pub fn status(&self) -> Value {
+        let o = self.cli(&["status", "--json"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    }
+
+    pub fn kill(mut self) -> (PathBuf, u16) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+        (self.data.clone(), self.port)
+    }
+}
+
+impl Drop for Coordinator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn join(url: &str, work: &Path, log: &Path) -> Child {
+    Command::new(worker_bin())
+        .args(["join", "--coordinator", url, "--work-dir", work.to_str().unwrap()])
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap()
+}
+
+pub fn exited_ok(child: &mut Child, limit: Duration) {
+    let mut status = None;
+    wait_until("a worker to exit", limit, || {
+        status = child.try_wait().unwrap();
+        status.is_some()
+    });
+    assert!(status.unwrap().success(), "worker exited with {status:?}");
+}
+
+/// `worker train` for `(w_j, seed)` with the budgets of `sweep`.
+pub fn reference(w_j: &str, seed: &str, budgets: [&str; 3]) -> Value {
+    let o = Command::new(worker_bin())
+        .args(["train", "--wj", w_j, "--seed", seed, "--train-steps", budgets[0], "--test-steps", budgets[1]])
+        .args(["--checkpoint-every", budgets[2], "--json"])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// Stored results by `(w_j, seed)`, read from a stopped coordinator's store.
+pub fn export(data: &Path) -> Vec<(f64, u64, Value)> {
+    let o = Command::new(COORDINATOR)
+        .args(["export", "--format", "json", "--data", data.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Value = serde_json::from_slice(&o.stdout).unwrap();
+    rows.as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| !r["metrics"].is_null())
+        .map(|r| (r["w_j"].as_f64().unwrap(), r["seed"].as_u64().unwrap(), r["metrics"].clone()))
+        .collect()
+}
+
+pub fn job_field(status: &Value, key: &str) -> Vec<Value> {
+    status["jobs"].as_array().unwrap().iter().map(|j| j[key].clone()).collect()
+}
+
+/// Sends `sig` to a child process.
+pub fn signal(pid: libc::pid_t, sig: libc::c_int) {
+    // SAFETY: kill(2) with a pid of our own child and a valid signal number.
+    let rc = unsafe { libc::kill(pid, sig) };
+    assert_eq!(rc, 0, "kill({pid}, {sig}) failed");
+}
+
+pub const CI_BUDGETS: [&str; 3] = ["3000", "1000", "1000"];
