@@ -276,6 +276,35 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A worker trusts the CA it is given, and runs the sweep over TLS.
+    let worker = |extra: &[&str], log: &str| {
+        Command::new(worker_bin())
+            .args(["join", "--coordinator", &https, "--token-file", &p("token"), "--work-dir", &p("work")])
+            .args(extra)
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join(log)).unwrap())
+            .spawn()
+            .unwrap()
+    };
+    // Without the CA, the system's roots do not know it: a certificate
+    // error is final, not retried.
+    let mut untrusting = worker(&[], "untrusting.log");
+    let mut status = None;
+    wait_until("a worker without the CA to give up", Duration::from_secs(60), || {
+        status = untrusting.try_wait().unwrap();
+        status.is_some()
+    });
+    let log = std::fs::read_to_string(dir.join("untrusting.log")).unwrap();
+    assert!(!status.unwrap().success() && log.contains("certificate"), "{log}");
+    let mut trusting = worker(&["--tls-ca", &p("ca.pem")], "trusting.log");
+    exited_ok(&mut trusting, Duration::from_secs(300));
+    let done = Command::new(COORDINATOR)
+        .args(["status", "--json", "--coordinator", &https, "--tls-ca", &p("ca.pem"), "--token-file", &p("token")])
+        .output()
+        .unwrap();
+    let done: Value = serde_json::from_slice(&done.stdout).unwrap();
+    assert_eq!(done["counts"]["succeeded"], 4, "{done}");
     // Plain HTTP/2 against the TLS port does not get through.
     let plain = Command::new(COORDINATOR)
         .args(["status", "--coordinator", &format!("http://127.0.0.1:{}", c.port), "--token-file", &p("token")])
@@ -312,4 +341,46 @@ fn sigterm_checkpoints_and_releases_and_the_job_resumes_elsewhere() {
     let log = std::fs::read_to_string(dir.join("b.log")).unwrap();
     assert!(log.contains("resuming from the coordinator's checkpoint"), "{log}");
     assert_long_sweep_matches_worker_train(c);
+}
+
+#[test]
+fn a_worker_that_never_reached_its_coordinator_stops_on_sigterm_and_gives_up_in_time() {
+    let tmp_dir = tmp("unreached");
+    let dir = tmp_dir.path();
+    // A port with nobody listening.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let url = format!("http://127.0.0.1:{port}");
+    let spawn = |extra: &[&str]| {
+        Command::new(worker_bin())
+            .args(["join", "--coordinator", &url, "--work-dir", dir.join("w").to_str().unwrap()])
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut waiting = spawn(&["--wait"]);
+    // Once it is retrying, stop it.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stderr = waiting.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            if line.contains("retrying") {
+                let _ = tx.send(());
+            }
+        }
+    });
+    rx.recv_timeout(Duration::from_secs(60)).expect("the worker retries registering");
+    signal(waiting.id() as libc::pid_t, libc::SIGTERM);
+    let mut status = None;
+    wait_until("the worker to exit on SIGTERM", Duration::from_secs(10), || {
+        status = waiting.try_wait().unwrap();
+        status.is_some()
+    });
+    assert!(status.unwrap().success(), "{status:?}");
+
+    let impatient = spawn(&["--register-timeout", "1s"]).wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&impatient.stderr);
+    assert!(!impatient.status.success() && err.contains(&url) && err.contains("could not reach"), "{err}");
 }

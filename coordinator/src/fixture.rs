@@ -34,23 +34,31 @@ pub struct Fixture {
     pub diverged: usize,
 }
 
+/// Episodes of a fixture run's test.
+const EPISODES: u64 = 300;
+
 /// Synthetic metrics of `(w_j, seed)`: jerk falls and collisions rise with
-/// `w_j`, plus seed noise, as in the study.
+/// `w_j`, plus seed noise, as in the study. Rates are counts over
+/// [`EPISODES`], as a real test's are.
 pub fn metrics(w_j: f64, rng: &mut ChaCha8Rng) -> RunMetrics {
-    let collision_rate = (0.01 + 4.0 * w_j + rng.random_range(0.0..0.02)).min(1.0);
-    let stop_rate = rng.random_range(0.0..0.05);
+    let n = EPISODES as f64;
+    let count = |rate: f64| (rate.clamp(0.0, 1.0) * n).round();
+    let collisions = count(0.01 + 4.0 * w_j + rng.random_range(0.0..0.02));
+    let stops = count(rng.random_range(0.0..0.05)).min(n - collisions);
+    let ahead = count(rng.random_range(0.5..1.0));
+    let behind = count(rng.random_range(0.0..0.5)).min(n - ahead);
     RunMetrics {
-        episodes: 300,
-        collision_rate,
-        success_rate: (1.0 - collision_rate - stop_rate).max(0.0),
-        stop_rate,
+        episodes: EPISODES,
+        collision_rate: collisions / n,
+        success_rate: (n - collisions - stops) / n,
+        stop_rate: stops / n,
         timeout_rate: 0.0,
         avg_jerk: 5.0 / (1.0 + 300.0 * w_j) + rng.random_range(0.0..0.8),
         avg_accel: 1.0 + rng.random_range(0.0..0.3),
         avg_velocity: 22.0 + rng.random_range(0.0..3.0),
-        merge_ahead_rate: rng.random_range(0.5..1.0),
-        merge_behind_rate: rng.random_range(0.0..0.5),
-        multi_order_change_rate: rng.random_range(0.0..0.05),
+        merge_ahead_rate: ahead / n,
+        merge_behind_rate: behind / n,
+        multi_order_change_rate: count(rng.random_range(0.0..0.05)) / n,
         avg_return: -50.0 + rng.random_range(0.0..40.0),
     }
 }
@@ -77,7 +85,7 @@ fn trace(rows: usize, rng: &mut ChaCha8Rng) -> Vec<TraceRow> {
 pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
     let grid: Vec<String> = f.grid.iter().map(|w| format!("{w:?}")).collect();
     let toml = format!(
-        "name = \"fixture\"\nw_j = [{}]\nseeds = {}\ntrain_steps = 1000\ntest_steps = 100\ncheckpoint_every = 500\nmax_attempts = 1\n",
+        "name = \"fixture\"\nw_j = [{}]\nseeds = {}\ntrain_steps = 1000\ntest_steps = 300000\ncheckpoint_every = 500\nmax_attempts = 1\n",
         grid.join(", "),
         f.seeds
     );

@@ -96,6 +96,7 @@ pub async fn run_local(
         wait: false,
         work_dir: opts.data.join("work"),
         tls_ca: None,
+        register_timeout: None,
     };
     let mut workers = tokio::spawn(join(join_opts, shutdown_rx));
     let mut bars = Bars::new(opts.progress);

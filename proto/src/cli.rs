@@ -13,3 +13,35 @@ pub fn init_logging(default: &str) {
         .with_env_filter(filter)
         .init();
 }
+
+/// A duration as the command lines write it: `1500ms`, `15s`, `2m`, or a
+/// bare number of seconds.
+pub fn parse_duration(s: &str) -> Result<std::time::Duration, String> {
+    let (num, unit) = s.find(|c: char| !c.is_ascii_digit()).map_or((s, "s"), |i| s.split_at(i));
+    let n: u64 = num.parse().map_err(|_| format!("`{s}` is not a duration like 15s or 500ms"))?;
+    let secs = |k: u64| n.checked_mul(k).map(std::time::Duration::from_secs).ok_or(format!("`{s}` is too long"));
+    match unit {
+        "ms" => Ok(std::time::Duration::from_millis(n)),
+        "s" => secs(1),
+        "m" => secs(60),
+        _ => Err(format!("`{s}`: unit must be ms, s or m")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn durations_by_hand() {
+        assert_eq!(parse_duration("1500ms"), Ok(Duration::from_millis(1500)));
+        assert_eq!(parse_duration("15s"), Ok(Duration::from_secs(15)));
+        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
+        assert_eq!(parse_duration("7"), Ok(Duration::from_secs(7)));
+        assert!(parse_duration("2h").unwrap_err().contains("unit"));
+        assert!(parse_duration("x").unwrap_err().contains("not a duration"));
+        assert!(parse_duration("99999999999999999999m").is_err());
+        assert!(parse_duration("18446744073709551615m").unwrap_err().contains("too long"));
+    }
+}

@@ -6,10 +6,12 @@
 //! - [`auth`]: bearer tokens, from their files to the request header.
 //! - [`chunks`]: checkpoints cut into stream messages and put back together.
 //! - [`cli`]: what both binaries set up the same way (logging).
+//! - [`endpoint`]: reaching a coordinator (URL, TLS, which failures to retry).
 
 pub mod auth;
 pub mod chunks;
 pub mod cli;
+pub mod endpoint;
 
 pub use chunks::{checkpoint_chunks, Assembled, ChunkAssembler, ChunkError, CHUNK_BYTES, MAX_CHECKPOINT_BYTES};
 

@@ -4,6 +4,23 @@
 use serde::{Deserialize, Serialize};
 use sim_core::EnvConfig;
 
+/// The largest values a spec may ask for, so that a job that is accepted
+/// can be run: each bounds memory or time a careless or hostile sweep file
+/// could otherwise claim (the study's values are far inside).
+pub mod limits {
+    /// Hidden layer width.
+    pub const MAX_HIDDEN: usize = 4096;
+    /// Mini-batch size.
+    pub const MAX_BATCH: usize = 65_536;
+    /// Replay capacity in transitions (about 1.1 GiB of replay; the study
+    /// uses 1.5M).
+    pub const MAX_REPLAY: usize = 10_000_000;
+    /// Training or test budget, in control steps.
+    pub const MAX_STEPS: u64 = 10_000_000_000;
+    /// The jerk weight (the study sweeps up to 0.015).
+    pub const MAX_W_J: f64 = 1000.0;
+}
+
 /// Why a job or DDPG config was rejected; `field` names the offending value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SpecError {
@@ -98,6 +115,9 @@ impl DdpgConfig {
         if self.hidden.contains(&0) {
             return Err(invalid("ddpg.hidden", format!("{:?}", self.hidden), "widths must be at least 1"));
         }
+        if self.hidden.iter().any(|&h| h > limits::MAX_HIDDEN) {
+            return Err(invalid("ddpg.hidden", format!("{:?}", self.hidden), "widths must be at most 4096"));
+        }
         positive("ddpg.actor_lr", self.actor_lr)?;
         positive("ddpg.critic_lr", self.critic_lr)?;
         if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
@@ -110,6 +130,12 @@ impl DdpgConfig {
         unit_interval("ddpg.gamma", self.gamma, false)?;
         if self.batch_size == 0 {
             return Err(invalid("ddpg.batch_size", 0, "must be at least 1"));
+        }
+        if self.batch_size > limits::MAX_BATCH {
+            return Err(invalid("ddpg.batch_size", self.batch_size, "must be at most 65536"));
+        }
+        if self.replay_capacity > limits::MAX_REPLAY {
+            return Err(invalid("ddpg.replay_capacity", self.replay_capacity, "must be at most 10000000"));
         }
         if self.replay_capacity < self.batch_size {
             return Err(invalid("ddpg.replay_capacity", self.replay_capacity, "must hold at least one batch"));
@@ -170,11 +196,16 @@ impl JobSpec {
         if !(self.w_j.is_finite() && self.w_j >= 0.0) {
             return Err(invalid("w_j", self.w_j, "must be a finite number >= 0"));
         }
-        if self.train_steps == 0 {
-            return Err(invalid("train_steps", 0, "must be at least 1"));
+        if self.w_j > limits::MAX_W_J {
+            return Err(invalid("w_j", self.w_j, "must be at most 1000"));
         }
-        if self.test_steps == 0 {
-            return Err(invalid("test_steps", 0, "must be at least 1"));
+        for (field, v) in [("train_steps", self.train_steps), ("test_steps", self.test_steps)] {
+            if v == 0 {
+                return Err(invalid(field, 0, "must be at least 1"));
+            }
+            if v > limits::MAX_STEPS {
+                return Err(invalid(field, v, "must be at most 10^10"));
+            }
         }
         if self.checkpoint_every == 0 {
             return Err(invalid("checkpoint_every", 0, "must be at least 1"));
@@ -218,5 +249,30 @@ mod tests {
         let mut j = JobSpec::study(0.0, 1);
         j.env.dt = -0.1;
         assert_eq!(field(j), "dt");
+    }
+
+    #[test]
+    fn specs_past_the_limits_are_refused_with_the_field_named() {
+        let field = |j: JobSpec| match j.validate() {
+            Err(SpecError::Invalid { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        let with = |f: fn(&mut JobSpec)| {
+            let mut j = JobSpec::study(0.0, 1);
+            f(&mut j);
+            j
+        };
+        assert_eq!(field(with(|j| j.ddpg.hidden = [100_000_000, 100_000_000])), "ddpg.hidden");
+        assert_eq!(field(with(|j| j.ddpg.hidden = [64, limits::MAX_HIDDEN + 1])), "ddpg.hidden");
+        assert_eq!(field(with(|j| j.ddpg.batch_size = limits::MAX_BATCH + 1)), "ddpg.batch_size");
+        assert_eq!(field(with(|j| j.ddpg.replay_capacity = limits::MAX_REPLAY + 1)), "ddpg.replay_capacity");
+        assert_eq!(field(with(|j| j.train_steps = i64::MAX as u64)), "train_steps");
+        assert_eq!(field(with(|j| j.test_steps = limits::MAX_STEPS + 1)), "test_steps");
+        assert_eq!(field(with(|j| j.w_j = 1e300)), "w_j");
+        let mut at = JobSpec::study(limits::MAX_W_J, 1);
+        (at.train_steps, at.test_steps) = (limits::MAX_STEPS, limits::MAX_STEPS);
+        (at.ddpg.hidden, at.ddpg.batch_size) = ([limits::MAX_HIDDEN; 2], limits::MAX_BATCH);
+        at.ddpg.replay_capacity = limits::MAX_REPLAY;
+        at.validate().unwrap();
     }
 }

@@ -28,6 +28,11 @@ use crate::checkpoint;
 use crate::runner::{run_job_until, JobError, Progress};
 use crate::JobSpec;
 
+/// How long a worker that is shutting down keeps trying to reach an absent
+/// coordinator (to upload its last checkpoint and release its leases)
+/// before it exits anyway; the leases then expire.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+
 /// How to join.
 #[derive(Debug, Clone)]
 pub struct JoinOptions {
@@ -41,8 +46,12 @@ pub struct JoinOptions {
     pub wait: bool,
     /// Where local checkpoints go.
     pub work_dir: PathBuf,
-    /// PEM CA certificate to trust for an https:// coordinator.
+    /// PEM CA certificate to trust for an https:// coordinator (else the
+    /// system's roots).
     pub tls_ca: Option<Vec<u8>>,
+    /// Give up when the coordinator cannot be reached to register within
+    /// this time (`None`: keep trying).
+    pub register_timeout: Option<Duration>,
 }
 
 type Client = proto::auth::Client<Channel>;
@@ -61,41 +70,71 @@ fn lock(l: &Leases) -> std::sync::MutexGuard<'_, HashMap<String, Held>> {
 }
 
 /// Whether a failed RPC is worth retrying (the coordinator may be away).
+/// A TLS failure is not: no retry mends a certificate.
 fn transient(s: &Status) -> bool {
-    matches!(
+    let retryable = matches!(
         s.code(),
         Code::Unavailable | Code::Unknown | Code::DeadlineExceeded | Code::Internal | Code::Cancelled | Code::Aborted
-    )
+    );
+    retryable && !proto::endpoint::is_tls_failure(s)
+}
+
+/// When to stop retrying: on shutdown (after [`SHUTDOWN_GRACE`] for the
+/// calls that must try to reach the coordinator then), or at a deadline.
+#[derive(Clone)]
+struct Patience {
+    shutdown: watch::Receiver<bool>,
+    /// Keep trying for a while after shutdown (reports), or stop at once.
+    grace: bool,
+    until: Option<tokio::time::Instant>,
+}
+
+impl Patience {
+    fn new(shutdown: &watch::Receiver<bool>, grace: bool) -> Self {
+        Self { shutdown: shutdown.clone(), grace, until: None }
+    }
 }
 
 /// Retries `f` on transient errors with exponential backoff (100 ms to 5 s)
-/// and full jitter; returns the first non-transient error.
-async fn retry<T, F, Fut>(what: &str, mut f: F) -> Result<T, Status>
+/// and full jitter; returns the first non-transient error, or `cancelled`
+/// once `patience` runs out.
+async fn retry<T, F, Fut>(what: &str, mut patience: Patience, mut f: F) -> Result<T, Status>
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Result<T, Status>>,
 {
     let mut delay = Duration::from_millis(100);
     loop {
-        match f().await {
-            Ok(v) => return Ok(v),
-            Err(s) if transient(&s) => {
-                tracing::warn!(what, code = ?s.code(), "coordinator unreachable; retrying");
-                let jitter = rand::rng().random_range(0..=delay.as_millis() as u64);
-                tokio::time::sleep(Duration::from_millis(jitter.max(10))).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
+        if *patience.shutdown.borrow() && patience.until.is_none() {
+            if !patience.grace {
+                return Err(Status::cancelled(format!("{what}: shutting down")));
             }
-            Err(s) => return Err(s),
+            patience.until = Some(tokio::time::Instant::now() + SHUTDOWN_GRACE);
         }
+        let err = match f().await {
+            Ok(v) => return Ok(v),
+            Err(s) if transient(&s) => s,
+            Err(s) => return Err(s),
+        };
+        if patience.until.is_some_and(|t| tokio::time::Instant::now() >= t) {
+            return Err(Status::cancelled(format!("{what}: gave up: {}", err.message())));
+        }
+        tracing::warn!(what, code = ?err.code(), "coordinator unreachable; retrying: {}", err.message());
+        let jitter = rand::rng().random_range(0..=delay.as_millis() as u64);
+        let nap = tokio::time::sleep(Duration::from_millis(jitter.max(10)));
+        let mut stop = patience.shutdown.clone();
+        tokio::select! {
+            () = nap => {}
+            _ = stop.wait_for(|s| *s), if !*stop.borrow() => {}
+        }
+        delay = (delay * 2).min(Duration::from_secs(5));
     }
 }
 
 async fn connect(opts: &JoinOptions) -> anyhow::Result<Client> {
     let token = BearerToken::new(opts.token.as_deref()).context("the bearer token")?;
     // A lazy channel reconnects by itself after the coordinator restarts.
-    let channel = Channel::from_shared(opts.url.clone())
-        .with_context(|| format!("bad coordinator URL `{}`", opts.url))?
-        .connect_lazy();
+    let channel = proto::endpoint::endpoint(&opts.url, opts.tls_ca.as_deref())?.connect_lazy();
     Ok(CoordinatorClient::with_interceptor(channel, token)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
@@ -106,7 +145,9 @@ async fn connect(opts: &JoinOptions) -> anyhow::Result<Client> {
 pub async fn join(opts: JoinOptions, mut shutdown: watch::Receiver<bool>) -> anyhow::Result<()> {
     let client = connect(&opts).await?;
     let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_owned()).unwrap_or_else(|_| "host".into());
-    let reg = retry("register", || {
+    let mut patience = Patience::new(&shutdown, false);
+    patience.until = opts.register_timeout.map(|t| tokio::time::Instant::now() + t);
+    let reg = retry("register", patience, || {
         let mut c = client.clone();
         let req = pb::RegisterRequest {
             protocol_version: proto::PROTOCOL_VERSION,
@@ -115,8 +156,18 @@ pub async fn join(opts: JoinOptions, mut shutdown: watch::Receiver<bool>) -> any
         };
         async move { c.register(req).await.map(|r| r.into_inner()) }
     })
-    .await
-    .context("registering with the coordinator")?;
+    .await;
+    let reg = match reg {
+        Ok(reg) => reg,
+        Err(_) if *shutdown.borrow() => return Ok(()),
+        Err(s) if s.code() == Code::Cancelled => {
+            let waited = opts.register_timeout.unwrap_or_default();
+            anyhow::bail!("could not reach the coordinator at {} within {waited:?}: {}", opts.url, s.message())
+        }
+        Err(s) => {
+            return Err(anyhow::Error::new(s).context(format!("registering with the coordinator at {}", opts.url)))
+        }
+    };
     tracing::info!(worker = %reg.worker_id, "registered");
     let worker_id = reg.worker_id.clone();
     let leases: Leases = Arc::default();
@@ -199,28 +250,57 @@ async fn slot(
         if *shutdown.borrow() {
             return Ok(());
         }
-        let reply = retry("lease", || {
+        let reply = retry("lease", Patience::new(&shutdown, false), || {
             let mut c = client.clone();
             let req = pb::LeaseRequest { worker_id: worker_id.clone() };
             async move { c.lease(req).await.map(|r| r.into_inner()) }
         })
-        .await
-        .context("leasing a job")?;
+        .await;
+        let reply = match reply {
+            Ok(reply) => reply,
+            Err(_) if *shutdown.borrow() => return Ok(()),
+            Err(s) => return Err(anyhow::Error::new(s).context("leasing a job")),
+        };
         match reply.reply {
-            Some(pb::lease_response::Reply::Job(job)) => run_leased(&client, &leases, &opts, job).await?,
+            Some(pb::lease_response::Reply::Job(job)) => run_leased(&client, &leases, &opts, &shutdown, job).await?,
             Some(pb::lease_response::Reply::Done(_)) if !opts.wait => return Ok(()),
             _ => tokio::time::sleep(Duration::from_millis(500)).await,
         }
     }
 }
 
-async fn run_leased(client: &Client, leases: &Leases, opts: &JoinOptions, leased: pb::LeasedJob) -> anyhow::Result<()> {
+async fn run_leased(
+    client: &Client,
+    leases: &Leases,
+    opts: &JoinOptions,
+    shutdown: &watch::Receiver<bool>,
+    leased: pb::LeasedJob,
+) -> anyhow::Result<()> {
     let job = leased.job.context("lease without a job reference")?;
-    let spec: JobSpec = serde_json::from_str(&leased.spec_json).context("coordinator sent an unreadable job spec")?;
+    // A spec this worker cannot run fails its job, not the worker: every
+    // other worker would lease it next and die the same way.
+    let spec = serde_json::from_str::<JobSpec>(&leased.spec_json)
+        .map_err(|e| format!("unreadable job spec: {e}"))
+        .and_then(|spec| spec.validate().map(|()| spec).map_err(|e| e.to_string()));
+    let spec = match spec {
+        Ok(spec) => spec,
+        Err(reason) => {
+            tracing::error!(job = %job.job_id, "refusing the job: {reason}");
+            return report(client, shutdown, &job, fail(&job, reason, false)).await;
+        }
+    };
     let dir = opts.work_dir.join(format!("{}-a{}", job.job_id, job.attempt)).join("checkpoints");
     tokio::fs::create_dir_all(&dir).await.with_context(|| format!("creating {}", dir.display()))?;
     if leased.has_checkpoint {
-        download(client, &job, &dir).await?;
+        match download(client, shutdown, &job, &dir).await {
+            Ok(()) => {}
+            // The lease expires and the job goes to another worker.
+            Err(e) if *shutdown.borrow() => {
+                tracing::warn!(job = %job.job_id, "shutting down before the checkpoint arrived: {e:#}");
+                return Ok(());
+            }
+            Err(e) => return Err(e),
+        }
     }
     tracing::info!(job = %job.job_id, attempt = job.attempt, w_j = spec.w_j, seed = spec.seed, resume = leased.has_checkpoint, "running job");
 
@@ -230,7 +310,14 @@ async fn run_leased(client: &Client, leases: &Leases, opts: &JoinOptions, leased
         Held { job: job.clone(), progress: (0, spec.train_steps + spec.test_steps), stop: stop.clone() },
     );
     let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel();
-    let uploader = tokio::spawn(upload_loop(client.clone(), job.clone(), dir.clone(), ckpt_rx, stop.clone()));
+    let uploader = tokio::spawn(upload_loop(
+        client.clone(),
+        Patience::new(shutdown, true),
+        job.clone(),
+        dir.clone(),
+        ckpt_rx,
+        stop.clone(),
+    ));
     let trainer = {
         let (leases, id, dir, resume) = (leases.clone(), job.job_id.clone(), dir.clone(), leased.has_checkpoint);
         let (train_steps, stop) = (spec.train_steps, stop.clone());
@@ -260,46 +347,64 @@ async fn run_leased(client: &Client, leases: &Leases, opts: &JoinOptions, leased
     }
     lock(leases).remove(&job.job_id);
 
-    let c = client.clone();
-    let report = match outcome {
-        Ok(out) => {
-            let req = pb::CompleteRequest {
-                job: Some(job.clone()),
-                metrics_json: serde_json::to_string(&out.metrics)?,
-                records_json: serde_json::to_string(&out.records)?,
-                traces_json: serde_json::to_string(&out.traces)?,
-            };
-            retry("complete", || {
-                let (mut c, req) = (c.clone(), req.clone());
-                async move { c.complete(req).await.map(|_| ()) }
-            })
-            .await
-        }
+    let request = match outcome {
+        Ok(out) => Report::Complete(pb::CompleteRequest {
+            job: Some(job.clone()),
+            metrics_json: serde_json::to_string(&out.metrics)?,
+            records_json: serde_json::to_string(&out.records)?,
+            traces_json: serde_json::to_string(&out.traces)?,
+        }),
         // Stopped by shutdown or revocation; a revoked lease refuses the
         // release, which is fine.
         Err(JobError::Stopped { step }) => {
             tracing::info!(job = %job.job_id, step, "stopped; releasing the lease");
-            retry("release", || {
-                let (mut c, j) = (c.clone(), job.clone());
-                async move { c.release(j).await.map(|_| ()) }
-            })
-            .await
+            Report::Release(job.clone())
         }
-        Err(e) => {
-            let diverged = matches!(e, JobError::Diverged { .. });
-            let req = pb::FailRequest { job: Some(job.clone()), reason: e.to_string(), diverged };
-            retry("fail", || {
-                let (mut c, req) = (c.clone(), req.clone());
-                async move { c.fail(req).await.map(|_| ()) }
-            })
-            .await
-        }
+        Err(e) => fail(&job, e.to_string(), matches!(e, JobError::Diverged { .. })),
     };
-    match report {
+    report(client, shutdown, &job, request).await
+}
+
+/// What a job slot tells the coordinator at the end of a job.
+enum Report {
+    Complete(pb::CompleteRequest),
+    Fail(pb::FailRequest),
+    Release(pb::JobRef),
+}
+
+fn fail(job: &pb::JobRef, reason: String, diverged: bool) -> Report {
+    Report::Fail(pb::FailRequest { job: Some(job.clone()), reason, diverged })
+}
+
+/// Sends `request`, retrying while the coordinator is away. A refusal
+/// because the attempt was superseded is no error: another worker owns the
+/// job now.
+async fn report(
+    client: &Client,
+    shutdown: &watch::Receiver<bool>,
+    job: &pb::JobRef,
+    request: Report,
+) -> anyhow::Result<()> {
+    let sent = retry("report", Patience::new(shutdown, true), || {
+        let (mut c, request) = (client.clone(), &request);
+        async move {
+            match request {
+                Report::Complete(r) => c.complete(r.clone()).await.map(|_| ()),
+                Report::Fail(r) => c.fail(r.clone()).await.map(|_| ()),
+                Report::Release(j) => c.release(j.clone()).await.map(|_| ()),
+            }
+        }
+    })
+    .await;
+    match sent {
         Ok(()) => Ok(()),
-        // A superseded attempt: another worker owns the job now.
         Err(s) if s.code() == Code::FailedPrecondition => {
             tracing::warn!(job = %job.job_id, "report refused: {}", s.message());
+            Ok(())
+        }
+        // Shutting down with the coordinator away: the lease will expire.
+        Err(s) if *shutdown.borrow() => {
+            tracing::warn!(job = %job.job_id, "not reported before exiting: {}", s.message());
             Ok(())
         }
         Err(s) => Err(anyhow::anyhow!("reporting job {}: {}", job.job_id, s.message())),
@@ -311,6 +416,7 @@ async fn run_leased(client: &Client, leases: &Leases, opts: &JoinOptions, leased
 /// the job.
 async fn upload_loop(
     client: Client,
+    patience: Patience,
     job: pb::JobRef,
     dir: PathBuf,
     mut rx: mpsc::UnboundedReceiver<(u64, u64)>,
@@ -326,7 +432,9 @@ async fn upload_loop(
                 continue;
             }
         };
-        let sent = retry("upload checkpoint", || upload(client.clone(), job.clone(), step, files.clone())).await;
+        let sent =
+            retry("upload checkpoint", patience.clone(), || upload(client.clone(), job.clone(), step, files.clone()))
+                .await;
         match sent {
             Ok(()) => sent_until = pushed,
             Err(s) => {
@@ -344,8 +452,13 @@ async fn upload(mut client: Client, job: pb::JobRef, step: u64, files: Vec<(Stri
     client.upload_checkpoint(tokio_stream::iter(chunks)).await.map(|_| ())
 }
 
-async fn download(client: &Client, job: &pb::JobRef, dir: &Path) -> anyhow::Result<()> {
-    let mut stream = retry("download checkpoint", || {
+async fn download(
+    client: &Client,
+    shutdown: &watch::Receiver<bool>,
+    job: &pb::JobRef,
+    dir: &Path,
+) -> anyhow::Result<()> {
+    let mut stream = retry("download checkpoint", Patience::new(shutdown, false), || {
         let (mut c, j) = (client.clone(), job.clone());
         async move { c.download_checkpoint(j).await.map(|r| r.into_inner()) }
     })

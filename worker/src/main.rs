@@ -41,9 +41,14 @@ struct JoinArgs {
     /// Local directory for checkpoints.
     #[arg(long, default_value = "worker-data")]
     work_dir: PathBuf,
-    /// PEM CA certificate to trust for an https:// coordinator.
+    /// PEM CA certificate to trust for an https:// coordinator (default:
+    /// the system's roots).
     #[arg(long)]
     tls_ca: Option<PathBuf>,
+    /// Without --wait: exit with an error if the coordinator cannot be
+    /// reached within this time, e.g. 2m or 90s.
+    #[arg(long, default_value = "2m", value_parser = proto::cli::parse_duration)]
+    register_timeout: std::time::Duration,
 }
 
 #[derive(clap::Args)]
@@ -119,29 +124,38 @@ fn join(args: JoinArgs) -> anyhow::Result<()> {
         wait: args.wait,
         work_dir: args.work_dir,
         tls_ca,
+        register_timeout: (!args.wait).then_some(args.register_timeout),
     };
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
         let (tx, rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-            let sigterm = async {
-                match term.as_mut() {
-                    Some(t) => {
-                        t.recv().await;
-                    }
-                    None => std::future::pending().await,
-                }
-            };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = sigterm => {}
-            }
-            tracing::info!("shutting down: checkpointing and releasing leases");
+            interrupted(&mut term).await;
+            tracing::info!("shutting down: checkpointing and releasing leases (again to exit now)");
             let _ = tx.send(true);
+            interrupted(&mut term).await;
+            tracing::warn!("second signal: exiting without waiting for running jobs");
+            std::process::exit(130);
         });
         worker::join::join(opts, rx).await
     })
+}
+
+/// Waits for SIGINT or SIGTERM.
+async fn interrupted(term: &mut Option<tokio::signal::unix::Signal>) {
+    let sigterm = async {
+        match term.as_mut() {
+            Some(t) => {
+                t.recv().await;
+            }
+            None => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        () = sigterm => {}
+    }
 }
 
 fn train(args: TrainArgs) -> anyhow::Result<()> {

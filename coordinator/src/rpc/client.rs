@@ -36,15 +36,9 @@ pub enum ClientError {
     /// The token cannot be sent.
     #[error("reading --token-file")]
     Token(#[source] InvalidToken),
-    /// The URL does not parse.
-    #[error("bad coordinator URL `{url}`")]
-    Url {
-        /// The URL.
-        url: String,
-        /// Why.
-        #[source]
-        source: tonic::codegen::http::uri::InvalidUri,
-    },
+    /// The URL or the TLS settings were refused.
+    #[error(transparent)]
+    Endpoint(#[from] proto::endpoint::EndpointError),
     /// The CA file could not be read.
     #[error("reading --tls-ca {}", path.display())]
     Ca {
@@ -54,9 +48,6 @@ pub enum ClientError {
         #[source]
         source: std::io::Error,
     },
-    /// The TLS settings were refused.
-    #[error("TLS configuration")]
-    Tls(#[source] tonic::transport::Error),
     /// No connection.
     #[error("connecting to {url}")]
     Connect {
@@ -79,13 +70,11 @@ pub type Client = proto::auth::Client<Channel>;
 
 /// A channel to the coordinator at `ep`, TLS included.
 pub async fn channel(ep: &Endpoint) -> Result<Channel, ClientError> {
-    let mut endpoint =
-        Channel::from_shared(ep.url.clone()).map_err(|source| ClientError::Url { url: ep.url.clone(), source })?;
-    if let Some(ca) = &ep.tls_ca {
-        let pem = std::fs::read(ca).map_err(|source| ClientError::Ca { path: ca.clone(), source })?;
-        let tls = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(pem));
-        endpoint = endpoint.tls_config(tls).map_err(ClientError::Tls)?;
-    }
+    let ca = match &ep.tls_ca {
+        Some(path) => Some(std::fs::read(path).map_err(|source| ClientError::Ca { path: path.clone(), source })?),
+        None => None,
+    };
+    let endpoint = proto::endpoint::endpoint(&ep.url, ca.as_deref())?;
     endpoint.connect().await.map_err(|source| ClientError::Connect { url: ep.url.clone(), source })
 }
 

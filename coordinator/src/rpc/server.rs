@@ -91,7 +91,8 @@ pub async fn run(
         .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), shutdown)
         .await;
     ticker.abort();
-    state.store().flush()?;
+    let store = state.store().clone();
+    tokio::task::spawn_blocking(move || store.flush()).await??;
     result?;
     Ok(())
 }

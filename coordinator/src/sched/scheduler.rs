@@ -29,6 +29,7 @@ use worker::{checkpoint, JobSpec};
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
 use super::jobs::{Completion, Job, JobState, JobTable, Millis};
+use super::plausible;
 use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::runs::{self, Detail, SweepData};
 use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
@@ -47,7 +48,6 @@ struct Inner {
     /// Each job's committed checkpoint.
     heads: HashMap<JobId, CheckpointHead>,
     workers: HashMap<WorkerId, WorkerRecord>,
-    next_worker: u64,
     /// Jobs whose progress changed in memory only (heartbeats).
     dirty: HashSet<JobId>,
     /// When this process opened the store, and the steps done by then.
@@ -97,10 +97,8 @@ impl Scheduler {
             }
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
-        let next_worker = workers.len() as u64 + 1;
         let done: u64 = table.jobs().map(|j| j.progress.0.min(j.progress.1)).sum();
-        let inner =
-            Inner { table, specs, sweeps, heads, workers, next_worker, dirty: HashSet::new(), opened: (now, done) };
+        let inner = Inner { table, specs, sweeps, heads, workers, dirty: HashSet::new(), opened: (now, done) };
         store.event(&format!("coordinator started at {now}"))?;
         Ok(Self { store, inner: Mutex::new(inner), writes: Mutex::new(()), lease_ttl })
     }
@@ -174,9 +172,10 @@ impl Scheduler {
         if slots == 0 {
             return Err(CoordError::Invalid { field: "slots".into(), reason: "must be at least 1".into() });
         }
+        // 128 random bits: a worker id is a capability (it lets its holder
+        // report for that worker's leases), so it must not be guessable.
+        let id = WorkerId(format!("w-{:032x}-{}", rand::random::<u128>(), sanitize(hostname)));
         let mut inner = self.lock();
-        let id = WorkerId(format!("w{:04}-{}", inner.next_worker, sanitize(hostname)));
-        inner.next_worker += 1;
         let rec = WorkerRecord { id: id.clone(), hostname: hostname.to_owned(), slots, last_seen: now };
         inner.workers.insert(id.clone(), rec.clone());
         drop(inner);
@@ -279,6 +278,8 @@ impl Scheduler {
 
     /// Records a job's result, exactly once.
     pub fn complete(&self, by: &LeaseRef, result: &JobResult) -> Result<Completion, CoordError> {
+        let spec = self.lock().specs.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
+        plausible::check_metrics(&result.metrics, &spec)?;
         let encoded = Store::encode_result(result);
         let mut inner = self.lock();
         let done = inner.table.complete(&by.job, &by.worker, by.attempt)?;

@@ -1,5 +1,6 @@
-//! The coordinator's state on a real sled directory, without a socket:
-//! protocol versions, cancellation, and result queries across a restart.
+//! The scheduler on a real sled directory, without a socket: protocol
+//! versions, cancellation, checkpoints of superseded attempts, the lock
+//! discipline, and result queries across a restart.
 
 use super::*;
 use crate::analysis::aggregate::RunState;
@@ -34,7 +35,12 @@ fn open(d: &std::path::Path, now: Millis) -> Scheduler {
 
 fn result(collisions: f64) -> JobResult {
     JobResult {
-        metrics: sim_core::RunMetrics { episodes: 4, collision_rate: collisions, ..Default::default() },
+        metrics: sim_core::RunMetrics {
+            episodes: 4,
+            collision_rate: collisions,
+            success_rate: 1.0 - collisions,
+            ..Default::default()
+        },
         records: vec![],
         traces_json: "[]".into(),
     }
@@ -172,4 +178,22 @@ fn heartbeats_and_snapshots_do_not_wait_for_store_writes() {
     let got = rx.recv_timeout(std::time::Duration::from_secs(10)).expect("the heartbeat waited on the write lock");
     assert_eq!(got, (vec![], 7));
     drop(writing);
+}
+
+#[test]
+fn an_implausible_result_is_refused_and_nothing_of_it_is_stored() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    assert!(w.0.starts_with("w-") && w.0.len() == 2 + 32 + 2, "128 random bits, then the host: {w}");
+    assert_ne!(w, c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap());
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let mut bad = result(0.25);
+    (bad.metrics.collision_rate, bad.metrics.avg_jerk) = (-5.0, 1e308);
+    let e = c.complete(&by(&w, &job), &bad).unwrap_err();
+    assert!(matches!(&e, CoordError::Invalid { field, .. } if field.starts_with("metrics.")), "{e}");
+    assert_eq!(c.store().result(&job.id).unwrap(), None);
+    assert!(matches!(c.snapshot(None, 2).unwrap().jobs[0].phase, crate::sched::jobs::Phase::Leased), "still running");
+    assert_eq!(c.complete(&by(&w, &job), &result(0.25)).unwrap(), Completion::Recorded);
 }

@@ -80,14 +80,33 @@ pub struct Sweep {
     pub jobs: Vec<JobSpec>,
 }
 
+/// The most bytes of sweep file read: real files are well under a KiB.
+pub const MAX_FILE_BYTES: usize = 1 << 20;
+/// The most runs (`w_j` values x seeds) in one sweep.
+pub const MAX_RUNS: usize = 100_000;
+/// The longest sweep name, in bytes.
+pub const MAX_NAME_BYTES: usize = 200;
+
 fn invalid(field: impl Into<String>, reason: impl Into<String>) -> SweepError {
     SweepError::Invalid { field: field.into(), reason: reason.into() }
 }
 
 impl SweepFile {
-    /// Parses TOML; unknown keys are errors.
+    /// Parses TOML; unknown keys are errors, and so is a file over
+    /// [`MAX_FILE_BYTES`].
     pub fn parse(text: &str) -> Result<Self, SweepError> {
+        if text.len() > MAX_FILE_BYTES {
+            return Err(SweepError::Parse(format!("the file is {} bytes; the limit is {MAX_FILE_BYTES}", text.len())));
+        }
         toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))
+    }
+
+    /// How many seeds, without listing them.
+    fn seed_count(&self) -> u64 {
+        match &self.seeds {
+            Seeds::List(v) => v.len() as u64,
+            Seeds::Count(n) => *n,
+        }
     }
 
     /// The seeds as a list.
@@ -98,15 +117,31 @@ impl SweepFile {
         }
     }
 
-    /// Validates everything and expands the grid.
+    /// Validates everything and expands the grid. Sizes are checked
+    /// before anything is allocated for them.
     pub fn into_sweep(self) -> Result<Sweep, SweepError> {
         if self.name.trim().is_empty() {
             return Err(invalid("name", "must not be empty"));
+        }
+        if self.name.len() > MAX_NAME_BYTES {
+            return Err(invalid("name", format!("is {} bytes; the limit is {MAX_NAME_BYTES}", self.name.len())));
+        }
+        if self.name.chars().any(char::is_control) {
+            return Err(invalid("name", "must be printable (no control characters)"));
         }
         for (i, w) in self.w_j.iter().enumerate() {
             if !(w.is_finite() && *w >= 0.0) {
                 return Err(invalid(format!("w_j[{i}]"), format!("{w} is not a finite number >= 0")));
             }
+        }
+        let runs = (self.w_j.len() as u64).saturating_mul(self.seed_count());
+        if runs > MAX_RUNS as u64 {
+            let reason = format!(
+                "{} w_j values x {} seeds is {runs} runs; the limit is {MAX_RUNS}",
+                self.w_j.len(),
+                self.seed_count()
+            );
+            return Err(invalid("w_j/seeds", reason));
         }
         let seeds = self.seed_list();
         if self.w_j.is_empty() || seeds.is_empty() {
@@ -124,28 +159,31 @@ impl SweepFile {
         if self.max_attempts == 0 {
             return Err(invalid("max_attempts", "must be at least 1"));
         }
-        let mut jobs = Vec::with_capacity(self.w_j.len() * seeds.len());
+        let spec = |w_j: f64, seed: u64| JobSpec {
+            w_j,
+            seed,
+            train_steps: self.train_steps,
+            test_steps: self.test_steps,
+            checkpoint_every: self.checkpoint_every,
+            ddpg: self.ddpg.clone(),
+            env: self.env.clone(),
+        };
+        // A spec's validity depends on its w_j, not its seed: one check per w_j.
+        for &w_j in &self.w_j {
+            spec(w_j, seeds[0]).validate().map_err(|e| match e {
+                worker::SpecError::Invalid { field, value, reason } => invalid(field, format!("{value}: {reason}")),
+                worker::SpecError::Env(e) => invalid(format!("env.{}", e.field), format!("{}: {}", e.value, e.reason)),
+            })?;
+        }
+        let mut seen = std::collections::HashSet::with_capacity(runs as usize);
+        let mut jobs = Vec::with_capacity(runs as usize);
         for &w_j in &self.w_j {
             for &seed in &seeds {
-                if jobs.iter().any(|j: &JobSpec| j.w_j == w_j && j.seed == seed) {
+                // `+ 0.0` makes -0 and 0 one weight, as `==` has it.
+                if !seen.insert(((w_j + 0.0).to_bits(), seed)) {
                     return Err(invalid("w_j/seeds", format!("duplicate pair (w_j {w_j}, seed {seed})")));
                 }
-                let spec = JobSpec {
-                    w_j,
-                    seed,
-                    train_steps: self.train_steps,
-                    test_steps: self.test_steps,
-                    checkpoint_every: self.checkpoint_every,
-                    ddpg: self.ddpg.clone(),
-                    env: self.env.clone(),
-                };
-                spec.validate().map_err(|e| match e {
-                    worker::SpecError::Invalid { field, value, reason } => invalid(field, format!("{value}: {reason}")),
-                    worker::SpecError::Env(e) => {
-                        invalid(format!("env.{}", e.field), format!("{}: {}", e.value, e.reason))
-                    }
-                })?;
-                jobs.push(spec);
+                jobs.push(spec(w_j, seed));
             }
         }
         let canonical = serde_json::to_vec(&self).map_err(|e| SweepError::Parse(e.to_string()))?;
@@ -214,5 +252,24 @@ checkpoint_every = 250
         assert!(err(&format!("{OK}\n[ddpg]\ntau = 5.0")).contains("ddpg.tau"));
         assert!(err(&format!("{OK}\n[env]\ndt = -1.0")).contains("env.dt"));
         assert!(err(&format!("{OK}\n[ddpg]\ntaux = 5.0")).contains("taux"));
+    }
+
+    #[test]
+    fn sizes_past_the_limits_are_refused_before_they_are_allocated() {
+        // Would be 8 GB of seeds if expanded.
+        let e = err(&OK.replace("seeds = 2", "seeds = 1000000000"));
+        assert!(e.contains("w_j/seeds") && e.contains("limit is 100000"), "{e}");
+        let e = err(&OK.replace("name = \"t\"", &format!("name = \"{}\"", "x".repeat(MAX_NAME_BYTES + 1))));
+        assert!(e.contains("`name`") && e.contains("limit is 200"), "{e}");
+        assert!(err(&OK.replace("name = \"t\"", "name = \"a\\u0007b\"")).contains("printable"));
+        let e = err(&format!("{OK}\n[ddpg]\nhidden = [100000000, 100000000]"));
+        assert!(e.contains("ddpg.hidden"), "{e}");
+        assert!(err(&OK.replace("train_steps = 1000", "train_steps = 9223372036854775807")).contains("train_steps"));
+        assert!(err(&OK.replace("[0.0, 0.00075]", "[0.0, 1e300]")).contains("w_j"));
+        let big = format!("{OK}\n# {}", "x".repeat(MAX_FILE_BYTES));
+        assert!(err(&big).contains("limit is 1048576"));
+        assert!(err(&OK.replace("[0.0, 0.00075]", "[0.0, -0.0]")).contains("duplicate"));
+        let most = OK.replace("seeds = 2", "seeds = 50000");
+        assert_eq!(SweepFile::parse(&most).unwrap().into_sweep().unwrap().jobs.len(), MAX_RUNS);
     }
 }

@@ -164,7 +164,7 @@ pub enum Command {
         #[arg(long, default_value = "mergesweep-data")]
         data: PathBuf,
         /// Lease time to live, e.g. 15s.
-        #[arg(long, default_value = "15s", value_parser = parse_duration)]
+        #[arg(long, default_value = "15s", value_parser = proto::cli::parse_duration)]
         lease_ttl: Duration,
         #[command(flatten)]
         boot: BootArgs,
@@ -228,7 +228,7 @@ pub struct ServeArgs {
     #[arg(long)]
     pub token_file: Option<PathBuf>,
     /// Lease time to live, e.g. 15s or 1500ms.
-    #[arg(long, default_value = "15s", value_parser = parse_duration)]
+    #[arg(long, default_value = "15s", value_parser = proto::cli::parse_duration)]
     pub lease_ttl: Duration,
     /// Allow a non-loopback address without a token.
     #[arg(long)]
@@ -239,15 +239,4 @@ pub struct ServeArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
-}
-
-pub fn parse_duration(s: &str) -> Result<Duration, String> {
-    let (num, unit) = s.find(|c: char| !c.is_ascii_digit()).map_or((s, "s"), |i| s.split_at(i));
-    let n: u64 = num.parse().map_err(|_| format!("`{s}` is not a duration like 15s or 500ms"))?;
-    match unit {
-        "ms" => Ok(Duration::from_millis(n)),
-        "s" => Ok(Duration::from_secs(n)),
-        "m" => Ok(Duration::from_secs(60 * n)),
-        _ => Err(format!("`{s}`: unit must be ms, s or m")),
-    }
 }

@@ -1,0 +1,66 @@
+//! Reaching a coordinator, the same way from the `coordinator` client
+//! subcommands and from `worker join`: the URL checked, TLS set up for
+//! `https://` (a given CA, else the system's roots), and the failures that
+//! retrying cannot mend told apart from those it can.
+
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+
+/// Why an endpoint could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum EndpointError {
+    /// The URL does not parse.
+    #[error("bad coordinator URL `{url}`")]
+    Url {
+        /// The URL.
+        url: String,
+        /// Why.
+        #[source]
+        source: tonic::transport::Error,
+    },
+    /// A CA was given for a plaintext URL, where it would silently go unused.
+    #[error("--tls-ca was given, but `{0}` is not an https:// URL")]
+    CaWithoutTls(String),
+    /// The TLS settings were refused.
+    #[error("TLS configuration")]
+    Tls(#[source] tonic::transport::Error),
+}
+
+/// The endpoint of the coordinator at `url`. An `https://` URL is reached
+/// over TLS, trusting `ca_pem` (a PEM CA certificate) when given and the
+/// system's roots otherwise.
+pub fn endpoint(url: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, EndpointError> {
+    let endpoint =
+        Endpoint::from_shared(url.to_owned()).map_err(|source| EndpointError::Url { url: url.to_owned(), source })?;
+    if !url.starts_with("https://") {
+        return match ca_pem {
+            Some(_) => Err(EndpointError::CaWithoutTls(url.to_owned())),
+            None => Ok(endpoint),
+        };
+    }
+    let tls = match ca_pem {
+        Some(pem) => ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)),
+        None => ClientTlsConfig::new().with_native_roots(),
+    };
+    endpoint.tls_config(tls).map_err(EndpointError::Tls)
+}
+
+/// Whether a failed connection failed in TLS (an unknown issuer, a name
+/// that does not match, a CA used as a server certificate, plaintext
+/// spoken to a TLS port): no retry mends it, so it is reported at once.
+pub fn is_tls_failure(err: &(dyn std::error::Error + 'static)) -> bool {
+    let mut cur = Some(err);
+    while let Some(e) = cur {
+        if let Some(io) = e.downcast_ref::<std::io::Error>() {
+            // tokio-rustls reports handshake and certificate errors so.
+            if io.kind() == std::io::ErrorKind::InvalidData {
+                return true;
+            }
+        }
+        let text = e.to_string();
+        if text.contains("certificate") || text.contains("InvalidCertificate") || text.contains("HandshakeFailure") {
+            return true;
+        }
+        cur = e.source();
+    }
+    false
+}
