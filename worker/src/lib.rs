@@ -10,7 +10,8 @@
 //! - [`record`]: training records and test traces.
 //! - [`checkpoint`]: exact, incremental checkpoints on disk, and their layout.
 //! - [`output`]: the files a local job writes.
-//! - [`join`]: the gRPC client that leases and runs jobs.
+//! - [`join`]: the gRPC client that leases and runs jobs (retrying, with
+//!   `retry`, while the coordinator is away).
 
 pub mod adam;
 pub mod agent;
@@ -21,6 +22,7 @@ pub mod mlp;
 pub mod output;
 pub mod record;
 pub mod replay;
+mod retry;
 pub mod runner;
 
 pub use config::{DdpgConfig, JobSpec, SpecError};

@@ -22,9 +22,8 @@ use std::sync::{Arc, Mutex};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use sled::transaction::{TransactionError, Transactional};
-use worker::checkpoint::{self, FileKind};
 
-use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
 use crate::sched::sweep_file::Sweep;
 
@@ -83,26 +82,6 @@ pub struct WorkerRecord {
     pub slots: u32,
     /// Last time it was heard from, ms since the epoch.
     pub last_seen: u64,
-}
-
-/// A job's newest stored checkpoint.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StoredCheckpoint {
-    /// Its training step.
-    pub step: u64,
-    /// `(file name, bytes)`: replay chunks first, in order, then
-    /// `ckpt-<step>/nets.safetensors` and `ckpt-<step>/state.json`.
-    pub files: Vec<(String, Vec<u8>)>,
-}
-
-/// Where a job's committed checkpoint is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct CheckpointHead {
-    /// The attempt whose staged files it is; `None` in a store of the first
-    /// layout, whose files have no attempt in their keys.
-    pub attempt: Option<Attempt>,
-    /// Its training step.
-    pub step: u64,
 }
 
 /// A result encoded for the store, done before any lock is taken.
@@ -278,109 +257,6 @@ impl Store {
         self.workers.iter().values().map(|v| dec("workers", &v?)).collect()
     }
 
-    /// A job's committed checkpoint, if any.
-    pub fn checkpoint_head(&self, job: &JobId) -> Result<Option<CheckpointHead>, StoreError> {
-        let id = &job.0;
-        if let Some(v) = self.checkpoints.get(format!("{id}/head"))? {
-            return dec("checkpoints", &v).map(Some);
-        }
-        let Some(step) = self.checkpoints.get(format!("{id}/step"))? else { return Ok(None) };
-        let step = u64::from_be_bytes(
-            step.as_ref()
-                .try_into()
-                .map_err(|_| StoreError::Corrupt { tree: "checkpoints", reason: format!("bad step of {id}") })?,
-        );
-        Ok(Some(CheckpointHead { attempt: None, step }))
-    }
-
-    /// Stages the files of `attempt`'s checkpoint, in one transaction: the
-    /// replay chunks, the nets and the state. Nothing reads them until
-    /// [`Store::commit_checkpoint`]. `files` are `(name, bytes)` with names
-    /// of the worker's layout, checked by the caller.
-    pub(crate) fn stage_checkpoint(
-        &self,
-        job: &JobId,
-        attempt: Attempt,
-        files: &[(String, Vec<u8>)],
-    ) -> Result<(), StoreError> {
-        let scope = scope(job, Some(attempt));
-        (&self.checkpoints, &self.replay).transaction(|(c, r)| {
-            for (name, bytes) in files {
-                let tree = if is_replay(name) { r } else { c };
-                tree.insert(format!("{scope}{name}").as_bytes(), bytes.as_slice())?;
-            }
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
-    }
-
-    /// Points the job at a staged checkpoint, with its row, atomically.
-    pub(crate) fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
-        let id = &job.id.0;
-        let (head, row) = (enc(&head), enc(job));
-        (&self.checkpoints, &self.jobs).transaction(|(c, j)| {
-            c.insert(format!("{id}/head").as_bytes(), head.as_slice())?;
-            j.insert(id.as_bytes(), row.as_slice())?;
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
-    }
-
-    /// Deletes the files of one attempt's checkpoints (`None`: those of the
-    /// first layout): a superseded head, or staged files never committed.
-    pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
-        let scope = scope(job, attempt);
-        let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
-        for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
-            self.replay.remove(key?)?;
-        }
-        if attempt.is_some() {
-            for key in self.checkpoints.scan_prefix(scope.as_bytes()).keys() {
-                self.checkpoints.remove(key?)?;
-            }
-        } else {
-            for base in ["step", checkpoint::NETS_FILE, checkpoint::STATE_FILE] {
-                self.checkpoints.remove(format!("{scope}{base}").as_bytes())?;
-            }
-        }
-        self.wrote();
-        Ok(())
-    }
-
-    /// The files of the checkpoint `head` of `job`: replay chunks in order,
-    /// then the nets and the state, named as the worker writes them.
-    pub fn checkpoint_files(&self, job: &JobId, head: CheckpointHead) -> Result<StoredCheckpoint, StoreError> {
-        let scope = scope(job, head.attempt);
-        let replay_prefix = if head.attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
-        let mut files = Vec::new();
-        for kv in self.replay.scan_prefix(replay_prefix.as_bytes()) {
-            let (k, v) = kv?;
-            files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), v.to_vec()));
-        }
-        let step = head.step;
-        for kind in [FileKind::Nets { step }, FileKind::State { step }] {
-            let name = kind.name();
-            // The first layout keyed the nets and state by their base name.
-            let key = match head.attempt {
-                Some(_) => format!("{scope}{name}"),
-                None => format!("{scope}{}", name.rsplit('/').next().unwrap_or_default()),
-            };
-            let v = self.checkpoints.get(key.as_bytes())?.ok_or_else(|| StoreError::Corrupt {
-                tree: "checkpoints",
-                reason: format!("checkpoint {step} of {job} has no {name}"),
-            })?;
-            files.push((name, v.to_vec()));
-        }
-        Ok(StoredCheckpoint { step, files })
-    }
-
-    /// A job's newest checkpoint, if any.
-    pub fn checkpoint(&self, job: &JobId) -> Result<Option<StoredCheckpoint>, StoreError> {
-        self.checkpoint_head(job)?.map(|head| self.checkpoint_files(job, head)).transpose()
-    }
-
     /// Encodes a result for [`Store::put_result`].
     pub(crate) fn encode_result(result: &JobResult) -> EncodedResult {
         EncodedResult {
@@ -469,110 +345,10 @@ impl Store {
     }
 }
 
-/// The key prefix of an attempt's checkpoint files (`None`: the first
-/// layout's).
-fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
-    match attempt {
-        Some(a) => format!("{job}/a{:06}/", a.0),
-        None => format!("{job}/"),
-    }
-}
-
-fn is_replay(name: &str) -> bool {
-    matches!(FileKind::of(name), Some(FileKind::Replay { .. }))
-}
+#[path = "store_checkpoints.rs"]
+mod checkpoints;
+pub use checkpoints::{CheckpointHead, StoredCheckpoint};
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::sched::jobs::JobState;
-
-    fn job() -> Job {
-        Job {
-            id: JobId("abc-0000".into()),
-            sweep: SweepId("abc".into()),
-            state: JobState::Succeeded { attempt: Attempt(1) },
-            attempt: Attempt(1),
-            failures: 0,
-            max_attempts: 3,
-            reasons: vec![],
-            progress: (10, 10),
-        }
-    }
-
-    #[test]
-    fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
-        let d = tempfile::tempdir().unwrap();
-        let s = Store::open(d.path()).unwrap();
-        let record =
-            worker::EpisodeRecord { end_step: 9, episode_return: -1.5, length: 9, outcome: sim_core::Outcome::Stop };
-        let r = JobResult {
-            metrics: sim_core::RunMetrics { episodes: 3, avg_jerk: 2.5, ..Default::default() },
-            records: vec![record],
-            traces_json: "[[\"collision\",[]]]".into(),
-        };
-        s.put_result(&job(), &Store::encode_result(&r)).unwrap();
-        assert_eq!(s.result(&job().id).unwrap(), Some(r.clone()));
-        assert_eq!(s.metrics(&job().id).unwrap(), Some(r.metrics));
-        // The `results` value holds the metrics alone.
-        let raw = s.results.get(job().id.0.as_bytes()).unwrap().unwrap();
-        assert!(!String::from_utf8_lossy(&raw).contains("records"));
-        assert_eq!(s.result(&JobId("abc-0001".into())).unwrap(), None);
-
-        // A value of the first layout: everything in `results`.
-        let old = JobId("old-0000".into());
-        s.results.insert(old.0.as_bytes(), serde_json::to_vec(&r).unwrap()).unwrap();
-        assert_eq!(s.result(&old).unwrap(), Some(r.clone()));
-        assert_eq!(s.metrics(&old).unwrap(), Some(r.metrics));
-    }
-
-    fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
-        vec![
-            (checkpoint::replay_file_name(0, 5), vec![tag; 5]),
-            (checkpoint::replay_file_name(5, 9), vec![tag; 4]),
-            (FileKind::Nets { step }.name(), vec![tag, 1]),
-            (FileKind::State { step }.name(), vec![tag, 2]),
-        ]
-    }
-
-    #[test]
-    fn staged_checkpoints_are_read_only_once_committed_and_discarded_by_attempt() {
-        let d = tempfile::tempdir().unwrap();
-        let s = Store::open(d.path()).unwrap();
-        let j = job();
-        s.stage_checkpoint(&j.id, Attempt(1), &files(20, 1)).unwrap();
-        assert_eq!(s.checkpoint(&j.id).unwrap(), None, "staged, not committed");
-        let head = CheckpointHead { attempt: Some(Attempt(1)), step: 20 };
-        s.commit_checkpoint(&j, head).unwrap();
-        assert_eq!(s.checkpoint_head(&j.id).unwrap(), Some(head));
-        assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 20, files: files(20, 1) }));
-
-        // A later attempt stages and commits; the old files go.
-        s.stage_checkpoint(&j.id, Attempt(2), &files(30, 2)).unwrap();
-        s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(2)), step: 30 }).unwrap();
-        s.discard_checkpoint(&j.id, Some(Attempt(1))).unwrap();
-        assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 30, files: files(30, 2) }));
-        assert_eq!(s.replay.len() + s.checkpoints.len(), 2 + 3, "attempt 2's files and its head");
-    }
-
-    #[test]
-    fn checkpoints_of_the_first_layout_are_read_and_discarded() {
-        let d = tempfile::tempdir().unwrap();
-        let s = Store::open(d.path()).unwrap();
-        let id = job().id;
-        let want = files(20, 7);
-        for (name, bytes) in &want {
-            match FileKind::of(name) {
-                Some(FileKind::Replay { .. }) => s.replay.insert(format!("{id}/{name}"), bytes.as_slice()),
-                _ => s.checkpoints.insert(format!("{id}/{}", name.rsplit('/').next().unwrap()), bytes.as_slice()),
-            }
-            .unwrap();
-        }
-        s.checkpoints.insert(format!("{id}/step"), 20u64.to_be_bytes().to_vec()).unwrap();
-        assert_eq!(s.checkpoint_head(&id).unwrap(), Some(CheckpointHead { attempt: None, step: 20 }));
-        assert_eq!(s.checkpoint(&id).unwrap(), Some(StoredCheckpoint { step: 20, files: want }));
-        s.discard_checkpoint(&id, None).unwrap();
-        assert_eq!(s.checkpoint(&id).unwrap(), None);
-        assert_eq!(s.replay.len() + s.checkpoints.len(), 0);
-    }
-}
+#[path = "store_tests.rs"]
+mod tests;

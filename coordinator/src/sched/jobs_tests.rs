@@ -1,0 +1,129 @@
+//! The job state machine by hand: leases, fencing, expiry, failures,
+//! release, cancellation and its older rows, state names.
+
+use super::*;
+
+const TTL: Millis = 15_000;
+
+fn table(n: usize, max_attempts: u32) -> JobTable {
+    let sweep = SweepId::from("s");
+    JobTable::from_jobs((0..n).map(|i| Job {
+        id: JobId::of(&sweep, i),
+        sweep: sweep.clone(),
+        state: JobState::Queued,
+        attempt: Attempt(0),
+        failures: 0,
+        max_attempts,
+        reasons: vec![],
+        progress: (0, 100),
+    }))
+}
+
+fn w(s: &str) -> WorkerId {
+    WorkerId::from(s)
+}
+
+#[test]
+fn lease_heartbeat_complete_once() {
+    let mut t = table(2, 3);
+    let a = t.lease(&w("a"), 0, TTL).unwrap();
+    let b = t.lease(&w("b"), 0, TTL).unwrap();
+    assert_ne!(a.id, b.id);
+    assert!(t.lease(&w("c"), 0, TTL).is_none());
+    assert_eq!(a.attempt, Attempt(1));
+    t.heartbeat(&a.id, &w("a"), Attempt(1), (50, 100), 10_000, TTL).unwrap();
+    // Renewed to 25 s: not expired at 20 s.
+    assert!(t.expire(20_000).iter().all(|j| j != &a.id));
+    assert_eq!(t.complete(&a.id, &w("a"), Attempt(1)), Ok(Completion::Recorded));
+    assert_eq!(t.complete(&a.id, &w("a"), Attempt(1)), Ok(Completion::Duplicate));
+    assert_eq!(t.get(&a.id).unwrap().state, JobState::Succeeded { attempt: Attempt(1) });
+    // The other worker may not complete a job it never held.
+    assert!(matches!(t.complete(&a.id, &w("b"), Attempt(2)), Err(TableError::Stale { .. })));
+}
+
+#[test]
+fn expiry_requeues_with_a_new_attempt_and_fences_the_zombie() {
+    let mut t = table(1, 3);
+    let j = t.lease(&w("a"), 0, TTL).unwrap();
+    assert_eq!(t.expire(TTL + 1), vec![j.id.clone()]);
+    assert_eq!(t.get(&j.id).unwrap().state, JobState::Queued);
+    let again = t.lease(&w("b"), TTL + 2, TTL).unwrap();
+    assert_eq!(again.attempt, Attempt(2));
+    // The zombie (attempt 1) wakes up: every report is refused.
+    let before = t.clone();
+    assert!(t.heartbeat(&j.id, &w("a"), Attempt(1), (99, 100), TTL + 3, TTL).is_err());
+    assert!(t.complete(&j.id, &w("a"), Attempt(1)).is_err());
+    assert!(t.fail(&j.id, &w("a"), Attempt(1), "x", false).is_err());
+    assert!(t.release(&j.id, &w("a"), Attempt(1)).is_err());
+    assert_eq!(t, before, "stale reports change nothing");
+    assert_eq!(t.complete(&j.id, &w("b"), Attempt(2)), Ok(Completion::Recorded));
+}
+
+#[test]
+fn max_attempts_then_failed_with_every_reason_and_divergence_is_final() {
+    let mut t = table(2, 2);
+    let j = t.lease(&w("a"), 0, TTL).unwrap();
+    t.fail(&j.id, &w("a"), Attempt(1), "disk full", false).unwrap();
+    let j2 = t.lease(&w("a"), 1, TTL).unwrap();
+    assert_eq!(j2.id, j.id);
+    assert_eq!(t.expire(1 + TTL + 1), vec![j.id.clone()]);
+    let job = t.get(&j.id).unwrap();
+    assert_eq!(job.state, JobState::Failed { diverged: false });
+    assert_eq!(job.reasons.len(), 2);
+    assert!(job.reasons[0].contains("disk full") && job.reasons[1].contains("lease expired"));
+
+    let d = t.lease(&w("a"), 2, TTL).unwrap();
+    t.fail(&d.id, &w("a"), d.attempt, "training diverged", true).unwrap();
+    assert_eq!(t.get(&d.id).unwrap().state, JobState::Failed { diverged: true });
+    assert!(!t.any_open());
+}
+
+#[test]
+fn release_requeues_without_a_failure_and_regrace_extends_leases() {
+    let mut t = table(1, 1);
+    let j = t.lease(&w("a"), 0, TTL).unwrap();
+    t.release(&j.id, &w("a"), Attempt(1)).unwrap();
+    assert_eq!(t.get(&j.id).unwrap().failures, 0);
+    let j = t.lease(&w("a"), 0, TTL).unwrap();
+    // Coordinator down for a minute, then restarted: leases get a grace.
+    t.regrace(60_000, TTL);
+    assert!(t.expire(60_000 + TTL - 1).is_empty());
+    assert_eq!(t.expire(60_000 + TTL + 1), vec![j.id]);
+}
+
+#[test]
+fn cancel_closes_open_jobs_of_the_sweep() {
+    let mut t = table(3, 3);
+    let j = t.lease(&w("a"), 0, TTL).unwrap();
+    t.complete(&j.id, &w("a"), j.attempt).unwrap();
+    assert_eq!(t.cancel(&SweepId::from("s")).len(), 2);
+    assert!(!t.any_open());
+    assert!(t.lease(&w("a"), 0, TTL).is_none());
+    let phases: Vec<Phase> = t.jobs().map(|j| j.state.phase()).collect();
+    assert_eq!(phases, [Phase::Succeeded, Phase::Failed, Phase::Failed], "cancelled jobs show as failed");
+    assert!(t.jobs().skip(1).all(|j| j.state == JobState::Cancelled && j.reasons == [CANCELLED]));
+}
+
+#[test]
+fn rows_cancelled_before_the_state_existed_are_upgraded() {
+    let mut t = table(3, 3);
+    let rows: Vec<Job> = t.jobs().cloned().collect();
+    let mut old = rows.clone();
+    old[0].state = JobState::Failed { diverged: false };
+    old[0].reasons = vec![CANCELLED.into()];
+    old[1].state = JobState::Failed { diverged: false };
+    old[1].reasons = vec!["attempt 3 on w: lease expired".into()];
+    let mut t2 = JobTable::from_jobs(old);
+    assert_eq!(t2.upgrade_cancelled(), vec![rows[0].id.clone()]);
+    assert_eq!(t2.get(&rows[0].id).unwrap().state, JobState::Cancelled);
+    assert_eq!(t2.get(&rows[1].id).unwrap().state, JobState::Failed { diverged: false });
+    assert!(t.upgrade_cancelled().is_empty());
+}
+
+#[test]
+fn phase_names_round_trip() {
+    for p in Phase::ALL {
+        assert_eq!(p.as_str().parse::<Phase>(), Ok(p));
+    }
+    assert_eq!("cancelled".parse::<Phase>(), Err(UnknownPhase("cancelled".into())));
+}

@@ -1,0 +1,149 @@
+//! The store's checkpoints: staged under the uploading attempt, committed
+//! through `<job>/head`, read by following the head, discarded by attempt;
+//! and the first layout's (`<job>/step`, files under `<job>/`), still read.
+
+use serde::{Deserialize, Serialize};
+use sled::transaction::Transactional;
+use worker::checkpoint::{self, FileKind};
+
+use super::{dec, enc, Store, StoreError};
+use crate::sched::ids::{Attempt, JobId};
+use crate::sched::jobs::Job;
+
+/// A job's newest stored checkpoint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredCheckpoint {
+    /// Its training step.
+    pub step: u64,
+    /// `(file name, bytes)`: replay chunks first, in order, then
+    /// `ckpt-<step>/nets.safetensors` and `ckpt-<step>/state.json`.
+    pub files: Vec<(String, Vec<u8>)>,
+}
+
+/// Where a job's committed checkpoint is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CheckpointHead {
+    /// The attempt whose staged files it is; `None` in a store of the first
+    /// layout, whose files have no attempt in their keys.
+    pub attempt: Option<Attempt>,
+    /// Its training step.
+    pub step: u64,
+}
+
+impl Store {
+    /// A job's committed checkpoint, if any.
+    pub fn checkpoint_head(&self, job: &JobId) -> Result<Option<CheckpointHead>, StoreError> {
+        let id = &job.0;
+        if let Some(v) = self.checkpoints.get(format!("{id}/head"))? {
+            return dec("checkpoints", &v).map(Some);
+        }
+        let Some(step) = self.checkpoints.get(format!("{id}/step"))? else { return Ok(None) };
+        let step = u64::from_be_bytes(
+            step.as_ref()
+                .try_into()
+                .map_err(|_| StoreError::Corrupt { tree: "checkpoints", reason: format!("bad step of {id}") })?,
+        );
+        Ok(Some(CheckpointHead { attempt: None, step }))
+    }
+
+    /// Stages the files of `attempt`'s checkpoint, in one transaction: the
+    /// replay chunks, the nets and the state. Nothing reads them until
+    /// [`Store::commit_checkpoint`]. `files` are `(name, bytes)` with names
+    /// of the worker's layout, checked by the caller.
+    pub(crate) fn stage_checkpoint(
+        &self,
+        job: &JobId,
+        attempt: Attempt,
+        files: &[(String, Vec<u8>)],
+    ) -> Result<(), StoreError> {
+        let scope = scope(job, Some(attempt));
+        (&self.checkpoints, &self.replay).transaction(|(c, r)| {
+            for (name, bytes) in files {
+                let tree = if is_replay(name) { r } else { c };
+                tree.insert(format!("{scope}{name}").as_bytes(), bytes.as_slice())?;
+            }
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// Points the job at a staged checkpoint, with its row, atomically.
+    pub(crate) fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
+        let id = &job.id.0;
+        let (head, row) = (enc(&head), enc(job));
+        (&self.checkpoints, &self.jobs).transaction(|(c, j)| {
+            c.insert(format!("{id}/head").as_bytes(), head.as_slice())?;
+            j.insert(id.as_bytes(), row.as_slice())?;
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// Deletes the files of one attempt's checkpoints (`None`: those of the
+    /// first layout): a superseded head, or staged files never committed.
+    pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
+        let scope = scope(job, attempt);
+        let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
+        for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
+            self.replay.remove(key?)?;
+        }
+        if attempt.is_some() {
+            for key in self.checkpoints.scan_prefix(scope.as_bytes()).keys() {
+                self.checkpoints.remove(key?)?;
+            }
+        } else {
+            for base in ["step", checkpoint::NETS_FILE, checkpoint::STATE_FILE] {
+                self.checkpoints.remove(format!("{scope}{base}").as_bytes())?;
+            }
+        }
+        self.wrote();
+        Ok(())
+    }
+
+    /// The files of the checkpoint `head` of `job`: replay chunks in order,
+    /// then the nets and the state, named as the worker writes them.
+    pub fn checkpoint_files(&self, job: &JobId, head: CheckpointHead) -> Result<StoredCheckpoint, StoreError> {
+        let scope = scope(job, head.attempt);
+        let replay_prefix = if head.attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
+        let mut files = Vec::new();
+        for kv in self.replay.scan_prefix(replay_prefix.as_bytes()) {
+            let (k, v) = kv?;
+            files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), v.to_vec()));
+        }
+        let step = head.step;
+        for kind in [FileKind::Nets { step }, FileKind::State { step }] {
+            let name = kind.name();
+            // The first layout keyed the nets and state by their base name.
+            let key = match head.attempt {
+                Some(_) => format!("{scope}{name}"),
+                None => format!("{scope}{}", name.rsplit('/').next().unwrap_or_default()),
+            };
+            let v = self.checkpoints.get(key.as_bytes())?.ok_or_else(|| StoreError::Corrupt {
+                tree: "checkpoints",
+                reason: format!("checkpoint {step} of {job} has no {name}"),
+            })?;
+            files.push((name, v.to_vec()));
+        }
+        Ok(StoredCheckpoint { step, files })
+    }
+
+    /// A job's newest checkpoint, if any.
+    pub fn checkpoint(&self, job: &JobId) -> Result<Option<StoredCheckpoint>, StoreError> {
+        self.checkpoint_head(job)?.map(|head| self.checkpoint_files(job, head)).transpose()
+    }
+}
+
+/// The key prefix of an attempt's checkpoint files (`None`: the first
+/// layout's).
+fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
+    match attempt {
+        Some(a) => format!("{job}/a{:06}/", a.0),
+        None => format!("{job}/"),
+    }
+}
+
+fn is_replay(name: &str) -> bool {
+    matches!(FileKind::of(name), Some(FileKind::Replay { .. }))
+}

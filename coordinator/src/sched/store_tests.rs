@@ -1,0 +1,97 @@
+//! The store on real sled directories: results apart from records, both
+//! result layouts, and checkpoints staged, committed and discarded, in both
+//! checkpoint layouts.
+
+use super::*;
+use crate::sched::ids::Attempt;
+use crate::sched::jobs::JobState;
+use worker::checkpoint::{self, FileKind};
+
+fn job() -> Job {
+    Job {
+        id: JobId("abc-0000".into()),
+        sweep: SweepId("abc".into()),
+        state: JobState::Succeeded { attempt: Attempt(1) },
+        attempt: Attempt(1),
+        failures: 0,
+        max_attempts: 3,
+        reasons: vec![],
+        progress: (10, 10),
+    }
+}
+
+#[test]
+fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Store::open(d.path()).unwrap();
+    let record =
+        worker::EpisodeRecord { end_step: 9, episode_return: -1.5, length: 9, outcome: sim_core::Outcome::Stop };
+    let r = JobResult {
+        metrics: sim_core::RunMetrics { episodes: 3, avg_jerk: 2.5, ..Default::default() },
+        records: vec![record],
+        traces_json: "[[\"collision\",[]]]".into(),
+    };
+    s.put_result(&job(), &Store::encode_result(&r)).unwrap();
+    assert_eq!(s.result(&job().id).unwrap(), Some(r.clone()));
+    assert_eq!(s.metrics(&job().id).unwrap(), Some(r.metrics));
+    // The `results` value holds the metrics alone.
+    let raw = s.results.get(job().id.0.as_bytes()).unwrap().unwrap();
+    assert!(!String::from_utf8_lossy(&raw).contains("records"));
+    assert_eq!(s.result(&JobId("abc-0001".into())).unwrap(), None);
+
+    // A value of the first layout: everything in `results`.
+    let old = JobId("old-0000".into());
+    s.results.insert(old.0.as_bytes(), serde_json::to_vec(&r).unwrap()).unwrap();
+    assert_eq!(s.result(&old).unwrap(), Some(r.clone()));
+    assert_eq!(s.metrics(&old).unwrap(), Some(r.metrics));
+}
+
+fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
+    vec![
+        (checkpoint::replay_file_name(0, 5), vec![tag; 5]),
+        (checkpoint::replay_file_name(5, 9), vec![tag; 4]),
+        (FileKind::Nets { step }.name(), vec![tag, 1]),
+        (FileKind::State { step }.name(), vec![tag, 2]),
+    ]
+}
+
+#[test]
+fn staged_checkpoints_are_read_only_once_committed_and_discarded_by_attempt() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Store::open(d.path()).unwrap();
+    let j = job();
+    s.stage_checkpoint(&j.id, Attempt(1), &files(20, 1)).unwrap();
+    assert_eq!(s.checkpoint(&j.id).unwrap(), None, "staged, not committed");
+    let head = CheckpointHead { attempt: Some(Attempt(1)), step: 20 };
+    s.commit_checkpoint(&j, head).unwrap();
+    assert_eq!(s.checkpoint_head(&j.id).unwrap(), Some(head));
+    assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 20, files: files(20, 1) }));
+
+    // A later attempt stages and commits; the old files go.
+    s.stage_checkpoint(&j.id, Attempt(2), &files(30, 2)).unwrap();
+    s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(2)), step: 30 }).unwrap();
+    s.discard_checkpoint(&j.id, Some(Attempt(1))).unwrap();
+    assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 30, files: files(30, 2) }));
+    assert_eq!(s.replay.len() + s.checkpoints.len(), 2 + 3, "attempt 2's files and its head");
+}
+
+#[test]
+fn checkpoints_of_the_first_layout_are_read_and_discarded() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Store::open(d.path()).unwrap();
+    let id = job().id;
+    let want = files(20, 7);
+    for (name, bytes) in &want {
+        match FileKind::of(name) {
+            Some(FileKind::Replay { .. }) => s.replay.insert(format!("{id}/{name}"), bytes.as_slice()),
+            _ => s.checkpoints.insert(format!("{id}/{}", name.rsplit('/').next().unwrap()), bytes.as_slice()),
+        }
+        .unwrap();
+    }
+    s.checkpoints.insert(format!("{id}/step"), 20u64.to_be_bytes().to_vec()).unwrap();
+    assert_eq!(s.checkpoint_head(&id).unwrap(), Some(CheckpointHead { attempt: None, step: 20 }));
+    assert_eq!(s.checkpoint(&id).unwrap(), Some(StoredCheckpoint { step: 20, files: want }));
+    s.discard_checkpoint(&id, None).unwrap();
+    assert_eq!(s.checkpoint(&id).unwrap(), None);
+    assert_eq!(s.replay.len() + s.checkpoints.len(), 0);
+}
