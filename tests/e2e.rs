@@ -384,3 +384,40 @@ fn a_worker_that_never_reached_its_coordinator_stops_on_sigterm_and_gives_up_in_
     let err = String::from_utf8_lossy(&impatient.stderr);
     assert!(!impatient.status.success() && err.contains(&url) && err.contains("could not reach"), "{err}");
 }
+
+#[test]
+fn serve_refuses_bad_tls_and_busy_ports_before_touching_the_store_and_stops_cleanly_on_sigterm() {
+    let tmp_dir = tmp("serve");
+    let dir = tmp_dir.path();
+    let p = |f: &str| dir.join(f).to_str().unwrap().to_owned();
+    std::fs::write(dir.join("cert.pem"), "not a certificate").unwrap();
+    std::fs::write(dir.join("key.pem"), "not a key").unwrap();
+    let bad_tls = Command::new(COORDINATOR)
+        .args(["serve", "--listen", "127.0.0.1:0", "--data", &p("data")])
+        .args(["--tls-cert", &p("cert.pem"), "--tls-key", &p("key.pem")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad_tls.stderr);
+    assert!(!bad_tls.status.success() && err.contains("TLS identity") && !err.contains("listening"), "{err}");
+    assert!(!dir.join("data").exists(), "no store was created");
+
+    let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = busy.local_addr().unwrap().to_string();
+    let in_use = Command::new(COORDINATOR).args(["serve", "--listen", &addr, "--data", &p("data")]).output().unwrap();
+    let err = String::from_utf8_lossy(&in_use.stderr);
+    assert!(!in_use.status.success() && err.contains(&format!("binding {addr}")), "{err}");
+    assert!(!dir.join("data").exists(), "no store was created");
+
+    let mut c = Coordinator::start(&dir.join("data"), 0, &[]);
+    assert!(c.cli(&["submit", root().join("examples/ci.toml").to_str().unwrap()]).status.success());
+    signal(c.child.id() as libc::pid_t, libc::SIGTERM);
+    let mut status = None;
+    wait_until("serve to stop on SIGTERM", Duration::from_secs(20), || {
+        status = c.child.try_wait().unwrap();
+        status.is_some()
+    });
+    assert!(status.unwrap().success(), "a graceful stop exits 0: {status:?}");
+    assert_eq!(export(&c.data).len(), 0, "the store opens again, the sweep in it");
+    let o = Command::new(COORDINATOR).args(["status", "--data", &p("data")]).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("queued 4"), "{}", String::from_utf8_lossy(&o.stdout));
+}

@@ -61,7 +61,18 @@ pub fn read_token_file(path: &Path) -> Result<String, TokenFileError> {
     if token.is_empty() {
         return Err(TokenFileError::Empty(path.to_owned()));
     }
+    if readable_by_others(path) {
+        // As ssh does with keys, but a warning: Kubernetes mounts secrets
+        // 0644 unless told otherwise.
+        tracing::warn!("token file {} is readable by other users; chmod 600 it", path.display());
+    }
     Ok(token.to_owned())
+}
+
+/// Whether the group or others may read `path`.
+pub fn readable_by_others(path: &Path) -> bool {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(path).is_ok_and(|m| m.permissions().mode() & 0o044 != 0)
 }
 
 #[cfg(test)]
@@ -78,5 +89,10 @@ mod tests {
         assert_eq!(read_token_file(&good).unwrap(), "s3cret");
         assert!(matches!(read_token_file(&empty), Err(TokenFileError::Empty(_))));
         assert!(matches!(read_token_file(&dir.join("missing")), Err(TokenFileError::Read { .. })));
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&good, std::fs::Permissions::from_mode(0o600)).unwrap();
+        assert!(!readable_by_others(&good));
+        std::fs::set_permissions(&good, std::fs::Permissions::from_mode(0o644)).unwrap();
+        assert!(readable_by_others(&good));
     }
 }

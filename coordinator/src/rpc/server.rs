@@ -44,6 +44,16 @@ impl tonic::service::Interceptor for Auth {
     }
 }
 
+/// Checks what can be checked before anything is stored or announced:
+/// that the TLS certificate and key make a server identity.
+pub fn check(opts: &Options) -> Result<(), tonic::transport::Error> {
+    if let Some((cert, key)) = &opts.tls {
+        let identity = tonic::transport::Identity::from_pem(cert, key);
+        tonic::transport::Server::builder().tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+    }
+    Ok(())
+}
+
 /// Serves until `shutdown` resolves.
 pub async fn run(
     listener: TcpListener,

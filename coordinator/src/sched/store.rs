@@ -41,6 +41,30 @@ pub enum StoreError {
         /// What was found.
         reason: String,
     },
+    /// Another process holds the store (sled locks it).
+    #[error(
+        "{path} is in use by another process (a running coordinator?): stop it, or query it with --coordinator URL"
+    )]
+    Locked {
+        /// The directory.
+        path: String,
+    },
+    /// The directory or its files cannot be read or written.
+    #[error("cannot open {path}: {reason}")]
+    Access {
+        /// The directory.
+        path: String,
+        /// The operating system's reason.
+        reason: String,
+    },
+    /// sled found its files damaged.
+    #[error("{path} is damaged: {reason}")]
+    Damaged {
+        /// The directory.
+        path: String,
+        /// sled's reason.
+        reason: String,
+    },
     /// The directory was written by an incompatible version.
     #[error("{path} holds store format `{found}`, this coordinator reads `{FORMAT}`")]
     Incompatible {
@@ -101,6 +125,23 @@ pub struct JobResult {
     pub records: Vec<worker::EpisodeRecord>,
     /// Named traces as JSON.
     pub traces_json: String,
+}
+
+/// Says what kept sled from opening `path`: a lock held by another
+/// process, permissions, or damage.
+fn open_error(path: &str, e: sled::Error) -> StoreError {
+    let path = path.to_owned();
+    match e {
+        // sled words its failed `flock` so, wrapping EWOULDBLOCK.
+        sled::Error::Io(io)
+            if io.kind() == std::io::ErrorKind::WouldBlock || io.to_string().contains("acquire lock") =>
+        {
+            StoreError::Locked { path }
+        }
+        sled::Error::Io(io) => StoreError::Access { path, reason: io.to_string() },
+        sled::Error::Corruption { .. } => StoreError::Damaged { path, reason: e.to_string() },
+        other => StoreError::Sled(other),
+    }
 }
 
 /// Group commit: writes bump `written`; a flush makes everything written
@@ -172,7 +213,7 @@ impl Store {
                 return Err(StoreError::NotOurs { path, reason });
             }
         }
-        let db = sled::open(dir).map_err(|e| StoreError::NotOurs { path: path.clone(), reason: e.to_string() })?;
+        let db = sled::open(dir).map_err(|e| open_error(&path, e))?;
         let meta = db.open_tree("meta")?;
         match meta.get("format")? {
             Some(found) if found.as_ref() == FORMAT.as_bytes() => {}

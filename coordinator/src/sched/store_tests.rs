@@ -95,3 +95,12 @@ fn checkpoints_of_the_first_layout_are_read_and_discarded() {
     assert_eq!(s.checkpoint(&id).unwrap(), None);
     assert_eq!(s.replay.len() + s.checkpoints.len(), 0);
 }
+
+#[test]
+fn a_store_held_by_another_handle_says_so_and_names_the_remedy() {
+    let d = tempfile::tempdir().unwrap();
+    let _held = Store::open(d.path()).unwrap();
+    let e = Store::open(d.path()).err().expect("sled locks the directory");
+    assert!(matches!(e, StoreError::Locked { .. }), "{e}");
+    assert!(e.to_string().contains("--coordinator URL"), "{e}");
+}

@@ -200,14 +200,6 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     if ttl < 100 {
         bail!("--lease-ttl must be at least 100ms");
     }
-    let state = Arc::new(Scheduler::open(open_store(&a.data)?, ttl, now_ms())?);
-    let listener = tokio::net::TcpListener::bind(a.listen).await.with_context(|| format!("binding {}", a.listen))?;
-    // Tests and scripts read the bound address (useful with port 0).
-    tracing::info!(addr = %listener.local_addr()?, data = %a.data.display(), "coordinator listening");
-    eprintln!("listening on {}", listener.local_addr()?);
-    let shutdown = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
     let tls = match (&a.tls_cert, &a.tls_key) {
         (Some(c), Some(k)) => Some((
             std::fs::read(c).with_context(|| format!("reading --tls-cert {}", c.display()))?,
@@ -216,6 +208,24 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         _ => None,
     };
     let opts = Options { token, heartbeat_ms: (ttl / 3).max(50), tls };
+    // Everything that can be refused is refused before the store is
+    // touched or "listening" is printed.
+    server::check(&opts).context("--tls-cert and --tls-key do not make a TLS identity")?;
+    let listener = tokio::net::TcpListener::bind(a.listen).await.with_context(|| format!("binding {}", a.listen))?;
+    let state = Arc::new(Scheduler::open(open_store(&a.data)?, ttl, now_ms())?);
+    // Tests and scripts read the bound address (useful with port 0).
+    tracing::info!(addr = %listener.local_addr()?, data = %a.data.display(), "coordinator listening");
+    eprintln!("listening on {}", listener.local_addr()?);
+    // SIGINT or SIGTERM: stop accepting, finish the RPCs in flight, flush.
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("installing the SIGTERM handler")?;
+    let shutdown = async move {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        tracing::info!("shutting down");
+    };
     server::run(listener, state, opts, shutdown).await
 }
 
