@@ -1,0 +1,118 @@
+//! A seeded chaos run: one sweep under at least 20 worker SIGKILLs and 5
+//! coordinator SIGKILLs, each at a random point of its progress (the points
+//! drawn from a fixed seed, so a failure replays). Every job must end
+//! bit-identical to a fault-free `worker train`, with exactly one recorded
+//! completion each in the event log.
+
+use std::path::Path;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::Value;
+
+use crate::util::{export, join, reference, signal, tmp, wait_until, Coordinator, COORDINATOR};
+
+const BUDGETS: [&str; 3] = ["16000", "1000", "2000"];
+const WORKER_KILLS: usize = 20;
+const COORDINATOR_KILLS: usize = 5;
+
+/// Status as JSON, or `None` while the coordinator is down.
+fn try_status(url: &str) -> Option<Value> {
+    let o = Command::new(COORDINATOR).args(["status", "--json", "--coordinator", url]).output().ok()?;
+    o.status.success().then(|| serde_json::from_slice(&o.stdout).ok()).flatten()
+}
+
+/// Steps done over every job.
+fn progress(s: &Value) -> u64 {
+    s["jobs"].as_array().map_or(0, |jobs| jobs.iter().filter_map(|j| j["step"].as_u64()).sum())
+}
+
+fn spawn_worker(url: &str, dir: &Path, n: usize) -> Child {
+    join(url, &dir.join(format!("w{n}")), &dir.join(format!("w{n}.log")))
+}
+
+#[test]
+fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one_completion_per_job() {
+    let tmp_dir = tmp("chaos");
+    let dir = tmp_dir.path();
+    let sweep = dir.join("chaos.toml");
+    std::fs::write(
+        &sweep,
+        format!(
+            "name = \"chaos\"\nw_j = [0.0, 0.015]\nseeds = [1, 2]\ntrain_steps = {}\ntest_steps = {}\ncheckpoint_every = {}\nmax_attempts = 1000\n",
+            BUDGETS[0], BUDGETS[1], BUDGETS[2]
+        ),
+    )
+    .unwrap();
+    let ttl = ["--lease-ttl", "2s"];
+    let mut c = Coordinator::start(&dir.join("data"), 0, &ttl);
+    assert!(c.cli(&["submit", sweep.to_str().unwrap()]).status.success());
+    let url = c.url.clone();
+    let mut spawned = 0;
+    let mut workers: Vec<Child> = (0..2)
+        .map(|_| {
+            spawned += 1;
+            spawn_worker(&url, dir, spawned)
+        })
+        .collect();
+
+    let mut rng = ChaCha8Rng::seed_from_u64(2026);
+    let (mut worker_kills, mut coordinator_kills) = (0, 0);
+    let start = Instant::now();
+    let mut last = 0;
+    while worker_kills < WORKER_KILLS || coordinator_kills < COORDINATOR_KILLS {
+        assert!(start.elapsed() < Duration::from_secs(400), "chaos did not finish its kills in time");
+        // A random point: some more training done since the last kill.
+        let ahead = rng.random_range(200..1500);
+        let mut done = false;
+        wait_until("progress between kills", Duration::from_secs(120), || match try_status(&url) {
+            Some(s) => {
+                done = s["counts"]["succeeded"].as_u64() == Some(4);
+                done || progress(&s) >= last + ahead
+            }
+            None => false,
+        });
+        last = try_status(&url).map_or(last, |s| progress(&s));
+        assert!(!done, "the sweep finished after {worker_kills} worker and {coordinator_kills} coordinator kills");
+        if worker_kills < WORKER_KILLS && (coordinator_kills >= COORDINATOR_KILLS || rng.random_bool(0.75)) {
+            let i = rng.random_range(0..workers.len());
+            let mut victim = workers.swap_remove(i);
+            signal(victim.id() as libc::pid_t, libc::SIGKILL);
+            let _ = victim.wait();
+            worker_kills += 1;
+            spawned += 1;
+            workers.push(spawn_worker(&url, dir, spawned));
+        } else {
+            let (data, port) = c.kill();
+            coordinator_kills += 1;
+            c = Coordinator::start(&data, port, &ttl);
+        }
+    }
+    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers");
+    wait_until("every job to succeed", Duration::from_secs(300), || {
+        try_status(&url).is_some_and(|s| s["counts"]["succeeded"].as_u64() == Some(4))
+    });
+    for mut w in workers {
+        let _ = w.kill();
+        let _ = w.wait();
+    }
+    let (data, _) = c.kill();
+
+    let rows = export(&data);
+    assert_eq!(rows.len(), 4);
+    for (w_j, seed, metrics) in rows {
+        assert_eq!(metrics, reference(&w_j.to_string(), &seed.to_string(), BUDGETS), "w_j {w_j} seed {seed}");
+    }
+    let events = Command::new(COORDINATOR).args(["events", "--data", data.to_str().unwrap()]).output().unwrap();
+    let events = String::from_utf8_lossy(&events.stdout);
+    let jobs = Command::new(COORDINATOR).args(["jobs", "--json", "--data", data.to_str().unwrap()]).output().unwrap();
+    let jobs: Value = serde_json::from_slice(&jobs.stdout).unwrap();
+    let ids: Vec<&str> = jobs.as_array().unwrap().iter().map(|j| j["job_id"].as_str().unwrap()).collect();
+    assert_eq!(ids.len(), 4);
+    for id in ids {
+        let n = events.lines().filter(|l| l.starts_with(&format!("job {id} ")) && l.ends_with(" succeeded")).count();
+        assert_eq!(n, 1, "job {id} completed {n} times:\n{events}");
+    }
+}
