@@ -422,3 +422,21 @@ fn serve_refuses_bad_tls_and_busy_ports_before_touching_the_store_and_stops_clea
     let o = Command::new(COORDINATOR).args(["status", "--data", &p("data")]).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stdout).contains("queued 4"), "{}", String::from_utf8_lossy(&o.stdout));
 }
+
+#[test]
+fn delete_removes_a_sweep_and_an_unknown_one_is_refused() {
+    let tmp_dir = tmp("delete");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let submitted = c.cli(&["submit", root().join("examples/ci.toml").to_str().unwrap()]);
+    let out = String::from_utf8_lossy(&submitted.stdout).to_string();
+    let id = out.split_whitespace().nth(1).unwrap().to_owned();
+    let o = c.cli(&["delete", &id]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(String::from_utf8_lossy(&o.stdout), format!("sweep {id} deleted: 4 jobs\n"));
+    let status = c.status();
+    assert!(status["sweeps"].as_array().unwrap().is_empty() && status["jobs"].as_array().unwrap().is_empty());
+    let again = c.cli(&["delete", &id]);
+    assert_eq!(again.status.code(), Some(2), "{}", String::from_utf8_lossy(&again.stderr));
+    assert!(String::from_utf8_lossy(&again.stderr).contains(&format!("unknown sweep `{id}`")));
+}

@@ -331,7 +331,9 @@ async fn report(
     .await;
     match sent {
         Ok(()) => Ok(()),
-        Err(s) if s.code() == Code::FailedPrecondition => {
+        // Superseded, or its sweep deleted: another worker owns the job,
+        // or nobody does.
+        Err(s) if matches!(s.code(), Code::FailedPrecondition | Code::NotFound) => {
             tracing::warn!(job = %job.job_id, "report refused: {}", s.message());
             Ok(())
         }

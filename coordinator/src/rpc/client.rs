@@ -87,10 +87,30 @@ pub async fn connect(ep: &Endpoint) -> Result<Client, ClientError> {
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
 }
 
-/// A status snapshot, optionally of one sweep.
+/// A status snapshot, optionally of one sweep, gathered page by page.
 pub async fn status(client: &mut Client, sweep: Option<&SweepId>) -> Result<Snapshot, ClientError> {
-    let req = pb::StatusRequest { sweep_id: sweep.map(|s| s.0.clone()).unwrap_or_default() };
+    let sweep_id = sweep.map(|s| s.0.clone()).unwrap_or_default();
+    let mut all = status_page(client, &sweep_id, String::new()).await?;
+    while let Some(after) = all.next_page.take() {
+        let page = status_page(client, &sweep_id, after.0.clone()).await?;
+        if page.next_page.as_ref().is_some_and(|next| next <= &after) {
+            return Err(ClientError::Rpc(tonic::Status::internal("status pages do not advance")));
+        }
+        all.jobs.extend(page.jobs);
+        (all.workers_alive, all.eta_seconds, all.next_page) = (page.workers_alive, page.eta_seconds, page.next_page);
+    }
+    Ok(all)
+}
+
+async fn status_page(client: &mut Client, sweep_id: &str, page_token: String) -> Result<Snapshot, ClientError> {
+    let req = pb::StatusRequest { sweep_id: sweep_id.to_owned(), page_token, page_size: 0 };
     Ok(convert::status_from_pb(client.status(req).await?.into_inner())?)
+}
+
+/// Deletes a sweep; returns the jobs removed.
+pub async fn delete(client: &mut Client, sweep: &SweepId, force: bool) -> Result<usize, ClientError> {
+    let r = client.delete_sweep(pb::DeleteRequest { sweep_id: sweep.0.clone(), force }).await?.into_inner();
+    Ok(r.jobs as usize)
 }
 
 /// A sweep's runs over the `Results` RPC.

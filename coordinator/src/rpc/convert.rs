@@ -108,6 +108,7 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
             .collect(),
         workers_alive: s.workers_alive,
         eta_seconds: s.eta_seconds.unwrap_or(-1.0),
+        next_page_token: s.next_page.as_ref().map(|j| j.0.clone()).unwrap_or_default(),
     }
 }
 
@@ -137,7 +138,8 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
         })
         .collect::<Result<_, CoordError>>()?;
     let eta_seconds = (s.eta_seconds >= 0.0).then_some(s.eta_seconds);
-    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds })
+    let next_page = (!s.next_page_token.is_empty()).then_some(JobId(s.next_page_token));
+    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds, next_page })
 }
 
 fn to_json<T: serde::Serialize>(v: &T, empty: bool) -> String {
@@ -217,6 +219,7 @@ mod tests {
             }],
             workers_alive: 1,
             eta_seconds: None,
+            next_page: Some(JobId("s-0000".into())),
         };
         assert_eq!(status_from_pb(status_to_pb(&snap)).unwrap(), snap);
         let mut wire = status_to_pb(&snap);

@@ -12,7 +12,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{self, required, status_of};
 use crate::sched::error::CoordError;
-use crate::sched::ids::{SweepId, WorkerId};
+use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::now_ms;
 use crate::sched::requests::LeaseProgress;
 use crate::sched::runs::Detail;
@@ -42,6 +42,9 @@ impl Service {
             .map_err(status_of)
     }
 }
+
+/// Most jobs in one page of a status answer.
+const STATUS_PAGE: usize = 5_000;
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::CheckpointChunk, Status>> + Send>>;
 
@@ -145,10 +148,25 @@ impl Rpc for Service {
     }
 
     async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
-        let id = req.into_inner().sweep_id;
-        let filter = (!id.is_empty()).then_some(SweepId(id));
-        let snap = self.call(move |s| s.snapshot(filter.as_ref(), now_ms())).await?;
+        let r = req.into_inner();
+        let filter = (!r.sweep_id.is_empty()).then_some(SweepId(r.sweep_id));
+        let after = (!r.page_token.is_empty()).then_some(JobId(r.page_token));
+        // A job's status is at most a few KiB (failure reasons are cut at
+        // 2 KB), so a page of these stays far inside the message limit.
+        let limit = match r.page_size {
+            0 => STATUS_PAGE,
+            n => (n as usize).min(STATUS_PAGE),
+        };
+        let snap = self.call(move |s| s.snapshot_page(filter.as_ref(), after.as_ref(), limit, now_ms())).await?;
         Ok(Response::new(convert::status_to_pb(&snap)))
+    }
+
+    async fn delete_sweep(&self, req: Request<pb::DeleteRequest>) -> Result<Response<pb::DeleteResponse>, Status> {
+        let r = req.into_inner();
+        required("sweep_id", &r.sweep_id)?;
+        let (id, force) = (SweepId(r.sweep_id), r.force);
+        let jobs = self.call(move |s| s.delete(&id, force)).await?;
+        Ok(Response::new(pb::DeleteResponse { jobs: jobs as u32 }))
     }
 
     async fn cancel_sweep(&self, req: Request<pb::CancelRequest>) -> Result<Response<pb::Ack>, Status> {

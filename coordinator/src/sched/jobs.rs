@@ -252,6 +252,30 @@ impl JobTable {
         self.jobs.values()
     }
 
+    /// Jobs after `after` (all with `None`), in id order.
+    pub fn jobs_after<'a>(&'a self, after: Option<&JobId>) -> Box<dyn Iterator<Item = &'a Job> + 'a> {
+        match after {
+            Some(id) => Box::new(
+                self.jobs
+                    .range::<JobId, _>((std::ops::Bound::Excluded(id), std::ops::Bound::Unbounded))
+                    .map(|(_, j)| j),
+            ),
+            None => Box::new(self.jobs.values()),
+        }
+    }
+
+    /// Removes a sweep's jobs; returns them.
+    pub fn remove_sweep(&mut self, sweep: &SweepId) -> Vec<Job> {
+        let ids: Vec<JobId> = self.jobs.values().filter(|j| &j.sweep == sweep).map(|j| j.id.clone()).collect();
+        ids.iter()
+            .filter_map(|id| {
+                self.queued.remove(id);
+                self.leased.remove(id);
+                self.jobs.remove(id)
+            })
+            .collect()
+    }
+
     /// Whether a job is queued or leased.
     pub fn any_open(&self) -> bool {
         !self.queued.is_empty() || !self.leased.is_empty()

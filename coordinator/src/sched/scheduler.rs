@@ -36,6 +36,10 @@ use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
 use super::store::{CheckpointHead, JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
 use super::sweep_file::SweepFile;
 
+/// The most sweeps stored at once, so that the sweep list of a status
+/// answer stays far inside the message limit.
+pub const MAX_SWEEPS: usize = 10_000;
+
 /// Heartbeat-dirty rows written per write-lock acquisition by
 /// [`Scheduler::tick`].
 const DIRTY_BATCH: usize = 32;
@@ -140,7 +144,14 @@ impl Scheduler {
             })
             .collect();
         let n = jobs.len();
-        let known = self.lock().sweeps.contains_key(&sweep.id);
+        let (known, stored) = {
+            let inner = self.lock();
+            (inner.sweeps.contains_key(&sweep.id), inner.sweeps.len())
+        };
+        if !known && stored >= MAX_SWEEPS {
+            let reason = format!("{stored} sweeps are stored, the most there may be; delete some first");
+            return Err(CoordError::Invalid { field: "sweep".into(), reason });
+        }
         // The store decides "new" in one transaction, so two racing
         // submissions of one sweep store its jobs once.
         let created = !known && self.store.put_sweep_if_new(&sweep, &jobs)?;
@@ -297,8 +308,9 @@ impl Scheduler {
 
     /// Records a failed attempt.
     pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool) -> Result<(), CoordError> {
+        let reason = truncate(reason, MAX_REASON_BYTES);
         let mut inner = self.lock();
-        inner.table.fail(&by.job, &by.worker, by.attempt, reason, diverged)?;
+        inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged)?;
         let row = inner.table.get(&by.job).cloned();
         let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
         self.write_behind(inner, |s| {
@@ -370,6 +382,18 @@ impl Scheduler {
 
     /// Sweeps, jobs and live workers, optionally for one sweep; from memory.
     pub fn snapshot(&self, sweep: Option<&SweepId>, now: Millis) -> Result<Snapshot, CoordError> {
+        self.snapshot_page(sweep, None, usize::MAX, now)
+    }
+
+    /// A page of [`Scheduler::snapshot`]: at most `limit` jobs after
+    /// `after`; the first page (`after` is `None`) alone lists the sweeps.
+    pub fn snapshot_page(
+        &self,
+        sweep: Option<&SweepId>,
+        after: Option<&JobId>,
+        limit: usize,
+        now: Millis,
+    ) -> Result<Snapshot, CoordError> {
         let inner = self.lock();
         if let Some(id) = sweep {
             if !inner.sweeps.contains_key(id) {
@@ -377,40 +401,92 @@ impl Scheduler {
             }
         }
         let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-        let sweeps = inner
-            .sweeps
-            .iter()
-            .filter(|(id, _)| wanted(id))
-            .map(|(id, name)| SweepStatus {
-                id: id.clone(),
-                name: name.clone(),
-                cancelled: snapshot::cancelled(id, inner.table.jobs()),
-            })
-            .collect();
-        let jobs = inner
-            .table
-            .jobs()
-            .filter(|j| wanted(&j.sweep))
+        let closed = snapshot::cancelled(inner.table.jobs());
+        let sweeps = match after {
+            Some(_) => vec![],
+            None => inner
+                .sweeps
+                .iter()
+                .filter(|(id, _)| wanted(id))
+                .map(|(id, name)| SweepStatus { id: id.clone(), name: name.clone(), cancelled: closed.contains(id) })
+                .collect(),
+        };
+        let mut listed = inner.table.jobs_after(after).filter(|j| wanted(&j.sweep));
+        let jobs: Vec<JobStatus> = listed
+            .by_ref()
+            .take(limit)
             .map(|j| {
                 let (w_j, seed) = inner.specs.get(&j.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
                 JobStatus::of(j, w_j, seed)
             })
             .collect();
+        let next_page = listed.next().and(jobs.last().map(|j| j.id.clone()));
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
             inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
         let (mut done, mut left) = (0u64, 0u64);
         for j in inner.table.jobs() {
-            done += j.progress.0.min(j.progress.1);
+            done = done.saturating_add(j.progress.0.min(j.progress.1));
             if !j.state.is_final() {
-                left += j.progress.1.saturating_sub(j.progress.0);
+                left = left.saturating_add(j.progress.1.saturating_sub(j.progress.0));
             }
         }
         let (t0, done0) = inner.opened;
         let rate = done.saturating_sub(done0) as f64 / (now.saturating_sub(t0).max(1) as f64 / 1000.0);
         let eta_seconds = (rate > 0.0).then(|| left as f64 / rate);
-        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds })
+        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page })
     }
+
+    /// Deletes a sweep: its jobs, results and checkpoints; refused while a
+    /// job of it is leased, unless `force` (its worker is then told to stop
+    /// at its next heartbeat, and its reports find no job). Returns the jobs
+    /// removed.
+    pub fn delete(&self, sweep: &SweepId, force: bool) -> Result<usize, CoordError> {
+        let mut inner = self.lock();
+        if !inner.sweeps.contains_key(sweep) {
+            return Err(not_found("sweep", &sweep.0));
+        }
+        let leased = inner.table.jobs().filter(|j| &j.sweep == sweep && matches!(j.state, JobState::Leased { .. }));
+        let leased = leased.count();
+        if leased > 0 && !force {
+            return Err(CoordError::Invalid {
+                field: "sweep".into(),
+                reason: format!("{leased} of its jobs are running; cancel it first, or pass --force"),
+            });
+        }
+        let jobs = inner.table.remove_sweep(sweep);
+        inner.sweeps.remove(sweep);
+        for job in &jobs {
+            inner.specs.remove(&job.id);
+            inner.heads.remove(&job.id);
+            inner.dirty.remove(&job.id);
+        }
+        let ids: Vec<JobId> = jobs.iter().map(|j| j.id.clone()).collect();
+        let event = format!("sweep {sweep} deleted: {} jobs", ids.len());
+        self.write_behind(inner, |s| {
+            s.delete_sweep(sweep, &ids)?;
+            s.event(&event)
+        })?;
+        self.store.flush()?;
+        // The sweep is gone for good: its checkpoint bytes go after.
+        for id in &ids {
+            self.store.discard_all_checkpoints(id)?;
+        }
+        Ok(ids.len())
+    }
+}
+
+/// The longest failure reason kept, in bytes: the rest of a longer one
+/// (a worker controls it) is cut.
+const MAX_REASON_BYTES: usize = 2000;
+
+/// `text` cut to at most `max` bytes, on a character boundary.
+fn truncate(text: &str, max: usize) -> String {
+    if text.len() <= max {
+        return text.to_owned();
+    }
+    let end = (0..=max).rev().find(|&i| text.is_char_boundary(i)).unwrap_or(0);
+    format!("{}…", &text[..end])
 }
 
 fn sanitize(host: &str) -> String {

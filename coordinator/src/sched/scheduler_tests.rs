@@ -197,3 +197,66 @@ fn an_implausible_result_is_refused_and_nothing_of_it_is_stored() {
     assert!(matches!(c.snapshot(None, 2).unwrap().jobs[0].phase, crate::sched::jobs::Phase::Leased), "still running");
     assert_eq!(c.complete(&by(&w, &job), &result(0.25)).unwrap(), Completion::Recorded);
 }
+
+#[test]
+fn status_pages_list_every_job_once_in_order_and_the_sweeps_first() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    c.submit(&SWEEP.replace("seeds = 2", "seeds = 3")).unwrap();
+    let whole = c.snapshot(None, 1).unwrap();
+    assert_eq!((whole.jobs.len(), whole.sweeps.len(), whole.next_page.clone()), (10, 2, None));
+    let (mut after, mut pages, mut jobs) = (None, 0, vec![]);
+    loop {
+        let page = c.snapshot_page(None, after.as_ref(), 3, 1).unwrap();
+        assert_eq!(page.sweeps.len(), if pages == 0 { 2 } else { 0 }, "sweeps on the first page only");
+        assert!(page.jobs.len() <= 3);
+        jobs.extend(page.jobs);
+        pages += 1;
+        match page.next_page {
+            Some(next) => after = Some(next),
+            None => break,
+        }
+    }
+    assert_eq!((pages, jobs), (4, whole.jobs));
+}
+
+#[test]
+fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_sweep() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let sweep = c.submit(SWEEP).unwrap().sweep;
+    let keep = c.submit(&SWEEP.replace("seeds = 2", "seeds = 3")).unwrap().sweep;
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    assert_eq!(first.sweep, sweep, "its jobs sort first (the ids are fixed hashes)");
+    c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
+    c.complete(&by(&w, &first), &result(0.25)).unwrap();
+    let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
+    let e = c.delete(&sweep, false).unwrap_err();
+    assert!(matches!(&e, CoordError::Invalid { reason, .. } if reason.contains("--force")), "{e}");
+    assert_eq!(c.delete(&sweep, true).unwrap(), 4);
+    assert!(matches!(c.delete(&sweep, true), Err(CoordError::NotFound { .. })));
+    let beat = LeaseProgress { job: running.id.clone(), attempt: running.attempt, step: 1, total: 110 };
+    assert_eq!(c.heartbeat(&w, &[beat], 3).unwrap().len(), 1, "its worker is told to stop");
+    assert!(matches!(c.release(&by(&w, &running)), Err(CoordError::Table(TableError::UnknownJob(_)))));
+    assert_eq!(c.store().result(&first.id).unwrap(), None);
+    assert_eq!(c.store().checkpoint(&first.id).unwrap(), None);
+    drop(c);
+    let c = open(d.path(), 10);
+    let snap = c.snapshot(None, 11).unwrap();
+    assert_eq!(snap.sweeps.iter().map(|s| s.id.clone()).collect::<Vec<_>>(), [keep]);
+    assert!(snap.jobs.iter().all(|j| j.sweep != sweep) && snap.jobs.len() == 6);
+}
+
+#[test]
+fn a_long_failure_reason_is_cut() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.fail(&by(&w, &job), &"é".repeat(100_000), false).unwrap();
+    let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
+    assert!(detail.len() < 2100 && detail.ends_with('…'), "{} bytes", detail.len());
+}

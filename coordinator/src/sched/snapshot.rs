@@ -78,6 +78,8 @@ pub struct Snapshot {
     pub workers_alive: u32,
     /// Seconds to finish at the rate seen since the coordinator started.
     pub eta_seconds: Option<f64>,
+    /// For a page of jobs: the last job listed, when more follow.
+    pub next_page: Option<JobId>,
 }
 
 impl Snapshot {
@@ -92,9 +94,9 @@ impl Snapshot {
     }
 }
 
-/// Whether any of `jobs` of `sweep` was cancelled.
-pub(crate) fn cancelled<'a>(sweep: &SweepId, mut jobs: impl Iterator<Item = &'a Job>) -> bool {
-    jobs.any(|j| &j.sweep == sweep && j.state == JobState::Cancelled)
+/// The sweeps with a cancelled job among `jobs`.
+pub(crate) fn cancelled<'a>(jobs: impl Iterator<Item = &'a Job>) -> std::collections::HashSet<&'a SweepId> {
+    jobs.filter(|j| j.state == JobState::Cancelled).map(|j| &j.sweep).collect()
 }
 
 /// A snapshot of a store no coordinator is serving, read without writing.
@@ -123,10 +125,11 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
             JobStatus::of(j, w_j, seed)
         })
         .collect();
+    let closed = cancelled(table.jobs());
     let sweeps = sweeps
         .into_iter()
         .filter(|s| wanted(&s.id))
-        .map(|s| SweepStatus { cancelled: cancelled(&s.id, table.jobs()), id: s.id, name: s.file.name })
+        .map(|s| SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name })
         .collect();
-    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None })
+    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None })
 }

@@ -261,6 +261,23 @@ impl Store {
         Ok(created)
     }
 
+    /// Removes a sweep with its job rows and results, in one transaction.
+    pub(crate) fn delete_sweep(&self, sweep: &SweepId, jobs: &[JobId]) -> Result<(), StoreError> {
+        (&self.sweeps, &self.jobs, &self.results, &self.records, &self.traces).transaction(|(s, j, r, rec, t)| {
+            s.remove(sweep.0.as_bytes())?;
+            for id in jobs {
+                let key = id.0.as_bytes();
+                j.remove(key)?;
+                r.remove(key)?;
+                rec.remove(key)?;
+                t.remove(key)?;
+            }
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
     /// A sweep.
     pub fn sweep(&self, id: &SweepId) -> Result<Option<Sweep>, StoreError> {
         self.sweeps.get(id.0.as_bytes())?.map(|v| dec("sweeps", &v)).transpose()

@@ -102,6 +102,18 @@ impl Store {
         Ok(())
     }
 
+    /// Deletes every checkpoint file and the head of a job that is gone.
+    pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
+        let prefix = scope(job, None);
+        for tree in [&self.replay, &self.checkpoints] {
+            for key in tree.scan_prefix(prefix.as_bytes()).keys() {
+                tree.remove(key?)?;
+            }
+        }
+        self.wrote();
+        Ok(())
+    }
+
     /// The files of the checkpoint `head` of `job`: replay chunks in order,
     /// then the nets and the state, named as the worker writes them.
     pub fn checkpoint_files(&self, job: &JobId, head: CheckpointHead) -> Result<StoredCheckpoint, StoreError> {

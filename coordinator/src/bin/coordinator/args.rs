@@ -180,6 +180,17 @@ pub enum Command {
         #[command(flatten)]
         conn: Conn,
     },
+    /// Delete a sweep: its jobs, results and checkpoints. Refused while
+    /// its jobs run, unless --force.
+    Delete {
+        /// The sweep id.
+        sweep: String,
+        /// Delete even while jobs run (their workers stop).
+        #[arg(long)]
+        force: bool,
+        #[command(flatten)]
+        conn: Conn,
+    },
     /// Cancel a sweep's open jobs.
     Cancel {
         /// The sweep id.

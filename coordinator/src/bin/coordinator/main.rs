@@ -1,6 +1,6 @@
 //! The `coordinator` binary: `serve`; `sweep`, the whole product on one
 //! machine; and the client subcommands (`submit`, `status`, `jobs`,
-//! `cancel`, `health`, and the result queries `pareto`, `export`, `compare`
+//! `cancel`, `delete`, `health`, and the result queries `pareto`, `export`, `compare`
 //! and `plot`), which talk to a running coordinator (`--coordinator URL`, or
 //! `COORDINATOR_URL`) or read a stopped one's store (`--data DIR`). Flags
 //! are in [`args`]; everything else is the library's.
@@ -140,6 +140,11 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Health { conn } => {
             no_data(&conn)?;
             println!("{}", client::health(&conn.endpoint()).await?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Delete { sweep, force, conn } => {
+            let n = client::delete(&mut connect(&conn).await?, &SweepId(sweep.clone()), force).await?;
+            println!("sweep {sweep} deleted: {n} jobs");
             Ok(ExitCode::SUCCESS)
         }
         Command::Cancel { sweep, conn } => {
