@@ -175,6 +175,21 @@ fn bad_input_is_refused_and_changes_nothing() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("w_j[1]"), "{err}");
 
+    // Sizes that once made the coordinator (or every worker) abort on
+    // allocation are refused at the door, with the limit named.
+    let text = std::fs::read_to_string(&ci).unwrap();
+    let seeds = text.lines().find(|l| l.starts_with("seeds")).unwrap().to_owned();
+    for (edit, needle) in [
+        (text.replace(&seeds, "seeds = 1000000000"), "limit is 100000"),
+        (format!("{text}\n[ddpg]\nhidden = [100000000, 100000000]\n"), "ddpg.hidden"),
+        (text.replace("name = \"ci\"", &format!("name = \"{}\"", "n".repeat(300))), "limit is 200"),
+    ] {
+        std::fs::write(&bad, edit).unwrap();
+        let o = c.cli(&["submit", bad.to_str().unwrap(), &token[0], &token[1]]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(2) && err.contains(needle), "{err}");
+    }
+
     let huge = dir.join("huge.toml");
     std::fs::write(&huge, format!("# {}\n", "x".repeat(70 << 20))).unwrap();
     let o = c.cli(&["submit", huge.to_str().unwrap(), &token[0], &token[1]]);
