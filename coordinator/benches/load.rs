@@ -12,6 +12,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
 use coordinator::sched::jobs::now_ms;
 use coordinator::sched::store::Store;
@@ -70,7 +71,7 @@ async fn main() -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let url = format!("http://{}", listener.local_addr()?);
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let opts = Options { token: None, heartbeat_ms: 1000, tls: None };
+        let opts = Options { token: None, heartbeat_ms: 1000, tls: None, limits: Limits::for_this_process() };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;
         }));

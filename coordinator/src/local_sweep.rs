@@ -18,6 +18,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tokio::sync::watch;
 use worker::join::{join, JoinOptions};
 
+use crate::rpc::incoming::Limits;
 use crate::rpc::server::{self, Options};
 use crate::sched::ids::SweepId;
 use crate::sched::jobs::{now_ms, Phase};
@@ -83,7 +84,12 @@ pub async fn run_local(
     // Other terminals can watch it: `coordinator status --coordinator URL`.
     eprintln!("local coordinator on {url}");
     let (server_stop_tx, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server_opts = Options { token: None, heartbeat_ms: (opts.lease_ttl_ms / 3).max(50), tls: None };
+    let server_opts = Options {
+        token: None,
+        heartbeat_ms: (opts.lease_ttl_ms / 3).max(50),
+        tls: None,
+        limits: Limits::for_this_process(),
+    };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
         let _ = server_stop_rx.await;
     }));

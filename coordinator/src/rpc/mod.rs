@@ -5,5 +5,6 @@
 
 pub mod client;
 pub mod convert;
+pub mod incoming;
 pub mod server;
 mod service;

@@ -9,9 +9,9 @@ use std::time::Duration;
 use proto::v1::coordinator_server::CoordinatorServer;
 use subtle::ConstantTimeEq;
 use tokio::net::TcpListener;
-use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Status};
 
+use super::incoming::{self, Limits};
 use super::service::Service;
 use crate::sched::jobs::now_ms;
 use crate::sched::scheduler::Scheduler;
@@ -25,6 +25,8 @@ pub struct Options {
     pub heartbeat_ms: u64,
     /// PEM certificate chain and private key: serve TLS (rustls) when set.
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// Bounds on the connections kept.
+    pub limits: Limits,
 }
 
 /// Checks `authorization: Bearer <token>` in constant time.
@@ -87,7 +89,10 @@ pub async fn run(
     let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms))
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
-    let mut builder = tonic::transport::Server::builder();
+    // HTTP/2 pings find peers that vanished without closing.
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)));
     if let Some((cert, key)) = &opts.tls {
         let identity = tonic::transport::Identity::from_pem(cert, key);
         builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
@@ -96,9 +101,7 @@ pub async fn run(
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
-        // Without TCP_NODELAY, a small response that follows another waits
-        // out the peer's delayed ACK (some 40 ms).
-        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), shutdown)
+        .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits), shutdown)
         .await;
     ticker.abort();
     let store = state.store().clone();

@@ -20,6 +20,7 @@ use coordinator::analysis::stats;
 use coordinator::local_sweep::{self, LocalOptions};
 use coordinator::output::{pareto, plot, status as view};
 use coordinator::rpc::client::{self, ClientError};
+use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
 use coordinator::sched::ids::SweepId;
 use coordinator::sched::jobs::now_ms;
@@ -212,7 +213,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         )),
         _ => None,
     };
-    let opts = Options { token, heartbeat_ms: (ttl / 3).max(50), tls };
+    let opts = Options { token, heartbeat_ms: (ttl / 3).max(50), tls, limits: Limits::for_this_process() };
     // Everything that can be refused is refused before the store is
     // touched or "listening" is printed.
     server::check(&opts).context("--tls-cert and --tls-key do not make a TLS identity")?;

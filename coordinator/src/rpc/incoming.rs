@@ -1,0 +1,160 @@
+//! The connections the server takes: at most [`Limits::max_connections`]
+//! at once (a further client waits in the kernel's backlog until one
+//! closes, rather than the process running out of file descriptors), each
+//! closed when its client sends nothing within [`Limits::first_byte`] of
+//! connecting or for [`Limits::idle`] afterwards, with TCP keepalive and no
+//! Nagle delay. Accept errors, such as EMFILE, back off instead of spinning.
+
+use std::future::Future;
+use std::io;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
+use tokio::time::{Instant, Sleep};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::server::{Connected, TcpConnectInfo};
+
+/// File descriptors kept back from connections, for the store and the rest.
+const RESERVED_FDS: u64 = 64;
+
+/// How long an accept error waits before the next accept.
+const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
+
+/// Bounds on the connections the server keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Connections open at once.
+    pub max_connections: usize,
+    /// Time a new connection has to send its first bytes.
+    pub first_byte: Duration,
+    /// Time a connection may then stay silent.
+    pub idle: Duration,
+}
+
+impl Limits {
+    /// Limits for this process: as many connections as its file descriptor
+    /// limit leaves room for; 10 s to start speaking, 5 minutes of silence
+    /// (workers heartbeat every few seconds).
+    pub fn for_this_process() -> Self {
+        let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        // SAFETY: getrlimit writes into the struct we own.
+        let ok = unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } == 0;
+        let fds = if ok { lim.rlim_cur } else { 1024 };
+        let max = fds.saturating_sub(RESERVED_FDS).clamp(16, 65_536) as usize;
+        Self { max_connections: max, first_byte: Duration::from_secs(10), idle: Duration::from_secs(300) }
+    }
+}
+
+/// The accepted connections of `listener`, as a stream for tonic.
+pub fn incoming(listener: TcpListener, limits: Limits) -> ReceiverStream<io::Result<Conn>> {
+    let (tx, rx) = mpsc::channel(16);
+    let slots = Arc::new(Semaphore::new(limits.max_connections));
+    tokio::spawn(async move {
+        loop {
+            let accepted = tokio::select! {
+                // The server dropped the stream: stop, closing the socket.
+                () = tx.closed() => return,
+                permit = slots.clone().acquire_owned() => match permit {
+                    Ok(permit) => tokio::select! {
+                        () = tx.closed() => return,
+                        r = listener.accept() => r.map(|(stream, _)| (stream, permit)),
+                    },
+                    Err(_) => return,
+                },
+            };
+            match accepted {
+                Ok((stream, permit)) => {
+                    let conn = Conn::new(stream, permit, limits);
+                    if tx.send(Ok(conn)).await.is_err() {
+                        return;
+                    }
+                }
+                Err(e) => {
+                    // EMFILE and its kind do not clear by retrying at once.
+                    tracing::warn!("accept failed: {e}; backing off");
+                    tokio::time::sleep(ACCEPT_BACKOFF).await;
+                }
+            }
+        }
+    });
+    ReceiverStream::new(rx)
+}
+
+/// One accepted connection, holding its slot until it closes.
+pub struct Conn {
+    inner: TcpStream,
+    _slot: OwnedSemaphorePermit,
+    deadline: Pin<Box<Sleep>>,
+    idle: Duration,
+}
+
+impl Conn {
+    fn new(inner: TcpStream, slot: OwnedSemaphorePermit, limits: Limits) -> Self {
+        // Without TCP_NODELAY, a small response that follows another waits
+        // out the peer's delayed ACK (some 40 ms).
+        let _ = inner.set_nodelay(true);
+        let keepalive = socket2::TcpKeepalive::new().with_time(Duration::from_secs(60));
+        let _ = socket2::SockRef::from(&inner).set_tcp_keepalive(&keepalive);
+        let deadline = Box::pin(tokio::time::sleep(limits.first_byte));
+        Self { inner, _slot: slot, deadline, idle: limits.idle }
+    }
+
+    fn heard(&mut self) {
+        self.deadline.as_mut().reset(Instant::now() + self.idle);
+    }
+}
+
+impl Connected for Conn {
+    type ConnectInfo = TcpConnectInfo;
+    fn connect_info(&self) -> TcpConnectInfo {
+        self.inner.connect_info()
+    }
+}
+
+impl AsyncRead for Conn {
+    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        let before = buf.filled().len();
+        match Pin::new(&mut self.inner).poll_read(cx, buf) {
+            Poll::Ready(Ok(())) if buf.filled().len() > before => {
+                self.heard();
+                Poll::Ready(Ok(()))
+            }
+            Poll::Pending => match self.deadline.as_mut().poll(cx) {
+                Poll::Ready(()) => Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "client silent"))),
+                Poll::Pending => Poll::Pending,
+            },
+            other => other,
+        }
+    }
+}
+
+impl AsyncWrite for Conn {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, data: &[u8]) -> Poll<io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write(cx, data)
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.inner).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
+    }
+}
