@@ -492,14 +492,10 @@ fn idle_connections_past_the_fd_limit_neither_spin_the_coordinator_nor_lock_out_
     let mut child = serve.spawn().unwrap();
     let addr = announced(child.stderr.take().unwrap(), "listening on ");
     // More idle connections than the process has file descriptors.
-    let idle: Vec<std::net::TcpStream> =
-        (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
+    let idle: Vec<std::net::TcpStream> = (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
     assert!(idle.len() >= 250, "only {} connections opened", idle.len());
     let (cpu0, t0) = (cpu_seconds(child.id()), std::time::Instant::now());
-    let o = Command::new(COORDINATOR)
-        .args(["status", "--coordinator", &format!("http://{addr}")])
-        .output()
-        .unwrap();
+    let o = Command::new(COORDINATOR).args(["status", "--coordinator", &format!("http://{addr}")]).output().unwrap();
     let waited = t0.elapsed().as_secs_f64();
     let cpu = cpu_seconds(child.id()) - cpu0;
     let _ = child.kill();

@@ -41,6 +41,14 @@ pub enum StoreError {
         /// What was found.
         reason: String,
     },
+    /// A read-only command was pointed at a path with no store in it.
+    #[error("{path} holds no coordinator store ({reason}); pass the --data directory of `serve` or `sweep`")]
+    Missing {
+        /// The path.
+        path: String,
+        /// What is there instead.
+        reason: &'static str,
+    },
     /// Another process holds the store (sled locks it).
     #[error(
         "{path} is in use by another process (a running coordinator?): stop it, or query it with --coordinator URL"
@@ -196,6 +204,28 @@ fn dec<T: DeserializeOwned>(tree: &'static str, bytes: &[u8]) -> Result<T, Store
 }
 
 impl Store {
+    /// Opens the store that `dir` holds, for the commands that only read:
+    /// `dir` is a store (`serve --data`), or a data directory of `coordinator
+    /// sweep`, whose store is `dir/store`. A path with no store is refused;
+    /// none is created.
+    pub fn open_existing(dir: &Path) -> Result<Self, StoreError> {
+        let path = dir.display().to_string();
+        if dir.join("conf").is_file() {
+            return Self::open(dir);
+        }
+        let nested = dir.join("store");
+        if nested.join("conf").is_file() {
+            return Self::open(&nested);
+        }
+        let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
+            Err(_) if !dir.exists() => "it does not exist",
+            Err(_) => "it cannot be read",
+            Ok(true) => "it is empty",
+            Ok(false) => "it holds other files",
+        };
+        Err(StoreError::Missing { path, reason })
+    }
+
     /// Opens (or creates) the store in `dir`.
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
         let path = dir.display().to_string();

@@ -104,3 +104,21 @@ fn a_store_held_by_another_handle_says_so_and_names_the_remedy() {
     assert!(matches!(e, StoreError::Locked { .. }), "{e}");
     assert!(e.to_string().contains("--coordinator URL"), "{e}");
 }
+
+#[test]
+fn read_only_opens_find_a_sweep_data_directory_and_never_create_a_store() {
+    let d = tempfile::tempdir().unwrap();
+    let missing = d.path().join("no-such-dir");
+    assert!(matches!(Store::open_existing(&missing), Err(StoreError::Missing { reason: "it does not exist", .. })));
+    assert!(!missing.exists(), "nothing was created");
+    let empty = d.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    assert!(matches!(Store::open_existing(&empty), Err(StoreError::Missing { reason: "it is empty", .. })));
+    assert_eq!(std::fs::read_dir(&empty).unwrap().count(), 0);
+    // `coordinator sweep --data D` keeps its store in D/store.
+    let data = d.path().join("data");
+    drop(Store::open(&data.join("store")).unwrap());
+    std::fs::create_dir_all(data.join("plots")).unwrap();
+    let e = Store::open_existing(&data).err();
+    assert!(e.is_none() || matches!(e, Some(StoreError::Locked { .. })), "{e:?}");
+}

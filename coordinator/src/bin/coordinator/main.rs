@@ -133,7 +133,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             local_sweep(&file, local_workers, &data, lease_ttl, &boot).await
         }
         Command::Events { data } => {
-            for e in open_store(&data)?.events()? {
+            for e in read_store(&data)?.events()? {
                 println!("{e}");
             }
             Ok(ExitCode::SUCCESS)
@@ -239,6 +239,11 @@ fn open_store(dir: &Path) -> anyhow::Result<Store> {
     Store::open(dir).with_context(|| format!("opening data directory {}", dir.display()))
 }
 
+/// The store of a stopped coordinator, for the commands that only read it.
+fn read_store(dir: &Path) -> anyhow::Result<Store> {
+    Store::open_existing(dir).with_context(|| format!("opening data directory {}", dir.display()))
+}
+
 /// Refuses `--data` for the subcommands that need a running coordinator.
 fn no_data(conn: &Conn) -> anyhow::Result<()> {
     if conn.data.is_some() {
@@ -256,7 +261,7 @@ async fn connect(conn: &Conn) -> anyhow::Result<client::Client> {
 async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<Snapshot> {
     let sweep = sweep.map(SweepId::from);
     if let Some(dir) = &conn.data {
-        return Ok(snapshot::from_store(&open_store(dir)?, sweep.as_ref())?);
+        return Ok(snapshot::from_store(&read_store(dir)?, sweep.as_ref())?);
     }
     Ok(client::status(&mut connect(conn).await?, sweep.as_ref()).await?)
 }
@@ -264,7 +269,7 @@ async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<Snapshot> {
 /// A sweep's runs, from `--data` or over gRPC.
 async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
     if let Some(dir) = &conn.data {
-        return Ok(runs::from_store(&open_store(dir)?, sweep, detail)?);
+        return Ok(runs::from_store(&read_store(dir)?, sweep, detail)?);
     }
     Ok(client::sweep_data(&mut connect(conn).await?, sweep, detail).await?)
 }
