@@ -200,6 +200,15 @@ fn bad_input_is_refused_and_changes_nothing() {
     let status: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(status["sweeps"].as_array().unwrap().len(), 0, "nothing was stored: {status}");
 
+    // Read-only commands never make a store where there is none.
+    for path in [dir.join("no-such-dir"), dir.join("empty")] {
+        let _ = std::fs::create_dir(dir.join("empty"));
+        let o = Command::new(COORDINATOR).args(["status", "--data", path.to_str().unwrap()]).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("holds no coordinator store"), "{err}");
+    }
+    assert!(!dir.join("no-such-dir").exists() && std::fs::read_dir(dir.join("empty")).unwrap().next().is_none());
+
     // A stray directory is refused as a data directory.
     let stray = dir.join("stray");
     std::fs::create_dir_all(&stray).unwrap();

@@ -89,7 +89,11 @@ pub fn incoming(listener: TcpListener, limits: Limits) -> ReceiverStream<io::Res
 pub struct Conn {
     inner: TcpStream,
     _slot: OwnedSemaphorePermit,
+    /// Fires at the latest time the client may stay silent, or earlier:
+    /// re-armed lazily from `heard` when it fires, so that a read costs a
+    /// clock read rather than a timer-wheel update.
     deadline: Pin<Box<Sleep>>,
+    heard: Option<Instant>,
     idle: Duration,
 }
 
@@ -101,11 +105,21 @@ impl Conn {
         let keepalive = socket2::TcpKeepalive::new().with_time(Duration::from_secs(60));
         let _ = socket2::SockRef::from(&inner).set_tcp_keepalive(&keepalive);
         let deadline = Box::pin(tokio::time::sleep(limits.first_byte));
-        Self { inner, _slot: slot, deadline, idle: limits.idle }
+        Self { inner, _slot: slot, deadline, heard: None, idle: limits.idle }
     }
 
-    fn heard(&mut self) {
-        self.deadline.as_mut().reset(Instant::now() + self.idle);
+    /// Whether the client has been silent too long; re-arms the timer when
+    /// it fired early.
+    fn silent_too_long(&mut self, cx: &mut Context<'_>) -> bool {
+        loop {
+            if self.deadline.as_mut().poll(cx).is_pending() {
+                return false;
+            }
+            match self.heard {
+                Some(at) if at + self.idle > Instant::now() => self.deadline.as_mut().reset(at + self.idle),
+                _ => return true,
+            }
+        }
     }
 }
 
@@ -121,13 +135,12 @@ impl AsyncRead for Conn {
         let before = buf.filled().len();
         match Pin::new(&mut self.inner).poll_read(cx, buf) {
             Poll::Ready(Ok(())) if buf.filled().len() > before => {
-                self.heard();
+                self.heard = Some(Instant::now());
                 Poll::Ready(Ok(()))
             }
-            Poll::Pending => match self.deadline.as_mut().poll(cx) {
-                Poll::Ready(()) => Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "client silent"))),
-                Poll::Pending => Poll::Pending,
-            },
+            Poll::Pending if self.silent_too_long(cx) => {
+                Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "client silent")))
+            }
             other => other,
         }
     }

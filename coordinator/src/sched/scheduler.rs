@@ -289,10 +289,10 @@ impl Scheduler {
 
     /// Records a job's result, exactly once.
     pub fn complete(&self, by: &LeaseRef, result: &JobResult) -> Result<Completion, CoordError> {
-        let spec = self.lock().specs.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
-        plausible::check_metrics(&result.metrics, &spec)?;
         let encoded = Store::encode_result(result);
         let mut inner = self.lock();
+        let spec = inner.specs.get(&by.job).ok_or_else(|| not_found("job", &by.job.0))?;
+        plausible::check_metrics(&result.metrics, spec)?;
         let done = inner.table.complete(&by.job, &by.worker, by.attempt)?;
         if done == Completion::Recorded {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
