@@ -255,10 +255,21 @@ impl Scheduler {
         let row = match inner.table.check(&by.job, &by.worker, by.attempt) {
             Ok(row) => row.clone(),
             Err(e) => {
-                // Superseded while its bytes were written: nothing points
-                // at them, and nobody else writes this attempt's keys.
+                // Superseded while its bytes were written: nothing will point
+                // at them. The committed head may still be this attempt's
+                // own (from before it lost the lease): then only the nets
+                // and state of this step go, since its replay chunks are
+                // that head's too (extra ones are ignored by the loader).
+                let head = inner.heads.get(&by.job).copied();
                 drop(inner);
-                self.store.discard_checkpoint(&by.job, Some(by.attempt))?;
+                match head {
+                    Some(h) if h.attempt == Some(by.attempt) => {
+                        if h.step != step {
+                            self.store.discard_step(&by.job, by.attempt, step)?;
+                        }
+                    }
+                    _ => self.store.discard_checkpoint(&by.job, Some(by.attempt))?,
+                }
                 return Err(e.into());
             }
         };
@@ -267,10 +278,12 @@ impl Scheduler {
         let before = inner.heads.insert(by.job.clone(), head);
         self.write_behind(inner, |s| s.commit_checkpoint(&row, head))?;
         self.store.flush()?;
-        // The new head is durable: the files it replaced can go (a crash
-        // before this leaves them unreferenced, never dangling).
-        if let Some(old) = before.filter(|old| old.attempt != head.attempt) {
-            self.store.discard_checkpoint(&by.job, old.attempt)?;
+        // The new head is durable: what it replaced can go (a crash before
+        // this leaves files unreferenced, never a head without its files).
+        match before {
+            Some(old) if old.attempt != head.attempt => self.store.discard_checkpoint(&by.job, old.attempt)?,
+            Some(old) if old.step != head.step => self.store.discard_step(&by.job, by.attempt, old.step)?,
+            _ => {}
         }
         Ok(())
     }

@@ -260,3 +260,29 @@ fn a_long_failure_reason_is_cut() {
     let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
     assert!(detail.len() < 2100 && detail.ends_with('…'), "{} bytes", detail.len());
 }
+
+#[test]
+fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
+    c.put_checkpoint(&by(&w, &first), 60, &ckpt(60, 1)).unwrap();
+    // The attempt's step-50 nets and state went when step 60 was committed.
+    let keys = c.store().checkpoint_keys(&first.id).unwrap();
+    assert!(keys.iter().all(|k| !k.contains("ckpt-000000000050")), "{keys:?}");
+    assert_eq!(c.checkpoint(&by(&w, &first)).unwrap().unwrap().step, 60);
+
+    // The lease expires; the zombie uploads again, after the next lease.
+    assert_eq!(c.tick(1 + 10_000).unwrap(), 1);
+    let LeaseReply::Job { job: second, has_checkpoint: true, .. } = c.lease(&w, 10_001).unwrap() else {
+        panic!("no job with a checkpoint")
+    };
+    assert!(c.put_checkpoint(&by(&w, &first), 70, &ckpt(70, 9)).is_err());
+    let resumed = c.checkpoint(&by(&w, &second)).unwrap().unwrap();
+    let n = resumed.files.len();
+    assert_eq!(resumed.step, 60);
+    assert_eq!(&resumed.files[n - 2..], &ckpt(60, 1)[1..], "the head the new attempt resumes is whole");
+}

@@ -102,6 +102,28 @@ impl Store {
         Ok(())
     }
 
+    /// Deletes the nets and state of one step of an attempt: a superseded
+    /// step of the same attempt (its replay chunks belong to later steps).
+    pub(crate) fn discard_step(&self, job: &JobId, attempt: Attempt, step: u64) -> Result<(), StoreError> {
+        let scope = scope(job, Some(attempt));
+        for kind in [FileKind::Nets { step }, FileKind::State { step }] {
+            self.checkpoints.remove(format!("{scope}{}", kind.name()).as_bytes())?;
+        }
+        self.wrote();
+        Ok(())
+    }
+
+    /// The keys of a job in the `checkpoints` tree (for tests).
+    #[cfg(test)]
+    pub(crate) fn checkpoint_keys(&self, job: &JobId) -> Result<Vec<String>, StoreError> {
+        let prefix = scope(job, None);
+        self.checkpoints
+            .scan_prefix(prefix.as_bytes())
+            .keys()
+            .map(|k| Ok(String::from_utf8_lossy(&k?).into_owned()))
+            .collect()
+    }
+
     /// Deletes every checkpoint file and the head of a job that is gone.
     pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
         let prefix = scope(job, None);
