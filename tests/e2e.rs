@@ -384,26 +384,30 @@ fn a_worker_that_never_reached_its_coordinator_stops_on_sigterm_and_gives_up_in_
             .spawn()
             .unwrap()
     };
-    let mut waiting = spawn(&["--wait"]);
-    // Once it is retrying, stop it.
-    let (tx, rx) = std::sync::mpsc::channel();
-    let stderr = waiting.stderr.take().unwrap();
-    std::thread::spawn(move || {
-        use std::io::BufRead;
-        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
-            if line.contains("retrying") {
-                let _ = tx.send(());
+    // With --wait (no deadline) and without (a 2-minute one), SIGTERM
+    // while registering stops the worker at once.
+    for flags in [&["--wait"][..], &[][..]] {
+        let mut waiting = spawn(flags);
+        // Once it is retrying, stop it.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let stderr = waiting.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                if line.contains("retrying") {
+                    let _ = tx.send(());
+                }
             }
-        }
-    });
-    rx.recv_timeout(Duration::from_secs(60)).expect("the worker retries registering");
-    signal(waiting.id() as libc::pid_t, libc::SIGTERM);
-    let mut status = None;
-    wait_until("the worker to exit on SIGTERM", Duration::from_secs(10), || {
-        status = waiting.try_wait().unwrap();
-        status.is_some()
-    });
-    assert!(status.unwrap().success(), "{status:?}");
+        });
+        rx.recv_timeout(Duration::from_secs(60)).expect("the worker retries registering");
+        signal(waiting.id() as libc::pid_t, libc::SIGTERM);
+        let mut status = None;
+        wait_until("the worker to exit on SIGTERM", Duration::from_secs(10), || {
+            status = waiting.try_wait().unwrap();
+            status.is_some()
+        });
+        assert!(status.unwrap().success(), "{flags:?}: {status:?}");
+    }
 
     let impatient = spawn(&["--register-timeout", "1s"]).wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&impatient.stderr);

@@ -33,11 +33,21 @@ pub struct Patience {
     grace: bool,
     /// Give up at this instant, shutdown or not.
     pub until: Option<tokio::time::Instant>,
+    /// When the grace after a shutdown ends, once one was seen.
+    grace_until: Option<tokio::time::Instant>,
 }
 
 impl Patience {
     pub fn new(shutdown: &watch::Receiver<bool>, grace: bool) -> Self {
-        Self { shutdown: shutdown.clone(), grace, until: None }
+        Self { shutdown: shutdown.clone(), grace, until: None, grace_until: None }
+    }
+
+    /// The instant to give up at now, if any.
+    fn limit(&self) -> Option<tokio::time::Instant> {
+        match (self.until, self.grace_until) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
     }
 }
 
@@ -51,18 +61,18 @@ where
 {
     let mut delay = Duration::from_millis(100);
     loop {
-        if *patience.shutdown.borrow() && patience.until.is_none() {
+        if *patience.shutdown.borrow() {
             if !patience.grace {
                 return Err(Status::cancelled(format!("{what}: shutting down")));
             }
-            patience.until = Some(tokio::time::Instant::now() + SHUTDOWN_GRACE);
+            patience.grace_until.get_or_insert_with(|| tokio::time::Instant::now() + SHUTDOWN_GRACE);
         }
         let err = match f().await {
             Ok(v) => return Ok(v),
             Err(s) if transient(&s) => s,
             Err(s) => return Err(s),
         };
-        if patience.until.is_some_and(|t| tokio::time::Instant::now() >= t) {
+        if patience.limit().is_some_and(|t| tokio::time::Instant::now() >= t) {
             return Err(Status::cancelled(format!("{what}: gave up: {}", err.message())));
         }
         tracing::warn!(what, code = ?err.code(), "coordinator unreachable; retrying: {}", err.message());
