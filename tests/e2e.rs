@@ -13,6 +13,7 @@ use serde_json::Value;
 
 mod chaos;
 mod queries;
+mod sessions;
 mod util;
 
 use util::*;

@@ -112,7 +112,7 @@ async fn main() -> anyhow::Result<()> {
             let mut mine = Samples::default();
             // Spread connects and the workers' schedules over the first second.
             tokio::time::sleep(Duration::from_millis((k as u64 * 1000) / workers as u64)).await;
-            let mut c = match CoordinatorClient::connect(url).await {
+            let channel = match tonic::transport::Endpoint::from_shared(url).map(|e| e.connect_lazy()) {
                 Ok(c) => c,
                 Err(e) => {
                     eprintln!("connect: {e}");
@@ -125,7 +125,7 @@ async fn main() -> anyhow::Result<()> {
                 hostname: format!("load{k}"),
                 slots: 1,
             };
-            let reg = match c.register(req).await {
+            let reg = match CoordinatorClient::new(channel.clone()).register(req).await {
                 Ok(r) => r.into_inner(),
                 Err(e) => {
                     eprintln!("register: {e}");
@@ -133,6 +133,10 @@ async fn main() -> anyhow::Result<()> {
                     return;
                 }
             };
+            // As a worker does: every later call carries the session key.
+            let session = proto::auth::BearerToken::default().with_session(&reg.session_key);
+            let Ok(session) = session else { return };
+            let mut c = CoordinatorClient::with_interceptor(channel, session);
             let mut held: Option<pb::JobRef> = None;
             let mut tick = tokio::time::interval(Duration::from_secs(1));
             while Instant::now() < deadline {

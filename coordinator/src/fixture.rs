@@ -92,7 +92,7 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
     let state = Scheduler::open(Store::open(dir)?, 60_000, 0)?;
     let submitted = state.submit(&toml)?;
     let (id, jobs) = (submitted.sweep, submitted.jobs);
-    let worker = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
+    let (worker, _) = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     for i in 0..jobs.saturating_sub(f.pending) {
         let LeaseReply::Job { job, spec, .. } = state.lease(&worker, 1)? else { break };

@@ -11,9 +11,13 @@ use tonic::service::interceptor::InterceptedService;
 pub type Client<T> = crate::v1::coordinator_client::CoordinatorClient<InterceptedService<T, BearerToken>>;
 
 /// Adds `authorization: Bearer <token>` to every request (nothing when
-/// there is no token).
+/// there is no token) and, for a registered worker, its session key
+/// ([`crate::SESSION_HEADER`]).
 #[derive(Clone, Debug, Default)]
-pub struct BearerToken(Option<MetadataValue<Ascii>>);
+pub struct BearerToken {
+    token: Option<MetadataValue<Ascii>>,
+    session: Option<MetadataValue<Ascii>>,
+}
 
 /// The token cannot be sent as an HTTP header value.
 #[derive(Debug, thiserror::Error)]
@@ -23,14 +27,24 @@ pub struct InvalidToken;
 impl BearerToken {
     /// The interceptor for `token`.
     pub fn new(token: Option<&str>) -> Result<Self, InvalidToken> {
-        token.map(|t| format!("Bearer {t}").parse().map_err(|_| InvalidToken)).transpose().map(Self)
+        let token = token.map(|t| format!("Bearer {t}").parse().map_err(|_| InvalidToken)).transpose()?;
+        Ok(Self { token, session: None })
+    }
+
+    /// The same, also sending the session `key` a worker registered with.
+    pub fn with_session(&self, key: &str) -> Result<Self, InvalidToken> {
+        let session = Some(key.parse().map_err(|_| InvalidToken)?);
+        Ok(Self { token: self.token.clone(), session })
     }
 }
 
 impl tonic::service::Interceptor for BearerToken {
     fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = &self.0 {
+        if let Some(t) = &self.token {
             req.metadata_mut().insert("authorization", t.clone());
+        }
+        if let Some(k) = &self.session {
+            req.metadata_mut().insert(crate::SESSION_HEADER, k.clone());
         }
         Ok(req)
     }

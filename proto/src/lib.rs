@@ -21,8 +21,13 @@ pub mod v1 {
     tonic::include_proto!("mergesweep.v1");
 }
 
-/// The protocol version of this build.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// The protocol version of this build. Version 2: workers send the session
+/// key that register gave them ([`SESSION_HEADER`]).
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// The metadata key under which a worker sends its session key on every
+/// call it makes as that worker.
+pub const SESSION_HEADER: &str = "x-mergesweep-session";
 
 /// The encoded file descriptor set, for gRPC reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/descriptor.bin"));

@@ -64,19 +64,19 @@ fn lock(l: &Leases) -> std::sync::MutexGuard<'_, HashMap<String, Held>> {
     l.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-async fn connect(opts: &JoinOptions) -> anyhow::Result<Client> {
-    let token = BearerToken::new(opts.token.as_deref()).context("the bearer token")?;
-    // A lazy channel reconnects by itself after the coordinator restarts.
-    let channel = proto::endpoint::endpoint(&opts.url, opts.tls_ca.as_deref())?.connect_lazy();
-    Ok(CoordinatorClient::with_interceptor(channel, token)
+fn client(channel: &Channel, credentials: BearerToken) -> Client {
+    CoordinatorClient::with_interceptor(channel.clone(), credentials)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES)
 }
 
 /// Joins the coordinator until there is no more work (or, with `wait`,
 /// until `shutdown` turns true).
 pub async fn join(opts: JoinOptions, mut shutdown: watch::Receiver<bool>) -> anyhow::Result<()> {
-    let client = connect(&opts).await?;
+    let token = BearerToken::new(opts.token.as_deref()).context("the bearer token")?;
+    // A lazy channel reconnects by itself after the coordinator restarts.
+    let channel = proto::endpoint::endpoint(&opts.url, opts.tls_ca.as_deref())?.connect_lazy();
+    let client = client(&channel, token.clone());
     let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_owned()).unwrap_or_else(|_| "host".into());
     let mut patience = Patience::new(&shutdown, false);
     patience.until = opts.register_timeout.map(|t| tokio::time::Instant::now() + t);
@@ -102,6 +102,9 @@ pub async fn join(opts: JoinOptions, mut shutdown: watch::Receiver<bool>) -> any
         }
     };
     tracing::info!(worker = %reg.worker_id, "registered");
+    // Every call from now on is made as this worker: it carries the key.
+    let session = token.with_session(&reg.session_key).context("the session key from the coordinator")?;
+    let client = self::client(&channel, session);
     let worker_id = reg.worker_id.clone();
     let leases: Leases = Arc::default();
 

@@ -22,6 +22,7 @@ pub fn status_of(e: CoordError) -> Status {
             Status::failed_precondition(e.to_string())
         }
         CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Status::not_found(e.to_string()),
+        CoordError::Session(_) => Status::unauthenticated(e.to_string()),
         CoordError::Store(_) => Status::internal(e.to_string()),
     }
 }

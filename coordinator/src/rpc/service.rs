@@ -1,6 +1,7 @@
 //! The gRPC service: each handler converts the request ([`convert`]), calls
 //! the [`Scheduler`] off the async threads, and converts back. Errors
-//! become `Status` in one place, [`convert::status_of`].
+//! become `Status` in one place, [`convert::status_of`]. Every call made as
+//! a worker is first checked for that worker's session key.
 
 use std::pin::Pin;
 use std::sync::Arc;
@@ -41,6 +42,17 @@ impl Service {
             .map_err(|e| Status::internal(format!("handler panicked: {e}")))?
             .map_err(status_of)
     }
+
+    /// Refuses a call made as `worker` without its session key. Memory
+    /// only: inline.
+    fn as_worker(&self, key: &Option<String>, worker: &WorkerId) -> Result<(), Status> {
+        self.state.authenticate(worker, key.as_deref()).map_err(status_of)
+    }
+}
+
+/// The session key a request carries, if any.
+fn session_of<T>(req: &Request<T>) -> Option<String> {
+    req.metadata().get(proto::SESSION_HEADER).and_then(|v| v.to_str().ok()).map(str::to_owned)
 }
 
 /// Most jobs in one page of a status answer.
@@ -60,15 +72,17 @@ impl Rpc for Service {
     async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterResponse>, Status> {
         let r = req.into_inner();
         let (version, host, slots) = (r.protocol_version, r.hostname, r.slots);
-        let id = self.call(move |s| s.register(version, &host, slots, now_ms())).await?;
-        let ttl = self.state.lease_ttl;
-        Ok(Response::new(pb::RegisterResponse { worker_id: id.0, lease_ttl_ms: ttl, heartbeat_ms: self.heartbeat_ms }))
+        let (id, key) = self.call(move |s| s.register(version, &host, slots, now_ms())).await?;
+        let (lease_ttl_ms, heartbeat_ms) = (self.state.lease_ttl, self.heartbeat_ms);
+        Ok(Response::new(pb::RegisterResponse { worker_id: id.0, lease_ttl_ms, heartbeat_ms, session_key: key.0 }))
     }
 
     async fn heartbeat(&self, req: Request<pb::HeartbeatRequest>) -> Result<Response<pb::HeartbeatResponse>, Status> {
+        let key = session_of(&req);
         let r = req.into_inner();
         required("worker_id", &r.worker_id)?;
         let worker = WorkerId(r.worker_id);
+        self.as_worker(&key, &worker)?;
         let mut leases = Vec::with_capacity(r.leases.len());
         for l in r.leases {
             let by = convert::lease_ref(l.job)?;
@@ -84,9 +98,11 @@ impl Rpc for Service {
     }
 
     async fn lease(&self, req: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseResponse>, Status> {
+        let key = session_of(&req);
         let r = req.into_inner();
         required("worker_id", &r.worker_id)?;
         let worker = WorkerId(r.worker_id);
+        self.as_worker(&key, &worker)?;
         let w = worker.clone();
         let reply = self.call(move |s| s.lease(&w, now_ms())).await?;
         Ok(Response::new(convert::lease_reply(&worker, reply)?))
@@ -96,6 +112,7 @@ impl Rpc for Service {
         &self,
         req: Request<Streaming<pb::CheckpointChunk>>,
     ) -> Result<Response<pb::Ack>, Status> {
+        let key = session_of(&req);
         let mut stream = req.into_inner();
         let mut chunks = proto::ChunkAssembler::new(proto::MAX_CHECKPOINT_BYTES);
         while let Some(chunk) = stream.next().await {
@@ -105,6 +122,7 @@ impl Rpc for Service {
         }
         let ckpt = chunks.finish().map_err(chunk_status)?;
         let by = convert::lease_ref(ckpt.job)?;
+        self.as_worker(&key, &by.worker)?;
         self.call(move |s| s.put_checkpoint(&by, ckpt.step, &ckpt.files)).await?;
         Ok(Response::new(pb::Ack {}))
     }
@@ -112,7 +130,9 @@ impl Rpc for Service {
     type DownloadCheckpointStream = ChunkStream;
 
     async fn download_checkpoint(&self, req: Request<pb::JobRef>) -> Result<Response<ChunkStream>, Status> {
+        let key = session_of(&req);
         let by = convert::lease_ref(Some(req.into_inner()))?;
+        self.as_worker(&key, &by.worker)?;
         let (job, reference) = (by.job.clone(), convert::pb_ref(&by.worker, &by.job, by.attempt));
         let ckpt = self
             .call(move |s| s.checkpoint(&by))
@@ -123,20 +143,26 @@ impl Rpc for Service {
     }
 
     async fn complete(&self, req: Request<pb::CompleteRequest>) -> Result<Response<pb::Ack>, Status> {
+        let key = session_of(&req);
         let (by, result) = convert::job_result(req.into_inner())?;
+        self.as_worker(&key, &by.worker)?;
         self.call(move |s| s.complete(&by, &result)).await?;
         Ok(Response::new(pb::Ack {}))
     }
 
     async fn fail(&self, req: Request<pb::FailRequest>) -> Result<Response<pb::Ack>, Status> {
+        let key = session_of(&req);
         let r = req.into_inner();
         let (by, reason, diverged) = (convert::lease_ref(r.job)?, r.reason, r.diverged);
+        self.as_worker(&key, &by.worker)?;
         self.call(move |s| s.fail(&by, &reason, diverged)).await?;
         Ok(Response::new(pb::Ack {}))
     }
 
     async fn release(&self, req: Request<pb::JobRef>) -> Result<Response<pb::Ack>, Status> {
+        let key = session_of(&req);
         let by = convert::lease_ref(Some(req.into_inner()))?;
+        self.as_worker(&key, &by.worker)?;
         self.call(move |s| s.release(&by)).await?;
         Ok(Response::new(pb::Ack {}))
     }

@@ -3,6 +3,7 @@
 //! binaries print it.
 
 use super::jobs::TableError;
+use super::session::SessionError;
 use super::store::StoreError;
 use super::sweep_file::SweepError;
 
@@ -39,6 +40,9 @@ pub enum CoordError {
         /// Its id.
         id: String,
     },
+    /// A call made as a worker without that worker's session key.
+    #[error(transparent)]
+    Session(#[from] SessionError),
     /// The store failed.
     #[error(transparent)]
     Store(#[from] StoreError),

@@ -9,6 +9,7 @@ pub mod plausible;
 pub mod requests;
 pub mod runs;
 pub mod scheduler;
+pub mod session;
 pub mod snapshot;
 pub mod store;
 pub mod sweep_file;

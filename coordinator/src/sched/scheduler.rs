@@ -32,6 +32,7 @@ use super::jobs::{Completion, Job, JobState, JobTable, Millis};
 use super::plausible;
 use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::runs::{self, Detail, SweepData};
+use super::session::{self, SessionKey};
 use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
 use super::store::{CheckpointHead, JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
 use super::sweep_file::SweepFile;
@@ -169,30 +170,43 @@ impl Scheduler {
         Ok(Submitted { sweep: sweep.id, jobs: n, created })
     }
 
-    /// Registers a worker speaking `protocol_version`.
+    /// Registers a worker speaking `protocol_version`; returns its public id
+    /// and the secret key of its session ([`super::session`]).
     pub fn register(
         &self,
         protocol_version: u32,
         hostname: &str,
         slots: u32,
         now: Millis,
-    ) -> Result<WorkerId, CoordError> {
+    ) -> Result<(WorkerId, SessionKey), CoordError> {
         if protocol_version != proto::PROTOCOL_VERSION {
             return Err(CoordError::Version { got: protocol_version, want: proto::PROTOCOL_VERSION });
         }
         if slots == 0 {
             return Err(CoordError::Invalid { field: "slots".into(), reason: "must be at least 1".into() });
         }
-        // 128 random bits: a worker id is a capability (it lets its holder
-        // report for that worker's leases), so it must not be guessable.
+        // Random, so ids never collide across restarts; the session key,
+        // not the id, is what lets a client act as the worker.
         let id = WorkerId(format!("w-{:032x}-{}", rand::random::<u128>(), sanitize(hostname)));
-        let mut inner = self.lock();
-        let rec = WorkerRecord { id: id.clone(), hostname: hostname.to_owned(), slots, last_seen: now };
-        inner.workers.insert(id.clone(), rec.clone());
-        drop(inner);
+        let key = SessionKey::random();
+        let rec = WorkerRecord {
+            id: id.clone(),
+            hostname: hostname.to_owned(),
+            slots,
+            last_seen: now,
+            session_digest: key.digest(),
+        };
+        self.lock().workers.insert(id.clone(), rec.clone());
         self.store.put_worker(&rec)?;
         self.store.flush()?;
-        Ok(id)
+        Ok((id, key))
+    }
+
+    /// Whether `key` is the session key of `worker`. Memory only.
+    pub fn authenticate(&self, worker: &WorkerId, key: Option<&str>) -> Result<(), CoordError> {
+        let inner = self.lock();
+        let w = inner.workers.get(worker).ok_or_else(|| not_found("worker", &worker.0))?;
+        Ok(session::check(&worker.0, &w.session_digest, key)?)
     }
 
     fn touch(inner: &mut Inner, worker: &WorkerId, now: Millis) -> Result<(), CoordError> {

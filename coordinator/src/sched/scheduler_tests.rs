@@ -57,12 +57,30 @@ fn a_worker_of_another_protocol_version_is_refused_and_not_stored() {
 }
 
 #[test]
+fn a_session_outlives_a_restart_and_only_its_key_opens_it() {
+    let d = dir();
+    let (w, key) = {
+        let c = open(d.path(), 0);
+        c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap()
+    };
+    let stored = Store::open_existing(d.path()).unwrap().workers().unwrap();
+    assert_eq!(stored[0].session_digest, key.digest(), "the store keeps the digest");
+    assert!(!format!("{stored:?}").contains(&key.0), "and never the key");
+    let c = open(d.path(), 1);
+    c.authenticate(&w, Some(&key.0)).unwrap();
+    assert!(matches!(c.authenticate(&w, None), Err(CoordError::Session(session::SessionError::Missing))));
+    assert!(matches!(c.authenticate(&w, Some("nope")), Err(CoordError::Session(_))));
+    let unknown = WorkerId("w-unknown".into());
+    assert!(matches!(c.authenticate(&unknown, Some(&key.0)), Err(CoordError::NotFound { .. })));
+}
+
+#[test]
 fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
     let d = dir();
     let c = open(d.path(), 0);
     let Submitted { sweep, jobs: n, .. } = c.submit(SWEEP).unwrap();
     assert_eq!(n, 4);
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.complete(&by(&w, &first), &result(0.25)).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
@@ -89,7 +107,7 @@ fn results_of_a_partial_sweep_survive_a_restart() {
     let sweep = {
         let c = open(d.path(), 0);
         let sweep = c.submit(SWEEP).unwrap().sweep;
-        let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+        let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
         let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
         c.complete(&by(&w, &job), &result(0.75)).unwrap();
         let LeaseReply::Job { .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
@@ -119,7 +137,7 @@ fn checkpoints_of_a_superseded_attempt_are_refused_and_a_new_attempt_replaces_th
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, has_checkpoint, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     assert!(!has_checkpoint);
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
@@ -145,7 +163,7 @@ fn checkpoint_files_outside_the_layout_are_refused_before_anything_is_stored() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let mut escape = ckpt(50, 1);
     escape[0].0 = "replay-0-1/../../../../x.safetensors".into();
@@ -163,7 +181,7 @@ fn heartbeats_and_snapshots_do_not_wait_for_store_writes() {
     let d = dir();
     let c = std::sync::Arc::new(open(d.path(), 0));
     c.submit(SWEEP).unwrap();
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     // Hold the write lock, as a slow store write would.
     let writing = lock(&c.writes);
@@ -185,9 +203,9 @@ fn an_implausible_result_is_refused_and_nothing_of_it_is_stored() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     assert!(w.0.starts_with("w-") && w.0.len() == 2 + 32 + 2, "128 random bits, then the host: {w}");
-    assert_ne!(w, c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap());
+    assert_ne!(w, c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0);
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let mut bad = result(0.25);
     (bad.metrics.collision_rate, bad.metrics.avg_jerk) = (-5.0, 1e308);
@@ -227,7 +245,7 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
     let c = open(d.path(), 0);
     let sweep = c.submit(SWEEP).unwrap().sweep;
     let keep = c.submit(&SWEEP.replace("seeds = 2", "seeds = 3")).unwrap().sweep;
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     assert_eq!(first.sweep, sweep, "its jobs sort first (the ids are fixed hashes)");
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
@@ -254,7 +272,7 @@ fn a_long_failure_reason_is_cut() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.fail(&by(&w, &job), &"é".repeat(100_000), false).unwrap();
     let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
@@ -266,7 +284,7 @@ fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() 
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
     c.put_checkpoint(&by(&w, &first), 60, &ckpt(60, 1)).unwrap();

@@ -114,6 +114,10 @@ pub struct WorkerRecord {
     pub slots: u32,
     /// Last time it was heard from, ms since the epoch.
     pub last_seen: u64,
+    /// SHA-256 of its session key, hex ([`super::session`]); empty in
+    /// records of releases before sessions.
+    #[serde(default)]
+    pub session_digest: String,
 }
 
 /// A result encoded for the store, done before any lock is taken.

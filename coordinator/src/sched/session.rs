@@ -1,0 +1,90 @@
+//! Worker sessions. A worker id is public (status shows who holds each
+//! job), so it cannot be what lets a client report for a worker. Register
+//! hands the worker a secret session key as well; every call made as that
+//! worker must carry it. The store keeps only the key's SHA-256, so a copy
+//! of the data directory lets nobody act as a worker either, and a worker
+//! keeps its session across coordinator restarts.
+
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
+
+/// A session key: 128 random bits, in hex. Only its holder sees it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct SessionKey(pub String);
+
+impl std::fmt::Debug for SessionKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never into logs.
+        f.write_str("SessionKey(..)")
+    }
+}
+
+impl SessionKey {
+    /// A fresh key from the OS-seeded thread RNG.
+    pub fn random() -> Self {
+        Self(format!("{:032x}", rand::random::<u128>()))
+    }
+
+    /// The digest the store keeps, in hex.
+    pub fn digest(&self) -> String {
+        hex_digest(&self.0)
+    }
+}
+
+fn hex_digest(key: &str) -> String {
+    Sha256::digest(key.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Why a call made as a worker was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SessionError {
+    /// The call carried no session key.
+    #[error("no worker session key (metadata `{}`): register first", proto::SESSION_HEADER)]
+    Missing,
+    /// The key is not this worker's.
+    #[error("the session key is not that of worker `{0}`")]
+    Wrong(String),
+    /// The worker was registered by a release without sessions.
+    #[error("worker `{0}` has no session (registered by an older release): register again")]
+    Unbound(String),
+}
+
+/// Checks `presented` against the stored digest of worker `id`'s key.
+pub fn check(id: &str, stored_digest: &str, presented: Option<&str>) -> Result<(), SessionError> {
+    if stored_digest.is_empty() {
+        return Err(SessionError::Unbound(id.to_owned()));
+    }
+    let presented = presented.ok_or(SessionError::Missing)?;
+    // Digests of equal length: the comparison time says nothing of the key.
+    if bool::from(hex_digest(presented).as_bytes().ct_eq(stored_digest.as_bytes())) {
+        Ok(())
+    } else {
+        Err(SessionError::Wrong(id.to_owned()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_digest_is_sha256_of_the_key_text() {
+        // sha256("abc"), from FIPS 180-2 appendix B.1.
+        let abc = SessionKey("abc".into());
+        assert_eq!(abc.digest(), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+    }
+
+    #[test]
+    fn only_the_key_itself_passes() {
+        let key = SessionKey::random();
+        assert_eq!(key.0.len(), 32);
+        assert_ne!(key, SessionKey::random(), "keys are random");
+        let stored = key.digest();
+        assert_eq!(check("w", &stored, Some(&key.0)), Ok(()));
+        assert_eq!(check("w", &stored, None), Err(SessionError::Missing));
+        assert_eq!(check("w", &stored, Some("guess")), Err(SessionError::Wrong("w".into())));
+        // The digest itself is not a key.
+        assert_eq!(check("w", &stored, Some(&stored)), Err(SessionError::Wrong("w".into())));
+        assert_eq!(check("w", "", Some(&key.0)), Err(SessionError::Unbound("w".into())));
+    }
+}
