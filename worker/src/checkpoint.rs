@@ -341,6 +341,8 @@ pub fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
     if state.format != FORMAT {
         return Err(corrupt(&state_path, format!("format {} (this worker reads {FORMAT})", state.format)));
     }
+    // Sizes come from the file: check them before allocating nets for them.
+    state.spec.validate().map_err(|e| corrupt(&state_path, e))?;
 
     let mut agent = Ddpg::new(state.spec.ddpg.clone(), &state.spec.env_config(), 0);
     let nets_path = ckpt.join(NETS_FILE);

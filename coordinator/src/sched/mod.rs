@@ -12,4 +12,5 @@ pub mod scheduler;
 pub mod session;
 pub mod snapshot;
 pub mod store;
+mod store_open;
 pub mod sweep_file;

@@ -14,7 +14,10 @@
 //! under `<job>/`, the step in `<job>/step`) are still read.
 //!
 //! A directory that is not a coordinator store, or is one of another format
-//! version, is refused before anything is written to it.
+//! version, or a store damaged so that opening it would lose acknowledged
+//! writes, is refused before anything is written to it ([`store_open`]).
+//!
+//! [`store_open`]: super::store_open
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -25,6 +28,7 @@ use sled::transaction::{TransactionError, Transactional};
 
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
+use crate::sched::store_open::{self, Seal};
 use crate::sched::sweep_file::Sweep;
 
 /// What this build writes in `meta/format`.
@@ -163,14 +167,21 @@ fn open_error(path: &str, e: sled::Error) -> StoreError {
 struct Durability {
     written: AtomicU64,
     durable: AtomicU64,
-    flushing: Mutex<()>,
+    /// The number of the last flush, under the lock that serialises them.
+    flushing: Mutex<u64>,
 }
 
 /// The store.
 #[derive(Clone)]
 pub struct Store {
     sync: Arc<Durability>,
+    /// Where each flush is sealed; `None` for a read-only scratch copy.
+    seal: Option<Arc<Seal>>,
+    /// The scratch copy a read-only open queries, removed with the last
+    /// handle.
+    _scratch: Option<Arc<tempfile::TempDir>>,
     db: sled::Db,
+    meta: sled::Tree,
     sweeps: sled::Tree,
     jobs: sled::Tree,
     workers: sled::Tree,
@@ -211,28 +222,36 @@ impl Store {
     /// Opens the store that `dir` holds, for the commands that only read:
     /// `dir` is a store (`serve --data`), or a data directory of `coordinator
     /// sweep`, whose store is `dir/store`. A path with no store is refused;
-    /// none is created.
+    /// none is created. The queries read a recovered scratch copy, so that
+    /// the store itself is never written.
     pub fn open_existing(dir: &Path) -> Result<Self, StoreError> {
         let path = dir.display().to_string();
-        if dir.join("conf").is_file() {
-            return Self::open(dir);
-        }
-        let nested = dir.join("store");
-        if nested.join("conf").is_file() {
-            return Self::open(&nested);
-        }
-        let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
-            Err(_) if !dir.exists() => "it does not exist",
-            Err(_) => "it cannot be read",
-            Ok(true) => "it is empty",
-            Ok(false) => "it holds other files",
+        let found = if dir.join("conf").is_file() {
+            dir.to_owned()
+        } else if dir.join("store").join("conf").is_file() {
+            dir.join("store")
+        } else {
+            let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
+                Err(_) if !dir.exists() => "it does not exist",
+                Err(_) => "it cannot be read",
+                Ok(true) => "it is empty",
+                Ok(false) => "it holds other files",
+            };
+            return Err(StoreError::Missing { path, reason });
         };
-        Err(StoreError::Missing { path, reason })
+        store_open::check_unlocked(&found)?;
+        let scratch = store_open::scratch_copy(&found)?;
+        let mut store = Self::open_db(scratch.path(), &found, false)?;
+        store._scratch = Some(Arc::new(scratch));
+        Ok(store)
     }
 
-    /// Opens (or creates) the store in `dir`.
+    /// Opens (or creates) the store in `dir`. An existing store is first
+    /// recovered on a scratch copy: one that fails there is refused and
+    /// left as it was.
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
         let path = dir.display().to_string();
+        let mut exists = false;
         if dir.exists() {
             if !dir.is_dir() {
                 return Err(StoreError::NotOurs { path, reason: "it is a file".into() });
@@ -242,13 +261,37 @@ impl Store {
                 .flatten()
                 .map(|e| e.file_name().to_string_lossy().into_owned())
                 .collect();
-            if !entries.is_empty() && !entries.iter().any(|e| e == "conf") {
+            exists = entries.iter().any(|e| e == "conf");
+            if !entries.is_empty() && !exists {
                 let reason = format!("it holds other files ({})", entries.join(", "));
                 return Err(StoreError::NotOurs { path, reason });
             }
         }
-        let db = sled::open(dir).map_err(|e| open_error(&path, e))?;
+        if exists {
+            store_open::check_unlocked(dir)?;
+            let scratch = store_open::scratch_copy(dir)?;
+            drop(Self::open_db(scratch.path(), dir, false)?);
+        }
+        let mut store = Self::open_db(dir, dir, !exists)?;
+        store.seal = Some(Arc::new(Seal::open(dir)?));
+        Ok(store)
+    }
+
+    /// Lets sled open (and recover) the store files in `at`, which are
+    /// those of the store in `dir` or a copy of them, and checks the format
+    /// marker and the seal. Only a `new` store gets the marker.
+    fn open_db(at: &Path, dir: &Path, new: bool) -> Result<Self, StoreError> {
+        let path = dir.display().to_string();
+        let db = sled::open(at).map_err(|e| open_error(&path, e))?;
         let meta = db.open_tree("meta")?;
+        let recovered = match meta.get("seq")? {
+            Some(v) => u64::from_be_bytes(v.as_ref().try_into().map_err(|_| StoreError::Damaged {
+                path: path.clone(),
+                reason: "its flush sequence number is not 8 bytes".into(),
+            })?),
+            None => 0,
+        };
+        store_open::check_seal(dir, recovered)?;
         match meta.get("format")? {
             Some(found) if found.as_ref() == FORMAT.as_bytes() => {}
             Some(found) => {
@@ -257,12 +300,19 @@ impl Store {
             None if db.tree_names().len() > 2 || !db.is_empty() => {
                 return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
             }
-            None => {
+            None if new => {
                 meta.insert("format", FORMAT)?;
+                db.flush()?;
+            }
+            None => {
+                return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
             }
         }
+        let sync = Durability { flushing: Mutex::new(recovered), ..Default::default() };
         Ok(Self {
-            sync: Arc::default(),
+            sync: Arc::new(sync),
+            seal: None,
+            _scratch: None,
             sweeps: db.open_tree("sweeps")?,
             jobs: db.open_tree("jobs")?,
             workers: db.open_tree("workers")?,
@@ -272,6 +322,7 @@ impl Store {
             records: db.open_tree("records")?,
             traces: db.open_tree("traces")?,
             events: db.open_tree("events")?,
+            meta,
             db,
         })
     }
@@ -426,12 +477,18 @@ impl Store {
         if self.sync.durable.load(Ordering::SeqCst) >= target {
             return Ok(());
         }
-        let _one_at_a_time = self.sync.flushing.lock().unwrap_or_else(|p| p.into_inner());
+        let mut seq = self.sync.flushing.lock().unwrap_or_else(|p| p.into_inner());
         if self.sync.durable.load(Ordering::SeqCst) >= target {
             return Ok(()); // the flush we waited for covered our write
         }
         let covered = self.sync.written.load(Ordering::SeqCst);
+        // The number lands with this flush; the seal names it once it has.
+        self.meta.insert("seq", &(*seq + 1).to_be_bytes())?;
         self.db.flush()?;
+        *seq += 1;
+        if let Some(seal) = &self.seal {
+            seal.write(*seq).map_err(|e| StoreError::Access { path: "seal".into(), reason: e.to_string() })?;
+        }
         self.sync.durable.fetch_max(covered, Ordering::SeqCst);
         Ok(())
     }
