@@ -21,6 +21,8 @@
 pub mod analysis;
 #[cfg(feature = "fixture")]
 pub mod fixture;
+#[cfg(any(test, feature = "fuzzing"))]
+pub mod fuzzing;
 pub mod local_sweep;
 pub mod output;
 pub mod rpc;
