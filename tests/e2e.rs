@@ -35,6 +35,12 @@ fn two_workers_finish_a_2x2_sweep_with_worker_train_metrics() {
     let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
     exited_ok(&mut a, Duration::from_secs(300));
     exited_ok(&mut b, Duration::from_secs(300));
+    // Every job's end was acknowledged: its work directory is gone.
+    for w in ["wa", "wb"] {
+        let left: Vec<_> =
+            std::fs::read_dir(dir.join(w)).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
+        assert!(left.is_empty(), "{w} keeps {left:?}");
+    }
     let status = c.status();
     assert_eq!(
         status["counts"]["succeeded"],

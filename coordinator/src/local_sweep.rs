@@ -101,6 +101,7 @@ pub async fn run_local(
         jobs: opts.workers.max(1),
         wait: false,
         work_dir: opts.data.join("work"),
+        keep_work: false,
         tls_ca: None,
         register_timeout: None,
     };

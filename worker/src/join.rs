@@ -41,6 +41,8 @@ pub struct JoinOptions {
     pub wait: bool,
     /// Where local checkpoints go.
     pub work_dir: PathBuf,
+    /// Keep a job's directory after the coordinator acknowledged its end.
+    pub keep_work: bool,
     /// PEM CA certificate to trust for an https:// coordinator (else the
     /// system's roots).
     pub tls_ca: Option<Vec<u8>>,
@@ -222,10 +224,11 @@ async fn run_leased(
         Ok(spec) => spec,
         Err(reason) => {
             tracing::error!(job = %job.job_id, "refusing the job: {reason}");
-            return report(client, shutdown, &job, fail(&job, reason, false)).await;
+            return report(client, shutdown, &job, fail(&job, reason, false)).await.map(drop);
         }
     };
-    let dir = opts.work_dir.join(format!("{}-a{}", job.job_id, job.attempt)).join("checkpoints");
+    let attempt_dir = opts.work_dir.join(format!("{}-a{}", job.job_id, job.attempt));
+    let dir = attempt_dir.join("checkpoints");
     tokio::fs::create_dir_all(&dir).await.with_context(|| format!("creating {}", dir.display()))?;
     if leased.has_checkpoint {
         match download(client, shutdown, &job, &dir).await {
@@ -298,7 +301,15 @@ async fn run_leased(
         }
         Err(e) => fail(&job, e.to_string(), matches!(e, JobError::Diverged { .. })),
     };
-    report(client, shutdown, &job, request).await
+    // Once the coordinator has this attempt's end (or has moved on from
+    // it), nothing reads its directory again: a later attempt downloads
+    // the coordinator's checkpoint into a directory of its own.
+    if report(client, shutdown, &job, request).await? && !opts.keep_work {
+        if let Err(e) = tokio::fs::remove_dir_all(&attempt_dir).await {
+            tracing::warn!(job = %job.job_id, "removing {}: {e}", attempt_dir.display());
+        }
+    }
+    Ok(())
 }
 
 /// What a job slot tells the coordinator at the end of a job.
@@ -314,13 +325,14 @@ fn fail(job: &pb::JobRef, reason: String, diverged: bool) -> Report {
 
 /// Sends `request`, retrying while the coordinator is away. A refusal
 /// because the attempt was superseded is no error: another worker owns the
-/// job now.
+/// job now. Returns whether the coordinator answered (accepted or refused);
+/// false when it could not be reached before exiting.
 async fn report(
     client: &Client,
     shutdown: &watch::Receiver<bool>,
     job: &pb::JobRef,
     request: Report,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<bool> {
     let sent = retry("report", Patience::new(shutdown, true), || {
         let (mut c, request) = (client.clone(), &request);
         async move {
@@ -333,17 +345,17 @@ async fn report(
     })
     .await;
     match sent {
-        Ok(()) => Ok(()),
+        Ok(()) => Ok(true),
         // Superseded, or its sweep deleted: another worker owns the job,
         // or nobody does.
         Err(s) if matches!(s.code(), Code::FailedPrecondition | Code::NotFound) => {
             tracing::warn!(job = %job.job_id, "report refused: {}", s.message());
-            Ok(())
+            Ok(true)
         }
         // Shutting down with the coordinator away: the lease will expire.
         Err(s) if *shutdown.borrow() => {
             tracing::warn!(job = %job.job_id, "not reported before exiting: {}", s.message());
-            Ok(())
+            Ok(false)
         }
         Err(s) => Err(anyhow::anyhow!("reporting job {}: {}", job.job_id, s.message())),
     }

@@ -41,6 +41,10 @@ struct JoinArgs {
     /// Local directory for checkpoints.
     #[arg(long, default_value = "worker-data")]
     work_dir: PathBuf,
+    /// Keep each job's work directory after the coordinator has
+    /// acknowledged the job's end (by default it is deleted).
+    #[arg(long)]
+    keep_work: bool,
     /// PEM CA certificate to trust for an https:// coordinator (default:
     /// the system's roots).
     #[arg(long)]
@@ -123,6 +127,7 @@ fn join(args: JoinArgs) -> anyhow::Result<()> {
         jobs: args.jobs,
         wait: args.wait,
         work_dir: args.work_dir,
+        keep_work: args.keep_work,
         tls_ca,
         register_timeout: (!args.wait).then_some(args.register_timeout),
     };

@@ -1,5 +1,7 @@
-//! Outputs for people: status tables, pareto tables, CSV and JSON, plots.
+//! Outputs for people: status tables, pareto tables, CSV and JSON, plots,
+//! store usage.
 
 pub mod pareto;
 pub mod plot;
 pub mod status;
+pub mod usage;

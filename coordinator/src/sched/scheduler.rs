@@ -323,6 +323,8 @@ impl Scheduler {
         let done = inner.table.complete(&by.job, &by.worker, by.attempt)?;
         if done == Completion::Recorded {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
+            // Its checkpoints retire with the result (`Store::put_result`).
+            inner.heads.remove(&by.job);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
             self.write_behind(inner, |s| {
                 s.put_result(&row, &encoded)?;
@@ -339,9 +341,19 @@ impl Scheduler {
         let mut inner = self.lock();
         inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged)?;
         let row = inner.table.get(&by.job).cloned();
+        // A divergence is the seed's result: the run is over, and its
+        // checkpoints retire with its row. Any other failure keeps the
+        // newest checkpoint, for the retry or for `gc`.
+        let over = row.as_ref().is_some_and(|r| matches!(r.state, JobState::Failed { diverged: true }));
+        if over {
+            inner.heads.remove(&by.job);
+        }
         let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
         self.write_behind(inner, |s| {
-            s.put_jobs(row.as_ref())?;
+            match (&row, over) {
+                (Some(row), true) => s.retire(row)?,
+                _ => s.put_jobs(row.as_ref())?,
+            }
             s.event(&event)
         })?;
         self.store.flush()?;

@@ -304,3 +304,49 @@ fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() 
     assert_eq!(resumed.step, 60);
     assert_eq!(&resumed.files[n - 2..], &ckpt(60, 1)[1..], "the head the new attempt resumes is whole");
 }
+
+#[test]
+fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoint() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
+    let jobs: Vec<Job> = (0..3)
+        .map(|_| match c.lease(&w, 1).unwrap() {
+            LeaseReply::Job { job, .. } => job,
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    for (n, job) in jobs.iter().enumerate() {
+        c.put_checkpoint(&by(&w, job), 50, &ckpt(50, n as u8)).unwrap();
+        c.put_checkpoint(&by(&w, job), 100, &ckpt(100, n as u8 + 10)).unwrap();
+    }
+    let (done, diverged, failed) = (&jobs[0], &jobs[1], &jobs[2]);
+    c.complete(&by(&w, done), &result(0.25)).unwrap();
+    c.fail(&by(&w, diverged), "nan", true).unwrap();
+    c.fail(&by(&w, failed), "oom", false).unwrap();
+    drop(c);
+
+    // After a restart: the finished runs' replay and checkpoints are gone,
+    // in the transaction that recorded their end; their nets stay.
+    let c = open(d.path(), 2);
+    let s = c.store();
+    for job in [done, diverged] {
+        assert_eq!(s.checkpoint(&job.id).unwrap(), None, "{}", job.id);
+        assert_eq!(
+            s.checkpoint_keys(&job.id).unwrap(),
+            vec![format!("{}/final/ckpt-000000000100/nets.safetensors", job.id)]
+        );
+        assert_eq!(s.final_nets(&job.id).unwrap().unwrap().0, 100);
+    }
+    assert_eq!(s.final_nets(&done.id).unwrap().unwrap().1, ckpt(100, 10)[1].1);
+    assert_eq!(s.result(&done.id).unwrap().unwrap().metrics.collision_rate, 0.25);
+    // A failed attempt that will be retried keeps its newest checkpoint.
+    let kept = s.checkpoint(&failed.id).unwrap().unwrap();
+    assert!(kept.step == 100 && kept.files.ends_with(&ckpt(100, 12)), "{kept:?}");
+    let LeaseReply::Job { job: retry, has_checkpoint, .. } = c.lease(&w, 3).unwrap_or(LeaseReply::Wait) else {
+        // The worker's registration is from before the restart: still valid.
+        panic!("the failed job is queued again")
+    };
+    assert_eq!((retry.id.clone(), has_checkpoint), (failed.id.clone(), true));
+}

@@ -225,25 +225,30 @@ impl Store {
     /// none is created. The queries read a recovered scratch copy, so that
     /// the store itself is never written.
     pub fn open_existing(dir: &Path) -> Result<Self, StoreError> {
-        let path = dir.display().to_string();
-        let found = if dir.join("conf").is_file() {
-            dir.to_owned()
-        } else if dir.join("store").join("conf").is_file() {
-            dir.join("store")
-        } else {
-            let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
-                Err(_) if !dir.exists() => "it does not exist",
-                Err(_) => "it cannot be read",
-                Ok(true) => "it is empty",
-                Ok(false) => "it holds other files",
-            };
-            return Err(StoreError::Missing { path, reason });
-        };
+        let found = Self::locate(dir)?;
         store_open::check_unlocked(&found)?;
         let scratch = store_open::scratch_copy(&found)?;
         let mut store = Self::open_db(scratch.path(), &found, false)?;
         store._scratch = Some(Arc::new(scratch));
         Ok(store)
+    }
+
+    /// The store that `dir` holds: `dir` itself (`serve --data`) or
+    /// `dir/store` (`sweep --data`). A path with no store is refused.
+    pub fn locate(dir: &Path) -> Result<std::path::PathBuf, StoreError> {
+        if dir.join("conf").is_file() {
+            return Ok(dir.to_owned());
+        }
+        if dir.join("store").join("conf").is_file() {
+            return Ok(dir.join("store"));
+        }
+        let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
+            Err(_) if !dir.exists() => "it does not exist",
+            Err(_) => "it cannot be read",
+            Ok(true) => "it is empty",
+            Ok(false) => "it holds other files",
+        };
+        Err(StoreError::Missing { path: dir.display().to_string(), reason })
     }
 
     /// Opens (or creates) the store in `dir`. An existing store is first
@@ -414,11 +419,15 @@ impl Store {
     pub(crate) fn put_result(&self, job: &Job, result: &EncodedResult) -> Result<(), StoreError> {
         let key = job.id.0.as_bytes();
         let row = enc(job);
-        (&self.results, &self.records, &self.traces, &self.jobs).transaction(|(r, rec, t, j)| {
+        // The run is over: its checkpoints retire in the same transaction.
+        let plan = self.retirement(&job.id)?;
+        let trees = (&self.results, &self.records, &self.traces, &self.jobs, &self.checkpoints, &self.replay);
+        trees.transaction(|(r, rec, t, j, c, rp)| {
             r.insert(key, result.metrics.as_slice())?;
             rec.insert(key, result.records.as_slice())?;
             t.insert(key, result.traces.as_slice())?;
             j.insert(key, row.as_slice())?;
+            plan.apply(c, rp)?;
             Ok(())
         })?;
         self.wrote();
@@ -496,7 +505,10 @@ impl Store {
 
 #[path = "store_checkpoints.rs"]
 mod checkpoints;
+#[path = "store_usage.rs"]
+mod usage;
 pub use checkpoints::{CheckpointHead, StoredCheckpoint};
+pub use usage::{Amount, Collected, Usage};
 
 #[cfg(test)]
 #[path = "store_tests.rs"]

@@ -1,9 +1,12 @@
 //! The store's checkpoints: staged under the uploading attempt, committed
 //! through `<job>/head`, read by following the head, discarded by attempt;
 //! and the first layout's (`<job>/step`, files under `<job>/`), still read.
+//! A finished run's are retired: its replay and checkpoints go, and only
+//! its final networks stay, as `<job>/final/ckpt-<step>/nets.safetensors`.
 
 use serde::{Deserialize, Serialize};
-use sled::transaction::Transactional;
+use sled::transaction::{ConflictableTransactionError, Transactional, TransactionalTree};
+use sled::IVec;
 use worker::checkpoint::{self, FileKind};
 
 use super::{dec, enc, Store, StoreError};
@@ -147,7 +150,20 @@ impl Store {
             files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), v.to_vec()));
         }
         let step = head.step;
-        for kind in [FileKind::Nets { step }, FileKind::State { step }] {
+        files.extend(self.checkpoint_files_named(job, head, &[FileKind::Nets { step }, FileKind::State { step }])?);
+        Ok(StoredCheckpoint { step, files })
+    }
+
+    /// The nets or state files `kinds` of the checkpoint `head` of `job`.
+    fn checkpoint_files_named(
+        &self,
+        job: &JobId,
+        head: CheckpointHead,
+        kinds: &[FileKind],
+    ) -> Result<Vec<(String, Vec<u8>)>, StoreError> {
+        let scope = scope(job, head.attempt);
+        let mut files = Vec::new();
+        for kind in kinds {
             let name = kind.name();
             // The first layout keyed the nets and state by their base name.
             let key = match head.attempt {
@@ -156,16 +172,107 @@ impl Store {
             };
             let v = self.checkpoints.get(key.as_bytes())?.ok_or_else(|| StoreError::Corrupt {
                 tree: "checkpoints",
-                reason: format!("checkpoint {step} of {job} has no {name}"),
+                reason: format!("checkpoint {} of {job} has no {name}", head.step),
             })?;
             files.push((name, v.to_vec()));
         }
-        Ok(StoredCheckpoint { step, files })
+        Ok(files)
     }
 
     /// A job's newest checkpoint, if any.
     pub fn checkpoint(&self, job: &JobId) -> Result<Option<StoredCheckpoint>, StoreError> {
         self.checkpoint_head(job)?.map(|head| self.checkpoint_files(job, head)).transpose()
+    }
+}
+
+/// What retiring a finished job's checkpoints removes and keeps, read
+/// before the transaction that records its end.
+#[derive(Debug, Default)]
+pub(crate) struct Retirement {
+    /// Keys to remove from `checkpoints`: heads and every staged file.
+    checkpoints: Vec<IVec>,
+    /// Keys to remove from `replay`.
+    replay: Vec<IVec>,
+    /// The final networks to keep: key and bytes.
+    keep: Option<(String, IVec)>,
+}
+
+impl Retirement {
+    /// Applies it inside a transaction over `checkpoints` and `replay`.
+    pub(crate) fn apply(
+        &self,
+        c: &TransactionalTree,
+        r: &TransactionalTree,
+    ) -> Result<(), ConflictableTransactionError<StoreError>> {
+        for k in &self.checkpoints {
+            c.remove(k)?;
+        }
+        for k in &self.replay {
+            r.remove(k)?;
+        }
+        if let Some((k, v)) = &self.keep {
+            c.insert(k.as_bytes(), v.clone())?;
+        }
+        Ok(())
+    }
+}
+
+/// The prefix of a job's final networks.
+fn final_prefix(job: &JobId) -> String {
+    format!("{job}/final/")
+}
+
+impl Store {
+    /// What retiring `job` would remove and keep: everything under the job
+    /// in `checkpoints` and `replay` goes, but for the nets of its head,
+    /// which are kept as its final networks (and final networks already
+    /// kept stay).
+    pub(crate) fn retirement(&self, job: &JobId) -> Result<Retirement, StoreError> {
+        let keep = match self.checkpoint_head(job)? {
+            Some(head) => {
+                let nets = self.checkpoint_files_named(job, head, &[FileKind::Nets { step: head.step }])?;
+                nets.into_iter().next().map(|(name, bytes)| (format!("{}{name}", final_prefix(job)), IVec::from(bytes)))
+            }
+            None => None,
+        };
+        let (all, fin) = (scope(job, None), final_prefix(job));
+        let mut out = Retirement { keep, ..Default::default() };
+        for k in self.checkpoints.scan_prefix(all.as_bytes()).keys() {
+            let k = k?;
+            if !k.starts_with(fin.as_bytes()) {
+                out.checkpoints.push(k);
+            }
+        }
+        for k in self.replay.scan_prefix(all.as_bytes()).keys() {
+            out.replay.push(k?);
+        }
+        Ok(out)
+    }
+
+    /// Retires a finished job's checkpoints ([`Store::retirement`]) and
+    /// writes its row, in one transaction.
+    pub(crate) fn retire(&self, job: &Job) -> Result<(), StoreError> {
+        let plan = self.retirement(&job.id)?;
+        let row = enc(job);
+        (&self.checkpoints, &self.replay, &self.jobs).transaction(|(c, r, j)| {
+            plan.apply(c, r)?;
+            j.insert(job.id.0.as_bytes(), row.as_slice())?;
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// A finished run's final networks: its step and the nets file.
+    pub fn final_nets(&self, job: &JobId) -> Result<Option<(u64, Vec<u8>)>, StoreError> {
+        let prefix = final_prefix(job);
+        let Some(kv) = self.checkpoints.scan_prefix(prefix.as_bytes()).next() else { return Ok(None) };
+        let (k, v) = kv?;
+        let name = String::from_utf8_lossy(&k[prefix.len()..]).into_owned();
+        match FileKind::of(&name) {
+            Some(FileKind::Nets { step }) => Ok(Some((step, v.to_vec()))),
+            _ => Err(StoreError::Corrupt { tree: "checkpoints", reason: format!("final nets of {job} named {name}") }),
+        }
     }
 }
 

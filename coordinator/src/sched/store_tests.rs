@@ -122,3 +122,50 @@ fn read_only_opens_find_a_sweep_data_directory_and_never_create_a_store() {
     let e = Store::open_existing(&data).err();
     assert!(e.is_none() || matches!(e, Some(StoreError::Locked { .. })), "{e:?}");
 }
+
+#[test]
+fn du_sorts_bytes_by_kind_and_gc_retires_finished_runs_and_removes_orphans() {
+    use worker::checkpoint::replay_file_name;
+    let d = tempfile::tempdir().unwrap();
+    let s = Store::open(d.path()).unwrap();
+    let files = |step: u64, n: usize| {
+        vec![
+            (replay_file_name(0, step), vec![1; n]),
+            (FileKind::Nets { step }.name(), vec![2; 10]),
+            (FileKind::State { step }.name(), vec![3; 5]),
+        ]
+    };
+    let head = |a: u32, step: u64| CheckpointHead { attempt: Some(Attempt(a)), step };
+    // A run that finished in a release that kept its checkpoints.
+    let mut old = job();
+    s.stage_checkpoint(&old.id, Attempt(1), &files(100, 1000)).unwrap();
+    s.commit_checkpoint(&old, head(1, 100)).unwrap();
+    // A running job with its head at attempt 2, and attempt 1's leftovers.
+    let mut open = job();
+    open.id = JobId("abc-0001".into());
+    open.state = JobState::Queued;
+    s.stage_checkpoint(&open.id, Attempt(1), &files(50, 300)).unwrap();
+    s.stage_checkpoint(&open.id, Attempt(2), &files(60, 400)).unwrap();
+    s.commit_checkpoint(&open, head(2, 60)).unwrap();
+    // Files of a job that no longer exists.
+    s.stage_checkpoint(&JobId("gone-0000".into()), Attempt(1), &files(10, 50)).unwrap();
+    old.state = JobState::Succeeded { attempt: Attempt(1) };
+    s.put_jobs([&old]).unwrap();
+
+    let u = s.usage(d.path()).unwrap();
+    assert_eq!((u.replay.values, u.checkpoints.values), (1, 3), "attempt 2's chunk; its nets, state and head");
+    assert_eq!(u.finished.values, 4, "the finished run's chunk, nets, state and head");
+    assert_eq!(u.orphans.values, 6, "attempt 1 of the open job, and the gone job");
+    assert!(u.replay.bytes > 400 && u.finished.bytes > 1000 && u.on_disk > 0, "{u:?}");
+    let live = (u.checkpoints, u.replay);
+
+    let done = s.collect_garbage().unwrap();
+    assert_eq!((done.runs, done.orphans.values), (1, 6));
+    let u = s.usage(d.path()).unwrap();
+    assert_eq!((u.finished, u.orphans), (Amount::default(), Amount::default()), "{u:?}");
+    assert_eq!((u.checkpoints, u.replay), live, "what open runs resume from is untouched");
+    assert_eq!(u.final_nets.values, 1);
+    assert_eq!(s.final_nets(&old.id).unwrap(), Some((100, vec![2; 10])));
+    assert_eq!(s.checkpoint(&open.id).unwrap().unwrap().files, files(60, 400));
+    assert_eq!(s.collect_garbage().unwrap(), Collected::default(), "a second collection finds nothing");
+}

@@ -169,6 +169,20 @@ pub enum Command {
         #[command(flatten)]
         boot: BootArgs,
     },
+    /// A store's bytes by kind: metadata, records, traces, checkpoints,
+    /// replay, final nets, finished runs' checkpoints and orphans.
+    Du {
+        /// The data directory of a stopped coordinator.
+        #[arg(long)]
+        data: PathBuf,
+    },
+    /// Retire the checkpoints of finished runs (keeping their final nets)
+    /// and remove orphan files, in a stopped coordinator's store.
+    Gc {
+        /// The data directory of a stopped coordinator.
+        #[arg(long)]
+        data: PathBuf,
+    },
     /// The coordinator's event log, oldest first.
     Events {
         /// The data directory of a stopped coordinator.

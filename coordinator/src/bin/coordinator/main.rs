@@ -18,7 +18,7 @@ use clap::Parser;
 use coordinator::analysis::aggregate::{self, Report};
 use coordinator::analysis::stats;
 use coordinator::local_sweep::{self, LocalOptions};
-use coordinator::output::{pareto, plot, status as view};
+use coordinator::output::{pareto, plot, status as view, usage};
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
@@ -131,6 +131,18 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Sweep { file, local_workers, data, lease_ttl, boot } => {
             local_sweep(&file, local_workers, &data, lease_ttl, &boot).await
+        }
+        Command::Du { data } => {
+            let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
+            let usage = read_store(&data)?.usage(&dir).context("reading the store")?;
+            print!("{}", usage::du(&usage));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Gc { data } => {
+            let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
+            let done = open_store(&dir)?.collect_garbage().context("collecting")?;
+            println!("{}", usage::collected(&done));
+            Ok(ExitCode::SUCCESS)
         }
         Command::Events { data } => {
             for e in read_store(&data)?.events()? {

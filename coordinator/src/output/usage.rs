@@ -1,0 +1,62 @@
+//! `coordinator du` and `coordinator gc`, for people: a store's bytes by
+//! kind, and what a collection removed.
+
+use crate::sched::store::{Collected, Usage};
+
+fn mb(bytes: u64) -> String {
+    format!("{:.1} MB", bytes as f64 / 1e6)
+}
+
+/// The `du` table: one line per kind, then the total and the files on disk.
+pub fn du(u: &Usage) -> String {
+    let mut out = format!("{:<28} {:>10} {:>12}\n", "kind", "values", "bytes");
+    let mut total = 0;
+    for (kind, a) in u.kinds() {
+        total += a.bytes;
+        out += &format!("{kind:<28} {:>10} {:>12}\n", a.values, mb(a.bytes));
+    }
+    out += &format!("{:<28} {:>10} {:>12}\n", "total stored", "", mb(total));
+    out += &format!("{:<28} {:>10} {:>12}\n", "files on disk", "", mb(u.on_disk));
+    if u.finished.values + u.orphans.values > 0 {
+        out += "`coordinator gc --data DIR` removes the finished runs' checkpoints and the orphans.\n";
+    }
+    out
+}
+
+/// What `gc` did, in one line.
+pub fn collected(c: &Collected) -> String {
+    format!(
+        "retired the checkpoints of {} finished runs; removed {} orphan files ({})",
+        c.runs,
+        c.orphans.values,
+        mb(c.orphans.bytes)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sched::store::Amount;
+
+    #[test]
+    fn du_lists_every_kind_and_totals_them() {
+        let u = Usage {
+            records: Amount { values: 2, bytes: 3_000_000 },
+            orphans: Amount { values: 1, bytes: 500_000 },
+            on_disk: 9_000_000,
+            ..Default::default()
+        };
+        let text = du(&u);
+        let row = |name: &str| -> Vec<String> {
+            let line = text.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("no {name}: {text}"));
+            line[name.len()..].split_whitespace().map(str::to_owned).collect()
+        };
+        assert_eq!(row("records"), ["2", "3.0", "MB"]);
+        assert_eq!(row("orphans"), ["1", "0.5", "MB"]);
+        assert_eq!(row("total stored"), ["3.5", "MB"]);
+        assert_eq!(row("files on disk"), ["9.0", "MB"]);
+        assert_eq!(text.lines().count(), 1 + 8 + 2 + 1, "header, kinds, totals, hint");
+        assert!(text.contains("gc"), "orphans point at gc: {text}");
+        assert!(!du(&Usage::default()).contains("gc"));
+    }
+}

@@ -1,0 +1,204 @@
+//! What a store holds, by kind (`coordinator du`), and collecting what no
+//! query or resume needs (`coordinator gc`): the checkpoints of finished
+//! runs (in stores from before runs retired them on completion) and
+//! orphans, the files no head points at (staged by an attempt that lost
+//! its lease before committing, or left by a crash between the steps of a
+//! checkpoint's replacement), or of jobs that no longer exist.
+
+use std::collections::HashMap;
+
+use super::checkpoints::CheckpointHead;
+use super::{Store, StoreError};
+use crate::sched::ids::JobId;
+use crate::sched::jobs::{Job, JobState};
+
+/// Bytes and values of one kind of data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Amount {
+    /// Values stored.
+    pub values: u64,
+    /// Their bytes, keys included.
+    pub bytes: u64,
+}
+
+impl Amount {
+    fn add(&mut self, key: &[u8], value: &[u8]) {
+        self.values += 1;
+        self.bytes += (key.len() + value.len()) as u64;
+    }
+}
+
+/// A store's contents by kind.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Usage {
+    /// Sweeps, jobs, workers, the event log and run metrics.
+    pub metadata: Amount,
+    /// Per-episode training records.
+    pub records: Amount,
+    /// Test traces.
+    pub traces: Amount,
+    /// Nets and states of the checkpoints that open runs resume from.
+    pub checkpoints: Amount,
+    /// Replay chunks of those checkpoints.
+    pub replay: Amount,
+    /// The final networks finished runs keep.
+    pub final_nets: Amount,
+    /// Checkpoints of finished runs that `gc` retires.
+    pub finished: Amount,
+    /// Files nothing points at, which `gc` removes.
+    pub orphans: Amount,
+    /// The bytes of the store's files on disk (sled's log and blobs).
+    pub on_disk: u64,
+}
+
+impl Usage {
+    /// The kinds, named, in the order `du` prints them.
+    pub fn kinds(&self) -> [(&'static str, Amount); 8] {
+        [
+            ("metadata", self.metadata),
+            ("records", self.records),
+            ("traces", self.traces),
+            ("checkpoints", self.checkpoints),
+            ("replay", self.replay),
+            ("final nets", self.final_nets),
+            ("finished runs' checkpoints", self.finished),
+            ("orphans", self.orphans),
+        ]
+    }
+}
+
+/// What `gc` removed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Collected {
+    /// Finished runs whose checkpoints were retired.
+    pub runs: u64,
+    /// Orphan values removed, and their bytes.
+    pub orphans: Amount,
+}
+
+/// Where a key of `checkpoints` or `replay` belongs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Owner {
+    Live,
+    Final,
+    Finished,
+    Orphan,
+}
+
+fn finished(job: &Job) -> bool {
+    matches!(job.state, JobState::Succeeded { .. } | JobState::Failed { diverged: true })
+}
+
+/// The owner of `key` (`<job>/<rest>`), given the jobs and their heads.
+fn owner(key: &[u8], jobs: &HashMap<JobId, (Job, Option<CheckpointHead>)>) -> Owner {
+    let key = String::from_utf8_lossy(key);
+    let Some((job, rest)) = key.split_once('/') else { return Owner::Orphan };
+    let Some((row, head)) = jobs.get(&JobId(job.to_owned())) else { return Owner::Orphan };
+    if rest.starts_with("final/") {
+        return Owner::Final;
+    }
+    if finished(row) {
+        return Owner::Finished;
+    }
+    if rest == "head" || rest == "step" {
+        return Owner::Live;
+    }
+    let attempt_scoped = rest.starts_with('a') && rest.as_bytes().get(7) == Some(&b'/');
+    match head {
+        Some(CheckpointHead { attempt: Some(a), .. }) if rest.starts_with(&format!("a{:06}/", a.0)) => Owner::Live,
+        Some(CheckpointHead { attempt: None, .. }) if !attempt_scoped => Owner::Live,
+        _ => Owner::Orphan,
+    }
+}
+
+impl Store {
+    fn jobs_with_heads(&self) -> Result<HashMap<JobId, (Job, Option<CheckpointHead>)>, StoreError> {
+        let mut out = HashMap::new();
+        for job in self.jobs()? {
+            let head = self.checkpoint_head(&job.id)?;
+            out.insert(job.id.clone(), (job, head));
+        }
+        Ok(out)
+    }
+
+    /// What the store holds, by kind. Reads every value once.
+    pub fn usage(&self, dir: &std::path::Path) -> Result<Usage, StoreError> {
+        let jobs = self.jobs_with_heads()?;
+        let mut u = Usage { on_disk: disk_bytes(dir), ..Default::default() };
+        for tree in [&self.sweeps, &self.jobs, &self.workers, &self.events, &self.meta, &self.results] {
+            for kv in tree.iter() {
+                let (k, v) = kv?;
+                u.metadata.add(&k, &v);
+            }
+        }
+        for (tree, amount) in [(&self.records, &mut u.records), (&self.traces, &mut u.traces)] {
+            for kv in tree.iter() {
+                let (k, v) = kv?;
+                amount.add(&k, &v);
+            }
+        }
+        for (tree, live) in [(&self.checkpoints, false), (&self.replay, true)] {
+            for kv in tree.iter() {
+                let (k, v) = kv?;
+                let amount = match owner(&k, &jobs) {
+                    Owner::Live if live => &mut u.replay,
+                    Owner::Live => &mut u.checkpoints,
+                    Owner::Final => &mut u.final_nets,
+                    Owner::Finished => &mut u.finished,
+                    Owner::Orphan => &mut u.orphans,
+                };
+                amount.add(&k, &v);
+            }
+        }
+        Ok(u)
+    }
+
+    /// Retires the checkpoints of finished runs (their final nets kept) and
+    /// removes orphans, then flushes. For a store no coordinator is serving.
+    pub fn collect_garbage(&self) -> Result<Collected, StoreError> {
+        let jobs = self.jobs_with_heads()?;
+        let mut done = Collected::default();
+        let mut retire = Vec::new();
+        for tree in [&self.checkpoints, &self.replay] {
+            for kv in tree.iter() {
+                let (k, v) = kv?;
+                match owner(&k, &jobs) {
+                    Owner::Orphan => {
+                        done.orphans.add(&k, &v);
+                        tree.remove(&k)?;
+                    }
+                    Owner::Finished => {
+                        let id = String::from_utf8_lossy(&k).split_once('/').map(|(j, _)| j.to_owned());
+                        retire.extend(id.map(JobId));
+                    }
+                    Owner::Live | Owner::Final => {}
+                }
+            }
+        }
+        retire.sort();
+        retire.dedup();
+        for id in retire {
+            if let Some((row, _)) = jobs.get(&id) {
+                self.retire(row)?;
+                done.runs += 1;
+            }
+        }
+        self.wrote();
+        self.flush()?;
+        Ok(done)
+    }
+}
+
+/// The bytes of every file under `dir`.
+fn disk_bytes(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir).map_or(0, |entries| {
+        entries
+            .flatten()
+            .map(|e| match e.metadata() {
+                Ok(m) if m.is_dir() => disk_bytes(&e.path()),
+                Ok(m) => m.len(),
+                Err(_) => 0,
+            })
+            .sum()
+    })
+}
