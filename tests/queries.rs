@@ -30,8 +30,15 @@ fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
     let tmp_dir = tmp("queries");
     let dir = tmp_dir.path();
     let data = dir.join("data");
-    let fx =
-        Fixture { grid: vec![0.0, 0.00075, 0.015], seeds: 3, records: 400, trace_rows: 120, pending: 1, diverged: 1 };
+    let fx = Fixture {
+        grid: vec![0.0, 0.00075, 0.015],
+        seeds: 3,
+        records: 400,
+        trace_rows: 120,
+        pending: 1,
+        diverged: 1,
+        history: Default::default(),
+    };
     fixture::write(&data, &fx).unwrap();
     let d = data.to_str().unwrap();
 

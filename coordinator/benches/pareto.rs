@@ -25,7 +25,15 @@ fn main() -> anyhow::Result<()> {
     let dir = std::env::temp_dir().join(format!("pareto-bench-{}", std::process::id()));
     let grid = vec![0.0, 0.00025, 0.0005, 0.00075, 0.001, 0.0025, 0.005, 0.0075, 0.01, 0.015];
     let t = Instant::now();
-    let fx = Fixture { grid, seeds: 10, records: 10_000, trace_rows: 600, pending: 0, diverged: 0 };
+    let fx = Fixture {
+        grid,
+        seeds: 10,
+        records: 10_000,
+        trace_rows: 600,
+        pending: 0,
+        diverged: 0,
+        history: Default::default(),
+    };
     let id = fixture::write(&dir, &fx)?;
     let size: u64 = walk(&dir);
     println!(

@@ -32,6 +32,48 @@ pub struct Fixture {
     pub pending: usize,
     /// Runs marked diverged, just before the pending ones.
     pub diverged: usize,
+    /// The checkpoints each run uploads before it ends (the pending ones
+    /// too): synthetic bytes of real sizes.
+    pub history: History,
+}
+
+/// A run's checkpoint uploads, as a worker makes them: at each of
+/// `checkpoints` steps, the replay rows added since the last one, the nets
+/// and the state.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct History {
+    /// Checkpoints per run (0: none).
+    pub checkpoints: u64,
+    /// Bytes of each incremental replay chunk (100 bytes a transition).
+    pub chunk_bytes: usize,
+    /// Bytes of the nets file.
+    pub nets_bytes: usize,
+    /// Bytes of the state file.
+    pub state_bytes: usize,
+}
+
+impl History {
+    /// A 1.5M-step run checkpointed every 100k steps: 15 chunks of 10 MB
+    /// (150 MB of replay in all), nets of 160 kB and states of 1 MB.
+    pub const STUDY: Self =
+        Self { checkpoints: 15, chunk_bytes: 10_000_000, nets_bytes: 160_000, state_bytes: 1_000_000 };
+
+    /// Uploads the history through `state`, as the holder of `by`.
+    fn upload(&self, state: &Scheduler, by: &LeaseRef, rng: &mut ChaCha8Rng) -> Result<(), CoordError> {
+        use worker::checkpoint::{replay_file_name, FileKind};
+        let rows = (self.chunk_bytes / 100) as u64;
+        let noise = |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random::<u8>()).collect::<Vec<u8>>();
+        for k in 1..=self.checkpoints {
+            let step = k * rows.max(1);
+            let files = vec![
+                (replay_file_name(step - rows.max(1), step), noise(self.chunk_bytes, rng)),
+                (FileKind::Nets { step }.name(), noise(self.nets_bytes, rng)),
+                (FileKind::State { step }.name(), noise(self.state_bytes, rng)),
+            ];
+            state.put_checkpoint(by, step, &files)?;
+        }
+        Ok(())
+    }
 }
 
 /// Episodes of a fixture run's test.
@@ -94,9 +136,17 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
     let (id, jobs) = (submitted.sweep, submitted.jobs);
     let (worker, _) = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
     let mut rng = ChaCha8Rng::seed_from_u64(42);
-    for i in 0..jobs.saturating_sub(f.pending) {
+    for i in 0..jobs {
+        let pending = i >= jobs.saturating_sub(f.pending);
+        if pending && f.history.checkpoints == 0 {
+            break; // left queued
+        }
         let LeaseReply::Job { job, spec, .. } = state.lease(&worker, 1)? else { break };
         let by = LeaseRef { worker: worker.clone(), job: job.id.clone(), attempt: job.attempt };
+        f.history.upload(&state, &by, &mut rng)?;
+        if pending {
+            continue; // left running, its checkpoints live
+        }
         if i + f.diverged >= jobs.saturating_sub(f.pending) {
             state.fail(&by, "diverged at step 500", true)?;
             continue;
