@@ -1,5 +1,5 @@
 //! A store through a study's history: 100 runs, each uploading the
-//! checkpoints of a 1.5M-step run (15 incremental 10 MB replay chunks, nets
+//! checkpoints of a 1.5M-step run (15 incremental 5.8 MB replay chunks, nets
 //! and state; synthetic bytes of the real sizes) and then succeeding, with
 //! 10,000 training records and traces each. Reports the store's bytes
 //! after (goal: under 500 MB), `du`, and the wall time of `pareto --data`
@@ -9,7 +9,7 @@
 //! against one with the same results and none: opening the store and
 //! answering queries must not cost more with the checkpoints' bytes.
 //!
-//! Run: `cargo bench -p coordinator --bench lifecycle` (about 15 GB are
+//! Run: `cargo bench -p coordinator --bench lifecycle` (about 10 GB are
 //! written and deleted on the way; `LIFECYCLE_RUNS=N` for fewer runs).
 
 use std::path::Path;
@@ -90,7 +90,10 @@ fn main() -> anyhow::Result<()> {
     report("with open runs' checkpoints", &live)?;
     std::fs::remove_dir_all(&live)?;
     let bare = base.join("bare");
-    fixture::write(&bare, &fx(open, History { checkpoints: 1, chunk_bytes: 100, nets_bytes: 10, state_bytes: 10 }))?;
+    fixture::write(
+        &bare,
+        &fx(open, History { checkpoints: 1, rows: 1, chunk_bytes: 100, nets_bytes: 10, state_bytes: 10 }),
+    )?;
     report("the same runs, checkpoints of a few bytes", &bare)?;
     std::fs::remove_dir_all(&base)?;
     Ok(())

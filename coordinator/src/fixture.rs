@@ -44,7 +44,10 @@ pub struct Fixture {
 pub struct History {
     /// Checkpoints per run (0: none).
     pub checkpoints: u64,
-    /// Bytes of each incremental replay chunk (100 bytes a transition).
+    /// Transitions between checkpoints.
+    pub rows: u64,
+    /// Bytes of each incremental replay chunk (about 58 bytes a
+    /// transition: next states are stored only at episode ends).
     pub chunk_bytes: usize,
     /// Bytes of the nets file.
     pub nets_bytes: usize,
@@ -53,20 +56,20 @@ pub struct History {
 }
 
 impl History {
-    /// A 1.5M-step run checkpointed every 100k steps: 15 chunks of 10 MB
-    /// (150 MB of replay in all), nets of 160 kB and states of 1 MB.
+    /// A 1.5M-step run checkpointed every 100k steps: 15 chunks of 5.8 MB
+    /// (87 MB of replay in all), nets of 160 kB and states of 1 MB.
     pub const STUDY: Self =
-        Self { checkpoints: 15, chunk_bytes: 10_000_000, nets_bytes: 160_000, state_bytes: 1_000_000 };
+        Self { checkpoints: 15, rows: 100_000, chunk_bytes: 5_800_000, nets_bytes: 160_000, state_bytes: 1_000_000 };
 
     /// Uploads the history through `state`, as the holder of `by`.
     fn upload(&self, state: &Scheduler, by: &LeaseRef, rng: &mut ChaCha8Rng) -> Result<(), CoordError> {
         use worker::checkpoint::{replay_file_name, FileKind};
-        let rows = (self.chunk_bytes / 100) as u64;
+        let rows = self.rows.max(1);
         let noise = |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random::<u8>()).collect::<Vec<u8>>();
         for k in 1..=self.checkpoints {
-            let step = k * rows.max(1);
+            let step = k * rows;
             let files = vec![
-                (replay_file_name(step - rows.max(1), step), noise(self.chunk_bytes, rng)),
+                (replay_file_name(step - rows, step), noise(self.chunk_bytes, rng)),
                 (FileKind::Nets { step }.name(), noise(self.nets_bytes, rng)),
                 (FileKind::State { step }.name(), noise(self.state_bytes, rng)),
             ];

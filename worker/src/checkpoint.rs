@@ -43,6 +43,9 @@ pub const LATEST: &str = "LATEST";
 pub const NETS_FILE: &str = "nets.safetensors";
 /// Everything else, inside a `ckpt-<step>` directory.
 pub const STATE_FILE: &str = "state.json";
+/// The tensor of a replay chunk that lists the rows whose next state is
+/// stored (`u32`); the other rows' next state is the following row's state.
+const NEXT_ROWS: &str = "s_next_rows";
 /// The prefix of replay chunk files.
 const REPLAY_PREFIX: &str = "replay-";
 
@@ -208,16 +211,16 @@ pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), C
     let end = agent.replay.pushed();
     if end > chunk.start {
         let path = dir.join(replay_file_name(chunk.start, end));
-        let map: candle_core::Result<HashMap<String, Tensor>> = [
-            ("s", &chunk.s),
-            ("u", &chunk.u),
-            ("r", &chunk.r),
-            ("terminated", &chunk.terminated),
-            ("s_next", &chunk.s_next),
-        ]
-        .into_iter()
-        .map(|(k, v)| Ok((k.to_owned(), flat(v)?)))
-        .collect();
+        // A next state is stored only where it is not the next row's state.
+        let (next_rows, next) = chunk.sparse_next();
+        let map: candle_core::Result<HashMap<String, Tensor>> =
+            [("s", &chunk.s), ("u", &chunk.u), ("r", &chunk.r), ("terminated", &chunk.terminated), ("s_next", &next)]
+                .into_iter()
+                .map(|(k, v)| Ok((k.to_owned(), flat(v)?)))
+                .chain([
+                    Tensor::from_slice(&next_rows, next_rows.len(), &Device::Cpu).map(|t| (NEXT_ROWS.to_owned(), t))
+                ])
+                .collect();
         save_tensors(&map.map_err(|e| corrupt(&path, e))?, &path)?;
     }
 
@@ -376,13 +379,24 @@ pub fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
             continue; // written by a later checkpoint that never completed
         }
         let map = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| corrupt(&path, e))?;
+        let s = column(&map, "s", &path)?;
+        let stored = column(&map, "s_next", &path)?;
+        // Chunks written before next states were stored sparsely hold all.
+        let s_next = match map.get(NEXT_ROWS) {
+            Some(rows) => {
+                let rows: Vec<u32> = rows.flatten_all().and_then(|t| t.to_vec1()).map_err(|e| corrupt(&path, e))?;
+                ReplayChunk::dense_next(&s, &rows, &stored)
+                    .ok_or_else(|| corrupt(&path, "stored next states do not fit the states"))?
+            }
+            None => stored,
+        };
         let chunk = ReplayChunk {
             start,
-            s: column(&map, "s", &path)?,
+            s,
             u: column(&map, "u", &path)?,
             r: column(&map, "r", &path)?,
             terminated: column(&map, "terminated", &path)?,
-            s_next: column(&map, "s_next", &path)?,
+            s_next,
         };
         if chunk.u.len() as u64 != end - start || chunk.s.len() != chunk.u.len() * STATE_DIM {
             return Err(corrupt(&path, "row count does not match the file name"));

@@ -70,6 +70,58 @@ pub struct ReplayChunk {
     pub s_next: Vec<f32>,
 }
 
+impl ReplayChunk {
+    /// The next states a checkpoint must store: a transition's next state
+    /// is the following transition's state (bit for bit) except where an
+    /// episode ended, and at the chunk's last row. Returns the row numbers
+    /// whose next state is stored and those next states, in row order;
+    /// [`ReplayChunk::dense_next`] rebuilds the rest.
+    pub fn sparse_next(&self) -> (Vec<u32>, Vec<f32>) {
+        let n = self.u.len();
+        let (mut rows, mut explicit) = (Vec::new(), Vec::new());
+        for k in 0..n {
+            let next = &self.s_next[k * STATE_DIM..(k + 1) * STATE_DIM];
+            let implied = k + 1 < n
+                && next
+                    .iter()
+                    .zip(&self.s[(k + 1) * STATE_DIM..(k + 2) * STATE_DIM])
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+            if !implied {
+                rows.push(k as u32);
+                explicit.extend_from_slice(next);
+            }
+        }
+        (rows, explicit)
+    }
+
+    /// The next states of every row, from the states `s` (`n × STATE_DIM`)
+    /// and the stored ones ([`ReplayChunk::sparse_next`]); `None` when they
+    /// do not fit together (rows out of order or range, sizes wrong, the
+    /// last row not stored).
+    pub fn dense_next(s: &[f32], rows: &[u32], explicit: &[f32]) -> Option<Vec<f32>> {
+        let n = s.len() / STATE_DIM;
+        if s.len() != n * STATE_DIM || explicit.len() != rows.len() * STATE_DIM {
+            return None;
+        }
+        if n > 0 && rows.last() != Some(&(n as u32 - 1)) {
+            return None;
+        }
+        let mut out = Vec::with_capacity(s.len());
+        let mut stored = rows.iter().zip(explicit.chunks_exact(STATE_DIM)).peekable();
+        for k in 0..n {
+            match stored.peek() {
+                Some((&row, next)) if row as usize == k => {
+                    out.extend_from_slice(next);
+                    stored.next();
+                }
+                Some((&row, _)) if (row as usize) < k => return None,
+                _ => out.extend_from_slice(&s[(k + 1) * STATE_DIM..(k + 2) * STATE_DIM]),
+            }
+        }
+        stored.next().is_none().then_some(out)
+    }
+}
+
 impl Replay {
     /// An empty memory. Storage grows as transitions arrive, up to `capacity`.
     pub fn new(capacity: usize) -> Self {
@@ -220,6 +272,32 @@ mod tests {
             // Odd k terminated: discount 0; even k: gamma.
             assert_eq!(d, if *u as usize % 2 == 1 { 0.0 } else { 0.99 });
         }
+    }
+
+    #[test]
+    fn next_states_are_stored_only_where_they_are_not_the_next_rows_state() {
+        // Two episodes of 3 and 2 steps: next states chain within each.
+        let state = |x: f32| [x; STATE_DIM];
+        let mut r = Replay::new(10);
+        for (s, next) in [(0.0, 1.0), (1.0, 2.0), (2.0, 9.0), (3.0, -0.0), (-0.0, 5.0)] {
+            r.push(&Transition { s: state(s), u: 0.0, r: 0.0, terminated: 0.0, s_next: state(next) });
+        }
+        let c = r.chunk_since(0);
+        let (rows, explicit) = c.sparse_next();
+        // Row 2 ends the first episode; row 3's next state -0.0 is not the
+        // bits of row 4's state... which is -0.0 too, so it is implied; row
+        // 4 is the last.
+        assert_eq!(rows, vec![2, 4]);
+        assert_eq!(explicit.len(), 2 * STATE_DIM);
+        let dense = ReplayChunk::dense_next(&c.s, &rows, &explicit).unwrap();
+        assert!(dense.iter().zip(&c.s_next).all(|(a, b)| a.to_bits() == b.to_bits()), "bit for bit");
+        // Positive zero is not negative zero: stored, not implied.
+        let mut z = c.clone();
+        z.s[4 * STATE_DIM..].fill(0.0);
+        assert_eq!(z.sparse_next().0, vec![2, 3, 4]);
+        assert_eq!(ReplayChunk::dense_next(&c.s, &[2], &explicit[..STATE_DIM]), None, "the last row must be stored");
+        assert_eq!(ReplayChunk::dense_next(&c.s, &[4, 2], &explicit), None, "rows in order");
+        assert_eq!(ReplayChunk::dense_next(&c.s, &[2, 4], &explicit[1..]), None);
     }
 
     #[test]

@@ -82,3 +82,44 @@ fn divergence_is_an_error_naming_the_step_not_a_panic() {
         other => panic!("expected divergence, got {other:?}"),
     }
 }
+
+/// Rewrites every replay chunk in `dir` as releases before sparse next
+/// states wrote them (every row's next state stored); returns the bytes
+/// (sparse, dense).
+fn densify_replay_chunks(dir: &Path) -> (u64, u64) {
+    use candle_core::{Device, Tensor};
+    let (mut sparse, mut dense) = (0, 0);
+    for e in fs::read_dir(dir).unwrap().flatten() {
+        let path = e.path();
+        if !path.file_name().unwrap().to_string_lossy().starts_with("replay-") {
+            continue;
+        }
+        sparse += fs::metadata(&path).unwrap().len();
+        let mut map = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let rows = map.remove("s_next_rows").expect("written sparse").to_vec1::<u32>().unwrap();
+        let s = v(&map["s"]);
+        let next = worker::replay::ReplayChunk::dense_next(&s, &rows, &v(&map["s_next"])).unwrap();
+        map.insert("s_next".into(), Tensor::from_vec(next.clone(), next.len(), &Device::Cpu).unwrap());
+        candle_core::safetensors::save(&map, &path).unwrap();
+        dense += fs::metadata(&path).unwrap().len();
+    }
+    (sparse, dense)
+}
+
+#[test]
+fn replay_chunks_store_next_states_once_and_the_dense_layout_still_resumes_bit_identically() {
+    let s = spec(0.005, 4);
+    let full_tmp = tmp("sparse");
+    let full = run(&s, Some(full_tmp.path()), false);
+    let dir_tmp = tmp("dense");
+    let dir = dir_tmp.path();
+    copy_dir(full_tmp.path(), dir);
+    let (sparse, dense) = densify_replay_chunks(dir);
+    // 14 floats a transition instead of 25, plus an episode end's next
+    // state every ~150 steps.
+    eprintln!("replay chunks of 2000 transitions: sparse {sparse} B, dense {dense} B");
+    assert!(sparse * 100 < dense * 60, "sparse {sparse} B, dense {dense} B");
+    fs::write(dir.join("LATEST"), format!("ckpt-{:012}", 1000)).unwrap();
+    assert_eq!(run(&s, Some(dir), true), full, "a checkpoint of the dense layout resumes exactly");
+}
