@@ -115,4 +115,27 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
         let n = events.lines().filter(|l| l.starts_with(&format!("job {id} ")) && l.ends_with(" succeeded")).count();
         assert_eq!(n, 1, "job {id} completed {n} times:\n{events}");
     }
+
+    // Every run retired its checkpoints with its result, kills or not: what
+    // is left is its final nets, and at worst orphans (staged by a killed
+    // attempt), which gc removes.
+    let du = |data: &Path| {
+        let o = Command::new(COORDINATOR).args(["du", "--data", data.to_str().unwrap()]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let values = |text: &str, kind: &str| -> u64 {
+        let line = text.lines().find(|l| l.starts_with(kind)).unwrap_or_else(|| panic!("no {kind}:\n{text}"));
+        line[kind.len()..].split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let before = du(&data);
+    for kind in ["checkpoints", "replay", "finished runs' checkpoints"] {
+        assert_eq!(values(&before, kind), 0, "{kind}:\n{before}");
+    }
+    assert_eq!(values(&before, "final nets"), 4, "{before}");
+    let gc = Command::new(COORDINATOR).args(["gc", "--data", data.to_str().unwrap()]).output().unwrap();
+    assert!(gc.status.success(), "{}", String::from_utf8_lossy(&gc.stderr));
+    let after = du(&data);
+    assert_eq!((values(&after, "orphans"), values(&after, "final nets")), (0, 4), "{after}");
+    assert_eq!(export(&data).len(), 4, "gc kept every result");
 }
