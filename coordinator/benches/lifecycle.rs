@@ -10,7 +10,9 @@
 //! answering queries must not cost more with the checkpoints' bytes.
 //!
 //! Run: `cargo bench -p coordinator --bench lifecycle` (about 10 GB are
-//! written and deleted on the way; `LIFECYCLE_RUNS=N` for fewer runs).
+//! written and deleted on the way, and while sled keeps the blob files of
+//! deleted values, about 25 GB of disk are taken until the bench removes
+//! its directories; `LIFECYCLE_RUNS=N` for fewer runs).
 
 use std::path::Path;
 use std::process::Command;

@@ -7,7 +7,13 @@
 //! The server is the real `coordinator serve` binary in its own process, as
 //! deployed; `--in-process` runs it on the load generator's runtime instead.
 //!
-//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process]`.
+//! With `--uploads`, checkpoint traffic goes on meanwhile (see
+//! `load_uploads.rs`): 20 more workers upload 150 MB full-replay
+//! checkpoints and 50 upload 10 MB incremental ones.
+//!
+//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process] [--uploads]`.
+
+mod load_uploads;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -63,7 +69,7 @@ async fn main() -> anyhow::Result<()> {
 
     let dir = std::env::temp_dir().join(format!("coordinator-load-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let sweep = sweep_toml(workers * seconds as usize);
+    let sweep = sweep_toml(workers * seconds as usize + 100);
     let in_process = std::env::args().any(|a| a == "--in-process");
     let (url, server, jobs) = if in_process {
         let state = Arc::new(Scheduler::open(Store::open(&dir)?, 15_000, now_ms())?);
@@ -105,6 +111,11 @@ async fn main() -> anyhow::Result<()> {
     let samples = Arc::new(Mutex::new(Samples::default()));
     let deadline = Instant::now() + Duration::from_secs(seconds);
     let metrics = serde_json::to_string(&sim_core::RunMetrics::default())?;
+    let uploaded = Arc::new(Mutex::new(load_uploads::Uploaded::default()));
+    let mut uploaders = Vec::new();
+    if std::env::args().any(|a| a == "--uploads") {
+        uploaders = load_uploads::spawn(&url, deadline, uploaded.clone());
+    }
     let mut tasks = Vec::new();
     for k in 0..workers {
         let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
@@ -179,6 +190,9 @@ async fn main() -> anyhow::Result<()> {
     for t in tasks {
         t.await?;
     }
+    for t in uploaders {
+        t.await?;
+    }
     let elapsed = start.elapsed().as_secs_f64();
     match server {
         Server::InProcess(stop, task) => {
@@ -208,6 +222,18 @@ async fn main() -> anyhow::Result<()> {
         );
     }
     println!("  durable transitions (lease + complete, each flushed): {:.0}/s", durable as f64 / elapsed);
+    let mut u = uploaded.lock().await;
+    if u.bytes > 0 {
+        println!(
+            "  uploads: {} full (150 MB) p50 {:.0} ms, {} incremental (10 MB) p50 {:.0} ms, {:.0} MB/s, {} errors",
+            u.full.len(),
+            pct(&mut u.full, 0.5),
+            u.incremental.len(),
+            pct(&mut u.incremental, 0.5),
+            u.bytes as f64 / 1e6 / elapsed,
+            u.errors
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

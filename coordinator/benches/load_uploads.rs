@@ -1,0 +1,101 @@
+//! Checkpoint traffic for the load benchmark (`--uploads`): 20 workers
+//! upload 150 MB full-replay checkpoints back to back, and 50 upload 10 MB
+//! incremental ones, each for a job it leased, while the other workers
+//! heartbeat and lease.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use proto::auth::BearerToken;
+use proto::v1 as pb;
+use proto::v1::coordinator_client::CoordinatorClient;
+use worker::checkpoint::{replay_file_name, FileKind};
+
+/// What the uploaders did.
+#[derive(Default)]
+pub struct Uploaded {
+    /// Wall times of the full uploads, µs.
+    pub full: Vec<u64>,
+    /// Wall times of the incremental uploads, µs.
+    pub incremental: Vec<u64>,
+    /// Bytes uploaded.
+    pub bytes: u64,
+    /// Uploads refused or failed.
+    pub errors: u64,
+}
+
+/// Starts the uploaders; they stop at `deadline`.
+pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>>) -> Vec<tokio::task::JoinHandle<()>> {
+    let mut tasks = Vec::new();
+    for k in 0..70 {
+        let (url, out) = (url.to_owned(), out.clone());
+        let (full, bytes) = if k < 20 { (true, 150_000_000) } else { (false, 10_000_000) };
+        tasks.push(tokio::spawn(async move {
+            if let Err(e) = upload_until(&url, k, bytes, deadline, full, &out).await {
+                eprintln!("uploader {k}: {e}");
+                out.lock().await.errors += 1;
+            }
+        }));
+    }
+    tasks
+}
+
+async fn upload_until(
+    url: &str,
+    k: usize,
+    bytes: usize,
+    deadline: Instant,
+    full: bool,
+    out: &tokio::sync::Mutex<Uploaded>,
+) -> anyhow::Result<()> {
+    let channel = tonic::transport::Endpoint::from_shared(url.to_owned())?.connect_lazy();
+    let req = pb::RegisterRequest { protocol_version: proto::PROTOCOL_VERSION, hostname: format!("up{k}"), slots: 1 };
+    let reg = CoordinatorClient::new(channel.clone()).register(req).await?.into_inner();
+    let mut c = CoordinatorClient::with_interceptor(channel, BearerToken::default().with_session(&reg.session_key)?)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
+    let leased = c.lease(pb::LeaseRequest { worker_id: reg.worker_id.clone() }).await?.into_inner();
+    let Some(pb::lease_response::Reply::Job(leased)) = leased.reply else { anyhow::bail!("no job to upload for") };
+    let job = leased.job.ok_or_else(|| anyhow::anyhow!("no job ref"))?;
+    // The job's lease must outlive the run: heartbeat it meanwhile.
+    let beat = {
+        let (mut c, worker, job) = (c.clone(), reg.worker_id.clone(), job.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            loop {
+                tick.tick().await;
+                let leases = vec![pb::LeaseProgress { job: Some(job.clone()), ..Default::default() }];
+                let _ = c.heartbeat(pb::HeartbeatRequest { worker_id: worker.clone(), leases }).await;
+            }
+        })
+    };
+    let payload: Vec<u8> = (0..bytes).map(|i| (i * 31 + k) as u8).collect();
+    let mut step = 0u64;
+    while Instant::now() < deadline {
+        step += 1;
+        // A full checkpoint re-sends the replay from push 0; an incremental
+        // one only the rows since the last.
+        let start = if full { 0 } else { step - 1 };
+        let files = vec![
+            (replay_file_name(start * 1000, step * 1000), payload.clone()),
+            (FileKind::Nets { step: step * 1000 }.name(), vec![1; 160_000]),
+            (FileKind::State { step: step * 1000 }.name(), vec![2; 100_000]),
+        ];
+        let chunks = proto::checkpoint_chunks(job.clone(), step * 1000, &files);
+        let t = Instant::now();
+        let r = c.upload_checkpoint(tokio_stream::iter(chunks)).await;
+        let took = t.elapsed().as_micros() as u64;
+        let mut o = out.lock().await;
+        match r {
+            Ok(_) if full => o.full.push(took),
+            Ok(_) => o.incremental.push(took),
+            Err(e) => {
+                eprintln!("upload {k}: {e}");
+                o.errors += 1;
+                continue;
+            }
+        }
+        o.bytes += bytes as u64;
+    }
+    beat.abort();
+    Ok(())
+}
