@@ -17,6 +17,7 @@ pub fn du(u: &Usage) -> String {
     }
     out += &format!("{:<28} {:>10} {:>12}\n", "total stored", "", mb(total));
     out += &format!("{:<28} {:>10} {:>12}\n", "files on disk", "", mb(u.on_disk));
+    out += &format!("{:<28} {:>10} {:>12}\n", "  of which checkpoint db", "", mb(u.checkpoints_on_disk));
     if u.finished.values + u.orphans.values > 0 {
         out += "`coordinator gc --data DIR` removes the finished runs' checkpoints and the orphans.\n";
     }
@@ -55,7 +56,7 @@ mod tests {
         assert_eq!(row("orphans"), ["1", "0.5", "MB"]);
         assert_eq!(row("total stored"), ["3.5", "MB"]);
         assert_eq!(row("files on disk"), ["9.0", "MB"]);
-        assert_eq!(text.lines().count(), 1 + 8 + 2 + 1, "header, kinds, totals, hint");
+        assert_eq!(text.lines().count(), 1 + 8 + 3 + 1, "header, kinds, totals, hint");
         assert!(text.contains("gc"), "orphans point at gc: {text}");
         assert!(!du(&Usage::default()).contains("gc"));
     }

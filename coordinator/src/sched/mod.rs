@@ -12,5 +12,6 @@ pub mod scheduler;
 pub mod session;
 pub mod snapshot;
 pub mod store;
+mod store_bulk;
 mod store_open;
 pub mod sweep_file;

@@ -28,6 +28,7 @@ use sled::transaction::{TransactionError, Transactional};
 
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
+use crate::sched::store_bulk::Bulk;
 use crate::sched::store_open::{self, Seal};
 use crate::sched::sweep_file::Sweep;
 
@@ -180,6 +181,12 @@ pub struct Store {
     /// The scratch copy a read-only open queries, removed with the last
     /// handle.
     _scratch: Option<Arc<tempfile::TempDir>>,
+    /// The checkpoint bytes ([`super::store_bulk`]); `None` in a read-only
+    /// open, which never reads them.
+    bulk: Option<Arc<Bulk>>,
+    /// Keys whose bytes go from `bulk` once their pointers' removal is
+    /// durable (at the next flush).
+    pending: Arc<Mutex<Vec<Vec<u8>>>>,
     db: sled::Db,
     meta: sled::Tree,
     sweeps: sled::Tree,
@@ -279,6 +286,7 @@ impl Store {
         }
         let mut store = Self::open_db(dir, dir, !exists)?;
         store.seal = Some(Arc::new(Seal::open(dir)?));
+        store.bulk = Some(Arc::new(Bulk::open(dir)?));
         Ok(store)
     }
 
@@ -318,6 +326,8 @@ impl Store {
             sync: Arc::new(sync),
             seal: None,
             _scratch: None,
+            bulk: None,
+            pending: Arc::default(),
             sweeps: db.open_tree("sweeps")?,
             jobs: db.open_tree("jobs")?,
             workers: db.open_tree("workers")?,
@@ -430,6 +440,7 @@ impl Store {
             plan.apply(c, rp)?;
             Ok(())
         })?;
+        self.forget(plan.removed());
         self.wrote();
         Ok(())
     }
@@ -499,12 +510,38 @@ impl Store {
             seal.write(*seq).map_err(|e| StoreError::Access { path: "seal".into(), reason: e.to_string() })?;
         }
         self.sync.durable.fetch_max(covered, Ordering::SeqCst);
+        // Pointers removed before this flush are gone for good: so can
+        // their bytes be. (Lost on a crash, they are orphans for `gc`.)
+        let gone = std::mem::take(&mut *self.pending.lock().unwrap_or_else(|p| p.into_inner()));
+        if let Some(bulk) = &self.bulk {
+            for key in gone {
+                bulk.remove(&key)?;
+            }
+        }
         Ok(())
     }
 }
 
 #[path = "store_checkpoints.rs"]
 mod checkpoints;
+impl Store {
+    /// Queues the bytes of checkpoint files whose pointers were just
+    /// removed, for removal after the next flush.
+    pub(crate) fn forget(&self, keys: impl IntoIterator<Item = Vec<u8>>) {
+        if self.bulk.is_some() {
+            self.pending.lock().unwrap_or_else(|p| p.into_inner()).extend(keys);
+        }
+    }
+
+    /// The checkpoint database, or why there is none.
+    pub(super) fn bulk(&self) -> Result<&Bulk, StoreError> {
+        self.bulk.as_deref().ok_or_else(|| StoreError::Corrupt {
+            tree: "checkpoints",
+            reason: "checkpoint bytes are not opened by a read-only open".into(),
+        })
+    }
+}
+
 #[path = "store_usage.rs"]
 mod usage;
 pub use checkpoints::{CheckpointHead, StoredCheckpoint};

@@ -12,6 +12,7 @@ use worker::checkpoint::{self, FileKind};
 use super::{dec, enc, Store, StoreError};
 use crate::sched::ids::{Attempt, JobId};
 use crate::sched::jobs::Job;
+use crate::sched::store_bulk::Pointer;
 
 /// A job's newest stored checkpoint.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,10 +61,19 @@ impl Store {
         files: &[(String, Vec<u8>)],
     ) -> Result<(), StoreError> {
         let scope = scope(job, Some(attempt));
+        let keys: Vec<Vec<u8>> = files.iter().map(|(name, _)| format!("{scope}{name}").into_bytes()).collect();
+        // Never let a queued removal take bytes that are written anew.
+        self.pending.lock().unwrap_or_else(|p| p.into_inner()).retain(|k| !keys.contains(k));
+        // The bytes are durable in the checkpoint database before the
+        // pointers to them are written here.
+        let bulk = self.bulk()?;
+        let pointers =
+            files.iter().zip(&keys).map(|((_, bytes), key)| bulk.put(key, bytes)).collect::<Result<Vec<_>, _>>()?;
+        bulk.flush()?;
         (&self.checkpoints, &self.replay).transaction(|(c, r)| {
-            for (name, bytes) in files {
+            for (((name, _), key), pointer) in files.iter().zip(&keys).zip(&pointers) {
                 let tree = if is_replay(name) { r } else { c };
-                tree.insert(format!("{scope}{name}").as_bytes(), bytes.as_slice())?;
+                tree.insert(key.as_slice(), pointer.as_slice())?;
             }
             Ok(())
         })?;
@@ -89,12 +99,17 @@ impl Store {
     pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
         let scope = scope(job, attempt);
         let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
+        let mut gone = Vec::new();
         for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
-            self.replay.remove(key?)?;
+            let key = key?;
+            self.replay.remove(&key)?;
+            gone.push(key.to_vec());
         }
         if attempt.is_some() {
             for key in self.checkpoints.scan_prefix(scope.as_bytes()).keys() {
-                self.checkpoints.remove(key?)?;
+                let key = key?;
+                self.checkpoints.remove(&key)?;
+                gone.push(key.to_vec());
             }
         } else {
             for base in ["step", checkpoint::NETS_FILE, checkpoint::STATE_FILE] {
@@ -102,6 +117,7 @@ impl Store {
             }
         }
         self.wrote();
+        self.forget(gone);
         Ok(())
     }
 
@@ -109,10 +125,14 @@ impl Store {
     /// step of the same attempt (its replay chunks belong to later steps).
     pub(crate) fn discard_step(&self, job: &JobId, attempt: Attempt, step: u64) -> Result<(), StoreError> {
         let scope = scope(job, Some(attempt));
-        for kind in [FileKind::Nets { step }, FileKind::State { step }] {
-            self.checkpoints.remove(format!("{scope}{}", kind.name()).as_bytes())?;
+        let keys: Vec<Vec<u8>> = [FileKind::Nets { step }, FileKind::State { step }]
+            .map(|k| format!("{scope}{}", k.name()).into_bytes())
+            .into();
+        for key in &keys {
+            self.checkpoints.remove(key)?;
         }
         self.wrote();
+        self.forget(keys);
         Ok(())
     }
 
@@ -130,12 +150,16 @@ impl Store {
     /// Deletes every checkpoint file and the head of a job that is gone.
     pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
         let prefix = scope(job, None);
+        let mut gone = Vec::new();
         for tree in [&self.replay, &self.checkpoints] {
             for key in tree.scan_prefix(prefix.as_bytes()).keys() {
-                tree.remove(key?)?;
+                let key = key?;
+                tree.remove(&key)?;
+                gone.push(key.to_vec());
             }
         }
         self.wrote();
+        self.forget(gone);
         Ok(())
     }
 
@@ -147,11 +171,21 @@ impl Store {
         let mut files = Vec::new();
         for kv in self.replay.scan_prefix(replay_prefix.as_bytes()) {
             let (k, v) = kv?;
-            files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), v.to_vec()));
+            let bytes = self.file_bytes(&k, &v)?;
+            files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), bytes));
         }
         let step = head.step;
         files.extend(self.checkpoint_files_named(job, head, &[FileKind::Nets { step }, FileKind::State { step }])?);
         Ok(StoredCheckpoint { step, files })
+    }
+
+    /// A checkpoint file's bytes from its value here: a pointer into the
+    /// checkpoint database, or (stores of earlier releases) the bytes.
+    fn file_bytes(&self, key: &[u8], value: &[u8]) -> Result<Vec<u8>, StoreError> {
+        match Pointer::decode(value) {
+            Some(pointer) => self.bulk()?.get(key, pointer),
+            None => Ok(value.to_vec()),
+        }
     }
 
     /// The nets or state files `kinds` of the checkpoint `head` of `job`.
@@ -174,7 +208,7 @@ impl Store {
                 tree: "checkpoints",
                 reason: format!("checkpoint {} of {job} has no {name}", head.step),
             })?;
-            files.push((name, v.to_vec()));
+            files.push((name, self.file_bytes(key.as_bytes(), &v)?));
         }
         Ok(files)
     }
@@ -198,6 +232,11 @@ pub(crate) struct Retirement {
 }
 
 impl Retirement {
+    /// The keys it removes, whose bytes go once that is durable.
+    pub(crate) fn removed(&self) -> Vec<Vec<u8>> {
+        self.checkpoints.iter().chain(&self.replay).map(|k| k.to_vec()).collect()
+    }
+
     /// Applies it inside a transaction over `checkpoints` and `replay`.
     pub(crate) fn apply(
         &self,
@@ -231,7 +270,17 @@ impl Store {
         let keep = match self.checkpoint_head(job)? {
             Some(head) => {
                 let nets = self.checkpoint_files_named(job, head, &[FileKind::Nets { step: head.step }])?;
-                nets.into_iter().next().map(|(name, bytes)| (format!("{}{name}", final_prefix(job)), IVec::from(bytes)))
+                match nets.into_iter().next() {
+                    // Written (and flushed) before the pointer is committed.
+                    Some((name, bytes)) => {
+                        let key = format!("{}{name}", final_prefix(job));
+                        let bulk = self.bulk()?;
+                        let pointer = bulk.put(key.as_bytes(), &bytes)?;
+                        bulk.flush()?;
+                        Some((key, IVec::from(pointer)))
+                    }
+                    None => None,
+                }
             }
             None => None,
         };
@@ -260,6 +309,7 @@ impl Store {
             Ok(())
         })?;
         self.wrote();
+        self.forget(plan.removed());
         Ok(())
     }
 
@@ -270,7 +320,7 @@ impl Store {
         let (k, v) = kv?;
         let name = String::from_utf8_lossy(&k[prefix.len()..]).into_owned();
         match FileKind::of(&name) {
-            Some(FileKind::Nets { step }) => Ok(Some((step, v.to_vec()))),
+            Some(FileKind::Nets { step }) => Ok(Some((step, self.file_bytes(&k, &v)?))),
             _ => Err(StoreError::Corrupt { tree: "checkpoints", reason: format!("final nets of {job} named {name}") }),
         }
     }

@@ -169,3 +169,65 @@ fn du_sorts_bytes_by_kind_and_gc_retires_finished_runs_and_removes_orphans() {
     assert_eq!(s.checkpoint(&open.id).unwrap().unwrap().files, files(60, 400));
     assert_eq!(s.collect_garbage().unwrap(), Collected::default(), "a second collection finds nothing");
 }
+
+/// Opens the store in `d`, waiting for a dropped handle's threads to let go
+/// of sled's lock.
+fn reopen(d: &std::path::Path) -> Store {
+    let start = std::time::Instant::now();
+    loop {
+        match Store::open(d) {
+            Err(StoreError::Locked { .. }) if start.elapsed() < std::time::Duration::from_secs(10) => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => return other.unwrap(),
+        }
+    }
+}
+
+#[test]
+fn checkpoint_bytes_live_in_their_own_database_and_leave_it_after_their_pointers() {
+    use worker::checkpoint::replay_file_name;
+    let d = tempfile::tempdir().unwrap();
+    let big = vec![7u8; 300_000];
+    let files = vec![
+        (replay_file_name(0, 10), big.clone()),
+        (FileKind::Nets { step: 10 }.name(), vec![2; 10]),
+        (FileKind::State { step: 10 }.name(), vec![3; 5]),
+    ];
+    let mut j = job();
+    j.state = JobState::Queued;
+    {
+        let s = Store::open(d.path()).unwrap();
+        s.stage_checkpoint(&j.id, Attempt(1), &files).unwrap();
+        s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(1)), step: 10 }).unwrap();
+        s.flush().unwrap();
+        assert_eq!(s.checkpoint(&j.id).unwrap().unwrap().files, files);
+        // The metadata store holds pointers only.
+        for kv in s.replay.iter().chain(s.checkpoints.iter()) {
+            let (_, v) = kv.unwrap();
+            assert!(v.len() < 64, "a pointer, not {} bytes", v.len());
+        }
+        assert_eq!(s.bulk().unwrap().files().unwrap().len(), 3);
+        // Attempt 2's head replaces attempt 1's, and a crash comes after
+        // the old pointers' removal, before their bytes'.
+        s.stage_checkpoint(&j.id, Attempt(2), &files).unwrap();
+        s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(2)), step: 10 }).unwrap();
+        s.discard_checkpoint(&j.id, Some(Attempt(1))).unwrap();
+        std::mem::forget(s.pending.lock().unwrap().drain(..).collect::<Vec<_>>());
+        s.flush().unwrap();
+        assert_eq!(s.bulk().unwrap().files().unwrap().len(), 6, "attempt 1's bytes outlive the crash");
+    }
+    let s = reopen(d.path());
+    let u = s.usage(d.path()).unwrap();
+    assert_eq!(u.orphans.values, 3, "{u:?}");
+    assert!(u.orphans.bytes >= 300_000 && u.checkpoints_on_disk > 0, "{u:?}");
+    assert_eq!(s.collect_garbage().unwrap().orphans.values, 3);
+    assert_eq!(s.bulk().unwrap().files().unwrap().len(), 3, "attempt 2's stay");
+    assert_eq!(s.checkpoint(&j.id).unwrap().unwrap().files, files);
+
+    // Without a crash, bytes go at the flush after their pointers go.
+    s.discard_all_checkpoints(&j.id).unwrap();
+    assert_eq!(s.bulk().unwrap().files().unwrap().len(), 3, "kept until the removal is durable");
+    s.flush().unwrap();
+    assert!(s.bulk().unwrap().files().unwrap().is_empty());
+}

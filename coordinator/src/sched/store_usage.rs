@@ -11,6 +11,7 @@ use super::checkpoints::CheckpointHead;
 use super::{Store, StoreError};
 use crate::sched::ids::JobId;
 use crate::sched::jobs::{Job, JobState};
+use crate::sched::store_bulk::{self, Pointer};
 
 /// Bytes and values of one kind of data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -23,8 +24,17 @@ pub struct Amount {
 
 impl Amount {
     fn add(&mut self, key: &[u8], value: &[u8]) {
+        self.add_len(key, value.len() as u64);
+    }
+
+    fn add_len(&mut self, key: &[u8], len: u64) {
         self.values += 1;
-        self.bytes += (key.len() + value.len()) as u64;
+        self.bytes += key.len() as u64 + len;
+    }
+
+    /// A checkpoint file's value: its pointer counts the bytes it points at.
+    fn add_file(&mut self, key: &[u8], value: &[u8]) {
+        self.add_len(key, Pointer::decode(value).map_or(value.len() as u64, |p| p.len));
     }
 }
 
@@ -47,8 +57,10 @@ pub struct Usage {
     pub finished: Amount,
     /// Files nothing points at, which `gc` removes.
     pub orphans: Amount,
-    /// The bytes of the store's files on disk (sled's log and blobs).
+    /// The bytes of the store's files on disk (sled's logs and blobs).
     pub on_disk: u64,
+    /// Of which the checkpoint database's.
+    pub checkpoints_on_disk: u64,
 }
 
 impl Usage {
@@ -121,10 +133,29 @@ impl Store {
         Ok(out)
     }
 
-    /// What the store holds, by kind. Reads every value once.
+    /// Bytes in the checkpoint database that no pointer here names: written
+    /// by an upload that never committed, or left by a crash before their
+    /// removal. None in a read-only open.
+    fn bulk_orphans(&self) -> Result<Vec<(Vec<u8>, u64)>, StoreError> {
+        let Ok(bulk) = self.bulk() else { return Ok(vec![]) };
+        let mut out = Vec::new();
+        for (key, len) in bulk.files()? {
+            if self.checkpoints.get(&key)?.is_none() && self.replay.get(&key)?.is_none() {
+                out.push((key, len));
+            }
+        }
+        Ok(out)
+    }
+
+    /// What the store holds, by kind: values here are read once, the
+    /// checkpoint database's pieces are only counted.
     pub fn usage(&self, dir: &std::path::Path) -> Result<Usage, StoreError> {
         let jobs = self.jobs_with_heads()?;
-        let mut u = Usage { on_disk: disk_bytes(dir), ..Default::default() };
+        let mut u = Usage {
+            on_disk: disk_bytes(dir),
+            checkpoints_on_disk: disk_bytes(&dir.join(store_bulk::DIR)),
+            ..Default::default()
+        };
         for tree in [&self.sweeps, &self.jobs, &self.workers, &self.events, &self.meta, &self.results] {
             for kv in tree.iter() {
                 let (k, v) = kv?;
@@ -147,8 +178,11 @@ impl Store {
                     Owner::Finished => &mut u.finished,
                     Owner::Orphan => &mut u.orphans,
                 };
-                amount.add(&k, &v);
+                amount.add_file(&k, &v);
             }
+        }
+        for (key, len) in self.bulk_orphans()? {
+            u.orphans.add_len(&key, len);
         }
         Ok(u)
     }
@@ -159,13 +193,20 @@ impl Store {
         let jobs = self.jobs_with_heads()?;
         let mut done = Collected::default();
         let mut retire = Vec::new();
+        // Pieces with no pointer first: the pointers removed below queue
+        // their own pieces for the flush.
+        for (key, len) in self.bulk_orphans()? {
+            done.orphans.add_len(&key, len);
+            self.bulk()?.remove(&key)?;
+        }
         for tree in [&self.checkpoints, &self.replay] {
             for kv in tree.iter() {
                 let (k, v) = kv?;
                 match owner(&k, &jobs) {
                     Owner::Orphan => {
-                        done.orphans.add(&k, &v);
+                        done.orphans.add_file(&k, &v);
                         tree.remove(&k)?;
+                        self.forget([k.to_vec()]);
                     }
                     Owner::Finished => {
                         let id = String::from_utf8_lossy(&k).split_once('/').map(|(j, _)| j.to_owned());

@@ -134,7 +134,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Du { data } => {
             let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
-            let usage = read_store(&data)?.usage(&dir).context("reading the store")?;
+            // The checkpoint database is counted too: a writable open.
+            let usage = open_store(&dir)?.usage(&dir).context("reading the store")?;
             print!("{}", usage::du(&usage));
             Ok(ExitCode::SUCCESS)
         }
