@@ -262,10 +262,13 @@ fn final_prefix(job: &JobId) -> String {
 }
 
 impl Store {
-    /// What retiring `job` would remove and keep: everything under the job
-    /// in `checkpoints` and `replay` goes, but for the nets of its head,
-    /// which are kept as its final networks (and final networks already
-    /// kept stay).
+    /// What retiring `job` removes and keeps: everything under the job in
+    /// `checkpoints` and `replay` goes, but for the nets of its head, which
+    /// are kept as its final networks (and final networks already kept
+    /// stay). Not only a plan: the kept nets' bytes are written and flushed
+    /// into the checkpoint database here, before the transaction that
+    /// commits their pointer; if that transaction never runs, they are an
+    /// orphan for `gc`.
     pub(crate) fn retirement(&self, job: &JobId) -> Result<Retirement, StoreError> {
         let keep = match self.checkpoint_head(job)? {
             Some(head) => {
