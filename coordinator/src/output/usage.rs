@@ -26,18 +26,39 @@ pub fn du(u: &Usage) -> String {
 
 /// What `gc` did, in one line.
 pub fn collected(c: &Collected) -> String {
-    format!(
+    let mut out = format!(
         "retired the checkpoints of {} finished runs; removed {} orphan files ({})",
         c.runs,
         c.orphans.values,
         mb(c.orphans.bytes)
-    )
+    );
+    if let Some(k) = c.compacted {
+        out += &format!(
+            "; compacted the checkpoint database from {} to {} on disk ({} live)",
+            mb(k.before),
+            mb(k.after),
+            mb(k.copied)
+        );
+    }
+    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sched::store::Amount;
+    use crate::sched::store::{Amount, Compacted};
+
+    #[test]
+    fn gc_says_what_it_removed_and_compacted() {
+        let mut c = Collected { runs: 3, orphans: Amount { values: 2, bytes: 1_500_000 }, compacted: None };
+        assert_eq!(collected(&c), "retired the checkpoints of 3 finished runs; removed 2 orphan files (1.5 MB)");
+        c.compacted = Some(Compacted { before: 637_500_000, after: 17_000_000, copied: 16_000_000 });
+        assert!(
+            collected(&c).ends_with("; compacted the checkpoint database from 637.5 MB to 17.0 MB on disk (16.0 MB live)"),
+            "{}",
+            collected(&c)
+        );
+    }
 
     #[test]
     fn du_lists_every_kind_and_totals_them() {

@@ -13,5 +13,6 @@ pub mod session;
 pub mod snapshot;
 pub mod store;
 mod store_bulk;
+mod store_bulk_layout;
 mod store_open;
 pub mod sweep_file;

@@ -34,7 +34,7 @@ use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::runs::{self, Detail, SweepData};
 use super::session::{self, SessionKey};
 use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
-use super::store::{CheckpointHead, JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
+use super::store::{CheckpointHead, Compaction, JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
 use super::sweep_file::SweepFile;
 
 /// The most sweeps stored at once, so that the sweep list of a status
@@ -68,6 +68,8 @@ pub struct Scheduler {
     writes: Mutex<()>,
     /// Lease time to live, ms.
     pub lease_ttl: Millis,
+    /// When the checkpoint database is compacted.
+    compaction: Compaction,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -105,7 +107,37 @@ impl Scheduler {
         let done: u64 = table.jobs().map(|j| j.progress.0.min(j.progress.1)).sum();
         let inner = Inner { table, specs, sweeps, heads, workers, dirty: HashSet::new(), opened: (now, done) };
         store.event(&format!("coordinator started at {now}"))?;
-        Ok(Self { store, inner: Mutex::new(inner), writes: Mutex::new(()), lease_ttl })
+        let compaction = Compaction::default();
+        let state = Self { store, inner: Mutex::new(inner), writes: Mutex::new(()), lease_ttl, compaction };
+        state.shrink();
+        Ok(state)
+    }
+
+    /// The same, compacting the checkpoint database by `policy` instead of
+    /// the default.
+    pub fn with_compaction(mut self, policy: Compaction) -> Self {
+        self.compaction = policy;
+        self.shrink();
+        self
+    }
+
+    /// Compacts the checkpoint database once retired runs have left most
+    /// of its file dead ([`Compaction`]). Called
+    /// with no lock held, after the retirement is durable; a failure costs
+    /// disk only, so it is logged and never the caller's.
+    fn shrink(&self) {
+        let t = std::time::Instant::now();
+        match self.store.compact_checkpoints_if(self.compaction) {
+            Ok(Some(c)) => tracing::info!(
+                before_mb = c.before / 1_000_000,
+                after_mb = c.after / 1_000_000,
+                live_mb = c.copied / 1_000_000,
+                ms = t.elapsed().as_millis() as u64,
+                "compacted the checkpoint database"
+            ),
+            Ok(None) => {}
+            Err(e) => tracing::warn!(error = %e, "compacting the checkpoint database failed; it stays as it was"),
+        }
     }
 
     fn lock(&self) -> MutexGuard<'_, Inner> {
@@ -331,6 +363,7 @@ impl Scheduler {
                 s.event(&event)
             })?;
             self.store.flush()?;
+            self.shrink();
         }
         Ok(done)
     }
@@ -357,6 +390,9 @@ impl Scheduler {
             s.event(&event)
         })?;
         self.store.flush()?;
+        if over {
+            self.shrink();
+        }
         Ok(())
     }
 

@@ -350,3 +350,51 @@ fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoin
     };
     assert_eq!((retry.id.clone(), has_checkpoint), (failed.id.clone(), true));
 }
+
+#[test]
+fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_nets() {
+    use worker::checkpoint::{replay_file_name, FileKind};
+    let d = dir();
+    // sled's file holds about 2.5 times the bytes written to it here.
+    let policy = Compaction { min_dead: 16 << 20, dead_per_live: 4, max_live: 64 << 20 };
+    let c = open(d.path(), 0).with_compaction(policy);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
+    let jobs: Vec<Job> = (0..3)
+        .map(|_| match c.lease(&w, 1).unwrap() {
+            LeaseReply::Job { job, .. } => job,
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    let replay: Vec<u8> = (0..(3 << 20)).map(|i: u32| (i.wrapping_mul(2654435761) >> 11) as u8).collect();
+    for (n, job) in jobs.iter().enumerate() {
+        let files = vec![
+            (replay_file_name(0, 100), replay.clone()),
+            (FileKind::Nets { step: 100 }.name(), vec![n as u8; 1000]),
+            (FileKind::State { step: 100 }.name(), vec![7; 10]),
+        ];
+        c.put_checkpoint(&by(&w, job), 100, &files).unwrap();
+    }
+    let root = d.path().join("checkpoints");
+    let current = || std::fs::read_to_string(root.join("CURRENT")).unwrap();
+    assert_eq!(current(), "gen-000001\n");
+    let grown = crate::sched::store_bulk_layout::disk_bytes(&root);
+    assert!(grown > 9 << 20, "{grown}");
+    // One run retires: too few bytes are dead to copy the other two runs'
+    // for.
+    c.complete(&by(&w, &jobs[0]), &result(0.25)).unwrap();
+    assert_eq!(current(), "gen-000001\n");
+    // Then the others: only the nets are live, and the file shrinks to them.
+    c.complete(&by(&w, &jobs[1]), &result(0.5)).unwrap();
+    c.fail(&by(&w, &jobs[2]), "nan", true).unwrap();
+    assert_eq!(current(), "gen-000002\n");
+    let names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert_eq!(names.len(), 2, "CURRENT and the one generation: {names:?}");
+    let shrunk = crate::sched::store_bulk_layout::disk_bytes(&root);
+    assert!(shrunk < grown / 3, "{shrunk} of {grown}");
+    drop(c);
+    let c = open(d.path(), 2);
+    for (n, job) in jobs.iter().enumerate() {
+        assert_eq!(c.store().final_nets(&job.id).unwrap(), Some((100, vec![n as u8; 1000])), "{}", job.id);
+    }
+}

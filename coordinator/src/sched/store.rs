@@ -545,7 +545,8 @@ impl Store {
 #[path = "store_usage.rs"]
 mod usage;
 pub use checkpoints::{CheckpointHead, StoredCheckpoint};
-pub use usage::{Amount, Collected, Usage};
+pub use super::store_bulk::Compacted;
+pub use usage::{Amount, Collected, Compaction, Usage};
 
 #[cfg(test)]
 #[path = "store_tests.rs"]

@@ -16,10 +16,16 @@
 //! are flushed here before the pointer is committed there; a pointer is
 //! removed and flushed there before its bytes are removed here. A crash
 //! leaves at worst pieces without a pointer, which `gc` removes.
+//!
+//! sled never shrinks its file: a compaction copies the live pieces into a
+//! new generation of the database ([`super::store_bulk_layout`]). Pointers
+//! name keys, never offsets, so none changes.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, RwLock, RwLockReadGuard, TryLockError};
 
 use super::store::StoreError;
+use super::store_bulk_layout::{self as layout, Generation};
 
 /// Where the pieces live, inside the store's directory.
 pub(super) const DIR: &str = "checkpoints";
@@ -64,25 +70,63 @@ fn piece_key(key: &[u8], i: u32) -> Vec<u8> {
     k
 }
 
-/// The checkpoint database.
-pub(super) struct Bulk {
+/// One generation's sled database ([`layout`]).
+struct Live {
+    generation: Generation,
     db: sled::Db,
     pieces: sled::Tree,
+}
+
+impl Live {
+    fn open(root: &Path, generation: Generation) -> Result<Self, StoreError> {
+        let db = sled::Config::new().path(generation.path(root)).segment_size(SEGMENT).open()?;
+        Ok(Self { generation, pieces: db.open_tree("pieces")?, db })
+    }
+}
+
+/// What a compaction did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Compacted {
+    /// The database's bytes on disk before.
+    pub before: u64,
+    /// And after.
+    pub after: u64,
+    /// The live bytes copied.
+    pub copied: u64,
+}
+
+/// The checkpoint database. Every call reads the live generation under a
+/// shared lock; only a compaction takes it alone.
+pub(super) struct Bulk {
+    root: PathBuf,
+    live: RwLock<Live>,
+    /// Held by the one compaction at a time.
+    compacting: Mutex<()>,
 }
 
 impl Bulk {
     /// Opens (or makes) the checkpoint database of the store in `store`.
     pub(super) fn open(store: &Path) -> Result<Self, StoreError> {
-        let db = sled::Config::new().path(store.join(DIR)).segment_size(SEGMENT).open()?;
-        Ok(Self { pieces: db.open_tree("pieces")?, db })
+        let root = store.join(DIR);
+        let (generation, new) = layout::settle(&root)?;
+        let live = Live::open(&root, generation)?;
+        if new {
+            layout::point(&root, generation)?;
+        }
+        Ok(Self { root, live: RwLock::new(live), compacting: Mutex::new(()) })
+    }
+
+    fn live(&self) -> RwLockReadGuard<'_, Live> {
+        self.live.read().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Writes `bytes` under `key`; returns the pointer to commit. Not
     /// durable until [`Bulk::flush`].
     pub(super) fn put(&self, key: &[u8], bytes: &[u8]) -> Result<Vec<u8>, StoreError> {
+        let live = self.live();
         let mut n = 0u32;
         for piece in bytes.chunks(PIECE) {
-            self.pieces.insert(piece_key(key, n), piece)?;
+            live.pieces.insert(piece_key(key, n), piece)?;
             n += 1;
         }
         Ok(Pointer { len: bytes.len() as u64, pieces: n }.encode())
@@ -90,15 +134,16 @@ impl Bulk {
 
     /// Makes every write so far durable.
     pub(super) fn flush(&self) -> Result<(), StoreError> {
-        self.db.flush()?;
+        self.live().db.flush()?;
         Ok(())
     }
 
     /// The bytes `pointer` describes, under `key`.
     pub(super) fn get(&self, key: &[u8], pointer: Pointer) -> Result<Vec<u8>, StoreError> {
+        let live = self.live();
         let mut out = Vec::with_capacity(usize::try_from(pointer.len).unwrap_or(0).min(1 << 30));
         for i in 0..pointer.pieces {
-            let piece = self.pieces.get(piece_key(key, i))?.ok_or_else(|| StoreError::Corrupt {
+            let piece = live.pieces.get(piece_key(key, i))?.ok_or_else(|| StoreError::Corrupt {
                 tree: "checkpoint pieces",
                 reason: format!("{} lacks piece {i}", String::from_utf8_lossy(key)),
             })?;
@@ -113,10 +158,11 @@ impl Bulk {
 
     /// Removes every piece under `key`.
     pub(super) fn remove(&self, key: &[u8]) -> Result<(), StoreError> {
+        let live = self.live();
         let mut prefix = key.to_vec();
         prefix.push(0);
-        for k in self.pieces.scan_prefix(&prefix).keys() {
-            self.pieces.remove(k?)?;
+        for k in live.pieces.scan_prefix(&prefix).keys() {
+            live.pieces.remove(k?)?;
         }
         Ok(())
     }
@@ -124,7 +170,7 @@ impl Bulk {
     /// The keys that have pieces, each once, with their bytes.
     pub(super) fn files(&self) -> Result<Vec<(Vec<u8>, u64)>, StoreError> {
         let mut out: Vec<(Vec<u8>, u64)> = Vec::new();
-        for kv in self.pieces.iter() {
+        for kv in self.live().pieces.iter() {
             let (k, v) = kv?;
             let key = k.get(..k.len().saturating_sub(5)).unwrap_or_default();
             match out.last_mut() {
@@ -133,6 +179,62 @@ impl Bulk {
             }
         }
         Ok(out)
+    }
+
+    /// Compacts the database if `worth` says so of its bytes on disk;
+    /// `None` if it did not, or if another compaction is under way.
+    pub(super) fn compact_if(
+        &self,
+        worth: impl FnOnce(u64) -> Result<bool, StoreError>,
+    ) -> Result<Option<Compacted>, StoreError> {
+        let _one = match self.compacting.try_lock() {
+            Ok(guard) => guard,
+            Err(TryLockError::Poisoned(p)) => p.into_inner(),
+            Err(TryLockError::WouldBlock) => return Ok(None),
+        };
+        let disk = layout::disk_bytes(&self.live().generation.path(&self.root));
+        if !worth(disk)? {
+            return Ok(None);
+        }
+        self.compact().map(Some)
+    }
+
+    /// Copies every piece into a new generation and makes it live, so that
+    /// the file is as small as what it holds. Reads and writes wait
+    /// meanwhile (heartbeats and leases never touch this database); the
+    /// old generation is removed once sled has closed it. A failure before
+    /// the switch leaves the old generation live and the new one for the
+    /// next open to remove.
+    fn compact(&self) -> Result<Compacted, StoreError> {
+        let mut live = self.live.write().unwrap_or_else(|p| p.into_inner());
+        let old = live.generation;
+        let mut done = Compacted { before: layout::disk_bytes(&old.path(&self.root)), ..Default::default() };
+        let next = old.next();
+        let path = next.path(&self.root);
+        if path.exists() {
+            std::fs::remove_dir_all(&path)
+                .map_err(|e| StoreError::Access { path: path.display().to_string(), reason: e.to_string() })?;
+        }
+        let fresh = Live::open(&self.root, next)?;
+        for kv in live.pieces.iter() {
+            let (k, v) = kv?;
+            done.copied += v.len() as u64;
+            fresh.pieces.insert(k, v)?;
+        }
+        fresh.db.flush()?;
+        layout::point(&self.root, next)?;
+        let replaced = std::mem::replace(&mut *live, fresh);
+        drop(live);
+        drop(replaced);
+        // Until sled has let go of the old files, they stay for the next
+        // open to remove.
+        if layout::closed(&old.path(&self.root)) {
+            layout::cleanup(&self.root, next)?;
+        } else {
+            tracing::warn!(generation = old.0, "the replaced checkpoint database is still open; the next open removes it");
+        }
+        done.after = layout::disk_bytes(&path);
+        Ok(done)
     }
 }
 
@@ -159,5 +261,65 @@ mod tests {
         // The bytes themselves (an older store's values) are no pointer.
         assert_eq!(Pointer::decode(b"{\"step\": 1}"), None);
         assert_eq!(Pointer::decode(&[0x50, 1, 0, 0, 0, 0, 0, 0, b'{']), None);
+    }
+
+    #[test]
+    fn compaction_shrinks_the_file_and_keeps_every_live_byte() {
+        let d = tempfile::tempdir().unwrap();
+        let b = Bulk::open(d.path()).unwrap();
+        let big: Vec<u8> = (0..(48 << 20)).map(|i: u32| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
+        b.put(b"j/a000001/replay", &big).unwrap();
+        let kept: Vec<u8> = (0..(PIECE * 2 + 5)).map(|i| (i % 13) as u8).collect();
+        let p = Pointer::decode(&b.put(b"j/final/nets", &kept).unwrap()).unwrap();
+        b.flush().unwrap();
+        b.remove(b"j/a000001/replay").unwrap();
+        b.flush().unwrap();
+        assert_eq!(b.compact_if(|_| Ok(false)).unwrap(), None);
+        let mut seen = 0;
+        let done = b.compact_if(|disk| Ok({ seen = disk; true })).unwrap().unwrap();
+        assert!(seen >= 48 << 20, "{seen}");
+        assert_eq!(done.before, seen);
+        assert_eq!(done.copied, kept.len() as u64);
+        assert!(done.after < 4 << 20, "{done:?}");
+        assert_eq!(b.get(b"j/final/nets", p).unwrap(), kept);
+        let root = d.path().join(DIR);
+        let mut names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
+        names.sort();
+        assert_eq!(names, ["CURRENT", "gen-000002"]);
+        // Writes go to the new generation, and survive a reopen.
+        let q = Pointer::decode(&b.put(b"k/a000001/nets", b"after").unwrap()).unwrap();
+        b.flush().unwrap();
+        drop(b);
+        let b = Bulk::open(d.path()).unwrap();
+        assert_eq!(b.get(b"j/final/nets", p).unwrap(), kept);
+        assert_eq!(b.get(b"k/a000001/nets", q).unwrap(), b"after");
+    }
+
+    #[test]
+    fn a_database_of_the_release_before_generations_is_read_then_moved() {
+        let d = tempfile::tempdir().unwrap();
+        let root = d.path().join(DIR);
+        let bytes: Vec<u8> = (0..(PIECE + 3)).map(|i| (i % 7) as u8).collect();
+        let p = {
+            // That release kept the sled database in `checkpoints/` itself.
+            let db = sled::Config::new().path(&root).segment_size(SEGMENT).open().unwrap();
+            let old = Bulk {
+                root: root.clone(),
+                live: RwLock::new(Live { generation: Generation(0), pieces: db.open_tree("pieces").unwrap(), db }),
+                compacting: Mutex::new(()),
+            };
+            let p = old.put(b"j/final/nets", &bytes).unwrap();
+            old.flush().unwrap();
+            Pointer::decode(&p).unwrap()
+        };
+        let b = Bulk::open(d.path()).unwrap();
+        assert_eq!(b.get(b"j/final/nets", p).unwrap(), bytes);
+        assert!(root.join("conf").is_file() && !root.join("CURRENT").exists());
+        b.compact_if(|_| Ok(true)).unwrap().unwrap();
+        let mut names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
+        names.sort();
+        assert_eq!(names, ["CURRENT", "gen-000001"]);
+        drop(b);
+        assert_eq!(Bulk::open(d.path()).unwrap().get(b"j/final/nets", p).unwrap(), bytes);
     }
 }

@@ -11,7 +11,43 @@ use super::checkpoints::CheckpointHead;
 use super::{Store, StoreError};
 use crate::sched::ids::JobId;
 use crate::sched::jobs::{Job, JobState};
-use crate::sched::store_bulk::{self, Pointer};
+use crate::sched::store_bulk::{self, Compacted, Pointer};
+use crate::sched::store_bulk_layout::disk_bytes;
+
+/// When compacting the checkpoint database pays (its values are our
+/// choice): once more than `min_dead` bytes of its file are dead space, and
+/// more than `dead_per_live` times what is live, with at most `max_live`
+/// live, which bounds how long uploads and downloads wait for the copy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Compaction {
+    /// Dead bytes below which it never pays.
+    pub min_dead: u64,
+    /// Dead bytes per live byte needed.
+    pub dead_per_live: u64,
+    /// Live bytes above which it waits (for more runs to retire).
+    pub max_live: u64,
+}
+
+impl Default for Compaction {
+    /// 64 MiB dead, three times the live bytes, at most 256 MiB live
+    /// (a copy of about a second here).
+    fn default() -> Self {
+        Self { min_dead: 64 << 20, dead_per_live: 3, max_live: 256 << 20 }
+    }
+}
+
+impl Compaction {
+    /// What `gc` does, with no coordinator waiting: compact once a log
+    /// segment's worth is dead.
+    pub const GC: Self = Self { min_dead: 16 << 20, dead_per_live: 0, max_live: u64::MAX };
+
+    /// Whether a database of `disk` bytes on disk, `live` of them pointed
+    /// at, is worth compacting.
+    pub fn worth(&self, disk: u64, live: u64) -> bool {
+        let dead = disk.saturating_sub(live);
+        live <= self.max_live && dead > self.min_dead && dead > self.dead_per_live.saturating_mul(live)
+    }
+}
 
 /// Bytes and values of one kind of data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -86,6 +122,8 @@ pub struct Collected {
     pub runs: u64,
     /// Orphan values removed, and their bytes.
     pub orphans: Amount,
+    /// The compaction of the checkpoint database that followed.
+    pub compacted: Option<Compacted>,
 }
 
 /// Where a key of `checkpoints` or `replay` belongs.
@@ -226,20 +264,26 @@ impl Store {
         }
         self.wrote();
         self.flush()?;
+        done.compacted = self.compact_checkpoints_if(Compaction::GC)?;
         Ok(done)
     }
-}
 
-/// The bytes of every file under `dir`.
-fn disk_bytes(dir: &std::path::Path) -> u64 {
-    std::fs::read_dir(dir).map_or(0, |entries| {
-        entries
-            .flatten()
-            .map(|e| match e.metadata() {
-                Ok(m) if m.is_dir() => disk_bytes(&e.path()),
-                Ok(m) => m.len(),
-                Err(_) => 0,
-            })
-            .sum()
-    })
+    /// The checkpoint bytes that pointers here name.
+    fn pointed_bytes(&self) -> Result<u64, StoreError> {
+        let mut live = 0;
+        for tree in [&self.checkpoints, &self.replay] {
+            for v in tree.iter().values() {
+                live += Pointer::decode(&v?).map_or(0, |p| p.len);
+            }
+        }
+        Ok(live)
+    }
+
+    /// Compacts the checkpoint database if `policy` says it pays: once
+    /// runs have retired most of what it held. `None` if it did not (or in
+    /// a read-only open, which has none).
+    pub fn compact_checkpoints_if(&self, policy: Compaction) -> Result<Option<Compacted>, StoreError> {
+        let Ok(bulk) = self.bulk() else { return Ok(None) };
+        bulk.compact_if(|disk| Ok(policy.worth(disk, self.pointed_bytes()?)))
+    }
 }
