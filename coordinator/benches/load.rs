@@ -112,10 +112,8 @@ async fn main() -> anyhow::Result<()> {
     let deadline = Instant::now() + Duration::from_secs(seconds);
     let metrics = serde_json::to_string(&sim_core::RunMetrics::default())?;
     let uploaded = Arc::new(Mutex::new(load_uploads::Uploaded::default()));
-    let mut uploaders = Vec::new();
-    if std::env::args().any(|a| a == "--uploads") {
-        uploaders = load_uploads::spawn(&url, deadline, uploaded.clone());
-    }
+    let uploaders =
+        std::env::args().any(|a| a == "--uploads").then(|| load_uploads::spawn(&url, deadline, uploaded.clone()));
     let mut tasks = Vec::new();
     for k in 0..workers {
         let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
@@ -190,8 +188,8 @@ async fn main() -> anyhow::Result<()> {
     for t in tasks {
         t.await?;
     }
-    for t in uploaders {
-        t.await?;
+    if let Some(t) = uploaders {
+        tokio::task::spawn_blocking(move || t.join()).await?.map_err(|_| anyhow::anyhow!("the uploaders panicked"))?;
     }
     let elapsed = start.elapsed().as_secs_f64();
     match server {

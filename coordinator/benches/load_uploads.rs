@@ -2,6 +2,12 @@
 //! upload 150 MB full-replay checkpoints back to back, and 50 upload 10 MB
 //! incremental ones, each for a job it leased, while the other workers
 //! heartbeat and lease.
+//!
+//! The uploaders stand for other machines: they run on a runtime of their
+//! own whose threads have the lowest OS priority, so that making and
+//! encoding their bytes (as much CPU as the coordinator's storing them)
+//! does not delay the measured workers' calls on this one. They still send
+//! as fast as the CPU left allows, and the report says how fast that was.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -24,20 +30,43 @@ pub struct Uploaded {
     pub errors: u64,
 }
 
-/// Starts the uploaders; they stop at `deadline`.
-pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>>) -> Vec<tokio::task::JoinHandle<()>> {
-    let mut tasks = Vec::new();
-    for k in 0..70 {
-        let (url, out) = (url.to_owned(), out.clone());
-        let (full, bytes) = if k < 20 { (true, 150_000_000) } else { (false, 10_000_000) };
-        tasks.push(tokio::spawn(async move {
-            if let Err(e) = upload_until(&url, k, bytes, deadline, full, &out).await {
-                eprintln!("uploader {k}: {e}");
-                out.lock().await.errors += 1;
-            }
-        }));
+/// Lowers the calling thread's priority to the least (nice 19).
+fn lowest_priority() {
+    // SAFETY: setpriority(2) on the calling thread's own id.
+    unsafe {
+        libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19);
     }
-    tasks
+}
+
+/// Starts the uploaders on their own low-priority runtime; they stop at
+/// `deadline`, and so does the returned thread.
+pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>>) -> std::thread::JoinHandle<()> {
+    let url = url.to_owned();
+    std::thread::spawn(move || {
+        lowest_priority();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .on_thread_start(lowest_priority)
+            .build()
+            .expect("a runtime for the uploaders");
+        rt.block_on(async move {
+            let mut tasks = Vec::new();
+            for k in 0..70 {
+                let (url, out) = (url.clone(), out.clone());
+                let (full, bytes) = if k < 20 { (true, 150_000_000) } else { (false, 10_000_000) };
+                tasks.push(tokio::spawn(async move {
+                    if let Err(e) = upload_until(&url, k, bytes, deadline, full, &out).await {
+                        eprintln!("uploader {k}: {e}");
+                        out.lock().await.errors += 1;
+                    }
+                }));
+            }
+            for t in tasks {
+                let _ = t.await;
+            }
+        });
+    })
 }
 
 async fn upload_until(

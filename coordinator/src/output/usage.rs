@@ -54,7 +54,8 @@ mod tests {
         assert_eq!(collected(&c), "retired the checkpoints of 3 finished runs; removed 2 orphan files (1.5 MB)");
         c.compacted = Some(Compacted { before: 637_500_000, after: 17_000_000, copied: 16_000_000 });
         assert!(
-            collected(&c).ends_with("; compacted the checkpoint database from 637.5 MB to 17.0 MB on disk (16.0 MB live)"),
+            collected(&c)
+                .ends_with("; compacted the checkpoint database from 637.5 MB to 17.0 MB on disk (16.0 MB live)"),
             "{}",
             collected(&c)
         );

@@ -1,8 +1,10 @@
 //! The gRPC layer, the only one that names protobuf types: conversions
 //! ([`convert`]), the service and its transport (`service`,
-//! [`server::run`]), and the client side of the user subcommands
+//! [`server::run`]), the threads checkpoint bytes move on (`bulk_pool`),
+//! and the client side of the user subcommands
 //! ([`client`]).
 
+mod bulk_pool;
 pub mod client;
 pub mod convert;
 pub mod incoming;

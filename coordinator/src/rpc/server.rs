@@ -86,7 +86,7 @@ pub async fn run(
     };
 
     let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
-    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms))
+    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms)?)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     // HTTP/2 pings find peers that vanished without closing.

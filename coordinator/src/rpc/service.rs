@@ -11,6 +11,7 @@ use proto::v1::{self as pb};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
+use super::bulk_pool::{BulkPool, BulkThreads};
 use super::convert::{self, required, status_of};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
@@ -23,12 +24,28 @@ use crate::sched::scheduler::Scheduler;
 pub struct Service {
     state: Arc<Scheduler>,
     heartbeat_ms: u64,
+    /// Where checkpoint bytes move.
+    bulk: BulkPool,
 }
 
 impl Service {
     /// A service over `state`; workers are told to heartbeat every `heartbeat_ms`.
-    pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64) -> Self {
-        Self { state, heartbeat_ms }
+    pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64) -> std::io::Result<Self> {
+        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(BulkThreads::default())? })
+    }
+
+    /// Runs scheduler work that moves checkpoint bytes on the bulk threads,
+    /// so that it never takes CPU from heartbeats and leases.
+    async fn call_bulk<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&Scheduler) -> Result<T, CoordError> + Send + 'static,
+    ) -> Result<T, Status> {
+        let state = self.state.clone();
+        self.bulk
+            .run(move || f(&state))
+            .await
+            .ok_or_else(|| Status::internal("a checkpoint transfer panicked"))?
+            .map_err(status_of)
     }
 
     /// Runs scheduler work that may touch sled off the async threads.
@@ -123,7 +140,7 @@ impl Rpc for Service {
         let ckpt = chunks.finish().map_err(chunk_status)?;
         let by = convert::lease_ref(ckpt.job)?;
         self.as_worker(&key, &by.worker)?;
-        self.call(move |s| s.put_checkpoint(&by, ckpt.step, &ckpt.files)).await?;
+        self.call_bulk(move |s| s.put_checkpoint(&by, ckpt.step, &ckpt.files)).await?;
         Ok(Response::new(pb::Ack {}))
     }
 
@@ -134,11 +151,10 @@ impl Rpc for Service {
         let by = convert::lease_ref(Some(req.into_inner()))?;
         self.as_worker(&key, &by.worker)?;
         let (job, reference) = (by.job.clone(), convert::pb_ref(&by.worker, &by.job, by.attempt));
-        let ckpt = self
-            .call(move |s| s.checkpoint(&by))
+        let chunks = self
+            .call_bulk(move |s| Ok(s.checkpoint(&by)?.map(|c| proto::checkpoint_chunks(reference, c.step, &c.files))))
             .await?
             .ok_or_else(|| Status::not_found(format!("job {job} has no checkpoint")))?;
-        let chunks = proto::checkpoint_chunks(reference, ckpt.step, &ckpt.files);
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok)))))
     }
 

@@ -16,3 +16,4 @@ mod store_bulk;
 mod store_bulk_layout;
 mod store_open;
 pub mod sweep_file;
+mod write_order;

@@ -13,13 +13,16 @@
 //! stops, and no result ever depends on an unflushed lease.
 //!
 //! Lock discipline: the table lock guards memory only, and no store call
-//! runs under it. A transition changes memory under the table lock, then
-//! takes the write lock before releasing the table lock and writes its rows
-//! under the write lock alone ([`Scheduler::write_behind`]): rows reach the
-//! store in the order their transitions happened, while heartbeats (memory
-//! only) never wait on the store. Checkpoint bytes take neither lock: they
-//! are staged under their attempt, and only the small head that points at
-//! them is committed, after the attempt is checked again.
+//! runs under it, nor any wait for one. A transition changes memory under
+//! the table lock and takes a ticket there, then releases the lock and
+//! writes its rows in its ticket's turn ([`Scheduler::write_behind`],
+//! [`super::write_order`]): rows reach the store in the order their
+//! transitions happened, while heartbeats (memory only) never wait on the
+//! store. Checkpoint bytes move in no lock and no turn: they are staged
+//! under their attempt, and only the small head that points at them is
+//! committed, after the attempt is checked again; a finished run's final
+//! nets are copied before its transition, and only their pointer is
+//! committed with its result.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::{Mutex, MutexGuard};
@@ -34,8 +37,11 @@ use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::runs::{self, Detail, SweepData};
 use super::session::{self, SessionKey};
 use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
-use super::store::{CheckpointHead, Compaction, JobResult, Store, StoreError, StoredCheckpoint, WorkerRecord};
+use super::store::{
+    CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, StoredCheckpoint, WorkerRecord,
+};
 use super::sweep_file::SweepFile;
+use super::write_order::WriteOrder;
 
 /// The most sweeps stored at once, so that the sweep list of a status
 /// answer stays far inside the message limit.
@@ -63,9 +69,8 @@ struct Inner {
 pub struct Scheduler {
     store: Store,
     inner: Mutex<Inner>,
-    /// Taken before the table lock is released, held while the rows of a
-    /// transition are written: see the module docs.
-    writes: Mutex<()>,
+    /// Turns at writing the store: see the module docs.
+    writes: WriteOrder,
     /// Lease time to live, ms.
     pub lease_ttl: Millis,
     /// When the checkpoint database is compacted.
@@ -108,7 +113,7 @@ impl Scheduler {
         let inner = Inner { table, specs, sweeps, heads, workers, dirty: HashSet::new(), opened: (now, done) };
         store.event(&format!("coordinator started at {now}"))?;
         let compaction = Compaction::default();
-        let state = Self { store, inner: Mutex::new(inner), writes: Mutex::new(()), lease_ttl, compaction };
+        let state = Self { store, inner: Mutex::new(inner), writes: WriteOrder::default(), lease_ttl, compaction };
         state.shrink();
         Ok(state)
     }
@@ -145,15 +150,29 @@ impl Scheduler {
     }
 
     /// Releases the table lock and runs `write` on the store in transition
-    /// order: the write lock is taken before `inner` is dropped.
+    /// order: the ticket is taken before `inner` is dropped, the turn
+    /// waited for after.
     fn write_behind<T>(
         &self,
         inner: MutexGuard<'_, Inner>,
         write: impl FnOnce(&Store) -> Result<T, StoreError>,
     ) -> Result<T, CoordError> {
-        let _order = lock(&self.writes);
+        let ticket = self.writes.ticket();
         drop(inner);
+        let _turn = self.writes.wait(ticket);
         Ok(write(&self.store)?)
+    }
+
+    /// The nets of `by`'s job's newest checkpoint, copied to its final
+    /// networks ahead of the transition that retires it, if `by` holds the
+    /// lease (else nothing: the transition will be refused or a duplicate).
+    fn keep_final_nets(&self, by: &LeaseRef) -> Result<KeptNets, CoordError> {
+        let head = {
+            let inner = self.lock();
+            let holder = inner.table.check(&by.job, &by.worker, by.attempt).is_ok();
+            inner.heads.get(&by.job).copied().filter(|_| holder)
+        };
+        Ok(self.store.keep_final_nets(&by.job, head)?)
     }
 
     /// The store, for read-only queries.
@@ -349,6 +368,7 @@ impl Scheduler {
     /// Records a job's result, exactly once.
     pub fn complete(&self, by: &LeaseRef, result: &JobResult) -> Result<Completion, CoordError> {
         let encoded = Store::encode_result(result);
+        let kept = self.keep_final_nets(by)?;
         let mut inner = self.lock();
         let spec = inner.specs.get(&by.job).ok_or_else(|| not_found("job", &by.job.0))?;
         plausible::check_metrics(&result.metrics, spec)?;
@@ -359,7 +379,7 @@ impl Scheduler {
             inner.heads.remove(&by.job);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
             self.write_behind(inner, |s| {
-                s.put_result(&row, &encoded)?;
+                s.put_result(&row, &encoded, kept)?;
                 s.event(&event)
             })?;
             self.store.flush()?;
@@ -371,6 +391,7 @@ impl Scheduler {
     /// Records a failed attempt.
     pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool) -> Result<(), CoordError> {
         let reason = truncate(reason, MAX_REASON_BYTES);
+        let kept = if diverged { self.keep_final_nets(by)? } else { KeptNets::default() };
         let mut inner = self.lock();
         inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged)?;
         let row = inner.table.get(&by.job).cloned();
@@ -384,7 +405,7 @@ impl Scheduler {
         let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
         self.write_behind(inner, |s| {
             match (&row, over) {
-                (Some(row), true) => s.retire(row)?,
+                (Some(row), true) => s.retire(row, kept)?,
                 _ => s.put_jobs(row.as_ref())?,
             }
             s.event(&event)

@@ -177,25 +177,36 @@ fn checkpoint_files_outside_the_layout_are_refused_before_anything_is_stored() {
 }
 
 #[test]
-fn heartbeats_and_snapshots_do_not_wait_for_store_writes() {
+fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_waiting_their_turn() {
     let d = dir();
     let c = std::sync::Arc::new(open(d.path(), 0));
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
-    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    // Hold the write lock, as a slow store write would.
-    let writing = lock(&c.writes);
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
+    let LeaseReply::Job { job: beating, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let LeaseReply::Job { job: released, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    // A slow store write holds its turn...
+    let writing = c.writes.wait(c.writes.ticket());
+    // ...and a release, written behind it, waits for its own.
+    let (c1, by1) = (c.clone(), by(&w, &released));
+    let waiting = std::thread::spawn(move || c1.release(&by1));
+    let start = std::time::Instant::now();
+    while c.writes.issued() < 2 {
+        assert!(start.elapsed() < std::time::Duration::from_secs(10), "the release never took its ticket");
+        std::thread::yield_now();
+    }
     let (tx, rx) = std::sync::mpsc::channel();
     let c2 = c.clone();
     std::thread::spawn(move || {
-        let beat = LeaseProgress { job: job.id.clone(), attempt: job.attempt, step: 7, total: 110 };
+        let beat = LeaseProgress { job: beating.id.clone(), attempt: beating.attempt, step: 7, total: 110 };
         let revoked = c2.heartbeat(&w, &[beat], 2).unwrap();
-        let step = c2.snapshot(None, 3).unwrap().jobs[0].step;
+        let step = c2.snapshot(None, 3).unwrap().jobs.iter().map(|j| j.step).max();
         let _ = tx.send((revoked, step));
     });
-    let got = rx.recv_timeout(std::time::Duration::from_secs(10)).expect("the heartbeat waited on the write lock");
-    assert_eq!(got, (vec![], 7));
+    let got = rx.recv_timeout(std::time::Duration::from_secs(10)).expect("the heartbeat waited on the store");
+    assert_eq!(got, (vec![], Some(7)));
+    assert!(!waiting.is_finished(), "the release waits for its turn");
     drop(writing);
+    waiting.join().unwrap().unwrap();
 }
 
 #[test]

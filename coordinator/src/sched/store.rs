@@ -426,11 +426,11 @@ impl Store {
 
     /// Records a result together with its job's new state: metrics,
     /// training records and traces in their own trees, in one transaction.
-    pub(crate) fn put_result(&self, job: &Job, result: &EncodedResult) -> Result<(), StoreError> {
+    pub(crate) fn put_result(&self, job: &Job, result: &EncodedResult, kept: KeptNets) -> Result<(), StoreError> {
         let key = job.id.0.as_bytes();
         let row = enc(job);
         // The run is over: its checkpoints retire in the same transaction.
-        let plan = self.retirement(&job.id)?;
+        let plan = self.retirement(&job.id, kept)?;
         let trees = (&self.results, &self.records, &self.traces, &self.jobs, &self.checkpoints, &self.replay);
         trees.transaction(|(r, rec, t, j, c, rp)| {
             r.insert(key, result.metrics.as_slice())?;
@@ -544,8 +544,9 @@ impl Store {
 
 #[path = "store_usage.rs"]
 mod usage;
-pub use checkpoints::{CheckpointHead, StoredCheckpoint};
 pub use super::store_bulk::Compacted;
+pub(crate) use checkpoints::KeptNets;
+pub use checkpoints::{CheckpointHead, StoredCheckpoint};
 pub use usage::{Amount, Collected, Compaction, Usage};
 
 #[cfg(test)]

@@ -231,7 +231,10 @@ impl Bulk {
         if layout::closed(&old.path(&self.root)) {
             layout::cleanup(&self.root, next)?;
         } else {
-            tracing::warn!(generation = old.0, "the replaced checkpoint database is still open; the next open removes it");
+            tracing::warn!(
+                generation = old.0,
+                "the replaced checkpoint database is still open; the next open removes it"
+            );
         }
         done.after = layout::disk_bytes(&path);
         Ok(done)
@@ -276,7 +279,15 @@ mod tests {
         b.flush().unwrap();
         assert_eq!(b.compact_if(|_| Ok(false)).unwrap(), None);
         let mut seen = 0;
-        let done = b.compact_if(|disk| Ok({ seen = disk; true })).unwrap().unwrap();
+        let done = b
+            .compact_if(|disk| {
+                Ok({
+                    seen = disk;
+                    true
+                })
+            })
+            .unwrap()
+            .unwrap();
         assert!(seen >= 48 << 20, "{seen}");
         assert_eq!(done.before, seen);
         assert_eq!(done.copied, kept.len() as u64);

@@ -256,37 +256,39 @@ impl Retirement {
     }
 }
 
+/// The final networks a retirement keeps: key and pointer, their bytes
+/// already durable in the checkpoint database.
+#[derive(Debug, Default)]
+pub(crate) struct KeptNets(Option<(String, IVec)>);
+
 /// The prefix of a job's final networks.
 fn final_prefix(job: &JobId) -> String {
     format!("{job}/final/")
 }
 
 impl Store {
+    /// Copies the nets of `job`'s checkpoint `head` to its final networks
+    /// in the checkpoint database, durably, ahead of the retirement that
+    /// commits their pointer. Call it with no lock held (it moves bytes); if
+    /// no retirement follows, the copy is an orphan for `gc`.
+    pub(crate) fn keep_final_nets(&self, job: &JobId, head: Option<CheckpointHead>) -> Result<KeptNets, StoreError> {
+        let Some(head) = head else { return Ok(KeptNets::default()) };
+        let nets = self.checkpoint_files_named(job, head, &[FileKind::Nets { step: head.step }])?;
+        let Some((name, bytes)) = nets.into_iter().next() else { return Ok(KeptNets::default()) };
+        let key = format!("{}{name}", final_prefix(job));
+        let bulk = self.bulk()?;
+        // Pieces of an earlier copy that was never committed.
+        bulk.remove(key.as_bytes())?;
+        let pointer = bulk.put(key.as_bytes(), &bytes)?;
+        bulk.flush()?;
+        Ok(KeptNets(Some((key, IVec::from(pointer)))))
+    }
+
     /// What retiring `job` removes and keeps: everything under the job in
-    /// `checkpoints` and `replay` goes, but for the nets of its head, which
-    /// are kept as its final networks (and final networks already kept
-    /// stay). Not only a plan: the kept nets' bytes are written and flushed
-    /// into the checkpoint database here, before the transaction that
-    /// commits their pointer; if that transaction never runs, they are an
-    /// orphan for `gc`.
-    pub(crate) fn retirement(&self, job: &JobId) -> Result<Retirement, StoreError> {
-        let keep = match self.checkpoint_head(job)? {
-            Some(head) => {
-                let nets = self.checkpoint_files_named(job, head, &[FileKind::Nets { step: head.step }])?;
-                match nets.into_iter().next() {
-                    // Written (and flushed) before the pointer is committed.
-                    Some((name, bytes)) => {
-                        let key = format!("{}{name}", final_prefix(job));
-                        let bulk = self.bulk()?;
-                        let pointer = bulk.put(key.as_bytes(), &bytes)?;
-                        bulk.flush()?;
-                        Some((key, IVec::from(pointer)))
-                    }
-                    None => None,
-                }
-            }
-            None => None,
-        };
+    /// `checkpoints` and `replay` goes, but for the final networks `kept`
+    /// ([`Store::keep_final_nets`]) and any kept before. Reads keys only.
+    pub(crate) fn retirement(&self, job: &JobId, kept: KeptNets) -> Result<Retirement, StoreError> {
+        let keep = kept.0;
         let (all, fin) = (scope(job, None), final_prefix(job));
         let mut out = Retirement { keep, ..Default::default() };
         for k in self.checkpoints.scan_prefix(all.as_bytes()).keys() {
@@ -303,8 +305,8 @@ impl Store {
 
     /// Retires a finished job's checkpoints ([`Store::retirement`]) and
     /// writes its row, in one transaction.
-    pub(crate) fn retire(&self, job: &Job) -> Result<(), StoreError> {
-        let plan = self.retirement(&job.id)?;
+    pub(crate) fn retire(&self, job: &Job, kept: KeptNets) -> Result<(), StoreError> {
+        let plan = self.retirement(&job.id, kept)?;
         let row = enc(job);
         (&self.checkpoints, &self.replay, &self.jobs).transaction(|(c, r, j)| {
             plan.apply(c, r)?;

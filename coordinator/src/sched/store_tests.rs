@@ -31,7 +31,7 @@ fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
         records: vec![record],
         traces_json: "[[\"collision\",[]]]".into(),
     };
-    s.put_result(&job(), &Store::encode_result(&r)).unwrap();
+    s.put_result(&job(), &Store::encode_result(&r), KeptNets::default()).unwrap();
     assert_eq!(s.result(&job().id).unwrap(), Some(r.clone()));
     assert_eq!(s.metrics(&job().id).unwrap(), Some(r.metrics));
     // The `results` value holds the metrics alone.

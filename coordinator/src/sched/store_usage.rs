@@ -257,8 +257,8 @@ impl Store {
         retire.sort();
         retire.dedup();
         for id in retire {
-            if let Some((row, _)) = jobs.get(&id) {
-                self.retire(row)?;
+            if let Some((row, head)) = jobs.get(&id) {
+                self.retire(row, self.keep_final_nets(&id, *head)?)?;
                 done.runs += 1;
             }
         }
