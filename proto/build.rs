@@ -7,7 +7,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fds = protox::compile(files, ["proto"])?;
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("descriptor.bin"), prost::Message::encode_to_vec(&fds))?;
-    tonic_prost_build::configure().compile_fds(fds)?;
+    // Checkpoint data as `Bytes`: decoded as a slice of the receive buffer,
+    // not copied into a fresh allocation per 1 MiB chunk.
+    tonic_prost_build::configure().bytes(".mergesweep.v1.CheckpointChunk.data").compile_fds(fds)?;
     for f in files {
         println!("cargo:rerun-if-changed={f}");
     }

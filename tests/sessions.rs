@@ -33,7 +33,7 @@ async fn act_as(c: &Client, worker: &str, job: &pb::JobRef) -> Vec<(&'static str
         traces_json: "[]".into(),
     };
     let chunk =
-        pb::CheckpointChunk { job: Some(job.clone()), step: 1, file: "state-1.json".into(), data: vec![], last: true };
+        pb::CheckpointChunk { job: Some(job.clone()), step: 1, file: "state-1.json".into(), data: Default::default(), last: true };
     vec![
         (
             "heartbeat",

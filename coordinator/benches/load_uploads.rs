@@ -39,9 +39,12 @@ fn lowest_priority() {
 }
 
 /// Starts the uploaders on their own low-priority runtime; they stop at
-/// `deadline`, and so does the returned thread.
+/// `deadline`, and so does the returned thread. Their heartbeats, which
+/// keep their leases, run on the caller's runtime, as on a machine of
+/// their own they would not wait for the bytes.
 pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>>) -> std::thread::JoinHandle<()> {
     let url = url.to_owned();
+    let beats = tokio::runtime::Handle::current();
     std::thread::spawn(move || {
         lowest_priority();
         let rt = tokio::runtime::Builder::new_multi_thread()
@@ -53,10 +56,10 @@ pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>
         rt.block_on(async move {
             let mut tasks = Vec::new();
             for k in 0..70 {
-                let (url, out) = (url.clone(), out.clone());
+                let (url, out, beats) = (url.clone(), out.clone(), beats.clone());
                 let (full, bytes) = if k < 20 { (true, 150_000_000) } else { (false, 10_000_000) };
                 tasks.push(tokio::spawn(async move {
-                    if let Err(e) = upload_until(&url, k, bytes, deadline, full, &out).await {
+                    if let Err(e) = upload_until(&url, k, bytes, deadline, full, &out, &beats).await {
                         eprintln!("uploader {k}: {e}");
                         out.lock().await.errors += 1;
                     }
@@ -76,6 +79,7 @@ async fn upload_until(
     deadline: Instant,
     full: bool,
     out: &tokio::sync::Mutex<Uploaded>,
+    beats: &tokio::runtime::Handle,
 ) -> anyhow::Result<()> {
     let channel = tonic::transport::Endpoint::from_shared(url.to_owned())?.connect_lazy();
     let req = pb::RegisterRequest { protocol_version: proto::PROTOCOL_VERSION, hostname: format!("up{k}"), slots: 1 };
@@ -87,8 +91,12 @@ async fn upload_until(
     let job = leased.job.ok_or_else(|| anyhow::anyhow!("no job ref"))?;
     // The job's lease must outlive the run: heartbeat it meanwhile.
     let beat = {
-        let (mut c, worker, job) = (c.clone(), reg.worker_id.clone(), job.clone());
-        tokio::spawn(async move {
+        let (worker, job) = (reg.worker_id.clone(), job.clone());
+        let endpoint = tonic::transport::Endpoint::from_shared(url.to_owned())?;
+        let session = BearerToken::default().with_session(&reg.session_key)?;
+        beats.spawn(async move {
+            // A connection of its own, driven by this runtime.
+            let mut c = CoordinatorClient::with_interceptor(endpoint.connect_lazy(), session);
             let mut tick = tokio::time::interval(Duration::from_secs(1));
             loop {
                 tick.tick().await;

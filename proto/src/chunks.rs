@@ -2,6 +2,8 @@
 //! [`CHUNK_BYTES`] stream messages ([`checkpoint_chunks`]), and those
 //! messages put back together with a size limit ([`ChunkAssembler`]).
 
+use prost::bytes::Bytes;
+
 use crate::v1;
 
 /// Size of the data pieces a checkpoint is streamed in, both ways.
@@ -24,7 +26,7 @@ pub fn checkpoint_chunks(job: v1::JobRef, step: u64, files: &[(String, Vec<u8>)]
                 job: chunks.is_empty().then(|| job.clone()),
                 step,
                 file: name.clone(),
-                data: piece.to_vec(),
+                data: Bytes::copy_from_slice(piece),
                 last: i + 1 == files.len() && k == last_piece,
             });
         }
@@ -67,13 +69,16 @@ pub struct Assembled {
 }
 
 /// Puts a chunk stream back together, refusing it as soon as it passes
-/// `limit` bytes (before the bytes are kept).
+/// `limit` bytes (before the bytes are kept). Pushing keeps each chunk's
+/// bytes as they were received; only [`ChunkAssembler::finish`] copies
+/// them, once, into files of their exact size, so that it can run off the
+/// async threads that received them.
 #[derive(Debug)]
 pub struct ChunkAssembler {
     limit: usize,
     total: usize,
     first: Option<(Option<v1::JobRef>, u64)>,
-    files: Vec<(String, Vec<u8>)>,
+    files: Vec<(String, Vec<Bytes>)>,
     last: bool,
 }
 
@@ -97,8 +102,8 @@ impl ChunkAssembler {
         }
         self.first.get_or_insert((chunk.job, chunk.step));
         match self.files.last_mut() {
-            Some((name, data)) if *name == chunk.file => data.extend_from_slice(&chunk.data),
-            _ => self.files.push((chunk.file, chunk.data)),
+            Some((name, pieces)) if *name == chunk.file => pieces.push(chunk.data),
+            _ => self.files.push((chunk.file, vec![chunk.data])),
         }
         self.last = chunk.last;
         Ok(chunk.last)
@@ -106,11 +111,46 @@ impl ChunkAssembler {
 
     /// The checkpoint, once its `last` chunk has arrived.
     pub fn finish(self) -> Result<Assembled, ChunkError> {
+        Ok(self.complete()?.assemble())
+    }
+
+    /// The stream, once its `last` chunk has arrived, its bytes not yet
+    /// put together.
+    pub fn complete(self) -> Result<Complete, ChunkError> {
         let (job, step) = self.first.ok_or(ChunkError::Empty)?;
         if !self.last {
             return Err(ChunkError::Incomplete);
         }
-        Ok(Assembled { job, step, files: self.files })
+        Ok(Complete { job, step, files: self.files })
+    }
+}
+
+/// A whole chunk stream ([`ChunkAssembler::complete`]).
+#[derive(Debug)]
+pub struct Complete {
+    job: Option<v1::JobRef>,
+    step: u64,
+    files: Vec<(String, Vec<Bytes>)>,
+}
+
+impl Complete {
+    /// The job, from the first chunk.
+    pub fn job(&self) -> Option<&v1::JobRef> {
+        self.job.as_ref()
+    }
+
+    /// Copies the bytes into files of their exact size.
+    pub fn assemble(self) -> Assembled {
+        let files = self
+            .files
+            .into_iter()
+            .map(|(name, pieces)| {
+                let mut bytes = Vec::with_capacity(pieces.iter().map(Bytes::len).sum());
+                pieces.iter().for_each(|p| bytes.extend_from_slice(p));
+                (name, bytes)
+            })
+            .collect();
+        Assembled { job: self.job, step: self.step, files }
     }
 }
 
@@ -148,6 +188,7 @@ mod tests {
     #[test]
     fn streams_that_are_too_big_cut_short_empty_or_unnamed_are_refused() {
         let mut chunks = checkpoint_chunks(job(), 1, &[("a".to_owned(), vec![1; 10])]);
+        assert_eq!(chunks[0].data, Bytes::from(vec![1; 10]));
         let mut small = ChunkAssembler::new(9);
         assert_eq!(small.push(chunks[0].clone()), Err(ChunkError::TooLarge { limit: 9 }));
         assert_eq!(ChunkAssembler::new(100).finish(), Err(ChunkError::Empty));

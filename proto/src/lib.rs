@@ -13,7 +13,9 @@ pub mod chunks;
 pub mod cli;
 pub mod endpoint;
 
-pub use chunks::{checkpoint_chunks, Assembled, ChunkAssembler, ChunkError, CHUNK_BYTES, MAX_CHECKPOINT_BYTES};
+pub use chunks::{
+    checkpoint_chunks, Assembled, ChunkAssembler, ChunkError, Complete, CHUNK_BYTES, MAX_CHECKPOINT_BYTES,
+};
 
 /// Version 1 of the protocol.
 #[allow(missing_docs, clippy::all, clippy::pedantic)]

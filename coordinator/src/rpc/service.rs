@@ -137,10 +137,15 @@ impl Rpc for Service {
                 break;
             }
         }
-        let ckpt = chunks.finish().map_err(chunk_status)?;
-        let by = convert::lease_ref(ckpt.job)?;
+        let whole = chunks.complete().map_err(chunk_status)?;
+        let by = convert::lease_ref(whole.job().cloned())?;
         self.as_worker(&key, &by.worker)?;
-        self.call_bulk(move |s| s.put_checkpoint(&by, ckpt.step, &ckpt.files)).await?;
+        // The one copy of the bytes, into whole files, is bulk work too.
+        self.call_bulk(move |s| {
+            let ckpt = whole.assemble();
+            s.put_checkpoint(&by, ckpt.step, &ckpt.files)
+        })
+        .await?;
         Ok(Response::new(pb::Ack {}))
     }
 

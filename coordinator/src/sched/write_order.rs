@@ -8,14 +8,27 @@
 //! (memory only) waited behind the first one's store write. A ticket is
 //! taken without waiting, so the table lock is never held across a write.
 
-use std::sync::{Condvar, Mutex};
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::thread::Thread;
+
+/// The order's state.
+#[derive(Default)]
+struct State {
+    /// The next ticket to hand out.
+    next: u64,
+    /// The ticket being served.
+    serving: u64,
+    /// Holders asleep until their turn. Each turn wakes only the next
+    /// holder: hundreds may wait under load, and waking them all at every
+    /// turn cost more CPU than the writes.
+    parked: HashMap<u64, Thread>,
+}
 
 /// Hands out tickets and serves them in order.
 #[derive(Default)]
 pub(super) struct WriteOrder {
-    /// The next ticket to hand out, and the one being served.
-    state: Mutex<(u64, u64)>,
-    turn: Condvar,
+    state: Mutex<State>,
 }
 
 /// A ticket: its holder's place in the order.
@@ -29,7 +42,7 @@ pub(super) struct Turn<'a> {
 }
 
 impl WriteOrder {
-    fn state(&self) -> std::sync::MutexGuard<'_, (u64, u64)> {
+    fn state(&self) -> std::sync::MutexGuard<'_, State> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
@@ -37,30 +50,40 @@ impl WriteOrder {
     /// order of tickets is the order of transitions.
     pub(super) fn ticket(&self) -> Ticket {
         let mut s = self.state();
-        s.0 += 1;
-        Ticket(s.0 - 1)
+        s.next += 1;
+        Ticket(s.next - 1)
     }
 
     /// Tickets handed out so far.
     #[cfg(test)]
     pub(super) fn issued(&self) -> u64 {
-        self.state().0
+        self.state().next
     }
 
     /// Waits until every earlier ticket's turn has ended.
     pub(super) fn wait(&self, ticket: Ticket) -> Turn<'_> {
-        let mut s = self.state();
-        while s.1 != ticket.0 {
-            s = self.turn.wait(s).unwrap_or_else(|p| p.into_inner());
+        loop {
+            {
+                let mut s = self.state();
+                if s.serving == ticket.0 {
+                    s.parked.remove(&ticket.0);
+                    return Turn { order: self };
+                }
+                s.parked.insert(ticket.0, std::thread::current());
+            }
+            // Woken by the turn before (or spuriously: look again).
+            std::thread::park();
         }
-        Turn { order: self }
     }
 }
 
 impl Drop for Turn<'_> {
     fn drop(&mut self) {
-        self.order.state().1 += 1;
-        self.order.turn.notify_all();
+        let mut s = self.order.state();
+        s.serving += 1;
+        if let Some(next) = s.parked.get(&s.serving) {
+            next.unpark();
+        }
     }
 }
 
