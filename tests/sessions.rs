@@ -32,8 +32,13 @@ async fn act_as(c: &Client, worker: &str, job: &pb::JobRef) -> Vec<(&'static str
         records_json: "[]".into(),
         traces_json: "[]".into(),
     };
-    let chunk =
-        pb::CheckpointChunk { job: Some(job.clone()), step: 1, file: "state-1.json".into(), data: Default::default(), last: true };
+    let chunk = pb::CheckpointChunk {
+        job: Some(job.clone()),
+        step: 1,
+        file: "state-1.json".into(),
+        data: Default::default(),
+        last: true,
+    };
     vec![
         (
             "heartbeat",

@@ -105,7 +105,9 @@ async fn upload_until(
             }
         })
     };
-    let payload: Vec<u8> = (0..bytes).map(|i| (i * 31 + k) as u8).collect();
+    // Made once; each upload's chunks are slices of it, as a worker's are
+    // of the files it read.
+    let payload = prost::bytes::Bytes::from((0..bytes).map(|i| (i * 31 + k) as u8).collect::<Vec<u8>>());
     let mut step = 0u64;
     while Instant::now() < deadline {
         step += 1;
@@ -114,10 +116,10 @@ async fn upload_until(
         let start = if full { 0 } else { step - 1 };
         let files = vec![
             (replay_file_name(start * 1000, step * 1000), payload.clone()),
-            (FileKind::Nets { step: step * 1000 }.name(), vec![1; 160_000]),
-            (FileKind::State { step: step * 1000 }.name(), vec![2; 100_000]),
+            (FileKind::Nets { step: step * 1000 }.name(), vec![1; 160_000].into()),
+            (FileKind::State { step: step * 1000 }.name(), vec![2; 100_000].into()),
         ];
-        let chunks = proto::checkpoint_chunks(job.clone(), step * 1000, &files);
+        let chunks = proto::checkpoint_chunks_of(job.clone(), step * 1000, files);
         let t = Instant::now();
         let r = c.upload_checkpoint(tokio_stream::iter(chunks)).await;
         let took = t.elapsed().as_micros() as u64;

@@ -17,17 +17,25 @@ pub const MAX_CHECKPOINT_BYTES: usize = 1 << 30;
 /// [`CHUNK_BYTES`] pieces (an empty file is one empty piece), the job on the
 /// first chunk only and `last` on the final one.
 pub fn checkpoint_chunks(job: v1::JobRef, step: u64, files: &[(String, Vec<u8>)]) -> Vec<v1::CheckpointChunk> {
+    let shared = files.iter().map(|(name, data)| (name.clone(), Bytes::copy_from_slice(data))).collect();
+    checkpoint_chunks_of(job, step, shared)
+}
+
+/// [`checkpoint_chunks`] of files already owned: the chunks are slices of
+/// them, never copies.
+pub fn checkpoint_chunks_of(job: v1::JobRef, step: u64, files: Vec<(String, Bytes)>) -> Vec<v1::CheckpointChunk> {
     let mut chunks = Vec::new();
-    for (i, (name, data)) in files.iter().enumerate() {
-        let pieces: Vec<&[u8]> = if data.is_empty() { vec![&[][..]] } else { data.chunks(CHUNK_BYTES).collect() };
-        let last_piece = pieces.len() - 1;
-        for (k, piece) in pieces.into_iter().enumerate() {
+    let n = files.len();
+    for (i, (name, data)) in files.into_iter().enumerate() {
+        let pieces = data.len().div_ceil(CHUNK_BYTES).max(1);
+        for k in 0..pieces {
+            let piece = data.slice((k * CHUNK_BYTES).min(data.len())..((k + 1) * CHUNK_BYTES).min(data.len()));
             chunks.push(v1::CheckpointChunk {
                 job: chunks.is_empty().then(|| job.clone()),
                 step,
                 file: name.clone(),
-                data: Bytes::copy_from_slice(piece),
-                last: i + 1 == files.len() && k == last_piece,
+                data: piece,
+                last: i + 1 == n && k + 1 == pieces,
             });
         }
     }
@@ -170,6 +178,8 @@ mod tests {
             c.iter().map(|c| (c.file.as_str(), c.data.len(), c.job.is_some(), c.last)).collect();
         assert_eq!(shape, [("a", CHUNK_BYTES, true, false), ("a", 3, false, false), ("b", 0, false, true)]);
         assert!(c.iter().all(|c| c.step == 9) && c[0].job == Some(job()));
+        let owned = files.into_iter().map(|(n, d)| (n, Bytes::from(d))).collect();
+        assert_eq!(checkpoint_chunks_of(job(), 9, owned), c, "owned files cut alike");
     }
 
     #[test]

@@ -14,7 +14,8 @@ pub mod cli;
 pub mod endpoint;
 
 pub use chunks::{
-    checkpoint_chunks, Assembled, ChunkAssembler, ChunkError, Complete, CHUNK_BYTES, MAX_CHECKPOINT_BYTES,
+    checkpoint_chunks, checkpoint_chunks_of, Assembled, ChunkAssembler, ChunkError, Complete, CHUNK_BYTES,
+    MAX_CHECKPOINT_BYTES,
 };
 
 /// Version 1 of the protocol.

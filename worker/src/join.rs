@@ -398,7 +398,8 @@ async fn upload_loop(
 }
 
 async fn upload(mut client: Client, job: pb::JobRef, step: u64, files: Vec<(String, Vec<u8>)>) -> Result<(), Status> {
-    let chunks = proto::checkpoint_chunks(job, step, &files);
+    let files = files.into_iter().map(|(name, bytes)| (name, bytes.into())).collect();
+    let chunks = proto::checkpoint_chunks_of(job, step, files);
     client.upload_checkpoint(tokio_stream::iter(chunks)).await.map(|_| ())
 }
 

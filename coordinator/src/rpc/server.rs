@@ -104,8 +104,12 @@ pub async fn run(
         .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits), shutdown)
         .await;
     ticker.abort();
-    let store = state.store().clone();
-    tokio::task::spawn_blocking(move || store.flush()).await??;
+    // The rows of leases and renewals since the last tick, then a flush.
+    tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
+        state.tick(now_ms())?;
+        Ok(state.store().flush()?)
+    })
+    .await??;
     result?;
     Ok(())
 }

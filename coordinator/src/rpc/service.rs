@@ -16,9 +16,10 @@ use super::convert::{self, required, status_of};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::now_ms;
-use crate::sched::requests::LeaseProgress;
+use crate::sched::requests::{LeaseProgress, LeaseReply};
 use crate::sched::runs::Detail;
 use crate::sched::scheduler::Scheduler;
+use crate::sched::store::StoredCheckpoint;
 
 /// The service over shared state.
 pub struct Service {
@@ -120,8 +121,12 @@ impl Rpc for Service {
         required("worker_id", &r.worker_id)?;
         let worker = WorkerId(r.worker_id);
         self.as_worker(&key, &worker)?;
-        let w = worker.clone();
-        let reply = self.call(move |s| s.lease(&w, now_ms())).await?;
+        // Memory only, like a heartbeat (leases are not written at once):
+        // inline, but for the flush a `Done` needs first.
+        let reply = self.state.lease_in_memory(&worker, now_ms()).map_err(status_of)?;
+        if reply == LeaseReply::Done {
+            self.call(|s| Ok(s.store().flush()?)).await?;
+        }
         Ok(Response::new(convert::lease_reply(&worker, reply)?))
     }
 
@@ -157,7 +162,10 @@ impl Rpc for Service {
         self.as_worker(&key, &by.worker)?;
         let (job, reference) = (by.job.clone(), convert::pb_ref(&by.worker, &by.job, by.attempt));
         let chunks = self
-            .call_bulk(move |s| Ok(s.checkpoint(&by)?.map(|c| proto::checkpoint_chunks(reference, c.step, &c.files))))
+            .call_bulk(move |s| {
+                let files = |c: StoredCheckpoint| c.files.into_iter().map(|(n, d)| (n, d.into())).collect();
+                Ok(s.checkpoint(&by)?.map(|c| proto::checkpoint_chunks_of(reference, c.step, files(c))))
+            })
             .await?
             .ok_or_else(|| Status::not_found(format!("job {job} has no checkpoint")))?;
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok)))))

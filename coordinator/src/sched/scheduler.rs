@@ -7,7 +7,8 @@
 //! checkpoint, result, failure, release, expiry, cancel, and a "done"
 //! answer) is flushed to disk before it is acknowledged, outside the table's
 //! lock, so concurrent requests share one fsync. Heartbeats and leases are
-//! not flushed: a lost renewal is harmless, since a restart gives every live
+//! not flushed, nor even written at once (the next [`Scheduler::tick`]
+//! writes their rows): a lost renewal is harmless, since a restart gives every live
 //! lease a fresh grace period, and a lost lease only means the job is queued
 //! again; its worker learns at its next heartbeat that the lease is gone and
 //! stops, and no result ever depends on an unflushed lease.
@@ -290,20 +291,32 @@ impl Scheduler {
 
     /// Leases the next queued job to `worker`.
     pub fn lease(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
-        let mut inner = self.lock();
-        Self::touch(&mut inner, worker, now)?;
-        let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
-            let reply = if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done };
-            drop(inner);
+        let reply = self.lease_in_memory(worker, now)?;
+        if reply == LeaseReply::Done {
             // "Done" may rest on a completion another request has not made
             // durable yet: flush before a worker exits on it.
             self.store.flush()?;
-            return Ok(reply);
+        }
+        Ok(reply)
+    }
+
+    /// [`Scheduler::lease`] without its store work, so that it can run on
+    /// an async thread, as heartbeats do: the caller flushes the store
+    /// before it passes on a `Done`.
+    pub fn lease_in_memory(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
+        let mut inner = self.lock();
+        Self::touch(&mut inner, worker, now)?;
+        let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
+            return Ok(if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done });
         };
         let spec = inner.specs.get(&job.id).cloned().map(Box::new).ok_or_else(|| not_found("job spec", &job.id.0));
         let has_checkpoint = inner.heads.contains_key(&job.id);
-        let row = job.clone();
-        self.write_behind(inner, |s| s.put_jobs([&row]))?;
+        // A lease is not flushed (module docs), so its row need not be
+        // written now either: the next tick writes it, as it is then, like
+        // a heartbeat's renewal. So a lease never waits on sled, whose
+        // writes can take a few hundred ms while checkpoints stream in.
+        inner.dirty.insert(job.id.clone());
+        drop(inner);
         tracing::debug!(job = %job.id, attempt = %job.attempt, %worker, "leased");
         Ok(LeaseReply::Job { job, spec: spec?, has_checkpoint })
     }

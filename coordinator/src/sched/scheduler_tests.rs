@@ -188,9 +188,10 @@ fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_wa
     let writing = c.writes.wait(c.writes.ticket());
     // ...and a release, written behind it, waits for its own.
     let (c1, by1) = (c.clone(), by(&w, &released));
+    let issued = c.writes.issued();
     let waiting = std::thread::spawn(move || c1.release(&by1));
     let start = std::time::Instant::now();
-    while c.writes.issued() < 2 {
+    while c.writes.issued() == issued {
         assert!(start.elapsed() < std::time::Duration::from_secs(10), "the release never took its ticket");
         std::thread::yield_now();
     }
