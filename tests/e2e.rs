@@ -217,6 +217,12 @@ fn bad_input_is_refused_and_changes_nothing() {
     }
     assert!(!dir.join("no-such-dir").exists() && std::fs::read_dir(dir.join("empty")).unwrap().next().is_none());
 
+    // `export` offers only the formats it writes: a table is refused by the
+    // flag parser (exit 2, the choices named), not after the query.
+    let o = Command::new(COORDINATOR).args(["export", "--format", "table", "--data", "x"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(2) && err.contains("[possible values: csv, json]"), "{err}");
+
     // A stray directory is refused as a data directory.
     let stray = dir.join("stray");
     std::fs::create_dir_all(&stray).unwrap();

@@ -1,5 +1,7 @@
 # The coordinator: one replica (it owns the sled store) with a persistent
-# volume for its data, behind a stable Service name that workers dial.
+# volume for its data, behind a stable Service name that workers dial over
+# TLS (the certificate: tls.yaml), so the bearer token never crosses the
+# cluster network in the clear.
 apiVersion: v1
 kind: Namespace
 metadata:
@@ -18,13 +20,28 @@ spec:
       port: 50051
       targetPort: grpc
 ---
+# The headless Service a StatefulSet needs for its pods' stable names.
+apiVersion: v1
+kind: Service
+metadata:
+  name: coordinator-headless
+  namespace: mergesweep
+spec:
+  clusterIP: None
+  selector:
+    app: mergesweep-coordinator
+  ports:
+    - name: grpc
+      port: 50051
+      targetPort: grpc
+---
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:
   name: coordinator
   namespace: mergesweep
 spec:
-  serviceName: coordinator
+  serviceName: coordinator-headless
   replicas: 1            # exactly one: the store is single-writer
   selector:
     matchLabels:
@@ -35,28 +52,36 @@ spec:
         app: mergesweep-coordinator
     spec:
       terminationGracePeriodSeconds: 30
+      # The image runs as uid 10001; fsGroup lets it write the volume.
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        fsGroup: 10001
       containers:
         - name: coordinator
-          image: mergesweep:0.1.0        # built from deploy/Dockerfile
+          # Built from deploy/Dockerfile and pushed to your registry.
+          image: registry.example.com/mergesweep:0.1.0
           command: [coordinator]
           args:
             - serve
             - --listen=0.0.0.0:50051
             - --data=/data/store
             - --token-file=/secrets/token
+            - --tls-cert=/tls/tls.crt
+            - --tls-key=/tls/tls.key
           ports:
             - name: grpc
               containerPort: 50051
-          # The standard gRPC health service needs no token.
+          # Kubernetes' own gRPC probes speak plaintext only, and this port
+          # serves TLS: probe the socket. (The standard gRPC health service
+          # is served too, without a token, for probes that speak TLS.)
           readinessProbe:
-            grpc:
-              port: 50051
-              service: mergesweep.v1.Coordinator
+            tcpSocket:
+              port: grpc
             periodSeconds: 5
           livenessProbe:
-            grpc:
-              port: 50051
-              service: mergesweep.v1.Coordinator
+            tcpSocket:
+              port: grpc
             periodSeconds: 20
             failureThreshold: 6
           resources:
@@ -65,10 +90,14 @@ spec:
           volumeMounts:
             - { name: data, mountPath: /data }
             - { name: token, mountPath: /secrets, readOnly: true }
+            - { name: tls, mountPath: /tls, readOnly: true }
       volumes:
         - name: token
           secret:
             secretName: mergesweep-token
+        - name: tls
+          secret:
+            secretName: mergesweep-tls
   volumeClaimTemplates:
     - metadata:
         name: data

@@ -20,13 +20,19 @@ spec:
         app: mergesweep-worker
     spec:
       terminationGracePeriodSeconds: 120
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        fsGroup: 10001
       containers:
         - name: worker
-          image: mergesweep:0.1.0
+          image: registry.example.com/mergesweep:0.1.0
           command: [worker]
           args:
             - join
-            - --coordinator=http://coordinator.mergesweep.svc.cluster.local:50051
+            # TLS: the token is sent with every call (tls.yaml).
+            - --coordinator=https://coordinator.mergesweep.svc.cluster.local:50051
+            - --tls-ca=/tls/ca.crt
             - --token-file=/secrets/token
             - --jobs=2
             - --wait
@@ -39,9 +45,15 @@ spec:
           volumeMounts:
             - { name: work, mountPath: /work }
             - { name: token, mountPath: /secrets, readOnly: true }
+            - { name: tls, mountPath: /tls, readOnly: true }
       volumes:
         - name: work
           emptyDir: { sizeLimit: 10Gi }   # scratch: checkpoints live in the coordinator
         - name: token
           secret:
             secretName: mergesweep-token
+        - name: tls
+          secret:
+            secretName: mergesweep-tls
+            items:
+              - { key: ca.crt, path: ca.crt }   # the CA only: never the key

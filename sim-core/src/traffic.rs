@@ -131,7 +131,7 @@ impl Traffic {
         }
 
         self.stats.steps += 1;
-        if self.stats.steps % self.spawn_every == 0 {
+        if self.stats.steps.is_multiple_of(self.spawn_every) {
             self.try_spawn(cfg, idm, rng);
         }
     }

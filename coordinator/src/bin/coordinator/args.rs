@@ -45,6 +45,24 @@ pub enum FormatArg {
     Json,
 }
 
+/// Output formats of `export`: rows for a program, never a table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExportFormat {
+    /// Comma-separated values with a header row.
+    Csv,
+    /// One JSON array, an object per run.
+    Json,
+}
+
+impl From<ExportFormat> for Format {
+    fn from(f: ExportFormat) -> Self {
+        match f {
+            ExportFormat::Csv => Format::Csv,
+            ExportFormat::Json => Format::Json,
+        }
+    }
+}
+
 impl From<FormatArg> for Format {
     fn from(f: FormatArg) -> Self {
         match f {
@@ -92,7 +110,7 @@ pub enum Command {
         /// Only this sweep.
         #[arg(long)]
         sweep: Option<String>,
-        /// One JSON object.
+        /// One JSON array, an object per job.
         #[arg(long)]
         json: bool,
         #[command(flatten)]
@@ -104,9 +122,8 @@ pub enum Command {
         /// The sweep (default: the only one stored).
         #[arg(long)]
         sweep: Option<String>,
-        /// csv or json.
         #[arg(long, value_enum, default_value = "json")]
-        format: FormatArg,
+        format: ExportFormat,
         #[command(flatten)]
         conn: Conn,
     },
