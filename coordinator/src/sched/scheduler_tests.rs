@@ -123,6 +123,19 @@ fn results_of_a_partial_sweep_survive_a_restart() {
     assert_eq!(crate::sched::runs::from_store(c.store(), Some(&sweep), Detail::Metrics).unwrap().runs.len(), 4);
 }
 
+/// Submits [`SWEEP`] and leases three of its jobs to one worker.
+fn three_leased(c: &Scheduler) -> (WorkerId, Vec<Job>) {
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
+    let jobs = (0..3)
+        .map(|_| match c.lease(&w, 1).unwrap() {
+            LeaseReply::Job { job, .. } => job,
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    (w, jobs)
+}
+
 fn ckpt(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
     use worker::checkpoint::{replay_file_name, FileKind};
     vec![
@@ -321,14 +334,7 @@ fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() 
 fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoint() {
     let d = dir();
     let c = open(d.path(), 0);
-    c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
-    let jobs: Vec<Job> = (0..3)
-        .map(|_| match c.lease(&w, 1).unwrap() {
-            LeaseReply::Job { job, .. } => job,
-            other => panic!("{other:?}"),
-        })
-        .collect();
+    let (w, jobs) = three_leased(&c);
     for (n, job) in jobs.iter().enumerate() {
         c.put_checkpoint(&by(&w, job), 50, &ckpt(50, n as u8)).unwrap();
         c.put_checkpoint(&by(&w, job), 100, &ckpt(100, n as u8 + 10)).unwrap();
@@ -370,14 +376,7 @@ fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_ne
     // sled's file holds about 2.5 times the bytes written to it here.
     let policy = Compaction { min_dead: 16 << 20, dead_per_live: 4, max_live: 64 << 20 };
     let c = open(d.path(), 0).with_compaction(policy);
-    c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
-    let jobs: Vec<Job> = (0..3)
-        .map(|_| match c.lease(&w, 1).unwrap() {
-            LeaseReply::Job { job, .. } => job,
-            other => panic!("{other:?}"),
-        })
-        .collect();
+    let (w, jobs) = three_leased(&c);
     let replay: Vec<u8> = (0..(3 << 20)).map(|i: u32| (i.wrapping_mul(2654435761) >> 11) as u8).collect();
     for (n, job) in jobs.iter().enumerate() {
         let files = vec![
