@@ -217,6 +217,34 @@ fn bad_input_is_refused_and_changes_nothing() {
     }
     assert!(!dir.join("no-such-dir").exists() && std::fs::read_dir(dir.join("empty")).unwrap().next().is_none());
 
+    // A bare host:port is plaintext gRPC; nothing listening gets a hint,
+    // and each cause is said once.
+    let bare = c.url.trim_start_matches("http://").to_owned();
+    let o = Command::new(COORDINATOR).args(["status", "--coordinator", &bare, &token[0], &token[1]]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = Command::new(COORDINATOR).args(["status", "--coordinator", "127.0.0.1:1"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("hint: nothing is listening there: start `coordinator serve`"), "{err}");
+    assert_eq!(err.matches("tcp connect error").count(), 1, "{err}");
+    // A refusal prints the coordinator's message as it wrote it.
+    std::fs::write(&bad, std::fs::read_to_string(&ci).unwrap().replace("[0.0, 0.015]", "[0.0, -0.015]")).unwrap();
+    let o = c.cli(&["submit", bad.to_str().unwrap(), &token[0], &token[1]]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.lines().any(|l| l.starts_with("error: Client specified an invalid argument: sweep file: `w_j[1]`")),
+        "{err}"
+    );
+    assert!(!err.contains("message: \""), "{err}");
+    // The same file exits 2 under `sweep` too, and makes no data directory.
+    let local = dir.join("local");
+    let o = Command::new(COORDINATOR)
+        .args(["sweep", bad.to_str().unwrap(), "--data", local.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!local.exists());
+
     // `export` offers only the formats it writes: a table is refused by the
     // flag parser (exit 2, the choices named), not after the query.
     let o = Command::new(COORDINATOR).args(["export", "--format", "table", "--data", "x"]).output().unwrap();

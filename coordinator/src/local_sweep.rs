@@ -63,6 +63,8 @@ pub async fn run_local(
     opts: &LocalOptions,
     stop: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<LocalOutcome> {
+    // A sweep file that will be refused makes no data directory.
+    crate::sched::sweep_file::SweepFile::parse(toml_text)?.into_sweep()?;
     std::fs::create_dir_all(&opts.data).with_context(|| format!("creating {}", opts.data.display()))?;
     let store_path = store_dir(&opts.data);
     let store = Store::open(&store_path).with_context(|| format!("opening {}", store_path.display()))?;

@@ -29,6 +29,8 @@ pub enum EndpointError {
 /// over TLS, trusting `ca_pem` (a PEM CA certificate) when given and the
 /// system's roots otherwise.
 pub fn endpoint(url: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, EndpointError> {
+    // A bare `host:port` is what people type: it means plaintext gRPC.
+    let url = &with_scheme(url);
     let endpoint =
         Endpoint::from_shared(url.to_owned()).map_err(|source| EndpointError::Url { url: url.to_owned(), source })?;
     if !url.starts_with("https://") {
@@ -42,6 +44,15 @@ pub fn endpoint(url: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, EndpointEr
         None => ClientTlsConfig::new().with_native_roots(),
     };
     endpoint.tls_config(tls).map_err(EndpointError::Tls)
+}
+
+/// `url`, with `http://` in front if it names no scheme.
+pub fn with_scheme(url: &str) -> String {
+    if url.contains("://") {
+        url.to_owned()
+    } else {
+        format!("http://{url}")
+    }
 }
 
 /// Whether a failed connection failed in TLS (an unknown issuer, a name
@@ -63,4 +74,18 @@ pub fn is_tls_failure(err: &(dyn std::error::Error + 'static)) -> bool {
         cur = e.source();
     }
     false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bare_host_and_port_is_plaintext_grpc() {
+        assert_eq!(with_scheme("127.0.0.1:50051"), "http://127.0.0.1:50051");
+        assert_eq!(with_scheme("https://c.example:443"), "https://c.example:443");
+        assert_eq!(endpoint("127.0.0.1:50051", None).unwrap().uri().to_string(), "http://127.0.0.1:50051/");
+        let e = endpoint("127.0.0.1:50051", Some(b"pem")).unwrap_err();
+        assert!(matches!(&e, EndpointError::CaWithoutTls(u) if u == "http://127.0.0.1:50051"), "{e}");
+    }
 }

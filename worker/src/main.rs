@@ -19,8 +19,14 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train and test one (w_j, seed) job locally.
+    #[command(
+        after_help = "Examples:\n  worker train --wj 0.00075 --seed 1 --train-steps 200000 --test-steps 50000 --out runs/a\n  worker train --wj 0.00075 --seed 1 --train-steps 200000 --test-steps 50000 --resume runs/a\n\nEnvironment: RUST_LOG (log filter, default info)."
+    )]
     Train(TrainArgs),
     /// Lease and run jobs from a coordinator until there is no more work.
+    #[command(
+        after_help = "Examples:\n  worker join --coordinator 10.0.0.5:50051 --jobs 4\n  worker join --coordinator https://coordinator.example:50051 --tls-ca ca.pem --token-file token --wait\n\nEnvironment: COORDINATOR_URL (as --coordinator), RUST_LOG (log filter, default info)."
+    )]
     Join(JoinArgs),
 }
 
@@ -32,8 +38,8 @@ struct JoinArgs {
     /// File holding the coordinator's bearer token.
     #[arg(long)]
     token_file: Option<PathBuf>,
-    /// Jobs to run at once, each on its own thread.
-    #[arg(long, default_value_t = 1)]
+    /// Jobs to run at once, each on its own thread (1 to 4096).
+    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
     jobs: usize,
     /// Keep waiting for work when every sweep is finished.
     #[arg(long)]
@@ -91,7 +97,7 @@ fn main() -> ExitCode {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("error: {e:#}");
-                ExitCode::from(1)
+                ExitCode::from(join_exit_code(&e))
             }
         },
         Command::Train(args) => match train(args) {
@@ -112,10 +118,25 @@ fn main() -> ExitCode {
     }
 }
 
-fn join(args: JoinArgs) -> anyhow::Result<()> {
-    if args.jobs == 0 {
-        anyhow::bail!("--jobs must be at least 1");
+/// The README's exit codes for `join`: 2 when the coordinator or this
+/// machine refuses what was given (the token, the URL, the TLS settings,
+/// the protocol version), 1 for anything else.
+fn join_exit_code(e: &anyhow::Error) -> u8 {
+    let refused = e.chain().any(|c| {
+        let status = c.downcast_ref::<tonic::Status>().is_some_and(|s| {
+            use tonic::Code::{FailedPrecondition, InvalidArgument, Unauthenticated};
+            matches!(s.code(), Unauthenticated | InvalidArgument | FailedPrecondition)
+        });
+        status || c.is::<proto::auth::TokenFileError>() || c.is::<proto::endpoint::EndpointError>()
+    });
+    if refused {
+        2
+    } else {
+        1
     }
+}
+
+fn join(args: JoinArgs) -> anyhow::Result<()> {
     let token = args.token_file.as_deref().map(proto::auth::read_token_file).transpose()?;
     let tls_ca = match &args.tls_ca {
         Some(p) => Some(std::fs::read(p).with_context(|| format!("reading --tls-ca {}", p.display()))?),

@@ -1,6 +1,7 @@
 //! Outputs for people: status tables, pareto tables, CSV and JSON, plots,
 //! store usage.
 
+pub mod errors;
 pub mod pareto;
 pub mod plot;
 pub mod status;

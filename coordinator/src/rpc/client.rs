@@ -57,12 +57,19 @@ pub enum ClientError {
         #[source]
         source: tonic::transport::Error,
     },
-    /// The coordinator refused the request.
-    #[error(transparent)]
-    Rpc(#[from] tonic::Status),
+    /// The coordinator refused the request: its code, and its message as
+    /// it wrote it (tonic's own display escapes newlines and quotes it).
+    #[error("{}: {}", .0.code().description(), .0.message())]
+    Rpc(tonic::Status),
     /// The answer does not convert.
     #[error(transparent)]
     Answer(#[from] CoordError),
+}
+
+impl From<tonic::Status> for ClientError {
+    fn from(s: tonic::Status) -> Self {
+        Self::Rpc(s)
+    }
 }
 
 /// A gRPC client that sends the bearer token.
@@ -149,4 +156,17 @@ pub async fn health(ep: &Endpoint) -> Result<&'static str, ClientError> {
     let service = "mergesweep.v1.Coordinator".to_owned();
     let r = client.check(HealthCheckRequest { service }).await?.into_inner();
     Ok(ServingStatus::try_from(r.status).map_or("UNKNOWN", |s| s.as_str_name()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_refusal_says_its_code_and_the_message_as_the_coordinator_wrote_it() {
+        let msg = "sweep file: `w_j[1]`\n  |\n6 | w_j = [0.0, -0.015]";
+        let e = ClientError::from(tonic::Status::invalid_argument(msg));
+        assert_eq!(e.to_string(), format!("Client specified an invalid argument: {msg}"));
+        assert!(std::error::Error::source(&e).is_none(), "the status is not said twice");
+    }
 }

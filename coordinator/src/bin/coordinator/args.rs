@@ -83,8 +83,14 @@ pub struct Cli {
 #[derive(Subcommand)]
 pub enum Command {
     /// Serve the coordinator.
+    #[command(
+        after_help = "Examples:\n  coordinator serve --data data\n  coordinator serve --listen 0.0.0.0:50051 --data data --token-file token \\\n    --tls-cert cert.pem --tls-key key.pem\n\nEnvironment: RUST_LOG (log filter, default info)."
+    )]
     Serve(ServeArgs),
     /// Validate and submit a sweep file.
+    #[command(
+        after_help = "Examples:\n  coordinator submit examples/paper.toml --coordinator http://10.0.0.5:50051 --token-file token\n  COORDINATOR_URL=10.0.0.5:50051 coordinator submit my-sweep.toml"
+    )]
     Submit {
         /// The sweep file (TOML).
         file: PathBuf,
@@ -92,6 +98,9 @@ pub enum Command {
         conn: Conn,
     },
     /// Jobs by state, progress and workers alive.
+    #[command(
+        after_help = "Examples:\n  coordinator status --watch\n  coordinator status --sweep 8f123ea80d91 --json --coordinator 10.0.0.5:50051\n  coordinator status --data mergesweep-data"
+    )]
     Status {
         /// Only this sweep.
         #[arg(long)]
@@ -106,6 +115,9 @@ pub enum Command {
         conn: Conn,
     },
     /// Every job with its state, attempt, worker and last reason.
+    #[command(
+        after_help = "Examples:\n  coordinator jobs --sweep 8f123ea80d91\n  coordinator jobs --json --data mergesweep-data > jobs.json"
+    )]
     Jobs {
         /// Only this sweep.
         #[arg(long)]
@@ -118,6 +130,9 @@ pub enum Command {
     },
     /// Every run's metrics, one row per (w_j, seed); unfinished runs have
     /// empty metrics.
+    #[command(
+        after_help = "Examples:\n  coordinator export --format csv --data mergesweep-data > runs.csv\n  coordinator export --sweep 8f123ea80d91 --coordinator 10.0.0.5:50051"
+    )]
     Export {
         /// The sweep (default: the only one stored).
         #[arg(long)]
@@ -129,6 +144,9 @@ pub enum Command {
     },
     /// The multi-seed results: per-w_j IQMs with bootstrap CIs, the front,
     /// attainment surfaces and hypervolumes.
+    #[command(
+        after_help = "Examples:\n  coordinator pareto --data mergesweep-data\n  coordinator pareto --format json --reps 2000 --coordinator 10.0.0.5:50051"
+    )]
     Pareto {
         /// The sweep (default: the only one stored).
         #[arg(long)]
@@ -142,6 +160,9 @@ pub enum Command {
     },
     /// Mann–Whitney probability that a metric is lower at w_j A than at B:
     /// P(X < Y) + P(X = Y) / 2 over seeds.
+    #[command(
+        after_help = "Examples:\n  coordinator compare 0 0.00075 --data mergesweep-data\n  coordinator compare --metric collision_rate 0.00075 0.015 --data mergesweep-data"
+    )]
     Compare {
         /// The sweep (default: the only one stored).
         #[arg(long)]
@@ -157,6 +178,7 @@ pub enum Command {
         conn: Conn,
     },
     /// Draw the sweep's figures as SVG and PNG.
+    #[command(after_help = "Examples:\n  coordinator plot --out figures --data mergesweep-data")]
     Plot {
         /// The sweep (default: the only one stored).
         #[arg(long)]
@@ -171,6 +193,9 @@ pub enum Command {
     },
     /// Run a whole sweep on this machine: a coordinator and in-process
     /// workers. Ctrl-C stops cleanly; running it again resumes.
+    #[command(
+        after_help = "Examples:\n  coordinator sweep examples/quick.toml\n  coordinator sweep examples/paper.toml --local-workers 8 --data paper-data"
+    )]
     Sweep {
         /// The sweep file (TOML).
         file: PathBuf,
@@ -188,6 +213,7 @@ pub enum Command {
     },
     /// A store's bytes by kind: metadata, records, traces, checkpoints,
     /// replay, final nets, finished runs' checkpoints and orphans.
+    #[command(after_help = "Examples:\n  coordinator du --data mergesweep-data")]
     Du {
         /// The data directory of a stopped coordinator.
         #[arg(long)]
@@ -195,24 +221,28 @@ pub enum Command {
     },
     /// Retire the checkpoints of finished runs (keeping their final nets)
     /// and remove orphan files, in a stopped coordinator's store.
+    #[command(after_help = "Examples:\n  coordinator gc --data mergesweep-data")]
     Gc {
         /// The data directory of a stopped coordinator.
         #[arg(long)]
         data: PathBuf,
     },
     /// The coordinator's event log, oldest first.
+    #[command(after_help = "Examples:\n  coordinator events --data mergesweep-data | tail")]
     Events {
         /// The data directory of a stopped coordinator.
         #[arg(long)]
         data: PathBuf,
     },
     /// Ask the standard gRPC health service (no token needed).
+    #[command(after_help = "Examples:\n  coordinator health --coordinator 10.0.0.5:50051")]
     Health {
         #[command(flatten)]
         conn: Conn,
     },
     /// Delete a sweep: its jobs, results and checkpoints. Refused while
     /// its jobs run, unless --force.
+    #[command(after_help = "Examples:\n  coordinator delete 8f123ea80d91\n  coordinator delete 8f123ea80d91 --force")]
     Delete {
         /// The sweep id.
         sweep: String,
@@ -223,6 +253,7 @@ pub enum Command {
         conn: Conn,
     },
     /// Cancel a sweep's open jobs.
+    #[command(after_help = "Examples:\n  coordinator cancel 8f123ea80d91")]
     Cancel {
         /// The sweep id.
         sweep: String,
@@ -281,4 +312,34 @@ pub struct ServeArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn every_subcommand_has_examples_that_parse() {
+        let cli = Cli::command();
+        for sub in cli.get_subcommands() {
+            let help = sub.get_after_help().map(|h| h.to_string()).unwrap_or_default();
+            let examples: Vec<&str> = help
+                .lines()
+                .skip_while(|l| *l != "Examples:")
+                .skip(1)
+                .take_while(|l| !l.is_empty())
+                .filter(|l| l.starts_with("  coordinator "))
+                .collect();
+            assert!(!examples.is_empty(), "`coordinator {}` has no examples", sub.get_name());
+            for ex in examples {
+                // Shell pipes and redirections, and continuation lines, are
+                // not the command's own.
+                let words: Vec<&str> = ex.split_whitespace().take_while(|w| !matches!(*w, "|" | ">" | "\\")).collect();
+                if let Err(e) = Cli::try_parse_from(&words) {
+                    panic!("example `{ex}` does not parse: {e}");
+                }
+            }
+        }
+    }
 }

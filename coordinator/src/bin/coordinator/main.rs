@@ -18,15 +18,17 @@ use clap::Parser;
 use coordinator::analysis::aggregate::{self, Report};
 use coordinator::analysis::stats;
 use coordinator::local_sweep::{self, LocalOptions};
-use coordinator::output::{pareto, plot, status as view, usage};
+use coordinator::output::{errors, pareto, plot, status as view, usage};
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
+use coordinator::sched::error::CoordError;
 use coordinator::sched::ids::SweepId;
 use coordinator::sched::jobs::now_ms;
 use coordinator::sched::runs::{self, Detail, SweepData};
 use coordinator::sched::snapshot::{self, Snapshot};
-use coordinator::sched::store::Store;
+use coordinator::sched::store::{Store, StoreError};
+use coordinator::sched::sweep_file::SweepError;
 use coordinator::Scheduler;
 
 #[tokio::main]
@@ -38,25 +40,40 @@ async fn main() -> ExitCode {
     match run(cli).await {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", errors::describe(e.as_ref()));
             ExitCode::from(exit_code(&e))
         }
     }
 }
 
-/// 2 for a refusal of what the user asked (bad input, unknown sweep, no
-/// credentials), 1 for anything else.
+/// The exit code of a failure (README, "Exit codes"): 2 when what was
+/// asked is refused as given (a sweep file, an unknown sweep or job, no or
+/// wrong credentials, a `--data` path that holds no store; clap exits 2 for
+/// bad flags too), 1 when it could not be carried out (unreachable,
+/// damaged, I/O, anything else). 0 and 130 (interrupted) are not failures.
 fn exit_code(e: &anyhow::Error) -> u8 {
-    let status = e.chain().find_map(|c| {
-        c.downcast_ref::<tonic::Status>().or_else(|| match c.downcast_ref::<ClientError>() {
+    let refused = e.chain().any(|c| {
+        let status = c.downcast_ref::<tonic::Status>().or_else(|| match c.downcast_ref::<ClientError>() {
             Some(ClientError::Rpc(s)) => Some(s),
             _ => None,
-        })
+        });
+        let status_refused = status.is_some_and(|s| {
+            matches!(s.code(), tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated)
+        });
+        let coord_refused = c.downcast_ref::<CoordError>().is_some_and(|e| {
+            matches!(e, CoordError::Invalid { .. } | CoordError::Sweep(_) | CoordError::NotFound { .. })
+        });
+        let file_refused = c.downcast_ref::<SweepError>().is_some();
+        let store_refused = c
+            .downcast_ref::<StoreError>()
+            .is_some_and(|e| matches!(e, StoreError::Missing { .. } | StoreError::NotOurs { .. }));
+        status_refused || coord_refused || file_refused || store_refused
     });
-    status.map_or(1, |s| match s.code() {
-        tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated => 2,
-        _ => 1,
-    })
+    if refused {
+        2
+    } else {
+        1
+    }
 }
 
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
