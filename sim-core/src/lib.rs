@@ -1,4 +1,4 @@
-//! The on-ramp merging simulator of `shared/spec/merging.md`, sections 1 to
+//! The on-ramp merging simulator of `docs/method.md`, sections 1 to
 //! 6 and the per-episode metrics of section 8.
 //!
 //! Pure, synchronous and deterministic from a seed: no async, no ML, no
