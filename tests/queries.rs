@@ -9,7 +9,9 @@ use coordinator::fixture::{self, Fixture};
 use coordinator::output::pareto::{export_columns, PARETO_COLUMNS};
 use serde_json::Value;
 
-use crate::util::{announced, export, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR};
+use crate::util::{
+    announced, export, in_a_terminal, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR,
+};
 
 fn ok(args: &[&str]) -> String {
     let o = Command::new(COORDINATOR).args(args).output().unwrap();
@@ -103,6 +105,53 @@ fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
         std::fs::read(dir.join("rpc-plots/training.svg")).unwrap(),
         std::fs::read(out.join("training.svg")).unwrap()
     );
+}
+
+#[test]
+fn status_shows_each_sweep_and_watching_in_a_terminal_redraws_in_place() {
+    let tmp_dir = tmp("watch");
+    let data = tmp_dir.path().join("data");
+    let fx = |grid: Vec<f64>, pending| Fixture {
+        grid,
+        seeds: 2,
+        records: 10,
+        trace_rows: 10,
+        pending,
+        diverged: 0,
+        history: Default::default(),
+    };
+    fixture::write(&data, &fx(vec![0.0, 0.015], 0)).unwrap();
+    let d = data.to_str().unwrap();
+    // Done: watching prints one frame and exits; on a terminal, that frame
+    // starts by homing the cursor and clearing the screen.
+    let frame = in_a_terminal(Command::new(COORDINATOR).args(["status", "--watch", "--data", d]));
+    let frame = String::from_utf8(frame).unwrap();
+    assert!(frame.starts_with("\x1b[H\x1b[2Jsweep "), "{frame:?}");
+    let piped = ok(&["status", "--watch", "--data", d]);
+    assert!(piped.starts_with("sweep ") && !piped.contains('\x1b'), "{piped:?}");
+    assert!(
+        piped.contains("\n  jobs: queued 0, leased 0, succeeded 4,") && piped.ends_with("workers alive: 0\n"),
+        "{piped}"
+    );
+
+    // A second sweep gets its own block rather than a sum, and open jobs
+    // with no worker alive get a hint rather than an eta.
+    fixture::write(&data, &fx(vec![0.0, 0.00075, 0.015], 1)).unwrap();
+    let text = ok(&["status", "--data", d]);
+    let blocks: Vec<&str> = text.split("sweep ").skip(1).collect();
+    assert_eq!(blocks.len(), 2, "{text}");
+    let jobs = |b: &str| b.lines().nth(1).unwrap_or_default().to_owned();
+    let mut counts: Vec<String> = blocks.iter().map(|b| jobs(b)).collect();
+    counts.sort();
+    assert_eq!(
+        counts,
+        [
+            "  jobs: queued 0, leased 0, succeeded 4, failed 0, diverged 0",
+            "  jobs: queued 1, leased 0, succeeded 5, failed 0, diverged 0"
+        ],
+        "{text}"
+    );
+    assert!(text.ends_with("workers alive: 0; no workers, so no eta: open jobs wait for `worker join`\n"), "{text}");
 }
 
 /// Starts `coordinator sweep`, returning the child and its coordinator URL.

@@ -157,3 +157,31 @@ pub fn signal(pid: libc::pid_t, sig: libc::c_int) {
 }
 
 pub const CI_BUDGETS: [&str; 3] = ["3000", "1000", "1000"];
+
+/// Runs `cmd` with its stdout on a fresh pseudo-terminal (stdin and stderr
+/// as given), and returns all it wrote there, once it has exited.
+pub fn in_a_terminal(cmd: &mut Command) -> Vec<u8> {
+    use std::io::Read;
+    use std::os::fd::{FromRawFd, OwnedFd};
+    let (mut master, mut slave) = (-1, -1);
+    // SAFETY: openpty writes two fresh descriptors, which are owned below.
+    let rc =
+        unsafe { libc::openpty(&mut master, &mut slave, std::ptr::null_mut(), std::ptr::null(), std::ptr::null()) };
+    assert_eq!(rc, 0, "openpty: {}", std::io::Error::last_os_error());
+    // SAFETY: both descriptors were just opened and nothing else owns them.
+    let (mut master, slave) = unsafe { (std::fs::File::from_raw_fd(master), OwnedFd::from_raw_fd(slave)) };
+    let mut child = cmd.stdout(Stdio::from(slave)).spawn().unwrap();
+    // `cmd` holds the parent's copy of the slave end until its stdout is
+    // replaced; once it is, reads end (EIO on Linux) when the child exits.
+    cmd.stdout(Stdio::null());
+    let mut out = Vec::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        match master.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => out.extend_from_slice(&buf[..n]),
+        }
+    }
+    assert!(child.wait().unwrap().success(), "{cmd:?} failed");
+    out
+}

@@ -4,25 +4,48 @@
 
 use std::collections::HashMap;
 
-use crate::sched::snapshot::Snapshot;
+use crate::sched::jobs::Phase;
+use crate::sched::snapshot::{JobStatus, Snapshot};
 
-/// The `status` table.
+/// Jobs per phase, every phase named.
+fn counts<'a>(jobs: impl Iterator<Item = &'a JobStatus> + Clone) -> String {
+    let c: Vec<String> =
+        Phase::ALL.iter().map(|&p| format!("{p} {}", jobs.clone().filter(|j| j.phase == p).count())).collect();
+    c.join(", ")
+}
+
+/// The `status` table: one block per sweep (its jobs by phase and its
+/// progress), then the workers alive and when the open jobs should end.
 pub fn status_text(s: &Snapshot) -> String {
+    let block = |jobs: Vec<&JobStatus>| {
+        let mut b = format!("  jobs: {}\n", counts(jobs.iter().copied()));
+        let (done, total) = jobs.iter().fold((0u64, 0u64), |(d, t), j| (d + j.step.min(j.total), t + j.total));
+        if total > 0 {
+            b += &format!("  progress: {:.1}% of {} steps\n", 100.0 * done as f64 / total as f64, total);
+        }
+        b
+    };
     let mut out = String::new();
     for sw in &s.sweeps {
+        let jobs = s.jobs.iter().filter(|j| j.sweep == sw.id).collect();
         out += &format!("sweep {} ({}){}\n", sw.id, sw.name, if sw.cancelled { " [cancelled]" } else { "" });
+        out += &block(jobs);
     }
-    let counts: Vec<String> = s.counts().iter().map(|(p, c)| format!("{p} {c}")).collect();
-    out += &format!("jobs: {}; workers alive: {}\n", counts.join(", "), s.workers_alive);
-    let (done, total): (u64, u64) = s.jobs.iter().fold((0, 0), |(d, t), j| (d + j.step.min(j.total), t + j.total));
-    if total > 0 {
-        out += &format!("progress: {:.1}% of {} steps", 100.0 * done as f64 / total as f64, total);
-        if let Some(eta) = s.eta_seconds.filter(|_| s.any_open()) {
-            let secs = eta.round() as u64;
-            out += &format!("; eta {}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60);
+    if s.sweeps.is_empty() && !s.jobs.is_empty() {
+        out += &block(s.jobs.iter().collect());
+    }
+    out += &format!("workers alive: {}", s.workers_alive);
+    if s.any_open() {
+        match s.eta_seconds {
+            _ if s.workers_alive == 0 => out += "; no workers, so no eta: open jobs wait for `worker join`",
+            Some(eta) => {
+                let secs = eta.round() as u64;
+                out += &format!("; eta {}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60);
+            }
+            None => out += "; eta once workers report progress",
         }
-        out += "\n";
     }
+    out += "\n";
     out
 }
 
@@ -71,4 +94,61 @@ pub fn to_json(s: &Snapshot) -> serde_json::Value {
         "eta_seconds": s.eta_seconds,
         "jobs": jobs_json(s),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sched::ids::{Attempt, JobId, SweepId};
+    use crate::sched::snapshot::SweepStatus;
+
+    fn job(sweep: &str, i: usize, phase: Phase, step: u64) -> JobStatus {
+        JobStatus {
+            id: JobId(format!("{sweep}-{i:04}")),
+            sweep: SweepId(sweep.into()),
+            w_j: 0.0,
+            seed: i as u64,
+            phase,
+            attempt: Attempt(1),
+            worker: None,
+            step,
+            total: 100,
+            detail: String::new(),
+        }
+    }
+
+    fn snapshot(workers_alive: u32, eta_seconds: Option<f64>) -> Snapshot {
+        let sweep = |id: &str, name: &str| SweepStatus { id: SweepId(id.into()), name: name.into(), cancelled: false };
+        Snapshot {
+            sweeps: vec![sweep("aaa", "one"), sweep("bbb", "two")],
+            jobs: vec![
+                job("aaa", 0, Phase::Succeeded, 100),
+                job("aaa", 1, Phase::Succeeded, 100),
+                job("bbb", 0, Phase::Leased, 50),
+                job("bbb", 1, Phase::Queued, 0),
+            ],
+            workers_alive,
+            eta_seconds,
+            next_page: None,
+        }
+    }
+
+    #[test]
+    fn each_sweep_gets_its_own_counts_and_progress() {
+        assert_eq!(
+            status_text(&snapshot(2, Some(3725.0))),
+            "sweep aaa (one)\n  jobs: queued 0, leased 0, succeeded 2, failed 0, diverged 0\n  progress: 100.0% of 200 steps\n\
+             sweep bbb (two)\n  jobs: queued 1, leased 1, succeeded 0, failed 0, diverged 0\n  progress: 25.0% of 200 steps\n\
+             workers alive: 2; eta 1h02m05s\n"
+        );
+    }
+
+    #[test]
+    fn with_no_worker_alive_there_is_no_eta_but_a_hint() {
+        let text = status_text(&snapshot(0, Some(60.0)));
+        assert!(
+            text.ends_with("workers alive: 0; no workers, so no eta: open jobs wait for `worker join`\n"),
+            "{text}"
+        );
+    }
 }

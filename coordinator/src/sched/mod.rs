@@ -5,6 +5,7 @@
 pub mod error;
 pub mod ids;
 pub mod jobs;
+pub mod pace;
 pub mod plausible;
 pub mod requests;
 pub mod runs;

@@ -33,6 +33,7 @@ use worker::{checkpoint, JobSpec};
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
 use super::jobs::{Completion, Job, JobState, JobTable, Millis};
+use super::pace::{OpenJob, Pace};
 use super::plausible;
 use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::runs::{self, Detail, SweepData};
@@ -62,8 +63,8 @@ struct Inner {
     workers: HashMap<WorkerId, WorkerRecord>,
     /// Jobs whose progress changed in memory only (heartbeats).
     dirty: HashSet<JobId>,
-    /// When this process opened the store, and the steps done by then.
-    opened: (Millis, u64),
+    /// How fast jobs go, for the ETA.
+    pace: Pace,
 }
 
 /// The scheduler's state.
@@ -110,8 +111,7 @@ impl Scheduler {
             }
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
-        let done: u64 = table.jobs().map(|j| j.progress.0.min(j.progress.1)).sum();
-        let inner = Inner { table, specs, sweeps, heads, workers, dirty: HashSet::new(), opened: (now, done) };
+        let inner = Inner { table, specs, sweeps, heads, workers, dirty: HashSet::new(), pace: Pace::default() };
         store.event(&format!("coordinator started at {now}"))?;
         let compaction = Compaction::default();
         let state = Self { store, inner: Mutex::new(inner), writes: WriteOrder::default(), lease_ttl, compaction };
@@ -282,6 +282,8 @@ impl Scheduler {
             match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
                 Ok(()) => {
                     inner.dirty.insert(l.job.clone());
+                    let train_steps = inner.specs.get(&l.job).map_or(0, |s| s.train_steps);
+                    inner.pace.observe(&l.job, l.attempt, l.step, train_steps, now);
                 }
                 Err(_) => revoked.push((l.job.clone(), l.attempt)),
             }
@@ -390,6 +392,7 @@ impl Scheduler {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
             // Its checkpoints retire with the result (`Store::put_result`).
             inner.heads.remove(&by.job);
+            inner.pace.forget(&by.job);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
             self.write_behind(inner, |s| {
                 s.put_result(&row, &encoded, kept)?;
@@ -533,16 +536,13 @@ impl Scheduler {
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
             inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
-        let (mut done, mut left) = (0u64, 0u64);
-        for j in inner.table.jobs() {
-            done = done.saturating_add(j.progress.0.min(j.progress.1));
-            if !j.state.is_final() {
-                left = left.saturating_add(j.progress.1.saturating_sub(j.progress.0));
-            }
-        }
-        let (t0, done0) = inner.opened;
-        let rate = done.saturating_sub(done0) as f64 / (now.saturating_sub(t0).max(1) as f64 / 1000.0);
-        let eta_seconds = (rate > 0.0).then(|| left as f64 / rate);
+        let open = inner.table.jobs().filter(|j| !j.state.is_final()).map(|j| OpenJob {
+            step: j.progress.0,
+            train_steps: inner.specs.get(&j.id).map_or(0, |s| s.train_steps),
+            total: j.progress.1,
+            leased: matches!(j.state, JobState::Leased { .. }),
+        });
+        let eta_seconds = inner.pace.eta(open);
         Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page })
     }
 
@@ -569,6 +569,7 @@ impl Scheduler {
             inner.specs.remove(&job.id);
             inner.heads.remove(&job.id);
             inner.dirty.remove(&job.id);
+            inner.pace.forget(&job.id);
         }
         let ids: Vec<JobId> = jobs.iter().map(|j| j.id.clone()).collect();
         let event = format!("sweep {sweep} deleted: {} jobs", ids.len());

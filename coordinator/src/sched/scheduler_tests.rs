@@ -409,3 +409,19 @@ fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_ne
         assert_eq!(c.store().final_nets(&job.id).unwrap(), Some((100, vec![n as u8; 1000])), "{}", job.id);
     }
 }
+
+#[test]
+fn the_eta_follows_the_reported_pace_of_each_phase() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let (w, jobs) = three_leased(&c);
+    assert_eq!(c.snapshot(None, 400).unwrap().eta_seconds, None, "no pace before two heartbeats");
+    let beat = |step| LeaseProgress { job: jobs[0].id.clone(), attempt: jobs[0].attempt, step, total: 110 };
+    c.heartbeat(&w, &[beat(0)], 500).unwrap();
+    c.heartbeat(&w, &[beat(25)], 1_000).unwrap();
+    // 50 steps/s, the test phase taken at the same rate: the running job
+    // has 75 + 10 steps left (1.7 s), the other three 110 each (2.2 s);
+    // 8.3 s of work over the three running jobs.
+    let eta = c.snapshot(None, 1_000).unwrap().eta_seconds.unwrap();
+    assert!((eta - 8.3 / 3.0).abs() < 1e-9, "{eta}");
+}

@@ -91,6 +91,10 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             if json {
                 println!("{}", view::to_json(&s));
             } else {
+                // Watching in a terminal redraws in place: home, then clear.
+                if watch && std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+                    print!("\x1b[H\x1b[2J");
+                }
                 print!("{}", view::status_text(&s));
             }
             if !watch || !s.any_open() {
