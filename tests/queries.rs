@@ -69,12 +69,45 @@ fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
 
     let table = ok(&["pareto", "--data", d]);
     assert!(table.contains("partial") && table.contains("1 pending") && table.contains("1 diverged"), "{table}");
+    // On a terminal the table fits its width; asked-for metrics come in
+    // their order; an unknown one is refused as bad input.
+    let mut on_tty = Command::new(COORDINATOR);
+    on_tty.args(["pareto", "--data", d]).env("COLUMNS", "90");
+    let fit = String::from_utf8(in_a_terminal(&mut on_tty)).unwrap().replace("\r\n", "\n");
+    let rows: Vec<&str> = fit.lines().skip(3).take_while(|l| !l.starts_with("front")).collect();
+    assert!(rows.iter().all(|l| l.chars().count() <= 90) && fit.contains("left out to fit 90 columns"), "{fit}");
+    let picked = ok(&["pareto", "--metrics", "stop_rate,collision_rate", "--data", d]);
+    let header = picked.lines().nth(3).unwrap();
+    assert!(header.contains(" stop_rate ") && header.find("stop_rate") < header.find("collision_rate"), "{picked}");
+    assert!(!header.contains("avg_jerk"), "{header}");
+    let bad = Command::new(COORDINATOR).args(["pareto", "--metrics", "jerk", "--data", d]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown metric `jerk`; one of: collision_rate,"));
     assert!(table.contains("attainment surfaces over 3 seed fronts"), "{table}");
 
     let export = ok(&["export", "--format", "csv", "--data", d]);
     assert_eq!(export.lines().next().unwrap(), export_columns().join(","));
     assert_eq!(export.lines().count(), 1 + 9);
     assert_eq!(export.lines().filter(|l| l.contains(",pending,")).count(), 1);
+    // How each run ran: the fixture leases every job at 1 ms and records
+    // job i's result 90 + i seconds later, on its one worker of host
+    // "fixture".
+    let rows: Value = serde_json::from_str(&ok(&["export", "--format", "json", "--data", d])).unwrap();
+    let first = &rows[0];
+    let ran = |k: &str| first[k].clone();
+    assert_eq!((ran("train_steps"), ran("test_steps"), ran("attempts")), (1000.into(), 300000.into(), 1.into()));
+    assert_eq!(
+        (ran("host"), ran("wall_seconds"), ran("settings")),
+        ("fixture".into(), 90.0.into(), serde_json::json!({}))
+    );
+    assert_eq!(rows[5]["wall_seconds"], 95.0);
+    let worker = first["worker"].as_str().unwrap();
+    let row = export.lines().nth(1).unwrap();
+    assert!(row.contains(&format!(",1000,300000,1,{worker},fixture,90,")), "{row}");
+    // `jobs` keeps who ran a finished job, and for how long.
+    let jobs = ok(&["jobs", "--data", d]);
+    let job0 = jobs.lines().nth(1).unwrap();
+    assert!(job0.contains(" succeeded ") && job0.contains(worker) && job0.contains(" 0h01m30s "), "{jobs}");
 
     let p = ok(&["compare", "--metric", "avg_jerk", "0.015", "0", "--data", d]);
     assert!(p.starts_with("P(avg_jerk at w_j 0.015 < at w_j 0) = "), "{p}");

@@ -168,7 +168,8 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
             records,
             traces_json: serde_json::to_string(&traces).unwrap_or_default(),
         };
-        state.complete(&by, &result)?;
+        // Leased at 1 ms: each run took 90 s, plus a second per job index.
+        state.complete(&by, &result, 1 + 90_000 + 1_000 * i as u64)?;
     }
     state.store().flush()?;
     Ok(id)

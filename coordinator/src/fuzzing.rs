@@ -175,13 +175,15 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             step: 5,
             total: 9,
             detail: String::new(),
+            wall_seconds: Some(3.5),
         }],
         workers_alive: 1,
         eta_seconds: 12.5,
         next_page_token: String::new(),
     };
     out.push(("convert", "status".into(), tagged(2, &|v| status.encode(v).expect("encodes"))));
-    let run = |seed: u64| pb::RunResult {
+    let run = |seed: u64| {
+        pb::RunResult {
         sweep_id: "abc".into(),
         sweep_name: "ci".into(),
         grid: vec![0.0, 0.015],
@@ -192,6 +194,8 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
         metrics_json: metrics_json.clone(),
         records_json: String::new(),
         traces_json: String::new(),
+        info_json: r#"{"train_steps":3000,"test_steps":1000,"attempts":1,"worker":"w-1","host":"h","wall_seconds":2.5,"settings":{}}"#.into(),
+    }
     };
     let runs = [run(1), run(2)];
     out.push((

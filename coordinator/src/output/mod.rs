@@ -3,6 +3,8 @@
 
 pub mod errors;
 pub mod pareto;
+pub mod pareto_table;
 pub mod plot;
 pub mod status;
+pub mod terminal;
 pub mod usage;

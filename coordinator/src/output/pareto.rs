@@ -2,7 +2,10 @@
 //! JSON, and `export`'s one row per run. Column layouts are documented in
 //! the README and kept stable.
 
-use crate::analysis::aggregate::{Group, Improvement, Report, RunState, METRICS};
+use std::collections::BTreeSet;
+
+pub use super::pareto_table::{pareto_table, TableView, UnknownMetric};
+use crate::analysis::aggregate::{Report, RunState, METRICS};
 use crate::analysis::stats::Summary;
 use crate::sched::runs::SweepData;
 
@@ -34,11 +37,27 @@ pub const PARETO_COLUMNS: [&str; 21] = [
     "max", "on_front", "diverged", "failed", "pending", "surface", "x", "y",
 ];
 
-/// The leading columns of `export --format csv`; one column per metric of
-/// [`sim_core::METRICS`] follows, in that order ([`export_columns`]).
-const EXPORT_KEYS: [&str; 6] = ["sweep_id", "job_id", "w_j", "seed", "state", "episodes"];
+/// The leading columns of `export --format csv`: one column per metric of
+/// [`sim_core::METRICS`] follows, in that order ([`export_columns`]), then
+/// one per setting that some run changed from its default
+/// ([`crate::sched::run_info::RunInfo::settings`]), by path.
+const EXPORT_KEYS: [&str; 12] = [
+    "sweep_id",
+    "job_id",
+    "w_j",
+    "seed",
+    "state",
+    "train_steps",
+    "test_steps",
+    "attempts",
+    "worker",
+    "host",
+    "wall_seconds",
+    "episodes",
+];
 
-/// Columns of `export --format csv`.
+/// The fixed columns of `export --format csv`: every run's, before any
+/// changed setting's.
 pub fn export_columns() -> Vec<&'static str> {
     EXPORT_KEYS.iter().copied().chain(sim_core::METRICS.iter().map(|m| m.name)).collect()
 }
@@ -58,11 +77,12 @@ fn opt(v: Option<f64>) -> String {
     v.map(|v| v.to_string()).unwrap_or_default()
 }
 
-/// The report in `format`.
-pub fn pareto(r: &Report, format: Format) -> Result<String, OutputError> {
+/// The report in `format`; `table` shapes the table alone (CSV and JSON
+/// always carry every metric).
+pub fn pareto(r: &Report, format: Format, table: &TableView) -> Result<String, OutputError> {
     match format {
         Format::Json => Ok(serde_json::to_string_pretty(r).unwrap_or_default() + "\n"),
-        Format::Table => Ok(pareto_table(r)),
+        Format::Table => Ok(pareto_table(r, table)),
         Format::Csv => {
             let mut rows = Vec::new();
             for g in &r.groups {
@@ -108,101 +128,8 @@ pub fn pareto(r: &Report, format: Format) -> Result<String, OutputError> {
     }
 }
 
-fn cell(s: Option<&Summary>, digits: usize) -> String {
-    match s {
-        Some(s) => format!("{:.*} [{:.*}, {:.*}]", digits, s.iqm, digits, s.iqm_ci.lo, digits, s.iqm_ci.hi),
-        None => "-".into(),
-    }
-}
-
-fn notes(g: &Group) -> String {
-    let parts: Vec<String> = [(g.diverged, "diverged"), (g.failed, "failed"), (g.pending, "pending")]
-        .iter()
-        .filter(|(n, _)| *n > 0)
-        .map(|(n, what)| format!("{n} {what}"))
-        .collect();
-    parts.join(", ")
-}
-
-fn points(p: impl Iterator<Item = (f64, f64)>) -> String {
-    let v: Vec<String> = p.map(|(x, y)| format!("({x:.4}, {y:.3})")).collect();
-    if v.is_empty() {
-        "-".into()
-    } else {
-        v.join(" ")
-    }
-}
-
-/// The human-readable report.
-pub fn pareto_table(r: &Report) -> String {
-    let count = |f: fn(&Group) -> usize| r.groups.iter().map(f).sum::<usize>();
-    let mut out = format!(
-        "sweep {} ({}): {} runs, {} succeeded, {} diverged, {} failed, {} pending{}\n",
-        r.sweep_id,
-        r.name,
-        count(|g| g.seeds),
-        count(|g| g.succeeded),
-        count(|g| g.diverged),
-        count(|g| g.failed),
-        count(|g| g.pending),
-        if r.complete { "" } else { " (partial: figures cover finished runs only)" }
-    );
-    out += &format!(
-        "IQM over seeds [{:.0}% bootstrap CI, {} resamples]; * = on the front of the IQM points; \
-         P(coll), P(jerk) = P(X < Y) + P(X = Y)/2 over seed pairs, Y at w_j {}\n",
-        100.0 * r.bootstrap.level,
-        r.bootstrap.reps,
-        r.groups.first().map_or("-".into(), |g| g.w_j.to_string()),
-    );
-    let cols = [("collision_rate", 3), ("avg_jerk", 2), ("success_rate", 3), ("avg_accel", 2), ("avg_velocity", 2)];
-    out += &format!("{:>9} {:>5} {:>1} ", "w_j", "seeds", "");
-    for (name, _) in cols {
-        out += &format!("{name:<24} ");
-    }
-    out += &format!("{:>7} {:>7} notes\n", "P(coll)", "P(jerk)");
-    for g in &r.groups {
-        out += &format!(
-            "{:>9} {:>5} {:>1} ",
-            g.w_j,
-            format!("{}/{}", g.succeeded, g.seeds),
-            if g.on_front { "*" } else { "" }
-        );
-        for (name, d) in cols {
-            out += &format!("{:<24} ", cell(g.metric(name), d));
-        }
-        let p = |f: fn(&Improvement) -> f64| match &g.p_improve {
-            Some(i) if i.baseline == g.w_j => "base".to_owned(),
-            Some(i) => format!("{:.2}", f(i)),
-            None => "-".to_owned(),
-        };
-        out += &format!("{:>7} {:>7} {}\n", p(|i| i.collision_rate), p(|i| i.avg_jerk), notes(g));
-    }
-    out += &format!(
-        "front of the IQM points (collision_rate, avg_jerk): {}\n",
-        points(r.iqm_front.iter().map(|p| (p.x, p.y)))
-    );
-    if !r.attainment.is_empty() {
-        out += &format!("attainment surfaces over {} seed fronts:\n", r.seed_fronts.len());
-        for s in &r.attainment {
-            out += &format!("  {:<6} (k={}): {}\n", s.name, s.k, points(s.points.iter().map(|p| (p.x, p.y))));
-        }
-    }
-    if let Some(hv) = &r.hypervolume {
-        out += &format!(
-            "hypervolume vs ({}, {}): IQM {:.3} [{:.3}, {:.3}]; per seed: {}\n",
-            r.reference.x,
-            r.reference.y,
-            hv.iqm,
-            hv.iqm_ci.lo,
-            hv.iqm_ci.hi,
-            r.seed_fronts.iter().map(|s| format!("{}: {:.3}", s.seed, s.hypervolume)).collect::<Vec<_>>().join(", ")
-        );
-    }
-    out
-}
-
-/// Every run's metrics, one row per `(w_j, seed)`, unfinished runs
-/// included with empty metrics.
+/// Every run's metrics and how it ran, one row per `(w_j, seed)`,
+/// unfinished runs included with empty metrics.
 pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
     let state = |s: RunState| s.as_str().to_owned();
     match format {
@@ -210,8 +137,11 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
             data.runs
                 .iter()
                 .map(|r| {
+                    let i = &r.info;
                     serde_json::json!({"sweep_id": data.id.0, "job_id": r.job_id.0, "w_j": r.run.w_j, "seed": r.run.seed,
-                        "state": state(r.run.state), "metrics": r.run.metrics})
+                        "state": state(r.run.state), "train_steps": i.train_steps, "test_steps": i.test_steps,
+                        "attempts": i.attempts, "worker": i.worker, "host": i.host, "wall_seconds": i.wall_seconds,
+                        "settings": i.settings, "metrics": r.run.metrics})
                 })
                 .collect(),
         )
@@ -219,12 +149,25 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
             + "\n"),
         Format::Table => Err(OutputError::Format("export writes csv or json, not a table")),
         Format::Csv => {
+            let settings: BTreeSet<&String> = data.runs.iter().flat_map(|r| r.info.settings.keys()).collect();
             let rows = data
                 .runs
                 .iter()
                 .map(|r| {
-                    let mut row =
-                        vec![data.id.0.clone(), r.job_id.0.clone(), r.run.w_j.to_string(), r.run.seed.to_string(), state(r.run.state)];
+                    let i = &r.info;
+                    let mut row = vec![
+                        data.id.0.clone(),
+                        r.job_id.0.clone(),
+                        r.run.w_j.to_string(),
+                        r.run.seed.to_string(),
+                        state(r.run.state),
+                        i.train_steps.to_string(),
+                        i.test_steps.to_string(),
+                        i.attempts.to_string(),
+                        i.worker.as_ref().map(|w| w.0.clone()).unwrap_or_default(),
+                        i.host.clone(),
+                        opt(i.wall_seconds),
+                    ];
                     match &r.run.metrics {
                         Some(m) => {
                             row.push(m.episodes.to_string());
@@ -232,10 +175,21 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
                         }
                         None => row.resize(EXPORT_KEYS.len() + sim_core::METRICS.len(), String::new()),
                     }
+                    row.extend(settings.iter().map(|k| i.settings.get(*k).map(setting_text).unwrap_or_default()));
                     row
                 })
                 .collect();
-            csv_text(&export_columns(), rows)
+            let mut header = export_columns();
+            header.extend(settings.iter().map(|k| k.as_str()));
+            csv_text(&header, rows)
         }
+    }
+}
+
+/// A setting's value in a CSV cell: strings bare, the rest as JSON.
+fn setting_text(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::String(s) => s.clone(),
+        other => other.to_string(),
     }
 }

@@ -38,10 +38,7 @@ pub fn status_text(s: &Snapshot) -> String {
     if s.any_open() {
         match s.eta_seconds {
             _ if s.workers_alive == 0 => out += "; no workers, so no eta: open jobs wait for `worker join`",
-            Some(eta) => {
-                let secs = eta.round() as u64;
-                out += &format!("; eta {}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60);
-            }
+            Some(eta) => out += &format!("; eta {}", hms(eta)),
             None => out += "; eta once workers report progress",
         }
     }
@@ -49,15 +46,21 @@ pub fn status_text(s: &Snapshot) -> String {
     out
 }
 
+/// Seconds as `1h02m05s`, rounded to the second.
+pub fn hms(seconds: f64) -> String {
+    let secs = seconds.max(0.0).round() as u64;
+    format!("{}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60)
+}
+
 /// The `jobs` table.
 pub fn jobs_text(s: &Snapshot) -> String {
     let mut out = format!(
-        "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<14} {}\n",
-        "job", "w_j", "seed", "state", "attempt", "progress", "worker", "detail"
+        "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<14} {:>9} {}\n",
+        "job", "w_j", "seed", "state", "attempt", "progress", "worker", "wall", "detail"
     );
     for j in &s.jobs {
         out += &format!(
-            "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<14} {}\n",
+            "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<14} {:>9} {}\n",
             j.id,
             j.w_j,
             j.seed,
@@ -65,6 +68,7 @@ pub fn jobs_text(s: &Snapshot) -> String {
             j.attempt,
             format!("{}/{}", j.step, j.total),
             j.worker.as_ref().map_or("", |w| w.0.as_str()),
+            j.seconds.map(hms).unwrap_or_default(),
             j.detail
         );
     }
@@ -79,7 +83,7 @@ pub fn jobs_json(s: &Snapshot) -> serde_json::Value {
             serde_json::json!({
                 "job_id": j.id, "sweep_id": j.sweep, "w_j": j.w_j, "seed": j.seed, "state": j.phase.as_str(),
                 "attempt": j.attempt, "worker_id": j.worker.as_ref().map_or("", |w| w.0.as_str()),
-                "step": j.step, "total": j.total, "detail": j.detail,
+                "step": j.step, "total": j.total, "wall_seconds": j.seconds, "detail": j.detail,
             })
         })
         .collect()
@@ -113,6 +117,7 @@ mod tests {
             worker: None,
             step,
             total: 100,
+            seconds: None,
             detail: String::new(),
         }
     }
@@ -150,5 +155,18 @@ mod tests {
             text.ends_with("workers alive: 0; no workers, so no eta: open jobs wait for `worker join`\n"),
             "{text}"
         );
+    }
+
+    #[test]
+    fn a_finished_job_keeps_its_worker_and_wall_time() {
+        let mut snap = snapshot(1, None);
+        snap.jobs[0].worker = Some(crate::sched::ids::WorkerId("w-host-1".into()));
+        snap.jobs[0].seconds = Some(318.4);
+        let table = jobs_text(&snap);
+        let row = table.lines().nth(1).unwrap();
+        assert!(row.contains(" succeeded ") && row.contains(" w-host-1 ") && row.contains(" 0h05m18s"), "{row}");
+        assert_eq!(jobs_json(&snap)[0]["worker_id"], "w-host-1");
+        assert_eq!(jobs_json(&snap)[0]["wall_seconds"], 318.4);
+        assert!(jobs_json(&snap)[1]["wall_seconds"].is_null());
     }
 }

@@ -105,6 +105,7 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
                 step: j.step,
                 total: j.total,
                 detail: j.detail.clone(),
+                wall_seconds: j.seconds,
             })
             .collect(),
         workers_alive: s.workers_alive,
@@ -135,6 +136,7 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
                 step: j.step,
                 total: j.total,
                 detail: j.detail,
+                seconds: j.wall_seconds.filter(|s| s.is_finite() && *s >= 0.0),
             })
         })
         .collect::<Result<_, CoordError>>()?;
@@ -166,6 +168,7 @@ pub fn runs_to_pb(data: &SweepData) -> Vec<pb::RunResult> {
             metrics_json: r.run.metrics.as_ref().map(|m| to_json(m, false)).unwrap_or_default(),
             records_json: to_json(&r.records, r.records.is_empty()),
             traces_json: to_json(&r.traces, r.traces.is_empty()),
+            info_json: to_json(&r.info, false),
         })
         .collect()
 }
@@ -190,6 +193,7 @@ pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
         runs.push(RunData {
             records: json("records", &m.job_id, &m.records_json)?,
             traces: json("traces", &m.job_id, &m.traces_json)?,
+            info: json("run info", &m.job_id, &m.info_json)?,
             job_id: JobId(m.job_id),
             run: Run { w_j: m.w_j, seed: m.seed, state, metrics },
         });
@@ -201,6 +205,7 @@ pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
 mod tests {
     use super::*;
     use crate::sched::jobs::Phase;
+    use crate::sched::run_info::RunInfo;
 
     #[test]
     fn a_snapshot_survives_the_wire_and_an_unknown_state_is_refused() {
@@ -216,6 +221,7 @@ mod tests {
                 worker: Some(WorkerId("w1".into())),
                 step: 5,
                 total: 10,
+                seconds: Some(12.5),
                 detail: "attempt 1 on w0: lease expired".into(),
             }],
             workers_alive: 1,
@@ -235,6 +241,15 @@ mod tests {
             run: Run { w_j: 0.5, seed: 1, state, metrics },
             records: vec![],
             traces: vec![],
+            info: RunInfo {
+                train_steps: 3000,
+                attempts: 2,
+                worker: Some(WorkerId("w-1".into())),
+                host: "node-1".into(),
+                wall_seconds: Some(12.5),
+                settings: [("ddpg.batch_size".to_owned(), serde_json::json!(256))].into(),
+                ..Default::default()
+            },
         };
         let m = sim_core::RunMetrics { episodes: 2, avg_jerk: 1.25, ..Default::default() };
         let data = SweepData {

@@ -175,7 +175,7 @@ impl Rpc for Service {
         let key = session_of(&req);
         let (by, result) = convert::job_result(req.into_inner())?;
         self.as_worker(&key, &by.worker)?;
-        self.call(move |s| s.complete(&by, &result)).await?;
+        self.call(move |s| s.complete(&by, &result, now_ms())).await?;
         Ok(Response::new(pb::Ack {}))
     }
 

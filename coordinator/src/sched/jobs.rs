@@ -128,6 +128,31 @@ pub struct Job {
     pub reasons: Vec<String>,
     /// Latest reported progress: (steps done, budget).
     pub progress: (u64, u64),
+    /// Who ran its latest attempt, and when; absent before the first lease
+    /// and in rows stored before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ran: Option<Ran>,
+}
+
+/// Who ran a job's latest attempt, and when.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Ran {
+    /// The worker it was leased to.
+    pub worker: WorkerId,
+    /// When it was leased.
+    pub started: Millis,
+    /// When its result was recorded; `None` while it runs, and for an
+    /// attempt that failed or was given back.
+    pub ended: Option<Millis>,
+}
+
+impl Ran {
+    /// Its wall time in seconds: in all once ended, else so far at `now`
+    /// if given (a stopped store's running attempt has no "so far").
+    pub fn seconds(&self, now: Option<Millis>) -> Option<f64> {
+        let end = self.ended.or(now)?;
+        Some(end.saturating_sub(self.started) as f64 / 1000.0)
+    }
 }
 
 /// The reason a cancelled job records.
@@ -291,6 +316,7 @@ impl JobTable {
         let job = self.jobs.get_mut(&id)?;
         job.attempt = Attempt(job.attempt.0 + 1);
         job.state = JobState::Leased { worker: worker.clone(), attempt: job.attempt, lease_until: now + ttl };
+        job.ran = Some(Ran { worker: worker.clone(), started: now, ended: None });
         let out = job.clone();
         self.reindex(&id);
         Some(out)
@@ -330,8 +356,14 @@ impl JobTable {
         Ok(())
     }
 
-    /// Records the result of `attempt`, exactly once.
-    pub fn complete(&mut self, id: &JobId, worker: &WorkerId, attempt: Attempt) -> Result<Completion, TableError> {
+    /// Records the result of `attempt`, exactly once, at `now`.
+    pub fn complete(
+        &mut self,
+        id: &JobId,
+        worker: &WorkerId,
+        attempt: Attempt,
+        now: Millis,
+    ) -> Result<Completion, TableError> {
         if let Some(Job { state: JobState::Succeeded { attempt: done }, .. }) = self.jobs.get(id) {
             if *done == attempt {
                 return Ok(Completion::Duplicate);
@@ -341,6 +373,9 @@ impl JobTable {
         let job = self.job_mut(id)?;
         job.state = JobState::Succeeded { attempt };
         job.progress.0 = job.progress.1;
+        if let Some(ran) = &mut job.ran {
+            ran.ended = Some(now);
+        }
         self.reindex(id);
         Ok(Completion::Recorded)
     }

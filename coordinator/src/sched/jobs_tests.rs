@@ -16,6 +16,7 @@ fn table(n: usize, max_attempts: u32) -> JobTable {
         max_attempts,
         reasons: vec![],
         progress: (0, 100),
+        ran: None,
     }))
 }
 
@@ -34,11 +35,17 @@ fn lease_heartbeat_complete_once() {
     t.heartbeat(&a.id, &w("a"), Attempt(1), (50, 100), 10_000, TTL).unwrap();
     // Renewed to 25 s: not expired at 20 s.
     assert!(t.expire(20_000).iter().all(|j| j != &a.id));
-    assert_eq!(t.complete(&a.id, &w("a"), Attempt(1)), Ok(Completion::Recorded));
-    assert_eq!(t.complete(&a.id, &w("a"), Attempt(1)), Ok(Completion::Duplicate));
-    assert_eq!(t.get(&a.id).unwrap().state, JobState::Succeeded { attempt: Attempt(1) });
+    assert_eq!(t.complete(&a.id, &w("a"), Attempt(1), 21_500), Ok(Completion::Recorded));
+    assert_eq!(t.complete(&a.id, &w("a"), Attempt(1), 30_000), Ok(Completion::Duplicate));
+    let done = t.get(&a.id).unwrap();
+    assert_eq!(done.state, JobState::Succeeded { attempt: Attempt(1) });
+    // Who ran it and for how long outlive the lease: leased at 0, its
+    // result at 21.5 s (the duplicate changes nothing).
+    let ran = done.ran.as_ref().unwrap();
+    assert_eq!((&ran.worker, ran.started, ran.ended), (&w("a"), 0, Some(21_500)));
+    assert_eq!(ran.seconds(Some(99_000)), Some(21.5));
     // The other worker may not complete a job it never held.
-    assert!(matches!(t.complete(&a.id, &w("b"), Attempt(2)), Err(TableError::Stale { .. })));
+    assert!(matches!(t.complete(&a.id, &w("b"), Attempt(2), 9), Err(TableError::Stale { .. })));
 }
 
 #[test]
@@ -49,14 +56,18 @@ fn expiry_requeues_with_a_new_attempt_and_fences_the_zombie() {
     assert_eq!(t.get(&j.id).unwrap().state, JobState::Queued);
     let again = t.lease(&w("b"), TTL + 2, TTL).unwrap();
     assert_eq!(again.attempt, Attempt(2));
+    // The new attempt's run, still going: 1 s so far at TTL + 1002.
+    let ran = again.ran.as_ref().unwrap();
+    assert_eq!((&ran.worker, ran.ended, ran.seconds(Some(TTL + 1_002))), (&w("b"), None, Some(1.0)));
+    assert_eq!(ran.seconds(None), None, "no clock, no time so far");
     // The zombie (attempt 1) wakes up: every report is refused.
     let before = t.clone();
     assert!(t.heartbeat(&j.id, &w("a"), Attempt(1), (99, 100), TTL + 3, TTL).is_err());
-    assert!(t.complete(&j.id, &w("a"), Attempt(1)).is_err());
+    assert!(t.complete(&j.id, &w("a"), Attempt(1), 9).is_err());
     assert!(t.fail(&j.id, &w("a"), Attempt(1), "x", false).is_err());
     assert!(t.release(&j.id, &w("a"), Attempt(1)).is_err());
     assert_eq!(t, before, "stale reports change nothing");
-    assert_eq!(t.complete(&j.id, &w("b"), Attempt(2)), Ok(Completion::Recorded));
+    assert_eq!(t.complete(&j.id, &w("b"), Attempt(2), 9), Ok(Completion::Recorded));
 }
 
 #[test]
@@ -95,7 +106,7 @@ fn release_requeues_without_a_failure_and_regrace_extends_leases() {
 fn cancel_closes_open_jobs_of_the_sweep() {
     let mut t = table(3, 3);
     let j = t.lease(&w("a"), 0, TTL).unwrap();
-    t.complete(&j.id, &w("a"), j.attempt).unwrap();
+    t.complete(&j.id, &w("a"), j.attempt, 9).unwrap();
     assert_eq!(t.cancel(&SweepId::from("s")).len(), 2);
     assert!(!t.any_open());
     assert!(t.lease(&w("a"), 0, TTL).is_none());

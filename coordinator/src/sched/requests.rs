@@ -12,7 +12,7 @@ pub enum LeaseReply {
     /// A job to run.
     Job {
         /// The job row after leasing.
-        job: Job,
+        job: Box<Job>,
         /// Its spec.
         spec: Box<JobSpec>,
         /// Whether a checkpoint exists to resume from.

@@ -8,8 +8,9 @@ use std::collections::HashMap;
 use worker::{EpisodeRecord, Traces};
 
 use super::error::CoordError;
-use super::ids::{JobId, SweepId};
+use super::ids::{JobId, SweepId, WorkerId};
 use super::jobs::{Job, JobState, Phase};
+use super::run_info::RunInfo;
 use super::store::Store;
 use super::sweep_file::Sweep;
 use crate::analysis::aggregate::{Run, RunState};
@@ -34,6 +35,8 @@ pub struct RunData {
     pub records: Vec<EpisodeRecord>,
     /// Representative test episodes ([`Detail::Full`] only).
     pub traces: Traces,
+    /// Its budgets, settings, attempts, worker, host and wall time.
+    pub info: RunInfo,
 }
 
 /// A sweep's runs.
@@ -89,11 +92,13 @@ fn run_state(state: &JobState) -> RunState {
 /// Reads `sweep`'s runs; `jobs` gives their current states (the live table
 /// when a coordinator serves, the stored rows otherwise).
 pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Result<SweepData, CoordError> {
-    let states: HashMap<&JobId, RunState> = jobs.iter().map(|j| (&j.id, run_state(&j.state))).collect();
+    let rows: HashMap<&JobId, &Job> = jobs.iter().map(|j| (&j.id, j)).collect();
+    let hosts: HashMap<WorkerId, String> = store.workers()?.into_iter().map(|w| (w.id, w.hostname)).collect();
     let mut runs = Vec::with_capacity(sweep.jobs.len());
     for (i, spec) in sweep.jobs.iter().enumerate() {
         let job_id = JobId::of(&sweep.id, i);
-        let mut state = states.get(&job_id).copied().unwrap_or(RunState::Pending);
+        let row = rows.get(&job_id).copied();
+        let mut state = row.map_or(RunState::Pending, |j| run_state(&j.state));
         let (metrics, records, traces) = match (state, detail) {
             (RunState::Succeeded, Detail::Metrics) => (store.metrics(&job_id)?, vec![], vec![]),
             (RunState::Succeeded, Detail::Full) => match store.result(&job_id)? {
@@ -111,7 +116,14 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
         if metrics.is_none() && state == RunState::Succeeded {
             state = RunState::Pending;
         }
-        runs.push(RunData { job_id, run: Run { w_j: spec.w_j, seed: spec.seed, state, metrics }, records, traces });
+        let info = RunInfo::of(spec, row, &hosts);
+        runs.push(RunData {
+            job_id,
+            run: Run { w_j: spec.w_j, seed: spec.seed, state, metrics },
+            records,
+            traces,
+            info,
+        });
     }
     Ok(SweepData { id: sweep.id.clone(), name: sweep.file.name.clone(), grid: sweep.file.w_j.clone(), runs })
 }

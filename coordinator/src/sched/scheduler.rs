@@ -194,6 +194,7 @@ impl Scheduler {
                 max_attempts: sweep.file.max_attempts,
                 reasons: vec![],
                 progress: (0, sweep.jobs[i].train_steps + sweep.jobs[i].test_steps),
+                ran: None,
             })
             .collect();
         let n = jobs.len();
@@ -320,7 +321,7 @@ impl Scheduler {
         inner.dirty.insert(job.id.clone());
         drop(inner);
         tracing::debug!(job = %job.id, attempt = %job.attempt, %worker, "leased");
-        Ok(LeaseReply::Job { job, spec: spec?, has_checkpoint })
+        Ok(LeaseReply::Job { job: Box::new(job), spec: spec?, has_checkpoint })
     }
 
     /// Stores a checkpoint uploaded by the lease holder: its bytes are
@@ -380,14 +381,14 @@ impl Scheduler {
         Ok(head.map(|h| self.store.checkpoint_files(&by.job, h)).transpose()?)
     }
 
-    /// Records a job's result, exactly once.
-    pub fn complete(&self, by: &LeaseRef, result: &JobResult) -> Result<Completion, CoordError> {
+    /// Records a job's result, exactly once, at `now`.
+    pub fn complete(&self, by: &LeaseRef, result: &JobResult, now: Millis) -> Result<Completion, CoordError> {
         let encoded = Store::encode_result(result);
         let kept = self.keep_final_nets(by)?;
         let mut inner = self.lock();
         let spec = inner.specs.get(&by.job).ok_or_else(|| not_found("job", &by.job.0))?;
         plausible::check_metrics(&result.metrics, spec)?;
-        let done = inner.table.complete(&by.job, &by.worker, by.attempt)?;
+        let done = inner.table.complete(&by.job, &by.worker, by.attempt, now)?;
         if done == Completion::Recorded {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
             // Its checkpoints retire with the result (`Store::put_result`).
@@ -529,7 +530,7 @@ impl Scheduler {
             .take(limit)
             .map(|j| {
                 let (w_j, seed) = inner.specs.get(&j.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
-                JobStatus::of(j, w_j, seed)
+                JobStatus::of(j, w_j, seed, Some(now))
             })
             .collect();
         let next_page = listed.next().and(jobs.last().map(|j| j.id.clone()));

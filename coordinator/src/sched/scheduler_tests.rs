@@ -82,14 +82,14 @@ fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
     assert_eq!(n, 4);
     let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    c.complete(&by(&w, &first), &result(0.25)).unwrap();
+    c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
 
     assert_eq!(c.cancel(&sweep).unwrap(), 3, "the leased job and the two queued ones");
     let progress = LeaseProgress { job: running.id.clone(), attempt: running.attempt, step: 5, total: 110 };
     assert_eq!(c.heartbeat(&w, &[progress], 3).unwrap(), vec![(running.id.clone(), running.attempt)]);
     assert_eq!(c.lease(&w, 4).unwrap(), LeaseReply::Done);
-    let late = c.complete(&by(&w, &running), &result(0.5));
+    let late = c.complete(&by(&w, &running), &result(0.5), 9);
     assert!(late.is_err(), "a cancelled attempt cannot report");
 
     let snap = c.snapshot(Some(&sweep), 5).unwrap();
@@ -109,7 +109,7 @@ fn results_of_a_partial_sweep_survive_a_restart() {
         let sweep = c.submit(SWEEP).unwrap().sweep;
         let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
         let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-        c.complete(&by(&w, &job), &result(0.75)).unwrap();
+        c.complete(&by(&w, &job), &result(0.75), 9).unwrap();
         let LeaseReply::Job { .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
         sweep
     };
@@ -129,7 +129,7 @@ fn three_leased(c: &Scheduler) -> (WorkerId, Vec<Job>) {
     let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
     let jobs = (0..3)
         .map(|_| match c.lease(&w, 1).unwrap() {
-            LeaseReply::Job { job, .. } => job,
+            LeaseReply::Job { job, .. } => *job,
             other => panic!("{other:?}"),
         })
         .collect();
@@ -234,11 +234,11 @@ fn an_implausible_result_is_refused_and_nothing_of_it_is_stored() {
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let mut bad = result(0.25);
     (bad.metrics.collision_rate, bad.metrics.avg_jerk) = (-5.0, 1e308);
-    let e = c.complete(&by(&w, &job), &bad).unwrap_err();
+    let e = c.complete(&by(&w, &job), &bad, 9).unwrap_err();
     assert!(matches!(&e, CoordError::Invalid { field, .. } if field.starts_with("metrics.")), "{e}");
     assert_eq!(c.store().result(&job.id).unwrap(), None);
     assert!(matches!(c.snapshot(None, 2).unwrap().jobs[0].phase, crate::sched::jobs::Phase::Leased), "still running");
-    assert_eq!(c.complete(&by(&w, &job), &result(0.25)).unwrap(), Completion::Recorded);
+    assert_eq!(c.complete(&by(&w, &job), &result(0.25), 9).unwrap(), Completion::Recorded);
 }
 
 #[test]
@@ -274,7 +274,7 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     assert_eq!(first.sweep, sweep, "its jobs sort first (the ids are fixed hashes)");
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
-    c.complete(&by(&w, &first), &result(0.25)).unwrap();
+    c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
     let e = c.delete(&sweep, false).unwrap_err();
     assert!(matches!(&e, CoordError::Invalid { reason, .. } if reason.contains("--force")), "{e}");
@@ -340,7 +340,7 @@ fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoin
         c.put_checkpoint(&by(&w, job), 100, &ckpt(100, n as u8 + 10)).unwrap();
     }
     let (done, diverged, failed) = (&jobs[0], &jobs[1], &jobs[2]);
-    c.complete(&by(&w, done), &result(0.25)).unwrap();
+    c.complete(&by(&w, done), &result(0.25), 9).unwrap();
     c.fail(&by(&w, diverged), "nan", true).unwrap();
     c.fail(&by(&w, failed), "oom", false).unwrap();
     drop(c);
@@ -393,10 +393,10 @@ fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_ne
     assert!(grown > 9 << 20, "{grown}");
     // One run retires: too few bytes are dead to copy the other two runs'
     // for.
-    c.complete(&by(&w, &jobs[0]), &result(0.25)).unwrap();
+    c.complete(&by(&w, &jobs[0]), &result(0.25), 9).unwrap();
     assert_eq!(current(), "gen-000001\n");
     // Then the others: only the nets are live, and the file shrinks to them.
-    c.complete(&by(&w, &jobs[1]), &result(0.5)).unwrap();
+    c.complete(&by(&w, &jobs[1]), &result(0.5), 9).unwrap();
     c.fail(&by(&w, &jobs[2]), "nan", true).unwrap();
     assert_eq!(current(), "gen-000002\n");
     let names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
-use super::jobs::{Job, JobState, JobTable, Phase};
+use super::jobs::{Job, JobState, JobTable, Millis, Phase};
 use super::store::Store;
 
 /// One sweep in a snapshot.
@@ -36,8 +36,11 @@ pub struct JobStatus {
     pub phase: Phase,
     /// Its latest attempt (0 before the first lease).
     pub attempt: Attempt,
-    /// The worker holding it, while leased.
+    /// The worker of its latest attempt: the holder while leased.
     pub worker: Option<WorkerId>,
+    /// Its latest attempt's wall seconds: so far while leased (when the
+    /// coordinator is live), in all once succeeded.
+    pub seconds: Option<f64>,
     /// Steps done (training then test).
     pub step: u64,
     /// Steps in all.
@@ -47,8 +50,11 @@ pub struct JobStatus {
 }
 
 impl JobStatus {
-    /// The status of `job`, whose grid point is `(w_j, seed)`.
-    pub fn of(job: &Job, w_j: f64, seed: u64) -> Self {
+    /// The status of `job`, whose grid point is `(w_j, seed)`, at `now`
+    /// (`None` for a store no coordinator serves).
+    pub fn of(job: &Job, w_j: f64, seed: u64, now: Option<Millis>) -> Self {
+        let leased = matches!(job.state, JobState::Leased { .. });
+        let ran = job.ran.as_ref().filter(|r| leased || r.ended.is_some() || job.state.is_final());
         Self {
             id: job.id.clone(),
             sweep: job.sweep.clone(),
@@ -58,8 +64,9 @@ impl JobStatus {
             attempt: job.attempt,
             worker: match &job.state {
                 JobState::Leased { worker, .. } => Some(worker.clone()),
-                _ => None,
+                _ => ran.map(|r| r.worker.clone()),
             },
+            seconds: ran.and_then(|r| r.seconds(now.filter(|_| leased))),
             step: job.progress.0,
             total: job.progress.1,
             detail: job.reasons.last().cloned().unwrap_or_default(),
@@ -122,7 +129,7 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         .filter(|j| wanted(&j.sweep))
         .map(|j| {
             let (w_j, seed) = points.get(&j.id).copied().unwrap_or((f64::NAN, 0));
-            JobStatus::of(j, w_j, seed)
+            JobStatus::of(j, w_j, seed, None)
         })
         .collect();
     let closed = cancelled(table.jobs());

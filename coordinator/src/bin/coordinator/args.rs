@@ -7,8 +7,13 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use coordinator::analysis::stats::Bootstrap;
-use coordinator::output::pareto::Format;
+use coordinator::output::pareto::{Format, UnknownMetric};
 use coordinator::rpc::client::Endpoint;
+
+/// A metric's name, checked against the metric table.
+fn metric_name(s: &str) -> Result<&'static str, UnknownMetric> {
+    sim_core::metric(s).map(|m| m.name).ok_or_else(|| UnknownMetric(s.to_owned()))
+}
 
 /// Where a client subcommand gets its answers.
 #[derive(Args, Debug, Clone)]
@@ -145,7 +150,7 @@ pub enum Command {
     /// The multi-seed results: per-w_j IQMs with bootstrap CIs, the front,
     /// attainment surfaces and hypervolumes.
     #[command(
-        after_help = "Examples:\n  coordinator pareto --data mergesweep-data\n  coordinator pareto --format json --reps 2000 --coordinator 10.0.0.5:50051"
+        after_help = "Examples:\n  coordinator pareto --data mergesweep-data\n  coordinator pareto --metrics collision_rate,avg_jerk,stop_rate --width 120 --data mergesweep-data\n  coordinator pareto --format json --reps 2000 --coordinator 10.0.0.5:50051"
     )]
     Pareto {
         /// The sweep (default: the only one stored).
@@ -153,6 +158,16 @@ pub enum Command {
         sweep: Option<String>,
         #[arg(long, value_enum, default_value = "table")]
         format: FormatArg,
+        /// The table's metric columns, comma-separated, in order (default:
+        /// collision_rate,avg_jerk,success_rate,avg_accel,avg_velocity).
+        /// CSV and JSON always carry every metric.
+        #[arg(long, value_delimiter = ',', value_parser = metric_name)]
+        metrics: Vec<&'static str>,
+        /// The table's widest line; metric columns past it are left out, and
+        /// named (default: the terminal's width, or no limit when stdout is
+        /// not a terminal).
+        #[arg(long, value_parser = clap::value_parser!(u16).range(20..))]
+        width: Option<u16>,
         #[command(flatten)]
         boot: BootArgs,
         #[command(flatten)]
@@ -168,8 +183,8 @@ pub enum Command {
         #[arg(long)]
         sweep: Option<String>,
         /// A metric name, e.g. avg_jerk or collision_rate.
-        #[arg(long, default_value = "avg_jerk")]
-        metric: String,
+        #[arg(long, default_value = "avg_jerk", value_parser = metric_name)]
+        metric: &'static str,
         /// w_j of X.
         a: f64,
         /// w_j of Y.

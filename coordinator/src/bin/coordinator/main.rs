@@ -18,7 +18,8 @@ use clap::Parser;
 use coordinator::analysis::aggregate::{self, Report};
 use coordinator::analysis::stats;
 use coordinator::local_sweep::{self, LocalOptions};
-use coordinator::output::{errors, pareto, plot, status as view, usage};
+use coordinator::output::pareto::{TableView, UnknownMetric};
+use coordinator::output::{errors, pareto, plot, status as view, terminal, usage};
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
@@ -116,16 +117,15 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             print!("{}", pareto::export(&data, format.into())?);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Pareto { sweep, format, boot, conn } => {
+        Command::Pareto { sweep, format, metrics, width, boot, conn } => {
+            let width = width.map(usize::from).or_else(terminal::stdout_columns);
+            let table = TableView::new(&metrics, width)?;
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            print!("{}", pareto::pareto(&aggregate(&data, &boot), format.into())?);
+            print!("{}", pareto::pareto(&aggregate(&data, &boot), format.into(), &table)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { sweep, metric, a, b, conn } => {
-            let Some(read) = aggregate::METRICS.iter().find(|m| m.name == metric).map(|m| m.read) else {
-                let names: Vec<&str> = aggregate::METRICS.iter().map(|m| m.name).collect();
-                bail!("unknown metric `{metric}`; one of: {}", names.join(", "));
-            };
+            let read = sim_core::metric(metric).map(|m| m.read).ok_or_else(|| UnknownMetric(metric.into()))?;
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
             let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
                 if !data.grid.contains(&w) {
@@ -219,7 +219,10 @@ async fn local_sweep(
     let outcome = local_sweep::run_local(&text, &opts, stop).await?;
     let runs = outcome.results;
     let report = aggregate(&runs, boot);
-    print!("{}", pareto::pareto_table(&report));
+    print!(
+        "{}",
+        pareto::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() })
+    );
     let out = data.join("plots");
     let files = plot::plot_all(&runs, &report, &out)?;
     eprintln!("{} figures in {}", files.len() / 2, out.display());
