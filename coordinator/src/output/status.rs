@@ -52,25 +52,29 @@ pub fn hms(seconds: f64) -> String {
     format!("{}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60)
 }
 
-/// The `jobs` table.
+/// The `jobs` table; the worker column is as wide as its widest id.
 pub fn jobs_text(s: &Snapshot) -> String {
+    let worker = |j: &JobStatus| j.worker.as_ref().map_or("", |w| w.0.as_str()).to_owned();
+    let ww = s.jobs.iter().map(|j| worker(j).len()).max().unwrap_or(0).max("worker".len());
     let mut out = format!(
-        "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<14} {:>9} {}\n",
+        "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<ww$} {:>9} {}\n",
         "job", "w_j", "seed", "state", "attempt", "progress", "worker", "wall", "detail"
     );
     for j in &s.jobs {
-        out += &format!(
-            "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<14} {:>9} {}\n",
+        let line = format!(
+            "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<ww$} {:>9} {}",
             j.id,
             j.w_j,
             j.seed,
             j.phase,
             j.attempt,
             format!("{}/{}", j.step, j.total),
-            j.worker.as_ref().map_or("", |w| w.0.as_str()),
+            worker(j),
             j.seconds.map(hms).unwrap_or_default(),
             j.detail
         );
+        out += line.trim_end();
+        out += "\n";
     }
     out
 }
