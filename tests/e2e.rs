@@ -12,6 +12,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 mod chaos;
+mod clients;
 mod partition;
 mod queries;
 mod sessions;

@@ -17,6 +17,7 @@ pub mod adam;
 pub mod agent;
 pub mod checkpoint;
 pub mod config;
+pub mod export;
 pub mod join;
 pub mod mlp;
 pub mod output;

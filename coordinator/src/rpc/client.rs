@@ -11,7 +11,7 @@ use tonic::transport::Channel;
 
 use super::convert;
 use crate::sched::error::CoordError;
-use crate::sched::ids::SweepId;
+use crate::sched::ids::{JobId, SweepId};
 use crate::sched::requests::Submitted;
 use crate::sched::runs::{Detail, SweepData};
 use crate::sched::snapshot::Snapshot;
@@ -64,6 +64,9 @@ pub enum ClientError {
     /// The answer does not convert.
     #[error(transparent)]
     Answer(#[from] CoordError),
+    /// A file stream was cut short or passed its limit.
+    #[error("the run's files arrived damaged")]
+    Chunks(#[from] proto::ChunkError),
 }
 
 impl From<tonic::Status> for ClientError {
@@ -134,6 +137,17 @@ pub async fn sweep_data(
         msgs.push(m);
     }
     Ok(convert::runs_from_pb(msgs)?)
+}
+
+/// A succeeded run's files (final networks and metrics.json) over the
+/// `DownloadRun` RPC, at most [`proto::MAX_CHECKPOINT_BYTES`] in all.
+pub async fn run_files(client: &mut Client, job: &JobId) -> Result<Vec<(String, Vec<u8>)>, ClientError> {
+    let mut stream = client.download_run(pb::DownloadRunRequest { job_id: job.0.clone() }).await?.into_inner();
+    let mut chunks = proto::ChunkAssembler::new(proto::MAX_CHECKPOINT_BYTES);
+    while let Some(chunk) = stream.message().await? {
+        chunks.push(chunk)?;
+    }
+    Ok(chunks.finish()?.files)
 }
 
 /// Submits a sweep file's text.

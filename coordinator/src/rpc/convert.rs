@@ -40,6 +40,19 @@ pub fn required(field: &str, v: &str) -> Result<(), Status> {
     }
 }
 
+/// Longest job id a client may name (ids are `<12 hex>-<4+ digits>`).
+pub const MAX_JOB_ID: usize = 64;
+
+/// A run named by a client: present, short and plain.
+pub fn run_id(id: String) -> Result<JobId, Status> {
+    required("job_id", &id)?;
+    if id.len() > MAX_JOB_ID || !id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-') {
+        let shown: String = id.chars().take(MAX_JOB_ID).collect();
+        return Err(Status::invalid_argument(format!("`job_id` {shown:?} is no run id (e.g. 5beb16f83e32-0000)")));
+    }
+    Ok(JobId(id))
+}
+
 /// A job reference with every field present.
 pub fn lease_ref(r: Option<pb::JobRef>) -> Result<LeaseRef, Status> {
     let r = r.ok_or_else(|| Status::invalid_argument("`job` is required"))?;

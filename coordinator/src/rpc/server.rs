@@ -65,9 +65,14 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<CoordinatorServer<Service>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Reflection in both versions: grpcurl before 1.8.8 and Python's
+    // grpcio-reflection client ask v1alpha. It lists the health service too.
+    let described = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let (reflection, reflection_v1alpha) = (described().build_v1()?, described().build_v1alpha()?);
 
     let ticker = {
         let state = state.clone();
@@ -100,6 +105,7 @@ pub async fn run(
     let result = builder
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
+        .add_service(tonic::service::interceptor::InterceptedService::new(reflection_v1alpha, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
         .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits), shutdown)
         .await;

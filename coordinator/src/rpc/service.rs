@@ -231,6 +231,20 @@ impl Rpc for Service {
         Ok(Response::new(pb::Ack {}))
     }
 
+    type DownloadRunStream = ChunkStream;
+
+    async fn download_run(&self, req: Request<pb::DownloadRunRequest>) -> Result<Response<ChunkStream>, Status> {
+        let job = convert::run_id(req.into_inner().job_id)?;
+        let reference = pb::JobRef { job_id: job.0.clone(), ..Default::default() };
+        let chunks = self
+            .call_bulk(move |s| {
+                let files = s.run_files(&job)?.into_iter().map(|(n, b)| (n, b.into())).collect();
+                Ok(proto::checkpoint_chunks_of(reference, 0, files))
+            })
+            .await?;
+        Ok(Response::new(Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok)))))
+    }
+
     type ResultsStream = Pin<Box<dyn Stream<Item = Result<pb::RunResult, Status>> + Send>>;
 
     async fn results(&self, req: Request<pb::ResultsRequest>) -> Result<Response<Self::ResultsStream>, Status> {

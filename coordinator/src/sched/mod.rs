@@ -8,6 +8,7 @@ pub mod jobs;
 pub mod pace;
 pub mod plausible;
 pub mod requests;
+pub mod run_files;
 pub mod run_info;
 pub mod runs;
 pub mod scheduler;

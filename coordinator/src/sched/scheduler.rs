@@ -36,6 +36,7 @@ use super::jobs::{Completion, Job, JobState, JobTable, Millis};
 use super::pace::{OpenJob, Pace};
 use super::plausible;
 use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
+use super::run_files;
 use super::runs::{self, Detail, SweepData};
 use super::session::{self, SessionKey};
 use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
@@ -379,6 +380,17 @@ impl Scheduler {
         // Only the holder commits a new head, and it downloads before it
         // trains, so these files stay put while they are read.
         Ok(head.map(|h| self.store.checkpoint_files(&by.job, h)).transpose()?)
+    }
+
+    /// A succeeded run's final networks and metrics as files
+    /// ([`run_files::run_files`]); the store is read with no lock held.
+    pub fn run_files(&self, job: &JobId) -> Result<Vec<(String, Vec<u8>)>, CoordError> {
+        let (row, spec) = {
+            let inner = self.lock();
+            let row = inner.table.get(job).cloned().ok_or_else(|| not_found("run", &job.0))?;
+            (row, inner.specs.get(job).cloned().ok_or_else(|| not_found("run", &job.0))?)
+        };
+        run_files::run_files(&self.store, &row, &spec)
     }
 
     /// Records a job's result, exactly once, at `now`.

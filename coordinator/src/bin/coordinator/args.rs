@@ -192,6 +192,21 @@ pub enum Command {
         #[command(flatten)]
         conn: Conn,
     },
+    /// Write a succeeded run's final networks (actor, critic and their
+    /// targets, as PyTorch-named safetensors) and its metrics.json, from a
+    /// running coordinator (`coordinator sweep` prints its URL).
+    #[command(
+        after_help = "Examples:\n  coordinator download 5beb16f83e32-0000 --out run-0000\n  coordinator download 5beb16f83e32-0003 --out nets --coordinator 10.0.0.5:50051\n\nIn Python:\n  actor = nn.Sequential(nn.Linear(11, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1), nn.Tanh())\n  actor.load_state_dict(safetensors.torch.load_file(\"run-0000/actor.safetensors\"))"
+    )]
+    Download {
+        /// The run: its job id, as `jobs` lists it.
+        run: String,
+        /// Output directory (made if missing; files in it are replaced).
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        conn: Conn,
+    },
     /// Draw the sweep's figures as SVG and PNG.
     #[command(after_help = "Examples:\n  coordinator plot --out figures --data mergesweep-data")]
     Plot {

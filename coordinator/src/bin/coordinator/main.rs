@@ -24,7 +24,7 @@ use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
 use coordinator::sched::error::CoordError;
-use coordinator::sched::ids::SweepId;
+use coordinator::sched::ids::{JobId, SweepId};
 use coordinator::sched::jobs::now_ms;
 use coordinator::sched::runs::{self, Detail, SweepData};
 use coordinator::sched::snapshot::{self, Snapshot};
@@ -115,6 +115,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Export { sweep, format, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
             print!("{}", pareto::export(&data, format.into())?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Download { run, out, conn } => {
+            // Over gRPC only: the nets live in the checkpoint database,
+            // which a stopped store's read-only open leaves unopened.
+            let files = client::run_files(&mut connect(&conn).await?, &JobId(run)).await?;
+            write_files(&out, &files)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Pareto { sweep, format, metrics, width, boot, conn } => {
@@ -301,6 +308,21 @@ async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<Snapshot> {
         return Ok(snapshot::from_store(&read_store(dir)?, sweep.as_ref())?);
     }
     Ok(client::status(&mut connect(conn).await?, sweep.as_ref()).await?)
+}
+
+/// Writes `files` into `out`; a name that is not a plain file name is
+/// refused before anything is written.
+fn write_files(out: &Path, files: &[(String, Vec<u8>)]) -> anyhow::Result<()> {
+    if let Some((bad, _)) = files.iter().find(|(n, _)| Path::new(n).file_name() != Some(std::ffi::OsStr::new(n))) {
+        bail!("the coordinator sent a file named {bad:?}, which is no plain file name");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("making {}", out.display()))?;
+    for (name, bytes) in files {
+        let path = out.join(name);
+        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+        println!("{}", path.display());
+    }
+    Ok(())
 }
 
 /// A sweep's runs, from `--data` or over gRPC.
