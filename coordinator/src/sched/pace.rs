@@ -27,11 +27,13 @@ struct Seen {
     step: u64,
 }
 
-/// Steps per second of one job, in training and in testing.
+/// Steps per second of one job, in training and in testing, and over
+/// whole jobs (for jobs too short to heartbeat twice in a phase).
 #[derive(Debug, Default)]
 pub struct Pace {
     train: Option<f64>,
     test: Option<f64>,
+    whole: Option<f64>,
     last: HashMap<JobId, Seen>,
 }
 
@@ -70,6 +72,15 @@ impl Pace {
         }
     }
 
+    /// Learns from a job that succeeded: `steps` in all in `seconds` of
+    /// its attempt, then stops following it.
+    pub fn finished(&mut self, job: &JobId, steps: u64, seconds: f64) {
+        if steps > 0 && seconds > 0.0 {
+            self.whole = average(self.whole, steps as f64 / seconds);
+        }
+        self.forget(job);
+    }
+
     /// Stops following `job` (it finished, or left the table).
     pub fn forget(&mut self, job: &JobId) {
         self.last.remove(job);
@@ -79,9 +90,10 @@ impl Pace {
     /// larger of the longest job's time left and the total time left shared
     /// among as many workers as run jobs now (at least one). A phase not yet
     /// seen is taken at the other's rate, so an unseen test phase costs at
-    /// most as much as training. `None` before any sample.
+    /// most as much as training; with neither seen, both go at the pace of
+    /// whole jobs. `None` before any sample.
     pub fn eta(&self, open: impl IntoIterator<Item = OpenJob>) -> Option<f64> {
-        let train = self.train.or(self.test)?;
+        let train = self.train.or(self.test).or(self.whole)?;
         let test = self.test.unwrap_or(train);
         let (mut total, mut longest, mut running) = (0.0f64, 0.0f64, 0usize);
         for j in open {
@@ -137,6 +149,23 @@ mod tests {
         assert_eq!(p.test, Some(1000.0));
         // 150 test steps left at 1000/s.
         assert_eq!(p.eta([open(1350, true)]), Some(0.15));
+    }
+
+    #[test]
+    fn jobs_too_short_to_heartbeat_twice_teach_the_pace_of_whole_jobs() {
+        let mut p = Pace::default();
+        p.observe(&job(0), Attempt(1), 100, 1000, 0);
+        // 1500 steps in 3 s, then 1500 in 5 s: 500, then 500 + 0.2 (300 - 500).
+        p.finished(&job(0), 1500, 3.0);
+        p.finished(&job(1), 1500, 5.0);
+        assert_eq!(p.whole, Some(460.0));
+        assert!(p.last.is_empty(), "a finished job is no longer followed");
+        // Two whole jobs left, one running: 3000 / 460 s.
+        assert_eq!(p.eta([open(0, true), open(0, false)]), Some(3000.0 / 460.0));
+        // A phase's own rate wins once seen.
+        p.observe(&job(2), Attempt(1), 0, 1000, 0);
+        p.observe(&job(2), Attempt(1), 100, 1000, 1_000);
+        assert_eq!(p.eta([open(0, true)]), Some(15.0));
     }
 
     #[test]

@@ -405,7 +405,8 @@ impl Scheduler {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
             // Its checkpoints retire with the result (`Store::put_result`).
             inner.heads.remove(&by.job);
-            inner.pace.forget(&by.job);
+            let seconds = row.ran.as_ref().and_then(|r| r.seconds(None)).unwrap_or(0.0);
+            inner.pace.finished(&by.job, row.progress.1, seconds);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
             self.write_behind(inner, |s| {
                 s.put_result(&row, &encoded, kept)?;
