@@ -107,7 +107,7 @@ fn pareto_export_compare_and_plot_read_a_partly_finished_stored_sweep() {
     // `jobs` keeps who ran a finished job, and for how long.
     let jobs = ok(&["jobs", "--data", d]);
     let job0 = jobs.lines().nth(1).unwrap();
-    assert!(job0.contains(" succeeded ") && job0.contains(worker) && job0.contains(" 0h01m30s "), "{jobs}");
+    assert!(job0.contains(" succeeded ") && job0.contains(worker) && job0.ends_with(" 0h01m30s"), "{jobs}");
 
     let p = ok(&["compare", "--metric", "avg_jerk", "0.015", "0", "--data", d]);
     assert!(p.starts_with("P(avg_jerk at w_j 0.015 < at w_j 0) = "), "{p}");
