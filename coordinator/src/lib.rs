@@ -10,6 +10,9 @@
 //! - [`output`]: what people read: status tables, pareto tables, CSV,
 //!   JSON and plots, rendered from domain types. May use `sched` and
 //!   `analysis`, never `rpc`.
+//! - [`web`]: HTTP beside gRPC: `/healthz` and the JSON API, rendered by
+//!   `output`. May use `sched`, `analysis` and `output`, never `rpc`;
+//!   `rpc::server` mounts it on the gRPC listener.
 //! - [`local_sweep`]: `coordinator sweep`, the whole product on one
 //!   machine, on top of `rpc` and `sched`.
 //!
@@ -27,6 +30,7 @@ pub mod local_sweep;
 pub mod output;
 pub mod rpc;
 pub mod sched;
+pub mod web;
 
 pub use sched::error::CoordError;
 pub use sched::scheduler::Scheduler;

@@ -1,6 +1,7 @@
 //! The transport: `run(listener, ..., shutdown)` serves the coordinator
 //! service (behind the bearer-token check when a token is set), the
-//! standard health service and reflection, and expires leases on a timer.
+//! standard health service and reflection, the HTTP routes of
+//! [`crate::web`] on the same listener, and expires leases on a timer.
 
 use std::future::Future;
 use std::sync::Arc;
@@ -102,7 +103,11 @@ pub async fn run(
         let identity = tonic::transport::Identity::from_pem(cert, key);
         builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
     }
+    // HTTP/1.1 too, for the JSON API's clients (curl, pandas, browsers).
+    let web = crate::web::router(state.clone(), auth.0.clone());
     let result = builder
+        .accept_http1(true)
+        .add_routes(tonic::service::Routes::from(web))
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection_v1alpha, auth.clone()))

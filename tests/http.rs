@@ -1,0 +1,79 @@
+//! The HTTP API on the coordinator's gRPC listener: `/healthz` without a
+//! token, every `/api/v1/` route behind it, and the bytes the CLI prints
+//! for the same question. Requests are plain HTTP/1.1 over a TCP socket.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+
+use coordinator::fixture::{self, Fixture};
+use serde_json::Value;
+
+use crate::util::{tmp, Coordinator};
+
+/// `GET path` with an optional bearer token: the status code and body.
+fn get(port: u16, path: &str, token: Option<&str>) -> (u16, String) {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Connection: close\r\n\r\n").unwrap();
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).unwrap();
+    let (head, body) = raw.split_once("\r\n\r\n").unwrap();
+    let code = head.split_whitespace().nth(1).unwrap().parse().unwrap();
+    (code, body.to_owned())
+}
+
+#[test]
+fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
+    let tmp_dir = tmp("http");
+    let dir = tmp_dir.path();
+    let fx = Fixture {
+        grid: vec![0.0, 0.015],
+        seeds: 2,
+        records: 20,
+        trace_rows: 10,
+        pending: 1,
+        diverged: 0,
+        history: Default::default(),
+    };
+    let id = fixture::write(&dir.join("data"), &fx).unwrap().0;
+    std::fs::write(dir.join("token"), "s3cret\n").unwrap();
+    let token_file = dir.join("token");
+    let t = ["--token-file", token_file.to_str().unwrap()];
+    let c = Coordinator::start(&dir.join("data"), 0, &t);
+    let cli = |args: &[&str]| {
+        let o = c.cli(&[args, &t].concat());
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+
+    assert_eq!(get(c.port, "/healthz", None), (200, "ok\n".into()));
+    let (code, body) = get(c.port, "/api/v1/sweeps", None);
+    assert_eq!(code, 401, "{body}");
+    assert!(body.contains("missing bearer token"), "{body}");
+    assert_eq!(get(c.port, "/api/v1/sweeps", Some("guess")).0, 401);
+
+    let ok = |path: &str| {
+        let (code, body) = get(c.port, path, Some("s3cret"));
+        assert_eq!(code, 200, "{path}: {body}");
+        body
+    };
+    let sweeps: Value = serde_json::from_str(&ok("/api/v1/sweeps")).unwrap();
+    assert_eq!(sweeps[0]["sweep_id"], id.as_str());
+    let status: Value = serde_json::from_str(&ok(&format!("/api/v1/sweeps/{id}"))).unwrap();
+    assert_eq!((status["counts"]["succeeded"].as_u64(), status["counts"]["queued"].as_u64()), (Some(3), Some(1)));
+    // The same bytes as the CLI's, byte for byte.
+    assert_eq!(ok(&format!("/api/v1/sweeps/{id}/pareto")), cli(&["pareto", "--format", "json"]));
+    assert_eq!(ok(&format!("/api/v1/sweeps/{id}/export.csv")), cli(&["export", "--format", "csv"]));
+    assert_eq!(ok(&format!("/api/v1/sweeps/{id}/export.json")), cli(&["export", "--format", "json"]));
+    let runs: Value = serde_json::from_str(&ok(&format!("/api/v1/sweeps/{id}/runs"))).unwrap();
+    let jobs: Value = serde_json::from_str(&cli(&["jobs", "--json"])).unwrap();
+    assert_eq!(runs.as_array().map(Vec::len), Some(4));
+    assert_eq!(runs[0]["job_id"], jobs[0]["job_id"]);
+
+    let (code, body) = get(c.port, "/api/v1/sweeps/abcdef123456/runs", Some("s3cret"));
+    assert_eq!(code, 404, "{body}");
+    assert!(body.contains("unknown sweep"), "{body}");
+    let (code, body) = get(c.port, "/api/v1/sweeps/..%2Fetc/pareto", Some("s3cret"));
+    assert_eq!(code, 400, "{body}");
+    assert_eq!(get(c.port, "/api/v1/nothing", Some("s3cret")).0, 404);
+}
