@@ -76,4 +76,20 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     let (code, body) = get(c.port, "/api/v1/sweeps/..%2Fetc/pareto", Some("s3cret"));
     assert_eq!(code, 400, "{body}");
     assert_eq!(get(c.port, "/api/v1/nothing", Some("s3cret")).0, 404);
+
+    // Prometheus: behind the token, runs by state from the scheduler, and
+    // the requests above by method and code, unknown paths as `other`.
+    assert_eq!(get(c.port, "/metrics", None).0, 401);
+    let m = ok("/metrics");
+    let line = |prefix: &str| m.lines().find(|l| l.starts_with(prefix)).map(str::to_owned);
+    assert_eq!(
+        line(&format!("mergesweep_runs{{sweep=\"{id}\",state=\"succeeded\"}}")).as_deref(),
+        Some(&*format!("mergesweep_runs{{sweep=\"{id}\",state=\"succeeded\"}} 3"))
+    );
+    assert!(line("mergesweep_leases ").is_some() && line("mergesweep_workers_alive ").is_some(), "{m}");
+    let count = |labels: &str| line(&format!("mergesweep_request_seconds_count{{{labels}}}"));
+    assert!(count("method=\"/api/v1/sweeps\",code=\"401\"").is_some_and(|l| l.ends_with(" 2")), "{m}");
+    assert!(count("method=\"/mergesweep.v1.Coordinator/Results\",code=\"0\"").is_some(), "{m}");
+    assert!(count("method=\"other\",code=\"404\"").is_some(), "{m}");
+    assert!(!m.contains("/api/v1/nothing"), "an unknown path is no label");
 }

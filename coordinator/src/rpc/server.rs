@@ -16,6 +16,7 @@ use super::incoming::{self, Limits};
 use super::service::Service;
 use crate::sched::jobs::now_ms;
 use crate::sched::scheduler::Scheduler;
+use crate::web::metrics::Metrics;
 
 /// Server options.
 #[derive(Debug, Clone)]
@@ -103,15 +104,23 @@ pub async fn run(
         let identity = tonic::transport::Identity::from_pem(cert, key);
         builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
     }
-    // HTTP/1.1 too, for the JSON API's clients (curl, pandas, browsers).
-    let web = crate::web::router(state.clone(), auth.0.clone());
-    let result = builder
-        .accept_http1(true)
-        .add_routes(tonic::service::Routes::from(web))
-        .add_service(health_service)
+    // One router for gRPC and HTTP, timed as a whole; HTTP/1.1 too, for the
+    // JSON API's clients (curl, pandas, browsers, Prometheus).
+    let metrics = Arc::new(Metrics::default());
+    let mut grpc = tonic::service::RoutesBuilder::default();
+    grpc.add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection_v1alpha, auth.clone()))
-        .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth))
+        .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth.clone()));
+    let all = grpc
+        .routes()
+        .into_axum_router()
+        .merge(crate::web::router(state.clone(), auth.0.clone(), metrics.clone()))
+        .fallback(crate::web::fallback)
+        .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer));
+    let result = builder
+        .accept_http1(true)
+        .add_routes(tonic::service::Routes::from(all))
         .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits), shutdown)
         .await;
     ticker.abort();

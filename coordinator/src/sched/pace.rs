@@ -81,6 +81,11 @@ impl Pace {
         self.forget(job);
     }
 
+    /// One job's steps per second in training and in testing, once seen.
+    pub fn rates(&self) -> (Option<f64>, Option<f64>) {
+        (self.train, self.test)
+    }
+
     /// Stops following `job` (it finished, or left the table).
     pub fn forget(&mut self, job: &JobId) {
         self.last.remove(job);

@@ -511,6 +511,11 @@ impl Scheduler {
         self.snapshot_page(sweep, None, usize::MAX, now)
     }
 
+    /// One job's pace in training and in testing, from heartbeats.
+    pub fn pace(&self) -> (Option<f64>, Option<f64>) {
+        self.lock().pace.rates()
+    }
+
     /// A page of [`Scheduler::snapshot`]: at most `limit` jobs after
     /// `after`; the first page (`after` is `None`) alone lists the sweeps.
     pub fn snapshot_page(

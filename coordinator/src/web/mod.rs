@@ -1,5 +1,6 @@
 //! HTTP beside gRPC on the coordinator's own listener: `/healthz` (no
-//! token, for probes) and the JSON API under `/api/v1/`, which serves the
+//! token, for probes), `/metrics` ([`metrics`]) and the JSON API under
+//! `/api/v1/`, which serves the
 //! bytes the CLI prints (`status --json`, `jobs --json`, `pareto --format
 //! json`, `export`), so that `pandas.read_csv(URL)` reads a sweep. Handlers
 //! convert, call the scheduler off the async threads, and render with
@@ -29,11 +30,14 @@ use crate::sched::scheduler::Scheduler;
 /// Longest sweep id a path may carry (ids are 12 hex digits).
 const MAX_ID: usize = 64;
 
+pub mod metrics;
+
 /// What the handlers share.
 #[derive(Clone)]
 struct Web {
     state: Arc<Scheduler>,
     token: Option<Arc<Vec<u8>>>,
+    metrics: Arc<metrics::Metrics>,
 }
 
 /// Why a request failed, as an HTTP status and a JSON body.
@@ -59,9 +63,11 @@ impl IntoResponse for ApiError {
 }
 
 /// The routes, behind the bearer token when one is set (`/healthz` aside).
-pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>) -> Router {
-    let web = Web { state, token };
+/// `metrics` is also what [`metrics::Metrics::layer`] records into.
+pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, metrics: Arc<metrics::Metrics>) -> Router {
+    let web = Web { state, token, metrics };
     let api = Router::new()
+        .route("/metrics", get(prometheus))
         .route("/api/v1/sweeps", get(sweeps))
         .route("/api/v1/sweeps/{id}", get(sweep))
         .route("/api/v1/sweeps/{id}/runs", get(runs))
@@ -70,6 +76,18 @@ pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>) -> Router {
         .route("/api/v1/sweeps/{id}/export.json", get(export_json))
         .route_layer(middleware::from_fn_with_state(web.clone(), bearer));
     Router::new().route("/healthz", get(|| async { "ok\n" })).merge(api).with_state(web)
+}
+
+/// What no route answers: a gRPC call gets `unimplemented` as gRPC says
+/// (a trailers-only answer), anything else a JSON 404.
+pub async fn fallback(req: Request) -> Response {
+    let grpc = req.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
+    if grpc {
+        let headers = [(header::CONTENT_TYPE, "application/grpc"), (header::HeaderName::from_static("grpc-status"), "12")];
+        return (StatusCode::OK, headers).into_response();
+    }
+    ApiError(StatusCode::NOT_FOUND, format!("no route {}", req.uri().path().chars().take(MAX_ID).collect::<String>()))
+        .into_response()
 }
 
 /// Refuses an API request without the token, in constant time.
@@ -111,6 +129,12 @@ fn body(content_type: &'static str, text: String) -> Response {
 
 fn json(v: serde_json::Value) -> Response {
     body("application/json", v.to_string() + "\n")
+}
+
+async fn prometheus(State(web): State<Web>) -> Result<Response, ApiError> {
+    let m = web.metrics.clone();
+    let text = call(&web, move |s| m.render(s)).await?;
+    Ok(body("application/openmetrics-text; version=1.0.0; charset=utf-8", text))
 }
 
 async fn sweeps(State(web): State<Web>) -> Result<Response, ApiError> {

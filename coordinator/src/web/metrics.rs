@@ -1,0 +1,127 @@
+//! `/metrics` in the Prometheus text format (prometheus-client): runs by
+//! state per sweep, workers alive, leases and the pace of a job's steps,
+//! read from the scheduler at each scrape; and every request's count and
+//! latency by method and code, recorded by [`Metrics::layer`] around all
+//! routes, gRPC and HTTP alike.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::extract::{Request, State};
+use axum::http::header::CONTENT_TYPE;
+use axum::http::StatusCode;
+use axum::middleware::Next;
+use axum::response::Response;
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::registry::Registry;
+
+use crate::sched::error::CoordError;
+use crate::sched::jobs::{now_ms, Phase};
+use crate::sched::scheduler::Scheduler;
+
+/// Longest request path kept as a `method` label; longer ones, and paths
+/// no route answers, count as `other`, so clients cannot grow the label
+/// set without bound.
+const MAX_METHOD: usize = 64;
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct Call {
+    method: String,
+    code: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct SweepState {
+    sweep: String,
+    state: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct PhaseLabel {
+    phase: String,
+}
+
+/// The registry and the metrics in it.
+pub struct Metrics {
+    registry: Registry,
+    calls: Family<Call, Histogram>,
+    runs: Family<SweepState, Gauge>,
+    workers: Gauge,
+    leases: Gauge,
+    pace: Family<PhaseLabel, Gauge<f64, std::sync::atomic::AtomicU64>>,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        // 0.1 ms to about 13 s: a heartbeat to a whole checkpoint upload.
+        let calls =
+            Family::<Call, Histogram>::new_with_constructor(|| Histogram::new(exponential_buckets(1e-4, 2.0, 18)));
+        let mut m = Self {
+            registry: Registry::with_prefix("mergesweep"),
+            calls,
+            runs: Family::default(),
+            workers: Gauge::default(),
+            leases: Gauge::default(),
+            pace: Family::default(),
+        };
+        let r = &mut m.registry;
+        r.register("request_seconds", "Requests by method and code (gRPC status, or HTTP status)", m.calls.clone());
+        r.register("runs", "Runs by sweep and state", m.runs.clone());
+        r.register("workers_alive", "Workers heard from within three lease times", m.workers.clone());
+        r.register("leases", "Jobs leased to a worker now", m.leases.clone());
+        r.register("job_steps_per_second", "One job's pace by phase, from heartbeats", m.pace.clone());
+        m
+    }
+}
+
+impl Metrics {
+    /// The text exposition, after reading the scheduler's gauges.
+    pub fn render(&self, state: &Scheduler) -> Result<String, CoordError> {
+        let snap = state.snapshot(None, now_ms())?;
+        self.runs.clear();
+        for sweep in &snap.sweeps {
+            for phase in Phase::ALL {
+                let n = snap.jobs.iter().filter(|j| j.sweep == sweep.id && j.phase == phase).count();
+                let labels = SweepState { sweep: sweep.id.0.clone(), state: phase.as_str().to_owned() };
+                self.runs.get_or_create(&labels).set(n as i64);
+            }
+        }
+        self.workers.set(i64::from(snap.workers_alive));
+        self.leases.set(snap.jobs.iter().filter(|j| j.phase == Phase::Leased).count() as i64);
+        self.pace.clear();
+        let (train, test) = state.pace();
+        for (phase, rate) in [("train", train), ("test", test)] {
+            if let Some(r) = rate {
+                self.pace.get_or_create(&PhaseLabel { phase: phase.into() }).set(r);
+            }
+        }
+        let mut out = String::new();
+        prometheus_client::encoding::text::encode(&mut out, &self.registry)
+            .map_err(|e| CoordError::Invalid { field: "metrics".into(), reason: e.to_string() })?;
+        Ok(out)
+    }
+
+    /// Middleware that times every request to its response head. A gRPC
+    /// answer's code is its `grpc-status`: in the head when it failed at
+    /// once, else in the trailers, after an OK head, so it counts as `0`
+    /// (a streaming call that fails midway is not told apart).
+    pub async fn layer(State(m): State<Arc<Metrics>>, req: Request, next: Next) -> Response {
+        let path = req.uri().path().to_owned();
+        let is_grpc = req.headers().get(CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
+        let start = Instant::now();
+        let resp = next.run(req).await;
+        let head = resp.headers().get("grpc-status").and_then(|v| v.to_str().ok()).map(str::to_owned);
+        let unknown = resp.status() == StatusCode::NOT_FOUND || head.as_deref() == Some("12");
+        let method = if unknown || path.len() > MAX_METHOD { "other".to_owned() } else { path };
+        let code = match head {
+            Some(code) => code,
+            None if is_grpc && resp.status() == StatusCode::OK => "0".to_owned(),
+            None => resp.status().as_u16().to_string(),
+        };
+        m.calls.get_or_create(&Call { method, code }).observe(start.elapsed().as_secs_f64());
+        resp
+    }
+}
