@@ -70,6 +70,19 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert_eq!(runs.as_array().map(Vec::len), Some(4));
     assert_eq!(runs[0]["job_id"], jobs[0]["job_id"]);
 
+    // A run's training records and traces, as data.
+    let run = format!("{id}-0000");
+    let csv = ok(&format!("/api/v1/runs/{run}/records.csv"));
+    assert_eq!(csv.lines().next(), Some("end_step,episode_return,length,outcome"));
+    assert_eq!(csv.lines().count(), 1 + 20, "the fixture's 20 records");
+    let records: Value = serde_json::from_str(&ok(&format!("/api/v1/runs/{run}/records.json"))).unwrap();
+    assert_eq!(records.as_array().map(Vec::len), Some(20));
+    assert_eq!(csv.lines().nth(1).unwrap().split(',').next().unwrap(), records[0]["end_step"].to_string());
+    let traces: Value = serde_json::from_str(&ok(&format!("/api/v1/runs/{run}/traces.json"))).unwrap();
+    assert!(!traces.as_array().unwrap().is_empty(), "{traces}");
+    let pending = format!("/api/v1/runs/{id}-0003/records.csv");
+    assert_eq!(get(c.port, &pending, Some("s3cret")).0, 404, "a pending run has no records yet");
+
     let (code, body) = get(c.port, "/api/v1/sweeps/abcdef123456/runs", Some("s3cret"));
     assert_eq!(code, 404, "{body}");
     assert!(body.contains("unknown sweep"), "{body}");

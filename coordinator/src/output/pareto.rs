@@ -4,6 +4,8 @@
 
 use std::collections::BTreeSet;
 
+use worker::EpisodeRecord;
+
 pub use super::pareto_table::{pareto_table, TableView, UnknownMetric};
 use crate::analysis::aggregate::{Report, RunState, METRICS};
 use crate::analysis::stats::Summary;
@@ -184,6 +186,26 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
             csv_text(&header, rows)
         }
     }
+}
+
+/// Columns of a run's `records.csv`: one row per training episode.
+pub const RECORD_COLUMNS: [&str; 4] = ["end_step", "episode_return", "length", "outcome"];
+
+/// A run's training records as CSV, one row per episode.
+pub fn records_csv(records: &[EpisodeRecord]) -> Result<String, OutputError> {
+    let rows = records
+        .iter()
+        .map(|r| {
+            let outcome = serde_json::to_value(r.outcome).ok().and_then(|v| v.as_str().map(str::to_owned));
+            vec![
+                r.end_step.to_string(),
+                r.episode_return.to_string(),
+                r.length.to_string(),
+                outcome.unwrap_or_default(),
+            ]
+        })
+        .collect();
+    csv_text(&RECORD_COLUMNS, rows)
 }
 
 /// A setting's value in a CSV cell: strings bare, the rest as JSON.

@@ -7,7 +7,7 @@ use tonic::Status;
 
 use crate::analysis::aggregate::{Run, RunState};
 use crate::sched::error::CoordError;
-use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::sched::ids::{plausible_id, Attempt, JobId, SweepId, WorkerId, MAX_ID};
 use crate::sched::jobs::TableError;
 use crate::sched::requests::{LeaseRef, LeaseReply};
 use crate::sched::runs::{RunData, SweepData};
@@ -40,14 +40,11 @@ pub fn required(field: &str, v: &str) -> Result<(), Status> {
     }
 }
 
-/// Longest job id a client may name (ids are `<12 hex>-<4+ digits>`).
-pub const MAX_JOB_ID: usize = 64;
-
 /// A run named by a client: present, short and plain.
 pub fn run_id(id: String) -> Result<JobId, Status> {
     required("job_id", &id)?;
-    if id.len() > MAX_JOB_ID || !id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-') {
-        let shown: String = id.chars().take(MAX_JOB_ID).collect();
+    if !plausible_id(&id) {
+        let shown: String = id.chars().take(MAX_ID).collect();
         return Err(Status::invalid_argument(format!("`job_id` {shown:?} is no run id (e.g. 5beb16f83e32-0000)")));
     }
     Ok(JobId(id))

@@ -53,6 +53,16 @@ impl fmt::Display for Attempt {
     }
 }
 
+/// Longest id a client may name (sweep ids are 12 hex digits, job ids
+/// that and `-` and 4 or more digits).
+pub const MAX_ID: usize = 64;
+
+/// Whether a client's `id` may be an id at all: short, and of letters,
+/// digits and `-` only. Checked before any lookup.
+pub fn plausible_id(id: &str) -> bool {
+    !id.is_empty() && id.len() <= MAX_ID && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
+}
+
 impl JobId {
     /// The id of job `index` of `sweep`.
     pub fn of(sweep: &SweepId, index: usize) -> Self {

@@ -22,13 +22,11 @@ use crate::analysis::stats::Bootstrap;
 use crate::output::pareto::{self, Format, TableView};
 use crate::output::status;
 use crate::sched::error::CoordError;
-use crate::sched::ids::SweepId;
+use crate::sched::ids::{plausible_id, JobId, SweepId, MAX_ID};
 use crate::sched::jobs::now_ms;
 use crate::sched::runs::{Detail, SweepData};
 use crate::sched::scheduler::Scheduler;
-
-/// Longest sweep id a path may carry (ids are 12 hex digits).
-const MAX_ID: usize = 64;
+use crate::sched::store::JobResult;
 
 pub mod metrics;
 
@@ -74,6 +72,9 @@ pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, metrics: Arc<m
         .route("/api/v1/sweeps/{id}/pareto", get(pareto_json))
         .route("/api/v1/sweeps/{id}/export.csv", get(export_csv))
         .route("/api/v1/sweeps/{id}/export.json", get(export_json))
+        .route("/api/v1/runs/{id}/records.csv", get(records_csv))
+        .route("/api/v1/runs/{id}/records.json", get(records_json))
+        .route("/api/v1/runs/{id}/traces.json", get(traces_json))
         .route_layer(middleware::from_fn_with_state(web.clone(), bearer));
     Router::new().route("/healthz", get(|| async { "ok\n" })).merge(api).with_state(web)
 }
@@ -83,7 +84,8 @@ pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, metrics: Arc<m
 pub async fn fallback(req: Request) -> Response {
     let grpc = req.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
     if grpc {
-        let headers = [(header::CONTENT_TYPE, "application/grpc"), (header::HeaderName::from_static("grpc-status"), "12")];
+        let headers =
+            [(header::CONTENT_TYPE, "application/grpc"), (header::HeaderName::from_static("grpc-status"), "12")];
         return (StatusCode::OK, headers).into_response();
     }
     ApiError(StatusCode::NOT_FOUND, format!("no route {}", req.uri().path().chars().take(MAX_ID).collect::<String>()))
@@ -114,13 +116,42 @@ async fn call<T: Send + 'static>(
         .map_err(ApiError::from)
 }
 
-/// A sweep id from a path, checked before it is looked up.
-fn sweep_id(id: String) -> Result<SweepId, ApiError> {
-    if id.is_empty() || id.len() > MAX_ID || !id.bytes().all(|b| b.is_ascii_alphanumeric()) {
+/// An id from a path, checked before it is looked up.
+fn checked(id: String, what: &str) -> Result<String, ApiError> {
+    if !plausible_id(&id) {
         let shown: String = id.chars().take(MAX_ID).collect();
-        return Err(ApiError(StatusCode::BAD_REQUEST, format!("{shown:?} is no sweep id")));
+        return Err(ApiError(StatusCode::BAD_REQUEST, format!("{shown:?} is no {what} id")));
     }
-    Ok(SweepId(id))
+    Ok(id)
+}
+
+fn sweep_id(id: String) -> Result<SweepId, ApiError> {
+    checked(id, "sweep").map(SweepId)
+}
+
+/// A run's stored result: its records and traces.
+async fn result(web: &Web, id: String) -> Result<JobResult, ApiError> {
+    let job = JobId(checked(id, "run")?);
+    call(web, move |s| {
+        let unknown = || CoordError::NotFound { what: "run result", id: job.0.clone() };
+        s.store().result(&job)?.ok_or_else(unknown)
+    })
+    .await
+}
+
+async fn records_csv(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let r = result(&web, id).await?;
+    Ok(body("text/csv; charset=utf-8", rendered(pareto::records_csv(&r.records))?))
+}
+
+async fn records_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let r = result(&web, id).await?;
+    Ok(json(serde_json::to_value(&r.records).unwrap_or_default()))
+}
+
+async fn traces_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let r = result(&web, id).await?;
+    Ok(body("application/json", r.traces_json + "\n"))
 }
 
 fn body(content_type: &'static str, text: String) -> Response {
