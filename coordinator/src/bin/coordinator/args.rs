@@ -150,7 +150,7 @@ pub enum Command {
     /// The multi-seed results: per-w_j IQMs with bootstrap CIs, the front,
     /// attainment surfaces and hypervolumes.
     #[command(
-        after_help = "Examples:\n  coordinator pareto --data mergesweep-data\n  coordinator pareto --metrics collision_rate,avg_jerk,stop_rate --width 120 --data mergesweep-data\n  coordinator pareto --format json --reps 2000 --coordinator 10.0.0.5:50051"
+        after_help = "Examples:\n  coordinator pareto --data mergesweep-data\n  coordinator pareto --metrics collision_rate,avg_jerk,stop_rate --width 120 --data mergesweep-data\n  coordinator pareto --format json --reps 2000 --coordinator 10.0.0.5:50051\n\nEnvironment: COORDINATOR_URL (as --coordinator), COLUMNS (the table's width on a terminal, before asking the terminal)."
     )]
     Pareto {
         /// The sweep (default: the only one stored).
