@@ -1,6 +1,7 @@
-//! Bearer-token authentication on the client side, shared by the
-//! `coordinator` client subcommands and `worker join`, and the one rule for
-//! token files that both binaries (and `coordinator serve`) apply.
+//! Bearer-token authentication: the client side, shared by the
+//! `coordinator` client subcommands and `worker join`; the server's check,
+//! shared by its gRPC and HTTP routes; and the one rule for token files
+//! that both binaries (and `coordinator serve`) apply.
 
 use std::path::{Path, PathBuf};
 
@@ -50,6 +51,28 @@ impl tonic::service::Interceptor for BearerToken {
     }
 }
 
+/// Why a request's `authorization` header was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Refused {
+    /// No `Bearer` token came.
+    #[error("missing bearer token (header `authorization: Bearer ...`)")]
+    Missing,
+    /// Another token came.
+    #[error("wrong bearer token")]
+    Wrong,
+}
+
+/// Checks an `authorization` header's value against the server's token,
+/// in constant time.
+pub fn check_bearer(authorization: Option<&[u8]>, want: &[u8]) -> Result<(), Refused> {
+    use subtle::ConstantTimeEq;
+    match authorization.and_then(|v| v.strip_prefix(b"Bearer ")) {
+        Some(got) if bool::from(got.ct_eq(want)) => Ok(()),
+        Some(_) => Err(Refused::Wrong),
+        None => Err(Refused::Missing),
+    }
+}
+
 /// Why a token file was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum TokenFileError {
@@ -92,6 +115,16 @@ pub fn readable_by_others(path: &Path) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bearer_check_wants_the_scheme_and_the_exact_token() {
+        assert_eq!(check_bearer(Some(b"Bearer s3cret"), b"s3cret"), Ok(()));
+        assert_eq!(check_bearer(Some(b"Bearer s3cre"), b"s3cret"), Err(Refused::Wrong));
+        assert_eq!(check_bearer(Some(b"Bearer s3cret2"), b"s3cret"), Err(Refused::Wrong));
+        assert_eq!(check_bearer(Some(b"s3cret"), b"s3cret"), Err(Refused::Missing));
+        assert_eq!(check_bearer(Some(b"Basic s3cret"), b"s3cret"), Err(Refused::Missing));
+        assert_eq!(check_bearer(None, b"s3cret"), Err(Refused::Missing));
+    }
 
     #[test]
     fn token_files_are_trimmed_and_an_empty_one_is_refused() {

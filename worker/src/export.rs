@@ -23,7 +23,7 @@ use safetensors::Dtype;
 use sim_core::STATE_DIM;
 
 use crate::config::JobSpec;
-use crate::mlp::{param_count, Dims};
+use crate::mlp::{param_count, Dims, Mlp};
 
 /// The `format` metadata value of these files.
 pub const FORMAT: &str = "mergesweep.nets/1";
@@ -47,10 +47,12 @@ pub fn dims(spec: &JobSpec, actor: bool) -> Dims {
     [if actor { STATE_DIM } else { STATE_DIM + 1 }, h1, h2, 1]
 }
 
-/// One net's flat parameters (the layout of [`crate::mlp::Mlp`]: per
-/// layer, `W` as `in × out` row-major, then `b`) as PyTorch-named tensors:
-/// `(name, [rows, cols] or [len], values)`.
-pub fn named(d: Dims, params: &[f32]) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+/// One net's parameters (the layout of [`Mlp`]: per layer, `W` as
+/// `in × out` row-major, then `b`) as PyTorch-named tensors: `(name,
+/// [rows, cols] or [len], values)`. An `Mlp` holds exactly as many
+/// parameters as its dims want, so the slices below are in bounds.
+pub fn named(net: &Mlp) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    let (d, params) = (net.dims(), net.params());
     let mut out = Vec::with_capacity(6);
     let mut off = 0;
     for k in 0..3 {
@@ -115,10 +117,10 @@ pub fn pytorch_files(nets: &[u8], spec: &JobSpec, step: u64) -> Result<Vec<(Stri
         let d = dims(spec, actor);
         let flat = tensors.get(net).ok_or_else(|| bad(&format!("no tensor `{net}`")))?;
         let params: Vec<f32> = flat.flatten_all().and_then(|t| t.to_vec1()).map_err(|e| bad(&e))?;
-        if params.len() != param_count(&d) {
-            return Err(bad(&format!("`{net}` has {} parameters, not {}", params.len(), param_count(&d))));
-        }
-        let named = named(d, &params);
+        let count = params.len();
+        let mlp = Mlp::from_params(d, params)
+            .ok_or_else(|| bad(&format!("`{net}` has {count} parameters, not {}", param_count(&d))))?;
+        let named = named(&mlp);
         let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = named
             .into_iter()
             .map(|(n, shape, v)| (n, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
@@ -137,7 +139,6 @@ pub fn pytorch_files(nets: &[u8], spec: &JobSpec, step: u64) -> Result<Vec<(Stri
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mlp::Mlp;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -147,7 +148,7 @@ mod tests {
         let d: Dims = [2, 3, 2, 1];
         let mut p: Vec<f32> = vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5, 0.25, 0.125];
         p.extend((0..param_count(&d) - p.len()).map(|i| i as f32 * 0.1));
-        let named = named(d, &p);
+        let named = named(&Mlp::from_params(d, p).unwrap());
         let names: Vec<&str> = named.iter().map(|(n, _, _)| n.as_str()).collect();
         assert_eq!(names, ["0.weight", "0.bias", "2.weight", "2.bias", "4.weight", "4.bias"]);
         assert_eq!((named[0].1.clone(), named[0].2.clone()), (vec![3, 2], vec![1.0, 4.0, 2.0, 5.0, 3.0, 6.0]));
@@ -156,7 +157,7 @@ mod tests {
         // y = W x + b per layer, as PyTorch computes it, against forward_one.
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let net = Mlp::init([STATE_DIM, 64, 64, 1], 3e-3, &mut rng);
-        let named = self::named(net.dims(), net.params());
+        let named = self::named(&net);
         let x: Vec<f32> = (0..STATE_DIM).map(|i| 0.1 * i as f32 - 0.4).collect();
         let mut h = x.clone();
         for k in 0..3 {

@@ -7,7 +7,7 @@ use tonic::Status;
 
 use crate::analysis::aggregate::{Run, RunState};
 use crate::sched::error::CoordError;
-use crate::sched::ids::{plausible_id, Attempt, JobId, SweepId, WorkerId, MAX_ID};
+use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::sched::jobs::TableError;
 use crate::sched::requests::{LeaseRef, LeaseReply};
 use crate::sched::runs::{RunData, SweepData};
@@ -17,13 +17,15 @@ use crate::sched::store::JobResult;
 /// Maps every coordinator error to its gRPC status.
 pub fn status_of(e: CoordError) -> Status {
     match &e {
-        CoordError::Invalid { .. } | CoordError::Sweep(_) => Status::invalid_argument(e.to_string()),
+        CoordError::Invalid { .. } | CoordError::Id(_) | CoordError::Sweep(_) => {
+            Status::invalid_argument(e.to_string())
+        }
         CoordError::Version { .. } | CoordError::Table(TableError::Stale { .. }) => {
             Status::failed_precondition(e.to_string())
         }
         CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Status::not_found(e.to_string()),
         CoordError::Session(_) => Status::unauthenticated(e.to_string()),
-        CoordError::Store(_) => Status::internal(e.to_string()),
+        CoordError::Store(_) | CoordError::Panicked(_) => Status::internal(e.to_string()),
     }
 }
 
@@ -43,11 +45,7 @@ pub fn required(field: &str, v: &str) -> Result<(), Status> {
 /// A run named by a client: present, short and plain.
 pub fn run_id(id: String) -> Result<JobId, Status> {
     required("job_id", &id)?;
-    if !plausible_id(&id) {
-        let shown: String = id.chars().take(MAX_ID).collect();
-        return Err(Status::invalid_argument(format!("`job_id` {shown:?} is no run id (e.g. 5beb16f83e32-0000)")));
-    }
-    Ok(JobId(id))
+    JobId::from_client("job_id", id).map_err(|e| status_of(e.into()))
 }
 
 /// A job reference with every field present.

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use proto::v1::coordinator_server::CoordinatorServer;
-use subtle::ConstantTimeEq;
 use tokio::net::TcpListener;
 use tonic::{Request, Status};
 
@@ -38,13 +37,9 @@ struct Auth(Option<Arc<Vec<u8>>>);
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
         let Some(want) = &self.0 else { return Ok(req) };
-        let got =
-            req.metadata().get("authorization").and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
-        match got {
-            Some(got) if bool::from(got.as_bytes().ct_eq(want)) => Ok(req),
-            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
-            None => Err(Status::unauthenticated("missing bearer token (authorization: Bearer ...)")),
-        }
+        let got = req.metadata().get("authorization").map(|v| v.as_bytes());
+        proto::auth::check_bearer(got, want).map_err(|e| Status::unauthenticated(e.to_string()))?;
+        Ok(req)
     }
 }
 

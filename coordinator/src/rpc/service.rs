@@ -13,6 +13,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::bulk_pool::{BulkPool, BulkThreads};
 use super::convert::{self, required, status_of};
+use crate::sched::blocking::blocking;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::now_ms;
@@ -55,10 +56,7 @@ impl Service {
         f: impl FnOnce(&Scheduler) -> Result<T, CoordError> + Send + 'static,
     ) -> Result<T, Status> {
         let state = self.state.clone();
-        tokio::task::spawn_blocking(move || f(&state))
-            .await
-            .map_err(|e| Status::internal(format!("handler panicked: {e}")))?
-            .map_err(status_of)
+        blocking(move || f(&state)).await.map_err(status_of)
     }
 
     /// Refuses a call made as `worker` without its session key. Memory

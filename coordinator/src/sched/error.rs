@@ -2,6 +2,7 @@
 //! no transport: `rpc` maps it to a gRPC status in one place, and the
 //! binaries print it.
 
+use super::ids::ImplausibleId;
 use super::jobs::TableError;
 use super::session::SessionError;
 use super::store::StoreError;
@@ -18,6 +19,9 @@ pub enum CoordError {
         /// What is wrong.
         reason: String,
     },
+    /// A client's id cannot be one.
+    #[error(transparent)]
+    Id(#[from] ImplausibleId),
     /// A sweep file was refused.
     #[error(transparent)]
     Sweep(#[from] SweepError),
@@ -43,6 +47,9 @@ pub enum CoordError {
     /// A call made as a worker without that worker's session key.
     #[error(transparent)]
     Session(#[from] SessionError),
+    /// Work run off the async threads panicked.
+    #[error("the handler panicked: {0}")]
+    Panicked(String),
     /// The store failed.
     #[error(transparent)]
     Store(#[from] StoreError),

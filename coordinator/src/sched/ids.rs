@@ -63,7 +63,38 @@ pub fn plausible_id(id: &str) -> bool {
     !id.is_empty() && id.len() <= MAX_ID && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
 }
 
+/// A client named something that cannot be an id: one message for gRPC
+/// and HTTP alike, showing at most [`MAX_ID`] characters of it.
+#[derive(Debug, thiserror::Error)]
+#[error("invalid `{field}`: {shown:?} is no {kind} id (e.g. {example})")]
+pub struct ImplausibleId {
+    field: String,
+    shown: String,
+    kind: &'static str,
+    example: &'static str,
+}
+
+/// `id` as the client sent it in `field`, if [`plausible_id`].
+fn checked(field: &str, id: String, kind: &'static str, example: &'static str) -> Result<String, ImplausibleId> {
+    if plausible_id(&id) {
+        return Ok(id);
+    }
+    Err(ImplausibleId { field: field.to_owned(), shown: id.chars().take(MAX_ID).collect(), kind, example })
+}
+
+impl SweepId {
+    /// A sweep id a client named in `field`, checked before any lookup.
+    pub fn from_client(field: &str, id: String) -> Result<Self, ImplausibleId> {
+        checked(field, id, "sweep", "5beb16f83e32").map(Self)
+    }
+}
+
 impl JobId {
+    /// A run id a client named in `field`, checked before any lookup.
+    pub fn from_client(field: &str, id: String) -> Result<Self, ImplausibleId> {
+        checked(field, id, "run", "5beb16f83e32-0000").map(Self)
+    }
+
     /// The id of job `index` of `sweep`.
     pub fn of(sweep: &SweepId, index: usize) -> Self {
         Self(format!("{sweep}-{index:04}"))

@@ -2,6 +2,7 @@
 //! the sled store, and the scheduler that writes the table through to the
 //! store. Names no protobuf or tonic type.
 
+pub mod blocking;
 pub mod error;
 pub mod ids;
 pub mod jobs;

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::{Request, State};
-use axum::http::header::CONTENT_TYPE;
 use axum::http::StatusCode;
 use axum::middleware::Next;
 use axum::response::Response;
@@ -110,7 +109,7 @@ impl Metrics {
     /// (a streaming call that fails midway is not told apart).
     pub async fn layer(State(m): State<Arc<Metrics>>, req: Request, next: Next) -> Response {
         let path = req.uri().path().to_owned();
-        let is_grpc = req.headers().get(CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
+        let is_grpc = super::is_grpc(req.headers());
         let start = Instant::now();
         let resp = next.run(req).await;
         let head = resp.headers().get("grpc-status").and_then(|v| v.to_str().ok()).map(str::to_owned);

@@ -62,7 +62,10 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             matches!(s.code(), tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated)
         });
         let coord_refused = c.downcast_ref::<CoordError>().is_some_and(|e| {
-            matches!(e, CoordError::Invalid { .. } | CoordError::Sweep(_) | CoordError::NotFound { .. })
+            matches!(
+                e,
+                CoordError::Invalid { .. } | CoordError::Id(_) | CoordError::Sweep(_) | CoordError::NotFound { .. }
+            )
         });
         let file_refused = c.downcast_ref::<SweepError>().is_some();
         let store_refused = c

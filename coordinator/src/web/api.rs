@@ -1,0 +1,121 @@
+//! The JSON API under `/api/v1/`: the bytes the CLI prints (`status
+//! --json`, `jobs --json`, `pareto --format json`, `export`), and a run's
+//! records and traces, so that `pandas.read_csv(URL)` reads a sweep.
+
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
+
+use super::{call, ApiError, Web};
+use crate::analysis::aggregate;
+use crate::analysis::stats::Bootstrap;
+use crate::output::pareto::{self, Format, TableView};
+use crate::output::status;
+use crate::sched::blocking::blocking;
+use crate::sched::error::CoordError;
+use crate::sched::ids::{JobId, SweepId};
+use crate::sched::jobs::now_ms;
+use crate::sched::runs::{Detail, SweepData};
+use crate::sched::store::JobResult;
+
+/// The API's routes.
+pub(super) fn routes() -> Router<Web> {
+    Router::new()
+        .route("/api/v1/sweeps", get(sweeps))
+        .route("/api/v1/sweeps/{id}", get(sweep))
+        .route("/api/v1/sweeps/{id}/runs", get(runs))
+        .route("/api/v1/sweeps/{id}/pareto", get(pareto_json))
+        .route("/api/v1/sweeps/{id}/export.csv", get(export_csv))
+        .route("/api/v1/sweeps/{id}/export.json", get(export_json))
+        .route("/api/v1/runs/{id}/records.csv", get(records_csv))
+        .route("/api/v1/runs/{id}/records.json", get(records_json))
+        .route("/api/v1/runs/{id}/traces.json", get(traces_json))
+}
+
+/// A run's stored result: its records and traces.
+async fn result(web: &Web, id: String) -> Result<JobResult, ApiError> {
+    let job = JobId::from_client("run", id)?;
+    call(web, move |s| {
+        let unknown = || CoordError::NotFound { what: "run result", id: job.0.clone() };
+        s.store().result(&job)?.ok_or_else(unknown)
+    })
+    .await
+}
+
+async fn records_csv(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let r = result(&web, id).await?;
+    Ok(body("text/csv; charset=utf-8", rendered(pareto::records_csv(&r.records))?))
+}
+
+async fn records_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let r = result(&web, id).await?;
+    Ok(json(serde_json::to_value(&r.records).unwrap_or_default()))
+}
+
+async fn traces_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let r = result(&web, id).await?;
+    Ok(body("application/json", r.traces_json + "\n"))
+}
+
+fn body(content_type: &'static str, text: String) -> Response {
+    ([(header::CONTENT_TYPE, HeaderValue::from_static(content_type))], text).into_response()
+}
+
+fn json(v: serde_json::Value) -> Response {
+    body("application/json", v.to_string() + "\n")
+}
+
+pub(super) async fn prometheus(State(web): State<Web>) -> Result<Response, ApiError> {
+    let m = web.metrics.clone();
+    let text = call(&web, move |s| m.render(s)).await?;
+    Ok(body("application/openmetrics-text; version=1.0.0; charset=utf-8", text))
+}
+
+async fn sweeps(State(web): State<Web>) -> Result<Response, ApiError> {
+    let snap = call(&web, |s| s.snapshot(None, now_ms())).await?;
+    Ok(json(status::to_json(&snap)["sweeps"].clone()))
+}
+
+async fn sweep(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let id = SweepId::from_client("sweep", id)?;
+    let snap = call(&web, move |s| s.snapshot(Some(&id), now_ms())).await?;
+    Ok(json(status::to_json(&snap)))
+}
+
+async fn runs(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let id = SweepId::from_client("sweep", id)?;
+    let snap = call(&web, move |s| s.snapshot(Some(&id), now_ms())).await?;
+    Ok(json(status::jobs_json(&snap)))
+}
+
+async fn data(web: &Web, id: String) -> Result<SweepData, ApiError> {
+    let id = SweepId::from_client("sweep", id)?;
+    call(web, move |s| s.results(Some(&id), Detail::Metrics)).await
+}
+
+fn rendered(r: Result<String, pareto::OutputError>) -> Result<String, ApiError> {
+    r.map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
+}
+
+async fn pareto_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let d = data(&web, id).await?;
+    // The bootstrap is CPU work: off the async threads, like sled.
+    let text = blocking(move || {
+        let report = aggregate::report(&d.id.0, &d.name, &d.grid, &d.plain_runs(), Bootstrap::default());
+        Ok(pareto::pareto(&report, Format::Json, &TableView::default()))
+    })
+    .await?;
+    Ok(body("application/json", rendered(text)?))
+}
+
+async fn export_csv(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let d = data(&web, id).await?;
+    Ok(body("text/csv; charset=utf-8", rendered(pareto::export(&d, Format::Csv))?))
+}
+
+async fn export_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let d = data(&web, id).await?;
+    Ok(body("application/json", rendered(pareto::export(&d, Format::Json))?))
+}
