@@ -13,6 +13,7 @@ use serde_json::Value;
 
 mod chaos;
 mod clients;
+mod dashboard;
 mod http;
 mod partition;
 mod queries;

@@ -85,7 +85,7 @@ pub async fn run_local(
     let url = format!("http://{}", listener.local_addr()?);
     // Other terminals can watch it: `coordinator status --coordinator URL`.
     eprintln!("local coordinator on {url}");
-    eprintln!("HTTP API on {url}/api/v1/sweeps");
+    eprintln!("dashboard on {url}/ (HTTP API: {url}/api/v1/sweeps)");
     let (server_stop_tx, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server_opts = Options {
         token: None,

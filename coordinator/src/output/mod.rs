@@ -2,6 +2,7 @@
 //! store usage.
 
 pub mod errors;
+pub mod pages;
 pub mod pareto;
 pub mod pareto_table;
 pub mod plot;

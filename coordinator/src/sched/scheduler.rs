@@ -630,3 +630,6 @@ fn sanitize(host: &str) -> String {
 #[cfg(test)]
 #[path = "scheduler_tests.rs"]
 mod tests;
+
+#[path = "scheduler_views.rs"]
+mod views;

@@ -1,10 +1,9 @@
 //! HTTP beside gRPC on the coordinator's own listener: `/healthz` (no
-//! token, for probes), `/metrics` ([`metrics`]) and the JSON API under
-//! `/api/v1/`, which serves the
-//! bytes the CLI prints (`status --json`, `jobs --json`, `pareto --format
-//! json`, `export`), so that `pandas.read_csv(URL)` reads a sweep. Handlers
-//! convert, call the scheduler off the async threads, and render with
-//! `output`; errors map to HTTP statuses in one place ([`ApiError`]).
+//! token, for probes), `/metrics` ([`metrics`]), the JSON API under
+//! `/api/v1/` (`api`) and the dashboard's pages (`pages`, with the login
+//! and CSRF rules of `session`). Handlers convert, call the scheduler off
+//! the async threads, and render with `output`; errors map to HTTP
+//! statuses in one place ([`ApiError`]).
 //! May use `sched`, `analysis` and `output`; never `rpc`.
 
 use std::sync::Arc;
@@ -23,12 +22,14 @@ use crate::sched::scheduler::Scheduler;
 
 mod api;
 pub mod metrics;
+mod pages;
+mod session;
 
 /// What the handlers share.
 #[derive(Clone)]
 struct Web {
     state: Arc<Scheduler>,
-    token: Option<Arc<Vec<u8>>>,
+    gate: session::Gate,
     metrics: Arc<metrics::Metrics>,
 }
 
@@ -60,15 +61,21 @@ impl IntoResponse for ApiError {
     }
 }
 
-/// The routes, behind the bearer token when one is set (`/healthz` aside).
-/// `metrics` is also what [`metrics::Metrics::layer`] records into.
-pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, metrics: Arc<metrics::Metrics>) -> Router {
-    let web = Web { state, token, metrics };
+/// The routes: the API and `/metrics` behind the bearer token when one is
+/// set, the pages behind a login with it, `/healthz` open. `tls` says
+/// whether the listener serves TLS (so cookies are `Secure`). `metrics`
+/// is also what [`metrics::Metrics::layer`] records into.
+pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, tls: bool, metrics: Arc<metrics::Metrics>) -> Router {
+    let web = Web { state, gate: session::Gate::new(token, tls), metrics };
     let api = Router::new()
         .route("/metrics", get(api::prometheus))
         .merge(api::routes())
         .route_layer(middleware::from_fn_with_state(web.clone(), bearer));
-    Router::new().route("/healthz", get(|| async { "ok\n" })).merge(api).with_state(web)
+    Router::new()
+        .route("/healthz", get(|| async { "ok\n" }))
+        .merge(api)
+        .merge(pages::routes(web.clone()))
+        .with_state(web)
 }
 
 /// What no route answers: a gRPC call gets `unimplemented` as gRPC says
@@ -90,7 +97,7 @@ pub fn is_grpc(headers: &HeaderMap) -> bool {
 
 /// Refuses an API request without the token, in constant time.
 async fn bearer(State(web): State<Web>, req: Request, next: Next) -> Response {
-    let Some(want) = &web.token else { return next.run(req).await };
+    let Some(want) = web.gate.token() else { return next.run(req).await };
     let got = req.headers().get(header::AUTHORIZATION).map(|v| v.as_bytes());
     match proto::auth::check_bearer(got, want) {
         Ok(()) => next.run(req).await,

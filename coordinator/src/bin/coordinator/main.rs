@@ -270,7 +270,10 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     tracing::info!(addr = %listener.local_addr()?, data = %a.data.display(), "coordinator listening");
     eprintln!("listening on {}", listener.local_addr()?);
     let scheme = if opts.tls.is_some() { "https" } else { "http" };
-    eprintln!("HTTP API on {scheme}://{}/api/v1/sweeps (health: /healthz)", listener.local_addr()?);
+    eprintln!(
+        "dashboard on {scheme}://{addr}/ (HTTP API: /api/v1/sweeps, health: /healthz)",
+        addr = listener.local_addr()?
+    );
     // SIGINT or SIGTERM: stop accepting, finish the RPCs in flight, flush.
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .context("installing the SIGTERM handler")?;

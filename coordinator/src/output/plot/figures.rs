@@ -155,7 +155,7 @@ impl Figure for Metrics<'_> {
 
 /// A minimisation staircase through `points` (ascending `x`), closed at
 /// the plot's top and right edges.
-fn staircase(points: &[Point], xmax: f64, ymax: f64) -> Vec<(f64, f64)> {
+pub fn staircase(points: &[Point], xmax: f64, ymax: f64) -> Vec<(f64, f64)> {
     let mut v = Vec::with_capacity(2 * points.len() + 1);
     if let Some(first) = points.first() {
         v.push((first.x, ymax));

@@ -23,7 +23,7 @@ use plotters::prelude::*;
 use crate::analysis::aggregate::Report;
 use crate::sched::runs::SweepData;
 
-pub use figures::{representative, smooth, SMOOTHING};
+pub use figures::{representative, smooth, staircase, SMOOTHING};
 
 /// Why a figure could not be written.
 #[derive(Debug, thiserror::Error)]

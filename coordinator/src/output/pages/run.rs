@@ -1,0 +1,245 @@
+//! One run's page (its training curve, metrics, attempts, checkpoint and
+//! representative episodes), the workers page and the event log.
+
+use std::fmt::Write;
+
+use worker::{EpisodeRecord, Traces};
+
+use super::chart::{Axis, Chart, Mark};
+use super::{esc, num, page, progress, weight, Frame};
+use crate::output::plot::{smooth, SMOOTHING};
+use crate::sched::jobs::{Millis, Phase};
+use crate::sched::snapshot::JobStatus;
+
+/// Most episodes drawn as dots on a training curve (the moving average
+/// uses them all).
+const CURVE_DOTS: usize = 600;
+
+/// What a run's page shows.
+pub struct RunPage<'a> {
+    /// Its row in the status.
+    pub status: &'a JobStatus,
+    /// Its sweep's name.
+    pub sweep_name: &'a str,
+    /// Why each failed attempt ended, in order.
+    pub reasons: &'a [String],
+    /// When its latest attempt started and, once recorded, ended (ms).
+    pub latest: Option<(Millis, Option<Millis>)>,
+    /// Its test metrics, once succeeded, as `(label, value, unit)`.
+    pub metrics: Vec<(&'static str, f64, &'static str)>,
+    /// Its training records, once succeeded.
+    pub records: &'a [EpisodeRecord],
+    /// Its representative test episodes, once succeeded.
+    pub traces: &'a Traces,
+    /// The training step of its committed checkpoint, if any.
+    pub checkpoint: Option<u64>,
+}
+
+fn when(ms: Millis) -> String {
+    let secs = ms / 1000;
+    let (d, s) = (secs / 86_400, secs % 86_400);
+    // Days since the epoch to a civil date (Howard Hinnant's algorithm).
+    let z = d as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02} UTC", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// One run.
+pub fn run(frame: &Frame, p: &RunPage) -> String {
+    let j = p.status;
+    let sweep = esc(&j.sweep.0);
+    let id = esc(&j.id.0);
+    let mut main = format!(
+        r#"<p class="crumbs"><a href="/sweeps/{sweep}">{name}</a> › run</p><h1>Run {id}</h1>
+<p class="summary">w<sub>j</sub> {w} · seed {seed} · <span class="state {st}">{st}</span> · attempt {att} · {bar}</p>
+<p class="links">Data: <a href="/api/v1/runs/{id}/records.csv">records.csv</a> · <a href="/api/v1/runs/{id}/records.json">records.json</a> · <a href="/api/v1/runs/{id}/traces.json">traces.json</a></p>"#,
+        name = esc(p.sweep_name),
+        w = weight(j.w_j),
+        seed = j.seed,
+        st = j.phase.as_str(),
+        att = j.attempt,
+        bar = progress(j.step, j.total),
+    );
+    let _ = write!(main, "<section><h2>Training curve</h2>{}</section>", curve(p.records));
+    if !p.metrics.is_empty() {
+        let rows: String = p
+            .metrics
+            .iter()
+            .map(|(label, v, unit)| {
+                format!("<tr><th>{}</th><td>{}</td><td>{}</td></tr>", esc(label), num(Some(*v), 4), esc(unit))
+            })
+            .collect();
+        let _ = write!(main, r#"<section><h2>Test metrics</h2><table class="metrics">{rows}</table></section>"#);
+    }
+    let _ = write!(main, "<section><h2>Attempts</h2>{}</section>", attempts(p));
+    let download =
+        format!("<code>coordinator download {id} --out DIR</code> fetches its networks, with PyTorch-named weights");
+    let ck = match (p.checkpoint, j.phase) {
+        (_, Phase::Succeeded) => format!("final networks stored; {download}"),
+        (Some(step), _) => format!("committed at training step {step}; {download}"),
+        (None, _) => "none committed yet".to_owned(),
+    };
+    let _ = write!(main, r#"<section><h2>Checkpoint</h2><p>{ck}</p></section>"#);
+    let _ = write!(main, "<section><h2>Representative episodes</h2>{}</section>", episodes(p.traces));
+    page(frame, &format!("Run {}", j.id), &main, j.phase.is_open())
+}
+
+fn curve(records: &[EpisodeRecord]) -> String {
+    if records.is_empty() {
+        return r#"<p class="empty">The curve appears when the run's records are stored, once it has succeeded.</p>"#
+            .to_owned();
+    }
+    let returns: Vec<f64> = records.iter().map(|r| r.episode_return).collect();
+    let avg = smooth(&returns, SMOOTHING);
+    let steps: Vec<f64> = records.iter().map(|r| r.end_step as f64).collect();
+    let mut c = Chart::new(
+        760.0,
+        320.0,
+        Axis::linear("training step", steps.iter().copied(), &[0.0]),
+        Axis::linear("return per episode", returns.iter().copied(), &[]),
+    );
+    let every = records.len().div_ceil(CURVE_DOTS).max(1);
+    for (i, r) in records.iter().enumerate().step_by(every) {
+        let title =
+            format!("episode {} · step {} · return {:.2} · {:?}", i + 1, r.end_step, r.episode_return, r.outcome);
+        c.dot((steps[i], returns[i]), 2.2, "episode", "#80868b", &Mark { title, href: None });
+    }
+    let line: Vec<(f64, f64)> = steps.iter().copied().zip(avg.iter().copied()).collect();
+    c.line(&line, "moving-average", "#1a73e8");
+    format!(
+        r#"{}<p class="key">grey: each episode's return · blue: moving average over {SMOOTHING} episodes · {} episodes</p>"#,
+        c.finish("training curve"),
+        records.len()
+    )
+}
+
+fn attempts(p: &RunPage) -> String {
+    let mut rows: String = p.reasons.iter().map(|r| format!("<tr><td class=\"why\">{}</td></tr>", esc(r))).collect();
+    if let (Some((start, end)), Some(w)) = (p.latest, &p.status.worker) {
+        let ended = end.map_or_else(|| "running".to_owned(), when);
+        let _ = write!(
+            rows,
+            "<tr><td>attempt {} on {}: started {}, ended {}{}</td></tr>",
+            p.status.attempt,
+            esc(&w.0),
+            when(start),
+            esc(&ended),
+            p.status.seconds.map(|s| format!(" ({s:.0} s)")).unwrap_or_default()
+        );
+    }
+    if rows.is_empty() {
+        return "<p>Not leased yet.</p>".to_owned();
+    }
+    format!(r#"<table class="attempts"><tbody>{rows}</tbody></table>"#)
+}
+
+fn episodes(traces: &Traces) -> String {
+    if traces.is_empty() {
+        return r#"<p class="empty">Traces appear once the run has succeeded.</p>"#.to_owned();
+    }
+    let mut out = String::new();
+    for (name, rows) in traces {
+        let t: Vec<f64> = rows.iter().map(|r| r.t).collect();
+        let series = [
+            ("m", "#1a73e8", rows.iter().map(|r| r.m.v).collect::<Vec<_>>()),
+            ("p1", "#e69f00", rows.iter().map(|r| r.p1.v).collect()),
+            ("f1", "#009e73", rows.iter().map(|r| r.f1.v).collect()),
+        ];
+        let all = series.iter().flat_map(|s| s.2.iter().copied());
+        let mut c = Chart::new(
+            360.0,
+            220.0,
+            Axis::linear("time (s)", t.iter().copied(), &[0.0]),
+            Axis::linear("speed (m/s)", all, &[]),
+        );
+        for (_, colour, v) in &series {
+            let pts: Vec<_> = t.iter().copied().zip(v.iter().copied()).collect();
+            c.line(&pts, "trace", colour);
+        }
+        let _ = write!(
+            out,
+            "<figure><figcaption>{} · m blue, p1 orange, f1 green</figcaption>{}</figure>",
+            esc(name),
+            c.finish(name)
+        );
+    }
+    format!(r#"<div class="panels">{out}</div>"#)
+}
+
+/// One worker as the workers page shows it.
+pub struct WorkerRow {
+    /// Its id.
+    pub id: String,
+    /// Its host, as it said.
+    pub host: String,
+    /// Jobs it runs at once.
+    pub slots: u32,
+    /// Jobs leased to it now.
+    pub leases: usize,
+    /// Seconds since it was last heard from.
+    pub seen_ago: f64,
+    /// Whether it counts as alive.
+    pub alive: bool,
+}
+
+/// The workers.
+pub fn workers(frame: &Frame, rows: &[WorkerRow]) -> String {
+    let body: String = rows
+        .iter()
+        .map(|w| {
+            format!(
+                r#"<tr><td class="id">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.0} s ago</td><td><span class="state {}">{}</span></td></tr>"#,
+                esc(&w.id),
+                esc(&w.host),
+                w.slots,
+                w.leases,
+                w.seen_ago,
+                if w.alive { "leased" } else { "failed" },
+                if w.alive { "alive" } else { "gone" }
+            )
+        })
+        .collect();
+    let main = if rows.is_empty() {
+        "<h1>Workers</h1><p>No worker has registered: start one with <code>worker join --coordinator URL</code>.</p>"
+            .to_owned()
+    } else {
+        format!("<h1>Workers</h1><table><thead><tr><th>Worker</th><th>Host</th><th>Slots</th><th>Leases</th><th>Last heartbeat</th><th>State</th></tr></thead><tbody>{body}</tbody></table>")
+    };
+    page(frame, "Workers", &main, true)
+}
+
+/// The event log, newest first; `sweep` is the filter applied, if any.
+pub fn events(frame: &Frame, lines: &[String], sweep: Option<&str>, sweeps: &[(String, String)]) -> String {
+    let options: String = sweeps
+        .iter()
+        .map(|(id, name)| {
+            let sel = if Some(id.as_str()) == sweep { " selected" } else { "" };
+            format!(r#"<option value="{id}"{sel}>{name} ({id})</option>"#, id = esc(id), name = esc(name))
+        })
+        .collect();
+    let items: String = lines.iter().rev().map(|l| format!("<li>{}</li>", esc(l))).collect();
+    let main = format!(
+        r#"<h1>Events</h1><form method="get" action="/events" class="filter"><label for="sweep">Sweep</label> <select id="sweep" name="sweep"><option value="">all</option>{options}</select> <button>Filter</button></form><ol class="events">{items}</ol>"#
+    );
+    page(frame, "Events", &main, true)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dates_by_hand() {
+        assert_eq!(when(0), "1970-01-01 00:00:00 UTC");
+        // 2026-12-16 07:58:12 UTC is 1_797_407_892 s after the epoch.
+        assert_eq!(when(1_797_407_892_000), "2026-12-16 07:58:12 UTC");
+        assert_eq!(when(951_782_400_000), "2000-02-29 00:00:00 UTC");
+    }
+}

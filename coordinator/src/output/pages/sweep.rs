@@ -1,0 +1,326 @@
+//! The sweeps page and one sweep's page: progress, the Pareto plot (IQM
+//! points with CI whiskers on both axes, dominated ones grey, per-seed
+//! fronts, the median attainment surface and its 25–75% band), the
+//! hypervolume, the metric-vs-`w_j` panels and the run table.
+
+use std::fmt::Write;
+
+use super::chart::{Axis, Chart, Mark};
+use super::{esc, num, page, progress, seed_colour, weight, Frame};
+use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
+use crate::analysis::stats::Summary;
+use crate::output::plot::staircase;
+use crate::output::status::hms;
+use crate::sched::jobs::Phase;
+use crate::sched::runs::SweepData;
+use crate::sched::snapshot::{JobStatus, Snapshot};
+
+/// The grey of dominated IQM points and of the attainment band.
+const GREY: &str = "#9aa0a6";
+/// The IQM's colour: near-black, so that it is no seed's.
+const IQM: &str = "#202124";
+
+fn eta(s: &Snapshot) -> String {
+    match (s.workers_alive, s.eta_seconds) {
+        (_, _) if !s.any_open() => "done".to_owned(),
+        (0, _) => "no workers alive".to_owned(),
+        (_, Some(e)) => hms(e),
+        (_, None) => "after the first run ends".to_owned(),
+    }
+}
+
+fn counts(jobs: &[&JobStatus]) -> String {
+    Phase::ALL
+        .iter()
+        .map(|&p| {
+            let n = jobs.iter().filter(|j| j.phase == p).count();
+            format!(r#"<span class="state {p}">{n} {p}</span>"#, p = p.as_str())
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn done(jobs: &[&JobStatus]) -> (u64, u64) {
+    jobs.iter().fold((0, 0), |(a, b), j| (a + j.step.min(j.total), b + j.total))
+}
+
+/// Every sweep, with its progress and runs by state.
+pub fn sweeps(frame: &Frame, s: &Snapshot) -> String {
+    let mut rows = String::new();
+    for w in &s.sweeps {
+        let jobs: Vec<&JobStatus> = s.jobs.iter().filter(|j| j.sweep == w.id).collect();
+        let (step, total) = done(&jobs);
+        let _ = write!(
+            rows,
+            r#"<tr><td><a href="/sweeps/{id}">{name}</a>{cancelled}</td><td class="id">{id}</td><td>{n}</td><td>{bar}</td><td>{counts}</td></tr>"#,
+            id = esc(&w.id.0),
+            name = esc(&w.name),
+            cancelled = if w.cancelled { r#" <span class="state failed">cancelled</span>"# } else { "" },
+            n = jobs.len(),
+            bar = progress(step, total),
+            counts = counts(&jobs),
+        );
+    }
+    let table = if s.sweeps.is_empty() {
+        "<p>No sweeps yet: submit one with <code>coordinator submit FILE</code>.</p>".to_owned()
+    } else {
+        format!("<table><thead><tr><th>Sweep</th><th>Id</th><th>Runs</th><th>Progress</th><th>By state</th></tr></thead><tbody>{rows}</tbody></table>")
+    };
+    let main = format!(
+        r#"<h1>Sweeps</h1><p class="summary">{} workers alive · eta {}</p>{table}"#,
+        s.workers_alive,
+        esc(&eta(s))
+    );
+    page(frame, "Sweeps", &main, s.any_open())
+}
+
+/// The sorted seeds of a sweep, whose index picks each seed's colour.
+fn seeds(s: &Snapshot) -> Vec<u64> {
+    let mut v: Vec<u64> = s.jobs.iter().map(|j| j.seed).collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+/// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs.
+pub fn sweep(frame: &Frame, s: &Snapshot, report: &Report, data: &SweepData) -> String {
+    let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
+    let (step, total) = done(&jobs);
+    let seeds = seeds(s);
+    let cancelled = s.sweeps.first().is_some_and(|w| w.cancelled);
+    let id = esc(&data.id.0);
+    let cancel = if s.any_open() && !cancelled {
+        format!(
+            r#"<form method="post" action="/sweeps/{id}/cancel" class="action"><input type="hidden" name="csrf" value="{}"><button>Cancel sweep</button></form>"#,
+            esc(&frame.csrf)
+        )
+    } else {
+        String::new()
+    };
+    let hv = match &report.hypervolume {
+        Some(h) => format!(
+            "hypervolume (IQM over seeds) <b>{}</b>, 95% CI [{}, {}], reference ({}, {} m/s³)",
+            num(Some(h.iqm), 3),
+            num(Some(h.iqm_ci.lo), 3),
+            num(Some(h.iqm_ci.hi), 3),
+            report.reference.x,
+            report.reference.y
+        ),
+        None => "hypervolume: once a seed has a finished run".to_owned(),
+    };
+    let mut main = format!(
+        r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} runs · {bar} · {counts} · {alive} workers alive · eta {eta}{state}</p>{cancel}
+<p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
+<section><h2>Pareto front</h2><p class="note">{hv}</p>{pareto}</section>
+<section><h2>Metrics by w<sub>j</sub></h2><p class="note">IQM line, its 95% bootstrap band, and one dot per seed. {legend}</p><div class="panels">{panels}</div></section>
+<section><h2>Runs</h2>{table}</section>"#,
+        name = esc(&data.name),
+        n = jobs.len(),
+        bar = progress(step, total),
+        counts = counts(&jobs),
+        alive = s.workers_alive,
+        eta = esc(&eta(s)),
+        state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },
+        pareto = pareto_plot(report, data, &seeds),
+        legend = legend(&seeds),
+        panels = panels(report, data, &seeds),
+        table = run_table(s, data, &seeds),
+    );
+    main.push('\n');
+    page(frame, &data.name, &main, s.any_open())
+}
+
+fn legend(seeds: &[u64]) -> String {
+    seeds
+        .iter()
+        .enumerate()
+        .map(|(i, seed)| {
+            format!(
+                r#"<span class="seed"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{}"/></svg> seed {seed}</span>"#,
+                seed_colour(i)
+            )
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn colour_of(seeds: &[u64], seed: u64) -> &'static str {
+    seed_colour(seeds.iter().position(|&s| s == seed).unwrap_or(0))
+}
+
+/// The Pareto plot of collision rate against average jerk.
+fn pareto_plot(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
+    let metric = |name| sim_core::metric(name).map(|m| m.axis_label()).unwrap_or_default();
+    let [xm, ym] = OBJECTIVES;
+    fn iqm<'a>(g: &'a Group, [xm, ym]: [&str; 2]) -> Option<(&'a Summary, &'a Summary)> {
+        Some((g.metrics.get(xm)?, g.metrics.get(ym)?))
+    }
+    let iqm = |g| iqm(g, OBJECTIVES);
+    let mut xs = vec![];
+    let mut ys = vec![];
+    for g in &report.groups {
+        if let Some((x, y)) = iqm(g) {
+            xs.extend([x.iqm_ci.lo, x.iqm_ci.hi, x.iqm]);
+            ys.extend([y.iqm_ci.lo, y.iqm_ci.hi, y.iqm]);
+        }
+    }
+    for r in data.runs.iter().filter_map(|r| r.run.metrics.as_ref()) {
+        xs.push(r.collision_rate);
+        ys.push(r.avg_jerk);
+    }
+    if xs.is_empty() {
+        return r#"<p class="empty">The plot appears once a run has finished.</p>"#.to_owned();
+    }
+    let mut c = Chart::new(
+        640.0,
+        420.0,
+        Axis::linear(&metric(xm), xs.iter().copied(), &[0.0]),
+        Axis::linear(&metric(ym), ys.iter().copied(), &[]),
+    );
+    // Staircases close at the frame's right and top edges.
+    let (xe, ye) = c.top_right();
+    let surface = |name: &str| report.attainment.iter().find(|s| s.name == name).map(|s| s.points.as_slice());
+    if let (Some(q25), Some(q75)) = (surface("q25"), surface("q75")) {
+        let mut band = staircase(q25, xe, ye);
+        band.extend(staircase(q75, xe, ye).into_iter().rev());
+        c.area(&band, "band", GREY);
+    }
+    for f in &report.seed_fronts {
+        let pts: Vec<_> = f.front.iter().map(|p| crate::analysis::pareto::Point { x: p.x, y: p.y }).collect();
+        c.line(&staircase(&pts, xe, ye), "front", colour_of(seeds, f.seed));
+    }
+    if let Some(median) = surface("median") {
+        c.line(&staircase(median, xe, ye), "median", "#5f6368");
+    }
+    for r in &data.runs {
+        if let Some(m) = &r.run.metrics {
+            let title = format!(
+                "run {} · w_j {} · seed {}\ncollision rate {:.4} · avg jerk {:.3} m/s³",
+                r.job_id, r.run.w_j, r.run.seed, m.collision_rate, m.avg_jerk
+            );
+            let mark = Mark { title, href: Some(format!("/runs/{}", r.job_id)) };
+            c.dot((m.collision_rate, m.avg_jerk), 3.0, "seed-dot", colour_of(seeds, r.run.seed), &mark);
+        }
+    }
+    for g in &report.groups {
+        let Some((x, y)) = iqm(g) else { continue };
+        let colour = if g.on_front { IQM } else { GREY };
+        c.segment((x.iqm_ci.lo, y.iqm), (x.iqm_ci.hi, y.iqm), "whisker", colour);
+        c.segment((x.iqm, y.iqm_ci.lo), (x.iqm, y.iqm_ci.hi), "whisker", colour);
+        let title = format!(
+            "w_j {} · IQM of {} seeds{}\ncollision rate {:.4} [{:.4}, {:.4}]\navg jerk {:.3} [{:.3}, {:.3}] m/s³",
+            g.w_j,
+            g.succeeded,
+            if g.on_front { " · on the front" } else { " · dominated" },
+            x.iqm,
+            x.iqm_ci.lo,
+            x.iqm_ci.hi,
+            y.iqm,
+            y.iqm_ci.lo,
+            y.iqm_ci.hi
+        );
+        let mark = Mark { title, href: Some(format!("#wj-{}", anchor(g.w_j))) };
+        c.dot((x.iqm, y.iqm), 6.0, if g.on_front { "iqm" } else { "iqm dominated" }, colour, &mark);
+    }
+    let key = r##"<p class="key"><span class="k iqm"></span> IQM per w<sub>j</sub>, 95% CI whiskers (grey: dominated) · <span class="k dot"></span> a run · thin lines: each seed's front · <span class="k median"></span> median attainment surface · <span class="k band"></span> 25–75% band</p>"##;
+    format!("{}{key}", c.finish("Pareto plot: collision rate against average jerk"))
+}
+
+fn anchor(w: f64) -> String {
+    weight(w).replace(['.', '-', '+'], "_")
+}
+
+/// One small panel per metric: IQM line and band over the grid, seed dots.
+fn panels(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
+    let names: Vec<String> = report.groups.iter().map(|g| weight(g.w_j)).collect();
+    let mut out = String::new();
+    for m in METRICS.iter() {
+        let mut values = vec![];
+        for g in &report.groups {
+            if let Some(s) = g.metrics.get(m.name) {
+                values.extend([s.iqm_ci.lo, s.iqm_ci.hi]);
+            }
+        }
+        values.extend(data.runs.iter().filter_map(|r| r.run.metrics.as_ref().map(|x| (m.read)(x))));
+        let mut c =
+            Chart::new(300.0, 200.0, Axis::categories("w_j", &names), Axis::linear(&panel_unit(m), values, &[]));
+        let at = |i: usize, v: f64| (i as f64, v);
+        let band: Vec<_> = report
+            .groups
+            .iter()
+            .enumerate()
+            .filter_map(|(i, g)| g.metrics.get(m.name).map(|s| at(i, s.iqm_ci.lo)))
+            .chain(
+                report
+                    .groups
+                    .iter()
+                    .enumerate()
+                    .rev()
+                    .filter_map(|(i, g)| g.metrics.get(m.name).map(|s| at(i, s.iqm_ci.hi))),
+            )
+            .collect();
+        c.area(&band, "band", GREY);
+        let line: Vec<_> =
+            report.groups.iter().enumerate().filter_map(|(i, g)| g.metrics.get(m.name).map(|s| at(i, s.iqm))).collect();
+        c.line(&line, "iqm-line", IQM);
+        for r in &data.runs {
+            let (Some(x), Some(i)) = (&r.run.metrics, report.groups.iter().position(|g| g.w_j == r.run.w_j)) else {
+                continue;
+            };
+            let k = seeds.iter().position(|&s| s == r.run.seed).unwrap_or(0);
+            // Seeds side by side around their w_j, so equal values stay visible.
+            let dx = if seeds.len() > 1 { (k as f64 / (seeds.len() - 1) as f64 - 0.5) * 0.3 } else { 0.0 };
+            let v = (m.read)(x);
+            let title =
+                format!("run {} · w_j {} · seed {}\n{} {:.4} {}", r.job_id, r.run.w_j, r.run.seed, m.label, v, m.unit);
+            c.dot(
+                (i as f64 + dx, v),
+                3.0,
+                "seed-dot",
+                seed_colour(k),
+                &Mark { title, href: Some(format!("/runs/{}", r.job_id)) },
+            );
+        }
+        let _ = write!(out, r#"<figure><figcaption>{}</figcaption>{}</figure>"#, esc(m.label), c.finish(m.label));
+    }
+    out
+}
+
+/// A panel's y label: the caption names the metric, so the axis says its
+/// unit, or what a unitless value counts.
+fn panel_unit(m: &sim_core::Metric) -> String {
+    match (m.unit, m.name) {
+        ("", "avg_return") => "return per episode".to_owned(),
+        ("", _) => "fraction of episodes".to_owned(),
+        (unit, _) => unit.to_owned(),
+    }
+}
+
+/// The run table: one row per run, grid order.
+fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64]) -> String {
+    let mut rows = String::new();
+    let mut last_w = None;
+    for j in &s.jobs {
+        let run = data.runs.iter().find(|r| r.job_id == j.id);
+        let recent = run.and_then(|r| r.run.metrics.as_ref()).map(|m| m.avg_return);
+        let anchor_attr = if last_w != Some(j.w_j) { format!(r#" id="wj-{}""#, anchor(j.w_j)) } else { String::new() };
+        last_w = Some(j.w_j);
+        let _ = write!(
+            rows,
+            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td><td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{ret}</td><td class="why">{why}</td></tr>"#,
+            id = esc(&j.id.0),
+            w = weight(j.w_j),
+            c = colour_of(seeds, j.seed),
+            seed = j.seed,
+            st = j.phase.as_str(),
+            att = j.attempt,
+            worker = esc(&j.worker.as_ref().map(|w| w.0.clone()).unwrap_or_default()),
+            bar = progress(j.step, j.total),
+            ret = num(recent, 2),
+            why = esc(&j.detail),
+        );
+    }
+    format!(
+        "<table class=\"runs\"><thead><tr><th>Run</th><th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th>Test return</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
+    )
+}

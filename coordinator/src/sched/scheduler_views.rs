@@ -1,0 +1,55 @@
+//! Read-only views of the scheduler's memory for the dashboard: one job's
+//! row, the workers with their leases, and a job's checkpoint step. A
+//! child module of `scheduler`, so it reads `Inner` without widening it.
+
+use super::{lock, not_found, Scheduler};
+use crate::sched::error::CoordError;
+use crate::sched::ids::{JobId, WorkerId};
+use crate::sched::jobs::{Job, JobState, Millis};
+use crate::sched::store::WorkerRecord;
+
+/// A worker with the jobs leased to it now.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkerView {
+    /// As registered, with its last heartbeat.
+    pub record: WorkerRecord,
+    /// Jobs it holds.
+    pub leases: usize,
+    /// Heard from within three lease times of `now`.
+    pub alive: bool,
+}
+
+impl Scheduler {
+    /// One job's row as the table holds it.
+    pub fn job(&self, id: &JobId) -> Result<Job, CoordError> {
+        lock(&self.inner).table.get(id).cloned().ok_or_else(|| not_found("run", &id.0))
+    }
+
+    /// The training step of a job's committed checkpoint.
+    pub fn checkpoint_step(&self, id: &JobId) -> Option<u64> {
+        lock(&self.inner).heads.get(id).map(|h| h.step)
+    }
+
+    /// Every registered worker, by id, as seen at `now`.
+    pub fn workers(&self, now: Millis) -> Vec<WorkerView> {
+        let inner = lock(&self.inner);
+        let mut leases: std::collections::HashMap<&WorkerId, usize> = Default::default();
+        for j in inner.table.jobs() {
+            if let JobState::Leased { worker, .. } = &j.state {
+                *leases.entry(worker).or_default() += 1;
+            }
+        }
+        let horizon = 3 * self.lease_ttl;
+        let mut out: Vec<WorkerView> = inner
+            .workers
+            .values()
+            .map(|w| WorkerView {
+                record: w.clone(),
+                leases: leases.get(&w.id).copied().unwrap_or(0),
+                alive: now.saturating_sub(w.last_seen) <= horizon,
+            })
+            .collect();
+        out.sort_by(|a, b| a.record.id.cmp(&b.record.id));
+        out
+    }
+}

@@ -1,0 +1,199 @@
+//! The dashboard in a real browser: Debian's chromium, headless, driven
+//! through chromedriver (WebDriver, with fantoccini), against a real
+//! coordinator with a token and a real worker on loopback. It checks the
+//! login (refused without the token, a wrong one, then the right one), that
+//! an XSS-named sweep shows as text, that every run is listed, that
+//! progress moves without a reload, that the finished sweep's Pareto plot
+//! has one IQM point per `w_j`, that a row click opens the run with its
+//! training curve, and that a form without the CSRF token is refused.
+//!
+//! Without chromedriver the test says so and passes, except under CI=true,
+//! where `.ci/run` installs it and its absence fails.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fantoccini::{Client, ClientBuilder, Locator};
+use serde_json::{json, Value};
+
+use crate::util::{tmp, worker_bin, Coordinator};
+
+const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
+const XSS: &str = "<script>alert(1)</script>";
+
+/// chromedriver on an ephemeral port, and a headless session in it.
+struct Browser {
+    driver: Child,
+    client: Client,
+}
+
+impl Browser {
+    async fn start(profile: &Path) -> Self {
+        let mut driver = Command::new(CHROMEDRIVER)
+            .arg("--port=0")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("chromedriver starts");
+        let out = BufReader::new(driver.stdout.take().unwrap());
+        let port = out
+            .lines()
+            .map_while(Result::ok)
+            .find_map(|l| l.split("started successfully on port ").nth(1).map(|p| p.trim_end_matches('.').to_owned()))
+            .expect("chromedriver announces its port");
+        let args = [
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--window-size=1400,1000",
+        ];
+        let mut args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        args.push(format!("--user-data-dir={}", profile.display()));
+        let caps = json!({"goog:chromeOptions": {"args": args, "binary": "/usr/bin/chromium"}});
+        let mut builder = ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new());
+        builder.capabilities(caps.as_object().unwrap().clone());
+        let client = builder.connect(&format!("http://127.0.0.1:{port}")).await.expect("a WebDriver session");
+        Self { driver, client }
+    }
+
+    async fn js(&self, script: &str) -> Value {
+        self.client.execute(script, vec![]).await.unwrap()
+    }
+
+    /// Polls `script` until it returns true, or panics after `limit`.
+    async fn until(&self, what: &str, limit: Duration, script: &str) {
+        let start = Instant::now();
+        while self.js(script).await != json!(true) {
+            assert!(start.elapsed() < limit, "timed out after {limit:?} waiting for {what}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    async fn path(&self) -> String {
+        self.client.current_url().await.unwrap().path().to_owned()
+    }
+
+    async fn log_in(&self, token: &str) {
+        self.client.find(Locator::Id("token")).await.unwrap().send_keys(token).await.unwrap();
+        self.client.find(Locator::Css("form.login button")).await.unwrap().click().await.unwrap();
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+/// A raw HTTP/1.1 POST: the status code.
+fn post(port: u16, path: &str, cookie: &str, body: &str) -> u16 {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(
+        s,
+        "POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: {cookie}\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).unwrap();
+    raw.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+#[test]
+fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
+    if !Path::new(CHROMEDRIVER).exists() {
+        assert!(std::env::var("CI").is_err(), "CI needs {CHROMEDRIVER}: .ci/run installs chromium-driver");
+        eprintln!("skipped: no {CHROMEDRIVER} (apt-get install chromium chromium-driver)");
+        return;
+    }
+    let tmp_dir = tmp("dashboard");
+    let dir = tmp_dir.path();
+    std::fs::write(dir.join("token"), "s3cret\n").unwrap();
+    let token_file = dir.join("token");
+    let c =
+        Coordinator::start(&dir.join("data"), 0, &["--token-file", token_file.to_str().unwrap(), "--lease-ttl", "3s"]);
+    let sweep = dir.join("sweep.toml");
+    let name = format!("{XSS} demo");
+    let text = format!(
+        "name = {name:?}\nw_j = [0.0, 0.015]\nseeds = 2\ntrain_steps = 6000\ntest_steps = 1000\ncheckpoint_every = 2000\n"
+    );
+    std::fs::write(&sweep, text).unwrap();
+    let o = c.cli(&["submit", sweep.to_str().unwrap(), "--token-file", token_file.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
+    let base = format!("http://127.0.0.1:{}", c.port);
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let b = Browser::start(&dir.join("profile")).await;
+        let long = Duration::from_secs(120);
+
+        // Refused without the token, and with a wrong one.
+        b.client.goto(&format!("{base}/sweeps/{id}")).await.unwrap();
+        assert_eq!(b.path().await, "/login", "a page without the session cookie sends the browser to log in");
+        b.log_in("guess").await;
+        b.until("the refusal", long, r#"return document.querySelector("p.error") !== null"#).await;
+        assert_eq!(b.path().await, "/login");
+        b.log_in("s3cret").await;
+        b.until("the sweeps page", long, r#"return document.querySelector("h1")?.textContent === "Sweeps""#).await;
+
+        // The XSS-named sweep is text, and no script but the dashboard's ran.
+        let link = b.client.find(Locator::Css(&format!("a[href='/sweeps/{id}']"))).await.unwrap();
+        assert_eq!(link.text().await.unwrap(), name);
+        assert_eq!(b.js("return document.scripts.length").await, json!(1));
+        assert!(b.client.get_alert_text().await.is_err(), "no alert opened");
+
+        // The sweep page: every run listed; progress moves without a reload.
+        link.click().await.unwrap();
+        b.until("the run table", long, "return document.querySelectorAll('table.runs tbody tr').length === 4").await;
+        b.js("window.notReloaded = true; return true").await;
+        let mut worker = Command::new(worker_bin())
+            .args(["join", "--coordinator", &c.url, "--token-file", token_file.to_str().unwrap()])
+            .args(["--work-dir", dir.join("work").to_str().unwrap()])
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let progress = "return Array.from(document.querySelectorAll('table.runs progress')).map(p => +p.value).reduce((a, v) => a + v, 0)";
+        let before = b.js(progress).await;
+        b.until("progress without a reload", long, &format!("{{ const p = (() => {{ {progress} }})(); return window.notReloaded === true && p > {before}; }}")).await;
+
+        // Once finished: one IQM point per w_j, and the page stops polling.
+        b.until("the finished sweep", long, "return document.querySelector('main').dataset.live === '0' && window.notReloaded === true").await;
+        assert_eq!(b.js("return document.querySelectorAll('svg circle.iqm').length").await, json!(2));
+        let tip = b.js("return document.querySelector('svg circle.iqm title').textContent").await;
+        assert!(tip.as_str().unwrap().starts_with("w_j "), "{tip}");
+        if let Ok(dir) = std::env::var("CARGO_TARGET_TMPDIR") {
+            let _ = std::fs::write(Path::new(&dir).join("dashboard-sweep.png"), b.client.screenshot().await.unwrap());
+        }
+
+        // A click on a row opens its run, with its training curve.
+        let cell = b.client.find(Locator::Css("table.runs tbody tr:first-child td:nth-child(2)")).await.unwrap();
+        cell.click().await.unwrap();
+        b.until("the run page", long, "return document.querySelector('svg[aria-label=\"training curve\"] path.moving-average') !== null").await;
+        assert_eq!(b.path().await, format!("/runs/{id}-0000"));
+
+        // Forms need the session and the CSRF token.
+        let cookie = b.client.get_named_cookie("mergesweep_session").await.unwrap();
+        assert!(cookie.http_only().unwrap_or(false), "the session cookie is HttpOnly");
+        let session = format!("mergesweep_session={}", cookie.value());
+        assert_eq!(post(c.port, &format!("/sweeps/{id}/cancel"), "", "csrf=x"), 403, "no session");
+        assert_eq!(post(c.port, &format!("/sweeps/{id}/cancel"), &session, "csrf=x"), 403, "a wrong CSRF token");
+        let csrf = b.js("return document.querySelector('main').dataset.csrf").await;
+        let ok = post(c.port, &format!("/sweeps/{id}/cancel"), &session, &format!("csrf={}", csrf.as_str().unwrap()));
+        assert_eq!(ok, 303, "with both, the action runs and redirects to the sweep");
+        b.client.clone().close().await.unwrap();
+        let _ = worker.kill();
+        let _ = worker.wait();
+    });
+}
