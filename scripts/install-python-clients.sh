@@ -5,9 +5,9 @@
 # (tests/python/load_nets.py). Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if ! .venv-clients/bin/python -c 'import grpc, grpc_reflection, grpc_health, safetensors, numpy' 2>/dev/null; then
+if ! .venv-clients/bin/python -c 'import grpc, grpc_reflection, grpc_health, safetensors, numpy, prometheus_client' 2>/dev/null; then
   python3 -m venv .venv-clients
   .venv-clients/bin/pip install --quiet --disable-pip-version-check \
-    'grpcio==1.*' 'grpcio-reflection==1.*' 'grpcio-health-checking==1.*' 'safetensors==0.*' 'numpy==2.*'
+    'grpcio==1.*' 'grpcio-reflection==1.*' 'grpcio-health-checking==1.*' 'safetensors==0.*' 'numpy==2.*' 'prometheus-client==0.*'
 fi
 .venv-clients/bin/python -c 'import grpc, safetensors, numpy; print("clients: grpcio", grpc.__version__, "safetensors", safetensors.__version__, "numpy", numpy.__version__)'

@@ -19,7 +19,8 @@ use crate::util::{exited_ok, join, root, tmp, wait_until, Coordinator};
 /// The clients' interpreter, or `None` (skip) outside CI when missing.
 fn python() -> Option<PathBuf> {
     let py = root().join(".venv-clients/bin/python");
-    let ok = Command::new(&py).args(["-c", "import grpc, grpc_reflection, safetensors, numpy"]).output();
+    let ok =
+        Command::new(&py).args(["-c", "import grpc, grpc_reflection, safetensors, numpy, prometheus_client"]).output();
     if ok.is_ok_and(|o| o.status.success()) {
         return Some(py);
     }
@@ -108,4 +109,15 @@ fn grpcio_reflects_both_versions_with_health_and_opens_a_runs_downloaded_nets() 
     assert_eq!(opened["metrics"]["job_id"], run.as_str());
     assert!(opened["metrics"]["metrics"]["episodes"].as_u64() > Some(0));
     exited_ok(&mut w, Duration::from_secs(60));
+
+    // `/metrics` as Prometheus reads it: the official client's OpenMetrics
+    // parser takes every family, the store's fsync histogram included.
+    let scraped = run_python(&py, "prometheus_text.py", &[&c.url]);
+    assert!(scraped["content_type"].as_str().unwrap().starts_with("application/openmetrics-text"), "{scraped}");
+    let family = |name: &str| scraped["families"][name].clone();
+    assert_eq!(family("mergesweep_runs")["type"], "gauge", "{scraped}");
+    assert_eq!(family("mergesweep_request_seconds")["type"], "histogram", "{scraped}");
+    assert_eq!(family("mergesweep_store_fsync_seconds")["type"], "histogram", "{scraped}");
+    assert!(family("mergesweep_store_fsync_seconds")["count"].as_f64() >= Some(1.0), "a run was stored: {scraped}");
+    assert_eq!(family("mergesweep_store_bytes")["samples"], 1, "{scraped}");
 }

@@ -100,6 +100,11 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
         Some(&*format!("mergesweep_runs{{sweep=\"{id}\",state=\"succeeded\"}} 3"))
     );
     assert!(line("mergesweep_leases ").is_some() && line("mergesweep_workers_alive ").is_some(), "{m}");
+    let bytes: u64 = line("mergesweep_store_bytes ").unwrap().rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(bytes > 0, "the store takes room on disk: {m}");
+    // Only reads so far, so no fsync yet, but the histogram is there.
+    let fsyncs = line("mergesweep_store_fsync_seconds_count ").unwrap();
+    assert!(fsyncs.rsplit(' ').next().unwrap().parse::<u64>().is_ok(), "{m}");
     let count = |labels: &str| line(&format!("mergesweep_request_seconds_count{{{labels}}}"));
     assert!(count("method=\"/api/v1/sweeps\",code=\"401\"").is_some_and(|l| l.ends_with(" 2")), "{m}");
     assert!(count("method=\"/mergesweep.v1.Coordinator/Results\",code=\"0\"").is_some(), "{m}");

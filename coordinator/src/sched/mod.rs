@@ -4,6 +4,7 @@
 
 pub mod blocking;
 pub mod error;
+pub mod fsync_times;
 pub mod ids;
 pub mod jobs;
 pub mod pace;

@@ -170,6 +170,8 @@ struct Durability {
     durable: AtomicU64,
     /// The number of the last flush, under the lock that serialises them.
     flushing: Mutex<u64>,
+    /// How long each fsync of the store took.
+    times: super::fsync_times::FsyncTimes,
 }
 
 /// The store.
@@ -490,6 +492,17 @@ impl Store {
         self.sync.written.fetch_add(1, Ordering::SeqCst);
     }
 
+    /// How long the store's fsyncs have taken.
+    pub fn fsync_times(&self) -> super::fsync_times::FsyncReading {
+        self.sync.times.read()
+    }
+
+    /// Bytes the store's databases take on disk, as sled counts them.
+    pub fn disk_bytes(&self) -> u64 {
+        let bulk = self.bulk.as_ref().and_then(|b| b.size_on_disk().ok()).unwrap_or(0);
+        self.db.size_on_disk().unwrap_or(0) + bulk
+    }
+
     /// Makes every write so far durable (fsync), sharing one flush among
     /// concurrent callers.
     pub fn flush(&self) -> Result<(), StoreError> {
@@ -504,7 +517,9 @@ impl Store {
         let covered = self.sync.written.load(Ordering::SeqCst);
         // The number lands with this flush; the seal names it once it has.
         self.meta.insert("seq", &(*seq + 1).to_be_bytes())?;
+        let start = std::time::Instant::now();
         self.db.flush()?;
+        self.sync.times.observe(start.elapsed());
         *seq += 1;
         if let Some(seal) = &self.seal {
             seal.write(*seq).map_err(|e| StoreError::Access { path: "seal".into(), reason: e.to_string() })?;

@@ -132,6 +132,11 @@ impl Bulk {
         Ok(Pointer { len: bytes.len() as u64, pieces: n }.encode())
     }
 
+    /// Bytes its database takes on disk.
+    pub(super) fn size_on_disk(&self) -> Result<u64, StoreError> {
+        Ok(self.live().db.size_on_disk()?)
+    }
+
     /// Makes every write so far durable.
     pub(super) fn flush(&self) -> Result<(), StoreError> {
         self.live().db.flush()?;

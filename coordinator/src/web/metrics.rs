@@ -1,6 +1,6 @@
 //! `/metrics` in the Prometheus text format (prometheus-client): runs by
-//! state per sweep, workers alive, leases and the pace of a job's steps,
-//! read from the scheduler at each scrape; and every request's count and
+//! state per sweep, workers alive, leases, the pace of a job's steps, the
+//! store's bytes on disk and its fsync times, read at each scrape; and every request's count and
 //! latency by method and code, recorded by [`Metrics::layer`] around all
 //! routes, gRPC and HTTP alike.
 
@@ -11,13 +11,16 @@ use axum::extract::{Request, State};
 use axum::http::StatusCode;
 use axum::middleware::Next;
 use axum::response::Response;
-use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::collector::Collector;
+use prometheus_client::encoding::{DescriptorEncoder, EncodeLabelSet, NoLabelSet};
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::metrics::MetricType;
 use prometheus_client::registry::Registry;
 
 use crate::sched::error::CoordError;
+use crate::sched::fsync_times::FsyncReading;
 use crate::sched::jobs::{now_ms, Phase};
 use crate::sched::scheduler::Scheduler;
 
@@ -43,6 +46,20 @@ struct PhaseLabel {
     phase: String,
 }
 
+/// The store's fsync times, as read at the latest scrape: a collector,
+/// because they are counted by the store and only copied out here.
+#[derive(Debug, Default)]
+struct Fsyncs(std::sync::Mutex<Option<FsyncReading>>);
+
+impl Collector for Fsyncs {
+    fn encode(&self, mut encoder: DescriptorEncoder) -> Result<(), std::fmt::Error> {
+        let Some(r) = self.0.lock().unwrap_or_else(|p| p.into_inner()).clone() else { return Ok(()) };
+        let help = "Time of each fsync of the store (sled flush)";
+        let mut m = encoder.encode_descriptor("store_fsync_seconds", help, None, MetricType::Histogram)?;
+        m.encode_histogram::<NoLabelSet>(r.sum, r.count, &r.buckets, None)
+    }
+}
+
 /// The registry and the metrics in it.
 pub struct Metrics {
     registry: Registry,
@@ -51,6 +68,8 @@ pub struct Metrics {
     workers: Gauge,
     leases: Gauge,
     pace: Family<PhaseLabel, Gauge<f64, std::sync::atomic::AtomicU64>>,
+    store_bytes: Gauge,
+    fsyncs: Arc<Fsyncs>,
 }
 
 impl Default for Metrics {
@@ -65,6 +84,8 @@ impl Default for Metrics {
             workers: Gauge::default(),
             leases: Gauge::default(),
             pace: Family::default(),
+            store_bytes: Gauge::default(),
+            fsyncs: Arc::default(),
         };
         let r = &mut m.registry;
         r.register("request_seconds", "Requests by method and code (gRPC status, or HTTP status)", m.calls.clone());
@@ -72,6 +93,8 @@ impl Default for Metrics {
         r.register("workers_alive", "Workers heard from within three lease times", m.workers.clone());
         r.register("leases", "Jobs leased to a worker now", m.leases.clone());
         r.register("job_steps_per_second", "One job's pace by phase, from heartbeats", m.pace.clone());
+        r.register("store_bytes", "Bytes the store's databases take on disk", m.store_bytes.clone());
+        r.register_collector(Box::new(m.fsyncs.clone()));
         m
     }
 }
@@ -97,6 +120,8 @@ impl Metrics {
                 self.pace.get_or_create(&PhaseLabel { phase: phase.into() }).set(r);
             }
         }
+        self.store_bytes.set(i64::try_from(state.store().disk_bytes()).unwrap_or(i64::MAX));
+        *self.fsyncs.0.lock().unwrap_or_else(|p| p.into_inner()) = Some(state.store().fsync_times());
         let mut out = String::new();
         prometheus_client::encoding::text::encode(&mut out, &self.registry)
             .map_err(|e| CoordError::Invalid { field: "metrics".into(), reason: e.to_string() })?;
