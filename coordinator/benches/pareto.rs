@@ -74,7 +74,53 @@ fn main() -> anyhow::Result<()> {
         }
         println!("`coordinator pareto --format {format} --data DIR`: median {:.1} ms, max {:.1} ms over 10 runs (target 200 ms)", median(wall.clone()), wall.iter().cloned().fold(0.0, f64::max));
     }
+    dashboard(exe, &dir, &id.0)?;
     std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}
+
+/// The same store served: the sweep page and the pareto API, each
+/// request timed over loopback HTTP/1.1 to its last byte (target 100 ms).
+fn dashboard(exe: &str, dir: &std::path::Path, id: &str) -> anyhow::Result<()> {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let mut child = Command::new(exe)
+        .args(["serve", "--listen", "127.0.0.1:0", "--data"])
+        .arg(dir)
+        .env("RUST_LOG", "warn")
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    let lines = BufReader::new(child.stderr.take().expect("piped"));
+    let addr = lines
+        .lines()
+        .map_while(Result::ok)
+        .find_map(|l| l.strip_prefix("listening on ").map(str::to_owned))
+        .ok_or_else(|| anyhow::anyhow!("the coordinator announced no address"))?;
+    for path in [format!("/sweeps/{id}"), format!("/api/v1/sweeps/{id}/pareto")] {
+        let mut wall = Vec::new();
+        let mut bytes = 0;
+        for _ in 0..10 {
+            let t = Instant::now();
+            let mut s = std::net::TcpStream::connect(&addr)?;
+            write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")?;
+            let mut body = Vec::new();
+            s.read_to_end(&mut body)?;
+            wall.push(t.elapsed().as_secs_f64() * 1e3);
+            anyhow::ensure!(
+                body.starts_with(b"HTTP/1.1 200"),
+                "{path}: {}",
+                String::from_utf8_lossy(&body[..80.min(body.len())])
+            );
+            bytes = body.len();
+        }
+        let max = wall.iter().cloned().fold(0.0, f64::max);
+        println!(
+            "GET {path}: median {:.1} ms, max {max:.1} ms over 10 ({} kB; target 100 ms)",
+            median(wall),
+            bytes / 1000
+        );
+    }
+    child.kill()?;
+    child.wait()?;
     Ok(())
 }
 
