@@ -16,7 +16,6 @@ use super::{call, ApiError, Web};
 use crate::analysis::aggregate::{self, METRICS};
 use crate::analysis::stats::Bootstrap;
 use crate::output::pages::{self, Frame, RunPage, WorkerRow};
-use crate::sched::blocking::blocking;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::now_ms;
@@ -231,18 +230,15 @@ struct EventQuery {
 async fn events(State(web): State<Web>, Query(q): Query<EventQuery>) -> Result<Html<String>, PageError> {
     let filter = if q.sweep.is_empty() { None } else { Some(SweepId::from_client("sweep", q.sweep)?) };
     let f = frame(&web);
-    let state = web.state.clone();
-    let html = blocking(move || {
-        let sweeps: Vec<(String, String)> =
-            state.store().sweeps()?.into_iter().map(|s| (s.id.0, s.file.name)).collect();
-        let all = state.store().events()?;
+    let html = call(&web, move |s| {
+        let sweeps: Vec<(String, String)> = s.store().sweeps()?.into_iter().map(|s| (s.id.0, s.file.name)).collect();
+        let all = s.store().events()?;
         let mut lines: Vec<String> =
             all.into_iter().filter(|l| filter.as_ref().is_none_or(|id| l.contains(&id.0))).collect();
         let skip = lines.len().saturating_sub(MAX_EVENTS);
         lines.drain(..skip);
         Ok(pages::events(&f, &lines, filter.as_ref().map(|s| s.0.as_str()), &sweeps))
     })
-    .await
-    .map_err(ApiError::from)?;
+    .await?;
     Ok(Html(html))
 }
