@@ -1,14 +1,16 @@
 //! The HTTP API on the coordinator's gRPC listener: `/healthz` without a
 //! token, every `/api/v1/` route behind it, and the bytes the CLI prints
-//! for the same question. Requests are plain HTTP/1.1 over a TCP socket.
+//! for the same question; a running job's live curve and its attempts, from
+//! a real worker. Requests are plain HTTP/1.1 over a TCP socket.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
+use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
 use serde_json::Value;
 
-use crate::util::{tmp, Coordinator};
+use crate::util::{exited_ok, join, tmp, wait_until, Coordinator};
 
 /// `GET path` with an optional bearer token: the status code and body.
 fn get(port: u16, path: &str, token: Option<&str>) -> (u16, String) {
@@ -110,4 +112,57 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert!(count("method=\"/mergesweep.v1.Coordinator/Results\",code=\"0\"").is_some(), "{m}");
     assert!(count("method=\"other\",code=\"404\"").is_some(), "{m}");
     assert!(!m.contains("/api/v1/nothing"), "an unknown path is no label");
+}
+
+#[test]
+fn a_running_job_draws_a_live_curve_and_every_attempt_is_data() {
+    let tmp_dir = tmp("http-live");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "3s"]);
+    let sweep = dir.join("sweep.toml");
+    let text =
+        "name = \"live\"\nw_j = [0.0]\nseeds = 1\ntrain_steps = 8000\ntest_steps = 1000\ncheckpoint_every = 2000\n";
+    std::fs::write(&sweep, text).unwrap();
+    let o = c.cli(&["submit", sweep.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
+    let run = format!("{id}-0000");
+    let curve_path = format!("/api/v1/runs/{run}/curve.json");
+    assert_eq!(get(c.port, &curve_path, None).0, 404, "queued: no curve yet");
+    let mut worker = join(&c.url, &dir.join("work"), &dir.join("worker.log"));
+
+    // While it trains: points in step order, each the mean of its episodes.
+    let mut curve = Value::Null;
+    wait_until("a live curve", Duration::from_secs(120), || {
+        let (code, body) = get(c.port, &curve_path, None);
+        curve = serde_json::from_str(&body).unwrap_or(Value::Null);
+        code == 200 && curve["episodes"].as_u64() >= Some(3)
+    });
+    let points = curve["points"].as_array().unwrap();
+    let steps: Vec<u64> = points.iter().map(|p| p["end_step"].as_u64().unwrap()).collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]) && *steps.last().unwrap() <= 8000, "{curve}");
+    assert_eq!(
+        points.iter().map(|p| p["episodes"].as_u64().unwrap()).sum::<u64>(),
+        curve["episodes"].as_u64().unwrap()
+    );
+    assert!(curve["recent_return"].as_f64().is_some_and(f64::is_finite), "{curve}");
+    let (code, page) = get(c.port, &format!("/runs/{run}"), None);
+    assert_eq!(code, 200);
+    assert!(page.contains("live, from heartbeats") || page.contains("moving average over"), "{page}");
+    let (_, attempts) = get(c.port, &format!("/api/v1/runs/{run}/attempts.json"), None);
+    let attempts: Value = serde_json::from_str(&attempts).unwrap();
+    assert_eq!(attempts[0]["attempt"], 1);
+    assert!(attempts[0]["ended"].is_null() || attempts[0]["ended"]["how"] == "Succeeded", "{attempts}");
+
+    // Finished: the stored records take over, and the attempt has its end.
+    exited_ok(&mut worker, Duration::from_secs(300));
+    assert_eq!(get(c.port, &curve_path, None).0, 404);
+    let (_, attempts) = get(c.port, &format!("/api/v1/runs/{run}/attempts.json"), None);
+    let attempts: Value = serde_json::from_str(&attempts).unwrap();
+    assert_eq!(attempts.as_array().map(Vec::len), Some(1), "{attempts}");
+    assert_eq!(attempts[0]["ended"]["how"], "Succeeded");
+    let (start, end) = (attempts[0]["started"].as_u64().unwrap(), attempts[0]["ended"]["at"].as_u64().unwrap());
+    assert!(start < end, "{attempts}");
+    let (_, page) = get(c.port, &format!("/runs/{run}"), None);
+    assert!(page.contains("<th>Why it ended</th>") && page.contains(">succeeded</td>"), "{page}");
 }

@@ -151,7 +151,7 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
             continue; // left running, its checkpoints live
         }
         if i + f.diverged >= jobs.saturating_sub(f.pending) {
-            state.fail(&by, "diverged at step 500", true)?;
+            state.fail(&by, "diverged at step 500", true, 2)?;
             continue;
         }
         let records: Vec<EpisodeRecord> = (0..f.records)

@@ -77,7 +77,7 @@ pub async fn run_local(
     // rather than after its time to live.
     for job in state.snapshot(Some(&sweep), now_ms())?.jobs {
         if let (Phase::Leased, Some(worker)) = (job.phase, job.worker) {
-            state.release(&LeaseRef { worker, job: job.id, attempt: job.attempt })?;
+            state.release(&LeaseRef { worker, job: job.id, attempt: job.attempt }, now_ms())?;
         }
     }
 

@@ -32,6 +32,12 @@ pub const PROTOCOL_VERSION: u32 = 2;
 /// call it makes as that worker.
 pub const SESSION_HEADER: &str = "x-mergesweep-session";
 
+/// Most training episodes one heartbeat delivers for one lease (4 KiB).
+/// Far more than finish between two heartbeats at study speeds; should more
+/// finish, the worker sends the newest and the live curve has a gap (the
+/// records stored with the result are always complete).
+pub const MAX_EPISODES_PER_BEAT: usize = 256;
+
 /// The encoded file descriptor set, for gRPC reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/descriptor.bin"));
 

@@ -27,6 +27,7 @@ use crate::checkpoint;
 use crate::retry::{retry, Patience};
 use crate::runner::{run_job_until, JobError, Progress};
 use crate::JobSpec;
+use held::Held;
 
 /// How to join.
 #[derive(Debug, Clone)]
@@ -51,14 +52,9 @@ pub struct JoinOptions {
     pub register_timeout: Option<Duration>,
 }
 
-type Client = proto::auth::Client<Channel>;
+mod held;
 
-/// A job this worker holds.
-struct Held {
-    job: pb::JobRef,
-    progress: (u64, u64),
-    stop: Arc<AtomicBool>,
-}
+type Client = proto::auth::Client<Channel>;
 
 type Leases = Arc<Mutex<HashMap<String, Held>>>;
 
@@ -155,13 +151,24 @@ async fn heartbeats(client: Client, worker_id: String, leases: Leases, every: Du
                 job: Some(h.job.clone()),
                 step: h.progress.0,
                 total: h.progress.1,
+                episodes: h.episodes,
+                recent_episodes: h.undelivered.clone(),
                 ..Default::default()
             })
             .collect();
+        let sent: Vec<(String, u64)> =
+            reports.iter().filter_map(|r| Some((r.job.as_ref()?.job_id.clone(), r.episodes))).collect();
         let mut c = client.clone();
         let req = pb::HeartbeatRequest { worker_id: worker_id.clone(), leases: reports };
         match c.heartbeat(req).await {
             Ok(r) => {
+                let mut held = lock(&leases);
+                for (id, episodes) in sent {
+                    if let Some(h) = held.get_mut(&id) {
+                        h.delivered(episodes);
+                    }
+                }
+                drop(held);
                 for gone in r.into_inner().revoked {
                     if let Some(h) = lock(&leases).get(&gone.job_id) {
                         if h.job.attempt == gone.attempt {
@@ -244,10 +251,7 @@ async fn run_leased(
     tracing::info!(job = %job.job_id, attempt = job.attempt, w_j = spec.w_j, seed = spec.seed, resume = leased.has_checkpoint, "running job");
 
     let stop = Arc::new(AtomicBool::new(false));
-    lock(leases).insert(
-        job.job_id.clone(),
-        Held { job: job.clone(), progress: (0, spec.train_steps + spec.test_steps), stop: stop.clone() },
-    );
+    lock(leases).insert(job.job_id.clone(), Held::new(job.clone(), spec.train_steps + spec.test_steps, stop.clone()));
     let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel();
     let uploader = tokio::spawn(upload_loop(
         client.clone(),
@@ -262,6 +266,9 @@ async fn run_leased(
         let (train_steps, stop) = (spec.train_steps, stop.clone());
         std::thread::Builder::new().name(format!("train-{id}")).spawn(move || {
             let mut on_progress = |p: Progress| {
+                if let (Progress::Train { records, .. }, Some(h)) = (p, lock(&leases).get_mut(&id)) {
+                    h.trained(records);
+                }
                 let done = match p {
                     Progress::Train { step, .. } => Some(step),
                     Progress::Test { step, .. } => Some(train_steps + step),

@@ -200,11 +200,12 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             .progress_chars("=> "),
     );
     let mut on_progress = |p: Progress| match p {
-        Progress::Train { step, episodes, recent_return, .. } => {
+        Progress::Train { step, records, recent_return, .. } => {
             bar.set_prefix("train");
             bar.set_position(step);
             bar.set_message(format!(
-                "{episodes} episodes, recent return {}",
+                "{} episodes, recent return {}",
+                records.len(),
                 recent_return.map_or("-".into(), |r| format!("{r:.3}"))
             ));
         }

@@ -63,15 +63,15 @@ pub enum JobError {
 
 /// What a job reports as it runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Progress {
+pub enum Progress<'a> {
     /// Training.
     Train {
         /// Steps done.
         step: u64,
         /// Budget.
         total: u64,
-        /// Episodes finished.
-        episodes: u64,
+        /// Every training episode finished so far, resumed ones included.
+        records: &'a [EpisodeRecord],
         /// Mean return of the last episodes, if any.
         recent_return: Option<f64>,
     },
@@ -194,12 +194,7 @@ pub fn run_job_until(
             let recent = &st.records[st.records.len().saturating_sub(RECENT)..];
             let recent_return = (!recent.is_empty())
                 .then(|| recent.iter().map(|r| r.episode_return).sum::<f64>() / recent.len() as f64);
-            progress(Progress::Train {
-                step: st.step,
-                total: spec.train_steps,
-                episodes: st.records.len() as u64,
-                recent_return,
-            });
+            progress(Progress::Train { step: st.step, total: spec.train_steps, records: &st.records, recent_return });
         }
         let stopping = stop.load(Ordering::Relaxed);
         if let Some(dir) = checkpoints {

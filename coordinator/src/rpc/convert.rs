@@ -9,7 +9,8 @@ use crate::analysis::aggregate::{Run, RunState};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::sched::jobs::TableError;
-use crate::sched::requests::{LeaseRef, LeaseReply};
+use crate::sched::live::EpisodeEnd;
+use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply};
 use crate::sched::runs::{RunData, SweepData};
 use crate::sched::snapshot::{JobStatus, Snapshot, SweepStatus};
 use crate::sched::store::JobResult;
@@ -57,6 +58,28 @@ pub fn lease_ref(r: Option<pb::JobRef>) -> Result<LeaseRef, Status> {
         return Err(Status::invalid_argument("`job.attempt` must be at least 1"));
     }
     Ok(LeaseRef { worker: WorkerId(r.worker_id), job: JobId(r.job_id), attempt: Attempt(r.attempt) })
+}
+
+/// One lease's progress in a heartbeat of `worker`'s, its episodes no more
+/// than [`proto::MAX_EPISODES_PER_BEAT`].
+pub fn progress(l: pb::LeaseProgress, worker: &WorkerId) -> Result<LeaseProgress, Status> {
+    let by = lease_ref(l.job)?;
+    if &by.worker != worker {
+        return Err(Status::invalid_argument("`leases.job.worker_id` differs from `worker_id`"));
+    }
+    if l.recent_episodes.len() > proto::MAX_EPISODES_PER_BEAT {
+        return Err(Status::invalid_argument(format!(
+            "`leases.recent_episodes` has {} episodes; at most {} per heartbeat",
+            l.recent_episodes.len(),
+            proto::MAX_EPISODES_PER_BEAT
+        )));
+    }
+    let recent = l
+        .recent_episodes
+        .iter()
+        .map(|e| EpisodeEnd { end_step: e.end_step, episode_return: e.episode_return })
+        .collect();
+    Ok(LeaseProgress { job: by.job, attempt: by.attempt, step: l.step, total: l.total, episodes: l.episodes, recent })
 }
 
 /// A job reference on the wire.

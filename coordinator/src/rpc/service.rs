@@ -17,7 +17,7 @@ use crate::sched::blocking::blocking;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::now_ms;
-use crate::sched::requests::{LeaseProgress, LeaseReply};
+use crate::sched::requests::LeaseReply;
 use crate::sched::runs::Detail;
 use crate::sched::scheduler::Scheduler;
 use crate::sched::store::StoredCheckpoint;
@@ -99,14 +99,7 @@ impl Rpc for Service {
         required("worker_id", &r.worker_id)?;
         let worker = WorkerId(r.worker_id);
         self.as_worker(&key, &worker)?;
-        let mut leases = Vec::with_capacity(r.leases.len());
-        for l in r.leases {
-            let by = convert::lease_ref(l.job)?;
-            if by.worker != worker {
-                return Err(Status::invalid_argument("`leases.job.worker_id` differs from `worker_id`"));
-            }
-            leases.push(LeaseProgress { job: by.job, attempt: by.attempt, step: l.step, total: l.total });
-        }
+        let leases = r.leases.into_iter().map(|l| convert::progress(l, &worker)).collect::<Result<Vec<_>, _>>()?;
         // Memory only (the table lock is never held over I/O): inline.
         let revoked = self.state.heartbeat(&worker, &leases, now_ms()).map_err(status_of)?;
         let revoked = revoked.iter().map(|(j, a)| convert::pb_ref(&worker, j, *a)).collect();
@@ -182,7 +175,7 @@ impl Rpc for Service {
         let r = req.into_inner();
         let (by, reason, diverged) = (convert::lease_ref(r.job)?, r.reason, r.diverged);
         self.as_worker(&key, &by.worker)?;
-        self.call(move |s| s.fail(&by, &reason, diverged)).await?;
+        self.call(move |s| s.fail(&by, &reason, diverged, now_ms())).await?;
         Ok(Response::new(pb::Ack {}))
     }
 
@@ -190,7 +183,7 @@ impl Rpc for Service {
         let key = session_of(&req);
         let by = convert::lease_ref(Some(req.into_inner()))?;
         self.as_worker(&key, &by.worker)?;
-        self.call(move |s| s.release(&by)).await?;
+        self.call(move |s| s.release(&by, now_ms())).await?;
         Ok(Response::new(pb::Ack {}))
     }
 
@@ -225,7 +218,7 @@ impl Rpc for Service {
     async fn cancel_sweep(&self, req: Request<pb::CancelRequest>) -> Result<Response<pb::Ack>, Status> {
         let id = req.into_inner().sweep_id;
         required("sweep_id", &id)?;
-        self.call(move |s| s.cancel(&SweepId(id))).await?;
+        self.call(move |s| s.cancel(&SweepId(id), now_ms())).await?;
         Ok(Response::new(pb::Ack {}))
     }
 

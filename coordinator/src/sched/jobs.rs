@@ -15,6 +15,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 
+use crate::sched::attempts::{self, Attempted, Ending, LegacyRan};
 use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 
 /// Milliseconds since the Unix epoch.
@@ -111,6 +112,7 @@ impl std::fmt::Display for Phase {
 
 /// One job's row.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(from = "StoredJob")]
 pub struct Job {
     /// Its id.
     pub id: JobId,
@@ -128,30 +130,58 @@ pub struct Job {
     pub reasons: Vec<String>,
     /// Latest reported progress: (steps done, budget).
     pub progress: (u64, u64),
-    /// Who ran its latest attempt, and when; absent before the first lease
-    /// and in rows stored before it was kept.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ran: Option<Ran>,
+    /// Its attempts, oldest first, at most [`attempts::MAX_HISTORY`].
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub history: Vec<Attempted>,
 }
 
-/// Who ran a job's latest attempt, and when.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Ran {
-    /// The worker it was leased to.
-    pub worker: WorkerId,
-    /// When it was leased.
-    pub started: Millis,
-    /// When its result was recorded; `None` while it runs, and for an
-    /// attempt that failed or was given back.
-    pub ended: Option<Millis>,
+impl Job {
+    /// Its latest attempt.
+    pub fn latest(&self) -> Option<&Attempted> {
+        self.history.last()
+    }
+
+    /// The attempt whose result was recorded.
+    pub fn succeeded(&self) -> Option<&Attempted> {
+        self.history.iter().rev().find(|a| a.succeeded())
+    }
 }
 
-impl Ran {
-    /// Its wall time in seconds: in all once ended, else so far at `now`
-    /// if given (a stopped store's running attempt has no "so far").
-    pub fn seconds(&self, now: Option<Millis>) -> Option<f64> {
-        let end = self.ended.or(now)?;
-        Some(end.saturating_sub(self.started) as f64 / 1000.0)
+/// A row as stored, in any version: rows written before the history was
+/// kept have their latest attempt alone, as `ran`.
+#[derive(Deserialize)]
+struct StoredJob {
+    id: JobId,
+    sweep: SweepId,
+    state: JobState,
+    attempt: Attempt,
+    failures: u32,
+    max_attempts: u32,
+    reasons: Vec<String>,
+    progress: (u64, u64),
+    #[serde(default)]
+    history: Vec<Attempted>,
+    #[serde(default)]
+    ran: Option<LegacyRan>,
+}
+
+impl From<StoredJob> for Job {
+    fn from(r: StoredJob) -> Self {
+        let mut history = r.history;
+        if let (true, Some(ran)) = (history.is_empty(), r.ran) {
+            history.push(ran.upgrade(r.attempt));
+        }
+        Job {
+            id: r.id,
+            sweep: r.sweep,
+            state: r.state,
+            attempt: r.attempt,
+            failures: r.failures,
+            max_attempts: r.max_attempts,
+            reasons: r.reasons,
+            progress: r.progress,
+            history,
+        }
     }
 }
 
@@ -301,6 +331,11 @@ impl JobTable {
             .collect()
     }
 
+    /// How many jobs are leased.
+    pub fn leased_count(&self) -> usize {
+        self.leased.len()
+    }
+
     /// Whether a job is queued or leased.
     pub fn any_open(&self) -> bool {
         !self.queued.is_empty() || !self.leased.is_empty()
@@ -316,7 +351,7 @@ impl JobTable {
         let job = self.jobs.get_mut(&id)?;
         job.attempt = Attempt(job.attempt.0 + 1);
         job.state = JobState::Leased { worker: worker.clone(), attempt: job.attempt, lease_until: now + ttl };
-        job.ran = Some(Ran { worker: worker.clone(), started: now, ended: None });
+        attempts::begin(&mut job.history, job.attempt, worker, now);
         let out = job.clone();
         self.reindex(&id);
         Some(out)
@@ -373,15 +408,13 @@ impl JobTable {
         let job = self.job_mut(id)?;
         job.state = JobState::Succeeded { attempt };
         job.progress.0 = job.progress.1;
-        if let Some(ran) = &mut job.ran {
-            ran.ended = Some(now);
-        }
+        attempts::end(&mut job.history, attempt, now, Ending::Succeeded);
         self.reindex(id);
         Ok(Completion::Recorded)
     }
 
-    /// A reported failure. Divergence is final (it is the seed's result);
-    /// anything else is retried until `max_attempts` failures.
+    /// A failure reported at `now`. Divergence is final (it is the seed's
+    /// result); anything else is retried until `max_attempts` failures.
     pub fn fail(
         &mut self,
         id: &JobId,
@@ -389,10 +422,14 @@ impl JobTable {
         attempt: Attempt,
         reason: &str,
         diverged: bool,
+        now: Millis,
     ) -> Result<(), TableError> {
         self.check(id, worker, attempt)?;
         let job = self.job_mut(id)?;
         job.reasons.push(format!("attempt {attempt} on {worker}: {reason}"));
+        let reason = reason.to_owned();
+        let how = if diverged { Ending::Diverged { reason } } else { Ending::Failed { reason } };
+        attempts::end(&mut job.history, attempt, now, how);
         if diverged {
             job.state = JobState::Failed { diverged: true };
         } else {
@@ -402,11 +439,13 @@ impl JobTable {
         Ok(())
     }
 
-    /// The worker gives the job back (e.g. on SIGTERM): queued again, with no
-    /// failure counted.
-    pub fn release(&mut self, id: &JobId, worker: &WorkerId, attempt: Attempt) -> Result<(), TableError> {
+    /// The worker gives the job back at `now` (e.g. on SIGTERM): queued
+    /// again, with no failure counted.
+    pub fn release(&mut self, id: &JobId, worker: &WorkerId, attempt: Attempt, now: Millis) -> Result<(), TableError> {
         self.check(id, worker, attempt)?;
-        self.job_mut(id)?.state = JobState::Queued;
+        let job = self.job_mut(id)?;
+        job.state = JobState::Queued;
+        attempts::end(&mut job.history, attempt, now, Ending::GivenBack);
         self.reindex(id);
         Ok(())
     }
@@ -425,6 +464,7 @@ impl JobTable {
             if let JobState::Leased { worker, attempt, lease_until } = &job.state {
                 if *lease_until < now {
                     job.reasons.push(format!("attempt {attempt} on {worker}: lease expired"));
+                    attempts::end(&mut job.history, *attempt, now, Ending::Expired);
                     Self::count_failure(job);
                     touched.push(id.clone());
                 }
@@ -446,11 +486,14 @@ impl JobTable {
         }
     }
 
-    /// Cancels a sweep's open jobs; returns them.
-    pub fn cancel(&mut self, sweep: &SweepId) -> Vec<JobId> {
+    /// Cancels a sweep's open jobs at `now`; returns them.
+    pub fn cancel(&mut self, sweep: &SweepId, now: Millis) -> Vec<JobId> {
         let mut touched = Vec::new();
         for job in self.jobs.values_mut().filter(|j| &j.sweep == sweep && !j.state.is_final()) {
             job.reasons.push(CANCELLED.to_owned());
+            if let JobState::Leased { attempt, .. } = job.state {
+                attempts::end(&mut job.history, attempt, now, Ending::Cancelled);
+            }
             job.state = JobState::Cancelled;
             touched.push(job.id.clone());
         }

@@ -2,6 +2,7 @@
 //! release, cancellation and its older rows, state names.
 
 use super::*;
+use crate::sched::attempts::Ended;
 
 const TTL: Millis = 15_000;
 
@@ -16,7 +17,7 @@ fn table(n: usize, max_attempts: u32) -> JobTable {
         max_attempts,
         reasons: vec![],
         progress: (0, 100),
-        ran: None,
+        history: Vec::new(),
     }))
 }
 
@@ -41,8 +42,9 @@ fn lease_heartbeat_complete_once() {
     assert_eq!(done.state, JobState::Succeeded { attempt: Attempt(1) });
     // Who ran it and for how long outlive the lease: leased at 0, its
     // result at 21.5 s (the duplicate changes nothing).
-    let ran = done.ran.as_ref().unwrap();
-    assert_eq!((&ran.worker, ran.started, ran.ended), (&w("a"), 0, Some(21_500)));
+    let ran = done.latest().unwrap();
+    assert_eq!((&ran.worker, ran.started), (&w("a"), 0));
+    assert_eq!(ran.ended, Some(Ended { at: 21_500, how: Ending::Succeeded }));
     assert_eq!(ran.seconds(Some(99_000)), Some(21.5));
     // The other worker may not complete a job it never held.
     assert!(matches!(t.complete(&a.id, &w("b"), Attempt(2), 9), Err(TableError::Stale { .. })));
@@ -57,15 +59,15 @@ fn expiry_requeues_with_a_new_attempt_and_fences_the_zombie() {
     let again = t.lease(&w("b"), TTL + 2, TTL).unwrap();
     assert_eq!(again.attempt, Attempt(2));
     // The new attempt's run, still going: 1 s so far at TTL + 1002.
-    let ran = again.ran.as_ref().unwrap();
-    assert_eq!((&ran.worker, ran.ended, ran.seconds(Some(TTL + 1_002))), (&w("b"), None, Some(1.0)));
+    let ran = again.latest().unwrap();
+    assert_eq!((&ran.worker, &ran.ended, ran.seconds(Some(TTL + 1_002))), (&w("b"), &None, Some(1.0)));
     assert_eq!(ran.seconds(None), None, "no clock, no time so far");
     // The zombie (attempt 1) wakes up: every report is refused.
     let before = t.clone();
     assert!(t.heartbeat(&j.id, &w("a"), Attempt(1), (99, 100), TTL + 3, TTL).is_err());
     assert!(t.complete(&j.id, &w("a"), Attempt(1), 9).is_err());
-    assert!(t.fail(&j.id, &w("a"), Attempt(1), "x", false).is_err());
-    assert!(t.release(&j.id, &w("a"), Attempt(1)).is_err());
+    assert!(t.fail(&j.id, &w("a"), Attempt(1), "x", false, 9).is_err());
+    assert!(t.release(&j.id, &w("a"), Attempt(1), 9).is_err());
     assert_eq!(t, before, "stale reports change nothing");
     assert_eq!(t.complete(&j.id, &w("b"), Attempt(2), 9), Ok(Completion::Recorded));
 }
@@ -74,7 +76,7 @@ fn expiry_requeues_with_a_new_attempt_and_fences_the_zombie() {
 fn max_attempts_then_failed_with_every_reason_and_divergence_is_final() {
     let mut t = table(2, 2);
     let j = t.lease(&w("a"), 0, TTL).unwrap();
-    t.fail(&j.id, &w("a"), Attempt(1), "disk full", false).unwrap();
+    t.fail(&j.id, &w("a"), Attempt(1), "disk full", false, 1).unwrap();
     let j2 = t.lease(&w("a"), 1, TTL).unwrap();
     assert_eq!(j2.id, j.id);
     assert_eq!(t.expire(1 + TTL + 1), vec![j.id.clone()]);
@@ -84,7 +86,7 @@ fn max_attempts_then_failed_with_every_reason_and_divergence_is_final() {
     assert!(job.reasons[0].contains("disk full") && job.reasons[1].contains("lease expired"));
 
     let d = t.lease(&w("a"), 2, TTL).unwrap();
-    t.fail(&d.id, &w("a"), d.attempt, "training diverged", true).unwrap();
+    t.fail(&d.id, &w("a"), d.attempt, "training diverged", true, 3).unwrap();
     assert_eq!(t.get(&d.id).unwrap().state, JobState::Failed { diverged: true });
     assert!(!t.any_open());
 }
@@ -93,7 +95,7 @@ fn max_attempts_then_failed_with_every_reason_and_divergence_is_final() {
 fn release_requeues_without_a_failure_and_regrace_extends_leases() {
     let mut t = table(1, 1);
     let j = t.lease(&w("a"), 0, TTL).unwrap();
-    t.release(&j.id, &w("a"), Attempt(1)).unwrap();
+    t.release(&j.id, &w("a"), Attempt(1), 5).unwrap();
     assert_eq!(t.get(&j.id).unwrap().failures, 0);
     let j = t.lease(&w("a"), 0, TTL).unwrap();
     // Coordinator down for a minute, then restarted: leases get a grace.
@@ -107,12 +109,56 @@ fn cancel_closes_open_jobs_of_the_sweep() {
     let mut t = table(3, 3);
     let j = t.lease(&w("a"), 0, TTL).unwrap();
     t.complete(&j.id, &w("a"), j.attempt, 9).unwrap();
-    assert_eq!(t.cancel(&SweepId::from("s")).len(), 2);
+    assert_eq!(t.cancel(&SweepId::from("s"), 10).len(), 2);
     assert!(!t.any_open());
     assert!(t.lease(&w("a"), 0, TTL).is_none());
     let phases: Vec<Phase> = t.jobs().map(|j| j.state.phase()).collect();
     assert_eq!(phases, [Phase::Succeeded, Phase::Failed, Phase::Failed], "cancelled jobs show as failed");
     assert!(t.jobs().skip(1).all(|j| j.state == JobState::Cancelled && j.reasons == [CANCELLED]));
+}
+
+#[test]
+fn every_attempt_is_kept_with_its_worker_start_end_and_ending() {
+    let mut t = table(1, 3);
+    let id = t.lease(&w("a"), 100, TTL).unwrap().id;
+    t.fail(&id, &w("a"), Attempt(1), "disk full", false, 200).unwrap();
+    t.lease(&w("b"), 300, TTL).unwrap();
+    t.release(&id, &w("b"), Attempt(2), 400).unwrap();
+    t.lease(&w("c"), 500, TTL).unwrap();
+    t.expire(500 + TTL + 1);
+    t.lease(&w("d"), 20_000, TTL).unwrap();
+    t.cancel(&SweepId::from("s"), 21_000);
+    type Row<'a> = (u32, &'a str, Millis, Option<(Millis, String)>);
+    let got: Vec<Row> = t
+        .get(&id)
+        .unwrap()
+        .history
+        .iter()
+        .map(|a| (a.attempt.0, a.worker.0.as_str(), a.started, a.ended.as_ref().map(|e| (e.at, e.how.describe()))))
+        .collect();
+    let want = [
+        (1, "a", 100, Some((200, "failed: disk full".to_owned()))),
+        (2, "b", 300, Some((400, "given back".to_owned()))),
+        (3, "c", 500, Some((500 + TTL + 1, "lease expired".to_owned()))),
+        (4, "d", 20_000, Some((21_000, "cancelled".to_owned()))),
+    ];
+    assert_eq!(got, want);
+}
+
+#[test]
+fn rows_stored_before_the_history_keep_their_latest_attempt() {
+    let sweep = SweepId::from("s");
+    let old = format!(
+        r#"{{"id":"{}","sweep":"s","state":{{"Succeeded":{{"attempt":2}}}},"attempt":2,"failures":1,"max_attempts":3,"reasons":["attempt 1 on a: lease expired"],"progress":[10,10],"ran":{{"worker":"b","started":5,"ended":70}}}}"#,
+        JobId::of(&sweep, 0)
+    );
+    let job: Job = serde_json::from_str(&old).unwrap();
+    let a = job.succeeded().unwrap();
+    assert_eq!((a.attempt, a.worker.0.as_str(), a.seconds(None)), (Attempt(2), "b", Some(0.065)));
+    // Written back, the row has a history and no `ran`, and reads the same.
+    let text = serde_json::to_string(&job).unwrap();
+    assert!(text.contains("\"history\"") && !text.contains("\"ran\""), "{text}");
+    assert_eq!(serde_json::from_str::<Job>(&text).unwrap(), job);
 }
 
 #[test]

@@ -2,11 +2,13 @@
 //! the sled store, and the scheduler that writes the table through to the
 //! store. Names no protobuf or tonic type.
 
+pub mod attempts;
 pub mod blocking;
 pub mod error;
 pub mod fsync_times;
 pub mod ids;
 pub mod jobs;
+pub mod live;
 pub mod pace;
 pub mod plausible;
 pub mod requests;

@@ -5,6 +5,7 @@ use worker::JobSpec;
 
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
 use super::jobs::Job;
+use super::live::EpisodeEnd;
 
 /// The answer to a lease request.
 #[derive(Debug, Clone, PartialEq)]
@@ -35,6 +36,10 @@ pub struct LeaseProgress {
     pub step: u64,
     /// Steps in all.
     pub total: u64,
+    /// Training episodes finished so far.
+    pub episodes: u64,
+    /// The newest of them, undelivered till now; the last is `episodes`.
+    pub recent: Vec<EpisodeEnd>,
 }
 
 /// What a submission did.

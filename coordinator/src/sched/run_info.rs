@@ -38,7 +38,7 @@ impl RunInfo {
     /// The info of `spec`'s run, whose row is `job` (if any), with hosts by
     /// worker id.
     pub fn of(spec: &JobSpec, job: Option<&Job>, hosts: &HashMap<WorkerId, String>) -> Self {
-        let ran = job.and_then(|j| j.ran.as_ref());
+        let ran = job.and_then(|j| j.succeeded().or(j.latest()));
         let worker = ran.map(|r| r.worker.clone());
         Self {
             train_steps: spec.train_steps,
@@ -89,8 +89,9 @@ fn json<T: Serialize>(v: &T) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sched::attempts::{Attempted, Ended, Ending};
     use crate::sched::ids::{Attempt, JobId, SweepId};
-    use crate::sched::jobs::{JobState, Ran};
+    use crate::sched::jobs::JobState;
 
     #[test]
     fn only_the_changed_settings_are_listed_and_w_j_is_not_one() {
@@ -115,7 +116,21 @@ mod tests {
             max_attempts: 3,
             reasons: vec![],
             progress: (10, 10),
-            ran: Some(Ran { worker: w.clone(), started: 1_000, ended: Some(319_400) }),
+            // A first attempt elsewhere that failed; the second succeeded.
+            history: vec![
+                Attempted {
+                    attempt: Attempt(1),
+                    worker: WorkerId("w-1".into()),
+                    started: 0,
+                    ended: Some(Ended { at: 900, how: Ending::Failed { reason: "oom".into() } }),
+                },
+                Attempted {
+                    attempt: Attempt(2),
+                    worker: w.clone(),
+                    started: 1_000,
+                    ended: Some(Ended { at: 319_400, how: Ending::Succeeded }),
+                },
+            ],
         };
         let hosts = HashMap::from([(w.clone(), "node-3".to_owned())]);
         let info = RunInfo::of(&spec, Some(&job), &hosts);

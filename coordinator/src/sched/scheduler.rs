@@ -33,6 +33,7 @@ use worker::{checkpoint, JobSpec};
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
 use super::jobs::{Completion, Job, JobState, JobTable, Millis};
+use super::live::{self, LiveCurve};
 use super::pace::{OpenJob, Pace};
 use super::plausible;
 use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
@@ -66,6 +67,8 @@ struct Inner {
     dirty: HashSet<JobId>,
     /// How fast jobs go, for the ETA.
     pace: Pace,
+    /// Running jobs' training curves, from heartbeats.
+    live: HashMap<JobId, LiveCurve>,
 }
 
 /// The scheduler's state.
@@ -112,7 +115,16 @@ impl Scheduler {
             }
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
-        let inner = Inner { table, specs, sweeps, heads, workers, dirty: HashSet::new(), pace: Pace::default() };
+        let inner = Inner {
+            table,
+            specs,
+            sweeps,
+            heads,
+            workers,
+            dirty: HashSet::new(),
+            pace: Pace::default(),
+            live: HashMap::new(),
+        };
         store.event(&format!("coordinator started at {now}"))?;
         let compaction = Compaction::default();
         let state = Self { store, inner: Mutex::new(inner), writes: WriteOrder::default(), lease_ttl, compaction };
@@ -195,7 +207,7 @@ impl Scheduler {
                 max_attempts: sweep.file.max_attempts,
                 reasons: vec![],
                 progress: (0, sweep.jobs[i].train_steps + sweep.jobs[i].test_steps),
-                ran: None,
+                history: Vec::new(),
             })
             .collect();
         let n = jobs.len();
@@ -279,6 +291,11 @@ impl Scheduler {
     ) -> Result<Vec<(JobId, Attempt)>, CoordError> {
         let mut inner = self.lock();
         Self::touch(&mut inner, worker, now)?;
+        // All or nothing: a report that cannot be true renews no lease.
+        for l in leases {
+            let train_steps = inner.specs.get(&l.job).map_or(u64::MAX, |s| s.train_steps);
+            live::check(l.episodes, &l.recent, train_steps)?;
+        }
         let mut revoked = Vec::new();
         for l in leases {
             match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
@@ -286,11 +303,24 @@ impl Scheduler {
                     inner.dirty.insert(l.job.clone());
                     let train_steps = inner.specs.get(&l.job).map_or(0, |s| s.train_steps);
                     inner.pace.observe(&l.job, l.attempt, l.step, train_steps, now);
+                    if !l.recent.is_empty() {
+                        Self::plot(&mut inner, l);
+                    }
                 }
                 Err(_) => revoked.push((l.job.clone(), l.attempt)),
             }
         }
         Ok(revoked)
+    }
+
+    /// Adds a heartbeat's episodes to the job's live curve; forgets the
+    /// curves of finished jobs once they outnumber the leased ones.
+    fn plot(inner: &mut Inner, l: &LeaseProgress) {
+        inner.live.entry(l.job.clone()).or_default().add(l.episodes, &l.recent);
+        if inner.live.len() > 2 * inner.table.leased_count() + 16 {
+            let table = &inner.table;
+            inner.live.retain(|id, _| table.get(id).is_some_and(|j| !j.state.is_final()));
+        }
     }
 
     /// Leases the next queued job to `worker`.
@@ -403,9 +433,11 @@ impl Scheduler {
         let done = inner.table.complete(&by.job, &by.worker, by.attempt, now)?;
         if done == Completion::Recorded {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
-            // Its checkpoints retire with the result (`Store::put_result`).
+            // Its checkpoints retire with the result (`Store::put_result`),
+            // and its stored records supersede the live curve.
             inner.heads.remove(&by.job);
-            let seconds = row.ran.as_ref().and_then(|r| r.seconds(None)).unwrap_or(0.0);
+            inner.live.remove(&by.job);
+            let seconds = row.latest().and_then(|r| r.seconds(None)).unwrap_or(0.0);
             inner.pace.finished(&by.job, row.progress.1, seconds);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
             self.write_behind(inner, |s| {
@@ -418,12 +450,12 @@ impl Scheduler {
         Ok(done)
     }
 
-    /// Records a failed attempt.
-    pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool) -> Result<(), CoordError> {
+    /// Records a failed attempt, at `now`.
+    pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool, now: Millis) -> Result<(), CoordError> {
         let reason = truncate(reason, MAX_REASON_BYTES);
         let kept = if diverged { self.keep_final_nets(by)? } else { KeptNets::default() };
         let mut inner = self.lock();
-        inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged)?;
+        inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged, now)?;
         let row = inner.table.get(&by.job).cloned();
         // A divergence is the seed's result: the run is over, and its
         // checkpoints retire with its row. Any other failure keeps the
@@ -447,23 +479,23 @@ impl Scheduler {
         Ok(())
     }
 
-    /// The holder gives a job back.
-    pub fn release(&self, by: &LeaseRef) -> Result<(), CoordError> {
+    /// The holder gives a job back, at `now`.
+    pub fn release(&self, by: &LeaseRef, now: Millis) -> Result<(), CoordError> {
         let mut inner = self.lock();
-        inner.table.release(&by.job, &by.worker, by.attempt)?;
+        inner.table.release(&by.job, &by.worker, by.attempt, now)?;
         let row = inner.table.get(&by.job).cloned();
         self.write_behind(inner, |s| s.put_jobs(row.as_ref()))?;
         self.store.flush()?;
         Ok(())
     }
 
-    /// Cancels a sweep's open jobs; returns how many were closed.
-    pub fn cancel(&self, sweep: &SweepId) -> Result<usize, CoordError> {
+    /// Cancels a sweep's open jobs at `now`; returns how many were closed.
+    pub fn cancel(&self, sweep: &SweepId, now: Millis) -> Result<usize, CoordError> {
         let mut inner = self.lock();
         if !inner.sweeps.contains_key(sweep) {
             return Err(not_found("sweep", &sweep.0));
         }
-        let touched = inner.table.cancel(sweep);
+        let touched = inner.table.cancel(sweep, now);
         let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         let event = format!("sweep {sweep} cancelled: {} open jobs closed", touched.len());
         self.write_behind(inner, |s| {

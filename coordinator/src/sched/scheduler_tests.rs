@@ -85,8 +85,15 @@ fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
     c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
 
-    assert_eq!(c.cancel(&sweep).unwrap(), 3, "the leased job and the two queued ones");
-    let progress = LeaseProgress { job: running.id.clone(), attempt: running.attempt, step: 5, total: 110 };
+    assert_eq!(c.cancel(&sweep, 3).unwrap(), 3, "the leased job and the two queued ones");
+    let progress = LeaseProgress {
+        job: running.id.clone(),
+        attempt: running.attempt,
+        step: 5,
+        total: 110,
+        episodes: 0,
+        recent: vec![],
+    };
     assert_eq!(c.heartbeat(&w, &[progress], 3).unwrap(), vec![(running.id.clone(), running.attempt)]);
     assert_eq!(c.lease(&w, 4).unwrap(), LeaseReply::Done);
     let late = c.complete(&by(&w, &running), &result(0.5), 9);
@@ -98,7 +105,7 @@ fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
     let states: Vec<RunState> = data.runs.iter().map(|r| r.run.state).collect();
     assert_eq!(states, [RunState::Succeeded, RunState::Failed, RunState::Failed, RunState::Failed]);
     assert_eq!(data.runs[0].run.metrics.unwrap().collision_rate, 0.25);
-    assert!(matches!(c.cancel(&SweepId("nope".into())), Err(CoordError::NotFound { .. })));
+    assert!(matches!(c.cancel(&SweepId("nope".into()), 5), Err(CoordError::NotFound { .. })));
 }
 
 #[test]
@@ -202,7 +209,7 @@ fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_wa
     // ...and a release, written behind it, waits for its own.
     let (c1, by1) = (c.clone(), by(&w, &released));
     let issued = c.writes.issued();
-    let waiting = std::thread::spawn(move || c1.release(&by1));
+    let waiting = std::thread::spawn(move || c1.release(&by1, 3));
     let start = std::time::Instant::now();
     while c.writes.issued() == issued {
         assert!(start.elapsed() < std::time::Duration::from_secs(10), "the release never took its ticket");
@@ -211,7 +218,14 @@ fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_wa
     let (tx, rx) = std::sync::mpsc::channel();
     let c2 = c.clone();
     std::thread::spawn(move || {
-        let beat = LeaseProgress { job: beating.id.clone(), attempt: beating.attempt, step: 7, total: 110 };
+        let beat = LeaseProgress {
+            job: beating.id.clone(),
+            attempt: beating.attempt,
+            step: 7,
+            total: 110,
+            episodes: 0,
+            recent: vec![],
+        };
         let revoked = c2.heartbeat(&w, &[beat], 2).unwrap();
         let step = c2.snapshot(None, 3).unwrap().jobs.iter().map(|j| j.step).max();
         let _ = tx.send((revoked, step));
@@ -280,9 +294,16 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
     assert!(matches!(&e, CoordError::Invalid { reason, .. } if reason.contains("--force")), "{e}");
     assert_eq!(c.delete(&sweep, true).unwrap(), 4);
     assert!(matches!(c.delete(&sweep, true), Err(CoordError::NotFound { .. })));
-    let beat = LeaseProgress { job: running.id.clone(), attempt: running.attempt, step: 1, total: 110 };
+    let beat = LeaseProgress {
+        job: running.id.clone(),
+        attempt: running.attempt,
+        step: 1,
+        total: 110,
+        episodes: 0,
+        recent: vec![],
+    };
     assert_eq!(c.heartbeat(&w, &[beat], 3).unwrap().len(), 1, "its worker is told to stop");
-    assert!(matches!(c.release(&by(&w, &running)), Err(CoordError::Table(TableError::UnknownJob(_)))));
+    assert!(matches!(c.release(&by(&w, &running), 5), Err(CoordError::Table(TableError::UnknownJob(_)))));
     assert_eq!(c.store().result(&first.id).unwrap(), None);
     assert_eq!(c.store().checkpoint(&first.id).unwrap(), None);
     drop(c);
@@ -299,7 +320,7 @@ fn a_long_failure_reason_is_cut() {
     c.submit(SWEEP).unwrap();
     let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    c.fail(&by(&w, &job), &"é".repeat(100_000), false).unwrap();
+    c.fail(&by(&w, &job), &"é".repeat(100_000), false, 5).unwrap();
     let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
     assert!(detail.len() < 2100 && detail.ends_with('…'), "{} bytes", detail.len());
 }
@@ -341,8 +362,8 @@ fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoin
     }
     let (done, diverged, failed) = (&jobs[0], &jobs[1], &jobs[2]);
     c.complete(&by(&w, done), &result(0.25), 9).unwrap();
-    c.fail(&by(&w, diverged), "nan", true).unwrap();
-    c.fail(&by(&w, failed), "oom", false).unwrap();
+    c.fail(&by(&w, diverged), "nan", true, 5).unwrap();
+    c.fail(&by(&w, failed), "oom", false, 5).unwrap();
     drop(c);
 
     // After a restart: the finished runs' replay and checkpoints are gone,
@@ -397,7 +418,7 @@ fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_ne
     assert_eq!(current(), "gen-000001\n");
     // Then the others: only the nets are live, and the file shrinks to them.
     c.complete(&by(&w, &jobs[1]), &result(0.5), 9).unwrap();
-    c.fail(&by(&w, &jobs[2]), "nan", true).unwrap();
+    c.fail(&by(&w, &jobs[2]), "nan", true, 5).unwrap();
     assert_eq!(current(), "gen-000002\n");
     let names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
     assert_eq!(names.len(), 2, "CURRENT and the one generation: {names:?}");
@@ -416,7 +437,14 @@ fn the_eta_follows_the_reported_pace_of_each_phase() {
     let c = open(d.path(), 0);
     let (w, jobs) = three_leased(&c);
     assert_eq!(c.snapshot(None, 400).unwrap().eta_seconds, None, "no pace before two heartbeats");
-    let beat = |step| LeaseProgress { job: jobs[0].id.clone(), attempt: jobs[0].attempt, step, total: 110 };
+    let beat = |step| LeaseProgress {
+        job: jobs[0].id.clone(),
+        attempt: jobs[0].attempt,
+        step,
+        total: 110,
+        episodes: 0,
+        recent: vec![],
+    };
     c.heartbeat(&w, &[beat(0)], 500).unwrap();
     c.heartbeat(&w, &[beat(25)], 1_000).unwrap();
     // 50 steps/s, the test phase taken at the same rate: the running job
@@ -424,4 +452,45 @@ fn the_eta_follows_the_reported_pace_of_each_phase() {
     // 8.3 s of work over the three running jobs.
     let eta = c.snapshot(None, 1_000).unwrap().eta_seconds.unwrap();
     assert!((eta - 8.3 / 3.0).abs() < 1e-9, "{eta}");
+}
+
+#[test]
+fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_nothing() {
+    use crate::sched::live::EpisodeEnd;
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let ep = |end_step, r| EpisodeEnd { end_step, episode_return: r };
+    let beat = |episodes, recent: Vec<EpisodeEnd>| LeaseProgress {
+        job: job.id.clone(),
+        attempt: job.attempt,
+        step: 60,
+        total: 110,
+        episodes,
+        recent,
+    };
+    c.heartbeat(&w, &[beat(2, vec![ep(20, -3.0), ep(45, -1.0)])], 2).unwrap();
+    c.heartbeat(&w, &[beat(3, vec![ep(60, 1.0)])], 3).unwrap();
+    let curve = c.live_curve(&job.id).unwrap();
+    assert_eq!(curve.points().iter().map(|p| p.end_step).collect::<Vec<_>>(), [20, 45, 60]);
+    assert_eq!(c.recent_returns().get(&job.id), Some(&-1.0), "(-3 - 1 + 1) / 3");
+
+    // Past the 100 training steps: the whole heartbeat is refused, and the
+    // lease is not renewed by it.
+    let lease_until = |c: &Scheduler| match c.job(&job.id).unwrap().state {
+        JobState::Leased { lease_until, .. } => lease_until,
+        other => panic!("{other:?}"),
+    };
+    let before = lease_until(&c);
+    let e = c.heartbeat(&w, &[beat(4, vec![ep(101, 0.0)])], 500).unwrap_err();
+    assert!(e.to_string().contains("leases.recent_episodes"), "{e}");
+    assert_eq!((lease_until(&c), c.live_curve(&job.id).unwrap().points().len()), (before, 3));
+
+    c.complete(&by(&w, &job), &result(0.0), 9).unwrap();
+    assert!(c.live_curve(&job.id).is_none(), "the stored records take over");
+    let history = c.job(&job.id).unwrap().history;
+    assert_eq!(history.len(), 1);
+    assert!(history[0].succeeded() && history[0].seconds(None) == Some(0.008), "{history:?}");
 }

@@ -1,11 +1,15 @@
 //! Read-only views of the scheduler's memory for the dashboard: one job's
-//! row, the workers with their leases, and a job's checkpoint step. A
+//! row, the workers with their leases, a job's checkpoint step, and the
+//! live training curves. A
 //! child module of `scheduler`, so it reads `Inner` without widening it.
+
+use std::collections::HashMap;
 
 use super::{lock, not_found, Scheduler};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, WorkerId};
 use crate::sched::jobs::{Job, JobState, Millis};
+use crate::sched::live::LiveCurve;
 use crate::sched::store::WorkerRecord;
 
 /// A worker with the jobs leased to it now.
@@ -30,10 +34,21 @@ impl Scheduler {
         lock(&self.inner).heads.get(id).map(|h| h.step)
     }
 
+    /// A running job's live training curve, from its heartbeats.
+    pub fn live_curve(&self, id: &JobId) -> Option<LiveCurve> {
+        lock(&self.inner).live.get(id).cloned()
+    }
+
+    /// The recent return of every job with a live curve.
+    pub fn recent_returns(&self) -> HashMap<JobId, f64> {
+        let inner = lock(&self.inner);
+        inner.live.iter().filter_map(|(id, c)| Some((id.clone(), c.recent_return()?))).collect()
+    }
+
     /// Every registered worker, by id, as seen at `now`.
     pub fn workers(&self, now: Millis) -> Vec<WorkerView> {
         let inner = lock(&self.inner);
-        let mut leases: std::collections::HashMap<&WorkerId, usize> = Default::default();
+        let mut leases: HashMap<&WorkerId, usize> = HashMap::new();
         for j in inner.table.jobs() {
             if let JobState::Leased { worker, .. } = &j.state {
                 *leases.entry(worker).or_default() += 1;

@@ -54,7 +54,9 @@ impl JobStatus {
     /// (`None` for a store no coordinator serves).
     pub fn of(job: &Job, w_j: f64, seed: u64, now: Option<Millis>) -> Self {
         let leased = matches!(job.state, JobState::Leased { .. });
-        let ran = job.ran.as_ref().filter(|r| leased || r.ended.is_some() || job.state.is_final());
+        // The running attempt, or the one that ended the job; a job queued
+        // again shows no worker or time.
+        let ran = job.latest().filter(|_| leased || job.state.is_final());
         Self {
             id: job.id.clone(),
             sweep: job.sweep.clone(),
@@ -66,7 +68,10 @@ impl JobStatus {
                 JobState::Leased { worker, .. } => Some(worker.clone()),
                 _ => ran.map(|r| r.worker.clone()),
             },
-            seconds: ran.and_then(|r| r.seconds(now.filter(|_| leased))),
+            seconds: match job.state {
+                JobState::Leased { .. } => ran.and_then(|r| r.seconds(now)),
+                _ => job.succeeded().and_then(|r| r.seconds(None)),
+            },
             step: job.progress.0,
             total: job.progress.1,
             detail: job.reasons.last().cloned().unwrap_or_default(),

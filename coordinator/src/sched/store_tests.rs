@@ -17,7 +17,7 @@ fn job() -> Job {
         max_attempts: 3,
         reasons: vec![],
         progress: (10, 10),
-        ran: None,
+        history: Vec::new(),
     }
 }
 

@@ -32,6 +32,32 @@ pub(super) fn routes() -> Router<Web> {
         .route("/api/v1/runs/{id}/records.csv", get(records_csv))
         .route("/api/v1/runs/{id}/records.json", get(records_json))
         .route("/api/v1/runs/{id}/traces.json", get(traces_json))
+        .route("/api/v1/runs/{id}/curve.json", get(curve_json))
+        .route("/api/v1/runs/{id}/attempts.json", get(attempts_json))
+}
+
+/// A running job's live training curve, from its heartbeats.
+async fn curve_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let job = JobId::from_client("run", id)?;
+    let curve = call(&web, move |s| {
+        let none = || CoordError::NotFound { what: "live curve (a run training now) of run", id: job.0.clone() };
+        s.job(&job)?;
+        s.live_curve(&job).ok_or_else(none)
+    })
+    .await?;
+    let episodes = curve.points().last().map_or(0, |p| p.first + p.episodes - 1);
+    Ok(json(serde_json::json!({
+        "episodes": episodes,
+        "recent_return": curve.recent_return(),
+        "points": curve.points(),
+    })))
+}
+
+/// A run's attempts: worker, start, end and why each ended.
+async fn attempts_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let job = JobId::from_client("run", id)?;
+    let row = call(&web, move |s| s.job(&job)).await?;
+    Ok(json(serde_json::to_value(&row.history).unwrap_or_default()))
 }
 
 /// A run's stored result: its records and traces.

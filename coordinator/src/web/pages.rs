@@ -146,7 +146,7 @@ async fn cancel(
     checked_form(&web, &form)?;
     let id = SweepId::from_client("sweep", id)?;
     let target = format!("/sweeps/{id}");
-    let n = call(&web, move |s| s.cancel(&id)).await?;
+    let n = call(&web, move |s| s.cancel(&id, now_ms())).await?;
     tracing::info!(jobs = n, "sweep cancelled from the dashboard");
     Ok(Redirect::to(&target).into_response())
 }
@@ -163,7 +163,7 @@ async fn sweep(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<St
         let snap = s.snapshot(Some(&id), now_ms())?;
         let data = s.results(Some(&id), Detail::Metrics)?;
         let report = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
-        Ok(pages::sweep(&f, &snap, &report, &data))
+        Ok(pages::sweep(&f, &snap, &report, &data, &s.recent_returns()))
     })
     .await?;
     Ok(Html(html))
@@ -181,6 +181,7 @@ async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<Stri
             .find(|j| j.id == id)
             .ok_or_else(|| CoordError::NotFound { what: "run", id: id.0.clone() })?;
         let result = s.store().result(&id)?;
+        let live = s.live_curve(&id);
         let traces: worker::Traces =
             result.as_ref().and_then(|r| serde_json::from_str(&r.traces_json).ok()).unwrap_or_default();
         let metrics = result
@@ -190,12 +191,13 @@ async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<Stri
         let page = RunPage {
             status,
             sweep_name: snap.sweeps.first().map_or("", |w| w.name.as_str()),
-            reasons: &job.reasons,
-            latest: job.ran.as_ref().map(|r| (r.started, r.ended)),
+            history: &job.history,
+            live: live.as_ref(),
             metrics,
             records: result.as_ref().map_or(&[], |r| r.records.as_slice()),
             traces: &traces,
             checkpoint: s.checkpoint_step(&id),
+            now: Some(now_ms()),
         };
         Ok(pages::run(&f, &page))
     })

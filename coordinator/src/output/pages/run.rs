@@ -8,7 +8,9 @@ use worker::{EpisodeRecord, Traces};
 use super::chart::{Axis, Chart, Mark};
 use super::{esc, num, page, progress, weight, Frame};
 use crate::output::plot::{smooth, SMOOTHING};
+use crate::sched::attempts::Attempted;
 use crate::sched::jobs::{Millis, Phase};
+use crate::sched::live::LiveCurve;
 use crate::sched::snapshot::JobStatus;
 
 /// Most episodes drawn as dots on a training curve (the moving average
@@ -21,10 +23,10 @@ pub struct RunPage<'a> {
     pub status: &'a JobStatus,
     /// Its sweep's name.
     pub sweep_name: &'a str,
-    /// Why each failed attempt ended, in order.
-    pub reasons: &'a [String],
-    /// When its latest attempt started and, once recorded, ended (ms).
-    pub latest: Option<(Millis, Option<Millis>)>,
+    /// Its attempts, oldest first.
+    pub history: &'a [Attempted],
+    /// Its live training curve while it runs.
+    pub live: Option<&'a LiveCurve>,
     /// Its test metrics, once succeeded, as `(label, value, unit)`.
     pub metrics: Vec<(&'static str, f64, &'static str)>,
     /// Its training records, once succeeded.
@@ -33,6 +35,8 @@ pub struct RunPage<'a> {
     pub traces: &'a Traces,
     /// The training step of its committed checkpoint, if any.
     pub checkpoint: Option<u64>,
+    /// The time now, for a running attempt's time so far.
+    pub now: Option<Millis>,
 }
 
 fn when(ms: Millis) -> String {
@@ -67,7 +71,11 @@ pub fn run(frame: &Frame, p: &RunPage) -> String {
         att = j.attempt,
         bar = progress(j.step, j.total),
     );
-    let _ = write!(main, "<section><h2>Training curve</h2>{}</section>", curve(p.records));
+    let curve = match (p.records, p.live) {
+        ([], Some(live)) if !live.points().is_empty() => live_curve(live),
+        (records, _) => curve(records),
+    };
+    let _ = write!(main, "<section><h2>Training curve</h2>{curve}</section>");
     if !p.metrics.is_empty() {
         let rows: String = p
             .metrics
@@ -93,18 +101,13 @@ pub fn run(frame: &Frame, p: &RunPage) -> String {
 
 fn curve(records: &[EpisodeRecord]) -> String {
     if records.is_empty() {
-        return r#"<p class="empty">The curve appears when the run's records are stored, once it has succeeded.</p>"#
+        return r#"<p class="empty">The curve appears with the run's first heartbeat after an episode ends.</p>"#
             .to_owned();
     }
     let returns: Vec<f64> = records.iter().map(|r| r.episode_return).collect();
     let avg = smooth(&returns, SMOOTHING);
     let steps: Vec<f64> = records.iter().map(|r| r.end_step as f64).collect();
-    let mut c = Chart::new(
-        760.0,
-        320.0,
-        Axis::linear("training step", steps.iter().copied(), &[0.0]),
-        Axis::linear("return per episode", returns.iter().copied(), &[]),
-    );
+    let mut c = curve_chart(&steps, &returns);
     let every = records.len().div_ceil(CURVE_DOTS).max(1);
     for (i, r) in records.iter().enumerate().step_by(every) {
         let title =
@@ -120,24 +123,72 @@ fn curve(records: &[EpisodeRecord]) -> String {
     )
 }
 
-fn attempts(p: &RunPage) -> String {
-    let mut rows: String = p.reasons.iter().map(|r| format!("<tr><td class=\"why\">{}</td></tr>", esc(r))).collect();
-    if let (Some((start, end)), Some(w)) = (p.latest, &p.status.worker) {
-        let ended = end.map_or_else(|| "running".to_owned(), when);
-        let _ = write!(
-            rows,
-            "<tr><td>attempt {} on {}: started {}, ended {}{}</td></tr>",
-            p.status.attempt,
-            esc(&w.0),
-            when(start),
-            esc(&ended),
-            p.status.seconds.map(|s| format!(" ({s:.0} s)")).unwrap_or_default()
-        );
+fn curve_chart(steps: &[f64], returns: &[f64]) -> Chart {
+    Chart::new(
+        760.0,
+        320.0,
+        Axis::linear("training step", steps.iter().copied(), &[0.0]),
+        Axis::linear("return per episode", returns.iter().copied(), &[]),
+    )
+}
+
+/// The curve of a running job, from its heartbeats: each point the mean of
+/// a block of episodes, and a moving average over about [`SMOOTHING`]
+/// episodes.
+fn live_curve(live: &LiveCurve) -> String {
+    let pts = live.points();
+    let steps: Vec<f64> = pts.iter().map(|p| p.end_step as f64).collect();
+    let means: Vec<f64> = pts.iter().map(|p| p.mean_return).collect();
+    let width = pts.iter().map(|p| p.episodes).max().unwrap_or(1);
+    let avg = smooth(&means, (SMOOTHING as u64).div_ceil(width).max(1) as usize);
+    let mut c = curve_chart(&steps, &means);
+    let every = pts.len().div_ceil(CURVE_DOTS).max(1);
+    for (i, p) in pts.iter().enumerate().step_by(every) {
+        let last = p.first + p.episodes - 1;
+        let title = format!("episodes {}–{last} · step {} · mean return {:.2}", p.first, p.end_step, p.mean_return);
+        c.dot((steps[i], means[i]), 2.2, "episode", "#80868b", &Mark { title, href: None });
     }
-    if rows.is_empty() {
+    let line: Vec<(f64, f64)> = steps.iter().copied().zip(avg.iter().copied()).collect();
+    c.line(&line, "moving-average", "#1a73e8");
+    let each =
+        if width == 1 { "each episode's return".to_owned() } else { format!("mean return of up to {width} episodes") };
+    let episodes = pts.last().map_or(0, |p| p.first + p.episodes - 1);
+    format!(
+        r#"{}<p class="key">live, from heartbeats · grey: {each} · blue: moving average over {SMOOTHING} episodes · {episodes} episodes · recent return {}</p>"#,
+        c.finish("training curve"),
+        num(live.recent_return(), 2)
+    )
+}
+
+fn attempts(p: &RunPage) -> String {
+    if p.history.is_empty() {
         return "<p>Not leased yet.</p>".to_owned();
     }
-    format!(r#"<table class="attempts"><tbody>{rows}</tbody></table>"#)
+    let rows: String = p
+        .history
+        .iter()
+        .map(|a| {
+            let (end, how) = match &a.ended {
+                Some(e) => (when(e.at), e.how.describe()),
+                None => ("—".to_owned(), "running".to_owned()),
+            };
+            let secs = a.seconds(p.now).map(|s| format!("{s:.0} s")).unwrap_or_default();
+            format!(
+                r#"<tr><td>{}</td><td class="id">{}</td><td>{}</td><td>{}</td><td>{secs}</td><td class="why">{}</td></tr>"#,
+                a.attempt,
+                esc(&a.worker.0),
+                when(a.started),
+                esc(&end),
+                esc(&how)
+            )
+        })
+        .collect();
+    let older = p.history[0].attempt.0.saturating_sub(1);
+    let note =
+        if older > 0 { format!(r#"<p class="note">{older} older attempts are not kept.</p>"#) } else { String::new() };
+    format!(
+        r#"<table class="attempts"><thead><tr><th>Attempt</th><th>Worker</th><th>Started</th><th>Ended</th><th>Time</th><th>Why it ended</th></tr></thead><tbody>{rows}</tbody></table>{note}"#
+    )
 }
 
 fn episodes(traces: &Traces) -> String {

@@ -3,6 +3,7 @@
 //! fronts, the median attainment surface and its 25–75% band), the
 //! hypervolume, the metric-vs-`w_j` panels and the run table.
 
+use std::collections::HashMap;
 use std::fmt::Write;
 
 use super::chart::{Axis, Chart, Mark};
@@ -11,6 +12,7 @@ use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
 use crate::analysis::stats::Summary;
 use crate::output::plot::staircase;
 use crate::output::status::hms;
+use crate::sched::ids::JobId;
 use crate::sched::jobs::Phase;
 use crate::sched::runs::SweepData;
 use crate::sched::snapshot::{JobStatus, Snapshot};
@@ -82,8 +84,9 @@ fn seeds(s: &Snapshot) -> Vec<u64> {
     v
 }
 
-/// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs.
-pub fn sweep(frame: &Frame, s: &Snapshot, report: &Report, data: &SweepData) -> String {
+/// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs,
+/// `recent` the recent training return of its running jobs.
+pub fn sweep(frame: &Frame, s: &Snapshot, report: &Report, data: &SweepData, recent: &HashMap<JobId, f64>) -> String {
     let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
     let (step, total) = done(&jobs);
     let seeds = seeds(s);
@@ -124,7 +127,7 @@ pub fn sweep(frame: &Frame, s: &Snapshot, report: &Report, data: &SweepData) -> 
         pareto = pareto_plot(report, data, &seeds),
         legend = legend(&seeds),
         panels = panels(report, data, &seeds),
-        table = run_table(s, data, &seeds),
+        table = run_table(s, data, &seeds, recent),
     );
     main.push('\n');
     page(frame, &data.name, &main, s.any_open())
@@ -297,17 +300,18 @@ fn panel_unit(m: &sim_core::Metric) -> String {
 }
 
 /// The run table: one row per run, grid order.
-fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64]) -> String {
+fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64], recent: &HashMap<JobId, f64>) -> String {
     let mut rows = String::new();
     let mut last_w = None;
     for j in &s.jobs {
         let run = data.runs.iter().find(|r| r.job_id == j.id);
-        let recent = run.and_then(|r| r.run.metrics.as_ref()).map(|m| m.avg_return);
+        let test = run.and_then(|r| r.run.metrics.as_ref()).map(|m| m.avg_return);
+        let training = recent.get(&j.id).copied().filter(|_| j.phase.is_open());
         let anchor_attr = if last_w != Some(j.w_j) { format!(r#" id="wj-{}""#, anchor(j.w_j)) } else { String::new() };
         last_w = Some(j.w_j);
         let _ = write!(
             rows,
-            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td><td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{ret}</td><td class="why">{why}</td></tr>"#,
+            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td><td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{train}</td><td>{test}</td><td class="why">{why}</td></tr>"#,
             id = esc(&j.id.0),
             w = weight(j.w_j),
             c = colour_of(seeds, j.seed),
@@ -316,11 +320,12 @@ fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64]) -> String {
             att = j.attempt,
             worker = esc(&j.worker.as_ref().map(|w| w.0.clone()).unwrap_or_default()),
             bar = progress(j.step, j.total),
-            ret = num(recent, 2),
+            train = num(training, 2),
+            test = num(test, 2),
             why = esc(&j.detail),
         );
     }
     format!(
-        "<table class=\"runs\"><thead><tr><th>Run</th><th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th>Test return</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
+        "<table class=\"runs\"><thead><tr><th>Run</th><th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th title=\"mean training return of the last 50 episodes, while it runs\">Recent return</th><th>Test return</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
     )
 }

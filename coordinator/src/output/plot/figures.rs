@@ -9,8 +9,9 @@ use crate::analysis::aggregate::{Report, RunState};
 use crate::analysis::pareto::Point;
 use crate::sched::runs::SweepData;
 
-/// Episodes in the moving average of the training curves.
-pub const SMOOTHING: usize = 50;
+/// Episodes in the moving average of the training curves: the same as
+/// in a running job's recent return.
+pub const SMOOTHING: usize = crate::sched::live::RECENT;
 /// Most points drawn per training curve.
 const CURVE_POINTS: usize = 400;
 
