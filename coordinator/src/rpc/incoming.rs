@@ -4,6 +4,8 @@
 //! closed when its client sends nothing within [`Limits::first_byte`] of
 //! connecting or for [`Limits::idle`] afterwards, with TCP keepalive and no
 //! Nagle delay. Accept errors, such as EMFILE, back off instead of spinning.
+//! With TLS, a connection's handshake must end within
+//! [`Limits::first_byte`] too.
 
 use std::future::Future;
 use std::io;
@@ -16,8 +18,11 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
 use tokio::time::{Instant, Sleep};
+use tokio_rustls::TlsAcceptor;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::server::{Connected, TcpConnectInfo};
+
+use super::tls::{self, Stream};
 
 /// File descriptors kept back from connections, for the store and the rest.
 const RESERVED_FDS: u64 = 64;
@@ -50,8 +55,10 @@ impl Limits {
     }
 }
 
-/// The accepted connections of `listener`, as a stream for tonic.
-pub fn incoming(listener: TcpListener, limits: Limits) -> ReceiverStream<io::Result<Conn>> {
+/// The accepted connections of `listener`, as a stream for tonic; with
+/// `tls`, each after its handshake, done off the accept loop so that a
+/// slow client holds up no other.
+pub fn incoming(listener: TcpListener, limits: Limits, tls: Option<TlsAcceptor>) -> ReceiverStream<io::Result<Stream>> {
     let (tx, rx) = mpsc::channel(16);
     let slots = Arc::new(Semaphore::new(limits.max_connections));
     tokio::spawn(async move {
@@ -70,9 +77,21 @@ pub fn incoming(listener: TcpListener, limits: Limits) -> ReceiverStream<io::Res
             match accepted {
                 Ok((stream, permit)) => {
                     let conn = Conn::new(stream, permit, limits);
-                    if tx.send(Ok(conn)).await.is_err() {
-                        return;
-                    }
+                    let Some(acceptor) = &tls else {
+                        if tx.send(Ok(Stream::Plain(conn))).await.is_err() {
+                            return;
+                        }
+                        continue;
+                    };
+                    let (acceptor, tx) = (acceptor.clone(), tx.clone());
+                    tokio::spawn(async move {
+                        match tls::handshake(&acceptor, conn, limits.first_byte).await {
+                            Ok(s) => {
+                                let _ = tx.send(Ok(s)).await;
+                            }
+                            Err(e) => tracing::debug!("TLS handshake failed: {e}"),
+                        }
+                    });
                 }
                 Err(e) => {
                     // EMFILE and its kind do not clear by retrying at once.

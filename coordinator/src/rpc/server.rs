@@ -13,6 +13,7 @@ use tonic::{Request, Status};
 
 use super::incoming::{self, Limits};
 use super::service::Service;
+use super::tls::{self, TlsError};
 use crate::sched::jobs::now_ms;
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
@@ -45,12 +46,12 @@ impl tonic::service::Interceptor for Auth {
 
 /// Checks what can be checked before anything is stored or announced:
 /// that the TLS certificate and key make a server identity.
-pub fn check(opts: &Options) -> Result<(), tonic::transport::Error> {
-    if let Some((cert, key)) = &opts.tls {
-        let identity = tonic::transport::Identity::from_pem(cert, key);
-        tonic::transport::Server::builder().tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
-    }
-    Ok(())
+pub fn check(opts: &Options) -> Result<(), TlsError> {
+    acceptor(opts).map(|_| ())
+}
+
+fn acceptor(opts: &Options) -> Result<Option<tokio_rustls::TlsAcceptor>, TlsError> {
+    opts.tls.as_ref().map(|(cert, key)| tls::acceptor(cert, key)).transpose()
 }
 
 /// Serves until `shutdown` resolves.
@@ -87,18 +88,16 @@ pub async fn run(
         })
     };
 
+    // TLS is ours (`rpc::tls`), for an ALPN that offers HTTP/1.1 too.
+    let tls = acceptor(&opts)?;
     let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
     let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms)?)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     // HTTP/2 pings find peers that vanished without closing.
-    let mut builder = tonic::transport::Server::builder()
+    let builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(30)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)));
-    if let Some((cert, key)) = &opts.tls {
-        let identity = tonic::transport::Identity::from_pem(cert, key);
-        builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
-    }
     // One router for gRPC and HTTP, timed as a whole; HTTP/1.1 too, for the
     // JSON API's clients (curl, pandas, browsers, Prometheus).
     let metrics = Arc::new(Metrics::default());
@@ -116,7 +115,7 @@ pub async fn run(
     let result = builder
         .accept_http1(true)
         .add_routes(tonic::service::Routes::from(all))
-        .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits), shutdown)
+        .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits, tls), shutdown)
         .await;
     ticker.abort();
     // The rows of leases and renewals since the last tick, then a flush.
