@@ -14,7 +14,7 @@ use crate::idm::Idm;
 use crate::metrics::{EpisodeAccumulator, EpisodeMetrics, MergeSide};
 use crate::observation::{Kinematics, Observation};
 use crate::reward::{self, Outcome, RewardParts};
-use crate::trace::TraceRow;
+use crate::trace::{TraceRow, Tracer};
 use crate::traffic::{Intruder, Traffic};
 
 /// What one control step produced.
@@ -53,7 +53,7 @@ pub struct MergeEnv {
     filled: bool,
     merger: Option<Merger>,
     episodes: u64,
-    trace: Option<Vec<TraceRow>>,
+    trace: Option<Tracer>,
 }
 
 impl MergeEnv {
@@ -95,12 +95,20 @@ impl MergeEnv {
 
     /// Turns the per-step trace on or off; it starts at the next reset.
     pub fn set_trace(&mut self, on: bool) {
-        self.trace = on.then(Vec::new);
+        self.trace = on.then(Tracer::default);
     }
 
-    /// The trace of the current or last episode, if tracing is on.
+    /// The trace of the current or last episode, if tracing is on; its
+    /// neighbours are followed from the merge once the episode has ended
+    /// (see [`crate::trace`]).
     pub fn trace(&self) -> Option<&[TraceRow]> {
-        self.trace.as_deref()
+        self.trace.as_ref().map(Tracer::rows)
+    }
+
+    /// The row of the merge in the trace, once the merging vehicle reached
+    /// the merge point.
+    pub fn trace_merge_row(&self) -> Option<usize> {
+        self.trace.as_ref().and_then(Tracer::merge_row)
     }
 
     /// Starts a new episode: fills the road on the first call, runs the
@@ -120,8 +128,7 @@ impl MergeEnv {
         self.merger = Some(Merger { kin, first_follower: obs.f1.id, split, acc: EpisodeAccumulator::default() });
         self.episodes += 1;
         if let Some(trace) = &mut self.trace {
-            trace.clear();
-            trace.push(TraceRow::new(0.0, &obs, 0.0));
+            trace.start(&obs, self.traffic.vehicles());
         }
         obs
     }
@@ -150,7 +157,8 @@ impl MergeEnv {
         let (obs, split) = self.observe(m.kin);
         let order_changes = split.abs_diff(m.split) as u32;
         m.split = split;
-        if before_merge_point && m.kin.d <= 0.0 {
+        let merged = before_merge_point && m.kin.d <= 0.0;
+        if merged {
             // Spec 8 (our choice): compare at the merge point; a virtual f1
             // counts as ahead. Ids below `split` are ahead of the merger.
             let behind = m.first_follower.is_some_and(|f| f < split);
@@ -170,7 +178,10 @@ impl MergeEnv {
         m.acc.record(a, jerk, m.kin.v, parts.total(), order_changes);
 
         if let Some(trace) = &mut self.trace {
-            trace.push(TraceRow::new(f64::from(m.acc.steps()) * dt, &obs, jerk));
+            trace.push(f64::from(m.acc.steps()) * dt, &obs, jerk, self.traffic.vehicles(), merged);
+            if outcome.is_some() {
+                trace.finish(&obs);
+            }
         }
         let episode = outcome.map(|o| m.acc.finish(o));
         self.merger = if outcome.is_some() { None } else { Some(m) };

@@ -246,3 +246,48 @@ fn a_serde_round_trip_mid_episode_continues_bit_identically() {
     assert_eq!(drive(&mut restored, 20_000), drive(&mut env, 20_000));
     assert_eq!(restored, env);
 }
+
+#[test]
+fn traced_neighbours_are_the_vehicles_of_the_merge_followed_through_the_episode() {
+    let (mut merged, mut passed) = (0, 0);
+    // Flat out, gently, or braking hard and then flat out (merging behind).
+    let policies: [fn(usize) -> f64; 3] = [|_| 2.0, |_| 0.5, |k| if k < 40 { -3.0 } else { 2.0 }];
+    for (seed, policy) in (0..12).flat_map(|s| policies.map(|p| (s, p))) {
+        let mut env = MergeEnv::new(EnvConfig::default(), seed).unwrap();
+        env.set_trace(true);
+        let mut obs = vec![env.reset()];
+        let mut cars = vec![env.traffic().vehicles().to_vec()];
+        loop {
+            let r = env.step(policy(obs.len()));
+            obs.push(r.obs);
+            cars.push(env.traffic().vehicles().to_vec());
+            if r.outcome.is_some() {
+                break;
+            }
+        }
+        let t = env.trace().unwrap();
+        assert_eq!(t.len(), obs.len());
+        let Some(k) = env.trace_merge_row() else { continue };
+        merged += 1;
+        assert!(obs[k].m.d <= 0.0 && obs[k - 1].m.d > 0.0, "the first step at or past the merge point");
+        type Slot = fn(&crate::trace::TraceRow) -> crate::trace::TracePoint;
+        let slots: [(Option<u64>, Slot); 4] =
+            [(obs[k].p1.id, |r| r.p1), (obs[k].p2.id, |r| r.p2), (obs[k].f1.id, |r| r.f1), (obs[k].f2.id, |r| r.f2)];
+        for (id, get) in slots {
+            for (i, row) in t.iter().enumerate() {
+                let want = match id.and_then(|id| cars[i].iter().find(|v| v.id == id)) {
+                    Some(v) => (v.d, v.v, v.a),
+                    None => {
+                        // Virtual at the merge, or off the road: as sensed.
+                        let p = get(&crate::trace::TraceRow::new(row.t, &obs[i], row.jerk));
+                        (p.d, p.v, p.a)
+                    }
+                };
+                assert_eq!((get(row).d, get(row).v, get(row).a), want, "seed {seed}, row {i}");
+            }
+        }
+        // Nearest-at-each-step would have shown another vehicle early on.
+        passed += usize::from((0..k).any(|i| obs[i].p1.id != obs[k].p1.id || obs[i].f1.id != obs[k].f1.id));
+    }
+    assert!(merged > 0 && passed > 0, "{merged} episodes merged, {passed} passed someone first");
+}

@@ -1,10 +1,18 @@
 //! The opt-in per-step trace of an episode, for plots of representative
 //! episodes: time, then `d`, `v` and `a` of the merging vehicle and its four
 //! neighbours (virtual ones included), then the merging vehicle's jerk.
+//!
+//! The neighbours are the vehicles that were `p1`, `p2`, `f1` and `f2` at
+//! the moment of the merge (the first step at or past the merge point; the
+//! last step if the episode ended before it), followed through the whole
+//! episode: not whoever is nearest at each step. A neighbour that was
+//! virtual at that moment, or a step where the followed vehicle is not on
+//! the road, keeps that step's sensed value.
 
 use serde::{Deserialize, Serialize};
 
 use crate::observation::{Observation, Sensed};
+use crate::traffic::Vehicle;
 
 /// Position, speed and acceleration of one vehicle at one step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -66,5 +74,70 @@ impl TraceRow {
         }
         out[16] = self.jerk;
         out
+    }
+}
+
+/// A trace being recorded: its rows, and every main-road vehicle at each
+/// row, so that the neighbours at the merge can be followed once known.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Tracer {
+    rows: Vec<TraceRow>,
+    /// Every row's vehicles, flat: row `i`'s are `cars[starts[i]..starts[i + 1]]`.
+    cars: Vec<(u64, TracePoint)>,
+    starts: Vec<usize>,
+    /// The row of the merge, and the ids of `p1`, `p2`, `f1`, `f2` there.
+    merge: Option<(usize, [Option<u64>; 4])>,
+}
+
+fn ids(obs: &Observation) -> [Option<u64>; 4] {
+    [obs.p1.id, obs.p2.id, obs.f1.id, obs.f2.id]
+}
+
+impl Tracer {
+    /// Starts a new episode's trace with its first row.
+    pub fn start(&mut self, obs: &Observation, vehicles: &[Vehicle]) {
+        self.rows.clear();
+        self.cars.clear();
+        self.starts.clear();
+        self.merge = None;
+        self.push(0.0, obs, 0.0, vehicles, false);
+    }
+
+    /// Adds a row at time `t`; `merged` marks the step of the merge.
+    pub fn push(&mut self, t: f64, obs: &Observation, jerk: f64, vehicles: &[Vehicle], merged: bool) {
+        if merged {
+            self.merge = Some((self.rows.len(), ids(obs)));
+        }
+        self.rows.push(TraceRow::new(t, obs, jerk));
+        self.starts.push(self.cars.len());
+        self.cars.extend(vehicles.iter().map(|v| (v.id, TracePoint { d: v.d, v: v.v, a: v.a })));
+    }
+
+    /// Ends the episode, whose last observation is `last`: every row's
+    /// neighbours become the vehicles of the merge (else of `last`).
+    pub fn finish(&mut self, last: &Observation) {
+        let anchor = self.merge.map_or_else(|| ids(last), |(_, ids)| ids);
+        self.starts.push(self.cars.len());
+        for (i, row) in self.rows.iter_mut().enumerate() {
+            let here = &self.cars[self.starts[i]..self.starts[i + 1]];
+            let find = |id: Option<u64>| id.and_then(|id| here.iter().find(|(k, _)| *k == id).map(|c| c.1));
+            for (slot, id) in [&mut row.p1, &mut row.p2, &mut row.f1, &mut row.f2].into_iter().zip(anchor) {
+                if let Some(p) = find(id) {
+                    *slot = p;
+                }
+            }
+        }
+        self.cars.clear();
+        self.starts.clear();
+    }
+
+    /// The rows so far (followed once the episode has ended).
+    pub fn rows(&self) -> &[TraceRow] {
+        &self.rows
+    }
+
+    /// The row of the merge, once the merging vehicle reached the merge point.
+    pub fn merge_row(&self) -> Option<usize> {
+        self.merge.map(|(row, _)| row)
     }
 }

@@ -361,6 +361,12 @@ impl Group {
     pub fn metric(&self, name: &str) -> Option<&Summary> {
         self.metrics.get(name)
     }
+
+    /// The summaries of the two [`OBJECTIVES`], once a seed has succeeded:
+    /// its IQM point and CIs in the Pareto plane.
+    pub fn objectives(&self) -> Option<(&Summary, &Summary)> {
+        Some((self.metric(OBJECTIVES[0])?, self.metric(OBJECTIVES[1])?))
+    }
 }
 
 #[cfg(test)]

@@ -114,6 +114,11 @@ impl Chart {
         self.height - BOTTOM - (y - self.y.lo) / (self.y.hi - self.y.lo) * (self.height - TOP - BOTTOM)
     }
 
+    /// The data values at the frame's left and bottom edges.
+    pub fn bottom_left(&self) -> (f64, f64) {
+        (self.x.lo, self.y.lo)
+    }
+
     /// The data values at the frame's right and top edges.
     pub fn top_right(&self) -> (f64, f64) {
         (self.x.hi, self.y.hi)

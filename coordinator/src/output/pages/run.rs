@@ -214,10 +214,17 @@ fn episodes(traces: &Traces) -> String {
             let pts: Vec<_> = t.iter().copied().zip(v.iter().copied()).collect();
             c.line(&pts, "trace", colour);
         }
+        // The first row at or past the merge point.
+        let merge = rows.iter().find(|r| r.m.d <= 0.0).map(|r| r.t);
+        if let Some(at) = merge {
+            let ((_, lo), (_, hi)) = (c.bottom_left(), c.top_right());
+            c.segment((at, lo), (at, hi), "merge", "#202124");
+        }
         let _ = write!(
             out,
-            "<figure><figcaption>{} · m blue, p1 orange, f1 green</figcaption>{}</figure>",
+            "<figure><figcaption>{} · m blue, p1 orange, f1 green: the vehicles ahead and behind at the merge{}</figcaption>{}</figure>",
             esc(name),
+            merge.map(|t| format!(" (dashed, t = {t:.1} s)")).unwrap_or_default(),
             c.finish(name)
         );
     }

@@ -9,7 +9,6 @@ use std::fmt::Write;
 use super::chart::{Axis, Chart, Mark};
 use super::{esc, num, page, progress, seed_colour, weight, Frame};
 use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
-use crate::analysis::stats::Summary;
 use crate::output::plot::staircase;
 use crate::output::status::hms;
 use crate::sched::ids::JobId;
@@ -155,10 +154,7 @@ fn colour_of(seeds: &[u64], seed: u64) -> &'static str {
 fn pareto_plot(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
     let metric = |name| sim_core::metric(name).map(|m| m.axis_label()).unwrap_or_default();
     let [xm, ym] = OBJECTIVES;
-    fn iqm<'a>(g: &'a Group, [xm, ym]: [&str; 2]) -> Option<(&'a Summary, &'a Summary)> {
-        Some((g.metrics.get(xm)?, g.metrics.get(ym)?))
-    }
-    let iqm = |g| iqm(g, OBJECTIVES);
+    let iqm = Group::objectives;
     let mut xs = vec![];
     let mut ys = vec![];
     for g in &report.groups {

@@ -5,8 +5,9 @@ use plotters::prelude::*;
 use sim_core::trace::{TracePoint, TraceRow};
 
 use super::{Drawn, Figure, FONT};
-use crate::analysis::aggregate::{Report, RunState};
+use crate::analysis::aggregate::{Group, Report, RunState};
 use crate::analysis::pareto::Point;
+use crate::analysis::stats::Summary;
 use crate::sched::runs::SweepData;
 
 /// Episodes in the moving average of the training curves: the same as
@@ -106,7 +107,9 @@ impl Figure for Metrics<'_> {
         let grid = &self.data.grid;
         let n = grid.len();
         let seeds: Vec<u64> = self.report.seed_fronts.iter().map(|s| s.seed).collect();
-        for (area, key) in body.split_evenly((3, 3)).iter().zip(PANELS) {
+        let (panels, key) = body.split_vertically(body.dim_in_pixel().1.saturating_sub(LEGEND_HEIGHT));
+        seed_legend(&key, &seeds)?;
+        for (area, key) in panels.split_evenly((3, 3)).iter().zip(PANELS) {
             let Some(metric) = sim_core::metric(key) else { continue };
             let (read, label) = (metric.read, metric.axis_label());
             let dots: Vec<(f64, f64, usize)> = self
@@ -154,6 +157,30 @@ impl Figure for Metrics<'_> {
     }
 }
 
+/// Height of a figure's legend strip, px.
+const LEGEND_HEIGHT: u32 = 36;
+
+/// A legend strip: one coloured dot per seed, in the panels' colours, then
+/// the IQM line and its band.
+fn seed_legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, seeds: &[u64]) -> Drawn
+where
+    DB::ErrorType: 'static,
+{
+    let y = (LEGEND_HEIGHT / 2) as i32;
+    let mut x = 60;
+    for (k, seed) in seeds.iter().enumerate() {
+        area.draw(&Circle::new((x, y), 5, color(k).mix(0.7).filled()))?;
+        area.draw(&Text::new(format!("seed {seed}"), (x + 10, y - 8), (FONT, 16)))?;
+        x += 100;
+    }
+    area.draw(&PathElement::new(vec![(x, y), (x + 24, y)], BLUE.stroke_width(2)))?;
+    area.draw(&Text::new("IQM over seeds", (x + 30, y - 8), (FONT, 16)))?;
+    x += 170;
+    area.draw(&Rectangle::new([(x, y - 6), (x + 24, y + 6)], BLUE.mix(0.18).filled()))?;
+    area.draw(&Text::new("its 95% bootstrap band", (x + 30, y - 8), (FONT, 16)))?;
+    Ok(())
+}
+
 /// A minimisation staircase through `points` (ascending `x`), closed at
 /// the plot's top and right edges.
 pub fn staircase(points: &[Point], xmax: f64, ymax: f64) -> Vec<(f64, f64)> {
@@ -166,6 +193,35 @@ pub fn staircase(points: &[Point], xmax: f64, ymax: f64) -> Vec<(f64, f64)> {
         v.push((points.get(i + 1).map_or(xmax, |n| n.x), p.y));
     }
     v
+}
+
+/// The Pareto plot's axis ranges: every seed's front and every IQM point
+/// with the ends of its whiskers, and collision rate 0.
+fn pareto_extent(r: &Report) -> ((f64, f64), (f64, f64)) {
+    let all: Vec<Point> =
+        r.seed_fronts
+            .iter()
+            .flat_map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }))
+            .chain(r.groups.iter().filter_map(Group::objectives).flat_map(|(x, y)| {
+                [Point { x: x.iqm_ci.lo, y: y.iqm_ci.lo }, Point { x: x.iqm_ci.hi, y: y.iqm_ci.hi }]
+            }))
+            .collect();
+    (span(all.iter().map(|p| p.x).chain([0.0])), span(all.iter().map(|p| p.y)))
+}
+
+/// The first row at or past the merge point: its time.
+fn merge_time(rows: &[TraceRow]) -> Option<f64> {
+    rows.iter().find(|r| r.m.d <= 0.0).map(|r| r.t)
+}
+
+/// The jerk panel's range, set by every step but the first (the jump from
+/// standing acceleration to the first action), and that first step's jerk
+/// when it falls outside.
+fn jerk_scale(rows: &[TraceRow]) -> ((f64, f64), Option<f64>) {
+    let rest = if rows.len() > 2 { &rows[2..] } else { rows };
+    let (y0, y1) = span(rest.iter().map(|r| r.jerk));
+    let off = rows.get(1).map(|r| r.jerk).filter(|j| !(y0..=y1).contains(j));
+    ((y0, y1), off)
 }
 
 /// Per-seed fronts and attainment surfaces.
@@ -184,14 +240,10 @@ impl Figure for Pareto<'_> {
     {
         root.fill(&WHITE)?;
         let r = self.report;
-        let all: Vec<Point> = r
-            .seed_fronts
-            .iter()
-            .flat_map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }))
-            .chain(r.iqm_front.iter().map(|p| Point { x: p.x, y: p.y }))
-            .collect();
-        let (x0, x1) = span(all.iter().map(|p| p.x).chain([0.0]));
-        let (y0, y1) = span(all.iter().map(|p| p.y));
+        // Every weight's IQM point with its CI on both axes: (x, y, on the front).
+        let iqm: Vec<(&Summary, &Summary, &Group)> =
+            r.groups.iter().filter_map(|g| g.objectives().map(|(x, y)| (x, y, g))).collect();
+        let ((x0, x1), (y0, y1)) = pareto_extent(r);
         let title = format!("{}: collision rate vs average jerk over {} seeds", r.name, r.seed_fronts.len());
         let mut chart = ChartBuilder::on(root)
             .caption(title, (FONT, 24))
@@ -224,11 +276,24 @@ impl Figure for Pareto<'_> {
                 .label("median attainment surface")
                 .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(3)));
         }
-        chart
-            .draw_series(r.iqm_front.iter().map(|p| Cross::new((p.x, p.y), 6, RED.stroke_width(2))))?
-            .label("IQM over seeds (on the front)")
-            .legend(|(x, y)| Cross::new((x + 8, y), 5, RED.stroke_width(2)));
-        chart.draw_series(r.iqm_front.iter().map(|p| Text::new(format!(" w_j={}", p.w_j), (p.x, p.y), (FONT, 14))))?;
+        let style = |front: bool| if front { RED.stroke_width(2) } else { RGBColor(154, 160, 166).stroke_width(2) };
+        for (x, y, g) in &iqm {
+            let c = style(g.on_front);
+            chart.draw_series([
+                PathElement::new(vec![(x.iqm_ci.lo, y.iqm), (x.iqm_ci.hi, y.iqm)], c),
+                PathElement::new(vec![(x.iqm, y.iqm_ci.lo), (x.iqm, y.iqm_ci.hi)], c),
+            ])?;
+        }
+        for front in [true, false] {
+            let these = iqm.iter().filter(|(_, _, g)| g.on_front == front);
+            let drawn = chart.draw_series(these.map(|(x, y, _)| Cross::new((x.iqm, y.iqm), 6, style(front))))?;
+            let label =
+                if front { "IQM over seeds, 95% CI (on the front)" } else { "IQM over seeds, 95% CI (dominated)" };
+            drawn.label(label).legend(move |(x, y)| Cross::new((x + 8, y), 5, style(front)));
+        }
+        chart.draw_series(
+            iqm.iter().map(|(x, y, g)| Text::new(format!(" w_j={}", g.w_j), (x.iqm, y.iqm), (FONT, 14))),
+        )?;
         chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         Ok(())
     }
@@ -328,8 +393,14 @@ impl Figure for Episode<'_> {
         let t: Vec<f64> = self.rows.iter().map(|r| r.t).collect();
         let (t0, t1) = span(t.iter().copied());
         type Vehicle = fn(&TraceRow) -> TracePoint;
-        let vehicles: [(&str, Vehicle, RGBColor); 3] =
-            [("m", |r| r.m, RED), ("p1", |r| r.p1, BLUE), ("f1", |r| r.f1, RGBColor(0, 140, 0))];
+        // p1 and f1 are the vehicles ahead and behind at the merge,
+        // followed through the episode (`sim_core::trace`).
+        let vehicles: [(&str, Vehicle, RGBColor); 3] = [
+            ("m", |r| r.m, RED),
+            ("p1 (ahead at the merge)", |r| r.p1, BLUE),
+            ("f1 (behind at the merge)", |r| r.f1, RGBColor(0, 140, 0)),
+        ];
+        let merge = merge_time(self.rows);
         for (area, (label, read)) in areas.iter().zip(panels) {
             let (y0, y1) = span(self.rows.iter().flat_map(|r| vehicles.map(|v| read(&(v.1)(r)))));
             let mut chart = ChartBuilder::on(area)
@@ -345,18 +416,33 @@ impl Figure for Episode<'_> {
                     .label(name)
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
             }
+            if let Some(t) = merge {
+                chart
+                    .draw_series(DashedLineSeries::new([(t, y0), (t, y1)], 6, 4, BLACK.stroke_width(1)))?
+                    .label("merge")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(1)));
+            }
             chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         }
         if let Some(area) = areas.get(3) {
-            let (y0, y1) = span(self.rows.iter().map(|r| r.jerk));
+            // The first step's jerk is drawn (clamped), not setting the scale.
+            let ((y0, y1), off) = jerk_scale(self.rows);
+            let caption = match off {
+                Some(j) => format!("jerk of m (m/s³); the first step's {j:.1} is off the scale"),
+                None => "jerk of m (m/s³)".to_owned(),
+            };
             let mut chart = ChartBuilder::on(area)
-                .caption("jerk of m (m/s³)", (FONT, 18))
+                .caption(caption, (FONT, 18))
                 .margin(10)
                 .x_label_area_size(32)
                 .y_label_area_size(56)
                 .build_cartesian_2d(t0..t1, y0..y1)?;
             chart.configure_mesh().x_desc("t (s)").draw()?;
-            chart.draw_series(LineSeries::new(self.rows.iter().map(|r| (r.t, r.jerk)), RED.stroke_width(2)))?;
+            let line = self.rows.iter().map(|r| (r.t, r.jerk.clamp(y0, y1)));
+            chart.draw_series(LineSeries::new(line, RED.stroke_width(2)))?;
+            if let Some(t) = merge {
+                chart.draw_series(DashedLineSeries::new([(t, y0), (t, y1)], 6, 4, BLACK.stroke_width(1)))?;
+            }
         }
         Ok(())
     }
@@ -370,6 +456,51 @@ mod tests {
     fn moving_average_by_hand() {
         assert_eq!(smooth(&[1.0, 3.0, 5.0, 7.0], 2), vec![1.0, 2.0, 4.0, 6.0]);
         assert_eq!(smooth(&[2.0, 4.0], 10), vec![2.0, 3.0]);
+    }
+
+    fn row(t: f64, d: f64, jerk: f64) -> TraceRow {
+        let p = TracePoint { d, v: 20.0, a: 0.0 };
+        TraceRow { t, m: p, p1: p, p2: p, f1: p, f2: p, jerk }
+    }
+
+    #[test]
+    fn the_jerk_scale_leaves_out_the_first_step_and_the_merge_is_the_first_row_past_the_point() {
+        let rows =
+            [row(0.0, 5.0, 0.0), row(0.1, 3.0, 20.0), row(0.2, 1.0, 1.0), row(0.3, -1.0, -1.0), row(0.4, -3.0, 0.5)];
+        let ((lo, hi), off) = jerk_scale(&rows);
+        // span pads [-1, 1] by 8% of its width.
+        assert!((lo - -1.16).abs() < 1e-12 && (hi - 1.16).abs() < 1e-12, "{lo} {hi}");
+        assert_eq!(off, Some(20.0));
+        assert_eq!(jerk_scale(&rows[..2]).1, None, "no other step: the first one sets the scale");
+        assert_eq!(merge_time(&rows), Some(0.3));
+        assert_eq!(merge_time(&rows[..3]), None);
+    }
+
+    #[test]
+    fn every_iqm_point_and_its_whiskers_lie_inside_the_pareto_axes() {
+        use crate::analysis::aggregate::{report, Run};
+        use crate::analysis::stats::Bootstrap;
+        // w_j = 0: collisions everywhere, and jerk far above the rest.
+        let runs: Vec<Run> = [(0.0, 0.9, 40.0), (0.0, 0.2, 90.0), (0.0, 0.6, 10.0), (0.5, 0.1, 1.0), (0.5, 0.12, 1.1)]
+            .iter()
+            .enumerate()
+            .map(|(i, &(w_j, x, y))| Run {
+                w_j,
+                seed: i as u64 % 3,
+                state: RunState::Succeeded,
+                metrics: Some(sim_core::RunMetrics { collision_rate: x, avg_jerk: y, ..Default::default() }),
+            })
+            .collect();
+        let r = report("s", "t", &[0.0, 0.5], &runs, Bootstrap::default());
+        let ((x0, x1), (y0, y1)) = pareto_extent(&r);
+        let mut seen = 0;
+        for (x, y) in r.groups.iter().filter_map(Group::objectives) {
+            seen += 1;
+            assert!(x0 <= x.iqm_ci.lo && x.iqm_ci.hi <= x1, "x [{x0}, {x1}] against {:?}", x.iqm_ci);
+            assert!(y0 <= y.iqm_ci.lo && y.iqm_ci.hi <= y1, "y [{y0}, {y1}] against {:?}", y.iqm_ci);
+        }
+        assert_eq!(seen, 2);
+        assert!(x0 <= 0.0, "collision rate 0 is in view");
     }
 
     #[test]
