@@ -11,8 +11,12 @@
 //! `load_uploads.rs`): 20 more workers upload 150 MB full-replay
 //! checkpoints and 50 upload 10 MB incremental ones.
 //!
-//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process] [--uploads]`.
+//! With `--dashboards=N`, N open dashboards refresh a stored 100-run
+//! sweep's page every 2 s meanwhile (see `load_dashboards.rs`).
+//!
+//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process] [--uploads] [--dashboards=N]`.
 
+mod load_dashboards;
 mod load_uploads;
 
 use std::sync::Arc;
@@ -71,6 +75,9 @@ async fn main() -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&dir);
     let sweep = sweep_toml(workers * seconds as usize + 100);
     let in_process = std::env::args().any(|a| a == "--in-process");
+    let dashboards: usize =
+        std::env::args().find_map(|a| a.strip_prefix("--dashboards=").and_then(|n| n.parse().ok())).unwrap_or(0);
+    let watched_sweep = if dashboards > 0 { Some(load_dashboards::store(&dir)?) } else { None };
     let (url, server, jobs) = if in_process {
         let state = Arc::new(Scheduler::open(Store::open(&dir)?, 15_000, now_ms())?);
         let jobs = state.submit(&sweep)?.jobs;
@@ -114,6 +121,14 @@ async fn main() -> anyhow::Result<()> {
     let uploaded = Arc::new(Mutex::new(load_uploads::Uploaded::default()));
     let uploaders =
         std::env::args().any(|a| a == "--uploads").then(|| load_uploads::spawn(&url, deadline, uploaded.clone()));
+    let watched = Arc::new(Mutex::new(load_dashboards::Watched::default()));
+    let viewers = match &watched_sweep {
+        Some(id) => {
+            let addr = url.trim_start_matches("http://");
+            load_dashboards::spawn(dashboards, addr, id, deadline, watched.clone())
+        }
+        None => Vec::new(),
+    };
     let mut tasks = Vec::new();
     for k in 0..workers {
         let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
@@ -188,6 +203,9 @@ async fn main() -> anyhow::Result<()> {
     for t in tasks {
         t.await?;
     }
+    for v in viewers {
+        v.await?;
+    }
     if let Some(t) = uploaders {
         tokio::task::spawn_blocking(move || t.join()).await?.map_err(|_| anyhow::anyhow!("the uploaders panicked"))?;
     }
@@ -230,6 +248,17 @@ async fn main() -> anyhow::Result<()> {
             pct(&mut u.incremental, 0.5),
             u.bytes as f64 / 1e6 / elapsed,
             u.errors
+        );
+    }
+    let mut w = watched.lock().await;
+    if dashboards > 0 {
+        println!(
+            "  dashboards: {dashboards} refreshing a 100-run sweep page ({} kB) every 2 s: {} fetches, p50 {:.1} ms, p99 {:.1} ms, {} errors",
+            w.bytes / 1000,
+            w.fetches.len(),
+            pct(&mut w.fetches, 0.5),
+            pct(&mut w.fetches, 0.99),
+            w.errors
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
