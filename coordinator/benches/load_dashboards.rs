@@ -35,7 +35,15 @@ pub struct Watched {
 /// Writes the 100-run sweep the dashboards watch into `dir`; its id.
 pub fn store(dir: &Path) -> anyhow::Result<String> {
     let grid = vec![0.0, 0.00025, 0.0005, 0.00075, 0.001, 0.0025, 0.005, 0.0075, 0.01, 0.015];
-    let fx = Fixture { grid, seeds: 10, records: 100, trace_rows: 100, pending: 0, diverged: 0, history: Default::default() };
+    let fx = Fixture {
+        grid,
+        seeds: 10,
+        records: 100,
+        trace_rows: 100,
+        pending: 0,
+        diverged: 0,
+        history: Default::default(),
+    };
     Ok(fixture::write(dir, &fx)?.0)
 }
 

@@ -121,6 +121,7 @@ fn trace(rows: usize, rng: &mut ChaCha8Rng) -> Vec<TraceRow> {
                 f1: p(120.0 - 22.0 * t, 22.0),
                 f2: p(150.0 - 22.0 * t, 22.0),
                 jerk: rng.random_range(-5.0..5.0),
+                absent: 0,
             }
         })
         .collect()

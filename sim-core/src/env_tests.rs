@@ -249,6 +249,7 @@ fn a_serde_round_trip_mid_episode_continues_bit_identically() {
 
 #[test]
 fn traced_neighbours_are_the_vehicles_of_the_merge_followed_through_the_episode() {
+    use crate::trace::{F1, F2, P1, P2};
     let (mut merged, mut passed) = (0, 0);
     // Flat out, gently, or braking hard and then flat out (merging behind).
     let policies: [fn(usize) -> f64; 3] = [|_| 2.0, |_| 0.5, |k| if k < 40 { -3.0 } else { 2.0 }];
@@ -273,9 +274,11 @@ fn traced_neighbours_are_the_vehicles_of_the_merge_followed_through_the_episode(
         type Slot = fn(&crate::trace::TraceRow) -> crate::trace::TracePoint;
         let slots: [(Option<u64>, Slot); 4] =
             [(obs[k].p1.id, |r| r.p1), (obs[k].p2.id, |r| r.p2), (obs[k].f1.id, |r| r.f1), (obs[k].f2.id, |r| r.f2)];
-        for (id, get) in slots {
+        for ((id, get), bit) in slots.into_iter().zip([P1, P2, F1, F2]) {
             for (i, row) in t.iter().enumerate() {
-                let want = match id.and_then(|id| cars[i].iter().find(|v| v.id == id)) {
+                let on_road = id.and_then(|id| cars[i].iter().find(|v| v.id == id));
+                assert_eq!(row.absent & bit != 0, id.is_some() && on_road.is_none(), "seed {seed}, row {i}");
+                let want = match on_road {
                     Some(v) => (v.d, v.v, v.a),
                     None => {
                         // Virtual at the merge, or off the road: as sensed.

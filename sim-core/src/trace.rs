@@ -6,8 +6,9 @@
 //! the moment of the merge (the first step at or past the merge point; the
 //! last step if the episode ended before it), followed through the whole
 //! episode: not whoever is nearest at each step. A neighbour that was
-//! virtual at that moment, or a step where the followed vehicle is not on
-//! the road, keeps that step's sensed value.
+//! virtual at that moment keeps each step's sensed (virtual) value; a step
+//! where the followed vehicle is not on the road yet or any more keeps the
+//! sensed value too, and says so in [`TraceRow::absent`].
 
 use serde::{Deserialize, Serialize};
 
@@ -42,6 +43,24 @@ pub struct TraceRow {
     pub f2: TracePoint,
     /// The merging vehicle's jerk in the step, m/s³.
     pub jerk: f64,
+    /// Which followed neighbours were not on the road at this row (bits
+    /// [`P1`], [`P2`], [`F1`], [`F2`]): their values are the row's sensed
+    /// ones, and plots leave a gap.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub absent: u8,
+}
+
+/// [`TraceRow::absent`]'s bit for `p1`.
+pub const P1: u8 = 1;
+/// [`TraceRow::absent`]'s bit for `p2`.
+pub const P2: u8 = 2;
+/// [`TraceRow::absent`]'s bit for `f1`.
+pub const F1: u8 = 4;
+/// [`TraceRow::absent`]'s bit for `f2`.
+pub const F2: u8 = 8;
+
+fn is_zero(b: &u8) -> bool {
+    *b == 0
 }
 
 /// Column names of [`TraceRow::to_array`], for CSV headers.
@@ -62,6 +81,7 @@ impl TraceRow {
             f1: p(&obs.f1),
             f2: p(&obs.f2),
             jerk,
+            absent: 0,
         }
     }
 
@@ -121,11 +141,16 @@ impl Tracer {
         for (i, row) in self.rows.iter_mut().enumerate() {
             let here = &self.cars[self.starts[i]..self.starts[i + 1]];
             let find = |id: Option<u64>| id.and_then(|id| here.iter().find(|(k, _)| *k == id).map(|c| c.1));
-            for (slot, id) in [&mut row.p1, &mut row.p2, &mut row.f1, &mut row.f2].into_iter().zip(anchor) {
-                if let Some(p) = find(id) {
-                    *slot = p;
+            let mut absent = 0;
+            let slots = [(&mut row.p1, P1), (&mut row.p2, P2), (&mut row.f1, F1), (&mut row.f2, F2)];
+            for ((slot, bit), id) in slots.into_iter().zip(anchor) {
+                match find(id) {
+                    Some(p) => *slot = p,
+                    None if id.is_some() => absent |= bit,
+                    None => {}
                 }
             }
+            row.absent = absent;
         }
         self.cars.clear();
         self.starts.clear();

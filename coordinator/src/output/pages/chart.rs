@@ -126,13 +126,19 @@ impl Chart {
 
     fn path(&self, points: &[(f64, f64)]) -> String {
         let mut d = String::new();
-        for (i, &(x, y)) in points.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).enumerate() {
-            let _ = write!(d, "{}{:.1},{:.1}", if i == 0 { "M" } else { "L" }, self.px(x), self.py(y));
+        let mut lifted = true;
+        for &(x, y) in points {
+            if !(x.is_finite() && y.is_finite()) {
+                lifted = true;
+                continue;
+            }
+            let _ = write!(d, "{}{:.1},{:.1}", if lifted { "M" } else { "L" }, self.px(x), self.py(y));
+            lifted = false;
         }
         d
     }
 
-    /// A polyline through `points` (non-finite ones skipped).
+    /// A polyline through `points`; a non-finite one leaves a gap.
     pub fn line(&mut self, points: &[(f64, f64)], class: &str, colour: &str) {
         let d = self.path(points);
         if !d.is_empty() {
@@ -252,5 +258,14 @@ mod tests {
         let svg = c.finish("t");
         assert!(svg.contains("<title>&lt;b&gt;</title>") && svg.contains(r#"href="/runs/a?b&amp;c""#), "{svg}");
         assert_eq!(svg.matches("<circle").count(), 1, "the NaN point is skipped");
+    }
+
+    #[test]
+    fn a_non_finite_point_breaks_a_line() {
+        let mut c = Chart::new(400.0, 300.0, Axis::linear("x", [0.0, 10.0], &[]), Axis::linear("y", [0.0, 1.0], &[]));
+        c.line(&[(0.0, 0.0), (1.0, 0.5), (2.0, f64::NAN), (3.0, 1.0), (4.0, 0.0)], "l", "#000");
+        let svg = c.finish("t");
+        let d = svg.split(r#"class="l" d=""#).nth(1).unwrap().split('"').next().unwrap();
+        assert_eq!((d.matches('M').count(), d.matches('L').count()), (2, 2), "{d}");
     }
 }

@@ -3,6 +3,7 @@
 
 use std::fmt::Write;
 
+use sim_core::trace::{F1, P1};
 use worker::{EpisodeRecord, Traces};
 
 use super::chart::{Axis, Chart, Mark};
@@ -198,10 +199,12 @@ fn episodes(traces: &Traces) -> String {
     let mut out = String::new();
     for (name, rows) in traces {
         let t: Vec<f64> = rows.iter().map(|r| r.t).collect();
+        // NaN where the followed vehicle is off the road: `Chart::line` leaves a gap.
+        let gap = |bit: u8, v: f64, r: &sim_core::trace::TraceRow| if r.absent & bit != 0 { f64::NAN } else { v };
         let series = [
             ("m", "#1a73e8", rows.iter().map(|r| r.m.v).collect::<Vec<_>>()),
-            ("p1", "#e69f00", rows.iter().map(|r| r.p1.v).collect()),
-            ("f1", "#009e73", rows.iter().map(|r| r.f1.v).collect()),
+            ("p1", "#e69f00", rows.iter().map(|r| gap(P1, r.p1.v, r)).collect()),
+            ("f1", "#009e73", rows.iter().map(|r| gap(F1, r.f1.v, r)).collect()),
         ];
         let all = series.iter().flat_map(|s| s.2.iter().copied());
         let mut c = Chart::new(

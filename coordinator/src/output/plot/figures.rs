@@ -2,7 +2,7 @@
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use sim_core::trace::{TracePoint, TraceRow};
+use sim_core::trace::{TracePoint, TraceRow, F1, P1};
 
 use super::{Drawn, Figure, FONT};
 use crate::analysis::aggregate::{Group, Report, RunState};
@@ -395,10 +395,11 @@ impl Figure for Episode<'_> {
         type Vehicle = fn(&TraceRow) -> TracePoint;
         // p1 and f1 are the vehicles ahead and behind at the merge,
         // followed through the episode (`sim_core::trace`).
-        let vehicles: [(&str, Vehicle, RGBColor); 3] = [
-            ("m", |r| r.m, RED),
-            ("p1 (ahead at the merge)", |r| r.p1, BLUE),
-            ("f1 (behind at the merge)", |r| r.f1, RGBColor(0, 140, 0)),
+        // A gap where the followed vehicle is off the road (its bit).
+        let vehicles: [(&str, Vehicle, RGBColor, u8); 3] = [
+            ("m", |r| r.m, RED, 0),
+            ("p1 (ahead at the merge)", |r| r.p1, BLUE, P1),
+            ("f1 (behind at the merge)", |r| r.f1, RGBColor(0, 140, 0), F1),
         ];
         let merge = merge_time(self.rows);
         for (area, (label, read)) in areas.iter().zip(panels) {
@@ -410,9 +411,13 @@ impl Figure for Episode<'_> {
                 .y_label_area_size(56)
                 .build_cartesian_2d(t0..t1, y0..y1)?;
             chart.configure_mesh().x_desc("t (s)").draw()?;
-            for (name, get, c) in vehicles {
+            for (name, get, c, bit) in vehicles {
+                let runs = self.rows.split(|r| r.absent & bit != 0).filter(|run| !run.is_empty());
+                let paths = runs.map(|run| {
+                    PathElement::new(run.iter().map(|r| (r.t, read(&get(r)))).collect::<Vec<_>>(), c.stroke_width(2))
+                });
                 chart
-                    .draw_series(LineSeries::new(self.rows.iter().map(|r| (r.t, read(&get(r)))), c.stroke_width(2)))?
+                    .draw_series(paths)?
                     .label(name)
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
             }
@@ -460,7 +465,7 @@ mod tests {
 
     fn row(t: f64, d: f64, jerk: f64) -> TraceRow {
         let p = TracePoint { d, v: 20.0, a: 0.0 };
-        TraceRow { t, m: p, p1: p, p2: p, f1: p, f2: p, jerk }
+        TraceRow { t, m: p, p1: p, p2: p, f1: p, f2: p, jerk, absent: 0 }
     }
 
     #[test]
