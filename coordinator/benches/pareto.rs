@@ -80,7 +80,8 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// The same store served: the sweep page and the pareto API, each
-/// request timed over loopback HTTP/1.1 to its last byte (target 100 ms).
+/// request timed over loopback HTTP/1.1 to its last byte (target 100 ms);
+/// the first one aggregates, the rest find the aggregate cached.
 fn dashboard(exe: &str, dir: &std::path::Path, id: &str) -> anyhow::Result<()> {
     use std::io::{BufRead, BufReader, Read, Write};
     let mut child = Command::new(exe)
@@ -112,10 +113,12 @@ fn dashboard(exe: &str, dir: &std::path::Path, id: &str) -> anyhow::Result<()> {
             );
             bytes = body.len();
         }
-        let max = wall.iter().cloned().fold(0.0, f64::max);
+        // The first request aggregates; the others find it cached.
+        let first = wall[0];
+        let max = wall[1..].iter().cloned().fold(0.0, f64::max);
         println!(
-            "GET {path}: median {:.1} ms, max {max:.1} ms over 10 ({} kB; target 100 ms)",
-            median(wall),
+            "GET {path}: first {first:.1} ms, then median {:.1} ms, max {max:.1} ms over 9 ({} kB; target 100 ms)",
+            median(wall[1..].to_vec()),
             bytes / 1000
         );
     }

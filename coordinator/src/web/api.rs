@@ -9,11 +9,8 @@ use axum::routing::get;
 use axum::Router;
 
 use super::{call, ApiError, Web};
-use crate::analysis::aggregate;
-use crate::analysis::stats::Bootstrap;
 use crate::output::pareto::{self, Format, TableView};
 use crate::output::status;
-use crate::sched::blocking::blocking;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::now_ms;
@@ -126,11 +123,12 @@ fn rendered(r: Result<String, pareto::OutputError>) -> Result<String, ApiError> 
 }
 
 async fn pareto_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
-    let d = data(&web, id).await?;
-    // The bootstrap is CPU work: off the async threads, like sled.
-    let text = blocking(move || {
-        let report = aggregate::report(&d.id.0, &d.name, &d.grid, &d.plain_runs(), Bootstrap::default());
-        Ok(pareto::pareto(&report, Format::Json, &TableView::default()))
+    let id = SweepId::from_client("sweep", id)?;
+    // The bootstrap is CPU work: off the async threads (and cached).
+    let reports = web.reports.clone();
+    let text = call(&web, move |s| {
+        let a = reports.get(s, &id, &s.snapshot(Some(&id), now_ms())?)?;
+        Ok(pareto::pareto(&a.report, Format::Json, &TableView::default()))
     })
     .await?;
     Ok(body("application/json", rendered(text)?))

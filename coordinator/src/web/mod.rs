@@ -1,7 +1,8 @@
 //! HTTP beside gRPC on the coordinator's own listener: `/healthz` (no
 //! token, for probes), `/metrics` ([`metrics`]), the JSON API under
 //! `/api/v1/` (`api`) and the dashboard's pages (`pages`, with the login
-//! and CSRF rules of `session`). Handlers convert, call the scheduler off
+//! and CSRF rules of `session`), with each sweep's aggregate cached per
+//! change of its runs (`reports`). Handlers convert, call the scheduler off
 //! the async threads, and render with `output`; errors map to HTTP
 //! statuses in one place ([`ApiError`]).
 //! May use `sched`, `analysis` and `output`; never `rpc`.
@@ -23,6 +24,7 @@ use crate::sched::scheduler::Scheduler;
 mod api;
 pub mod metrics;
 mod pages;
+mod reports;
 mod session;
 
 /// What the handlers share.
@@ -31,6 +33,7 @@ struct Web {
     state: Arc<Scheduler>,
     gate: session::Gate,
     metrics: Arc<metrics::Metrics>,
+    reports: Arc<reports::Reports>,
 }
 
 /// Why a request failed, as an HTTP status and a JSON body.
@@ -66,7 +69,7 @@ impl IntoResponse for ApiError {
 /// whether the listener serves TLS (so cookies are `Secure`). `metrics`
 /// is also what [`metrics::Metrics::layer`] records into.
 pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, tls: bool, metrics: Arc<metrics::Metrics>) -> Router {
-    let web = Web { state, gate: session::Gate::new(token, tls), metrics };
+    let web = Web { state, gate: session::Gate::new(token, tls), metrics, reports: Default::default() };
     let api = Router::new()
         .route("/metrics", get(api::prometheus))
         .merge(api::routes())

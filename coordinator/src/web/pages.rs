@@ -13,13 +13,11 @@ use axum::{Form, Router};
 use serde::Deserialize;
 
 use super::{call, ApiError, Web};
-use crate::analysis::aggregate::{self, METRICS};
-use crate::analysis::stats::Bootstrap;
+use crate::analysis::aggregate::METRICS;
 use crate::output::pages::{self, Frame, RunPage, WorkerRow};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::now_ms;
-use crate::sched::runs::Detail;
 
 /// Most event lines a page lists (the newest).
 const MAX_EVENTS: usize = 500;
@@ -159,11 +157,11 @@ async fn sweeps(State(web): State<Web>) -> Result<Html<String>, PageError> {
 async fn sweep(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<String>, PageError> {
     let id = SweepId::from_client("sweep", id)?;
     let f = frame(&web);
+    let reports = web.reports.clone();
     let html = call(&web, move |s| {
         let snap = s.snapshot(Some(&id), now_ms())?;
-        let data = s.results(Some(&id), Detail::Metrics)?;
-        let report = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
-        Ok(pages::sweep(&f, &snap, &report, &data, &s.recent_returns()))
+        let a = reports.get(s, &id, &snap)?;
+        Ok(pages::sweep(&f, &snap, &a.report, &a.data, &s.recent_returns()))
     })
     .await?;
     Ok(Html(html))

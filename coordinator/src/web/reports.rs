@@ -1,0 +1,68 @@
+//! Each sweep's runs and aggregate (10,000 bootstrap resamples per metric
+//! and weight: some 100 ms for a 100-run study on one core), computed once
+//! per change of its runs' states rather than once per viewer: fifty open
+//! dashboards refreshing every 2 s would otherwise aggregate 25 times a
+//! second. A run's metrics are fixed once it has succeeded, so the states
+//! of a sweep's runs (each run's phase) say whether an entry still holds.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use crate::analysis::aggregate::{self, Report};
+use crate::analysis::stats::Bootstrap;
+use crate::sched::error::CoordError;
+use crate::sched::ids::{JobId, SweepId};
+use crate::sched::jobs::Phase;
+use crate::sched::runs::{Detail, SweepData};
+use crate::sched::scheduler::Scheduler;
+use crate::sched::snapshot::Snapshot;
+
+/// Most sweeps kept; past it, the cache starts afresh (an entry costs a
+/// query and an aggregation to rebuild, nothing more).
+const MAX_SWEEPS: usize = 64;
+
+/// The states an entry was computed from.
+type Key = Vec<(JobId, Phase)>;
+
+/// A sweep's runs and their aggregate.
+#[derive(Clone)]
+pub struct Aggregated {
+    /// Its runs, with metrics.
+    pub data: Arc<SweepData>,
+    /// Their aggregate, with the default bootstrap.
+    pub report: Arc<Report>,
+}
+
+/// The cache, shared by the handlers.
+#[derive(Default)]
+pub struct Reports {
+    entries: Mutex<HashMap<SweepId, (Key, Aggregated)>>,
+}
+
+fn key(snap: &Snapshot, sweep: &SweepId) -> Key {
+    snap.jobs.iter().filter(|j| &j.sweep == sweep).map(|j| (j.id.clone(), j.phase)).collect()
+}
+
+impl Reports {
+    /// The runs and aggregate of `sweep`, whose snapshot is `snap`: from
+    /// the cache while its runs' states are those it was computed from.
+    /// The lock is never held over the query or the aggregation.
+    pub fn get(&self, s: &Scheduler, sweep: &SweepId, snap: &Snapshot) -> Result<Aggregated, CoordError> {
+        let key = key(snap, sweep);
+        let lock = || self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((k, a)) = lock().get(sweep) {
+            if *k == key {
+                return Ok(a.clone());
+            }
+        }
+        let data = s.results(Some(sweep), Detail::Metrics)?;
+        let report = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
+        let a = Aggregated { data: Arc::new(data), report: Arc::new(report) };
+        let mut entries = lock();
+        if entries.len() >= MAX_SWEEPS && !entries.contains_key(sweep) {
+            entries.clear();
+        }
+        entries.insert(sweep.clone(), (key, a.clone()));
+        Ok(a)
+    }
+}
