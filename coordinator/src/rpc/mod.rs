@@ -1,10 +1,9 @@
 //! The gRPC layer, the only one that names protobuf types: conversions
 //! ([`convert`]), the service and its transport (`service`,
-//! [`server::run`], the connections of [`incoming`] and their [`tls`]), the threads checkpoint bytes move on (`bulk_pool`),
+//! [`server::run`], the connections of [`incoming`] and their [`tls`]), checkpoint bytes moving on `sched::bulk_pool`'s threads,
 //! and the client side of the user subcommands
 //! ([`client`]).
 
-mod bulk_pool;
 pub mod client;
 pub mod convert;
 pub mod incoming;

@@ -109,7 +109,7 @@ pub async fn run(
     let all = grpc
         .routes()
         .into_axum_router()
-        .merge(crate::web::router(state.clone(), auth.0.clone(), opts.tls.is_some(), metrics.clone()))
+        .merge(crate::web::router(state.clone(), auth.0.clone(), opts.tls.is_some(), metrics.clone())?)
         .fallback(crate::web::fallback)
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer));
     let result = builder

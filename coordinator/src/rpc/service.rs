@@ -11,9 +11,9 @@ use proto::v1::{self as pb};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::bulk_pool::{BulkPool, BulkThreads};
 use super::convert::{self, required, status_of};
 use crate::sched::blocking::blocking;
+use crate::sched::bulk_pool::{BulkPool, BulkThreads};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::now_ms;

@@ -319,6 +319,29 @@ impl JobTable {
         }
     }
 
+    /// The jobs of `sweep`, or every job, in id order, after `after`: a
+    /// sweep's ids share its prefix, so its jobs are one range of the
+    /// table, found without visiting the other sweeps' (sweep ids are hex
+    /// digits, so no other sweep's ids fall inside that range).
+    pub fn jobs_of<'a>(
+        &'a self,
+        sweep: Option<&'a SweepId>,
+        after: Option<&JobId>,
+    ) -> Box<dyn Iterator<Item = &'a Job> + 'a> {
+        let Some(sweep) = sweep else { return self.jobs_after(after) };
+        let first = JobId(format!("{sweep}-"));
+        let from = match after {
+            Some(a) if *a >= first => std::ops::Bound::Excluded(a.clone()),
+            _ => std::ops::Bound::Included(first),
+        };
+        Box::new(
+            self.jobs
+                .range::<JobId, _>((from, std::ops::Bound::Unbounded))
+                .map(|(_, j)| j)
+                .take_while(move |j| &j.sweep == sweep),
+        )
+    }
+
     /// Removes a sweep's jobs; returns them.
     pub fn remove_sweep(&mut self, sweep: &SweepId) -> Vec<Job> {
         let ids: Vec<JobId> = self.jobs.values().filter(|j| &j.sweep == sweep).map(|j| j.id.clone()).collect();

@@ -184,3 +184,28 @@ fn phase_names_round_trip() {
     }
     assert_eq!("cancelled".parse::<Phase>(), Err(UnknownPhase("cancelled".into())));
 }
+
+#[test]
+fn a_sweeps_jobs_are_one_range_of_the_table() {
+    let row = |sweep: &SweepId, i| Job {
+        id: JobId::of(sweep, i),
+        sweep: sweep.clone(),
+        state: JobState::Queued,
+        attempt: Attempt(0),
+        failures: 0,
+        max_attempts: 1,
+        reasons: vec![],
+        progress: (0, 1),
+        history: Vec::new(),
+    };
+    // "ab" sorts between "a" and "b", and "a-…" ids before "ab-…" ones.
+    let (a, ab, b) = (SweepId::from("a"), SweepId::from("ab"), SweepId::from("b"));
+    let t = JobTable::from_jobs([row(&b, 0), row(&a, 1), row(&ab, 0), row(&a, 0), row(&b, 1)]);
+    let ids = |it: Box<dyn Iterator<Item = &Job> + '_>| it.map(|j| j.id.0.clone()).collect::<Vec<_>>();
+    assert_eq!(ids(t.jobs_of(Some(&a), None)), ["a-0000", "a-0001"]);
+    assert_eq!(ids(t.jobs_of(Some(&ab), None)), ["ab-0000"]);
+    assert_eq!(ids(t.jobs_of(Some(&b), Some(&JobId::of(&b, 0)))), ["b-0001"]);
+    assert_eq!(ids(t.jobs_of(Some(&b), Some(&JobId::of(&a, 1)))), ["b-0000", "b-0001"], "a cursor before the sweep");
+    assert_eq!(t.jobs_of(None, None).count(), 5);
+    assert!(t.jobs_of(Some(&SweepId::from("c")), None).next().is_none());
+}

@@ -4,6 +4,7 @@
 
 pub mod attempts;
 pub mod blocking;
+pub mod bulk_pool;
 pub mod error;
 pub mod fsync_times;
 pub mod ids;

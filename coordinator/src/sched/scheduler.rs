@@ -564,7 +564,7 @@ impl Scheduler {
             }
         }
         let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-        let closed = snapshot::cancelled(inner.table.jobs());
+        let closed = snapshot::cancelled(inner.table.jobs_of(sweep, None));
         let sweeps = match after {
             Some(_) => vec![],
             None => inner
@@ -574,7 +574,7 @@ impl Scheduler {
                 .map(|(id, name)| SweepStatus { id: id.clone(), name: name.clone(), cancelled: closed.contains(id) })
                 .collect(),
         };
-        let mut listed = inner.table.jobs_after(after).filter(|j| wanted(&j.sweep));
+        let mut listed = inner.table.jobs_of(sweep, after);
         let jobs: Vec<JobStatus> = listed
             .by_ref()
             .take(limit)

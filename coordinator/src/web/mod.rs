@@ -16,10 +16,14 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
 
-use crate::sched::blocking::blocking;
+use crate::sched::bulk_pool::{BulkPool, BulkThreads};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{ImplausibleId, MAX_ID};
 use crate::sched::scheduler::Scheduler;
+
+/// The web's thread (our choice): one, at niceness +10, like the bulk
+/// threads of checkpoint bytes.
+const WEB_THREADS: BulkThreads = BulkThreads { threads: 1, nice: 10 };
 
 mod api;
 pub mod metrics;
@@ -34,6 +38,7 @@ struct Web {
     gate: session::Gate,
     metrics: Arc<metrics::Metrics>,
     reports: Arc<reports::Reports>,
+    pool: Arc<BulkPool>,
 }
 
 /// Why a request failed, as an HTTP status and a JSON body.
@@ -68,17 +73,23 @@ impl IntoResponse for ApiError {
 /// set, the pages behind a login with it, `/healthz` open. `tls` says
 /// whether the listener serves TLS (so cookies are `Secure`). `metrics`
 /// is also what [`metrics::Metrics::layer`] records into.
-pub fn router(state: Arc<Scheduler>, token: Option<Arc<Vec<u8>>>, tls: bool, metrics: Arc<metrics::Metrics>) -> Router {
-    let web = Web { state, gate: session::Gate::new(token, tls), metrics, reports: Default::default() };
+pub fn router(
+    state: Arc<Scheduler>,
+    token: Option<Arc<Vec<u8>>>,
+    tls: bool,
+    metrics: Arc<metrics::Metrics>,
+) -> std::io::Result<Router> {
+    let pool = Arc::new(BulkPool::start(WEB_THREADS)?);
+    let web = Web { state, gate: session::Gate::new(token, tls), metrics, reports: Default::default(), pool };
     let api = Router::new()
         .route("/metrics", get(api::prometheus))
         .merge(api::routes())
         .route_layer(middleware::from_fn_with_state(web.clone(), bearer));
-    Router::new()
+    Ok(Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .merge(api)
         .merge(pages::routes(web.clone()))
-        .with_state(web)
+        .with_state(web))
 }
 
 /// What no route answers: a gRPC call gets `unimplemented` as gRPC says
@@ -108,11 +119,15 @@ async fn bearer(State(web): State<Web>, req: Request, next: Next) -> Response {
     }
 }
 
-/// Runs scheduler work off the async threads.
+/// Runs scheduler work off the async threads, on the web's own thread at
+/// a lower OS priority: fifty dashboards refreshing a 100-run page (a few
+/// ms of rendering each) then wait their turn there, instead of taking CPU
+/// from the heartbeats and leases of the async threads.
 async fn call<T: Send + 'static>(
     web: &Web,
     f: impl FnOnce(&Scheduler) -> Result<T, CoordError> + Send + 'static,
 ) -> Result<T, ApiError> {
     let state = web.state.clone();
-    Ok(blocking(move || f(&state)).await?)
+    let stopped = || CoordError::Panicked("the page thread stopped, or the request's work panicked".into());
+    Ok(web.pool.run(move || f(&state)).await.ok_or_else(stopped)??)
 }

@@ -1,6 +1,7 @@
-//! The threads that move checkpoint bytes (uploads into the store,
-//! downloads out of it), apart from those that answer heartbeats and
-//! leases.
+//! Low-priority threads apart from those that answer heartbeats and
+//! leases: for the work that may take a core for long, such as moving
+//! checkpoint bytes (uploads into the store, downloads out of it; `rpc`)
+//! and rendering the dashboard's pages and aggregates (`web`).
 //!
 //! Why: a 150 MB upload costs the coordinator about a second of CPU (sled
 //! copies, checksums and writes every byte), and twenty at once used to be
