@@ -166,3 +166,32 @@ fn a_running_job_draws_a_live_curve_and_every_attempt_is_data() {
     let (_, page) = get(c.port, &format!("/runs/{run}"), None);
     assert!(page.contains("<th>Why it ended</th>") && page.contains(">succeeded</td>"), "{page}");
 }
+
+/// A script that reads the announced address and closes its end of the
+/// pipe must not stop the server: every later write to stderr fails, and
+/// `serve` keeps answering. Here stderr is a pipe closed from the start,
+/// so each write fails (with `eprintln!`, the first panicked).
+#[test]
+fn serve_keeps_serving_when_nobody_reads_its_stderr() {
+    let tmp_dir = tmp("stderr");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let mut child = std::process::Command::new(crate::util::COORDINATOR)
+        .args(["serve", "--listen", &format!("127.0.0.1:{port}"), "--data"])
+        .arg(tmp_dir.path().join("data"))
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::null())
+        .stderr(writer)
+        .spawn()
+        .unwrap();
+    let healthy = || TcpStream::connect(("127.0.0.1", port)).is_ok() && get(port, "/healthz", None).0 == 200;
+    wait_until("serve to answer /healthz", Duration::from_secs(30), || {
+        assert!(child.try_wait().unwrap().is_none(), "serve exited: {:?}", child.try_wait());
+        healthy()
+    });
+    assert_eq!(get(port, "/api/v1/sweeps", None), (200, "[]\n".into()));
+    assert!(child.try_wait().unwrap().is_none(), "serve exited after answering");
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

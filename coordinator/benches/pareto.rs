@@ -10,7 +10,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use coordinator::analysis::aggregate;
-use coordinator::analysis::stats::Bootstrap;
+use coordinator::analysis::bootstrap::Bootstrap;
 use coordinator::fixture::{self, Fixture};
 use coordinator::output::pareto::{self as report, Format};
 use coordinator::sched::runs::{self as results, Detail};
@@ -90,12 +90,14 @@ fn dashboard(exe: &str, dir: &std::path::Path, id: &str) -> anyhow::Result<()> {
         .env("RUST_LOG", "warn")
         .stderr(std::process::Stdio::piped())
         .spawn()?;
-    let lines = BufReader::new(child.stderr.take().expect("piped"));
+    let mut lines = BufReader::new(child.stderr.take().expect("piped")).lines();
     let addr = lines
-        .lines()
+        .by_ref()
         .map_while(Result::ok)
         .find_map(|l| l.strip_prefix("listening on ").map(str::to_owned))
         .ok_or_else(|| anyhow::anyhow!("the coordinator announced no address"))?;
+    // Keep reading its stderr, so that its writes never meet a closed pipe.
+    std::thread::spawn(move || lines.for_each(drop));
     for path in [format!("/sweeps/{id}"), format!("/api/v1/sweeps/{id}/pareto")] {
         let mut wall = Vec::new();
         let mut bytes = 0;

@@ -1,17 +1,35 @@
 //! Set-up both binaries share, so that they read their environment alike.
 
 /// Sends `tracing` output to stderr (coloured on a terminal), filtered by
-/// `RUST_LOG` when it is set and not blank, else by `default`.
+/// `RUST_LOG` when it is set and not blank, else by `default`. A failed
+/// write is dropped: a server whose log reader went away (a closed pipe)
+/// keeps serving.
 pub fn init_logging(default: &str) {
     let filter = match std::env::var("RUST_LOG") {
         Ok(s) if !s.trim().is_empty() => tracing_subscriber::EnvFilter::new(s),
         _ => tracing_subscriber::EnvFilter::new(default),
     };
     tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
+        .with_writer(|| LossyStderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(filter)
         .init();
+}
+
+/// stderr that reports every write as done. tracing-subscriber reports a
+/// failed write with `eprintln!`, which panics when stderr itself failed.
+struct LossyStderr;
+
+impl std::io::Write for LossyStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let _ = std::io::stderr().write_all(buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stderr().flush();
+        Ok(())
+    }
 }
 
 /// A duration as the command lines write it: `1500ms`, `15s`, `2m`, or a

@@ -11,8 +11,9 @@ use std::sync::LazyLock;
 use serde::{Deserialize, Serialize};
 use sim_core::{Metric, RunMetrics};
 
+use super::bootstrap::{Bootstrap, Estimator};
 use super::pareto::{self, Point};
-use super::stats::{self, Bootstrap, Estimator, Summary};
+use super::stats::{self, Summary};
 
 /// Version tag of the report's JSON layout.
 pub const SCHEMA: &str = "mergesweep.pareto/1";

@@ -2,5 +2,6 @@
 //! surfaces and hypervolumes. Depends on nothing else in the crate.
 
 pub mod aggregate;
+pub mod bootstrap;
 pub mod pareto;
 pub mod stats;

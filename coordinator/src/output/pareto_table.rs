@@ -210,7 +210,7 @@ pub fn pareto_table(r: &Report, view: &TableView) -> String {
 mod tests {
     use super::*;
     use crate::analysis::aggregate::{report, Run, RunState};
-    use crate::analysis::stats::Bootstrap;
+    use crate::analysis::bootstrap::Bootstrap;
 
     fn sample() -> Report {
         let run = |w_j, seed, c: f64| Run {

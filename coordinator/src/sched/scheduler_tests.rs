@@ -475,7 +475,7 @@ fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_
     c.heartbeat(&w, &[beat(3, vec![ep(60, 1.0)])], 3).unwrap();
     let curve = c.live_curve(&job.id).unwrap();
     assert_eq!(curve.points().iter().map(|p| p.end_step).collect::<Vec<_>>(), [20, 45, 60]);
-    assert_eq!(c.recent_returns().get(&job.id), Some(&-1.0), "(-3 - 1 + 1) / 3");
+    assert_eq!(c.recent_returns([&job.id]).get(&job.id), Some(&-1.0), "(-3 - 1 + 1) / 3");
 
     // Past the 100 training steps: the whole heartbeat is refused, and the
     // lease is not renewed by it.

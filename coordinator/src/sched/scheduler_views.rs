@@ -39,10 +39,11 @@ impl Scheduler {
         lock(&self.inner).live.get(id).cloned()
     }
 
-    /// The recent return of every job with a live curve.
-    pub fn recent_returns(&self) -> HashMap<JobId, f64> {
+    /// The recent return of each of `jobs` that has a live curve (a page
+    /// asks for its own sweep's jobs, not every running job's).
+    pub fn recent_returns<'a>(&self, jobs: impl IntoIterator<Item = &'a JobId>) -> HashMap<JobId, f64> {
         let inner = lock(&self.inner);
-        inner.live.iter().filter_map(|(id, c)| Some((id.clone(), c.recent_return()?))).collect()
+        jobs.into_iter().filter_map(|id| Some((id.clone(), inner.live.get(id)?.recent_return()?))).collect()
     }
 
     /// Every registered worker, by id, as seen at `now`.

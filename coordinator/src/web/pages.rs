@@ -161,7 +161,9 @@ async fn sweep(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<St
     let html = call(&web, move |s| {
         let snap = s.snapshot(Some(&id), now_ms())?;
         let a = reports.get(s, &id, &snap)?;
-        Ok(pages::sweep(&f, &snap, &a.report, &a.data, &s.recent_returns()))
+        let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.data));
+        let recent = s.recent_returns(snap.jobs.iter().map(|j| &j.id));
+        Ok(pages::sweep(&f, &snap, &a.report, &a.data, figures, &recent))
     })
     .await?;
     Ok(Html(html))

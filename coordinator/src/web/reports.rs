@@ -1,15 +1,17 @@
 //! Each sweep's runs and aggregate (10,000 bootstrap resamples per metric
-//! and weight: some 100 ms for a 100-run study on one core), computed once
-//! per change of its runs' states rather than once per viewer: fifty open
-//! dashboards refreshing every 2 s would otherwise aggregate 25 times a
-//! second. A run's metrics are fixed once it has succeeded, so the states
-//! of a sweep's runs (each run's phase) say whether an entry still holds.
+//! and weight: some 40 ms for a 100-run study on a 2-vCPU machine),
+//! computed once per change of its runs' states rather than once per
+//! viewer: fifty open dashboards refreshing every 2 s would otherwise
+//! aggregate 25 times a second. A run's metrics are fixed once it has
+//! succeeded, so the states of a sweep's runs (each run's phase) say
+//! whether an entry still holds.
 
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use crate::analysis::aggregate::{self, Report};
-use crate::analysis::stats::Bootstrap;
+use crate::analysis::bootstrap::Bootstrap;
+use crate::output::pages::Figures;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::Phase;
@@ -31,6 +33,9 @@ pub struct Aggregated {
     pub data: Arc<SweepData>,
     /// Their aggregate, with the default bootstrap.
     pub report: Arc<Report>,
+    /// The sweep page's figures of them, drawn by the first view that
+    /// needs them.
+    pub figures: Arc<OnceLock<Figures>>,
 }
 
 /// The cache, shared by the handlers.
@@ -57,7 +62,7 @@ impl Reports {
         }
         let data = s.results(Some(sweep), Detail::Metrics)?;
         let report = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
-        let a = Aggregated { data: Arc::new(data), report: Arc::new(report) };
+        let a = Aggregated { data: Arc::new(data), report: Arc::new(report), figures: Arc::default() };
         let mut entries = lock();
         if entries.len() >= MAX_SWEEPS && !entries.contains_key(sweep) {
             entries.clear();

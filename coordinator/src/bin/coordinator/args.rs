@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use coordinator::analysis::stats::Bootstrap;
+use coordinator::analysis::bootstrap::Bootstrap;
 use coordinator::output::pareto::{Format, UnknownMetric};
 use coordinator::rpc::client::Endpoint;
 

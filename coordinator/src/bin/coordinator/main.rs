@@ -7,6 +7,7 @@
 
 mod args;
 
+use std::io::Write;
 use std::path::Path;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -268,11 +269,14 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     let state = Arc::new(Scheduler::open(open_store(&a.data)?, ttl, now_ms())?);
     // Tests and scripts read the bound address (useful with port 0).
     tracing::info!(addr = %listener.local_addr()?, data = %a.data.display(), "coordinator listening");
-    eprintln!("listening on {}", listener.local_addr()?);
     let scheme = if opts.tls.is_some() { "https" } else { "http" };
-    eprintln!(
-        "dashboard on {scheme}://{addr}/ (HTTP API: /api/v1/sweeps, health: /healthz)",
-        addr = listener.local_addr()?
+    // One write, whose failure is ignored: a server whose stderr reader
+    // went away (a script that read the address and closed its pipe) must
+    // keep serving, where `eprintln!` would panic.
+    let addr = listener.local_addr()?;
+    let _ = write!(
+        std::io::stderr().lock(),
+        "listening on {addr}\ndashboard on {scheme}://{addr}/ (HTTP API: /api/v1/sweeps, health: /healthz)\n"
     );
     // SIGINT or SIGTERM: stop accepting, finish the RPCs in flight, flush.
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())

@@ -83,9 +83,32 @@ fn seeds(s: &Snapshot) -> Vec<u64> {
     v
 }
 
+/// A sweep page's figures: the Pareto plot and the metric panels, which
+/// depend only on its runs' states and results, so that a cache can keep
+/// them while those stay the same (they are most of the page's bytes).
+pub struct Figures {
+    pareto: String,
+    panels: String,
+}
+
+/// The figures of the sweep whose snapshot is `s`, aggregate `report` and
+/// runs `data`.
+pub fn figures(s: &Snapshot, report: &Report, data: &SweepData) -> Figures {
+    let seeds = seeds(s);
+    Figures { pareto: pareto_plot(report, data, &seeds), panels: panels(report, data, &seeds) }
+}
+
 /// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs,
-/// `recent` the recent training return of its running jobs.
-pub fn sweep(frame: &Frame, s: &Snapshot, report: &Report, data: &SweepData, recent: &HashMap<JobId, f64>) -> String {
+/// `figures` theirs, `recent` the recent training return of its running
+/// jobs.
+pub fn sweep(
+    frame: &Frame,
+    s: &Snapshot,
+    report: &Report,
+    data: &SweepData,
+    figures: &Figures,
+    recent: &HashMap<JobId, f64>,
+) -> String {
     let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
     let (step, total) = done(&jobs);
     let seeds = seeds(s);
@@ -123,9 +146,9 @@ pub fn sweep(frame: &Frame, s: &Snapshot, report: &Report, data: &SweepData, rec
         alive = s.workers_alive,
         eta = esc(&eta(s)),
         state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },
-        pareto = pareto_plot(report, data, &seeds),
+        pareto = figures.pareto,
         legend = legend(&seeds),
-        panels = panels(report, data, &seeds),
+        panels = figures.panels,
         table = run_table(s, data, &seeds, recent),
     );
     main.push('\n');

@@ -484,7 +484,7 @@ mod tests {
     #[test]
     fn every_iqm_point_and_its_whiskers_lie_inside_the_pareto_axes() {
         use crate::analysis::aggregate::{report, Run};
-        use crate::analysis::stats::Bootstrap;
+        use crate::analysis::bootstrap::Bootstrap;
         // w_j = 0: collisions everywhere, and jerk far above the rest.
         let runs: Vec<Run> = [(0.0, 0.9, 40.0), (0.0, 0.2, 90.0), (0.0, 0.6, 10.0), (0.5, 0.1, 1.0), (0.5, 0.12, 1.1)]
             .iter()
