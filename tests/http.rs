@@ -177,7 +177,7 @@ fn serve_keeps_serving_when_nobody_reads_its_stderr() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
-    let mut child = std::process::Command::new(crate::util::COORDINATOR)
+    let child = std::process::Command::new(crate::util::COORDINATOR)
         .args(["serve", "--listen", &format!("127.0.0.1:{port}"), "--data"])
         .arg(tmp_dir.path().join("data"))
         .env("RUST_LOG", "info")
@@ -185,13 +185,20 @@ fn serve_keeps_serving_when_nobody_reads_its_stderr() {
         .stderr(writer)
         .spawn()
         .unwrap();
+    // Killed however the test ends.
+    struct Killed(std::process::Child);
+    impl Drop for Killed {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = Killed(child);
     let healthy = || TcpStream::connect(("127.0.0.1", port)).is_ok() && get(port, "/healthz", None).0 == 200;
     wait_until("serve to answer /healthz", Duration::from_secs(30), || {
-        assert!(child.try_wait().unwrap().is_none(), "serve exited: {:?}", child.try_wait());
+        assert!(child.0.try_wait().unwrap().is_none(), "serve exited: {:?}", child.0.try_wait());
         healthy()
     });
     assert_eq!(get(port, "/api/v1/sweeps", None), (200, "[]\n".into()));
-    assert!(child.try_wait().unwrap().is_none(), "serve exited after answering");
-    child.kill().unwrap();
-    child.wait().unwrap();
+    assert!(child.0.try_wait().unwrap().is_none(), "serve exited after answering");
 }

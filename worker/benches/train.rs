@@ -1,11 +1,17 @@
 //! Worker benchmarks, single-threaded (`RAYON_NUM_THREADS=1` is forced):
-//! - training throughput: env steps per second with one update per step;
+//! - training throughput: env steps per second with one update per step,
+//!   and, in steady state (training steps 20k to 30k), the allocations
+//!   (counted by this binary's global allocator, which defers to the one
+//!   the product ships, `worker::alloc`) and minor page faults
+//!   (`getrusage`) per 10,000 steps;
 //! - the cost of one DDPG update alone;
 //! - test throughput: deterministic batch-1 policy plus env;
 //! - checkpoint write time and size with a full 1.5M-transition replay.
 //!
 //! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the last).
 
+use std::alloc::{GlobalAlloc, Layout};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use candle_core::Device;
@@ -14,7 +20,48 @@ use worker::agent::Ddpg;
 use worker::replay::Transition;
 use worker::{run_job, DdpgConfig, JobSpec};
 
+/// The product's allocator, with every allocation counted.
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: defers to the product's allocator; only counts calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { worker::alloc::ALLOCATOR.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { worker::alloc::ALLOCATOR.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { worker::alloc::ALLOCATOR.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { worker::alloc::ALLOCATOR.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Minor page faults of this process so far.
+fn minor_faults() -> u64 {
+    // SAFETY: getrusage writes into the struct we own.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: as above; RUSAGE_SELF is always valid.
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    u.ru_minflt as u64
+}
+
 fn main() {
+    worker::alloc::keep_memory();
     // SAFETY: set before any thread exists; rayon reads it when its pool starts.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     let args: Vec<String> = std::env::args().collect();
@@ -49,10 +96,25 @@ fn main() {
     // Whole training steps through the job runner, test phase excluded.
     let steps = if full { 40_000 } else { 500 };
     let spec = JobSpec { train_steps: steps, test_steps: 1, checkpoint_every: steps, ..JobSpec::study(0.0, 1) };
+    // (allocations, faults) at training steps 20k and 30k.
+    let mut marks = Vec::new();
     let t = Instant::now();
-    run_job(&spec, None, false, &mut |_| {}).expect("job");
+    run_job(&spec, None, false, &mut |p| {
+        if let worker::Progress::Train { step: 20_000 | 30_000, .. } = p {
+            marks.push((ALLOCATIONS.load(Ordering::Relaxed), minor_faults()));
+        }
+    })
+    .expect("job");
     let secs = t.elapsed().as_secs_f64();
     println!("training: {steps} steps in {secs:.2} s = {:.0} steps/s (one update per step)", steps as f64 / secs);
+    if let [(a0, f0), (a1, f1)] = marks[..] {
+        println!(
+            "training, steady state (steps 20k-30k): {} allocations and {} minor page faults per 10k steps \
+             (target: under 100 faults)",
+            a1 - a0,
+            f1 - f0
+        );
+    }
 
     // Deterministic policy plus env, as in the test phase.
     let steps = if full { 2_000_000 } else { 10_000 };

@@ -10,11 +10,13 @@
 //! - [`record`]: training records and test traces.
 //! - [`checkpoint`]: exact, incremental checkpoints on disk, and their layout.
 //! - [`output`]: the files a local job writes.
+//! - [`alloc`]: the global allocator the binaries that train declare.
 //! - [`join`]: the gRPC client that leases and runs jobs (retrying, with
 //!   `retry`, while the coordinator is away).
 
 pub mod adam;
 pub mod agent;
+pub mod alloc;
 pub mod checkpoint;
 pub mod config;
 pub mod export;

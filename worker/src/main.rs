@@ -9,6 +9,9 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use worker::{run_job, JobError, JobSpec, Progress};
 
+#[global_allocator]
+static GLOBAL: worker::alloc::Allocator = worker::alloc::ALLOCATOR;
+
 #[derive(Parser)]
 #[command(name = "worker", version, about = "Trains and tests DDPG merging policies")]
 struct Cli {
@@ -90,6 +93,8 @@ struct TrainArgs {
 }
 
 fn main() -> ExitCode {
+    // Both subcommands train.
+    worker::alloc::keep_memory();
     proto::cli::init_logging("info");
     let cli = Cli::parse();
     match cli.command {

@@ -123,9 +123,19 @@ impl ReplayChunk {
 }
 
 impl Replay {
-    /// An empty memory. Storage grows as transitions arrive, up to `capacity`.
+    /// An empty memory, with room for `capacity` transitions reserved (as
+    /// address space: the pages are touched only as transitions arrive), so
+    /// that growing never copies the columns into new memory.
     pub fn new(capacity: usize) -> Self {
-        Self { capacity, pushed: 0, s: vec![], u: vec![], r: vec![], terminated: vec![], s_next: vec![] }
+        Self {
+            capacity,
+            pushed: 0,
+            s: Vec::with_capacity(capacity * STATE_DIM),
+            u: Vec::with_capacity(capacity),
+            r: Vec::with_capacity(capacity),
+            terminated: Vec::with_capacity(capacity),
+            s_next: Vec::with_capacity(capacity * STATE_DIM),
+        }
     }
 
     /// Transitions held.

@@ -14,6 +14,10 @@ use rand_chacha::ChaCha8Rng;
 use sim_core::{EnvConfig, MergeEnv, RunAccumulator};
 use worker::{run_job, JobSpec};
 
+// What the binaries that train use.
+#[global_allocator]
+static GLOBAL: worker::alloc::Allocator = worker::alloc::ALLOCATOR;
+
 /// Success rate of a fixed policy over `episodes` episodes.
 fn baseline(episodes: u32, mut policy: impl FnMut() -> f64) -> f64 {
     let mut env = MergeEnv::new(EnvConfig::default(), 99).expect("valid");
@@ -32,6 +36,7 @@ fn baseline(episodes: u32, mut policy: impl FnMut() -> f64) -> f64 {
 
 #[test]
 fn ddpg_beats_zero_and_random_policies_after_200k_steps() {
+    worker::alloc::keep_memory();
     let zero = baseline(300, || 0.0);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let random = baseline(300, || rng.random_range(-4.5..=2.6));

@@ -123,3 +123,35 @@ fn replay_chunks_store_next_states_once_and_the_dense_layout_still_resumes_bit_i
     fs::write(dir.join("LATEST"), format!("ckpt-{:012}", 1000)).unwrap();
     assert_eq!(run(&s, Some(dir), true), full, "a checkpoint of the dense layout resumes exactly");
 }
+
+/// FNV-1a over the bits of every training record.
+fn digest(out: &JobOutput) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for r in &out.records {
+        for word in [r.end_step, r.episode_return.to_bits(), u64::from(r.length)] {
+            for byte in word.to_le_bytes() {
+                h = (h ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+    }
+    h
+}
+
+/// One short job's bits, written down on 2026-12-16 (before the global
+/// allocator and any speed work on the learner): work that makes training
+/// faster must leave every one of them unchanged.
+#[test]
+fn a_short_job_gives_the_bits_pinned_before_the_speed_work() {
+    let out = run(&spec(0.00075, 3), None, false);
+    let metrics = serde_json::to_string(&out.metrics).unwrap();
+    // `worker train --wj 0.00075 --seed 3 --train-steps 2000 --test-steps
+    // 3000 --json` printed the same metrics, from a release build.
+    let pinned = concat!(
+        r#"{"episodes":68,"collision_rate":0.8676470588235294,"success_rate":0.1323529411764706,"#,
+        r#""stop_rate":0.0,"timeout_rate":0.0,"avg_jerk":0.6326994881652264,"avg_accel":2.5947940565880314,"#,
+        r#""avg_velocity":30.450962701659083,"merge_ahead_rate":0.6617647058823529,"merge_behind_rate":0.0,"#,
+        r#""multi_order_change_rate":0.0,"avg_return":-1.1605379722474103}"#
+    );
+    assert_eq!(metrics, pinned);
+    assert_eq!((out.records.len(), digest(&out)), (35, 0x38ff_0d07_5cf7_f9f9));
+}

@@ -33,11 +33,20 @@ use coordinator::sched::store::{Store, StoreError};
 use coordinator::sched::sweep_file::SweepError;
 use coordinator::Scheduler;
 
+// `coordinator sweep` trains its workers in this process.
+#[global_allocator]
+static GLOBAL: worker::alloc::Allocator = worker::alloc::ALLOCATOR;
+
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
     // The local sweep draws progress bars: log only warnings unless asked.
-    let default = if matches!(cli.command, Command::Sweep { .. }) { "warn" } else { "info" };
+    let local = matches!(cli.command, Command::Sweep { .. });
+    let default = if local { "warn" } else { "info" };
+    if local {
+        // Its workers train in this process.
+        worker::alloc::keep_memory();
+    }
     proto::cli::init_logging(default);
     match run(cli).await {
         Ok(code) => code,

@@ -1,0 +1,51 @@
+//! The global allocator of the binaries that train (`worker`, and
+//! `coordinator`, whose local sweep runs workers in-process), and how it
+//! is set for training.
+//!
+//! candle gives every tensor op a fresh buffer, so one DDPG update frees
+//! and allocates some 800 blocks. glibc's malloc hands such freed memory
+//! back to the kernel and faults it in again on the next update: about 28
+//! minor page faults per training step, and an eighth of a job's time in
+//! the kernel. mimalloc keeps most of it, but by default it too purges
+//! memory unused for a second, which still cost 10 faults per 100 steps; a
+//! training process, whose working set is steady, purges nothing
+//! ([`keep_memory`]). The allocators were measured against each other
+//! (README, "Training speed").
+//!
+//! Each binary declares `#[global_allocator] static GLOBAL: Allocator =
+//! ALLOCATOR;` with these, so that the choice is made here once.
+
+/// The allocator type.
+pub type Allocator = mimalloc::MiMalloc;
+
+/// The allocator value.
+pub const ALLOCATOR: Allocator = mimalloc::MiMalloc;
+
+/// mimalloc's `mi_option_purge_delay`: the 16th option of `mi_option_e`
+/// in the v3 `mimalloc.h` that libmimalloc-sys builds (it has no Rust
+/// constant). The test below checks it by its default, 1000 ms (v3's
+/// `options.c`).
+const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Makes the allocator keep the memory it has rather than hand freed pages
+/// back to the OS after a delay: a process that trains reuses the same
+/// blocks on every update. Called by the binaries before they train; a
+/// long-lived server that only coordinates does not call it.
+pub fn keep_memory() {
+    // SAFETY: sets an option in mimalloc's table; valid at any time.
+    unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, -1) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_purge_delay_option_has_its_documented_default_and_can_be_turned_off() {
+        // SAFETY: reads an option of mimalloc's table.
+        let get = || unsafe { libmimalloc_sys::mi_option_get(PURGE_DELAY) };
+        assert_eq!(get(), 1000, "options.c: purge_delay 1000 ms");
+        keep_memory();
+        assert_eq!(get(), -1);
+    }
+}
