@@ -74,14 +74,7 @@ impl Bootstrap {
         // A resample is a count per seed. Each sample's seeds are sorted by
         // value once, so the resample's trimmed mean is a walk over the
         // counts in that order, with no sort per resample.
-        let orders: Vec<Vec<usize>> = samples
-            .iter()
-            .map(|x| {
-                let mut o: Vec<usize> = (0..n).collect();
-                o.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
-                o
-            })
-            .collect();
+        let orders = value_orders(samples);
         let mut block = Block { counts: vec![0.0; n * BLOCK], sums: vec![0.0; BLOCK], pos: vec![0.0; BLOCK], len: 0 };
         let mut done = 0;
         while done < reps {
@@ -99,6 +92,18 @@ impl Bootstrap {
         let tail = (1.0 - self.level.clamp(0.0, 1.0)) / 2.0;
         Some(stats.into_iter().map(|s| two_sided(s, tail)).collect())
     }
+}
+
+/// Per sample, its indices in ascending order of value.
+fn value_orders(samples: &[&[f64]]) -> Vec<Vec<usize>> {
+    samples
+        .iter()
+        .map(|x| {
+            let mut o: Vec<usize> = (0..x.len()).collect();
+            o.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+            o
+        })
+        .collect()
 }
 
 /// One block of resamples: `counts[i * BLOCK + r]` is how often resample

@@ -9,14 +9,7 @@ fn one_at_a_time(b: &Bootstrap, stream: u64, samples: &[&[f64]], estimators: &[E
     rng.set_stream(stream);
     let reps = b.reps.max(1);
     let mut stats = vec![Vec::new(); samples.len() * estimators.len()];
-    let orders: Vec<Vec<usize>> = samples
-        .iter()
-        .map(|x| {
-            let mut o: Vec<usize> = (0..n).collect();
-            o.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
-            o
-        })
-        .collect();
+    let orders = value_orders(samples);
     let mut counts = vec![0usize; n];
     for _ in 0..reps {
         counts.iter_mut().for_each(|c| *c = 0);
@@ -100,14 +93,7 @@ fn the_portable_and_the_avx2_code_agree_bit_for_bit() {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let owned = samples(10, &mut rng);
     let refs: Vec<&[f64]> = owned.iter().map(Vec::as_slice).collect();
-    let orders: Vec<Vec<usize>> = refs
-        .iter()
-        .map(|x| {
-            let mut o: Vec<usize> = (0..x.len()).collect();
-            o.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
-            o
-        })
-        .collect();
+    let orders = value_orders(&refs);
     let mut block = Block { counts: vec![0.0; 10 * BLOCK], sums: vec![0.0; BLOCK], pos: vec![0.0; BLOCK], len: 200 };
     for r in 0..block.len {
         (0..10).for_each(|_| block.counts[rng.random_range(0..10) * BLOCK + r] += 1.0);
