@@ -156,6 +156,12 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         link.click().await.unwrap();
         b.until("the run table", long, "return document.querySelectorAll('table.runs tbody tr').length === 4").await;
         b.js("window.notReloaded = true; return true").await;
+        // A refresh while nothing changed keeps the figures shown: the same
+        // element, which the coordinator did not send again.
+        b.js("window.fig = document.querySelector('#figures'); document.querySelector('main h1').dataset.old = '1'; return true").await;
+        b.until("a refresh", long, "return document.querySelector('main h1').dataset.old === undefined").await;
+        let kept = "const f = document.querySelectorAll('#figures'); return f.length === 1 && f[0] === window.fig && f[0].dataset.keep === undefined && f[0].querySelector('svg') !== null";
+        assert_eq!(b.js(kept).await, json!(true), "the figures were kept in place");
         let mut worker = Command::new(worker_bin())
             .args(["join", "--coordinator", &c.url, "--token-file", token_file.to_str().unwrap()])
             .args(["--work-dir", dir.join("work").to_str().unwrap()])
@@ -171,6 +177,7 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         // Once finished: one IQM point per w_j, and the page stops polling.
         b.until("the finished sweep", long, "return document.querySelector('main').dataset.live === '0' && window.notReloaded === true").await;
         assert_eq!(b.js("return document.querySelectorAll('svg circle.iqm').length").await, json!(2));
+        assert_eq!(b.js("return document.querySelectorAll('#figures[data-keep]').length").await, json!(0));
         let tip = b.js("return document.querySelector('svg circle.iqm title').textContent").await;
         assert!(tip.as_str().unwrap().starts_with("w_j "), "{tip}");
         if let Ok(dir) = std::env::var("CARGO_TARGET_TMPDIR") {

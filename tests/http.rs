@@ -14,20 +14,26 @@ use crate::util::{exited_ok, join, tmp, wait_until, Coordinator};
 
 /// `GET path` with an optional bearer token: the status code and body.
 fn get(port: u16, path: &str, token: Option<&str>) -> (u16, String) {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
     let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
-    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Connection: close\r\n\r\n").unwrap();
+    let (code, _, body) = get_with(port, path, &auth);
+    (code, body)
+}
+
+/// `GET path` with `extra` header lines (each ending in CRLF): the status
+/// code, the head and the body.
+fn get_with(port: u16, path: &str, extra: &str) -> (u16, String, String) {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{extra}Connection: close\r\n\r\n").unwrap();
     let mut raw = String::new();
     s.read_to_string(&mut raw).unwrap();
     let (head, body) = raw.split_once("\r\n\r\n").unwrap();
     let code = head.split_whitespace().nth(1).unwrap().parse().unwrap();
-    (code, body.to_owned())
+    (code, head.to_owned(), body.to_owned())
 }
 
-#[test]
-fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
-    let tmp_dir = tmp("http");
-    let dir = tmp_dir.path();
+/// Writes a 2 x 2 sweep into `data`, three runs finished (20 records
+/// each) and the last queued; its id.
+fn small_sweep(data: &std::path::Path) -> String {
     let fx = Fixture {
         grid: vec![0.0, 0.015],
         seeds: 2,
@@ -37,7 +43,14 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
         diverged: 0,
         history: Default::default(),
     };
-    let id = fixture::write(&dir.join("data"), &fx).unwrap().0;
+    fixture::write(data, &fx).unwrap().0
+}
+
+#[test]
+fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
+    let tmp_dir = tmp("http");
+    let dir = tmp_dir.path();
+    let id = small_sweep(&dir.join("data"));
     std::fs::write(dir.join("token"), "s3cret\n").unwrap();
     let token_file = dir.join("token");
     let t = ["--token-file", token_file.to_str().unwrap()];
@@ -112,6 +125,41 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert!(count("method=\"/mergesweep.v1.Coordinator/Results\",code=\"0\"").is_some(), "{m}");
     assert!(count("method=\"other\",code=\"404\"").is_some(), "{m}");
     assert!(!m.contains("/api/v1/nothing"), "an unknown path is no label");
+}
+
+#[test]
+fn a_live_refresh_that_shows_the_current_figures_is_sent_none() {
+    let tmp_dir = tmp("figures");
+    let dir = tmp_dir.path();
+    let id = small_sweep(&dir.join("data"));
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let page = format!("/sweeps/{id}");
+    let (code, head, full) = get_with(c.port, &page, "");
+    assert_eq!(code, 200, "{full}");
+    let head = head.to_ascii_lowercase();
+    assert!(head.contains("vary: x-mergesweep-figures") && head.contains("cache-control: no-store"), "{head}");
+    let tag = full.split(r#"<div id="figures" data-tag=""#).nth(1).and_then(|t| t.split('"').next()).unwrap();
+    assert_eq!(tag.len(), 16, "{tag}");
+    assert!(full.contains("Pareto front") && full.contains("<circle class=\"iqm"), "{full}");
+
+    // What `live.js` asks while it shows them: the run table, no figures.
+    let (code, _, kept) = get_with(c.port, &page, &format!("X-Mergesweep-Figures: {tag}\r\n"));
+    assert_eq!(code, 200);
+    assert!(kept.contains(&format!(r#"<div id="figures" data-tag="{tag}" data-keep="1"></div>"#)), "{kept}");
+    assert!(!kept.contains("Pareto front") && !kept.contains("class=\"panels\""), "{kept}");
+    assert_eq!(kept.matches("<tr").count(), full.matches("<tr").count(), "the whole run table");
+    assert!(kept.len() * 2 < full.len(), "{} against {} bytes", kept.len(), full.len());
+
+    // Figures of other states, or a header that is no tag: all of it.
+    for other in ["0123456789abcdef", "", &"f".repeat(100)] {
+        let (_, _, body) = get_with(c.port, &page, &format!("X-Mergesweep-Figures: {other}\r\n"));
+        assert!(body.contains("Pareto front") && !body.contains("data-keep"), "{other:?}");
+    }
+    // The same states give the same tag in a new process.
+    drop(c);
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let (_, _, again) = get_with(c.port, &page, "");
+    assert!(again.contains(&format!(r#"data-tag="{tag}""#)), "{again}");
 }
 
 #[test]

@@ -253,8 +253,9 @@ async fn main() -> anyhow::Result<()> {
     let mut w = watched.lock().await;
     if dashboards > 0 {
         println!(
-            "  dashboards: {dashboards} refreshing a 100-run sweep page ({} kB) every 2 s: {} fetches, p50 {:.1} ms, p99 {:.1} ms, {} errors",
+            "  dashboards: {dashboards} refreshing a 100-run sweep page ({} kB with its figures, {:.1} kB a fetch on average) every 2 s: {} fetches, p50 {:.1} ms, p99 {:.1} ms, {} errors",
             w.bytes / 1000,
+            w.fetched as f64 / 1000.0 / w.fetches.len().max(1) as f64,
             w.fetches.len(),
             pct(&mut w.fetches, 0.5),
             pct(&mut w.fetches, 0.99),

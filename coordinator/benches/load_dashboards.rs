@@ -2,7 +2,9 @@
 //! worth of live refreshes, each fetching a 100-run study sweep's page
 //! every 2 s (what `live.js` does while a sweep has open runs) over its own
 //! keep-alive HTTP/1.1 connection, while the simulated workers heartbeat,
-//! lease and complete.
+//! lease and complete. Like `live.js`, a dashboard names the figures it
+//! shows (`X-Mergesweep-Figures`), so that a refresh that finds them
+//! current carries the rest of the page alone.
 //!
 //! The watched sweep is written into the data directory before the server
 //! opens it (`coordinator::fixture`: 10 weights x 10 seeds, finished, with
@@ -26,8 +28,10 @@ const REFRESH: Duration = Duration::from_secs(2);
 pub struct Watched {
     /// Wall times of the page fetches, µs, to the last byte.
     pub fetches: Vec<u64>,
-    /// Bytes of the last page.
+    /// Bytes of the largest page (one with the figures).
     pub bytes: usize,
+    /// Bytes of every page fetched.
+    pub fetched: u64,
     /// Fetches that failed or were not 200.
     pub errors: u64,
 }
@@ -47,10 +51,18 @@ pub fn store(dir: &Path) -> anyhow::Result<String> {
     Ok(fixture::write(dir, &fx)?.0)
 }
 
-/// `GET path` on a kept-alive connection: the status line's code and the
-/// body's length.
-async fn fetch(conn: &mut BufReader<TcpStream>, path: &str) -> anyhow::Result<(u16, usize)> {
-    let req = format!("GET {path} HTTP/1.1\r\nHost: bench\r\n\r\n");
+/// The `data-tag` of the figures in a sweep page.
+fn figures_tag(page: &[u8]) -> Option<String> {
+    let text = std::str::from_utf8(page).ok()?;
+    let rest = text.split(r#"<div id="figures" data-tag=""#).nth(1)?;
+    Some(rest.split('"').next()?.to_owned())
+}
+
+/// `GET path` on a kept-alive connection, naming the figures of `tag` as
+/// shown: the status line's code and the body.
+async fn fetch(conn: &mut BufReader<TcpStream>, path: &str, tag: Option<&str>) -> anyhow::Result<(u16, Vec<u8>)> {
+    let shown = tag.map(|t| format!("X-Mergesweep-Figures: {t}\r\n")).unwrap_or_default();
+    let req = format!("GET {path} HTTP/1.1\r\nHost: bench\r\n{shown}\r\n");
     conn.get_mut().write_all(req.as_bytes()).await?;
     let mut head = Vec::new();
     while !head.ends_with(b"\r\n\r\n") {
@@ -66,7 +78,7 @@ async fn fetch(conn: &mut BufReader<TcpStream>, path: &str) -> anyhow::Result<(u
         .ok_or_else(|| anyhow::anyhow!("no content-length"))?;
     let mut body = vec![0; length];
     conn.read_exact(&mut body).await?;
-    Ok((code, length))
+    Ok((code, body))
 }
 
 /// Starts `n` dashboards on `addr`'s page of sweep `id` until `deadline`.
@@ -92,13 +104,18 @@ pub fn spawn(
                     }
                 };
                 let mut tick = tokio::time::interval(REFRESH);
+                let mut tag: Option<String> = None;
                 while Instant::now() < deadline {
                     tick.tick().await;
                     let t = Instant::now();
-                    match fetch(&mut conn, &path).await {
-                        Ok((200, bytes)) => {
+                    match fetch(&mut conn, &path, tag.as_deref()).await {
+                        Ok((200, body)) => {
                             mine.fetches.push(t.elapsed().as_micros() as u64);
-                            mine.bytes = bytes;
+                            mine.bytes = mine.bytes.max(body.len());
+                            mine.fetched += body.len() as u64;
+                            if !body.windows(13).any(|w| w == b"data-keep=\"1\"") {
+                                tag = figures_tag(&body);
+                            }
                         }
                         _ => mine.errors += 1,
                     }
@@ -106,6 +123,7 @@ pub fn spawn(
                 let mut w = watched.lock().await;
                 w.fetches.extend(mine.fetches);
                 w.bytes = w.bytes.max(mine.bytes);
+                w.fetched += mine.fetched;
                 w.errors += mine.errors;
             })
         })

@@ -23,5 +23,6 @@ pub mod store;
 mod store_bulk;
 mod store_bulk_layout;
 mod store_open;
+mod store_records;
 pub mod sweep_file;
 mod write_order;

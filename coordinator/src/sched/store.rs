@@ -30,6 +30,7 @@ use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
 use crate::sched::store_bulk::Bulk;
 use crate::sched::store_open::{self, Seal};
+use crate::sched::store_records;
 use crate::sched::sweep_file::Sweep;
 
 /// What this build writes in `meta/format`.
@@ -421,7 +422,7 @@ impl Store {
     pub(crate) fn encode_result(result: &JobResult) -> EncodedResult {
         EncodedResult {
             metrics: enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None }),
-            records: enc(&result.records),
+            records: store_records::pack(&result.records),
             traces: result.traces_json.as_bytes().to_vec(),
         }
     }
@@ -454,7 +455,7 @@ impl Store {
             return Ok(None);
         };
         let records = match self.records.get(key)? {
-            Some(v) => dec("records", &v)?,
+            Some(v) => store_records::unpack(&v).map_err(|reason| StoreError::Corrupt { tree: "records", reason })?,
             None => stored.records.unwrap_or_default(),
         };
         let traces_json = match self.traces.get(key)? {

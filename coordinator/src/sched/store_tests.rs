@@ -39,6 +39,16 @@ fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
     let raw = s.results.get(job().id.0.as_bytes()).unwrap().unwrap();
     assert!(!String::from_utf8_lossy(&raw).contains("records"));
     assert_eq!(s.result(&JobId("abc-0001".into())).unwrap(), None);
+    // Records are packed, not JSON (`store_records`).
+    let packed = s.records.get(job().id.0.as_bytes()).unwrap().unwrap();
+    assert!(packed.starts_with(b"\0rc1") && packed.len() == 4 + 4 + 9 + 2, "{packed:?}");
+
+    // Records as the release before packing stored them: JSON.
+    let json = JobId("json-0000".into());
+    s.results.insert(json.0.as_bytes(), raw).unwrap();
+    s.records.insert(json.0.as_bytes(), serde_json::to_vec(&r.records).unwrap()).unwrap();
+    s.traces.insert(json.0.as_bytes(), r.traces_json.as_bytes()).unwrap();
+    assert_eq!(s.result(&json).unwrap(), Some(r.clone()));
 
     // A value of the first layout: everything in `results`.
     let old = JobId("old-0000".into());

@@ -98,7 +98,19 @@ impl SweepFile {
         if text.len() > MAX_FILE_BYTES {
             return Err(SweepError::Parse(format!("the file is {} bytes; the limit is {MAX_FILE_BYTES}", text.len())));
         }
-        toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))
+        let file: Self = toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))?;
+        // The grid owns `w_j`: a weight in `[env.reward]` would be
+        // overwritten by it, run by run, so it is refused rather than
+        // silently dropped. Only a file that parsed gets this far.
+        let table: toml::Table = toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))?;
+        let in_env = table.get("env").and_then(|e| e.get("reward")).and_then(|r| r.get("w_j"));
+        if let Some(w) = in_env {
+            return Err(invalid(
+                "env.reward.w_j",
+                format!("{w} is set, but the top-level `w_j` list gives every run its weight: remove it"),
+            ));
+        }
+        Ok(file)
     }
 
     /// How many seeds, without listing them.
@@ -252,6 +264,11 @@ checkpoint_every = 250
         assert!(err(&format!("{OK}\n[ddpg]\ntau = 5.0")).contains("ddpg.tau"));
         assert!(err(&format!("{OK}\n[env]\ndt = -1.0")).contains("env.dt"));
         assert!(err(&format!("{OK}\n[ddpg]\ntaux = 5.0")).contains("taux"));
+        let e = err(&format!("{OK}\n[env.reward]\nw_j = 0.5"));
+        assert!(e.contains("`env.reward.w_j`") && e.contains("0.5") && e.contains("top-level"), "{e}");
+        assert!(err(&format!("{OK}\nenv = {{ reward = {{ w_j = 0.1 }} }}")).contains("env.reward.w_j"));
+        // Other reward weights are the file's to set.
+        assert!(SweepFile::parse(&format!("{OK}\n[env.reward]\nw_m = 2.0")).is_ok());
     }
 
     #[test]

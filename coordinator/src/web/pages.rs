@@ -5,7 +5,7 @@
 //! script and style files.
 
 use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
-use axum::http::{header, HeaderValue, Method, StatusCode};
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
@@ -19,6 +19,10 @@ use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::now_ms;
 
+/// The header in which `live.js` names the figures its sweep page shows
+/// (their `data-tag`), so that the refresh leaves them out when they are
+/// still current: they are most of a study's page.
+const FIGURES_HEADER: &str = "x-mergesweep-figures";
 /// Most event lines a page lists (the newest).
 const MAX_EVENTS: usize = 500;
 /// Largest form a page posts (a login token, a CSRF token).
@@ -154,8 +158,12 @@ async fn sweeps(State(web): State<Web>) -> Result<Html<String>, PageError> {
     Ok(Html(pages::sweeps(&frame(&web), &snap)))
 }
 
-async fn sweep(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<String>, PageError> {
+async fn sweep(State(web): State<Web>, Path(id): Path<String>, headers: HeaderMap) -> Result<Response, PageError> {
     let id = SweepId::from_client("sweep", id)?;
+    // The tag of the figures the browser shows, if `live.js` names one;
+    // longer than a tag is none.
+    let has: Option<String> =
+        headers.get(FIGURES_HEADER).and_then(|v| v.to_str().ok()).filter(|v| v.len() <= 64).map(str::to_owned);
     let f = frame(&web);
     let reports = web.reports.clone();
     let html = call(&web, move |s| {
@@ -163,10 +171,12 @@ async fn sweep(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<St
         let a = reports.get(s, &id, &snap)?;
         let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.data));
         let recent = s.recent_returns(snap.jobs.iter().map(|j| &j.id));
-        Ok(pages::sweep(&f, &snap, &a.report, &a.data, figures, &recent))
+        let shown = pages::Shown { figures, tag: &a.tag, kept: has.as_deref() == Some(&*a.tag) };
+        Ok(pages::sweep(&f, &snap, &a.report, &a.data, &shown, &recent))
     })
     .await?;
-    Ok(Html(html))
+    // The answer depends on the header: no cache may give one for the other.
+    Ok(([(header::VARY, FIGURES_HEADER), (header::CACHE_CONTROL, "no-store")], Html(html)).into_response())
 }
 
 async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<String>, PageError> {

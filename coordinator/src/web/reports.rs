@@ -9,6 +9,8 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
+use sha2::{Digest, Sha256};
+
 use crate::analysis::aggregate::{self, Report};
 use crate::analysis::bootstrap::Bootstrap;
 use crate::output::pages::Figures;
@@ -36,6 +38,9 @@ pub struct Aggregated {
     /// The sweep page's figures of them, drawn by the first view that
     /// needs them.
     pub figures: Arc<OnceLock<Figures>>,
+    /// Names the run states these were computed from (a digest of them):
+    /// a dashboard that shows the figures of this tag needs none sent.
+    pub tag: Arc<str>,
 }
 
 /// The cache, shared by the handlers.
@@ -46,6 +51,20 @@ pub struct Reports {
 
 fn key(snap: &Snapshot, sweep: &SweepId) -> Key {
     snap.jobs.iter().filter(|j| &j.sweep == sweep).map(|j| (j.id.clone(), j.phase)).collect()
+}
+
+/// A key's tag: the same for the same states, in any process (a browser
+/// keeps its figures across a coordinator restart when nothing changed).
+fn tag(sweep: &SweepId, key: &Key) -> Arc<str> {
+    let mut h = Sha256::new();
+    h.update(sweep.0.as_bytes());
+    for (id, phase) in key {
+        h.update([0]);
+        h.update(id.0.as_bytes());
+        h.update([b'=']);
+        h.update(phase.as_str().as_bytes());
+    }
+    h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect::<String>().into()
 }
 
 impl Reports {
@@ -62,7 +81,8 @@ impl Reports {
         }
         let data = s.results(Some(sweep), Detail::Metrics)?;
         let report = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
-        let a = Aggregated { data: Arc::new(data), report: Arc::new(report), figures: Arc::default() };
+        let tag = tag(sweep, &key);
+        let a = Aggregated { data: Arc::new(data), report: Arc::new(report), figures: Arc::default(), tag };
         let mut entries = lock();
         if entries.len() >= MAX_SWEEPS && !entries.contains_key(sweep) {
             entries.clear();

@@ -11,7 +11,7 @@ mod run;
 mod sweep;
 
 pub use run::{events, run, workers, RunPage, WorkerRow};
-pub use sweep::{figures, sweep, sweeps, Figures};
+pub use sweep::{figures, sweep, sweeps, Figures, Shown};
 
 /// What every page shares: where it sits, and the CSRF token its forms
 /// carry.

@@ -98,15 +98,28 @@ pub fn figures(s: &Snapshot, report: &Report, data: &SweepData) -> Figures {
     Figures { pareto: pareto_plot(report, data, &seeds), panels: panels(report, data, &seeds) }
 }
 
+/// Where a sweep page's figures come from.
+pub struct Shown<'a> {
+    /// The figures.
+    pub figures: &'a Figures,
+    /// What names them: the state of the runs they were drawn from.
+    pub tag: &'a str,
+    /// The browser already shows the figures of `tag` (`live.js` says so
+    /// as it refreshes): send a placeholder for it to keep them in.
+    pub kept: bool,
+}
+
 /// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs,
-/// `figures` theirs, `recent` the recent training return of its running
-/// jobs.
+/// `shown` their figures, `recent` the recent training return of its
+/// running jobs. The figures, which change only when a run's state does,
+/// are in `<div id="figures" data-tag="TAG">`, or, when `shown.kept`, that
+/// element empty with `data-keep`.
 pub fn sweep(
     frame: &Frame,
     s: &Snapshot,
     report: &Report,
     data: &SweepData,
-    figures: &Figures,
+    shown: &Shown<'_>,
     recent: &HashMap<JobId, f64>,
 ) -> String {
     let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
@@ -136,8 +149,7 @@ pub fn sweep(
     let mut main = format!(
         r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} runs · {bar} · {counts} · {alive} workers alive · eta {eta}{state}</p>{cancel}
 <p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
-<section><h2>Pareto front</h2><p class="note">{hv}</p>{pareto}</section>
-<section><h2>Metrics by w<sub>j</sub></h2><p class="note">IQM line, its 95% bootstrap band, and one dot per seed. {legend}</p><div class="panels">{panels}</div></section>
+{figures}
 <section><h2>Runs</h2>{table}</section>"#,
         name = esc(&data.name),
         n = jobs.len(),
@@ -146,13 +158,26 @@ pub fn sweep(
         alive = s.workers_alive,
         eta = esc(&eta(s)),
         state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },
-        pareto = figures.pareto,
-        legend = legend(&seeds),
-        panels = figures.panels,
+        figures = figures_div(shown, &hv, &seeds),
         table = run_table(s, data, &seeds, recent),
     );
     main.push('\n');
     page(frame, &data.name, &main, s.any_open())
+}
+
+/// The figures' element of a sweep page, or its placeholder.
+fn figures_div(shown: &Shown<'_>, hv: &str, seeds: &[u64]) -> String {
+    let tag = esc(shown.tag);
+    if shown.kept {
+        return format!(r#"<div id="figures" data-tag="{tag}" data-keep="1"></div>"#);
+    }
+    format!(
+        r#"<div id="figures" data-tag="{tag}"><section><h2>Pareto front</h2><p class="note">{hv}</p>{pareto}</section>
+<section><h2>Metrics by w<sub>j</sub></h2><p class="note">IQM line, its 95% bootstrap band, and one dot per seed. {legend}</p><div class="panels">{panels}</div></section></div>"#,
+        pareto = shown.figures.pareto,
+        legend = legend(seeds),
+        panels = shown.figures.panels,
+    )
 }
 
 fn legend(seeds: &[u64]) -> String {
