@@ -1,6 +1,7 @@
 //! Pure statistics over runs: per-`w_j` summaries, fronts, attainment
 //! surfaces and hypervolumes. Depends on nothing else in the crate.
 
+pub mod adaptive;
 pub mod aggregate;
 pub mod bootstrap;
 pub mod pareto;
