@@ -9,8 +9,6 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
-use sha2::{Digest, Sha256};
-
 use crate::analysis::aggregate::{self, Report};
 use crate::analysis::bootstrap::Bootstrap;
 use crate::output::pages::Figures;
@@ -56,15 +54,11 @@ fn key(snap: &Snapshot, sweep: &SweepId) -> Key {
 /// A key's tag: the same for the same states, in any process (a browser
 /// keeps its figures across a coordinator restart when nothing changed).
 fn tag(sweep: &SweepId, key: &Key) -> Arc<str> {
-    let mut h = Sha256::new();
-    h.update(sweep.0.as_bytes());
+    let mut parts: Vec<&[u8]> = vec![sweep.0.as_bytes()];
     for (id, phase) in key {
-        h.update([0]);
-        h.update(id.0.as_bytes());
-        h.update([b'=']);
-        h.update(phase.as_str().as_bytes());
+        parts.extend([id.0.as_bytes(), phase.as_str().as_bytes()]);
     }
-    h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect::<String>().into()
+    super::session::digest(&parts)[..16].into()
 }
 
 impl Reports {

@@ -24,7 +24,8 @@ pub struct Gate {
     tls: bool,
 }
 
-fn digest(parts: &[&[u8]]) -> String {
+/// SHA-256 of `parts`, in hex; the dashboard's figure tags use it too.
+pub(super) fn digest(parts: &[&[u8]]) -> String {
     let mut h = Sha256::new();
     for p in parts {
         // Length-prefixed, so no two splits of the same bytes collide.
