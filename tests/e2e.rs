@@ -18,6 +18,7 @@ mod http;
 mod partition;
 mod queries;
 mod sessions;
+mod sweeps;
 mod util;
 
 use util::*;

@@ -170,6 +170,12 @@ pub struct JobSpec {
     pub env: EnvConfig,
 }
 
+/// The version of what a result means. Bump it with any change that alters
+/// some job's metrics for the same spec (the simulator, DDPG, the metrics
+/// themselves): the coordinator keys stored runs by it, so a run trained
+/// under an older version is never taken for one of today's.
+pub const RESULT_VERSION: u32 = 1;
+
 impl JobSpec {
     /// The study's budgets for `(w_j, seed)`: 1.5M + 1.5M steps.
     pub fn study(w_j: f64, seed: u64) -> Self {

@@ -28,6 +28,6 @@ pub mod replay;
 mod retry;
 pub mod runner;
 
-pub use config::{DdpgConfig, JobSpec, SpecError};
+pub use config::{DdpgConfig, JobSpec, SpecError, RESULT_VERSION};
 pub use record::{EpisodeRecord, Traces};
 pub use runner::{run_job, run_job_until, JobError, JobOutput, Progress};

@@ -14,6 +14,7 @@ use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::requests::Submitted;
 use crate::sched::runs::{Detail, SweepData};
+use crate::sched::scheduler::Retried;
 use crate::sched::snapshot::Snapshot;
 
 /// Where a coordinator is and how to reach it.
@@ -150,10 +151,18 @@ pub async fn run_files(client: &mut Client, job: &JobId) -> Result<Vec<(String, 
     Ok(chunks.finish()?.files)
 }
 
-/// Submits a sweep file's text.
-pub async fn submit(client: &mut Client, toml_text: String) -> Result<Submitted, ClientError> {
-    let r = client.submit_sweep(pb::SubmitRequest { sweep_toml: toml_text }).await?.into_inner();
-    Ok(Submitted { sweep: SweepId(r.sweep_id), jobs: r.jobs as usize, created: r.created })
+/// Submits a sweep file's text; `new_revision` allows a revision of the
+/// stored sweep of its name that changes what its runs are.
+pub async fn submit(client: &mut Client, toml_text: String, new_revision: bool) -> Result<Submitted, ClientError> {
+    let r = client.submit_sweep(pb::SubmitRequest { sweep_toml: toml_text, new_revision }).await?.into_inner();
+    Ok(convert::submitted_from_pb(r))
+}
+
+/// Queues the failed and cancelled runs (and diverged ones, if
+/// `diverged`) of the sweep `sweep` names (id or name) again.
+pub async fn retry(client: &mut Client, sweep: &str, diverged: bool) -> Result<(SweepId, Retried), ClientError> {
+    let r = client.retry_sweep(pb::RetryRequest { sweep: sweep.to_owned(), diverged }).await?.into_inner();
+    Ok((SweepId(r.sweep_id.clone()), convert::retried_from_pb(&r)))
 }
 
 /// Cancels a sweep's open jobs.

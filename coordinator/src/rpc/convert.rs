@@ -10,8 +10,9 @@ use crate::sched::error::CoordError;
 use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::sched::jobs::TableError;
 use crate::sched::live::EpisodeEnd;
-use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply};
+use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Revised, Submitted};
 use crate::sched::runs::{RunData, SweepData};
+use crate::sched::scheduler::Retried;
 use crate::sched::snapshot::{JobStatus, Snapshot, SweepStatus};
 use crate::sched::store::JobResult;
 
@@ -115,6 +116,42 @@ pub fn job_result(r: pb::CompleteRequest) -> Result<(LeaseRef, JobResult), Statu
 }
 
 /// The snapshot on the wire.
+pub fn submitted_to_pb(done: Submitted) -> pb::SubmitResponse {
+    let r = done.revised.unwrap_or(Revised { number: 0, added: 0, kept: 0, dropped: 0 });
+    pb::SubmitResponse {
+        sweep_id: done.sweep.0,
+        jobs: done.jobs as u32,
+        created: done.created,
+        revision: r.number,
+        added: r.added as u32,
+        kept: r.kept as u32,
+        dropped: r.dropped as u32,
+    }
+}
+
+pub fn submitted_from_pb(r: pb::SubmitResponse) -> Submitted {
+    let revised = (r.revision > 0).then_some(Revised {
+        number: r.revision,
+        added: r.added as usize,
+        kept: r.kept as usize,
+        dropped: r.dropped as usize,
+    });
+    Submitted { sweep: SweepId(r.sweep_id), jobs: r.jobs as usize, created: r.created, revised }
+}
+
+pub fn retried_to_pb(sweep: SweepId, r: Retried) -> pb::RetryResponse {
+    pb::RetryResponse {
+        sweep_id: sweep.0,
+        failed: r.failed as u32,
+        cancelled: r.cancelled as u32,
+        diverged: r.diverged as u32,
+    }
+}
+
+pub fn retried_from_pb(r: &pb::RetryResponse) -> Retried {
+    Retried { failed: r.failed as usize, cancelled: r.cancelled as usize, diverged: r.diverged as usize }
+}
+
 pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
     pb::StatusResponse {
         sweeps: s

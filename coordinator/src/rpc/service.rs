@@ -21,6 +21,7 @@ use crate::sched::requests::LeaseReply;
 use crate::sched::runs::Detail;
 use crate::sched::scheduler::Scheduler;
 use crate::sched::store::StoredCheckpoint;
+use crate::sched::sweep_file::MAX_NAME_BYTES;
 
 /// The service over shared state.
 pub struct Service {
@@ -188,9 +189,27 @@ impl Rpc for Service {
     }
 
     async fn submit_sweep(&self, req: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitResponse>, Status> {
-        let text = req.into_inner().sweep_toml;
-        let done = self.call(move |s| s.submit(&text)).await?;
-        Ok(Response::new(pb::SubmitResponse { sweep_id: done.sweep.0, jobs: done.jobs as u32, created: done.created }))
+        let r = req.into_inner();
+        let (text, new_revision) = (r.sweep_toml, r.new_revision);
+        let done = self.call(move |s| s.submit_with(&text, new_revision, now_ms())).await?;
+        Ok(Response::new(convert::submitted_to_pb(done)))
+    }
+
+    async fn retry_sweep(&self, req: Request<pb::RetryRequest>) -> Result<Response<pb::RetryResponse>, Status> {
+        let r = req.into_inner();
+        required("sweep", &r.sweep)?;
+        if r.sweep.len() > MAX_NAME_BYTES {
+            let reason = format!("is {} bytes; no sweep id or name is longer than {MAX_NAME_BYTES}", r.sweep.len());
+            return Err(Status::invalid_argument(format!("invalid `sweep`: {reason}")));
+        }
+        let (named, diverged) = (r.sweep, r.diverged);
+        let (id, done) = self
+            .call(move |s| {
+                let id = s.resolve(&named)?;
+                s.retry(&id, diverged, now_ms()).map(|done| (id, done))
+            })
+            .await?;
+        Ok(Response::new(convert::retried_to_pb(id, done)))
     }
 
     async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {

@@ -40,6 +40,12 @@ string_id!(
     /// A registered worker.
     WorkerId
 );
+string_id!(
+    /// What decides a run's result, hashed: its resolved env (with its
+    /// `w_j`), DDPG config, budgets, seed and result version (16 hex
+    /// digits). Runs with one key are one run.
+    RunKey
+);
 
 /// The number of a job's lease: 1 for the first, and up by one for every
 /// new lease. Reports carry it, so a superseded attempt is recognised.

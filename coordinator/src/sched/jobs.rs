@@ -511,19 +511,55 @@ impl JobTable {
 
     /// Cancels a sweep's open jobs at `now`; returns them.
     pub fn cancel(&mut self, sweep: &SweepId, now: Millis) -> Vec<JobId> {
+        let open: Vec<JobId> = self.jobs_of(Some(sweep), None).map(|j| j.id.clone()).collect();
+        self.close(&open, CANCELLED, now)
+    }
+
+    /// Cancels the open jobs among `ids` at `now`, recording `reason`;
+    /// returns the jobs it closed.
+    pub fn close(&mut self, ids: &[JobId], reason: &str, now: Millis) -> Vec<JobId> {
         let mut touched = Vec::new();
-        for job in self.jobs.values_mut().filter(|j| &j.sweep == sweep && !j.state.is_final()) {
-            job.reasons.push(CANCELLED.to_owned());
+        for id in ids {
+            let Some(job) = self.jobs.get_mut(id).filter(|j| !j.state.is_final()) else { continue };
+            job.reasons.push(reason.to_owned());
             if let JobState::Leased { attempt, .. } = job.state {
                 attempts::end(&mut job.history, attempt, now, Ending::Cancelled);
             }
             job.state = JobState::Cancelled;
-            touched.push(job.id.clone());
+            touched.push(id.clone());
         }
         for id in &touched {
             self.reindex(id);
         }
         touched
+    }
+
+    /// Queues failed, cancelled or (with `diverged`) diverged job `id`
+    /// again, with a fresh attempt budget: its failures are forgotten, its
+    /// reasons and history kept, and `why` added to its reasons. Attempt
+    /// numbers go on rising, so every earlier attempt's reports stay
+    /// fenced. Returns the state it left, or `None` if it was not one of
+    /// those.
+    pub fn requeue(&mut self, id: &JobId, diverged: bool, why: &str) -> Option<JobState> {
+        let job = self.jobs.get_mut(id)?;
+        let was = job.state.clone();
+        let retried = match job.state {
+            JobState::Failed { diverged: d } => !d || diverged,
+            JobState::Cancelled => true,
+            _ => false,
+        };
+        if !retried {
+            return None;
+        }
+        if was == (JobState::Failed { diverged: true }) {
+            // Its checkpoints retired with the divergence: it starts afresh.
+            job.progress.0 = 0;
+        }
+        job.state = JobState::Queued;
+        job.failures = 0;
+        job.reasons.push(why.to_owned());
+        self.reindex(id);
+        Some(was)
     }
 }
 

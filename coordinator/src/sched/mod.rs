@@ -13,6 +13,7 @@ pub mod live;
 pub mod pace;
 pub mod plausible;
 pub mod requests;
+pub mod revision;
 pub mod run_files;
 pub mod run_info;
 pub mod runs;

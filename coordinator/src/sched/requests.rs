@@ -51,6 +51,21 @@ pub struct Submitted {
     pub jobs: usize,
     /// False when the same sweep was stored already.
     pub created: bool,
+    /// What it did to a stored sweep of the same name, if it revised one.
+    pub revised: Option<Revised>,
+}
+
+/// What a revision did: its number and its runs' counts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Revised {
+    /// Its number (2 for the first revision).
+    pub number: u32,
+    /// Runs queued: new ones, and dropped ones back in the grid.
+    pub added: usize,
+    /// Runs of the last revision this one holds too.
+    pub kept: usize,
+    /// Runs of the last revision this one lacks.
+    pub dropped: usize,
 }
 
 /// A report's claim to hold a job's lease: checked on every report, so

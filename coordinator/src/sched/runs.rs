@@ -63,7 +63,8 @@ impl SweepData {
 pub fn pick<'a>(sweeps: &'a [Sweep], wanted: Option<&SweepId>) -> Result<&'a Sweep, CoordError> {
     match wanted {
         Some(id) => {
-            sweeps.iter().find(|s| &s.id == id).ok_or_else(|| CoordError::NotFound { what: "sweep", id: id.0.clone() })
+            let found = sweeps.iter().find(|s| s.answers_to(id));
+            found.ok_or_else(|| CoordError::NotFound { what: "sweep", id: id.0.clone() })
         }
         None => match sweeps {
             [one] => Ok(one),
@@ -95,8 +96,7 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
     let rows: HashMap<&JobId, &Job> = jobs.iter().map(|j| (&j.id, j)).collect();
     let hosts: HashMap<WorkerId, String> = store.workers()?.into_iter().map(|w| (w.id, w.hostname)).collect();
     let mut runs = Vec::with_capacity(sweep.jobs.len());
-    for (i, spec) in sweep.jobs.iter().enumerate() {
-        let job_id = JobId::of(&sweep.id, i);
+    for (job_id, spec) in sweep.current() {
         let row = rows.get(&job_id).copied();
         let mut state = row.map_or(RunState::Pending, |j| run_state(&j.state));
         let (metrics, records, traces) = match (state, detail) {

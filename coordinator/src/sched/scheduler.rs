@@ -32,7 +32,7 @@ use worker::{checkpoint, JobSpec};
 
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
-use super::jobs::{Completion, Job, JobState, JobTable, Millis};
+use super::jobs::{now_ms, Completion, Job, JobState, JobTable, Millis};
 use super::live::{self, LiveCurve};
 use super::pace::{OpenJob, Pace};
 use super::plausible;
@@ -44,7 +44,7 @@ use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
 use super::store::{
     CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, StoredCheckpoint, WorkerRecord,
 };
-use super::sweep_file::SweepFile;
+use super::sweep_file::Sweep;
 use super::write_order::WriteOrder;
 
 /// The most sweeps stored at once, so that the sweep list of a status
@@ -55,11 +55,24 @@ pub const MAX_SWEEPS: usize = 10_000;
 /// [`Scheduler::tick`].
 const DIRTY_BATCH: usize = 32;
 
+/// A stored sweep, as memory keeps it.
+struct SweepEntry {
+    name: String,
+    /// Its current revision's content id.
+    current: SweepId,
+    /// Its current revision's runs.
+    runs: usize,
+}
+
 struct Inner {
     table: JobTable,
     specs: HashMap<JobId, JobSpec>,
-    /// Sweep names by id, for snapshots.
-    sweeps: BTreeMap<SweepId, String>,
+    /// Sweeps by id, for snapshots and revisions.
+    sweeps: BTreeMap<SweepId, SweepEntry>,
+    /// The sweep each later revision's content id names.
+    aliases: HashMap<SweepId, SweepId>,
+    /// Runs their sweep's current revision lacks: stored, in no view.
+    dropped: HashSet<JobId>,
     /// Each job's committed checkpoint.
     heads: HashMap<JobId, CheckpointHead>,
     workers: HashMap<WorkerId, WorkerRecord>,
@@ -101,12 +114,19 @@ impl Scheduler {
         table.regrace(now, lease_ttl);
         table.upgrade_cancelled();
         store.put_jobs(table.jobs())?;
-        let (mut specs, mut sweeps) = (HashMap::new(), BTreeMap::new());
+        let (mut specs, mut sweeps, mut aliases, mut dropped) =
+            (HashMap::new(), BTreeMap::new(), HashMap::new(), HashSet::new());
         for sweep in store.sweeps()? {
             for (i, spec) in sweep.jobs.iter().enumerate() {
-                specs.insert(JobId::of(&sweep.id, i), spec.clone());
+                specs.insert(sweep.run_id(i), spec.clone());
             }
-            sweeps.insert(sweep.id, sweep.file.name);
+            dropped.extend(sweep.dropped());
+            for alias in &sweep.revisions {
+                aliases.insert(alias.clone(), sweep.id.clone());
+            }
+            let entry =
+                SweepEntry { current: sweep.current_id().clone(), runs: sweep.members().len(), name: sweep.file.name };
+            sweeps.insert(sweep.id, entry);
         }
         let mut heads = HashMap::new();
         for job in table.jobs() {
@@ -119,6 +139,8 @@ impl Scheduler {
             table,
             specs,
             sweeps,
+            aliases,
+            dropped,
             heads,
             workers,
             dirty: HashSet::new(),
@@ -194,46 +216,37 @@ impl Scheduler {
         &self.store
     }
 
-    /// Validates and stores a sweep; idempotent for the same content.
+    /// Validates and stores a sweep, or revises the stored one of its name
+    /// ([`Scheduler::submit_with`], refusing a change of what its runs are).
     pub fn submit(&self, toml_text: &str) -> Result<Submitted, CoordError> {
-        let sweep = SweepFile::parse(toml_text)?.into_sweep()?;
-        let jobs: Vec<Job> = (0..sweep.jobs.len())
-            .map(|i| Job {
-                id: JobId::of(&sweep.id, i),
-                sweep: sweep.id.clone(),
-                state: JobState::Queued,
-                attempt: Attempt(0),
-                failures: 0,
-                max_attempts: sweep.file.max_attempts,
-                reasons: vec![],
-                progress: (0, sweep.jobs[i].train_steps + sweep.jobs[i].test_steps),
-                history: Vec::new(),
-            })
-            .collect();
+        self.submit_with(toml_text, false, now_ms())
+    }
+
+    /// Stores a new sweep and its jobs; `sweep` is known by no name yet.
+    fn create(&self, sweep: Sweep) -> Result<Submitted, CoordError> {
+        let jobs: Vec<Job> = sweep.jobs.iter().enumerate().map(|(i, spec)| new_job(&sweep, i, spec)).collect();
         let n = jobs.len();
-        let (known, stored) = {
-            let inner = self.lock();
-            (inner.sweeps.contains_key(&sweep.id), inner.sweeps.len())
-        };
-        if !known && stored >= MAX_SWEEPS {
+        let stored = self.lock().sweeps.len();
+        if stored >= MAX_SWEEPS {
             let reason = format!("{stored} sweeps are stored, the most there may be; delete some first");
             return Err(CoordError::Invalid { field: "sweep".into(), reason });
         }
         // The store decides "new" in one transaction, so two racing
         // submissions of one sweep store its jobs once.
-        let created = !known && self.store.put_sweep_if_new(&sweep, &jobs)?;
+        let created = self.store.put_sweep_if_new(&sweep, &jobs)?;
         if created {
             let mut inner = self.lock();
             for (job, spec) in jobs.into_iter().zip(&sweep.jobs) {
                 inner.specs.insert(job.id.clone(), spec.clone());
                 inner.table.insert(job);
             }
-            inner.sweeps.insert(sweep.id.clone(), sweep.file.name.clone());
+            let entry = SweepEntry { name: sweep.file.name.clone(), current: sweep.id.clone(), runs: n };
+            inner.sweeps.insert(sweep.id.clone(), entry);
             drop(inner);
             self.store.event(&format!("sweep {} submitted: {n} jobs", sweep.id))?;
         }
         self.store.flush()?;
-        Ok(Submitted { sweep: sweep.id, jobs: n, created })
+        Ok(Submitted { sweep: sweep.id, jobs: n, created, revised: None })
     }
 
     /// Registers a worker speaking `protocol_version`; returns its public id
@@ -492,9 +505,7 @@ impl Scheduler {
     /// Cancels a sweep's open jobs at `now`; returns how many were closed.
     pub fn cancel(&self, sweep: &SweepId, now: Millis) -> Result<usize, CoordError> {
         let mut inner = self.lock();
-        if !inner.sweeps.contains_key(sweep) {
-            return Err(not_found("sweep", &sweep.0));
-        }
+        let sweep = &Self::root(&inner, sweep)?;
         let touched = inner.table.cancel(sweep, now);
         let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         let event = format!("sweep {sweep} cancelled: {} open jobs closed", touched.len());
@@ -534,7 +545,10 @@ impl Scheduler {
     pub fn results(&self, sweep: Option<&SweepId>, detail: Detail) -> Result<SweepData, CoordError> {
         let sweeps = self.store.sweeps()?;
         let chosen = runs::pick(&sweeps, sweep)?;
-        let jobs: Vec<Job> = self.lock().table.jobs().filter(|j| j.sweep == chosen.id).cloned().collect();
+        let jobs: Vec<Job> = {
+            let inner = self.lock();
+            inner.table.jobs_of(Some(&chosen.id), None).filter(|j| !inner.dropped.contains(&j.id)).cloned().collect()
+        };
         runs::collect(&self.store, chosen, &jobs, detail)
     }
 
@@ -558,23 +572,21 @@ impl Scheduler {
         now: Millis,
     ) -> Result<Snapshot, CoordError> {
         let inner = self.lock();
-        if let Some(id) = sweep {
-            if !inner.sweeps.contains_key(id) {
-                return Err(not_found("sweep", &id.0));
-            }
-        }
+        let root = sweep.map(|id| Self::root(&inner, id)).transpose()?;
+        let sweep = root.as_ref();
         let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-        let closed = snapshot::cancelled(inner.table.jobs_of(sweep, None));
+        let shown = |j: &&Job| !inner.dropped.contains(&j.id);
+        let closed = snapshot::cancelled(inner.table.jobs_of(sweep, None).filter(shown));
         let sweeps = match after {
             Some(_) => vec![],
             None => inner
                 .sweeps
                 .iter()
                 .filter(|(id, _)| wanted(id))
-                .map(|(id, name)| SweepStatus { id: id.clone(), name: name.clone(), cancelled: closed.contains(id) })
+                .map(|(id, e)| SweepStatus { id: id.clone(), name: e.name.clone(), cancelled: closed.contains(id) })
                 .collect(),
         };
-        let mut listed = inner.table.jobs_of(sweep, after);
+        let mut listed = inner.table.jobs_of(sweep, after).filter(shown);
         let jobs: Vec<JobStatus> = listed
             .by_ref()
             .take(limit)
@@ -603,9 +615,7 @@ impl Scheduler {
     /// removed.
     pub fn delete(&self, sweep: &SweepId, force: bool) -> Result<usize, CoordError> {
         let mut inner = self.lock();
-        if !inner.sweeps.contains_key(sweep) {
-            return Err(not_found("sweep", &sweep.0));
-        }
+        let sweep = &Self::root(&inner, sweep)?;
         let leased = inner.table.jobs().filter(|j| &j.sweep == sweep && matches!(j.state, JobState::Leased { .. }));
         let leased = leased.count();
         if leased > 0 && !force {
@@ -616,7 +626,9 @@ impl Scheduler {
         }
         let jobs = inner.table.remove_sweep(sweep);
         inner.sweeps.remove(sweep);
+        inner.aliases.retain(|_, root| root != sweep);
         for job in &jobs {
+            inner.dropped.remove(&job.id);
             inner.specs.remove(&job.id);
             inner.heads.remove(&job.id);
             inner.dirty.remove(&job.id);
@@ -665,3 +677,22 @@ mod tests;
 
 #[path = "scheduler_views.rs"]
 mod views;
+
+#[path = "scheduler_revise.rs"]
+mod revise;
+pub use revise::Retried;
+
+/// Job `i` of `sweep`, queued, as a submission or revision adds it.
+fn new_job(sweep: &Sweep, i: usize, spec: &JobSpec) -> Job {
+    Job {
+        id: sweep.run_id(i),
+        sweep: sweep.id.clone(),
+        state: JobState::Queued,
+        attempt: Attempt(0),
+        failures: 0,
+        max_attempts: sweep.file.max_attempts,
+        reasons: vec![],
+        progress: (0, spec.train_steps + spec.test_steps),
+        history: Vec::new(),
+    }
+}

@@ -7,20 +7,20 @@ use crate::analysis::aggregate::RunState;
 use crate::sched::jobs::TableError;
 use crate::sched::store::JobResult;
 
-const SWEEP: &str =
+pub(super) const SWEEP: &str =
     "name = \"t\"\nw_j = [0.0, 0.01]\nseeds = 2\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n";
 
-fn dir() -> tempfile::TempDir {
+pub(super) fn dir() -> tempfile::TempDir {
     tempfile::tempdir().unwrap()
 }
 
-fn by(w: &WorkerId, job: &Job) -> LeaseRef {
+pub(super) fn by(w: &WorkerId, job: &Job) -> LeaseRef {
     LeaseRef { worker: w.clone(), job: job.id.clone(), attempt: job.attempt }
 }
 
 /// Opens the store in `d`, waiting (up to 10 s) for a previous handle's
 /// background threads to release sled's file lock.
-fn open(d: &std::path::Path, now: Millis) -> Scheduler {
+pub(super) fn open(d: &std::path::Path, now: Millis) -> Scheduler {
     let start = std::time::Instant::now();
     loop {
         match Store::open(d) {
@@ -33,7 +33,7 @@ fn open(d: &std::path::Path, now: Millis) -> Scheduler {
     }
 }
 
-fn result(collisions: f64) -> JobResult {
+pub(super) fn result(collisions: f64) -> JobResult {
     JobResult {
         metrics: sim_core::RunMetrics {
             episodes: 4,
@@ -143,7 +143,7 @@ fn three_leased(c: &Scheduler) -> (WorkerId, Vec<Job>) {
     (w, jobs)
 }
 
-fn ckpt(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
+pub(super) fn ckpt(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
     use worker::checkpoint::{replay_file_name, FileKind};
     vec![
         (replay_file_name(0, step), vec![tag; 8]),
@@ -260,7 +260,7 @@ fn status_pages_list_every_job_once_in_order_and_the_sweeps_first() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    c.submit(&SWEEP.replace("seeds = 2", "seeds = 3")).unwrap();
+    c.submit(&SWEEP.replace("seeds = 2", "seeds = 3").replace("\"t\"", "\"u\"")).unwrap();
     let whole = c.snapshot(None, 1).unwrap();
     assert_eq!((whole.jobs.len(), whole.sweeps.len(), whole.next_page.clone()), (10, 2, None));
     let (mut after, mut pages, mut jobs) = (None, 0, vec![]);
@@ -283,7 +283,7 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
     let d = dir();
     let c = open(d.path(), 0);
     let sweep = c.submit(SWEEP).unwrap().sweep;
-    let keep = c.submit(&SWEEP.replace("seeds = 2", "seeds = 3")).unwrap().sweep;
+    let keep = c.submit(&SWEEP.replace("seeds = 2", "seeds = 3").replace("\"t\"", "\"u\"")).unwrap().sweep;
     let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     assert_eq!(first.sweep, sweep, "its jobs sort first (the ids are fixed hashes)");

@@ -114,19 +114,24 @@ pub(crate) fn cancelled<'a>(jobs: impl Iterator<Item = &'a Job>) -> std::collect
 /// A snapshot of a store no coordinator is serving, read without writing.
 pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, CoordError> {
     let sweeps = store.sweeps()?;
-    if let Some(id) = sweep {
-        if !sweeps.iter().any(|s| &s.id == id) {
-            return Err(CoordError::NotFound { what: "sweep", id: id.0.clone() });
-        }
-    }
+    let root = match sweep {
+        Some(id) => match sweeps.iter().find(|s| s.answers_to(id)) {
+            Some(s) => Some(s.id.clone()),
+            None => return Err(CoordError::NotFound { what: "sweep", id: id.0.clone() }),
+        },
+        None => None,
+    };
+    let sweep = root.as_ref();
+    // Only the runs of each sweep's current revision are in its views.
     let mut points = HashMap::new();
     for s in &sweeps {
-        for (i, spec) in s.jobs.iter().enumerate() {
-            points.insert(JobId::of(&s.id, i), (spec.w_j, spec.seed));
+        for (id, spec) in s.current() {
+            points.insert(id, (spec.w_j, spec.seed));
         }
     }
     // In memory only: older rows say "failed" for a cancelled job.
-    let mut table = JobTable::from_jobs(store.jobs()?);
+    let shown: Vec<Job> = store.jobs()?.into_iter().filter(|j| points.contains_key(&j.id)).collect();
+    let mut table = JobTable::from_jobs(shown);
     table.upgrade_cancelled();
     let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
     let jobs = table

@@ -364,6 +364,22 @@ impl Store {
         Ok(created)
     }
 
+    /// Stores a revised sweep with the job rows it adds or changes, in one
+    /// transaction (the scheduler has checked, in memory, that the sweep's
+    /// revision is still the one it revised).
+    pub(crate) fn put_revision(&self, sweep: &Sweep, jobs: &[Job]) -> Result<(), StoreError> {
+        let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
+        (&self.sweeps, &self.jobs).transaction(|(s, j)| {
+            s.insert(sweep.id.0.as_bytes(), value.as_slice())?;
+            for (job, row) in jobs.iter().zip(&rows) {
+                j.insert(job.id.0.as_bytes(), row.as_slice())?;
+            }
+            Ok(())
+        })?;
+        self.wrote();
+        Ok(())
+    }
+
     /// Removes a sweep with its job rows and results, in one transaction.
     pub(crate) fn delete_sweep(&self, sweep: &SweepId, jobs: &[JobId]) -> Result<(), StoreError> {
         (&self.sweeps, &self.jobs, &self.results, &self.records, &self.traces).transaction(|(s, j, r, rec, t)| {

@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use worker::{DdpgConfig, JobSpec};
 
-use crate::sched::ids::SweepId;
+use crate::sched::ids::{RunKey, SweepId};
+use crate::sched::revision::{hex, run_key};
 
 /// Why a sweep file was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -70,14 +71,31 @@ fn default_max_attempts() -> u32 {
 }
 
 /// A validated sweep: its id and its jobs in grid order (`w_j` major).
+/// As stored, it may have been revised ([`super::revision`]): then `file`
+/// is its current revision's, and `jobs` every run it has held.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sweep {
-    /// Content hash.
+    /// The content hash of its first revision's file, which every later
+    /// revision keeps.
     pub id: SweepId,
-    /// The file, canonical.
+    /// The file, canonical: the current revision's.
     pub file: SweepFile,
-    /// One spec per `(w_j, seed)`.
+    /// One spec per run, in the order runs were added (grid order for the
+    /// first revision): run `i` is `JobId::of(id, i)`. A revision appends
+    /// and never removes.
     pub jobs: Vec<JobSpec>,
+    /// Each run's content key, as `jobs`. Empty in sweeps stored before
+    /// runs had keys, whose runs are all of result version 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub keys: Vec<RunKey>,
+    /// The current revision's runs, as indices into `jobs` in its grid
+    /// order; `None` while the sweep has one revision (all of `jobs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub members: Option<Vec<u32>>,
+    /// The content ids of the revisions after the first, oldest first:
+    /// each names this sweep too.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub revisions: Vec<SweepId>,
 }
 
 /// The most bytes of sweep file read: real files are well under a KiB.
@@ -200,8 +218,9 @@ impl SweepFile {
         }
         let canonical = serde_json::to_vec(&self).map_err(|e| SweepError::Parse(e.to_string()))?;
         let hash = Sha256::digest(&canonical);
-        let id = SweepId(hash.iter().take(6).map(|b| format!("{b:02x}")).collect());
-        Ok(Sweep { id, file: self, jobs })
+        let id = SweepId(hex(&hash[..6]));
+        let keys = jobs.iter().map(|j| run_key(j, worker::RESULT_VERSION)).collect();
+        Ok(Sweep { id, file: self, jobs, keys, members: None, revisions: vec![] })
     }
 }
 

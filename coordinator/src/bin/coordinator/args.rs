@@ -92,13 +92,19 @@ pub enum Command {
         after_help = "Examples:\n  coordinator serve --data data\n  coordinator serve --listen 0.0.0.0:50051 --data data --token-file token \\\n    --tls-cert cert.pem --tls-key key.pem\n\nEnvironment: RUST_LOG (log filter, default info)."
     )]
     Serve(ServeArgs),
-    /// Validate and submit a sweep file.
+    /// Validate and submit a sweep file. A file whose `name` a stored
+    /// sweep has revises that sweep: runs both hold keep their results,
+    /// new runs are queued, and runs it lacks drop out of its views.
     #[command(
         after_help = "Examples:\n  coordinator submit examples/paper.toml --coordinator http://10.0.0.5:50051 --token-file token\n  COORDINATOR_URL=10.0.0.5:50051 coordinator submit my-sweep.toml"
     )]
     Submit {
         /// The sweep file (TOML).
         file: PathBuf,
+        /// Allow a revision that changes what the sweep's runs are (its
+        /// budgets, [ddpg] or [env]): its old runs drop out of its views.
+        #[arg(long)]
+        new_revision: bool,
         #[command(flatten)]
         conn: Conn,
     },
@@ -279,6 +285,19 @@ pub enum Command {
         /// Delete even while jobs run (their workers stop).
         #[arg(long)]
         force: bool,
+        #[command(flatten)]
+        conn: Conn,
+    },
+    /// Queue a sweep's failed and cancelled runs again, with a fresh
+    /// attempt budget; they resume from their newest checkpoint.
+    #[command(after_help = "Examples:\n  coordinator retry quick\n  coordinator retry 8f123ea80d91 --diverged")]
+    Retry {
+        /// The sweep: its name, or its id.
+        sweep: String,
+        /// Retry diverged runs too (a divergence is the seed's result, and
+        /// stays unless asked; they start afresh).
+        #[arg(long)]
+        diverged: bool,
         #[command(flatten)]
         conn: Conn,
     },

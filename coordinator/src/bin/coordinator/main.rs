@@ -93,11 +93,30 @@ fn exit_code(e: &anyhow::Error) -> u8 {
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Serve(a) => serve(a).await.map(|()| ExitCode::SUCCESS),
-        Command::Submit { file, conn } => {
+        Command::Submit { file, new_revision, conn } => {
             let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-            let r = client::submit(&mut connect(&conn).await?, text).await?;
-            let what = if r.created { "submitted" } else { "already stored (resubmission is idempotent)" };
-            println!("sweep {} {what}: {} jobs", r.sweep, r.jobs);
+            let r = client::submit(&mut connect(&conn).await?, text, new_revision).await?;
+            match (&r.revised, r.created) {
+                (Some(v), _) => println!(
+                    "sweep {} revised (revision {}): {} added, {} kept, {} dropped: {} jobs",
+                    r.sweep, v.number, v.added, v.kept, v.dropped, r.jobs
+                ),
+                (None, true) => println!("sweep {} submitted: {} jobs", r.sweep, r.jobs),
+                (None, false) => {
+                    println!("sweep {} already stored (resubmission is idempotent): {} jobs", r.sweep, r.jobs)
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Retry { sweep, diverged, conn } => {
+            let (id, r) = client::retry(&mut connect(&conn).await?, &sweep, diverged).await?;
+            println!(
+                "sweep {id}: {} runs queued again ({} failed, {} cancelled, {} diverged)",
+                r.total(),
+                r.failed,
+                r.cancelled,
+                r.diverged
+            );
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { sweep, json, watch, conn } => loop {

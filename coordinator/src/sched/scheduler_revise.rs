@@ -1,0 +1,198 @@
+//! Submitting under a stored name, and retrying: the scheduler's side of
+//! [`crate::sched::revision`]. A revision is decided from the stored sweep
+//! read outside the table lock, then applied under it only if the sweep's
+//! current revision is still the one it was built on (else it is built
+//! again), so two racing revisions of one sweep never lose each other's
+//! runs. A child module of `scheduler`, so it changes `Inner` without
+//! widening it.
+
+use super::{new_job, not_found, Inner, Scheduler, SweepEntry};
+use crate::sched::error::CoordError;
+use crate::sched::ids::{JobId, SweepId};
+use crate::sched::jobs::{Job, JobState, Millis};
+use crate::sched::requests::{Revised, Submitted};
+use crate::sched::revision::{self, Revision};
+use crate::sched::sweep_file::{Sweep, SweepFile};
+
+/// Times a revision is built again after losing a race to another.
+const REVISION_TRIES: usize = 8;
+
+/// What a retry queued again, by the state each run left.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Retried {
+    /// Failed runs (attempts spent).
+    pub failed: usize,
+    /// Cancelled runs.
+    pub cancelled: usize,
+    /// Diverged runs (with `--diverged` only).
+    pub diverged: usize,
+}
+
+impl Retried {
+    /// Runs queued again in all.
+    pub fn total(&self) -> usize {
+        self.failed + self.cancelled + self.diverged
+    }
+}
+
+impl Scheduler {
+    /// The sweep `id` names: its own id, or a revision's.
+    pub(super) fn root(inner: &Inner, id: &SweepId) -> Result<SweepId, CoordError> {
+        if inner.sweeps.contains_key(id) {
+            return Ok(id.clone());
+        }
+        inner.aliases.get(id).cloned().ok_or_else(|| not_found("sweep", &id.0))
+    }
+
+    /// The sweep that `named` names: its id, a revision's id, or its name.
+    pub fn resolve(&self, named: &str) -> Result<SweepId, CoordError> {
+        let inner = self.lock();
+        if let Ok(id) = Self::root(&inner, &SweepId(named.to_owned())) {
+            return Ok(id);
+        }
+        let mut by_name = inner.sweeps.iter().filter(|(_, e)| e.name == named).map(|(id, _)| id.clone());
+        match (by_name.next(), by_name.next()) {
+            (Some(id), None) => Ok(id),
+            (None, _) => Err(not_found("sweep", named)),
+            (Some(a), Some(b)) => Err(CoordError::Invalid {
+                field: "sweep".into(),
+                reason: format!("several sweeps are named {named:?} (e.g. {a} and {b}): name one by its id"),
+            }),
+        }
+    }
+
+    /// Validates and stores a sweep. A file whose name a stored sweep has
+    /// revises that sweep ([`revision::revise`]), at `now`; its content
+    /// again is idempotent. `new_revision` allows a revision that changes
+    /// what its runs are.
+    pub fn submit_with(&self, toml_text: &str, new_revision: bool, now: Millis) -> Result<Submitted, CoordError> {
+        let sweep = SweepFile::parse(toml_text)?.into_sweep()?;
+        for _ in 0..REVISION_TRIES {
+            let named: Vec<(SweepId, SweepId, usize)> = {
+                let inner = self.lock();
+                let same = inner.sweeps.iter().filter(|(_, e)| e.name == sweep.file.name);
+                same.map(|(id, e)| (id.clone(), e.current.clone(), e.runs)).collect()
+            };
+            if let Some((id, _, runs)) = named.iter().find(|(_, current, _)| *current == sweep.id) {
+                self.store.flush()?;
+                return Ok(Submitted { sweep: id.clone(), jobs: *runs, created: false, revised: None });
+            }
+            let (id, current) = match named.as_slice() {
+                [] => return self.create(sweep),
+                [(id, current, _)] => (id, current),
+                [(a, ..), (b, ..), ..] => {
+                    let reason = format!(
+                        "{} stored sweeps are named {:?} (e.g. {a} and {b}, from a release before revisions): \
+                         delete all but one, or give this file another name",
+                        named.len(),
+                        sweep.file.name
+                    );
+                    return Err(CoordError::Invalid { field: "name".into(), reason });
+                }
+            };
+            let stored = self.store.sweep(id)?.ok_or_else(|| not_found("sweep", &id.0))?;
+            if stored.current_id() != current {
+                continue;
+            }
+            let (revised, r) = revision::revise(&stored, sweep.clone(), new_revision)?;
+            if let Some(done) = self.apply(revised, r, current, now)? {
+                return Ok(done);
+            }
+        }
+        let reason = "other submissions revised this sweep meanwhile, again and again: submit it again";
+        Err(CoordError::Invalid { field: "name".into(), reason: reason.into() })
+    }
+
+    /// Applies revision `r`, unless the sweep's current revision is no
+    /// longer `base` (then `None`): adds its runs, queues dropped runs that
+    /// are back again if they were cancelled, and cancels the open runs it
+    /// drops.
+    fn apply(&self, revised: Sweep, r: Revision, base: &SweepId, now: Millis) -> Result<Option<Submitted>, CoordError> {
+        let mut inner = self.lock();
+        if inner.sweeps.get(&revised.id).is_none_or(|e| &e.current != base) {
+            return Ok(None);
+        }
+        let mut changed: Vec<JobId> = Vec::with_capacity(r.added.len() + r.dropped.len());
+        for &i in &r.added {
+            let (id, spec) = (revised.run_id(i as usize), &revised.jobs[i as usize]);
+            inner.dropped.remove(&id);
+            match inner.table.get(&id).map(|j| &j.state) {
+                // Cancelled when an older revision dropped it, or by hand:
+                // this revision asks for it again. Any other state stands.
+                Some(JobState::Cancelled) => {
+                    inner.table.requeue(&id, false, &format!("back in revision {}", r.number));
+                }
+                Some(_) => continue,
+                None => {
+                    inner.specs.insert(id.clone(), spec.clone());
+                    inner.table.insert(new_job(&revised, i as usize, spec));
+                }
+            }
+            changed.push(id);
+        }
+        let dropped: Vec<JobId> = r.dropped.iter().map(|&i| revised.run_id(i as usize)).collect();
+        changed.extend(inner.table.close(&dropped, &format!("dropped by revision {}", r.number), now));
+        inner.dropped.extend(dropped);
+        let runs = revised.members().len();
+        let entry = SweepEntry { name: revised.file.name.clone(), current: r.id.clone(), runs };
+        inner.sweeps.insert(revised.id.clone(), entry);
+        inner.aliases.insert(r.id.clone(), revised.id.clone());
+        let rows: Vec<Job> = changed.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+        let revised_counts =
+            Revised { number: r.number, added: r.added.len(), kept: r.kept.len(), dropped: r.dropped.len() };
+        let event = format!(
+            "sweep {} revision {} ({}): {} added, {} kept, {} dropped",
+            revised.id, r.number, r.id, revised_counts.added, revised_counts.kept, revised_counts.dropped
+        );
+        self.write_behind(inner, |s| {
+            s.put_revision(&revised, &rows)?;
+            s.event(&event)
+        })?;
+        self.store.flush()?;
+        Ok(Some(Submitted { sweep: revised.id, jobs: runs, created: true, revised: Some(revised_counts) }))
+    }
+
+    /// Queues `sweep`'s failed and cancelled runs again at `now`, with a
+    /// fresh attempt budget, and its diverged ones too if `diverged` (a
+    /// divergence is the seed's result, so it stays unless asked). Runs
+    /// resume from their newest checkpoint; a diverged run kept none, and
+    /// starts afresh.
+    pub fn retry(&self, sweep: &SweepId, diverged: bool, now: Millis) -> Result<Retried, CoordError> {
+        let mut inner = self.lock();
+        let sweep = Self::root(&inner, sweep)?;
+        let ids: Vec<JobId> = inner
+            .table
+            .jobs_of(Some(&sweep), None)
+            .filter(|j| !inner.dropped.contains(&j.id))
+            .map(|j| j.id.clone())
+            .collect();
+        let mut done = Retried::default();
+        let mut rows = Vec::new();
+        for id in &ids {
+            let Some(was) = inner.table.requeue(id, diverged, &format!("retried at {now}")) else { continue };
+            match was {
+                JobState::Failed { diverged: true } => done.diverged += 1,
+                JobState::Cancelled => done.cancelled += 1,
+                _ => done.failed += 1,
+            }
+            rows.extend(inner.table.get(id).cloned());
+        }
+        let event = format!(
+            "sweep {sweep} retried: {} runs queued again ({} failed, {} cancelled, {} diverged)",
+            done.total(),
+            done.failed,
+            done.cancelled,
+            done.diverged
+        );
+        self.write_behind(inner, |s| {
+            s.put_jobs(&rows)?;
+            s.event(&event)
+        })?;
+        self.store.flush()?;
+        Ok(done)
+    }
+}
+
+#[cfg(test)]
+#[path = "scheduler_revise_tests.rs"]
+mod tests;

@@ -1,0 +1,80 @@
+//! Sweeps that grow, end to end: a revision under the same name trains
+//! only its new runs, and `retry` brings a cancelled sweep back.
+
+use std::time::Duration;
+
+use serde_json::Value;
+
+use crate::util::*;
+
+const TWO_SEEDS: &str =
+    "name = \"grow\"\nw_j = [0.0]\nseeds = 2\ntrain_steps = 3000\ntest_steps = 1000\ncheckpoint_every = 1000\n";
+
+fn ok(o: &std::process::Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout.clone()).unwrap()
+}
+
+fn jobs(c: &Coordinator, sweep: &str) -> Vec<Value> {
+    let out = ok(&c.cli(&["jobs", "--json", "--sweep", sweep]));
+    serde_json::from_str::<Value>(&out).unwrap().as_array().unwrap().clone()
+}
+
+#[test]
+fn a_third_seed_trains_only_the_new_run_and_retry_brings_a_cancelled_sweep_back() {
+    let tmp_dir = tmp("revise");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let file = dir.join("grow.toml");
+    std::fs::write(&file, TWO_SEEDS).unwrap();
+    let out = ok(&c.cli(&["submit", file.to_str().unwrap()]));
+    let id = out.split_whitespace().nth(1).unwrap().to_owned();
+    let mut w = join(&c.url, &dir.join("w1"), &dir.join("w1.log"));
+    exited_ok(&mut w, Duration::from_secs(300));
+    let before = ok(&c.cli(&["export", "--format", "json", "--sweep", &id]));
+    let old: Vec<Value> = serde_json::from_str(&before).unwrap();
+    assert_eq!(old.len(), 2);
+
+    // Two seeds to three, under the same name.
+    std::fs::write(&file, TWO_SEEDS.replace("seeds = 2", "seeds = 3")).unwrap();
+    let out = ok(&c.cli(&["submit", file.to_str().unwrap()]));
+    assert_eq!(out.trim(), format!("sweep {id} revised (revision 2): 1 added, 2 kept, 0 dropped: 3 jobs"));
+    let mut w = join(&c.url, &dir.join("w2"), &dir.join("w2.log"));
+    exited_ok(&mut w, Duration::from_secs(300));
+    let listed = jobs(&c, &id);
+    let attempts: Vec<(u64, u64)> =
+        listed.iter().map(|j| (j["seed"].as_u64().unwrap(), j["attempt"].as_u64().unwrap())).collect();
+    assert_eq!(attempts, [(1, 1), (2, 1), (3, 1)], "no old run was leased again: {listed:?}");
+    let log = std::fs::read_to_string(dir.join("w2.log")).unwrap();
+    assert!(log.contains(&format!("{id}-0002")) && !log.contains(&format!("{id}-0000")), "{log}");
+    let after: Vec<Value> = serde_json::from_str(&ok(&c.cli(&["export", "--format", "json", "--sweep", &id]))).unwrap();
+    assert_eq!(after.len(), 3);
+    let same = |v: &Value| serde_json::to_string(v).unwrap();
+    assert_eq!(after[..2].iter().map(same).collect::<Vec<_>>(), old.iter().map(same).collect::<Vec<_>>(), "byte-equal");
+    // The new seed trains the bits `worker train` does.
+    assert_eq!(after[2]["metrics"], reference("0", "3", CI_BUDGETS));
+    let again = ok(&c.cli(&["submit", file.to_str().unwrap()]));
+    assert!(again.contains("already stored"), "{again}");
+
+    // A budget change under the same name is refused, naming the field.
+    std::fs::write(&file, TWO_SEEDS.replace("train_steps = 3000", "train_steps = 4000")).unwrap();
+    let o = c.cli(&["submit", file.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("train_steps") && e.contains("--new-revision"), "{e}");
+
+    // A cancelled sweep is retried by name and runs to its end.
+    let other = dir.join("retry.toml");
+    std::fs::write(&other, TWO_SEEDS.replace("grow", "again").replace("seeds = 2", "seeds = [7]")).unwrap();
+    let retried = ok(&c.cli(&["submit", other.to_str().unwrap()])).split_whitespace().nth(1).unwrap().to_owned();
+    ok(&c.cli(&["cancel", &retried]));
+    assert_eq!(jobs(&c, &retried)[0]["state"], "failed", "a cancelled run shows as failed");
+    let out = ok(&c.cli(&["retry", "again"]));
+    assert_eq!(out.trim(), format!("sweep {retried}: 1 runs queued again (0 failed, 1 cancelled, 0 diverged)"));
+    let mut w = join(&c.url, &dir.join("w3"), &dir.join("w3.log"));
+    exited_ok(&mut w, Duration::from_secs(300));
+    let listed = jobs(&c, &retried);
+    assert_eq!((&listed[0]["state"], &listed[0]["attempt"]), (&"succeeded".into(), &1.into()), "{listed:?}");
+    let o = c.cli(&["retry", "no such sweep"]);
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+}
