@@ -78,3 +78,52 @@ fn a_third_seed_trains_only_the_new_run_and_retry_brings_a_cancelled_sweep_back(
     let o = c.cli(&["retry", "no such sweep"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+const ADAPTIVE: &str = "name = \"adaptive\"\nw_j = [0.0, 0.015]\ntrain_steps = 3000\ntest_steps = 1000\n\
+    checkpoint_every = 1000\n[adaptive]\nmin_seeds = 2\nmax_seeds = 3\nci_width = { avg_jerk = 0.001 }\n\
+    refine_front = 1\nmax_runs = 8\n";
+
+/// Runs the adaptive sweep to its end with `workers` workers; returns its
+/// runs as (w_j, seed, state), its pareto JSON and its status note.
+fn adaptive_with(workers: usize) -> (Vec<(f64, u64, String)>, Value, String) {
+    let tmp_dir = tmp("adaptive");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let file = dir.join("adaptive.toml");
+    std::fs::write(&file, ADAPTIVE).unwrap();
+    ok(&c.cli(&["submit", file.to_str().unwrap()]));
+    let mut joined: Vec<_> =
+        (0..workers).map(|i| join(&c.url, &dir.join(format!("w{i}")), &dir.join(format!("w{i}.log")))).collect();
+    for w in &mut joined {
+        exited_ok(w, Duration::from_secs(600));
+    }
+    let status: Value = serde_json::from_str(&ok(&c.cli(&["status", "--json"]))).unwrap();
+    let note = status["sweeps"][0]["note"].as_str().unwrap().to_owned();
+    let id = status["sweeps"][0]["sweep_id"].as_str().unwrap().to_owned();
+    let mut runs: Vec<(f64, u64, String)> = jobs(&c, &id)
+        .iter()
+        .map(|j| (j["w_j"].as_f64().unwrap(), j["seed"].as_u64().unwrap(), j["state"].as_str().unwrap().to_owned()))
+        .collect();
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let pareto = serde_json::from_str(&ok(&c.cli(&["pareto", "--format", "json"]))).unwrap();
+    (runs, pareto, note)
+}
+
+#[test]
+fn an_adaptive_sweep_ends_the_same_with_one_worker_and_with_three() {
+    let (runs, pareto, note) = adaptive_with(1);
+    // Every weight asks for seeds to max_seeds (no 0.001-wide jerk CI is
+    // met), and nothing passes max_runs.
+    assert!(runs.len() >= 6 && runs.len() <= 8, "{runs:?}");
+    for w in [0.0, 0.015] {
+        assert_eq!(runs.iter().filter(|r| r.0 == w).map(|r| r.1).collect::<Vec<_>>(), [1, 2, 3], "{runs:?}");
+    }
+    assert!(note.starts_with("adaptive, done"), "{note}");
+    let targets = &pareto["adaptive"]["targets"];
+    assert_eq!(targets.as_array().unwrap().len(), pareto["groups"].as_array().unwrap().len(), "{pareto}");
+    assert_eq!(pareto["adaptive"]["all_met"], false);
+    let (runs3, pareto3, note3) = adaptive_with(3);
+    assert_eq!(runs3, runs);
+    assert_eq!(note3, note);
+    assert_eq!(pareto3, pareto, "the same pareto JSON");
+}

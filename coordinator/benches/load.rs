@@ -111,7 +111,8 @@ async fn main() -> anyhow::Result<()> {
         std::thread::spawn(move || lines.for_each(drop));
         let url = format!("http://{addr}");
         let mut c = CoordinatorClient::connect(url.clone()).await?;
-        let jobs = c.submit_sweep(pb::SubmitRequest { sweep_toml: sweep, new_revision: false }).await?.into_inner().jobs as usize;
+        let jobs = c.submit_sweep(pb::SubmitRequest { sweep_toml: sweep, new_revision: false }).await?.into_inner().jobs
+            as usize;
         (url, Server::Process(child), jobs)
     };
 

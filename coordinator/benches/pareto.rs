@@ -52,7 +52,7 @@ fn main() -> anyhow::Result<()> {
         read.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
         let r = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
-        let text = report::pareto(&r, Format::Json, &Default::default())?;
+        let text = report::pareto(&r, None, Format::Json, &Default::default())?;
         agg.push(t.elapsed().as_secs_f64() * 1e3);
         assert!(text.contains("mergesweep.pareto/1"));
     }

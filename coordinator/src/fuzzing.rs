@@ -163,7 +163,12 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
     };
     out.push(("convert", "heartbeat".into(), tagged(1, &|v| beat.encode(v).expect("encodes"))));
     let status = pb::StatusResponse {
-        sweeps: vec![pb::SweepStatus { sweep_id: "abc".into(), name: "ci".into(), cancelled: false }],
+        sweeps: vec![pb::SweepStatus {
+            sweep_id: "abc".into(),
+            name: "ci".into(),
+            cancelled: false,
+            note: String::new(),
+        }],
         jobs: vec![pb::JobStatus {
             job_id: "abc-0000".into(),
             sweep_id: "abc".into(),
@@ -195,6 +200,7 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
         records_json: String::new(),
         traces_json: String::new(),
         info_json: r#"{"train_steps":3000,"test_steps":1000,"attempts":1,"worker":"w-1","host":"h","wall_seconds":2.5,"settings":{}}"#.into(),
+        adaptive_json: String::new(),
     }
     };
     let runs = [run(1), run(2)];

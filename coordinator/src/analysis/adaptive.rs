@@ -167,6 +167,73 @@ pub struct Plan {
     pub done: bool,
 }
 
+impl Standing {
+    /// In words.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Standing::Running => "running",
+            Standing::Met => "targets met",
+            Standing::Waiting => "waiting for the other weights' decisions",
+            Standing::MaxSeeds => "at max_seeds",
+            Standing::MaxRuns => "capped by max_runs",
+        }
+    }
+}
+
+impl Plan {
+    /// Where the sweep stands, in one line for `status`: its runs against
+    /// `max_runs`, then each weight's standing and seeds.
+    pub fn summary(&self, cfg: &Adaptive) -> String {
+        let runs: usize = self.groups.iter().map(|g| g.seeds).sum();
+        let head = if self.done { "adaptive, done" } else { "adaptive" };
+        let groups: Vec<String> =
+            self.groups.iter().map(|g| format!("w_j {}: {} ({} seeds)", g.w_j, g.standing.as_str(), g.seeds)).collect();
+        format!("{head}, {runs} of at most {} runs; {}", cfg.max_runs, groups.join("; "))
+    }
+}
+
+/// One CI-width target of an adaptive sweep at one weight, as `pareto`
+/// notes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Target {
+    /// The weight.
+    pub w_j: f64,
+    /// The metric.
+    pub metric: String,
+    /// Its IQM 95% CI width now; `None` while no seed has metrics.
+    pub width: Option<f64>,
+    /// The width asked for.
+    pub target: f64,
+    /// Whether the width is within the target.
+    pub met: bool,
+}
+
+/// An adaptive sweep's targets against a report of its runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Targets {
+    /// The sweep's `[adaptive]` table.
+    pub config: Adaptive,
+    /// Every target at every weight, in the report's weight order.
+    pub targets: Vec<Target>,
+    /// Whether every target is met.
+    pub all_met: bool,
+}
+
+/// Each target of `cfg` at each weight of `report`, with the report's
+/// IQM CIs (those the rule decides from, at the default bootstrap).
+pub fn targets(cfg: &Adaptive, report: &aggregate::Report) -> Targets {
+    let mut targets = Vec::with_capacity(report.groups.len() * cfg.ci_width.len());
+    for g in &report.groups {
+        for (name, &target) in &cfg.ci_width {
+            let width = g.metric(name).map(|s| s.iqm_ci.hi - s.iqm_ci.lo);
+            let met = width.is_some_and(|w| w <= target);
+            targets.push(Target { w_j: g.w_j, metric: name.clone(), width, target, met });
+        }
+    }
+    let all_met = targets.iter().all(|t| t.met);
+    Targets { config: cfg.clone(), targets, all_met }
+}
+
 /// A group's ask: the metric furthest over its target.
 struct Ask {
     ratio: f64,

@@ -7,6 +7,7 @@ use std::collections::BTreeSet;
 use worker::EpisodeRecord;
 
 pub use super::pareto_table::{pareto_table, TableView, UnknownMetric};
+use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::{Report, RunState, METRICS};
 use crate::analysis::stats::Summary;
 use crate::sched::runs::SweepData;
@@ -79,12 +80,49 @@ fn opt(v: Option<f64>) -> String {
     v.map(|v| v.to_string()).unwrap_or_default()
 }
 
-/// The report in `format`; `table` shapes the table alone (CSV and JSON
-/// always carry every metric).
-pub fn pareto(r: &Report, format: Format, table: &TableView) -> Result<String, OutputError> {
+/// The JSON report: the [`Report`], with an adaptive sweep's targets
+/// under `adaptive`.
+#[derive(serde::Serialize)]
+struct WithTargets<'a> {
+    #[serde(flatten)]
+    report: &'a Report,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    adaptive: Option<&'a Targets>,
+}
+
+/// Where an adaptive sweep's targets stand, for the table: one line per
+/// weight.
+pub fn targets_text(t: &Targets) -> String {
+    let met = t.targets.iter().filter(|x| x.met).count();
+    let mut out = format!("adaptive targets (IQM 95% CI width <= target): {met} of {} met\n", t.targets.len());
+    let mut weights: Vec<f64> = t.targets.iter().map(|x| x.w_j).collect();
+    weights.dedup();
+    for w in weights {
+        let parts: Vec<String> = t
+            .targets
+            .iter()
+            .filter(|x| x.w_j == w)
+            .map(|x| match (x.width, x.met) {
+                (None, _) => format!("{} no seed yet", x.metric),
+                (Some(v), true) => format!("{} {v:.4} <= {} met", x.metric, x.target),
+                (Some(v), false) => format!("{} {v:.4} > {} not met", x.metric, x.target),
+            })
+            .collect();
+        out += &format!("  w_j {w:<10} {}\n", parts.join("; "));
+    }
+    out
+}
+
+/// The report in `format`, with an adaptive sweep's `targets`; `table`
+/// shapes the table alone (CSV and JSON always carry every metric; CSV
+/// leaves the targets out).
+pub fn pareto(r: &Report, targets: Option<&Targets>, format: Format, table: &TableView) -> Result<String, OutputError> {
     match format {
-        Format::Json => Ok(serde_json::to_string_pretty(r).unwrap_or_default() + "\n"),
-        Format::Table => Ok(pareto_table(r, table)),
+        Format::Json => {
+            let with = WithTargets { report: r, adaptive: targets };
+            Ok(serde_json::to_string_pretty(&with).unwrap_or_default() + "\n")
+        }
+        Format::Table => Ok(pareto_table(r, table) + &targets.map(targets_text).unwrap_or_default()),
         Format::Csv => {
             let mut rows = Vec::new();
             for g in &r.groups {

@@ -30,6 +30,9 @@ pub fn status_text(s: &Snapshot) -> String {
         let jobs = s.jobs.iter().filter(|j| j.sweep == sw.id).collect();
         out += &format!("sweep {} ({}){}\n", sw.id, sw.name, if sw.cancelled { " [cancelled]" } else { "" });
         out += &block(jobs);
+        if !sw.note.is_empty() {
+            out += &format!("  {}\n", sw.note);
+        }
     }
     if s.sweeps.is_empty() && !s.jobs.is_empty() {
         out += &block(s.jobs.iter().collect());
@@ -96,7 +99,7 @@ pub fn jobs_json(s: &Snapshot) -> serde_json::Value {
 /// One JSON object per snapshot, for `status --json`.
 pub fn to_json(s: &Snapshot) -> serde_json::Value {
     serde_json::json!({
-        "sweeps": s.sweeps.iter().map(|w| serde_json::json!({"sweep_id": w.id, "name": w.name, "cancelled": w.cancelled})).collect::<Vec<_>>(),
+        "sweeps": s.sweeps.iter().map(|w| serde_json::json!({"sweep_id": w.id, "name": w.name, "cancelled": w.cancelled, "note": w.note})).collect::<Vec<_>>(),
         "counts": s.counts().into_iter().map(|(p, c)| (p.as_str(), c)).collect::<HashMap<_, _>>(),
         "workers_alive": s.workers_alive,
         "eta_seconds": s.eta_seconds,
@@ -127,7 +130,12 @@ mod tests {
     }
 
     fn snapshot(workers_alive: u32, eta_seconds: Option<f64>) -> Snapshot {
-        let sweep = |id: &str, name: &str| SweepStatus { id: SweepId(id.into()), name: name.into(), cancelled: false };
+        let sweep = |id: &str, name: &str| SweepStatus {
+            id: SweepId(id.into()),
+            name: name.into(),
+            cancelled: false,
+            note: String::new(),
+        };
         Snapshot {
             sweeps: vec![sweep("aaa", "one"), sweep("bbb", "two")],
             jobs: vec![

@@ -157,7 +157,12 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
         sweeps: s
             .sweeps
             .iter()
-            .map(|w| pb::SweepStatus { sweep_id: w.id.0.clone(), name: w.name.clone(), cancelled: w.cancelled })
+            .map(|w| pb::SweepStatus {
+                sweep_id: w.id.0.clone(),
+                name: w.name.clone(),
+                cancelled: w.cancelled,
+                note: w.note.clone(),
+            })
             .collect(),
         jobs: s
             .jobs
@@ -187,7 +192,7 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
     let sweeps = s
         .sweeps
         .into_iter()
-        .map(|w| SweepStatus { id: SweepId(w.sweep_id), name: w.name, cancelled: w.cancelled })
+        .map(|w| SweepStatus { id: SweepId(w.sweep_id), name: w.name, cancelled: w.cancelled, note: w.note })
         .collect();
     let jobs = s
         .jobs
@@ -237,6 +242,7 @@ pub fn runs_to_pb(data: &SweepData) -> Vec<pb::RunResult> {
             records_json: to_json(&r.records, r.records.is_empty()),
             traces_json: to_json(&r.traces, r.traces.is_empty()),
             info_json: to_json(&r.info, false),
+            adaptive_json: data.adaptive.as_ref().map(|a| to_json(a, false)).unwrap_or_default(),
         })
         .collect()
 }
@@ -252,6 +258,9 @@ fn json<T: serde::de::DeserializeOwned + Default>(what: &str, job: &str, text: &
 pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
     let first = msgs.first().ok_or_else(|| CoordError::NotFound { what: "runs of sweep", id: String::new() })?;
     let (id, name, grid) = (SweepId(first.sweep_id.clone()), first.sweep_name.clone(), first.grid.clone());
+    let adaptive = (!first.adaptive_json.is_empty())
+        .then(|| serde_json::from_str(&first.adaptive_json).map_err(|e| invalid("adaptive_json", e)))
+        .transpose()?;
     let mut runs = Vec::with_capacity(msgs.len());
     for m in msgs {
         let state: RunState = m.state.parse().map_err(|e| invalid("state", e))?;
@@ -266,7 +275,7 @@ pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
             run: Run { w_j: m.w_j, seed: m.seed, state, metrics },
         });
     }
-    Ok(SweepData { id, name, grid, runs })
+    Ok(SweepData { id, name, grid, runs, adaptive })
 }
 
 #[cfg(test)]
@@ -278,7 +287,12 @@ mod tests {
     #[test]
     fn a_snapshot_survives_the_wire_and_an_unknown_state_is_refused() {
         let snap = Snapshot {
-            sweeps: vec![SweepStatus { id: SweepId("s".into()), name: "n".into(), cancelled: true }],
+            sweeps: vec![SweepStatus {
+                id: SweepId("s".into()),
+                name: "n".into(),
+                cancelled: true,
+                note: "adaptive, 4 of at most 8 runs".into(),
+            }],
             jobs: vec![JobStatus {
                 id: JobId("s-0000".into()),
                 sweep: SweepId("s".into()),
@@ -325,7 +339,20 @@ mod tests {
             name: "n".into(),
             grid: vec![0.5],
             runs: vec![run(RunState::Succeeded, Some(m)), run(RunState::Pending, None)],
+            adaptive: None,
         };
         assert_eq!(runs_from_pb(runs_to_pb(&data)).unwrap(), data);
+        let adaptive = crate::analysis::adaptive::Adaptive {
+            min_seeds: 2,
+            max_seeds: 5,
+            ci_width: [("avg_jerk".to_owned(), 0.5)].into(),
+            refine_front: 1,
+            max_runs: 9,
+        };
+        let data = SweepData { adaptive: Some(adaptive), ..data };
+        assert_eq!(runs_from_pb(runs_to_pb(&data)).unwrap(), data);
+        let mut wire = runs_to_pb(&data);
+        wire[0].adaptive_json = "{".into();
+        assert!(matches!(runs_from_pb(wire), Err(CoordError::Invalid { field, .. }) if field == "adaptive_json"));
     }
 }

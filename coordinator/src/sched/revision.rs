@@ -195,7 +195,17 @@ pub fn revise(stored: &Sweep, next: Sweep, new_revision: bool) -> Result<(Sweep,
     let mut revisions = stored.revisions.clone();
     revisions.push(next.id.clone());
     let revision = Revision { number: 1 + revisions.len() as u32, id: next.id, added, kept, dropped };
-    let sweep = Sweep { id: stored.id.clone(), file: next.file, jobs, keys, members: Some(members), revisions };
+    // Refinement decides its weights afresh from the new grid's runs (and
+    // finds the runs of any weight it adds again by their keys).
+    let sweep = Sweep {
+        id: stored.id.clone(),
+        file: next.file,
+        jobs,
+        refined: vec![],
+        keys,
+        members: Some(members),
+        revisions,
+    };
     Ok((sweep, revision))
 }
 

@@ -13,7 +13,9 @@ use super::jobs::{Job, JobState, Phase};
 use super::run_info::RunInfo;
 use super::store::Store;
 use super::sweep_file::Sweep;
-use crate::analysis::aggregate::{Run, RunState};
+use crate::analysis::adaptive::{self, Adaptive, Targets};
+use crate::analysis::aggregate::{self, Report, Run, RunState};
+use crate::analysis::bootstrap::Bootstrap;
 
 /// How much of each run to read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -46,13 +48,24 @@ pub struct SweepData {
     pub id: SweepId,
     /// Its name.
     pub name: String,
-    /// The weights in the file's order.
+    /// The weights in the file's order, then any that front refinement
+    /// added, in the order it added them.
     pub grid: Vec<f64>,
     /// One per `(w_j, seed)`, in job order.
     pub runs: Vec<RunData>,
+    /// Its `[adaptive]` table, if it has one: the targets `pareto` notes.
+    pub adaptive: Option<Adaptive>,
 }
 
 impl SweepData {
+    /// Its report with bootstrap `boot`, and, for an adaptive sweep, where
+    /// its targets stand against that report.
+    pub fn report(&self, boot: Bootstrap) -> (Report, Option<Targets>) {
+        let report = aggregate::report(&self.id.0, &self.name, &self.grid, &self.plain_runs(), boot);
+        let targets = self.adaptive.as_ref().map(|a| adaptive::targets(a, &report));
+        (report, targets)
+    }
+
     /// The runs alone, for [`crate::analysis::aggregate::report`].
     pub fn plain_runs(&self) -> Vec<Run> {
         self.runs.iter().map(|r| r.run.clone()).collect()
@@ -81,7 +94,7 @@ pub fn pick<'a>(sweeps: &'a [Sweep], wanted: Option<&SweepId>) -> Result<&'a Swe
     }
 }
 
-fn run_state(state: &JobState) -> RunState {
+pub(crate) fn run_state(state: &JobState) -> RunState {
     match state.phase() {
         Phase::Succeeded => RunState::Succeeded,
         Phase::Diverged => RunState::Diverged,
@@ -125,7 +138,11 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
             info,
         });
     }
-    Ok(SweepData { id: sweep.id.clone(), name: sweep.file.name.clone(), grid: sweep.file.w_j.clone(), runs })
+    // Refined weights in the order they were added, as the adaptive rule
+    // has them: a weight's bootstrap stream is its place in this list.
+    let grid = sweep.file.w_j.iter().chain(&sweep.refined).copied().collect();
+    let adaptive = sweep.file.adaptive.clone();
+    Ok(SweepData { id: sweep.id.clone(), name: sweep.file.name.clone(), grid, runs, adaptive })
 }
 
 /// Reads a stopped coordinator's store.

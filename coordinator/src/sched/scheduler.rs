@@ -73,6 +73,8 @@ struct Inner {
     aliases: HashMap<SweepId, SweepId>,
     /// Runs their sweep's current revision lacks: stored, in no view.
     dropped: HashSet<JobId>,
+    /// Where each adaptive sweep stands, from its latest decision.
+    notes: HashMap<SweepId, String>,
     /// Each job's committed checkpoint.
     heads: HashMap<JobId, CheckpointHead>,
     workers: HashMap<WorkerId, WorkerRecord>,
@@ -90,6 +92,10 @@ pub struct Scheduler {
     inner: Mutex<Inner>,
     /// Turns at writing the store: see the module docs.
     writes: WriteOrder,
+    /// The turn at changing a sweep's record (a revision, or an adaptive
+    /// sweep growing): each reads the record, decides, and writes it back
+    /// in its turn, so none decides from a record another is changing.
+    growing: Mutex<()>,
     /// Lease time to live, ms.
     pub lease_ttl: Millis,
     /// When the checkpoint database is compacted.
@@ -141,6 +147,7 @@ impl Scheduler {
             sweeps,
             aliases,
             dropped,
+            notes: HashMap::new(),
             heads,
             workers,
             dirty: HashSet::new(),
@@ -149,8 +156,13 @@ impl Scheduler {
         };
         store.event(&format!("coordinator started at {now}"))?;
         let compaction = Compaction::default();
-        let state = Self { store, inner: Mutex::new(inner), writes: WriteOrder::default(), lease_ttl, compaction };
+        let growing = Mutex::new(());
+        let state =
+            Self { store, inner: Mutex::new(inner), writes: WriteOrder::default(), growing, lease_ttl, compaction };
         state.shrink();
+        // A crash may fall between a result and the decision after it:
+        // every adaptive sweep decides again, from what is stored.
+        state.grow_all();
         Ok(state)
     }
 
@@ -459,6 +471,7 @@ impl Scheduler {
             })?;
             self.store.flush()?;
             self.shrink();
+            self.grow_after(&by.job);
         }
         Ok(done)
     }
@@ -489,6 +502,9 @@ impl Scheduler {
         if over {
             self.shrink();
         }
+        if row.is_some_and(|r| r.state.is_final()) {
+            self.grow_after(&by.job);
+        }
         Ok(())
     }
 
@@ -514,6 +530,8 @@ impl Scheduler {
             s.event(&event)
         })?;
         self.store.flush()?;
+        // An adaptive sweep's standing says it is paused.
+        self.grow_logged(sweep);
         Ok(touched.len())
     }
 
@@ -537,6 +555,15 @@ impl Scheduler {
         }
         if !touched.is_empty() {
             self.store.flush()?;
+        }
+        // A run given up after its last expiry has finished, as far as an
+        // adaptive sweep's decision goes.
+        let given_up: Vec<JobId> = {
+            let inner = self.lock();
+            touched.iter().filter(|id| inner.table.get(id).is_some_and(|j| j.state.is_final())).cloned().collect()
+        };
+        for id in &given_up {
+            self.grow_after(id);
         }
         Ok(touched.len())
     }
@@ -583,7 +610,12 @@ impl Scheduler {
                 .sweeps
                 .iter()
                 .filter(|(id, _)| wanted(id))
-                .map(|(id, e)| SweepStatus { id: id.clone(), name: e.name.clone(), cancelled: closed.contains(id) })
+                .map(|(id, e)| SweepStatus {
+                    id: id.clone(),
+                    name: e.name.clone(),
+                    cancelled: closed.contains(id),
+                    note: inner.notes.get(id).cloned().unwrap_or_default(),
+                })
                 .collect(),
         };
         let mut listed = inner.table.jobs_of(sweep, after).filter(shown);
@@ -680,6 +712,9 @@ mod views;
 
 #[path = "scheduler_revise.rs"]
 mod revise;
+
+#[path = "scheduler_adapt.rs"]
+mod adapt;
 pub use revise::Retried;
 
 /// Job `i` of `sweep`, queued, as a submission or revision adds it.

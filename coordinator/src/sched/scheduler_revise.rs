@@ -6,7 +6,7 @@
 //! runs. A child module of `scheduler`, so it changes `Inner` without
 //! widening it.
 
-use super::{new_job, not_found, Inner, Scheduler, SweepEntry};
+use super::{lock, new_job, not_found, Inner, Scheduler, SweepEntry};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::{Job, JobState, Millis};
@@ -67,6 +67,20 @@ impl Scheduler {
     /// what its runs are.
     pub fn submit_with(&self, toml_text: &str, new_revision: bool, now: Millis) -> Result<Submitted, CoordError> {
         let sweep = SweepFile::parse(toml_text)?.into_sweep()?;
+        let done = {
+            let _turn = lock(&self.growing);
+            self.submit_in_turn(sweep, new_revision, now)?
+        };
+        // A revision may leave an adaptive sweep's decision open (its kept
+        // runs all finished): it decides now, not at a finish to come.
+        if done.revised.is_some() {
+            self.grow(&done.sweep)?;
+        }
+        Ok(done)
+    }
+
+    /// [`Scheduler::submit_with`] in the turn at changing sweep records.
+    fn submit_in_turn(&self, sweep: Sweep, new_revision: bool, now: Millis) -> Result<Submitted, CoordError> {
         for _ in 0..REVISION_TRIES {
             let named: Vec<(SweepId, SweepId, usize)> = {
                 let inner = self.lock();
@@ -189,6 +203,8 @@ impl Scheduler {
             s.event(&event)
         })?;
         self.store.flush()?;
+        // An adaptive sweep's standing is no longer "paused".
+        self.grow_logged(&sweep);
         Ok(done)
     }
 }

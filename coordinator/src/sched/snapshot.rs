@@ -19,6 +19,9 @@ pub struct SweepStatus {
     pub name: String,
     /// Whether it was cancelled.
     pub cancelled: bool,
+    /// An adaptive sweep's standing from its latest decision; empty
+    /// otherwise, and in a store no coordinator serves.
+    pub note: String,
 }
 
 /// One job in a snapshot.
@@ -146,7 +149,7 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
     let sweeps = sweeps
         .into_iter()
         .filter(|s| wanted(&s.id))
-        .map(|s| SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name })
+        .map(|s| SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name, note: String::new() })
         .collect();
     Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None })
 }

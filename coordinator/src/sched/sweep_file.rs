@@ -8,6 +8,8 @@
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+
+use crate::analysis::adaptive::Adaptive;
 use worker::{DdpgConfig, JobSpec};
 
 use crate::sched::ids::{RunKey, SweepId};
@@ -47,8 +49,10 @@ pub struct SweepFile {
     pub name: String,
     /// The jerk weights.
     pub w_j: Vec<f64>,
-    /// The seeds of every `w_j`.
-    pub seeds: Seeds,
+    /// The seeds of every `w_j`; absent in an adaptive sweep, which draws
+    /// seeds 1, 2, ... itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seeds: Option<Seeds>,
     /// Training steps per job.
     pub train_steps: u64,
     /// Test steps per job.
@@ -64,6 +68,11 @@ pub struct SweepFile {
     /// Env overrides.
     #[serde(default)]
     pub env: sim_core::EnvConfig,
+    /// Adaptive seeds and front refinement ([`crate::analysis::adaptive`]).
+    /// Absent, it leaves the canonical form, and so the ids, of files
+    /// without it as they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adaptive: Option<Adaptive>,
 }
 
 fn default_max_attempts() -> u32 {
@@ -84,6 +93,10 @@ pub struct Sweep {
     /// first revision): run `i` is `JobId::of(id, i)`. A revision appends
     /// and never removes.
     pub jobs: Vec<JobSpec>,
+    /// Weights front refinement added, in the order it added them (after
+    /// the file's `w_j`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub refined: Vec<f64>,
     /// Each run's content key, as `jobs`. Empty in sweeps stored before
     /// runs had keys, whose runs are all of result version 1.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -131,19 +144,52 @@ impl SweepFile {
         Ok(file)
     }
 
-    /// How many seeds, without listing them.
+    /// How many seeds, without listing them: an adaptive sweep's first
+    /// round has `min_seeds`.
     fn seed_count(&self) -> u64 {
-        match &self.seeds {
-            Seeds::List(v) => v.len() as u64,
-            Seeds::Count(n) => *n,
+        match (&self.seeds, &self.adaptive) {
+            (Some(Seeds::List(v)), _) => v.len() as u64,
+            (Some(Seeds::Count(n)), _) => *n,
+            (None, Some(a)) => a.min_seeds.into(),
+            (None, None) => 0,
         }
     }
 
-    /// The seeds as a list.
+    /// The seeds of the first round as a list.
     pub fn seed_list(&self) -> Vec<u64> {
-        match &self.seeds {
-            Seeds::List(v) => v.clone(),
-            Seeds::Count(n) => (1..=*n).collect(),
+        match (&self.seeds, &self.adaptive) {
+            (Some(Seeds::List(v)), _) => v.clone(),
+            (Some(Seeds::Count(n)), _) => (1..=*n).collect(),
+            (None, Some(a)) => (1..=u64::from(a.min_seeds)).collect(),
+            (None, None) => vec![],
+        }
+    }
+
+    /// The spec of run `(w_j, seed)` of this file.
+    pub fn spec(&self, w_j: f64, seed: u64) -> JobSpec {
+        JobSpec {
+            w_j,
+            seed,
+            train_steps: self.train_steps,
+            test_steps: self.test_steps,
+            checkpoint_every: self.checkpoint_every,
+            ddpg: self.ddpg.clone(),
+            env: self.env.clone(),
+        }
+    }
+
+    /// `seeds` is for fixed grids, `[adaptive]` draws its own.
+    fn check_seeds(&self) -> Result<(), SweepError> {
+        match (&self.seeds, &self.adaptive) {
+            (Some(_), Some(_)) => Err(invalid(
+                "seeds",
+                "an adaptive sweep draws seeds 1, 2, ... itself (adaptive.min_seeds of them first): remove `seeds`",
+            )),
+            (None, None) => Err(invalid("seeds", "missing: a list of seeds, or a count n meaning 1..n")),
+            (_, Some(a)) => {
+                a.validate(self.w_j.len(), MAX_RUNS).map_err(|e| invalid(format!("adaptive.{}", e.field), e.reason))
+            }
+            (Some(_), None) => Ok(()),
         }
     }
 
@@ -164,6 +210,7 @@ impl SweepFile {
                 return Err(invalid(format!("w_j[{i}]"), format!("{w} is not a finite number >= 0")));
             }
         }
+        self.check_seeds()?;
         let runs = (self.w_j.len() as u64).saturating_mul(self.seed_count());
         if runs > MAX_RUNS as u64 {
             let reason = format!(
@@ -189,15 +236,7 @@ impl SweepFile {
         if self.max_attempts == 0 {
             return Err(invalid("max_attempts", "must be at least 1"));
         }
-        let spec = |w_j: f64, seed: u64| JobSpec {
-            w_j,
-            seed,
-            train_steps: self.train_steps,
-            test_steps: self.test_steps,
-            checkpoint_every: self.checkpoint_every,
-            ddpg: self.ddpg.clone(),
-            env: self.env.clone(),
-        };
+        let spec = |w_j: f64, seed: u64| self.spec(w_j, seed);
         // A spec's validity depends on its w_j, not its seed: one check per w_j.
         for &w_j in &self.w_j {
             spec(w_j, seeds[0]).validate().map_err(|e| match e {
@@ -220,7 +259,7 @@ impl SweepFile {
         let hash = Sha256::digest(&canonical);
         let id = SweepId(hex(&hash[..6]));
         let keys = jobs.iter().map(|j| run_key(j, worker::RESULT_VERSION)).collect();
-        Ok(Sweep { id, file: self, jobs, keys, members: None, revisions: vec![] })
+        Ok(Sweep { id, file: self, jobs, refined: vec![], keys, members: None, revisions: vec![] })
     }
 }
 
@@ -288,6 +327,55 @@ checkpoint_every = 250
         assert!(err(&format!("{OK}\nenv = {{ reward = {{ w_j = 0.1 }} }}")).contains("env.reward.w_j"));
         // Other reward weights are the file's to set.
         assert!(SweepFile::parse(&format!("{OK}\n[env.reward]\nw_m = 2.0")).is_ok());
+    }
+
+    const ADAPTIVE: &str = r#"
+name = "a"
+w_j = [0.0, 0.00075]
+train_steps = 1000
+test_steps = 500
+checkpoint_every = 250
+
+[adaptive]
+min_seeds = 3
+max_seeds = 20
+ci_width = { collision_rate = 0.01, avg_jerk = 0.5 }
+refine_front = 4
+max_runs = 200
+"#;
+
+    #[test]
+    fn an_adaptive_sweep_starts_at_min_seeds_and_leaves_other_ids_as_they_were() {
+        let s = SweepFile::parse(ADAPTIVE).unwrap().into_sweep().unwrap();
+        let pairs: Vec<(f64, u64)> = s.jobs.iter().map(|j| (j.w_j, j.seed)).collect();
+        assert_eq!(pairs, [(0.0, 1), (0.0, 2), (0.0, 3), (0.00075, 1), (0.00075, 2), (0.00075, 3)]);
+        let a = s.file.adaptive.as_ref().unwrap();
+        assert_eq!((a.max_seeds, a.refine_front, a.max_runs, a.ci_width["avg_jerk"]), (20, 4, 200, 0.5));
+        // The canonical form of a file without `[adaptive]` is that of the
+        // releases before it: examples/ci.toml keeps the README's id.
+        let ci = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/ci.toml")).unwrap();
+        assert_eq!(SweepFile::parse(&ci).unwrap().into_sweep().unwrap().id.0, "5beb16f83e32");
+    }
+
+    #[test]
+    fn bad_adaptive_tables_are_refused_naming_the_field() {
+        let e = err(&ADAPTIVE.replace("train_steps", "seeds = 2\ntrain_steps"));
+        assert!(e.contains("`seeds`") && e.contains("remove"), "{e}");
+        assert!(err(&OK.replace("seeds = 2\n", "")).contains("`seeds`: missing"));
+        for (from, to, field) in [
+            ("collision_rate = 0.01", "collision_rate = -0.01", "adaptive.ci_width.collision_rate"),
+            ("collision_rate = 0.01", "collision_rate = nan", "adaptive.ci_width.collision_rate"),
+            ("collision_rate = 0.01", "collision_rat = 0.01", "adaptive.ci_width"),
+            ("max_seeds = 20", "max_seeds = 2", "adaptive.max_seeds"),
+            ("min_seeds = 3", "min_seeds = 1", "adaptive.min_seeds"),
+            ("max_runs = 200", "max_runs = 5", "adaptive.max_runs"),
+            ("refine_front = 4", "refine_front = 65", "adaptive.refine_front"),
+            ("refine_front = 4", "refine_fronts = 4", "refine_fronts"),
+        ] {
+            let e = err(&ADAPTIVE.replace(from, to));
+            assert!(e.contains(field), "{to}: {e}");
+        }
+        assert!(err(&ADAPTIVE.replace("collision_rat", "x")).contains("known: "));
     }
 
     #[test]

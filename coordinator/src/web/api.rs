@@ -128,7 +128,7 @@ async fn pareto_json(State(web): State<Web>, Path(id): Path<String>) -> Result<R
     let reports = web.reports.clone();
     let text = call(&web, move |s| {
         let a = reports.get(s, &id, &s.snapshot(Some(&id), now_ms())?)?;
-        Ok(pareto::pareto(&a.report, Format::Json, &TableView::default()))
+        Ok(pareto::pareto(&a.report, a.targets.as_ref().as_ref(), Format::Json, &TableView::default()))
     })
     .await?;
     Ok(body("application/json", rendered(text)?))

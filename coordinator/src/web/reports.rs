@@ -9,7 +9,8 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
-use crate::analysis::aggregate::{self, Report};
+use crate::analysis::adaptive::Targets;
+use crate::analysis::aggregate::Report;
 use crate::analysis::bootstrap::Bootstrap;
 use crate::output::pages::Figures;
 use crate::sched::error::CoordError;
@@ -33,6 +34,8 @@ pub struct Aggregated {
     pub data: Arc<SweepData>,
     /// Their aggregate, with the default bootstrap.
     pub report: Arc<Report>,
+    /// Where an adaptive sweep's targets stand against it.
+    pub targets: Arc<Option<Targets>>,
     /// The sweep page's figures of them, drawn by the first view that
     /// needs them.
     pub figures: Arc<OnceLock<Figures>>,
@@ -74,9 +77,15 @@ impl Reports {
             }
         }
         let data = s.results(Some(sweep), Detail::Metrics)?;
-        let report = aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), Bootstrap::default());
+        let (report, targets) = data.report(Bootstrap::default());
         let tag = tag(sweep, &key);
-        let a = Aggregated { data: Arc::new(data), report: Arc::new(report), figures: Arc::default(), tag };
+        let a = Aggregated {
+            data: Arc::new(data),
+            report: Arc::new(report),
+            targets: Arc::new(targets),
+            figures: Arc::default(),
+            tag,
+        };
         let mut entries = lock();
         if entries.len() >= MAX_SWEEPS && !entries.contains_key(sweep) {
             entries.clear();

@@ -16,7 +16,8 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use args::{BootArgs, Cli, Command, Conn, ServeArgs};
 use clap::Parser;
-use coordinator::analysis::aggregate::{self, Report};
+use coordinator::analysis::adaptive::Targets;
+use coordinator::analysis::aggregate::Report;
 use coordinator::analysis::stats;
 use coordinator::local_sweep::{self, LocalOptions};
 use coordinator::output::pareto::{TableView, UnknownMetric};
@@ -160,7 +161,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let width = width.map(usize::from).or_else(terminal::stdout_columns);
             let table = TableView::new(&metrics, width)?;
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            print!("{}", pareto::pareto(&aggregate(&data, &boot), format.into(), &table)?);
+            let (report, targets) = aggregate(&data, &boot);
+            print!("{}", pareto::pareto(&report, targets.as_ref(), format.into(), &table)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { sweep, metric, a, b, conn } => {
@@ -184,7 +186,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Plot { sweep, out, boot, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
-            for f in plot::plot_all(&data, &aggregate(&data, &boot), &out)? {
+            for f in plot::plot_all(&data, &aggregate(&data, &boot).0, &out)? {
                 println!("{}", f.display());
             }
             Ok(ExitCode::SUCCESS)
@@ -229,8 +231,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     }
 }
 
-fn aggregate(data: &SweepData, boot: &BootArgs) -> Report {
-    aggregate::report(&data.id.0, &data.name, &data.grid, &data.plain_runs(), boot.bootstrap())
+fn aggregate(data: &SweepData, boot: &BootArgs) -> (Report, Option<Targets>) {
+    data.report(boot.bootstrap())
 }
 
 async fn local_sweep(
@@ -257,10 +259,11 @@ async fn local_sweep(
     };
     let outcome = local_sweep::run_local(&text, &opts, stop).await?;
     let runs = outcome.results;
-    let report = aggregate(&runs, boot);
+    let (report, targets) = aggregate(&runs, boot);
     print!(
-        "{}",
-        pareto::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() })
+        "{}{}",
+        pareto::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() }),
+        targets.as_ref().map(pareto::targets_text).unwrap_or_default()
     );
     let out = data.join("plots");
     let files = plot::plot_all(&runs, &report, &out)?;

@@ -1,0 +1,145 @@
+//! Adaptive sweeps grow here. After each run of one finishes, the rule of
+//! [`crate::analysis::adaptive`] decides from the sweep's stored results
+//! which runs to add, and they are queued in one durable step with the
+//! sweep's new record, each decision an event with its reason.
+//!
+//! One sweep record changes at a time (`Scheduler::growing`, which
+//! revisions take too), so each decision sees every run the one before it
+//! added, as the rule's `max_runs` cap needs. Decisions read stored
+//! results only, and a restart decides again for every adaptive sweep, so
+//! a crash between a result and its decision loses nothing. A sweep with a
+//! cancelled run does not grow until it is retried. A child module of
+//! `scheduler`, so it changes `Inner` without widening it.
+
+use std::collections::HashMap;
+
+use super::{lock, new_job, Scheduler};
+use crate::analysis::adaptive;
+use crate::analysis::aggregate::{Run, RunState};
+use crate::analysis::bootstrap::Bootstrap;
+use crate::sched::error::CoordError;
+use crate::sched::ids::{JobId, RunKey, SweepId};
+use crate::sched::jobs::JobState;
+use crate::sched::revision::run_key;
+use crate::sched::runs;
+
+impl Scheduler {
+    /// Grows the sweep of `job`, which just finished, if it is adaptive.
+    /// The finish is durable already, so a failure here is logged, not
+    /// the caller's: the next finish, or a restart, decides again.
+    pub(super) fn grow_after(&self, job: &JobId) {
+        let sweep = self.lock().table.get(job).map(|j| j.sweep.clone());
+        if let Some(sweep) = sweep {
+            self.grow_logged(&sweep);
+        }
+    }
+
+    /// Every adaptive sweep decides again (at open).
+    pub(super) fn grow_all(&self) {
+        let ids: Vec<SweepId> = self.lock().sweeps.keys().cloned().collect();
+        for id in ids {
+            self.grow_logged(&id);
+        }
+    }
+
+    /// [`Scheduler::grow`], after a transition that is durable already.
+    pub(super) fn grow_logged(&self, sweep: &SweepId) {
+        if let Err(e) = self.grow(sweep) {
+            tracing::warn!(sweep = %sweep, error = %e, "deciding the adaptive sweep's next runs failed");
+        }
+    }
+
+    /// Applies the adaptive rule to `sweep`; returns the runs it queued (0
+    /// for a sweep that is not adaptive).
+    pub(super) fn grow(&self, sweep: &SweepId) -> Result<usize, CoordError> {
+        let _turn = lock(&self.growing);
+        let Some(stored) = self.store.sweep(sweep)? else { return Ok(0) };
+        let Some(cfg) = stored.file.adaptive.clone() else { return Ok(0) };
+        let current: Vec<(JobId, f64, u64)> = stored.current().map(|(id, s)| (id, s.w_j, s.seed)).collect();
+        let states: Vec<Option<JobState>> = {
+            let inner = self.lock();
+            current.iter().map(|(id, ..)| inner.table.get(id).map(|j| j.state.clone())).collect()
+        };
+        if states.iter().any(|s| s == &Some(JobState::Cancelled)) {
+            let note = "adaptive, paused: a run was cancelled; `coordinator retry` resumes it".to_owned();
+            self.lock().notes.insert(sweep.clone(), note);
+            return Ok(0);
+        }
+        let mut runs = Vec::with_capacity(current.len());
+        for ((id, w_j, seed), state) in current.iter().zip(&states) {
+            let mut state = state.as_ref().map_or(RunState::Pending, runs::run_state);
+            let metrics = if state == RunState::Succeeded { self.store.metrics(id)? } else { None };
+            if metrics.is_none() && state == RunState::Succeeded {
+                state = RunState::Pending;
+            }
+            runs.push(Run { w_j: *w_j, seed: *seed, state, metrics });
+        }
+        let grid = stored.file.w_j.len();
+        let weights: Vec<f64> = stored.file.w_j.iter().chain(&stored.refined).copied().collect();
+        let plan = adaptive::decide(&cfg, grid, &weights, &runs, Bootstrap::default());
+        let note = plan.summary(&cfg);
+        if plan.add.is_empty() {
+            self.lock().notes.insert(sweep.clone(), note);
+            return Ok(0);
+        }
+        // The new record: added runs are found by their keys first, so a
+        // run a revision dropped comes back rather than being stored twice.
+        let mut next = stored.clone();
+        next.keys = (0..next.jobs.len()).map(|i| next.key(i)).collect();
+        next.refined = plan.weights[grid..].to_vec();
+        let by_key: HashMap<RunKey, usize> = next.keys.iter().enumerate().map(|(i, k)| (k.clone(), i)).collect();
+        let mut members: Vec<u32> = next.members().into_iter().map(|i| i as u32).collect();
+        let (mut fresh, mut back) = (vec![], vec![]);
+        for a in &plan.add {
+            let spec = next.file.spec(a.w_j, a.seed);
+            let key = run_key(&spec, worker::RESULT_VERSION);
+            let i = match by_key.get(&key) {
+                Some(&i) if members.contains(&(i as u32)) => continue,
+                Some(&i) => {
+                    back.push(i);
+                    i
+                }
+                None => {
+                    next.jobs.push(spec);
+                    next.keys.push(key);
+                    fresh.push(next.jobs.len() - 1);
+                    next.jobs.len() - 1
+                }
+            };
+            members.push(i as u32);
+        }
+        next.members = Some(members);
+        let mut inner = self.lock();
+        let mut changed = Vec::with_capacity(fresh.len() + back.len());
+        for &i in &fresh {
+            let id = next.run_id(i);
+            inner.specs.insert(id.clone(), next.jobs[i].clone());
+            inner.table.insert(new_job(&next, i, &next.jobs[i]));
+            changed.push(id);
+        }
+        for &i in &back {
+            let id = next.run_id(i);
+            inner.dropped.remove(&id);
+            if inner.table.get(&id).is_some_and(|j| j.state == JobState::Cancelled) {
+                inner.table.requeue(&id, false, "added again by the adaptive rule");
+            }
+            changed.push(id);
+        }
+        if let Some(entry) = inner.sweeps.get_mut(sweep) {
+            entry.runs = next.members().len();
+        }
+        inner.notes.insert(sweep.clone(), note);
+        let rows: Vec<_> = changed.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+        let events: Vec<String> = plan.add.iter().map(|a| format!("sweep {sweep} adaptive: {}", a.reason)).collect();
+        self.write_behind(inner, |s| {
+            s.put_revision(&next, &rows)?;
+            events.iter().try_for_each(|e| s.event(e))
+        })?;
+        self.store.flush()?;
+        Ok(changed.len())
+    }
+}
+
+#[cfg(test)]
+#[path = "scheduler_adapt_tests.rs"]
+mod tests;
