@@ -62,6 +62,9 @@ struct SweepEntry {
     current: SweepId,
     /// Its current revision's runs.
     runs: usize,
+    /// Whether it has an `[adaptive]` table: only then does a finish
+    /// read its record to decide.
+    adaptive: bool,
 }
 
 struct Inner {
@@ -130,8 +133,12 @@ impl Scheduler {
             for alias in &sweep.revisions {
                 aliases.insert(alias.clone(), sweep.id.clone());
             }
-            let entry =
-                SweepEntry { current: sweep.current_id().clone(), runs: sweep.members().len(), name: sweep.file.name };
+            let entry = SweepEntry {
+                current: sweep.current_id().clone(),
+                runs: sweep.members().len(),
+                adaptive: sweep.file.adaptive.is_some(),
+                name: sweep.file.name,
+            };
             sweeps.insert(sweep.id, entry);
         }
         let mut heads = HashMap::new();
@@ -252,7 +259,12 @@ impl Scheduler {
                 inner.specs.insert(job.id.clone(), spec.clone());
                 inner.table.insert(job);
             }
-            let entry = SweepEntry { name: sweep.file.name.clone(), current: sweep.id.clone(), runs: n };
+            let entry = SweepEntry {
+                name: sweep.file.name.clone(),
+                current: sweep.id.clone(),
+                runs: n,
+                adaptive: sweep.file.adaptive.is_some(),
+            };
             inner.sweeps.insert(sweep.id.clone(), entry);
             drop(inner);
             self.store.event(&format!("sweep {} submitted: {n} jobs", sweep.id))?;

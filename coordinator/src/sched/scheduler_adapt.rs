@@ -52,6 +52,11 @@ impl Scheduler {
     /// Applies the adaptive rule to `sweep`; returns the runs it queued (0
     /// for a sweep that is not adaptive).
     pub(super) fn grow(&self, sweep: &SweepId) -> Result<usize, CoordError> {
+        // Most sweeps are not adaptive: their finishes take no turn and
+        // read no record.
+        if !self.lock().sweeps.get(sweep).is_some_and(|e| e.adaptive) {
+            return Ok(0);
+        }
         let _turn = lock(&self.growing);
         let Some(stored) = self.store.sweep(sweep)? else { return Ok(0) };
         let Some(cfg) = stored.file.adaptive.clone() else { return Ok(0) };

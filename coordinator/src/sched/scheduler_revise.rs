@@ -1,10 +1,11 @@
 //! Submitting under a stored name, and retrying: the scheduler's side of
 //! [`crate::sched::revision`]. A revision is decided from the stored sweep
-//! read outside the table lock, then applied under it only if the sweep's
-//! current revision is still the one it was built on (else it is built
-//! again), so two racing revisions of one sweep never lose each other's
-//! runs. A child module of `scheduler`, so it changes `Inner` without
-//! widening it.
+//! in the turn at changing sweep records (`Scheduler::growing`, which an
+//! adaptive sweep's growth takes too), read outside the table lock, and
+//! applied under it only if the sweep's current revision is still the one
+//! it was built on (else it is built again), so two revisions of one
+//! sweep never lose each other's runs. A child module of `scheduler`, so
+//! it changes `Inner` without widening it.
 
 use super::{lock, new_job, not_found, Inner, Scheduler, SweepEntry};
 use crate::sched::error::CoordError;
@@ -148,7 +149,8 @@ impl Scheduler {
         changed.extend(inner.table.close(&dropped, &format!("dropped by revision {}", r.number), now));
         inner.dropped.extend(dropped);
         let runs = revised.members().len();
-        let entry = SweepEntry { name: revised.file.name.clone(), current: r.id.clone(), runs };
+        let adaptive = revised.file.adaptive.is_some();
+        let entry = SweepEntry { name: revised.file.name.clone(), current: r.id.clone(), runs, adaptive };
         inner.sweeps.insert(revised.id.clone(), entry);
         inner.aliases.insert(r.id.clone(), revised.id.clone());
         let rows: Vec<Job> = changed.iter().filter_map(|id| inner.table.get(id).cloned()).collect();

@@ -242,3 +242,51 @@ fn checkpoint_bytes_live_in_their_own_database_and_leave_it_after_their_pointers
     s.flush().unwrap();
     assert!(s.bulk().unwrap().files().unwrap().is_empty());
 }
+
+/// Stores `text`'s sweep as a release before revisions did: its record
+/// without keys, members, refinements or revisions, and its jobs queued.
+fn legacy_sweep(s: &Store, text: &str) -> SweepId {
+    let sweep = crate::sched::sweep_file::SweepFile::parse(text).and_then(|f| f.into_sweep()).unwrap();
+    let mut value = serde_json::to_value(&sweep).unwrap();
+    let fields = value.as_object_mut().unwrap();
+    fields.remove("keys");
+    assert_eq!(fields.keys().collect::<Vec<_>>(), ["file", "id", "jobs"], "the old record's fields");
+    s.sweeps.insert(sweep.id.0.as_bytes(), serde_json::to_vec(&value).unwrap()).unwrap();
+    for (i, spec) in sweep.jobs.iter().enumerate() {
+        let row = Job {
+            id: JobId::of(&sweep.id, i),
+            sweep: sweep.id.clone(),
+            state: JobState::Queued,
+            progress: (0, spec.train_steps + spec.test_steps),
+            ..job()
+        };
+        s.put_jobs([&row]).unwrap();
+    }
+    sweep.id
+}
+
+#[test]
+fn sweeps_stored_before_revisions_open_and_revise_and_two_of_one_name_are_named() {
+    use crate::sched::scheduler::Scheduler;
+    const T: &str = "name = \"t\"\nw_j = [0.0]\nseeds = 2\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n";
+    let d = tempfile::tempdir().unwrap();
+    let (one, two, other) = {
+        let s = Store::open(d.path()).unwrap();
+        let one = legacy_sweep(&s, T);
+        let two = legacy_sweep(&s, &T.replace("seeds = 2", "seeds = [5]"));
+        let other = legacy_sweep(&s, &T.replace("\"t\"", "\"u\""));
+        s.flush().unwrap();
+        (one, two, other)
+    };
+    let c = Scheduler::open(Store::open(d.path()).unwrap(), 1_000, 0).unwrap();
+    // Each is its first revision; resubmitting one is idempotent.
+    let again = c.submit(&T.replace("seeds = 2", "seeds = [5]")).unwrap();
+    assert_eq!((again.sweep, again.created), (two.clone(), false));
+    // Other content under their name would revise one of two: refused.
+    let e = c.submit(&T.replace("seeds = 2", "seeds = 3")).unwrap_err().to_string();
+    assert!(e.contains("`name`") && e.contains(&one.0) && e.contains(&two.0), "{e}");
+    assert_eq!(c.store().jobs().unwrap().len(), 5, "nothing stored");
+    // The runs of an old record have the keys of today's result version.
+    let r = c.submit(&T.replace("\"t\"", "\"u\"").replace("seeds = 2", "seeds = 3")).unwrap();
+    assert_eq!((r.sweep, r.revised.map(|v| (v.added, v.kept, v.dropped))), (other, Some((1, 2, 0))));
+}
