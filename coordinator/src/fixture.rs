@@ -127,15 +127,21 @@ fn trace(rows: usize, rng: &mut ChaCha8Rng) -> Vec<TraceRow> {
         .collect()
 }
 
-/// Writes the fixture's sweep into a new store in `dir` and returns its id.
+/// Writes the fixture's sweep into the store in `dir` (made if need be)
+/// and returns its id. The first sweep of a store is named `fixture`, the
+/// n-th `fixture n`: a file under a stored name would revise that sweep.
 pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
+    let state = Scheduler::open(Store::open(dir)?, 60_000, 0)?;
+    let name = match state.store().sweeps()?.len() {
+        0 => "fixture".to_owned(),
+        n => format!("fixture {}", n + 1),
+    };
     let grid: Vec<String> = f.grid.iter().map(|w| format!("{w:?}")).collect();
     let toml = format!(
-        "name = \"fixture\"\nw_j = [{}]\nseeds = {}\ntrain_steps = 1000\ntest_steps = 300000\ncheckpoint_every = 500\nmax_attempts = 1\n",
+        "name = {name:?}\nw_j = [{}]\nseeds = {}\ntrain_steps = 1000\ntest_steps = 300000\ncheckpoint_every = 500\nmax_attempts = 1\n",
         grid.join(", "),
         f.seeds
     );
-    let state = Scheduler::open(Store::open(dir)?, 60_000, 0)?;
     let submitted = state.submit(&toml)?;
     let (id, jobs) = (submitted.sweep, submitted.jobs);
     let (worker, _) = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
