@@ -47,6 +47,11 @@ string_id!(
     RunKey
 );
 
+/// Lowercase hex of `bytes`: the digits of content ids and digests.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// The number of a job's lease: 1 for the first, and up by one for every
 /// new lease. Reports carry it, so a superseded attempt is recognised.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

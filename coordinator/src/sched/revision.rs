@@ -18,13 +18,8 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 use worker::{DdpgConfig, JobSpec};
 
-use super::ids::{JobId, RunKey, SweepId};
+use super::ids::{hex, JobId, RunKey, SweepId};
 use super::sweep_file::{Sweep, SweepError, MAX_RUNS};
-
-/// Lowercase hex of `bytes`: the digits of content ids.
-pub(crate) fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
 
 /// What a run's key hashes: everything that decides its result, and
 /// nothing else (`checkpoint_every` does not, as resume is bit-identical).

@@ -94,7 +94,7 @@ pub fn pick<'a>(sweeps: &'a [Sweep], wanted: Option<&SweepId>) -> Result<&'a Swe
     }
 }
 
-pub(crate) fn run_state(state: &JobState) -> RunState {
+fn run_state(state: &JobState) -> RunState {
     match state.phase() {
         Phase::Succeeded => RunState::Succeeded,
         Phase::Diverged => RunState::Diverged,

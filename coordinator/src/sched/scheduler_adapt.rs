@@ -15,13 +15,12 @@ use std::collections::HashMap;
 
 use super::{lock, new_job, Scheduler};
 use crate::analysis::adaptive;
-use crate::analysis::aggregate::{Run, RunState};
 use crate::analysis::bootstrap::Bootstrap;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, RunKey, SweepId};
 use crate::sched::jobs::JobState;
 use crate::sched::revision::run_key;
-use crate::sched::runs;
+use crate::sched::runs::{self, Detail};
 
 impl Scheduler {
     /// Grows the sweep of `job`, which just finished, if it is adaptive.
@@ -60,25 +59,18 @@ impl Scheduler {
         let _turn = lock(&self.growing);
         let Some(stored) = self.store.sweep(sweep)? else { return Ok(0) };
         let Some(cfg) = stored.file.adaptive.clone() else { return Ok(0) };
-        let current: Vec<(JobId, f64, u64)> = stored.current().map(|(id, s)| (id, s.w_j, s.seed)).collect();
-        let states: Vec<Option<JobState>> = {
+        let rows: Vec<_> = {
             let inner = self.lock();
-            current.iter().map(|(id, ..)| inner.table.get(id).map(|j| j.state.clone())).collect()
+            stored.current().filter_map(|(id, _)| inner.table.get(&id).cloned()).collect()
         };
-        if states.iter().any(|s| s == &Some(JobState::Cancelled)) {
+        if rows.iter().any(|j| j.state == JobState::Cancelled) {
             let note = "adaptive, paused: a run was cancelled; `coordinator retry` resumes it".to_owned();
             self.lock().notes.insert(sweep.clone(), note);
             return Ok(0);
         }
-        let mut runs = Vec::with_capacity(current.len());
-        for ((id, w_j, seed), state) in current.iter().zip(&states) {
-            let mut state = state.as_ref().map_or(RunState::Pending, runs::run_state);
-            let metrics = if state == RunState::Succeeded { self.store.metrics(id)? } else { None };
-            if metrics.is_none() && state == RunState::Succeeded {
-                state = RunState::Pending;
-            }
-            runs.push(Run { w_j: *w_j, seed: *seed, state, metrics });
-        }
+        // The runs as `pareto` reads them, so the rule decides from the
+        // very inputs of the intervals it reports.
+        let runs = runs::collect(&self.store, &stored, &rows, Detail::Metrics)?.plain_runs();
         let grid = stored.file.w_j.len();
         let weights: Vec<f64> = stored.file.w_j.iter().chain(&stored.refined).copied().collect();
         let plan = adaptive::decide(&cfg, grid, &weights, &runs, Bootstrap::default());

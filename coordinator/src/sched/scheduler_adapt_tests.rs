@@ -7,19 +7,25 @@ use super::*;
 use crate::sched::ids::WorkerId;
 use crate::sched::requests::LeaseReply;
 use crate::sched::runs::Detail;
+use crate::sched::store::JobResult;
 
 const ADAPTIVE: &str = "name = \"a\"\nw_j = [0.0, 0.01]\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n\
     [adaptive]\nmin_seeds = 2\nmax_seeds = 3\nci_width = { collision_rate = 0.01 }\nmax_runs = 10\n";
 
-/// Leases and completes every queued job, the collision rate of each from
-/// `rate(w_j, seed)`; returns the (w_j, seed) pairs in order.
-fn finish(c: &Scheduler, w: &WorkerId, rate: impl Fn(f64, u64) -> f64) -> Vec<(f64, u64)> {
+/// Leases and completes every queued job with the result `of(w_j, seed)`;
+/// returns the (w_j, seed) pairs in order.
+fn finish_with(c: &Scheduler, w: &WorkerId, of: impl Fn(f64, u64) -> JobResult) -> Vec<(f64, u64)> {
     let mut done = vec![];
     while let LeaseReply::Job { job, spec, .. } = c.lease(w, 1).unwrap() {
-        c.complete(&by(w, &job), &result(rate(spec.w_j, spec.seed)), 2).unwrap();
+        c.complete(&by(w, &job), &of(spec.w_j, spec.seed), 2).unwrap();
         done.push((spec.w_j, spec.seed));
     }
     done
+}
+
+/// [`finish_with`], the collision rate of each run from `rate(w_j, seed)`.
+fn finish(c: &Scheduler, w: &WorkerId, rate: impl Fn(f64, u64) -> f64) -> Vec<(f64, u64)> {
+    finish_with(c, w, |w_j, seed| result(rate(w_j, seed)))
 }
 
 #[test]
@@ -82,14 +88,11 @@ fn a_front_gap_gets_a_new_weight_whose_runs_the_views_show() {
     let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0;
     // Two front points, (0, 2) at w_j 0 and (0.5, 1) at 0.01: the gap
     // between them takes w_j 0.005 (half of 0.01, as one side is 0).
-    let mut done = vec![];
-    while let LeaseReply::Job { job, spec, .. } = c.lease(&w, 1).unwrap() {
-        let collisions = if spec.w_j == 0.0 { 0.0 } else { 0.5 };
-        let mut r = result(collisions);
-        r.metrics.avg_jerk = if spec.w_j == 0.0 { 2.0 } else { 1.0 };
-        c.complete(&by(&w, &job), &r, 2).unwrap();
-        done.push((spec.w_j, spec.seed));
-    }
+    let done = finish_with(&c, &w, |w_j, _| {
+        let mut r = result(if w_j == 0.0 { 0.0 } else { 0.5 });
+        r.metrics.avg_jerk = if w_j == 0.0 { 2.0 } else { 1.0 };
+        r
+    });
     assert_eq!(done, [(0.0, 1), (0.0, 2), (0.01, 1), (0.01, 2), (0.005, 1), (0.005, 2)]);
     let events = c.store().events().unwrap();
     let refined: Vec<&String> = events.iter().filter(|e| e.contains("front gap")).collect();

@@ -1,10 +1,9 @@
 //! Submitting under a stored name, and retrying: the scheduler's side of
 //! [`crate::sched::revision`]. A revision is decided from the stored sweep
 //! in the turn at changing sweep records (`Scheduler::growing`, which an
-//! adaptive sweep's growth takes too), read outside the table lock, and
-//! applied under it only if the sweep's current revision is still the one
-//! it was built on (else it is built again), so two revisions of one
-//! sweep never lose each other's runs. A child module of `scheduler`, so
+//! adaptive sweep's growth takes too), read outside the table lock and
+//! applied under it, so two revisions of one sweep never lose each
+//! other's runs. A child module of `scheduler`, so
 //! it changes `Inner` without widening it.
 
 use super::{lock, new_job, not_found, Inner, Scheduler, SweepEntry};
@@ -14,9 +13,6 @@ use crate::sched::jobs::{Job, JobState, Millis};
 use crate::sched::requests::{Revised, Submitted};
 use crate::sched::revision::{self, Revision};
 use crate::sched::sweep_file::{Sweep, SweepFile};
-
-/// Times a revision is built again after losing a race to another.
-const REVISION_TRIES: usize = 8;
 
 /// What a retry queued again, by the state each run left.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -80,53 +76,41 @@ impl Scheduler {
         Ok(done)
     }
 
-    /// [`Scheduler::submit_with`] in the turn at changing sweep records.
+    /// [`Scheduler::submit_with`] in the turn at changing sweep records, so
+    /// the record read here is the one the revision changes.
     fn submit_in_turn(&self, sweep: Sweep, new_revision: bool, now: Millis) -> Result<Submitted, CoordError> {
-        for _ in 0..REVISION_TRIES {
-            let named: Vec<(SweepId, SweepId, usize)> = {
-                let inner = self.lock();
-                let same = inner.sweeps.iter().filter(|(_, e)| e.name == sweep.file.name);
-                same.map(|(id, e)| (id.clone(), e.current.clone(), e.runs)).collect()
-            };
-            if let Some((id, _, runs)) = named.iter().find(|(_, current, _)| *current == sweep.id) {
-                self.store.flush()?;
-                return Ok(Submitted { sweep: id.clone(), jobs: *runs, created: false, revised: None });
-            }
-            let (id, current) = match named.as_slice() {
-                [] => return self.create(sweep),
-                [(id, current, _)] => (id, current),
-                [(a, ..), (b, ..), ..] => {
-                    let reason = format!(
-                        "{} stored sweeps are named {:?} (e.g. {a} and {b}, from a release before revisions): \
-                         delete all but one, or give this file another name",
-                        named.len(),
-                        sweep.file.name
-                    );
-                    return Err(CoordError::Invalid { field: "name".into(), reason });
-                }
-            };
-            let stored = self.store.sweep(id)?.ok_or_else(|| not_found("sweep", &id.0))?;
-            if stored.current_id() != current {
-                continue;
-            }
-            let (revised, r) = revision::revise(&stored, sweep.clone(), new_revision)?;
-            if let Some(done) = self.apply(revised, r, current, now)? {
-                return Ok(done);
-            }
+        let named: Vec<(SweepId, SweepId, usize)> = {
+            let inner = self.lock();
+            let same = inner.sweeps.iter().filter(|(_, e)| e.name == sweep.file.name);
+            same.map(|(id, e)| (id.clone(), e.current.clone(), e.runs)).collect()
+        };
+        if let Some((id, _, runs)) = named.iter().find(|(_, current, _)| *current == sweep.id) {
+            self.store.flush()?;
+            return Ok(Submitted { sweep: id.clone(), jobs: *runs, created: false, revised: None });
         }
-        let reason = "other submissions revised this sweep meanwhile, again and again: submit it again";
-        Err(CoordError::Invalid { field: "name".into(), reason: reason.into() })
+        let id = match named.as_slice() {
+            [] => return self.create(sweep),
+            [(id, ..)] => id,
+            [(a, ..), (b, ..), ..] => {
+                let reason = format!(
+                    "{} stored sweeps are named {:?} (e.g. {a} and {b}, from a release before revisions): \
+                     delete all but one, or give this file another name",
+                    named.len(),
+                    sweep.file.name
+                );
+                return Err(CoordError::Invalid { field: "name".into(), reason });
+            }
+        };
+        let stored = self.store.sweep(id)?.ok_or_else(|| not_found("sweep", &id.0))?;
+        let (revised, r) = revision::revise(&stored, sweep, new_revision)?;
+        self.apply(revised, r, now)
     }
 
-    /// Applies revision `r`, unless the sweep's current revision is no
-    /// longer `base` (then `None`): adds its runs, queues dropped runs that
-    /// are back again if they were cancelled, and cancels the open runs it
+    /// Applies revision `r`: adds its runs, queues dropped runs that are
+    /// back again if they were cancelled, and cancels the open runs it
     /// drops.
-    fn apply(&self, revised: Sweep, r: Revision, base: &SweepId, now: Millis) -> Result<Option<Submitted>, CoordError> {
+    fn apply(&self, revised: Sweep, r: Revision, now: Millis) -> Result<Submitted, CoordError> {
         let mut inner = self.lock();
-        if inner.sweeps.get(&revised.id).is_none_or(|e| &e.current != base) {
-            return Ok(None);
-        }
         let mut changed: Vec<JobId> = Vec::with_capacity(r.added.len() + r.dropped.len());
         for &i in &r.added {
             let (id, spec) = (revised.run_id(i as usize), &revised.jobs[i as usize]);
@@ -165,7 +149,7 @@ impl Scheduler {
             s.event(&event)
         })?;
         self.store.flush()?;
-        Ok(Some(Submitted { sweep: revised.id, jobs: runs, created: true, revised: Some(revised_counts) }))
+        Ok(Submitted { sweep: revised.id, jobs: runs, created: true, revised: Some(revised_counts) })
     }
 
     /// Queues `sweep`'s failed and cancelled runs again at `now`, with a

@@ -32,7 +32,7 @@ impl SessionKey {
 }
 
 fn hex_digest(key: &str) -> String {
-    Sha256::digest(key.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    super::ids::hex(&Sha256::digest(key.as_bytes()))
 }
 
 /// Why a call made as a worker was refused.

@@ -12,8 +12,8 @@ use sha2::{Digest, Sha256};
 use crate::analysis::adaptive::Adaptive;
 use worker::{DdpgConfig, JobSpec};
 
-use crate::sched::ids::{RunKey, SweepId};
-use crate::sched::revision::{hex, run_key};
+use crate::sched::ids::{hex, RunKey, SweepId};
+use crate::sched::revision::run_key;
 
 /// Why a sweep file was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

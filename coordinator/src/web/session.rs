@@ -32,7 +32,7 @@ pub(super) fn digest(parts: &[&[u8]]) -> String {
         h.update((p.len() as u64).to_be_bytes());
         h.update(p);
     }
-    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    crate::sched::ids::hex(&h.finalize())
 }
 
 fn same(a: &str, b: &str) -> bool {
