@@ -68,7 +68,7 @@ fn grpcio_reflects_both_versions_with_health_and_opens_a_runs_downloaded_nets() 
         c.status()["counts"]["succeeded"].as_u64() == Some(1)
     });
     let out = dir.path().join("nets");
-    let run = format!("{id}-0000");
+    let run = c.run_ids(&id, &[]).remove(0);
     let o = c.cli(&["download", &run, "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let refused = c.cli(&["download", &format!("{id}-0001"), "--out", out.to_str().unwrap()]);

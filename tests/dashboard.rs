@@ -188,7 +188,8 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         let cell = b.client.find(Locator::Css("table.runs tbody tr:first-child td:nth-child(2)")).await.unwrap();
         cell.click().await.unwrap();
         b.until("the run page", long, "return document.querySelector('svg[aria-label=\"training curve\"] path.moving-average') !== null").await;
-        assert_eq!(b.path().await, format!("/runs/{id}-0000"));
+        let first = c.run_ids(&id, &["--token-file", token_file.to_str().unwrap()]).remove(0);
+        assert_eq!(b.path().await, format!("/runs/{first}"));
 
         // Forms need the session and the CSRF token.
         let cookie = b.client.get_named_cookie("mergesweep_session").await.unwrap();

@@ -86,7 +86,12 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert_eq!(runs[0]["job_id"], jobs[0]["job_id"]);
 
     // A run's training records and traces, as data.
-    let run = format!("{id}-0000");
+    // A finished run and the pending one, found by state.
+    let with = |state: &str| {
+        let found = jobs.as_array().unwrap().iter().find(|j| j["state"] == state).unwrap();
+        found["job_id"].as_str().unwrap().to_owned()
+    };
+    let run = with("succeeded");
     let csv = ok(&format!("/api/v1/runs/{run}/records.csv"));
     assert_eq!(csv.lines().next(), Some("end_step,episode_return,length,outcome"));
     assert_eq!(csv.lines().count(), 1 + 20, "the fixture's 20 records");
@@ -95,7 +100,7 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert_eq!(csv.lines().nth(1).unwrap().split(',').next().unwrap(), records[0]["end_step"].to_string());
     let traces: Value = serde_json::from_str(&ok(&format!("/api/v1/runs/{run}/traces.json"))).unwrap();
     assert!(!traces.as_array().unwrap().is_empty(), "{traces}");
-    let pending = format!("/api/v1/runs/{id}-0003/records.csv");
+    let pending = format!("/api/v1/runs/{}/records.csv", with("queued"));
     assert_eq!(get(c.port, &pending, Some("s3cret")).0, 404, "a pending run has no records yet");
 
     let (code, body) = get(c.port, "/api/v1/sweeps/abcdef123456/runs", Some("s3cret"));
@@ -174,7 +179,7 @@ fn a_running_job_draws_a_live_curve_and_every_attempt_is_data() {
     let o = c.cli(&["submit", sweep.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
-    let run = format!("{id}-0000");
+    let run = c.run_ids(&id, &[]).remove(0);
     let curve_path = format!("/api/v1/runs/{run}/curve.json");
     assert_eq!(get(c.port, &curve_path, None).0, 404, "queued: no curve yet");
     let mut worker = join(&c.url, &dir.join("work"), &dir.join("worker.log"));

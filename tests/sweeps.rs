@@ -46,7 +46,8 @@ fn a_third_seed_trains_only_the_new_run_and_retry_brings_a_cancelled_sweep_back(
         listed.iter().map(|j| (j["seed"].as_u64().unwrap(), j["attempt"].as_u64().unwrap())).collect();
     assert_eq!(attempts, [(1, 1), (2, 1), (3, 1)], "no old run was leased again: {listed:?}");
     let log = std::fs::read_to_string(dir.join("w2.log")).unwrap();
-    assert!(log.contains(&format!("{id}-0002")) && !log.contains(&format!("{id}-0000")), "{log}");
+    let ids: Vec<&str> = listed.iter().map(|j| j["job_id"].as_str().unwrap()).collect();
+    assert!(log.contains(ids[2]) && !log.contains(ids[0]) && !log.contains(ids[1]), "{log}");
     let after: Vec<Value> = serde_json::from_str(&ok(&c.cli(&["export", "--format", "json", "--sweep", &id]))).unwrap();
     assert_eq!(after.len(), 3);
     let same = |v: &Value| serde_json::to_string(v).unwrap();
@@ -77,6 +78,50 @@ fn a_third_seed_trains_only_the_new_run_and_retry_brings_a_cancelled_sweep_back(
     assert_eq!((&listed[0]["state"], &listed[0]["attempt"]), (&"succeeded".into(), &1.into()), "{listed:?}");
     let o = c.cli(&["retry", "no such sweep"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn a_run_two_sweeps_hold_is_trained_once_and_exported_by_both() {
+    let tmp_dir = tmp("shared");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let (one, two) = (dir.join("grow.toml"), dir.join("other.toml"));
+    std::fs::write(&one, TWO_SEEDS).unwrap();
+    std::fs::write(&two, TWO_SEEDS.replace("grow", "other").replace("[0.0]", "[0.0, 0.015]").replace("= 2", "= [2]"))
+        .unwrap();
+    let first = ok(&c.cli(&["submit", one.to_str().unwrap()])).split_whitespace().nth(1).unwrap().to_owned();
+    let out = ok(&c.cli(&["submit", two.to_str().unwrap()]));
+    let second = out.split_whitespace().nth(1).unwrap().to_owned();
+    assert_eq!(
+        out.trim(),
+        format!("sweep {second} submitted: 2 jobs (1 of them shared with other sweeps, trained once)")
+    );
+    let mut w = join(&c.url, &dir.join("w1"), &dir.join("w1.log"));
+    exited_ok(&mut w, Duration::from_secs(300));
+    let all: Value = serde_json::from_str(&ok(&c.cli(&["jobs", "--json"]))).unwrap();
+    assert_eq!(all.as_array().unwrap().len(), 3, "three runs trained, not four: {all}");
+    let listed = jobs(&c, &second);
+    let shared: Vec<&Value> = listed.iter().filter(|j| j["sweep_id"] == first.as_str()).collect();
+    assert_eq!(shared.len(), 1, "{listed:?}");
+    assert_eq!(
+        (&shared[0]["w_j"], &shared[0]["seed"], &shared[0]["also_in"]),
+        (&0.0.into(), &2.into(), &vec![second.clone()].into())
+    );
+    let export = |s: &str| -> Vec<Value> {
+        serde_json::from_str(&ok(&c.cli(&["export", "--format", "json", "--sweep", s]))).unwrap()
+    };
+    let (a, b) = (export(&first), export(&second));
+    let seed_two = |rows: &[Value]| rows.iter().find(|r| r["w_j"] == 0.0 && r["seed"] == 2).cloned().unwrap();
+    assert_eq!(seed_two(&a)["metrics"], seed_two(&b)["metrics"], "one run, one result, in both sweeps");
+    assert_eq!(seed_two(&b)["metrics"], reference("0", "2", CI_BUDGETS));
+    assert_eq!(b.len(), 2);
+    // The sweep that stored it cannot be deleted while the other shows it.
+    let o = c.cli(&["delete", &first]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains(&second) && e.contains("1 of its runs"), "{e}");
+    ok(&c.cli(&["delete", &second]));
+    assert_eq!(export(&first).len(), 2, "the first sweep keeps all of its runs");
 }
 
 const ADAPTIVE: &str = "name = \"adaptive\"\nw_j = [0.0, 0.015]\ntrain_steps = 3000\ntest_steps = 1000\n\

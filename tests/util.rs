@@ -82,6 +82,17 @@ impl Coordinator {
         serde_json::from_slice(&o.stdout).unwrap()
     }
 
+    /// The ids of `sweep`'s runs in its grid order (ids are content keys,
+    /// so tests look them up); `extra` adds flags such as a token file.
+    pub fn run_ids(&self, sweep: &str, extra: &[&str]) -> Vec<String> {
+        let mut args = vec!["jobs", "--json", "--sweep", sweep];
+        args.extend_from_slice(extra);
+        let o = self.cli(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let jobs: Value = serde_json::from_slice(&o.stdout).unwrap();
+        jobs.as_array().unwrap().iter().map(|j| j["job_id"].as_str().unwrap().to_owned()).collect()
+    }
+
     pub fn kill(mut self) -> (PathBuf, u16) {
         self.child.kill().unwrap();
         self.child.wait().unwrap();

@@ -28,7 +28,8 @@ pub struct Fixture {
     pub records: usize,
     /// Trace rows per representative episode.
     pub trace_rows: usize,
-    /// Runs left unfinished: the last `pending` jobs in job order.
+    /// Runs left unfinished: the last `pending` of the sweep's own runs in
+    /// job order (runs an earlier fixture of the store holds are shared).
     pub pending: usize,
     /// Runs marked diverged, just before the pending ones.
     pub diverged: usize,
@@ -143,7 +144,9 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
         f.seeds
     );
     let submitted = state.submit(&toml)?;
-    let (id, jobs) = (submitted.sweep, submitted.jobs);
+    // Runs an earlier sweep of the store holds are shared, done already:
+    // the history below is that of this sweep's own runs.
+    let (id, jobs) = (submitted.sweep, submitted.jobs - submitted.shared);
     let (worker, _) = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     for i in 0..jobs {

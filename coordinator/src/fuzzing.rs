@@ -170,6 +170,7 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             note: String::new(),
         }],
         jobs: vec![pb::JobStatus {
+            also_in: vec![],
             job_id: "abc-0000".into(),
             sweep_id: "abc".into(),
             w_j: 0.015,

@@ -27,7 +27,7 @@ pub fn status_text(s: &Snapshot) -> String {
     };
     let mut out = String::new();
     for sw in &s.sweeps {
-        let jobs = s.jobs.iter().filter(|j| j.sweep == sw.id).collect();
+        let jobs = s.jobs.iter().filter(|j| j.in_sweep(&sw.id)).collect();
         out += &format!("sweep {} ({}){}\n", sw.id, sw.name, if sw.cancelled { " [cancelled]" } else { "" });
         out += &block(jobs);
         if !sw.note.is_empty() {
@@ -88,7 +88,7 @@ pub fn jobs_json(s: &Snapshot) -> serde_json::Value {
         .iter()
         .map(|j| {
             serde_json::json!({
-                "job_id": j.id, "sweep_id": j.sweep, "w_j": j.w_j, "seed": j.seed, "state": j.phase.as_str(),
+                "job_id": j.id, "sweep_id": j.sweep, "also_in": j.also, "w_j": j.w_j, "seed": j.seed, "state": j.phase.as_str(),
                 "attempt": j.attempt, "worker_id": j.worker.as_ref().map_or("", |w| w.0.as_str()),
                 "step": j.step, "total": j.total, "wall_seconds": j.seconds, "detail": j.detail,
             })
@@ -115,6 +115,7 @@ mod tests {
 
     fn job(sweep: &str, i: usize, phase: Phase, step: u64) -> JobStatus {
         JobStatus {
+            also: vec![],
             id: JobId(format!("{sweep}-{i:04}")),
             sweep: SweepId(sweep.into()),
             w_j: 0.0,

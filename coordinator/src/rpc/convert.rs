@@ -126,6 +126,7 @@ pub fn submitted_to_pb(done: Submitted) -> pb::SubmitResponse {
         added: r.added as u32,
         kept: r.kept as u32,
         dropped: r.dropped as u32,
+        shared: done.shared as u32,
     }
 }
 
@@ -136,7 +137,8 @@ pub fn submitted_from_pb(r: pb::SubmitResponse) -> Submitted {
         kept: r.kept as usize,
         dropped: r.dropped as usize,
     });
-    Submitted { sweep: SweepId(r.sweep_id), jobs: r.jobs as usize, created: r.created, revised }
+    let shared = r.shared as usize;
+    Submitted { sweep: SweepId(r.sweep_id), jobs: r.jobs as usize, created: r.created, revised, shared }
 }
 
 pub fn retried_to_pb(sweep: SweepId, r: Retried) -> pb::RetryResponse {
@@ -170,6 +172,7 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
             .map(|j| pb::JobStatus {
                 job_id: j.id.0.clone(),
                 sweep_id: j.sweep.0.clone(),
+                also_in: j.also.iter().map(|s| s.0.clone()).collect(),
                 w_j: j.w_j,
                 seed: j.seed,
                 state: j.phase.as_str().to_owned(),
@@ -202,6 +205,7 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
                 phase: j.state.parse().map_err(|e| invalid("jobs.state", e))?,
                 id: JobId(j.job_id),
                 sweep: SweepId(j.sweep_id),
+                also: j.also_in.into_iter().map(SweepId).collect(),
                 w_j: j.w_j,
                 seed: j.seed,
                 attempt: Attempt(j.attempt),
@@ -294,6 +298,7 @@ mod tests {
                 note: "adaptive, 4 of at most 8 runs".into(),
             }],
             jobs: vec![JobStatus {
+                also: vec![SweepId("5beb16f83e32".into())],
                 id: JobId("s-0000".into()),
                 sweep: SweepId("s".into()),
                 w_j: 0.015,

@@ -33,7 +33,9 @@ string_id!(
     SweepId
 );
 string_id!(
-    /// A job: `<sweep>-<index>`, index in grid order.
+    /// A job, which is a run: its [`RunKey`], so the same content is the
+    /// same run in any sweep; `<sweep>-<index>` in sweeps stored before
+    /// runs were shared.
     JobId
 );
 string_id!(
@@ -106,7 +108,13 @@ impl JobId {
         checked(field, id, "run", "5beb16f83e32-0000").map(Self)
     }
 
-    /// The id of job `index` of `sweep`.
+    /// The id of the run of key `key`.
+    pub fn of_key(key: &RunKey) -> Self {
+        Self(key.0.clone())
+    }
+
+    /// The id of job `index` of `sweep`, in sweeps stored before runs were
+    /// shared.
     pub fn of(sweep: &SweepId, index: usize) -> Self {
         Self(format!("{sweep}-{index:04}"))
     }

@@ -10,7 +10,7 @@
 //! `max_attempts` times. A completion is recorded once; a retried report of
 //! the same attempt is acknowledged without effect.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
@@ -237,14 +237,19 @@ impl JobState {
     }
 }
 
-/// All jobs, by id (ids sort in submission then grid order), with indexes
-/// of the queued and the leased ones, so leasing and expiry cost
-/// O(log n) and O(leased) rather than a scan of every job.
+/// All jobs, by id, with indexes of the queued and the leased ones, so
+/// leasing and expiry cost O(log n) and O(leased) rather than a scan of
+/// every job. Queued jobs are leased in the order they were added (ids
+/// are content keys, whose order means nothing), or in the order
+/// [`JobTable::rank`] gives after a restart.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub(crate) struct JobTable {
     jobs: BTreeMap<JobId, Job>,
-    queued: BTreeSet<JobId>,
+    queued: BTreeSet<(u64, JobId)>,
     leased: BTreeSet<JobId>,
+    /// Each job's place in the lease order.
+    ranks: HashMap<JobId, u64>,
+    next_rank: u64,
 }
 
 impl JobTable {
@@ -272,23 +277,46 @@ impl JobTable {
         touched
     }
 
-    /// Adds a job (no-op if it exists).
+    /// Adds a job (no-op if it exists), last in the lease order.
     pub fn insert(&mut self, job: Job) {
         if self.jobs.contains_key(&job.id) {
             return;
         }
         let id = job.id.clone();
         self.jobs.insert(id.clone(), job);
+        self.ranks.insert(id.clone(), self.next_rank);
+        self.next_rank += 1;
         self.reindex(&id);
+    }
+
+    /// Leases jobs in `order` (its unknown ids skipped), then the rest as
+    /// they were: a restart restores the order of the grids.
+    pub fn rank<'a>(&mut self, order: impl IntoIterator<Item = &'a JobId>) {
+        let mut ranks = HashMap::with_capacity(self.jobs.len());
+        for id in order.into_iter().filter(|id| self.jobs.contains_key(*id)) {
+            let next = ranks.len() as u64;
+            ranks.entry(id.clone()).or_insert(next);
+        }
+        let mut rest: Vec<(u64, JobId)> =
+            self.ranks.iter().filter(|(id, _)| !ranks.contains_key(*id)).map(|(id, r)| (*r, id.clone())).collect();
+        rest.sort();
+        for (_, id) in rest {
+            let next = ranks.len() as u64;
+            ranks.insert(id, next);
+        }
+        self.next_rank = ranks.len() as u64;
+        self.ranks = ranks;
+        self.queued = self.queued.iter().map(|(_, id)| (self.ranks[id], id.clone())).collect();
     }
 
     /// Puts `id` in the index its state belongs to.
     fn reindex(&mut self, id: &JobId) {
-        self.queued.remove(id);
+        let rank = self.ranks.get(id).copied().unwrap_or(u64::MAX);
+        self.queued.remove(&(rank, id.clone()));
         self.leased.remove(id);
         match self.jobs.get(id).map(|j| &j.state) {
             Some(JobState::Queued) => {
-                self.queued.insert(id.clone());
+                self.queued.insert((rank, id.clone()));
             }
             Some(JobState::Leased { .. }) => {
                 self.leased.insert(id.clone());
@@ -307,47 +335,13 @@ impl JobTable {
         self.jobs.values()
     }
 
-    /// Jobs after `after` (all with `None`), in id order.
-    pub fn jobs_after<'a>(&'a self, after: Option<&JobId>) -> Box<dyn Iterator<Item = &'a Job> + 'a> {
-        match after {
-            Some(id) => Box::new(
-                self.jobs
-                    .range::<JobId, _>((std::ops::Bound::Excluded(id), std::ops::Bound::Unbounded))
-                    .map(|(_, j)| j),
-            ),
-            None => Box::new(self.jobs.values()),
-        }
-    }
-
-    /// The jobs of `sweep`, or every job, in id order, after `after`: a
-    /// sweep's ids share its prefix, so its jobs are one range of the
-    /// table, found without visiting the other sweeps' (sweep ids are hex
-    /// digits, so no other sweep's ids fall inside that range).
-    pub fn jobs_of<'a>(
-        &'a self,
-        sweep: Option<&'a SweepId>,
-        after: Option<&JobId>,
-    ) -> Box<dyn Iterator<Item = &'a Job> + 'a> {
-        let Some(sweep) = sweep else { return self.jobs_after(after) };
-        let first = JobId(format!("{sweep}-"));
-        let from = match after {
-            Some(a) if *a >= first => std::ops::Bound::Excluded(a.clone()),
-            _ => std::ops::Bound::Included(first),
-        };
-        Box::new(
-            self.jobs
-                .range::<JobId, _>((from, std::ops::Bound::Unbounded))
-                .map(|(_, j)| j)
-                .take_while(move |j| &j.sweep == sweep),
-        )
-    }
-
     /// Removes a sweep's jobs; returns them.
     pub fn remove_sweep(&mut self, sweep: &SweepId) -> Vec<Job> {
         let ids: Vec<JobId> = self.jobs.values().filter(|j| &j.sweep == sweep).map(|j| j.id.clone()).collect();
         ids.iter()
             .filter_map(|id| {
-                self.queued.remove(id);
+                let rank = self.ranks.remove(id).unwrap_or(u64::MAX);
+                self.queued.remove(&(rank, id.clone()));
                 self.leased.remove(id);
                 self.jobs.remove(id)
             })
@@ -370,7 +364,7 @@ impl JobTable {
 
     /// Leases the first queued job to `worker` until `now + ttl`.
     pub fn lease(&mut self, worker: &WorkerId, now: Millis, ttl: Millis) -> Option<Job> {
-        let id = self.queued.first()?.clone();
+        let (_, id) = self.queued.first()?.clone();
         let job = self.jobs.get_mut(&id)?;
         job.attempt = Attempt(job.attempt.0 + 1);
         job.state = JobState::Leased { worker: worker.clone(), attempt: job.attempt, lease_until: now + ttl };
@@ -509,12 +503,6 @@ impl JobTable {
         }
     }
 
-    /// Cancels a sweep's open jobs at `now`; returns them.
-    pub fn cancel(&mut self, sweep: &SweepId, now: Millis) -> Vec<JobId> {
-        let open: Vec<JobId> = self.jobs_of(Some(sweep), None).map(|j| j.id.clone()).collect();
-        self.close(&open, CANCELLED, now)
-    }
-
     /// Cancels the open jobs among `ids` at `now`, recording `reason`;
     /// returns the jobs it closed.
     pub fn close(&mut self, ids: &[JobId], reason: &str, now: Millis) -> Vec<JobId> {
@@ -532,6 +520,12 @@ impl JobTable {
             self.reindex(id);
         }
         touched
+    }
+
+    /// Queues job `id` again if it is cancelled, recording `why`; returns
+    /// whether it was.
+    pub fn requeue_cancelled(&mut self, id: &JobId, why: &str) -> bool {
+        self.get(id).is_some_and(|j| j.state == JobState::Cancelled) && self.requeue(id, false, why).is_some()
     }
 
     /// Queues failed, cancelled or (with `diverged`) diverged job `id`

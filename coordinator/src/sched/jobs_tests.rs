@@ -109,7 +109,8 @@ fn cancel_closes_open_jobs_of_the_sweep() {
     let mut t = table(3, 3);
     let j = t.lease(&w("a"), 0, TTL).unwrap();
     t.complete(&j.id, &w("a"), j.attempt, 9).unwrap();
-    assert_eq!(t.cancel(&SweepId::from("s"), 10).len(), 2);
+    let all: Vec<JobId> = t.jobs().map(|j| j.id.clone()).collect();
+    assert_eq!(t.close(&all, CANCELLED, 10).len(), 2, "the finished job stays as it was");
     assert!(!t.any_open());
     assert!(t.lease(&w("a"), 0, TTL).is_none());
     let phases: Vec<Phase> = t.jobs().map(|j| j.state.phase()).collect();
@@ -127,7 +128,7 @@ fn every_attempt_is_kept_with_its_worker_start_end_and_ending() {
     t.lease(&w("c"), 500, TTL).unwrap();
     t.expire(500 + TTL + 1);
     t.lease(&w("d"), 20_000, TTL).unwrap();
-    t.cancel(&SweepId::from("s"), 21_000);
+    t.close(std::slice::from_ref(&id), CANCELLED, 21_000);
     type Row<'a> = (u32, &'a str, Millis, Option<(Millis, String)>);
     let got: Vec<Row> = t
         .get(&id)
@@ -186,10 +187,10 @@ fn phase_names_round_trip() {
 }
 
 #[test]
-fn a_sweeps_jobs_are_one_range_of_the_table() {
-    let row = |sweep: &SweepId, i| Job {
-        id: JobId::of(sweep, i),
-        sweep: sweep.clone(),
+fn jobs_are_leased_in_the_order_they_were_added_or_ranked_whatever_their_ids() {
+    let row = |id: &str| Job {
+        id: JobId::from(id),
+        sweep: SweepId::from("s"),
         state: JobState::Queued,
         attempt: Attempt(0),
         failures: 0,
@@ -198,14 +199,15 @@ fn a_sweeps_jobs_are_one_range_of_the_table() {
         progress: (0, 1),
         history: Vec::new(),
     };
-    // "ab" sorts between "a" and "b", and "a-…" ids before "ab-…" ones.
-    let (a, ab, b) = (SweepId::from("a"), SweepId::from("ab"), SweepId::from("b"));
-    let t = JobTable::from_jobs([row(&b, 0), row(&a, 1), row(&ab, 0), row(&a, 0), row(&b, 1)]);
-    let ids = |it: Box<dyn Iterator<Item = &Job> + '_>| it.map(|j| j.id.0.clone()).collect::<Vec<_>>();
-    assert_eq!(ids(t.jobs_of(Some(&a), None)), ["a-0000", "a-0001"]);
-    assert_eq!(ids(t.jobs_of(Some(&ab), None)), ["ab-0000"]);
-    assert_eq!(ids(t.jobs_of(Some(&b), Some(&JobId::of(&b, 0)))), ["b-0001"]);
-    assert_eq!(ids(t.jobs_of(Some(&b), Some(&JobId::of(&a, 1)))), ["b-0000", "b-0001"], "a cursor before the sweep");
-    assert_eq!(t.jobs_of(None, None).count(), 5);
-    assert!(t.jobs_of(Some(&SweepId::from("c")), None).next().is_none());
+    let leases = |t: &mut JobTable| std::iter::from_fn(|| t.lease(&w("a"), 0, TTL).map(|j| j.id.0)).collect::<Vec<_>>();
+    let mut t = JobTable::from_jobs(["ff", "aa", "cc"].map(row));
+    assert_eq!(leases(&mut t.clone()), ["ff", "aa", "cc"], "as added, not by id");
+    // A restart ranks by the grids; ids it does not name keep their order
+    // after them, and a job added later goes last.
+    t.rank([JobId::from("cc"), JobId::from("zz"), JobId::from("ff")].iter());
+    t.insert(row("00"));
+    let first = t.lease(&w("a"), 0, TTL).unwrap();
+    t.release(&first.id, &w("a"), first.attempt, 1).unwrap();
+    assert_eq!(first.id.0, "cc");
+    assert_eq!(leases(&mut t), ["cc", "ff", "aa", "00"], "a released job keeps its place");
 }

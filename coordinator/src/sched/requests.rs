@@ -53,6 +53,9 @@ pub struct Submitted {
     pub created: bool,
     /// What it did to a stored sweep of the same name, if it revised one.
     pub revised: Option<Revised>,
+    /// Of the runs it stored or added, those another sweep had stored
+    /// already: shared, not trained again.
+    pub shared: usize,
 }
 
 /// What a revision did: its number and its runs' counts.

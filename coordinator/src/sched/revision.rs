@@ -68,9 +68,20 @@ pub struct Revision {
 }
 
 impl Sweep {
-    /// The id of its run `i`.
+    /// The id of its run `i`: that of the stored run of another sweep
+    /// that it shares, or its own: its key, or, in sweeps stored before
+    /// runs were shared, `<sweep>-<index>`.
     pub fn run_id(&self, i: usize) -> JobId {
-        JobId::of(&self.id, i)
+        match self.shared.get(&(i as u32)) {
+            Some(id) => id.clone(),
+            None if self.content_ids => JobId::of_key(&self.key(i)),
+            None => JobId::of(&self.id, i),
+        }
+    }
+
+    /// Whether its run `i` is its own, stored under its id (not shared).
+    pub fn owns(&self, i: usize) -> bool {
+        !self.shared.contains_key(&(i as u32))
     }
 
     /// Its current revision's runs, as indices into `jobs`, in grid order.
@@ -84,12 +95,6 @@ impl Sweep {
     /// Its current revision's runs with their specs, in grid order.
     pub fn current(&self) -> impl Iterator<Item = (JobId, &JobSpec)> + '_ {
         self.members().into_iter().map(|i| (self.run_id(i), &self.jobs[i]))
-    }
-
-    /// The ids of its runs that its current revision lacks.
-    pub fn dropped(&self) -> Vec<JobId> {
-        let held: HashSet<usize> = self.members().into_iter().collect();
-        (0..self.jobs.len()).filter(|i| !held.contains(i)).map(|i| self.run_id(i)).collect()
     }
 
     /// The content id of its current revision.
@@ -146,8 +151,15 @@ fn same_runs(stored: &Sweep, next: &Sweep) -> Result<(), SweepError> {
 }
 
 /// `stored` revised by `next`, a sweep of the same name with other
-/// content. Refused as [`same_runs`] has it unless `new_revision`.
-pub fn revise(stored: &Sweep, next: Sweep, new_revision: bool) -> Result<(Sweep, Revision), SweepError> {
+/// content. Refused as [`same_runs`] has it unless `new_revision`. A run
+/// new to the sweep whose key `elsewhere` holds is shared: it is that
+/// stored run of another sweep, not a new one.
+pub fn revise(
+    stored: &Sweep,
+    next: Sweep,
+    new_revision: bool,
+    elsewhere: &HashMap<RunKey, JobId>,
+) -> Result<(Sweep, Revision), SweepError> {
     if !new_revision {
         same_runs(stored, &next)?;
     }
@@ -164,13 +176,16 @@ pub fn revise(stored: &Sweep, next: Sweep, new_revision: bool) -> Result<(Sweep,
         );
         return Err(SweepError::Invalid { field: "w_j/seeds".into(), reason });
     }
-    let mut jobs = stored.jobs.clone();
+    let (mut jobs, mut shared) = (stored.jobs.clone(), stored.shared.clone());
     let (mut members, mut added, mut kept) = (Vec::with_capacity(next.jobs.len()), vec![], vec![]);
     let before: HashSet<usize> = stored.members().into_iter().collect();
     for (spec, key) in next.jobs.into_iter().zip(next.keys) {
         let (i, fresh) = match by_key.get(&key) {
             Some(&i) => (i, false),
             None => {
+                if let Some(id) = elsewhere.get(&key) {
+                    shared.insert(jobs.len() as u32, id.clone());
+                }
                 jobs.push(spec);
                 keys.push(key);
                 (jobs.len() as u32 - 1, true)
@@ -200,6 +215,8 @@ pub fn revise(stored: &Sweep, next: Sweep, new_revision: bool) -> Result<(Sweep,
         keys,
         members: Some(members),
         revisions,
+        shared,
+        content_ids: stored.content_ids,
     };
     Ok((sweep, revision))
 }

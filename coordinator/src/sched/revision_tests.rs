@@ -10,6 +10,17 @@ test_steps = 500
 checkpoint_every = 250
 "#;
 
+/// No other sweep stores a run.
+fn none() -> HashMap<RunKey, JobId> {
+    HashMap::new()
+}
+
+/// The ids of `s`'s runs that its current revision lacks.
+fn dropped(s: &Sweep) -> Vec<JobId> {
+    let held: Vec<usize> = s.members();
+    (0..s.jobs.len()).filter(|i| !held.contains(i)).map(|i| s.run_id(i)).collect()
+}
+
 fn sweep(text: &str) -> Sweep {
     SweepFile::parse(text).and_then(SweepFile::into_sweep).unwrap()
 }
@@ -53,7 +64,7 @@ fn a_third_seed_adds_two_runs_and_keeps_the_four() {
     let stored = sweep(TWO_SEEDS);
     let next = sweep(&TWO_SEEDS.replace("seeds = 2", "seeds = 3"));
     let next_id = next.id.clone();
-    let (s, r) = revise(&stored, next, false).unwrap();
+    let (s, r) = revise(&stored, next, false, &none()).unwrap();
     assert_eq!((r.number, &r.id), (2, &next_id));
     assert_eq!((r.added, r.kept, r.dropped), (vec![4, 5], vec![0, 1, 2, 3], vec![]));
     // Grid order, w_j major; runs 0-3 are the stored ones, unchanged.
@@ -62,27 +73,28 @@ fn a_third_seed_adds_two_runs_and_keeps_the_four() {
     assert_eq!(&s.jobs[..4], &stored.jobs[..]);
     assert_eq!((s.id.clone(), s.current_id(), s.revision()), (stored.id.clone(), &next_id, 2));
     assert!(s.answers_to(&stored.id) && s.answers_to(&next_id));
-    assert_eq!(s.run_id(5), JobId::of(&stored.id, 5));
+    assert_eq!(s.run_id(5), JobId::of_key(&s.keys[5]), "a run's id is its key");
+    assert_eq!(s.run_id(5).0.len(), 16);
 }
 
 #[test]
 fn a_dropped_weight_leaves_the_views_and_comes_back_as_it_was() {
     let stored = sweep(TWO_SEEDS);
-    let (one, r) = revise(&stored, sweep(&TWO_SEEDS.replace("[0.0, 0.00075]", "[0.0]")), false).unwrap();
+    let (one, r) = revise(&stored, sweep(&TWO_SEEDS.replace("[0.0, 0.00075]", "[0.0]")), false, &none()).unwrap();
     assert_eq!((r.added, r.kept, r.dropped), (vec![], vec![0, 1], vec![2, 3]));
-    assert_eq!(one.dropped(), [JobId::of(&stored.id, 2), JobId::of(&stored.id, 3)]);
-    let (back, r) = revise(&one, sweep(TWO_SEEDS), false).unwrap();
+    assert_eq!(dropped(&one), [stored.run_id(2), stored.run_id(3)]);
+    let (back, r) = revise(&one, sweep(TWO_SEEDS), false, &none()).unwrap();
     assert_eq!((r.number, r.added, r.kept, r.dropped), (3, vec![2, 3], vec![0, 1], vec![]));
     assert_eq!(back.jobs.len(), 4, "no run is stored twice");
     assert_eq!(back.members, Some(vec![0, 1, 2, 3]));
-    assert!(back.dropped().is_empty());
+    assert!(dropped(&back).is_empty());
 }
 
 #[test]
 fn checkpoint_every_and_max_attempts_change_no_run() {
     let stored = sweep(TWO_SEEDS);
     let text = TWO_SEEDS.replace("checkpoint_every = 250", "checkpoint_every = 100\nmax_attempts = 9");
-    let (s, r) = revise(&stored, sweep(&text), false).unwrap();
+    let (s, r) = revise(&stored, sweep(&text), false, &none()).unwrap();
     assert_eq!((r.added.len(), r.kept.len(), r.dropped.len()), (0, 4, 0));
     assert_eq!(s.file.max_attempts, 9);
     assert_eq!(s.jobs[0].checkpoint_every, 250, "a kept run keeps its spec");
@@ -97,13 +109,13 @@ fn a_revision_that_changes_what_a_run_is_needs_new_revision() {
         (format!("{TWO_SEEDS}\n[ddpg]\ntau = 0.5"), "`ddpg`"),
         (format!("{TWO_SEEDS}\n[env]\ndt = 0.2"), "`env`"),
     ] {
-        let e = revise(&stored, sweep(&text), false).unwrap_err().to_string();
+        let e = revise(&stored, sweep(&text), false, &none()).unwrap_err().to_string();
         assert!(e.contains(field) && e.contains("--new-revision") && e.contains("`grow`"), "{e}");
     }
     let text = TWO_SEEDS.replace("train_steps = 1000", "train_steps = 2000");
-    let (s, r) = revise(&stored, sweep(&text), true).unwrap();
+    let (s, r) = revise(&stored, sweep(&text), true, &none()).unwrap();
     assert_eq!((r.added, r.kept, r.dropped), (vec![4, 5, 6, 7], vec![], vec![0, 1, 2, 3]));
-    assert_eq!(s.dropped().len(), 4);
+    assert_eq!(dropped(&s).len(), 4);
     assert!(s.current().all(|(_, j)| j.train_steps == 2000));
 }
 
@@ -111,6 +123,6 @@ fn a_revision_that_changes_what_a_run_is_needs_new_revision() {
 fn revisions_past_the_run_limit_are_refused() {
     let big = TWO_SEEDS.replace("seeds = 2", &format!("seeds = {}", MAX_RUNS / 2));
     let stored = sweep(&big);
-    let e = revise(&stored, sweep(&big.replace("train_steps = 1000", "train_steps = 999")), true).unwrap_err();
+    let e = revise(&stored, sweep(&big.replace("train_steps = 1000", "train_steps = 999")), true, &none()).unwrap_err();
     assert!(e.to_string().contains("limit is 100000"), "{e}");
 }

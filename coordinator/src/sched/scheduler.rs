@@ -31,8 +31,8 @@ use std::sync::{Mutex, MutexGuard};
 use worker::{checkpoint, JobSpec};
 
 use super::error::CoordError;
-use super::ids::{Attempt, JobId, SweepId, WorkerId};
-use super::jobs::{now_ms, Completion, Job, JobState, JobTable, Millis};
+use super::ids::{Attempt, JobId, RunKey, SweepId, WorkerId};
+use super::jobs::{now_ms, Completion, Job, JobState, JobTable, Millis, CANCELLED};
 use super::live::{self, LiveCurve};
 use super::pace::{OpenJob, Pace};
 use super::plausible;
@@ -40,7 +40,7 @@ use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::run_files;
 use super::runs::{self, Detail, SweepData};
 use super::session::{self, SessionKey};
-use super::snapshot::{self, JobStatus, Snapshot, SweepStatus};
+use super::snapshot::{JobStatus, Snapshot, SweepStatus};
 use super::store::{
     CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, StoredCheckpoint, WorkerRecord,
 };
@@ -60,11 +60,24 @@ struct SweepEntry {
     name: String,
     /// Its current revision's content id.
     current: SweepId,
-    /// Its current revision's runs.
-    runs: usize,
+    /// Its current revision's runs, in grid order: its own and those it
+    /// shares ([`Sweep::shared`]).
+    members: Vec<JobId>,
     /// Whether it has an `[adaptive]` table: only then does a finish
     /// read its record to decide.
     adaptive: bool,
+}
+
+impl SweepEntry {
+    /// What memory keeps of `sweep`.
+    fn of(sweep: &Sweep) -> Self {
+        Self {
+            name: sweep.file.name.clone(),
+            current: sweep.current_id().clone(),
+            members: sweep.current().map(|(id, _)| id).collect(),
+            adaptive: sweep.file.adaptive.is_some(),
+        }
+    }
 }
 
 struct Inner {
@@ -74,8 +87,11 @@ struct Inner {
     sweeps: BTreeMap<SweepId, SweepEntry>,
     /// The sweep each later revision's content id names.
     aliases: HashMap<SweepId, SweepId>,
-    /// Runs their sweep's current revision lacks: stored, in no view.
-    dropped: HashSet<JobId>,
+    /// The sweeps whose current revision shows each run (`shared`); a
+    /// run with none is dropped: stored, in no view.
+    holders: HashMap<JobId, Vec<SweepId>>,
+    /// Every sweep's own runs by key, for later sweeps to share.
+    by_key: HashMap<RunKey, JobId>,
     /// Where each adaptive sweep stands, from its latest decision.
     notes: HashMap<SweepId, String>,
     /// Each job's committed checkpoint.
@@ -123,23 +139,17 @@ impl Scheduler {
         table.regrace(now, lease_ttl);
         table.upgrade_cancelled();
         store.put_jobs(table.jobs())?;
-        let (mut specs, mut sweeps, mut aliases, mut dropped) =
-            (HashMap::new(), BTreeMap::new(), HashMap::new(), HashSet::new());
-        for sweep in store.sweeps()? {
-            for (i, spec) in sweep.jobs.iter().enumerate() {
+        let (mut specs, mut sweeps, mut aliases) = (HashMap::new(), BTreeMap::new(), HashMap::new());
+        let stored = store.sweeps()?;
+        for sweep in &stored {
+            // A shared run's spec is its owner's.
+            for (i, spec) in sweep.jobs.iter().enumerate().filter(|(i, _)| sweep.owns(*i)) {
                 specs.insert(sweep.run_id(i), spec.clone());
             }
-            dropped.extend(sweep.dropped());
             for alias in &sweep.revisions {
                 aliases.insert(alias.clone(), sweep.id.clone());
             }
-            let entry = SweepEntry {
-                current: sweep.current_id().clone(),
-                runs: sweep.members().len(),
-                adaptive: sweep.file.adaptive.is_some(),
-                name: sweep.file.name,
-            };
-            sweeps.insert(sweep.id, entry);
+            sweeps.insert(sweep.id.clone(), SweepEntry::of(sweep));
         }
         let mut heads = HashMap::new();
         for job in table.jobs() {
@@ -153,7 +163,8 @@ impl Scheduler {
             specs,
             sweeps,
             aliases,
-            dropped,
+            holders: HashMap::new(),
+            by_key: HashMap::new(),
             notes: HashMap::new(),
             heads,
             workers,
@@ -161,6 +172,19 @@ impl Scheduler {
             pace: Pace::default(),
             live: HashMap::new(),
         };
+        let mut inner = inner;
+        for sweep in &stored {
+            inner.index_keys(sweep);
+        }
+        // Leases go sweep by sweep, each in the order its runs were added.
+        inner.table.rank(
+            stored
+                .iter()
+                .flat_map(|s| (0..s.jobs.len()).filter(|&i| s.owns(i)).map(|i| s.run_id(i)))
+                .collect::<Vec<_>>()
+                .iter(),
+        );
+        inner.rebuild_holders();
         store.event(&format!("coordinator started at {now}"))?;
         let compaction = Compaction::default();
         let growing = Mutex::new(());
@@ -242,35 +266,53 @@ impl Scheduler {
     }
 
     /// Stores a new sweep and its jobs; `sweep` is known by no name yet.
-    fn create(&self, sweep: Sweep) -> Result<Submitted, CoordError> {
-        let jobs: Vec<Job> = sweep.jobs.iter().enumerate().map(|(i, spec)| new_job(&sweep, i, spec)).collect();
-        let n = jobs.len();
-        let stored = self.lock().sweeps.len();
-        if stored >= MAX_SWEEPS {
-            let reason = format!("{stored} sweeps are stored, the most there may be; delete some first");
-            return Err(CoordError::Invalid { field: "sweep".into(), reason });
+    /// Runs another sweep stored already are shared, not made again. Called
+    /// in the turn at changing sweep records.
+    fn create(&self, mut sweep: Sweep) -> Result<Submitted, CoordError> {
+        {
+            let inner = self.lock();
+            let stored = inner.sweeps.len();
+            if stored >= MAX_SWEEPS {
+                let reason = format!("{stored} sweeps are stored, the most there may be; delete some first");
+                return Err(CoordError::Invalid { field: "sweep".into(), reason });
+            }
+            let found = inner.elsewhere(sweep.keys.iter(), &sweep.id);
+            for (i, key) in sweep.keys.iter().enumerate() {
+                if let Some(id) = found.get(key) {
+                    sweep.shared.insert(i as u32, id.clone());
+                }
+            }
         }
+        let own: Vec<usize> = (0..sweep.jobs.len()).filter(|&i| sweep.owns(i)).collect();
+        let jobs: Vec<Job> = own.iter().map(|&i| new_job(&sweep, i, &sweep.jobs[i])).collect();
+        let (n, shared) = (sweep.jobs.len(), sweep.shared.len());
         // The store decides "new" in one transaction, so two racing
         // submissions of one sweep store its jobs once.
         let created = self.store.put_sweep_if_new(&sweep, &jobs)?;
         if created {
             let mut inner = self.lock();
-            for (job, spec) in jobs.into_iter().zip(&sweep.jobs) {
-                inner.specs.insert(job.id.clone(), spec.clone());
+            for (job, &i) in jobs.into_iter().zip(&own) {
+                inner.specs.insert(job.id.clone(), sweep.jobs[i].clone());
                 inner.table.insert(job);
             }
-            let entry = SweepEntry {
-                name: sweep.file.name.clone(),
-                current: sweep.id.clone(),
-                runs: n,
-                adaptive: sweep.file.adaptive.is_some(),
-            };
+            inner.index_keys(&sweep);
+            let entry = SweepEntry::of(&sweep);
+            let members = entry.members.clone();
             inner.sweeps.insert(sweep.id.clone(), entry);
-            drop(inner);
-            self.store.event(&format!("sweep {} submitted: {n} jobs", sweep.id))?;
+            inner.hold(&sweep.id, &members);
+            // A shared run another sweep cancelled is wanted again.
+            let why = format!("wanted by sweep {}", sweep.id);
+            let back: Vec<JobId> =
+                sweep.shared.values().filter(|id| inner.table.requeue_cancelled(id, &why)).cloned().collect();
+            let back: Vec<Job> = back.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+            let event = format!("sweep {} submitted: {n} jobs, {shared} of them shared with other sweeps", sweep.id);
+            self.write_behind(inner, |s| {
+                s.put_jobs(&back)?;
+                s.event(&event)
+            })?;
         }
         self.store.flush()?;
-        Ok(Submitted { sweep: sweep.id, jobs: n, created, revised: None })
+        Ok(Submitted { sweep: sweep.id, jobs: n, created, revised: None, shared })
     }
 
     /// Registers a worker speaking `protocol_version`; returns its public id
@@ -534,9 +576,17 @@ impl Scheduler {
     pub fn cancel(&self, sweep: &SweepId, now: Millis) -> Result<usize, CoordError> {
         let mut inner = self.lock();
         let sweep = &Self::root(&inner, sweep)?;
-        let touched = inner.table.cancel(sweep, now);
+        // Runs another sweep (not cancelled) shows too go on for it.
+        let members = inner.sweeps.get(sweep).map(|e| e.members.clone()).unwrap_or_default();
+        let (mine, shared): (Vec<JobId>, Vec<JobId>) =
+            members.into_iter().partition(|id| !inner.wanted_elsewhere(id, sweep));
+        let touched = inner.table.close(&mine, CANCELLED, now);
         let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
-        let event = format!("sweep {sweep} cancelled: {} open jobs closed", touched.len());
+        let open = shared.iter().filter(|id| inner.table.get(id).is_some_and(|j| !j.state.is_final())).count();
+        let event = format!(
+            "sweep {sweep} cancelled: {} open jobs closed, {open} left open for other sweeps that show them",
+            touched.len()
+        );
         self.write_behind(inner, |s| {
             s.put_jobs(&rows)?;
             s.event(&event)
@@ -586,7 +636,7 @@ impl Scheduler {
         let chosen = runs::pick(&sweeps, sweep)?;
         let jobs: Vec<Job> = {
             let inner = self.lock();
-            inner.table.jobs_of(Some(&chosen.id), None).filter(|j| !inner.dropped.contains(&j.id)).cloned().collect()
+            inner.sweeps.get(&chosen.id).map(|e| inner.member_rows(e)).unwrap_or_default()
         };
         runs::collect(&self.store, chosen, &jobs, detail)
     }
@@ -614,8 +664,6 @@ impl Scheduler {
         let root = sweep.map(|id| Self::root(&inner, id)).transpose()?;
         let sweep = root.as_ref();
         let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-        let shown = |j: &&Job| !inner.dropped.contains(&j.id);
-        let closed = snapshot::cancelled(inner.table.jobs_of(sweep, None).filter(shown));
         let sweeps = match after {
             Some(_) => vec![],
             None => inner
@@ -625,20 +673,23 @@ impl Scheduler {
                 .map(|(id, e)| SweepStatus {
                     id: id.clone(),
                     name: e.name.clone(),
-                    cancelled: closed.contains(id),
+                    cancelled: inner.cancelled(e),
                     note: inner.notes.get(id).cloned().unwrap_or_default(),
                 })
                 .collect(),
         };
-        let mut listed = inner.table.jobs_of(sweep, after).filter(shown);
-        let jobs: Vec<JobStatus> = listed
-            .by_ref()
-            .take(limit)
-            .map(|j| {
-                let (w_j, seed) = inner.specs.get(&j.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
-                JobStatus::of(j, w_j, seed, Some(now))
-            })
-            .collect();
+        let order = inner.listing(sweep);
+        let start = match after {
+            None => 0,
+            Some(a) => {
+                1 + order.iter().position(|id| *id == a).ok_or_else(|| CoordError::Invalid {
+                    field: "page_token".into(),
+                    reason: format!("{a} is in no page of this listing (deleted since?): start from the first page"),
+                })?
+            }
+        };
+        let mut listed = order[start.min(order.len())..].iter().filter_map(|id| inner.table.get(id));
+        let jobs: Vec<JobStatus> = listed.by_ref().take(limit).map(|j| inner.status(j, now)).collect();
         let next_page = listed.next().and(jobs.last().map(|j| j.id.clone()));
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
@@ -658,8 +709,12 @@ impl Scheduler {
     /// at its next heartbeat, and its reports find no job). Returns the jobs
     /// removed.
     pub fn delete(&self, sweep: &SweepId, force: bool) -> Result<usize, CoordError> {
+        // The turn at changing sweep records: no sweep comes to share a run
+        // of this one while it goes.
+        let _turn = lock(&self.growing);
         let mut inner = self.lock();
         let sweep = &Self::root(&inner, sweep)?;
+        inner.check_unshared(sweep)?;
         let leased = inner.table.jobs().filter(|j| &j.sweep == sweep && matches!(j.state, JobState::Leased { .. }));
         let leased = leased.count();
         if leased > 0 && !force {
@@ -671,8 +726,10 @@ impl Scheduler {
         let jobs = inner.table.remove_sweep(sweep);
         inner.sweeps.remove(sweep);
         inner.aliases.retain(|_, root| root != sweep);
+        let gone: HashSet<&JobId> = jobs.iter().map(|j| &j.id).collect();
+        inner.by_key.retain(|_, id| !gone.contains(id));
+        inner.rebuild_holders();
         for job in &jobs {
-            inner.dropped.remove(&job.id);
             inner.specs.remove(&job.id);
             inner.heads.remove(&job.id);
             inner.dirty.remove(&job.id);
@@ -727,6 +784,9 @@ mod revise;
 
 #[path = "scheduler_adapt.rs"]
 mod adapt;
+
+#[path = "scheduler_shared.rs"]
+mod shared;
 pub use revise::Retried;
 
 /// Job `i` of `sweep`, queued, as a submission or revision adds it.

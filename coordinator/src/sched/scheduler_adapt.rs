@@ -23,13 +23,14 @@ use crate::sched::revision::run_key;
 use crate::sched::runs::{self, Detail};
 
 impl Scheduler {
-    /// Grows the sweep of `job`, which just finished, if it is adaptive.
-    /// The finish is durable already, so a failure here is logged, not
-    /// the caller's: the next finish, or a restart, decides again.
+    /// Grows the sweeps that show `job`, which just finished, if they are
+    /// adaptive. The finish is durable already, so a failure here is
+    /// logged, not the caller's: the next finish, or a restart, decides
+    /// again.
     pub(super) fn grow_after(&self, job: &JobId) {
-        let sweep = self.lock().table.get(job).map(|j| j.sweep.clone());
-        if let Some(sweep) = sweep {
-            self.grow_logged(&sweep);
+        let sweeps = self.lock().holders.get(job).cloned().unwrap_or_default();
+        for sweep in &sweeps {
+            self.grow_logged(sweep);
         }
     }
 
@@ -57,8 +58,9 @@ impl Scheduler {
             return Ok(0);
         }
         let _turn = lock(&self.growing);
-        let Some(stored) = self.store.sweep(sweep)? else { return Ok(0) };
+        let Some(mut stored) = self.store.sweep(sweep)? else { return Ok(0) };
         let Some(cfg) = stored.file.adaptive.clone() else { return Ok(0) };
+        self.lock().unshare_gone(&mut stored);
         let rows: Vec<_> = {
             let inner = self.lock();
             stored.current().filter_map(|(id, _)| inner.table.get(&id).cloned()).collect()
@@ -86,10 +88,12 @@ impl Scheduler {
         next.refined = plan.weights[grid..].to_vec();
         let by_key: HashMap<RunKey, usize> = next.keys.iter().enumerate().map(|(i, k)| (k.clone(), i)).collect();
         let mut members: Vec<u32> = next.members().into_iter().map(|i| i as u32).collect();
+        let specs: Vec<_> = plan.add.iter().map(|a| next.file.spec(a.w_j, a.seed)).collect();
+        let keys: Vec<RunKey> = specs.iter().map(|s| run_key(s, worker::RESULT_VERSION)).collect();
+        // A run another sweep stored is shared, not trained again.
+        let elsewhere = self.lock().elsewhere(keys.iter().filter(|k| !by_key.contains_key(k)), sweep);
         let (mut fresh, mut back) = (vec![], vec![]);
-        for a in &plan.add {
-            let spec = next.file.spec(a.w_j, a.seed);
-            let key = run_key(&spec, worker::RESULT_VERSION);
+        for (spec, key) in specs.into_iter().zip(keys) {
             let i = match by_key.get(&key) {
                 Some(&i) if members.contains(&(i as u32)) => continue,
                 Some(&i) => {
@@ -97,10 +101,17 @@ impl Scheduler {
                     i
                 }
                 None => {
+                    let i = next.jobs.len();
+                    match elsewhere.get(&key) {
+                        Some(id) => {
+                            next.shared.insert(i as u32, id.clone());
+                            back.push(i);
+                        }
+                        None => fresh.push(i),
+                    }
                     next.jobs.push(spec);
                     next.keys.push(key);
-                    fresh.push(next.jobs.len() - 1);
-                    next.jobs.len() - 1
+                    i
                 }
             };
             members.push(i as u32);
@@ -116,15 +127,14 @@ impl Scheduler {
         }
         for &i in &back {
             let id = next.run_id(i);
-            inner.dropped.remove(&id);
-            if inner.table.get(&id).is_some_and(|j| j.state == JobState::Cancelled) {
-                inner.table.requeue(&id, false, "added again by the adaptive rule");
-            }
+            inner.table.requeue_cancelled(&id, "added again by the adaptive rule");
             changed.push(id);
         }
-        if let Some(entry) = inner.sweeps.get_mut(sweep) {
-            entry.runs = next.members().len();
-        }
+        inner.index_keys(&next);
+        let entry = super::SweepEntry::of(&next);
+        let members = entry.members.clone();
+        inner.sweeps.insert(sweep.clone(), entry);
+        inner.hold(sweep, &members);
         inner.notes.insert(sweep.clone(), note);
         let rows: Vec<_> = changed.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         let events: Vec<String> = plan.add.iter().map(|a| format!("sweep {sweep} adaptive: {}", a.reason)).collect();

@@ -23,6 +23,14 @@ fn finish_with(c: &Scheduler, w: &WorkerId, of: impl Fn(f64, u64) -> JobResult) 
     done
 }
 
+/// `pairs` in grid order (w_j, then seed), for the runs of one decision
+/// round, whose lease order the assertions do not depend on.
+fn sorted(pairs: &[(f64, u64)]) -> Vec<(f64, u64)> {
+    let mut v = pairs.to_vec();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    v
+}
+
 /// [`finish_with`], the collision rate of each run from `rate(w_j, seed)`.
 fn finish(c: &Scheduler, w: &WorkerId, rate: impl Fn(f64, u64) -> f64) -> Vec<(f64, u64)> {
     finish_with(c, w, |w_j, seed| result(rate(w_j, seed)))
@@ -39,7 +47,9 @@ fn a_weight_whose_ci_is_too_wide_gets_the_next_seed_until_max_seeds() {
     // lies between the two values, and both extremes are drawn), so it
     // asks for seed 3.
     let rate = |w_j: f64, seed: u64| if w_j == 0.01 && seed == 2 { 0.25 } else { 0.0 };
-    assert_eq!(finish(&c, &w, rate), [(0.0, 1), (0.0, 2), (0.01, 1), (0.01, 2), (0.01, 3)]);
+    let done = finish(&c, &w, rate);
+    assert_eq!(sorted(&done[..4]), [(0.0, 1), (0.0, 2), (0.01, 1), (0.01, 2)]);
+    assert_eq!(done[4..], [(0.01, 3)], "decided once all four were in");
     let events = c.store().events().unwrap();
     let decided: Vec<&String> = events.iter().filter(|e| e.contains("adaptive:")).collect();
     assert_eq!(decided.len(), 1, "{decided:?}");
@@ -70,13 +80,15 @@ fn a_cancelled_adaptive_sweep_waits_for_its_retry_and_then_grows() {
     let c = open(d.path(), 0);
     let s = c.submit(ADAPTIVE).unwrap().sweep;
     let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0;
-    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    c.complete(&by(&w, &job), &result(0.0), 2).unwrap();
+    let rate = |w_j: f64, seed: u64| if w_j == 0.0 && seed == 2 { 0.25 } else { 0.0 };
+    let LeaseReply::Job { job, spec, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.complete(&by(&w, &job), &result(rate(spec.w_j, spec.seed)), 2).unwrap();
     assert_eq!(c.cancel(&s, 3).unwrap(), 3);
     assert!(c.snapshot(Some(&s), 3).unwrap().sweeps[0].note.contains("paused"));
     assert_eq!(c.retry(&s, false, 4).unwrap().cancelled, 3);
-    let rate = |w_j: f64, seed: u64| if w_j == 0.0 && seed == 2 { 0.25 } else { 0.0 };
-    assert_eq!(finish(&c, &w, rate), [(0.0, 2), (0.01, 1), (0.01, 2), (0.0, 3)]);
+    let mut done = finish(&c, &w, rate);
+    done.push((spec.w_j, spec.seed));
+    assert_eq!(sorted(&done), [(0.0, 1), (0.0, 2), (0.0, 3), (0.01, 1), (0.01, 2)], "seed 3 once resumed");
 }
 
 #[test]
@@ -93,7 +105,8 @@ fn a_front_gap_gets_a_new_weight_whose_runs_the_views_show() {
         r.metrics.avg_jerk = if w_j == 0.0 { 2.0 } else { 1.0 };
         r
     });
-    assert_eq!(done, [(0.0, 1), (0.0, 2), (0.01, 1), (0.01, 2), (0.005, 1), (0.005, 2)]);
+    assert_eq!(sorted(&done[..4]), [(0.0, 1), (0.0, 2), (0.01, 1), (0.01, 2)]);
+    assert_eq!(sorted(&done[4..]), [(0.005, 1), (0.005, 2)]);
     let events = c.store().events().unwrap();
     let refined: Vec<&String> = events.iter().filter(|e| e.contains("front gap")).collect();
     assert_eq!(refined.len(), 2, "one event per run: {refined:?}");

@@ -82,11 +82,11 @@ impl Scheduler {
         let named: Vec<(SweepId, SweepId, usize)> = {
             let inner = self.lock();
             let same = inner.sweeps.iter().filter(|(_, e)| e.name == sweep.file.name);
-            same.map(|(id, e)| (id.clone(), e.current.clone(), e.runs)).collect()
+            same.map(|(id, e)| (id.clone(), e.current.clone(), e.members.len())).collect()
         };
         if let Some((id, _, runs)) = named.iter().find(|(_, current, _)| *current == sweep.id) {
             self.store.flush()?;
-            return Ok(Submitted { sweep: id.clone(), jobs: *runs, created: false, revised: None });
+            return Ok(Submitted { sweep: id.clone(), jobs: *runs, created: false, revised: None, shared: 0 });
         }
         let id = match named.as_slice() {
             [] => return self.create(sweep),
@@ -101,8 +101,13 @@ impl Scheduler {
                 return Err(CoordError::Invalid { field: "name".into(), reason });
             }
         };
-        let stored = self.store.sweep(id)?.ok_or_else(|| not_found("sweep", &id.0))?;
-        let (revised, r) = revision::revise(&stored, sweep, new_revision)?;
+        let mut stored = self.store.sweep(id)?.ok_or_else(|| not_found("sweep", &id.0))?;
+        let elsewhere = {
+            let inner = self.lock();
+            inner.unshare_gone(&mut stored);
+            inner.elsewhere(sweep.keys.iter(), id)
+        };
+        let (revised, r) = revision::revise(&stored, sweep, new_revision, &elsewhere)?;
         self.apply(revised, r, now)
     }
 
@@ -114,7 +119,6 @@ impl Scheduler {
         let mut changed: Vec<JobId> = Vec::with_capacity(r.added.len() + r.dropped.len());
         for &i in &r.added {
             let (id, spec) = (revised.run_id(i as usize), &revised.jobs[i as usize]);
-            inner.dropped.remove(&id);
             match inner.table.get(&id).map(|j| &j.state) {
                 // Cancelled when an older revision dropped it, or by hand:
                 // this revision asks for it again. Any other state stands.
@@ -122,6 +126,8 @@ impl Scheduler {
                     inner.table.requeue(&id, false, &format!("back in revision {}", r.number));
                 }
                 Some(_) => continue,
+                // Shared, and its owner gone: `unshare_gone` made it its own.
+                None if !revised.owns(i as usize) => continue,
                 None => {
                     inner.specs.insert(id.clone(), spec.clone());
                     inner.table.insert(new_job(&revised, i as usize, spec));
@@ -129,13 +135,20 @@ impl Scheduler {
             }
             changed.push(id);
         }
-        let dropped: Vec<JobId> = r.dropped.iter().map(|&i| revised.run_id(i as usize)).collect();
+        // A dropped run another sweep (not cancelled) shows goes on for it.
+        let dropped: Vec<JobId> = r
+            .dropped
+            .iter()
+            .map(|&i| revised.run_id(i as usize))
+            .filter(|id| !inner.wanted_elsewhere(id, &revised.id))
+            .collect();
         changed.extend(inner.table.close(&dropped, &format!("dropped by revision {}", r.number), now));
-        inner.dropped.extend(dropped);
-        let runs = revised.members().len();
-        let adaptive = revised.file.adaptive.is_some();
-        let entry = SweepEntry { name: revised.file.name.clone(), current: r.id.clone(), runs, adaptive };
+        let entry = SweepEntry::of(&revised);
+        let runs = entry.members.len();
+        let shared = r.added.iter().filter(|&&i| !revised.owns(i as usize)).count();
         inner.sweeps.insert(revised.id.clone(), entry);
+        inner.index_keys(&revised);
+        inner.rebuild_holders();
         inner.aliases.insert(r.id.clone(), revised.id.clone());
         let rows: Vec<Job> = changed.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         let revised_counts =
@@ -149,7 +162,7 @@ impl Scheduler {
             s.event(&event)
         })?;
         self.store.flush()?;
-        Ok(Submitted { sweep: revised.id, jobs: runs, created: true, revised: Some(revised_counts) })
+        Ok(Submitted { sweep: revised.id, jobs: runs, created: true, revised: Some(revised_counts), shared })
     }
 
     /// Queues `sweep`'s failed and cancelled runs again at `now`, with a
@@ -160,12 +173,8 @@ impl Scheduler {
     pub fn retry(&self, sweep: &SweepId, diverged: bool, now: Millis) -> Result<Retried, CoordError> {
         let mut inner = self.lock();
         let sweep = Self::root(&inner, sweep)?;
-        let ids: Vec<JobId> = inner
-            .table
-            .jobs_of(Some(&sweep), None)
-            .filter(|j| !inner.dropped.contains(&j.id))
-            .map(|j| j.id.clone())
-            .collect();
+        // Its members, shared runs too: this sweep wants them.
+        let ids: Vec<JobId> = inner.sweeps.get(&sweep).map(|e| e.members.clone()).unwrap_or_default();
         let mut done = Retried::default();
         let mut rows = Vec::new();
         for id in &ids {

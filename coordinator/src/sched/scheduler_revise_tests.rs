@@ -4,7 +4,7 @@
 use super::super::tests::{by, dir, open, result, SWEEP};
 use super::*;
 use crate::sched::ids::WorkerId;
-use crate::sched::jobs::Phase;
+use crate::sched::jobs::{Completion, Phase};
 use crate::sched::requests::{LeaseReply, Revised};
 use crate::sched::runs::Detail;
 
@@ -39,8 +39,12 @@ fn a_third_seed_trains_only_the_new_runs_and_keeps_every_result() {
     let r = c.submit(&three).unwrap();
     assert_eq!((r.sweep.clone(), r.jobs, r.created), (first.sweep.clone(), 6, true));
     assert_eq!(r.revised, Some(Revised { number: 2, added: 2, kept: 4, dropped: 0 }));
-    let new = finish_all(&c, &w, 6);
-    assert_eq!(new, [JobId::of(&first.sweep, 4), JobId::of(&first.sweep, 5)], "no old run is leased again");
+    let mut new = finish_all(&c, &w, 6);
+    new.sort();
+    let record = c.store().sweep(&first.sweep).unwrap().unwrap();
+    let mut want = [record.run_id(4), record.run_id(5)];
+    want.sort();
+    assert_eq!(new, want, "no old run is leased again");
     assert_eq!(old.iter().map(|id| c.store().metrics(id).unwrap()).collect::<Vec<_>>(), before);
     let again = c.submit(&three).unwrap();
     assert_eq!((again.created, again.jobs, again.revised), (false, 6, None), "idempotent");
@@ -66,13 +70,23 @@ fn runs_a_revision_drops_leave_the_views_are_cancelled_and_come_back_as_they_wer
     let c = open(d.path(), 0);
     let s = c.submit(SWEEP).unwrap().sweep;
     let w = worker(&c);
-    let LeaseReply::Job { job: running, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    c.complete(&by(&w, &running), &result(0.5), 2).unwrap();
+    // Finish (0, 1) whatever the lease order: lease all, give back the
+    // others.
+    let mut leased = vec![];
+    while let LeaseReply::Job { job, spec, .. } = c.lease(&w, 1).unwrap() {
+        leased.push((job, (spec.w_j, spec.seed)));
+    }
+    for (job, point) in &leased {
+        match point {
+            (0.0, 1) => assert_eq!(c.complete(&by(&w, job), &result(0.5), 2).unwrap(), Completion::Recorded),
+            _ => c.release(&by(&w, job), 2).unwrap(),
+        }
+    }
     let one = SWEEP.replace("[0.0, 0.01]", "[0.01]");
     let r = c.submit_with(&one, false, 3).unwrap();
     assert_eq!(r.revised, Some(Revised { number: 2, added: 0, kept: 2, dropped: 2 }));
     assert_eq!(phases(&c, &s), [(0.01, 1, Phase::Queued), (0.01, 2, Phase::Queued)]);
-    let dropped = c.job(&JobId::of(&s, 1)).unwrap();
+    let dropped = c.job(&c.store().sweep(&s).unwrap().unwrap().run_id(1)).unwrap();
     assert_eq!(
         (dropped.state.clone(), dropped.reasons.last().unwrap().as_str()),
         (JobState::Cancelled, "dropped by revision 2")

@@ -260,7 +260,8 @@ fn status_pages_list_every_job_once_in_order_and_the_sweeps_first() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    c.submit(&SWEEP.replace("seeds = 2", "seeds = 3").replace("\"t\"", "\"u\"")).unwrap();
+    c.submit(&SWEEP.replace("seeds = 2", "seeds = 3").replace("[0.0, 0.01]", "[0.02, 0.03]").replace("\"t\"", "\"u\""))
+        .unwrap();
     let whole = c.snapshot(None, 1).unwrap();
     assert_eq!((whole.jobs.len(), whole.sweeps.len(), whole.next_page.clone()), (10, 2, None));
     let (mut after, mut pages, mut jobs) = (None, 0, vec![]);
@@ -283,13 +284,14 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
     let d = dir();
     let c = open(d.path(), 0);
     let sweep = c.submit(SWEEP).unwrap().sweep;
-    let keep = c.submit(&SWEEP.replace("seeds = 2", "seeds = 3").replace("\"t\"", "\"u\"")).unwrap().sweep;
     let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    assert_eq!(first.sweep, sweep, "its jobs sort first (the ids are fixed hashes)");
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
     c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
+    // Submitted after both leases, so that both are the first sweep's.
+    let other = SWEEP.replace("seeds = 2", "seeds = 3").replace("[0.0, 0.01]", "[0.02, 0.03]");
+    let keep = c.submit(&other.replace("\"t\"", "\"u\"")).unwrap().sweep;
     let e = c.delete(&sweep, false).unwrap_err();
     assert!(matches!(&e, CoordError::Invalid { reason, .. } if reason.contains("--force")), "{e}");
     assert_eq!(c.delete(&sweep, true).unwrap(), 4);

@@ -10,6 +10,7 @@ use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, WorkerId};
 use crate::sched::jobs::{Job, JobState, Millis};
 use crate::sched::live::LiveCurve;
+use crate::sched::snapshot::JobStatus;
 use crate::sched::store::WorkerRecord;
 
 /// A worker with the jobs leased to it now.
@@ -27,6 +28,14 @@ impl Scheduler {
     /// One job's row as the table holds it.
     pub fn job(&self, id: &JobId) -> Result<Job, CoordError> {
         lock(&self.inner).table.get(id).cloned().ok_or_else(|| not_found("run", &id.0))
+    }
+
+    /// A run's status at `now`, listed under the sweeps that show it; a
+    /// run no sweep shows (dropped by every revision) is not found.
+    pub fn job_status(&self, id: &JobId, now: Millis) -> Result<JobStatus, CoordError> {
+        let inner = lock(&self.inner);
+        let job = inner.table.get(id).filter(|j| inner.shown(&j.id)).ok_or_else(|| not_found("run", &id.0))?;
+        Ok(inner.status(job, now))
     }
 
     /// The training step of a job's committed checkpoint.

@@ -3,7 +3,7 @@
 //! memory; [`from_store`] builds it from a stopped coordinator's store.
 //! `rpc` carries it over the wire and `output` renders it.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
@@ -29,8 +29,11 @@ pub struct SweepStatus {
 pub struct JobStatus {
     /// Its id.
     pub id: JobId,
-    /// Its sweep.
+    /// The sweep it is listed under: its own, unless only other sweeps
+    /// show it (a run is stored once, however many sweeps share it).
     pub sweep: SweepId,
+    /// The other sweeps whose views show it too.
+    pub also: Vec<SweepId>,
     /// Its weight.
     pub w_j: f64,
     /// Its seed.
@@ -63,6 +66,7 @@ impl JobStatus {
         Self {
             id: job.id.clone(),
             sweep: job.sweep.clone(),
+            also: vec![],
             w_j,
             seed,
             phase: job.state.phase(),
@@ -79,6 +83,22 @@ impl JobStatus {
             total: job.progress.1,
             detail: job.reasons.last().cloned().unwrap_or_default(),
         }
+    }
+}
+
+impl JobStatus {
+    /// The same, listed under `holders`, the sweeps that show it.
+    pub fn shown_in(mut self, holders: &[SweepId]) -> Self {
+        if !holders.is_empty() && !holders.contains(&self.sweep) {
+            self.sweep = holders[0].clone();
+        }
+        self.also = holders.iter().filter(|s| **s != self.sweep).cloned().collect();
+        self
+    }
+
+    /// Whether sweep `id`'s view shows it.
+    pub fn in_sweep(&self, id: &SweepId) -> bool {
+        &self.sweep == id || self.also.contains(id)
     }
 }
 
@@ -109,11 +129,6 @@ impl Snapshot {
     }
 }
 
-/// The sweeps with a cancelled job among `jobs`.
-pub(crate) fn cancelled<'a>(jobs: impl Iterator<Item = &'a Job>) -> std::collections::HashSet<&'a SweepId> {
-    jobs.filter(|j| j.state == JobState::Cancelled).map(|j| &j.sweep).collect()
-}
-
 /// A snapshot of a store no coordinator is serving, read without writing.
 pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, CoordError> {
     let sweeps = store.sweeps()?;
@@ -125,10 +140,12 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         None => None,
     };
     let sweep = root.as_ref();
-    // Only the runs of each sweep's current revision are in its views.
-    let mut points = HashMap::new();
+    // Only the runs of each sweep's current revision are in its views, and
+    // a shared run is in each of its sweeps'.
+    let (mut points, mut holders) = (HashMap::new(), HashMap::<JobId, Vec<SweepId>>::new());
     for s in &sweeps {
         for (id, spec) in s.current() {
+            holders.entry(id.clone()).or_default().push(s.id.clone());
             points.insert(id, (spec.w_j, spec.seed));
         }
     }
@@ -136,16 +153,20 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
     let shown: Vec<Job> = store.jobs()?.into_iter().filter(|j| points.contains_key(&j.id)).collect();
     let mut table = JobTable::from_jobs(shown);
     table.upgrade_cancelled();
-    let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-    let jobs = table
-        .jobs()
-        .filter(|j| wanted(&j.sweep))
-        .map(|j| {
+    let (mut closed, mut jobs, mut seen) = (HashSet::new(), vec![], HashSet::new());
+    // Sweep by sweep in grid order, each run once, as a served listing.
+    let order = sweeps.iter().flat_map(|s| s.current().map(|(id, _)| id)).filter(|id| seen.insert(id.clone()));
+    for j in order.collect::<Vec<_>>().iter().filter_map(|id| table.get(id)) {
+        let held = holders.get(&j.id).map_or(&[][..], Vec::as_slice);
+        if j.state == JobState::Cancelled {
+            closed.extend(held.iter().cloned());
+        }
+        if sweep.is_none_or(|id| held.contains(id)) {
             let (w_j, seed) = points.get(&j.id).copied().unwrap_or((f64::NAN, 0));
-            JobStatus::of(j, w_j, seed, None)
-        })
-        .collect();
-    let closed = cancelled(table.jobs());
+            jobs.push(JobStatus::of(j, w_j, seed, None).shown_in(held));
+        }
+    }
+    let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
     let sweeps = sweeps
         .into_iter()
         .filter(|s| wanted(&s.id))

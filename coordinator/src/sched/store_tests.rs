@@ -250,6 +250,7 @@ fn legacy_sweep(s: &Store, text: &str) -> SweepId {
     let mut value = serde_json::to_value(&sweep).unwrap();
     let fields = value.as_object_mut().unwrap();
     fields.remove("keys");
+    fields.remove("content_ids");
     assert_eq!(fields.keys().collect::<Vec<_>>(), ["file", "id", "jobs"], "the old record's fields");
     s.sweeps.insert(sweep.id.0.as_bytes(), serde_json::to_vec(&value).unwrap()).unwrap();
     for (i, spec) in sweep.jobs.iter().enumerate() {

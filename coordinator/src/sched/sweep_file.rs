@@ -6,13 +6,15 @@
 //! (parsed and re-serialised) sweep, so the same content gives the same id
 //! and the coordinator answers with the stored sweep instead of a copy.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::analysis::adaptive::Adaptive;
 use worker::{DdpgConfig, JobSpec};
 
-use crate::sched::ids::{hex, RunKey, SweepId};
+use crate::sched::ids::{hex, JobId, RunKey, SweepId};
 use crate::sched::revision::run_key;
 
 /// Why a sweep file was refused.
@@ -90,8 +92,8 @@ pub struct Sweep {
     /// The file, canonical: the current revision's.
     pub file: SweepFile,
     /// One spec per run, in the order runs were added (grid order for the
-    /// first revision): run `i` is `JobId::of(id, i)`. A revision appends
-    /// and never removes.
+    /// first revision): run `i` is [`Sweep::run_id`]`(i)`. A revision
+    /// appends and never removes.
     pub jobs: Vec<JobSpec>,
     /// Weights front refinement added, in the order it added them (after
     /// the file's `w_j`).
@@ -109,6 +111,16 @@ pub struct Sweep {
     /// each names this sweep too.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub revisions: Vec<SweepId>,
+    /// Runs another sweep stored first, by index into `jobs`: when run `i`
+    /// was added, a stored run had its key, so `i` is that run, trained
+    /// once and shown in both sweeps, and `JobId::of(id, i)` is never made.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub shared: BTreeMap<u32, JobId>,
+    /// Whether its runs' ids are their keys (every sweep stored since runs
+    /// were shared), not `<sweep>-<index>` (sweeps stored before, whose
+    /// runs keep their ids).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub content_ids: bool,
 }
 
 /// The most bytes of sweep file read: real files are well under a KiB.
@@ -259,7 +271,17 @@ impl SweepFile {
         let hash = Sha256::digest(&canonical);
         let id = SweepId(hex(&hash[..6]));
         let keys = jobs.iter().map(|j| run_key(j, worker::RESULT_VERSION)).collect();
-        Ok(Sweep { id, file: self, jobs, refined: vec![], keys, members: None, revisions: vec![] })
+        Ok(Sweep {
+            id,
+            file: self,
+            jobs,
+            refined: vec![],
+            keys,
+            members: None,
+            revisions: vec![],
+            shared: BTreeMap::new(),
+            content_ids: true,
+        })
     }
 }
 

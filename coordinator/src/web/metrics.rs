@@ -106,7 +106,7 @@ impl Metrics {
         self.runs.clear();
         for sweep in &snap.sweeps {
             for phase in Phase::ALL {
-                let n = snap.jobs.iter().filter(|j| j.sweep == sweep.id && j.phase == phase).count();
+                let n = snap.jobs.iter().filter(|j| j.in_sweep(&sweep.id) && j.phase == phase).count();
                 let labels = SweepState { sweep: sweep.id.0.clone(), state: phase.as_str().to_owned() };
                 self.runs.get_or_create(&labels).set(n as i64);
             }

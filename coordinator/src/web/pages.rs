@@ -15,7 +15,6 @@ use serde::Deserialize;
 use super::{call, ApiError, Web};
 use crate::analysis::aggregate::METRICS;
 use crate::output::pages::{self, Frame, RunPage, WorkerRow};
-use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId};
 use crate::sched::jobs::now_ms;
 
@@ -184,12 +183,9 @@ async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<Stri
     let f = frame(&web);
     let html = call(&web, move |s| {
         let job = s.job(&id)?;
-        let snap = s.snapshot(Some(&job.sweep), now_ms())?;
-        let status = snap
-            .jobs
-            .iter()
-            .find(|j| j.id == id)
-            .ok_or_else(|| CoordError::NotFound { what: "run", id: id.0.clone() })?;
+        let status = &s.job_status(&id, now_ms())?;
+        // The sweep it is listed under, for its name: no job rows needed.
+        let snap = s.snapshot_page(Some(&status.sweep), None, 0, now_ms())?;
         let result = s.store().result(&id)?;
         let live = s.live_curve(&id);
         let traces: worker::Traces =

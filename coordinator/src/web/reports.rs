@@ -51,7 +51,7 @@ pub struct Reports {
 }
 
 fn key(snap: &Snapshot, sweep: &SweepId) -> Key {
-    snap.jobs.iter().filter(|j| &j.sweep == sweep).map(|j| (j.id.clone(), j.phase)).collect()
+    snap.jobs.iter().filter(|j| j.in_sweep(sweep)).map(|j| (j.id.clone(), j.phase)).collect()
 }
 
 /// A key's tag: the same for the same states, in any process (a browser

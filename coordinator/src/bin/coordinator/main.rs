@@ -97,12 +97,16 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Submit { file, new_revision, conn } => {
             let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
             let r = client::submit(&mut connect(&conn).await?, text, new_revision).await?;
+            let shared = match r.shared {
+                0 => String::new(),
+                n => format!(" ({n} of them shared with other sweeps, trained once)"),
+            };
             match (&r.revised, r.created) {
                 (Some(v), _) => println!(
-                    "sweep {} revised (revision {}): {} added, {} kept, {} dropped: {} jobs",
+                    "sweep {} revised (revision {}): {} added{shared}, {} kept, {} dropped: {} jobs",
                     r.sweep, v.number, v.added, v.kept, v.dropped, r.jobs
                 ),
-                (None, true) => println!("sweep {} submitted: {} jobs", r.sweep, r.jobs),
+                (None, true) => println!("sweep {} submitted: {} jobs{shared}", r.sweep, r.jobs),
                 (None, false) => {
                     println!("sweep {} already stored (resubmission is idempotent): {} jobs", r.sweep, r.jobs)
                 }

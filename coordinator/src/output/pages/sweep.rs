@@ -49,7 +49,7 @@ fn done(jobs: &[&JobStatus]) -> (u64, u64) {
 pub fn sweeps(frame: &Frame, s: &Snapshot) -> String {
     let mut rows = String::new();
     for w in &s.sweeps {
-        let jobs: Vec<&JobStatus> = s.jobs.iter().filter(|j| j.sweep == w.id).collect();
+        let jobs: Vec<&JobStatus> = s.jobs.iter().filter(|j| j.in_sweep(&w.id)).collect();
         let (step, total) = done(&jobs);
         let _ = write!(
             rows,
