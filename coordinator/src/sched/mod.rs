@@ -20,6 +20,7 @@ pub mod runs;
 pub mod scheduler;
 pub mod session;
 pub mod snapshot;
+pub mod standing;
 pub mod store;
 mod store_bulk;
 mod store_bulk_layout;

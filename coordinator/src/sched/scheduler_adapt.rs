@@ -14,13 +14,10 @@
 use std::collections::HashMap;
 
 use super::{lock, new_job, Scheduler};
-use crate::analysis::adaptive;
-use crate::analysis::bootstrap::Bootstrap;
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, RunKey, SweepId};
-use crate::sched::jobs::JobState;
 use crate::sched::revision::run_key;
-use crate::sched::runs::{self, Detail};
+use crate::sched::standing::{self, Standing};
 
 impl Scheduler {
     /// Grows the sweeps that show `job`, which just finished, if they are
@@ -59,28 +56,17 @@ impl Scheduler {
         }
         let _turn = lock(&self.growing);
         let Some(mut stored) = self.store.sweep(sweep)? else { return Ok(0) };
-        let Some(cfg) = stored.file.adaptive.clone() else { return Ok(0) };
         self.lock().unshare_gone(&mut stored);
         let rows: Vec<_> = {
             let inner = self.lock();
             stored.current().filter_map(|(id, _)| inner.table.get(&id).cloned()).collect()
         };
-        if rows.iter().any(|j| j.state == JobState::Cancelled) {
-            let note = "adaptive, paused: a run was cancelled; `coordinator retry` resumes it".to_owned();
+        let Some(Standing { plan, note }) = standing::standing(&self.store, &stored, &rows)? else { return Ok(0) };
+        let Some(plan) = plan.filter(|p| !p.add.is_empty()) else {
             self.lock().notes.insert(sweep.clone(), note);
             return Ok(0);
-        }
-        // The runs as `pareto` reads them, so the rule decides from the
-        // very inputs of the intervals it reports.
-        let runs = runs::collect(&self.store, &stored, &rows, Detail::Metrics)?.plain_runs();
+        };
         let grid = stored.file.w_j.len();
-        let weights: Vec<f64> = stored.file.w_j.iter().chain(&stored.refined).copied().collect();
-        let plan = adaptive::decide(&cfg, grid, &weights, &runs, Bootstrap::default());
-        let note = plan.summary(&cfg);
-        if plan.add.is_empty() {
-            self.lock().notes.insert(sweep.clone(), note);
-            return Ok(0);
-        }
         // The new record: added runs are found by their keys first, so a
         // run a revision dropped comes back rather than being stored twice.
         let mut next = stored.clone();

@@ -4,6 +4,7 @@
 
 use super::super::tests::{by, dir, open, result};
 use super::*;
+use crate::analysis::bootstrap::Bootstrap;
 use crate::sched::ids::WorkerId;
 use crate::sched::requests::LeaseReply;
 use crate::sched::runs::Detail;
@@ -72,6 +73,10 @@ fn a_weight_whose_ci_is_too_wide_gets_the_next_seed_until_max_seeds() {
     assert!(matches!(c.lease(&w, 11).unwrap(), LeaseReply::Done));
     assert_eq!(c.store().sweep(&s).unwrap().unwrap().jobs.len(), 5);
     assert_eq!(c.snapshot(Some(&s), 11).unwrap().sweeps[0].note, note);
+    // A store no coordinator serves (`status --data`) says the same.
+    drop(c);
+    let store = crate::sched::store::Store::open_existing(d.path()).unwrap();
+    assert_eq!(crate::sched::snapshot::from_store(&store, Some(&s)).unwrap().sweeps[0].note, note);
 }
 
 #[test]

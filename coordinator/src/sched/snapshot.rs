@@ -8,6 +8,7 @@ use std::collections::{HashMap, HashSet};
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, SweepId, WorkerId};
 use super::jobs::{Job, JobState, JobTable, Millis, Phase};
+use super::standing;
 use super::store::Store;
 
 /// One sweep in a snapshot.
@@ -167,10 +168,13 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         }
     }
     let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-    let sweeps = sweeps
-        .into_iter()
-        .filter(|s| wanted(&s.id))
-        .map(|s| SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name, note: String::new() })
-        .collect();
+    // An adaptive sweep's standing, as the scheduler's last decision has it.
+    let rows: Vec<Job> = table.jobs().cloned().collect();
+    let mut listed = Vec::new();
+    for s in sweeps.into_iter().filter(|s| wanted(&s.id)) {
+        let note = standing::standing(store, &s, &rows)?.map(|st| st.note).unwrap_or_default();
+        listed.push(SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name, note });
+    }
+    let sweeps = listed;
     Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None })
 }
