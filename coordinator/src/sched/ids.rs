@@ -67,7 +67,8 @@ impl fmt::Display for Attempt {
 }
 
 /// Longest id a client may name (sweep ids are 12 hex digits, job ids
-/// that and `-` and 4 or more digits).
+/// 16, or, in sweeps stored before runs were shared, a sweep id, `-` and
+/// 4 or more digits).
 pub const MAX_ID: usize = 64;
 
 /// Whether a client's `id` may be an id at all: short, and of letters,

@@ -126,7 +126,8 @@ impl Scheduler {
                     inner.table.requeue(&id, false, &format!("back in revision {}", r.number));
                 }
                 Some(_) => continue,
-                // Shared, and its owner gone: `unshare_gone` made it its own.
+                // Shared, yet its run is gone: cannot happen, as deletes take
+                // this turn and `unshare_gone` made such runs its own.
                 None if !revised.owns(i as usize) => continue,
                 None => {
                     inner.specs.insert(id.clone(), spec.clone());

@@ -168,8 +168,10 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         }
     }
     let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
-    // An adaptive sweep's standing, as the scheduler's last decision has it.
-    let rows: Vec<Job> = table.jobs().cloned().collect();
+    // An adaptive sweep's standing, as the scheduler's last decision has it
+    // (the rows are copied only when a listed sweep is adaptive).
+    let adaptive = sweeps.iter().any(|s| wanted(&s.id) && s.file.adaptive.is_some());
+    let rows: Vec<Job> = if adaptive { table.jobs().cloned().collect() } else { vec![] };
     let mut listed = Vec::new();
     for s in sweeps.into_iter().filter(|s| wanted(&s.id)) {
         let note = standing::standing(store, &s, &rows)?.map(|st| st.note).unwrap_or_default();
