@@ -4,20 +4,22 @@
 //!   (counted by this binary's global allocator, which defers to the one
 //!   the product ships, `worker::alloc`) and minor page faults
 //!   (`getrusage`) per 10,000 steps;
-//! - the cost of one DDPG update alone;
+//! - the cost of one DDPG update alone, and its split into the matrix
+//!   products (`worker::gemm`, timed from inside) and everything else;
 //! - test throughput: deterministic batch-1 policy plus env;
 //! - checkpoint write time and size with a full 1.5M-transition replay.
 //!
-//! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the last).
+//! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the last,
+//! `-- --update-only` to stop after the update, for a profiler).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
-use candle_core::Device;
 use sim_core::{EnvConfig, MergeEnv, STATE_DIM};
 use worker::agent::Ddpg;
 use worker::replay::Transition;
+use worker::update::Workspace;
 use worker::{run_job, DdpgConfig, JobSpec};
 
 /// The product's allocator, with every allocation counted.
@@ -66,7 +68,6 @@ fn main() {
     unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     let args: Vec<String> = std::env::args().collect();
     let full = args.iter().any(|a| a == "--bench");
-    let dev = Device::Cpu;
 
     // One update, in isolation, on a replay of random-looking transitions.
     let env_cfg = EnvConfig::default();
@@ -83,15 +84,38 @@ fn main() {
         });
     }
     let n = if full { 5000 } else { 50 };
+    let mut ws = Workspace::new(&agent);
     for _ in 0..n / 10 {
-        agent.update(&dev).expect("update");
+        agent.update(&mut ws).expect("update");
     }
     let t = Instant::now();
     for _ in 0..n {
-        agent.update(&dev).expect("update");
+        agent.update(&mut ws).expect("update");
     }
     let update_us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
     println!("ddpg update (batch 128, 64x64 nets): {update_us:.1} us");
+    // The same updates again, the products timed from inside (two clock
+    // reads a product, some 25 products an update).
+    worker::gemm::profile(true);
+    let t = Instant::now();
+    for _ in 0..n {
+        agent.update(&mut ws).expect("update");
+    }
+    let total = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    let (spent, flops) = worker::gemm::profiled();
+    worker::gemm::profile(false);
+    let gemm_us = spent.as_secs_f64() * 1e6 / n as f64;
+    println!(
+        "  split: matrix products {gemm_us:.1} us ({:.1} MFLOP at {:.1} GFLOP/s), the rest {:.1} us = {:.1}% of the update \
+         (target: under 15%)",
+        flops as f64 / n as f64 / 1e6,
+        flops as f64 / spent.as_secs_f64() / 1e9,
+        total - gemm_us,
+        100.0 * (total - gemm_us) / total
+    );
+    if args.iter().any(|a| a == "--update-only") {
+        return; // for profiling the update alone
+    }
 
     // Whole training steps through the job runner, test phase excluded.
     let steps = if full { 40_000 } else { 500 };

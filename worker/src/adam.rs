@@ -53,12 +53,27 @@ impl Adam {
     /// One step: `theta *= 1 - lr*wd`, then the bias-corrected Adam update.
     /// Nothing changes if a gradient is not finite.
     pub fn step(&mut self, theta: &mut [f32], grad: &[f32]) -> Result<(), NonFinite> {
-        if let Some(index) = grad.iter().position(|g| !g.is_finite()) {
+        self.step_tracked(theta, grad, &mut [], 0.0)
+    }
+
+    /// [`Self::step`], with the soft update `target = (1 - tau) target +
+    /// tau theta'` of each parameter's new value done in the same pass, so
+    /// the parameters are read once; an empty `target` skips it. These are
+    /// the values a soft update after the step gives, bit for bit.
+    pub fn step_tracked(
+        &mut self,
+        theta: &mut [f32],
+        grad: &[f32],
+        target: &mut [f32],
+        tau: f32,
+    ) -> Result<(), NonFinite> {
+        // A non-short-circuiting fold vectorizes; the search runs only on failure.
+        if !grad.iter().fold(true, |ok, g| ok & g.is_finite()) {
+            let index = grad.iter().position(|g| !g.is_finite()).unwrap_or_default();
             return Err(NonFinite { index });
         }
         let p = self.params;
-        self.t += 1;
-        let t = self.t as i32;
+        let t = (self.t + 1) as i32;
         let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
         let c1 = (1.0 / (1.0 - p.beta1.powi(t))) as f32;
         let c2 = (1.0 / (1.0 - p.beta2.powi(t))) as f32;
@@ -66,16 +81,58 @@ impl Adam {
         let decay = 1.0 - (p.lr * p.weight_decay) as f32;
         let n = theta.len();
         assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: buffer sizes differ");
-        let (m, v, g) = (&mut self.m[..n], &mut self.v[..n], &grad[..n]);
-        for i in 0..n {
-            // Moments decay geometrically towards subnormal floats, whose
-            // arithmetic is some 100 times slower; below TINY they move a
-            // parameter by less than 1e-20 anyway, so they are flushed.
-            m[i] = flush(b1 * m[i] + (1.0 - b1) * g[i]);
-            v[i] = flush(b2 * v[i] + (1.0 - b2) * g[i] * g[i]);
-            theta[i] = theta[i] * decay - lr * (m[i] * c1) / ((v[i] * c2).sqrt() + eps);
-        }
+        assert!(target.is_empty() || target.len() == n, "Adam: target size differs");
+        self.t += 1;
+        let k = Step { b1, b2, c1, c2, lr, eps, decay };
+        let (m, v) = (&mut self.m[..], &mut self.v[..]);
+        crate::simd::wide(
+            #[inline(always)]
+            || k.run(theta, m, v, grad, target, tau),
+        );
         Ok(())
+    }
+}
+
+/// The constants of one Adam step.
+struct Step {
+    b1: f32,
+    b2: f32,
+    c1: f32,
+    c2: f32,
+    lr: f32,
+    eps: f32,
+    decay: f32,
+}
+
+impl Step {
+    /// The step over every parameter, and the soft update of `target`
+    /// unless it is empty: two plain zipped loops, with no index and no
+    /// branch, so that the compiler vectorizes them, for the widest unit
+    /// the CPU has once inlined into [`crate::simd::wide`] (sqrt and
+    /// division are exact in SIMD lanes too, and nothing is fused: the bits
+    /// are the scalar ones).
+    #[inline(always)]
+    fn run(&self, theta: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], target: &mut [f32], tau: f32) {
+        let rows = theta.iter_mut().zip(m).zip(v).zip(g);
+        if target.is_empty() {
+            rows.for_each(|(((th, m), v), &g)| _ = self.apply(th, m, v, g));
+        } else {
+            for ((((th, m), v), &g), t) in rows.zip(target) {
+                *t = (1.0 - tau) * *t + tau * self.apply(th, m, v, g);
+            }
+        }
+    }
+
+    /// One parameter's update; returns its new value.
+    #[inline(always)]
+    fn apply(&self, theta: &mut f32, m: &mut f32, v: &mut f32, g: f32) -> f32 {
+        // Moments decay geometrically towards subnormal floats, whose
+        // arithmetic is some 100 times slower; below TINY they move a
+        // parameter by less than 1e-20 anyway, so they are flushed.
+        *m = flush(self.b1 * *m + (1.0 - self.b1) * g);
+        *v = flush(self.b2 * *v + (1.0 - self.b2) * g * g);
+        *theta = *theta * self.decay - self.lr * (*m * self.c1) / ((*v * self.c2).sqrt() + self.eps);
+        *theta
     }
 }
 
@@ -129,6 +186,30 @@ mod tests {
         let mut adamw = Adam::new(params(0.01), 1);
         adamw.step(&mut theta, &[0.0]).unwrap();
         assert!((theta[0] - 3.0 * 0.999).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_tracked_step_is_the_step_then_the_soft_update_bit_for_bit() {
+        let grads = [[0.5f32, -4.0, 1e-3], [0.25, 3.0, -2.0], [0.0, 1e-7, 8.0]];
+        let (mut plain, mut fused) = (Adam::new(params(0.01), 3), Adam::new(params(0.01), 3));
+        let (mut theta_p, mut theta_f) = ([1.0f32, -2.0, 0.3], [1.0f32, -2.0, 0.3]);
+        let (mut target_p, mut target_f) = ([0.7f32, -1.0, 0.1], [0.7f32, -1.0, 0.1]);
+        for g in &grads {
+            plain.step(&mut theta_p, g).unwrap();
+            for (t, s) in target_p.iter_mut().zip(&theta_p) {
+                *t = (1.0 - 0.001f32) * *t + 0.001 * s;
+            }
+            fused.step_tracked(&mut theta_f, g, &mut target_f, 0.001).unwrap();
+        }
+        assert_eq!(plain, fused);
+        assert_eq!(theta_p.map(f32::to_bits), theta_f.map(f32::to_bits));
+        assert_eq!(target_p.map(f32::to_bits), target_f.map(f32::to_bits));
+        // By hand, the first soft update: 0.999 * 0.7 + 0.001 * 0.9 (theta
+        // after step 1 is 1 * (1 - 0.1 * 0.01) - 0.1 = 0.899).
+        let mut a = Adam::new(params(0.01), 1);
+        let (mut th, mut tg) = ([1.0f32], [0.7f32]);
+        a.step_tracked(&mut th, &[0.5], &mut tg, 0.001).unwrap();
+        assert!((th[0] - 0.899).abs() < 1e-6 && (tg[0] - (0.999 * 0.7 + 0.001 * 0.899)).abs() < 1e-7);
     }
 
     #[test]

@@ -1,23 +1,20 @@
 //! The DDPG agent (spec section 7): actor, critic, their targets, two Adam
-//! optimizers, the replay memory and the agent's own RNG.
+//! optimizers, the replay memory and the agent's own RNG; its update is in
+//! [`crate::update`].
 //!
-//! One update is: the critic regresses on `r + gamma (1 - terminated)
-//! Q'(s', mu'(s'))` (targets are only ever run forward, never
-//! differentiated); the actor follows `dQ/du` through the freshly updated
-//! critic, of which only the input gradient is formed; both targets move by
-//! `tau`. Actions live in the actor's tanh space `u in [-1, 1]`; the env gets
+//! Actions live in the actor's tanh space `u in [-1, 1]`; the env gets
 //! `a = mid + half * u`, so `u = ±1` are exactly `a_max` and `a_min`.
 
-use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use sim_core::{EnvConfig, STATE_DIM};
 
-use crate::adam::{Adam, AdamParams, NonFinite};
+use crate::adam::{Adam, AdamParams};
 use crate::config::DdpgConfig;
 use crate::mlp::Mlp;
 use crate::replay::{Replay, Transition};
+use crate::update::Workspace;
 
 /// Scale of the output layers' initial weights (DDPG paper).
 const FINAL_INIT: f32 = 3e-3;
@@ -31,9 +28,6 @@ pub enum AgentError {
         /// What went bad.
         what: String,
     },
-    /// candle failed (a bug, not a condition of training).
-    #[error("tensor computation failed: {0}")]
-    Candle(#[from] candle_core::Error),
 }
 
 /// Losses of one update.
@@ -117,69 +111,13 @@ impl Ddpg {
     }
 
     /// Stores a transition and, once a batch is available, runs one update.
-    pub fn observe(&mut self, t: &Transition, dev: &Device) -> Result<Option<UpdateStats>, AgentError> {
+    pub fn observe(&mut self, t: &Transition, ws: &mut Workspace) -> Result<Option<UpdateStats>, AgentError> {
         self.replay.push(t);
         if self.replay.len() < self.cfg.batch_size {
             return Ok(None);
         }
-        self.update(dev).map(Some)
+        self.update(ws).map(Some)
     }
-
-    /// One gradient update of critic and actor, then the soft updates.
-    pub fn update(&mut self, dev: &Device) -> Result<UpdateStats, AgentError> {
-        let n = self.cfg.batch_size;
-        let b = self.replay.sample(n, self.cfg.gamma as f32, &mut self.rng, dev)?;
-
-        // Critic target, forward only.
-        let (z_next, _) = self.actor_target.layers(dev)?.forward(&b.s_next)?;
-        let sa_next = Tensor::cat(&[&b.s_next, &z_next.tanh()?], 1)?;
-        let (q_next, _) = self.critic_target.layers(dev)?.forward(&sa_next)?;
-        let y = q_next.mul(&b.discount)?.add(&b.r)?;
-
-        // Critic step on the mean squared TD error.
-        let critic = self.critic.layers(dev)?;
-        let (q, cache) = critic.forward(&Tensor::cat(&[&b.s, &b.u], 1)?)?;
-        let td: Vec<f32> = q.sub(&y)?.flatten_all()?.to_vec1()?;
-        let critic_loss = td.iter().map(|e| e * e).sum::<f32>() / n as f32;
-        finite("critic loss", critic_loss)?;
-        let d_q: Vec<f32> = td.iter().map(|e| 2.0 * e / n as f32).collect();
-        let grad: Vec<f32> = critic.param_grads(&cache, &Tensor::from_vec(d_q, (n, 1), dev)?)?.to_vec1()?;
-        self.critic_opt.step(self.critic.params_mut(), &grad).map_err(|e| diverged("critic gradient", e))?;
-
-        // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
-        let actor = self.actor.layers(dev)?;
-        let (z, actor_cache) = actor.forward(&b.s)?;
-        let u = z.tanh()?;
-        let critic = self.critic.layers(dev)?;
-        let (q_pi, q_cache) = critic.forward(&Tensor::cat(&[&b.s, &u], 1)?)?;
-        let q_pi: Vec<f32> = q_pi.flatten_all()?.to_vec1()?;
-        let actor_loss = -q_pi.iter().sum::<f32>() / n as f32;
-        finite("actor loss", actor_loss)?;
-        let ones = Tensor::from_vec(vec![1f32; n], (n, 1), dev)?;
-        let dq_du: Vec<f32> = critic.input_grad(&q_cache, &ones)?.narrow(1, STATE_DIM, 1)?.flatten_all()?.to_vec1()?;
-        let u: Vec<f32> = u.flatten_all()?.to_vec1()?;
-        // dL/dz = -(1/n) dQ/du * (1 - u^2).
-        let d_z: Vec<f32> = dq_du.iter().zip(&u).map(|(g, u)| -g * (1.0 - u * u) / n as f32).collect();
-        let grad: Vec<f32> = actor.param_grads(&actor_cache, &Tensor::from_vec(d_z, (n, 1), dev)?)?.to_vec1()?;
-        self.actor_opt.step(self.actor.params_mut(), &grad).map_err(|e| diverged("actor gradient", e))?;
-
-        let tau = self.cfg.tau as f32;
-        self.actor_target.soft_update(&self.actor, tau);
-        self.critic_target.soft_update(&self.critic, tau);
-        Ok(UpdateStats { critic_loss, actor_loss })
-    }
-}
-
-fn finite(what: &str, v: f32) -> Result<(), AgentError> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(AgentError::Diverged { what: format!("{what} ({v})") })
-    }
-}
-
-fn diverged(what: &str, e: NonFinite) -> AgentError {
-    AgentError::Diverged { what: format!("{what} ({e})") }
 }
 
 #[cfg(test)]
@@ -215,13 +153,13 @@ mod tests {
 
     #[test]
     fn updates_start_with_a_full_batch_and_move_targets_by_tau() {
-        let dev = Device::Cpu;
         let mut a = agent(2);
+        let mut ws = Workspace::new(&a);
         for k in 0..3 {
-            assert!(a.observe(&transition(k, false), &dev).unwrap().is_none());
+            assert!(a.observe(&transition(k, false), &mut ws).unwrap().is_none());
         }
         let before = (a.actor_target.clone(), a.critic.clone());
-        let stats = a.observe(&transition(3, true), &dev).unwrap().expect("a batch is available");
+        let stats = a.observe(&transition(3, true), &mut ws).unwrap().expect("a batch is available");
         assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_finite());
         assert_ne!(a.critic, before.1);
         // target' = (1 - tau) target + tau actor'.
@@ -234,16 +172,15 @@ mod tests {
     fn terminal_transitions_do_not_bootstrap() {
         // All transitions terminal with r = 0.5: the critic target is exactly
         // 0.5 whatever Q' says, so the first TD errors are Q - 0.5.
-        let dev = Device::Cpu;
         let mut a = agent(3);
         for k in 0..4 {
             a.replay.push(&Transition { r: 0.5, ..transition(k, true) });
         }
-        let b = a.replay.sample(4, 0.99, &mut a.rng.clone(), &dev).unwrap();
-        let d: Vec<f32> = b.discount.flatten_all().unwrap().to_vec1().unwrap();
-        assert!(d.iter().all(|&d| d == 0.0));
+        let mut b = crate::replay::Batch::default();
+        a.replay.sample_into(4, 0.99, &mut a.rng.clone(), &mut b);
+        assert!(b.discount.iter().all(|&d| d == 0.0));
         // Initial Q is ~0 (output layer in ±3e-3): loss close to 0.25.
-        let stats = a.update(&dev).unwrap();
+        let stats = a.update(&mut Workspace::new(&a)).unwrap();
         assert!((stats.critic_loss - 0.25).abs() < 0.08, "{}", stats.critic_loss);
     }
 

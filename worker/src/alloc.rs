@@ -2,8 +2,12 @@
 //! `coordinator`, whose local sweep runs workers in-process), and how it
 //! is set for training.
 //!
-//! candle gives every tensor op a fresh buffer, so one DDPG update frees
-//! and allocates some 800 blocks. glibc's malloc hands such freed memory
+//! The update itself allocates nothing ([`crate::update`]), but the
+//! matmul kernel (`gemm`) takes packing buffers from the heap, some 26
+//! blocks a training step, and candle, where tensors are still built
+//! (checkpoints, export), gives every op a fresh buffer; before the update
+//! kept its buffers it freed and allocated some 800 blocks a step. glibc's
+//! malloc hands such freed memory
 //! back to the kernel and faults it in again on the next update: about 28
 //! minor page faults per training step, and an eighth of a job's time in
 //! the kernel. mimalloc keeps most of it, but by default it too purges

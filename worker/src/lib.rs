@@ -2,10 +2,12 @@
 //! candle, and the job runner that trains it on sim-core, checkpoints it
 //! exactly, and tests it into the section 8 metrics.
 //!
-//! - [`mlp`]: the networks, flat parameters, hand-written backward.
+//! - [`mlp`]: the networks, in flat parameters.
+//! - [`pass`]: their batched forward and hand-written backward passes, on
+//!   kept buffers, through [`gemm`] (candle's matmul kernel, called direct).
 //! - [`adam`]: the optimizer, with checkpointable state.
 //! - [`replay`]: the replay memory in flat columns.
-//! - [`agent`]: DDPG itself.
+//! - [`agent`]: DDPG itself, and [`update`], its update step.
 //! - [`runner`]: one `(w_j, seed)` job, train then test.
 //! - [`record`]: training records and test traces.
 //! - [`checkpoint`]: exact, incremental checkpoints on disk, and their layout.
@@ -20,13 +22,17 @@ pub mod alloc;
 pub mod checkpoint;
 pub mod config;
 pub mod export;
+pub mod gemm;
 pub mod join;
 pub mod mlp;
 pub mod output;
+pub mod pass;
 pub mod record;
 pub mod replay;
 mod retry;
 pub mod runner;
+pub mod simd;
+pub mod update;
 
 pub use config::{DdpgConfig, JobSpec, SpecError, RESULT_VERSION};
 pub use record::{EpisodeRecord, Traces};

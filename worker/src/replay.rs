@@ -1,12 +1,11 @@
 //! The replay memory: a ring buffer of transitions in flat `f32` columns.
 //!
 //! Columns rather than a `Vec` of structs, because a mini-batch is then one
-//! gather per column and one `Tensor::from_vec` per column. Pushes only ever
+//! gather per column, into buffers the caller keeps. Pushes only ever
 //! append or overwrite the oldest row, so the rows added since any earlier
 //! moment are a contiguous run of push indices: that is what makes
 //! checkpoints incremental.
 
-use candle_core::{Device, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use sim_core::STATE_DIM;
@@ -26,18 +25,20 @@ pub struct Transition {
     pub s_next: [f32; STATE_DIM],
 }
 
-/// A sampled mini-batch, as tensors.
+/// A sampled mini-batch, row-major columns; reused from one sample to the
+/// next, so that sampling allocates nothing once the buffers have grown.
+#[derive(Debug, Clone, Default)]
 pub struct Batch {
     /// `B × STATE_DIM`.
-    pub s: Tensor,
-    /// `B × 1`.
-    pub u: Tensor,
-    /// `B × 1`.
-    pub r: Tensor,
-    /// `gamma * (1 - terminated)`, `B × 1`.
-    pub discount: Tensor,
+    pub s: Vec<f32>,
+    /// `B`.
+    pub u: Vec<f32>,
+    /// `B`.
+    pub r: Vec<f32>,
+    /// `gamma * (1 - terminated)`, `B`.
+    pub discount: Vec<f32>,
     /// `B × STATE_DIM`.
-    pub s_next: Tensor,
+    pub s_next: Vec<f32>,
 }
 
 /// The ring buffer.
@@ -172,29 +173,21 @@ impl Replay {
         self.pushed += 1;
     }
 
-    /// Samples `n` rows uniformly with replacement.
-    pub fn sample(&self, n: usize, gamma: f32, rng: &mut ChaCha8Rng, dev: &Device) -> candle_core::Result<Batch> {
+    /// Samples `n` rows uniformly with replacement into `b`, one draw of
+    /// `rng` per row.
+    pub fn sample_into(&self, n: usize, gamma: f32, rng: &mut ChaCha8Rng, b: &mut Batch) {
         let len = self.len();
-        let mut s = Vec::with_capacity(n * STATE_DIM);
-        let mut s_next = Vec::with_capacity(n * STATE_DIM);
-        let mut u = Vec::with_capacity(n);
-        let mut r = Vec::with_capacity(n);
-        let mut discount = Vec::with_capacity(n);
+        for col in [&mut b.s, &mut b.s_next, &mut b.u, &mut b.r, &mut b.discount] {
+            col.clear();
+        }
         for _ in 0..n {
             let i = rng.random_range(0..len);
-            s.extend_from_slice(&self.s[i * STATE_DIM..(i + 1) * STATE_DIM]);
-            s_next.extend_from_slice(&self.s_next[i * STATE_DIM..(i + 1) * STATE_DIM]);
-            u.push(self.u[i]);
-            r.push(self.r[i]);
-            discount.push(gamma * (1.0 - self.terminated[i]));
+            b.s.extend_from_slice(&self.s[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            b.s_next.extend_from_slice(&self.s_next[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            b.u.push(self.u[i]);
+            b.r.push(self.r[i]);
+            b.discount.push(gamma * (1.0 - self.terminated[i]));
         }
-        Ok(Batch {
-            s: Tensor::from_vec(s, (n, STATE_DIM), dev)?,
-            u: Tensor::from_vec(u, (n, 1), dev)?,
-            r: Tensor::from_vec(r, (n, 1), dev)?,
-            discount: Tensor::from_vec(discount, (n, 1), dev)?,
-            s_next: Tensor::from_vec(s_next, (n, STATE_DIM), dev)?,
-        })
     }
 
     /// The rows pushed at indices `from..pushed`. Those older than the
@@ -274,11 +267,10 @@ mod tests {
         }
         assert_eq!((rb.len(), rb.pushed()), (3, 5));
         assert_eq!(rb.u, vec![3.0, 4.0, 2.0]);
-        let b = rb.sample(8, 0.99, &mut ChaCha8Rng::seed_from_u64(1), &Device::Cpu).unwrap();
-        assert_eq!((b.s.dims(), b.u.dims(), b.discount.dims()), (&[8, STATE_DIM][..], &[8, 1][..], &[8, 1][..]));
-        let u: Vec<f32> = b.u.flatten_all().unwrap().to_vec1().unwrap();
-        let d: Vec<f32> = b.discount.flatten_all().unwrap().to_vec1().unwrap();
-        for (u, d) in u.iter().zip(d) {
+        let mut b = Batch::default();
+        rb.sample_into(8, 0.99, &mut ChaCha8Rng::seed_from_u64(1), &mut b);
+        assert_eq!((b.s.len(), b.u.len(), b.discount.len(), b.s_next.len()), (8 * STATE_DIM, 8, 8, 8 * STATE_DIM));
+        for (u, &d) in b.u.iter().zip(&b.discount) {
             // Odd k terminated: discount 0; even k: gamma.
             assert_eq!(d, if *u as usize % 2 == 1 { 0.0 } else { 0.99 });
         }

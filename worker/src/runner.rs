@@ -11,7 +11,6 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use candle_core::Device;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sim_core::{EpisodeMetrics, MergeEnv, MergeSide, Observation, Outcome, RunAccumulator, RunMetrics, TraceRow};
@@ -21,6 +20,7 @@ use crate::checkpoint::{self, CheckpointError, State};
 use crate::config::{JobSpec, SpecError};
 use crate::record::{EpisodeRecord, Traces};
 use crate::replay::Transition;
+use crate::update::Workspace;
 
 /// How often progress is reported, in control steps.
 const PROGRESS_EVERY: u64 = 1000;
@@ -140,7 +140,6 @@ pub fn run_job_until(
     stop: &AtomicBool,
 ) -> Result<JobOutput, JobError> {
     spec.validate()?;
-    let dev = Device::Cpu;
     let seeds = Seeds::of(spec.seed);
     let (mut agent, mut st) = match (resume, checkpoints) {
         (true, Some(dir)) => {
@@ -163,6 +162,7 @@ pub fn run_job_until(
     };
 
     let cfg = spec.env_config();
+    let mut ws = Workspace::new(&agent);
     while st.step < spec.train_steps {
         let obs = match st.obs {
             Some(o) => o,
@@ -178,7 +178,7 @@ pub fn run_job_until(
             terminated: f32::from(u8::from(r.outcome.is_some_and(Outcome::is_terminal))),
             s_next: r.obs.normalized(&cfg),
         };
-        agent.observe(&t, &dev).map_err(|source| JobError::Diverged { step: st.step + 1, source })?;
+        agent.observe(&t, &mut ws).map_err(|source| JobError::Diverged { step: st.step + 1, source })?;
         st.step += 1;
         st.obs = Some(r.obs);
         if let Some(e) = r.episode {

@@ -1,0 +1,153 @@
+//! One DDPG update (spec section 7) on a [`Workspace`] of buffers kept
+//! from one update to the next: no tensor is built and nothing allocated.
+//!
+//! The critic regresses on `y = r + gamma (1 - terminated) Q'(s',
+//! mu'(s'))` (targets are only ever run forward, never differentiated);
+//! the actor follows `dQ/du` through the freshly updated critic, of which
+//! only the input gradient is formed; both targets move by `tau`, each in
+//! the same pass over the parameters as its net's Adam step. Every
+//! operation is, bit for bit, the one the earlier candle-tensor version
+//! did (`worker/tests/resume.rs` pins a job's metrics to them).
+
+use sim_core::STATE_DIM;
+
+use crate::adam::NonFinite;
+use crate::agent::{AgentError, Ddpg, UpdateStats};
+use crate::pass::{Backward, Pass};
+use crate::replay::Batch;
+
+/// The buffers of an update, sized for one agent's nets and batch.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    batch: Batch,
+    /// The actor target on `s'`.
+    actor_next: Pass,
+    /// The critic target on `(s', tanh mu'(s'))`.
+    critic_next: Pass,
+    /// The critic on `(s, u)`, then on `(s, tanh mu(s))`.
+    critic: Pass,
+    /// The actor on `s`.
+    actor: Pass,
+    critic_bw: Backward,
+    actor_bw: Backward,
+    critic_grad: Vec<f32>,
+    actor_grad: Vec<f32>,
+    /// Per-row scratch: the critic target, the TD errors, `dL/dq`, `u`.
+    y: Vec<f32>,
+    td: Vec<f32>,
+    d: Vec<f32>,
+    u: Vec<f32>,
+}
+
+impl Workspace {
+    /// Buffers for `agent`'s nets and batch size.
+    pub fn new(agent: &Ddpg) -> Self {
+        let (a, c, b) = (agent.actor.dims(), agent.critic.dims(), agent.cfg.batch_size);
+        let rows = || vec![0.0; b];
+        Self {
+            batch: Batch::default(),
+            actor_next: Pass::new(a, b),
+            critic_next: Pass::new(c, b),
+            critic: Pass::new(c, b),
+            actor: Pass::new(a, b),
+            critic_bw: Backward::new(c, b),
+            actor_bw: Backward::new(a, b),
+            critic_grad: vec![0.0; agent.critic.params().len()],
+            actor_grad: vec![0.0; agent.actor.params().len()],
+            y: rows(),
+            td: rows(),
+            d: rows(),
+            u: rows(),
+        }
+    }
+
+    /// Whether these buffers fit `agent` (a workspace made for another
+    /// configuration would panic in the passes).
+    fn fits(&self, agent: &Ddpg) -> bool {
+        self.y.len() == agent.cfg.batch_size
+            && self.actor_grad.len() == agent.actor.params().len()
+            && self.critic_grad.len() == agent.critic.params().len()
+    }
+}
+
+impl Ddpg {
+    /// One gradient update of critic and actor, then the soft updates.
+    pub fn update(&mut self, ws: &mut Workspace) -> Result<UpdateStats, AgentError> {
+        if !ws.fits(self) {
+            *ws = Workspace::new(self);
+        }
+        let n = self.cfg.batch_size;
+        let nf = n as f32;
+        let tau = self.cfg.tau as f32;
+        self.replay.sample_into(n, self.cfg.gamma as f32, &mut self.rng, &mut ws.batch);
+        let b = &ws.batch;
+        for r in 0..n {
+            let (s, s_next) = (&b.s[r * STATE_DIM..][..STATE_DIM], &b.s_next[r * STATE_DIM..][..STATE_DIM]);
+            ws.actor_next.input_row(r).copy_from_slice(s_next);
+            ws.critic_next.input_row(r)[..STATE_DIM].copy_from_slice(s_next);
+            ws.actor.input_row(r).copy_from_slice(s);
+            let sa = ws.critic.input_row(r);
+            sa[..STATE_DIM].copy_from_slice(s);
+            sa[STATE_DIM] = b.u[r];
+        }
+
+        // Critic target, forward only: y = Q'(s', tanh mu'(s')) * discount + r.
+        ws.actor_next.forward(&self.actor_target);
+        for r in 0..n {
+            ws.critic_next.input_row(r)[STATE_DIM] = ws.actor_next.out()[r].tanh();
+        }
+        ws.critic_next.forward(&self.critic_target);
+        for (r, y) in ws.y.iter_mut().enumerate() {
+            *y = ws.critic_next.out()[r] * b.discount[r] + b.r[r];
+        }
+
+        // Critic step on the mean squared TD error.
+        ws.critic.forward(&self.critic);
+        for ((td, q), y) in ws.td.iter_mut().zip(ws.critic.out()).zip(&ws.y) {
+            *td = q - y;
+        }
+        let critic_loss = ws.td.iter().map(|e| e * e).sum::<f32>() / nf;
+        finite("critic loss", critic_loss)?;
+        for (d, e) in ws.d.iter_mut().zip(&ws.td) {
+            *d = 2.0 * e / nf;
+        }
+        ws.critic_bw.param_grads(&self.critic, &ws.critic, &ws.d, &mut ws.critic_grad);
+        self.critic_opt
+            .step_tracked(self.critic.params_mut(), &ws.critic_grad, self.critic_target.params_mut(), tau)
+            .map_err(|e| diverged("critic gradient", e))?;
+
+        // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
+        ws.actor.forward(&self.actor);
+        for (r, (u, z)) in ws.u.iter_mut().zip(ws.actor.out()).enumerate() {
+            *u = z.tanh();
+            ws.critic.input_row(r)[STATE_DIM] = *u;
+        }
+        ws.critic.forward(&self.critic);
+        let actor_loss = -ws.critic.out().iter().sum::<f32>() / nf;
+        finite("actor loss", actor_loss)?;
+        ws.d.fill(1.0);
+        let dx = ws.critic_bw.input_grad(&self.critic, &ws.critic, &ws.d);
+        // dL/dz = -(1/n) dQ/du * (1 - u^2).
+        for (r, (d, u)) in ws.d.iter_mut().zip(&ws.u).enumerate() {
+            let dq_du = dx[r * (STATE_DIM + 1) + STATE_DIM];
+            *d = -dq_du * (1.0 - u * u) / nf;
+        }
+        ws.actor_bw.param_grads(&self.actor, &ws.actor, &ws.d, &mut ws.actor_grad);
+        self.actor_opt
+            .step_tracked(self.actor.params_mut(), &ws.actor_grad, self.actor_target.params_mut(), tau)
+            .map_err(|e| diverged("actor gradient", e))?;
+        Ok(UpdateStats { critic_loss, actor_loss })
+    }
+}
+
+fn finite(what: &str, v: f32) -> Result<(), AgentError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(AgentError::Diverged { what: format!("{what} ({v})") })
+    }
+}
+
+fn diverged(what: &str, e: NonFinite) -> AgentError {
+    AgentError::Diverged { what: format!("{what} ({e})") }
+}
