@@ -107,6 +107,7 @@ pub async fn run_local(
         keep_work: false,
         tls_ca: None,
         register_timeout: None,
+        threads_per_job: Default::default(),
     };
     let mut workers = tokio::spawn(join(join_opts, shutdown_rx));
     let mut bars = Bars::new(opts.progress);

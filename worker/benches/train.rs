@@ -6,6 +6,8 @@
 //!   (`getrusage`) per 10,000 steps;
 //! - the cost of one DDPG update alone, and its split into the matrix
 //!   products (`worker::gemm`, timed from inside) and everything else;
+//! - one job's training throughput with its products on 1, 2 and 4
+//!   threads (its own pool, whatever `RAYON_NUM_THREADS` says);
 //! - test throughput: deterministic batch-1 policy plus env;
 //! - checkpoint write time and size with a full 1.5M-transition replay.
 //!
@@ -20,7 +22,7 @@ use sim_core::{EnvConfig, MergeEnv, STATE_DIM};
 use worker::agent::Ddpg;
 use worker::replay::Transition;
 use worker::update::Workspace;
-use worker::{run_job, DdpgConfig, JobSpec};
+use worker::{run_job, DdpgConfig, JobSpec, Threads};
 
 /// The product's allocator, with every allocation counted.
 struct Counting;
@@ -137,6 +139,24 @@ fn main() {
              (target: under 100 faults)",
             a1 - a0,
             f1 - f0
+        );
+    }
+
+    // One job's training at 1, 2 and 4 threads for its products (stage 3):
+    // the same bits, and the speed this machine's cores allow.
+    let steps = if full { 20_000 } else { 500 };
+    let spec = JobSpec { train_steps: steps, test_steps: 1, checkpoint_every: steps, ..JobSpec::study(0.0, 1) };
+    let mut first = None;
+    for n in [1, 2, 4] {
+        let t = Instant::now();
+        let out = worker::run_job_with(&spec, None, false, &mut |_| {}, &Default::default(), &Threads::fixed(n))
+            .expect("job");
+        let secs = t.elapsed().as_secs_f64();
+        let same = first.get_or_insert_with(|| out.records.clone()) == &out.records;
+        println!(
+            "training on {n} thread(s): {steps} steps in {secs:.2} s = {:.0} steps/s, records {} the 1-thread ones",
+            steps as f64 / secs,
+            if same { "bit-identical to" } else { "DIFFERENT from" }
         );
     }
 

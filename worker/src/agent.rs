@@ -1,6 +1,7 @@
 //! The DDPG agent (spec section 7): actor, critic, their targets, two Adam
-//! optimizers, the replay memory and the agent's own RNG; its update is in
-//! [`crate::update`].
+//! optimizers, the replay memory and the agent's own RNG; its update, and
+//! `observe`, which runs it, are in the `update` module, which builds on
+//! this one.
 //!
 //! Actions live in the actor's tanh space `u in [-1, 1]`; the env gets
 //! `a = mid + half * u`, so `u = ±1` are exactly `a_max` and `a_min`.
@@ -13,8 +14,7 @@ use sim_core::{EnvConfig, STATE_DIM};
 use crate::adam::{Adam, AdamParams};
 use crate::config::DdpgConfig;
 use crate::mlp::Mlp;
-use crate::replay::{Replay, Transition};
-use crate::update::Workspace;
+use crate::replay::Replay;
 
 /// Scale of the output layers' initial weights (DDPG paper).
 const FINAL_INIT: f32 = 3e-3;
@@ -109,15 +109,6 @@ impl Ddpg {
     pub fn accel(&self, u: f32) -> f64 {
         self.action_map.0 + self.action_map.1 * f64::from(u)
     }
-
-    /// Stores a transition and, once a batch is available, runs one update.
-    pub fn observe(&mut self, t: &Transition, ws: &mut Workspace) -> Result<Option<UpdateStats>, AgentError> {
-        self.replay.push(t);
-        if self.replay.len() < self.cfg.batch_size {
-            return Ok(None);
-        }
-        self.update(ws).map(Some)
-    }
 }
 
 #[cfg(test)]
@@ -129,17 +120,6 @@ mod tests {
         Ddpg::new(cfg, &EnvConfig::default(), seed)
     }
 
-    fn transition(k: usize, terminated: bool) -> Transition {
-        let x = (k as f32 * 0.37).sin();
-        Transition {
-            s: [x; STATE_DIM],
-            u: x,
-            r: 0.1 * x,
-            terminated: f32::from(u8::from(terminated)),
-            s_next: [-x; STATE_DIM],
-        }
-    }
-
     #[test]
     fn actions_stay_in_bounds_and_map_onto_the_acceleration_range() {
         let mut a = agent(1);
@@ -149,39 +129,6 @@ mod tests {
             let u = a.explore(&s);
             assert!((-1.0..=1.0).contains(&u) && (-1.0..=1.0).contains(&a.policy(&s)));
         }
-    }
-
-    #[test]
-    fn updates_start_with_a_full_batch_and_move_targets_by_tau() {
-        let mut a = agent(2);
-        let mut ws = Workspace::new(&a);
-        for k in 0..3 {
-            assert!(a.observe(&transition(k, false), &mut ws).unwrap().is_none());
-        }
-        let before = (a.actor_target.clone(), a.critic.clone());
-        let stats = a.observe(&transition(3, true), &mut ws).unwrap().expect("a batch is available");
-        assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_finite());
-        assert_ne!(a.critic, before.1);
-        // target' = (1 - tau) target + tau actor'.
-        let (t0, t1, online) = (before.0.params()[5], a.actor_target.params()[5], a.actor.params()[5]);
-        assert!((t1 - (0.999 * t0 + 0.001 * online)).abs() < 1e-9);
-        assert_eq!((a.actor_opt.t, a.critic_opt.t), (1, 1));
-    }
-
-    #[test]
-    fn terminal_transitions_do_not_bootstrap() {
-        // All transitions terminal with r = 0.5: the critic target is exactly
-        // 0.5 whatever Q' says, so the first TD errors are Q - 0.5.
-        let mut a = agent(3);
-        for k in 0..4 {
-            a.replay.push(&Transition { r: 0.5, ..transition(k, true) });
-        }
-        let mut b = crate::replay::Batch::default();
-        a.replay.sample_into(4, 0.99, &mut a.rng.clone(), &mut b);
-        assert!(b.discount.iter().all(|&d| d == 0.0));
-        // Initial Q is ~0 (output layer in ±3e-3): loss close to 0.25.
-        let stats = a.update(&mut Workspace::new(&a)).unwrap();
-        assert!((stats.critic_loss - 0.25).abs() < 0.08, "{}", stats.critic_loss);
     }
 
     #[test]

@@ -76,14 +76,27 @@ impl View {
     }
 }
 
+/// The least work (`m n k`) that `gemm` splits over threads when asked to
+/// (our choice). Its default, 48 · 48 · 256, is above every product of an
+/// update, so it would never split one; at 2^18 the 64-wide hidden
+/// layers' products (about 85% of an update's operations) are split, and
+/// the small ones, where a split costs more than it saves, are not.
+pub const THREADED_MIN_WORK: usize = 1 << 18;
+
 /// `dst = lhs @ rhs`, with `dst` a contiguous `lhs.rows × rhs.cols` matrix
 /// whose rows are `dst_rs` apart (`rhs.cols` for a plain matrix; more to
 /// write into a wider buffer, leaving the columns past `rhs.cols` alone).
 ///
+/// With `threads` above 1, `gemm` splits the product over that many tasks
+/// of the current rayon pool. It splits the output into blocks of rows
+/// and columns within each pass over the inner dimension, and each block's
+/// sums run in the same order whichever thread runs them, so the bits do
+/// not depend on the thread count (a test checks 1 against 2 and 4).
+///
 /// Panics if the shapes do not chain or a view reaches past its slice:
 /// those are bugs of the caller, and the check is what makes the call into
 /// `gemm` sound.
-pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View) {
+pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View, threads: usize) {
     let (m, n, k) = (l.rows, r.cols, l.cols);
     assert_eq!(k, r.rows, "matmul: {m}x{k} @ {}x{n}", r.rows);
     let out = View { rows: m, cols: n, rs: dst_rs, cs: 1 };
@@ -100,6 +113,13 @@ pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32],
         }
         return;
     }
+    let parallelism = if threads > 1 {
+        static THRESHOLD: std::sync::Once = std::sync::Once::new();
+        THRESHOLD.call_once(|| gemm::set_threading_threshold(THREADED_MIN_WORK));
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    };
     // SAFETY: every offset gemm reads or writes is inside the views, which
     // the asserts above keep inside their slices; `dst` is borrowed
     // mutably, so it aliases neither operand. The arguments are candle's:
@@ -124,7 +144,7 @@ pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32],
             false,
             false,
             false,
-            Parallelism::None,
+            parallelism,
         );
     }
     if let Some(t) = started {
@@ -141,6 +161,14 @@ mod tests {
     /// A deterministic, irregular fill.
     fn fill(n: usize, salt: f32) -> Vec<f32> {
         (0..n).map(|i| ((i as f32 + salt) * 0.731).sin() * 1.7).collect()
+    }
+
+    fn bits(a: &[f32]) -> Vec<u32> {
+        a.iter().map(|x| x.to_bits()).collect()
+    }
+
+    fn pool(threads: usize) -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
     }
 
     fn candle(a: &Tensor) -> Vec<f32> {
@@ -181,11 +209,17 @@ mod tests {
             let l = if lt { View::rows(k, m).t() } else { View::rows(m, k) };
             let r = if rt { View::rows(n, k).t() } else { View::rows(k, n) };
             let mut got = vec![f32::NAN; m * n];
-            matmul(&mut got, n, &a, l, &c, r);
+            matmul(&mut got, n, &a, l, &c, r, 1);
             assert!(got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()), "{m}x{k} @ {k}x{n}");
             // Into a wider buffer: the same bits, the extra column untouched.
             let mut wide = vec![7.0f32; m * (n + 1)];
-            matmul(&mut wide, n + 1, &a, l, &c, r);
+            matmul(&mut wide, n + 1, &a, l, &c, r, 1);
+            // Split over threads: the same bits.
+            for threads in [2, 4] {
+                let mut split = vec![f32::NAN; m * n];
+                pool(threads).install(|| matmul(&mut split, n, &a, l, &c, r, threads));
+                assert_eq!(bits(&split), bits(&got), "{m}x{k} @ {k}x{n} on {threads} threads");
+            }
             for (row, want) in wide.chunks(n + 1).zip(want.chunks(n)) {
                 assert!(row[..n].iter().zip(want).all(|(g, w)| g.to_bits() == w.to_bits()));
                 assert_eq!(row[n], 7.0);
@@ -201,7 +235,7 @@ mod tests {
         assert_eq!(View::rows(5, 1), View { rows: 5, cols: 1, rs: 1, cs: 1 });
         assert_eq!(v.top(2).span(), 8);
         let mut d = [3.0f32; 6];
-        matmul(&mut d, 2, &[], View::rows(3, 0), &[], View::rows(0, 2));
+        matmul(&mut d, 2, &[], View::rows(3, 0), &[], View::rows(0, 2), 1);
         assert_eq!(d, [0.0; 6]);
     }
 
@@ -209,6 +243,6 @@ mod tests {
     #[should_panic(expected = "exceeds its buffer")]
     fn a_view_past_its_buffer_is_refused() {
         let mut d = [0.0f32; 4];
-        matmul(&mut d, 2, &[1.0; 3], View::rows(2, 2), &[1.0; 4], View::rows(2, 2));
+        matmul(&mut d, 2, &[1.0; 3], View::rows(2, 2), &[1.0; 4], View::rows(2, 2), 1);
     }
 }

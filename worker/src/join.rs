@@ -25,7 +25,7 @@ use tonic::{Code, Status};
 
 use crate::checkpoint;
 use crate::retry::{retry, Patience};
-use crate::runner::{run_job_until, JobError, Progress};
+use crate::runner::{run_job_with, JobError, Progress, Threads, ThreadsPerJob};
 use crate::JobSpec;
 use held::Held;
 
@@ -50,6 +50,8 @@ pub struct JoinOptions {
     /// Give up when the coordinator cannot be reached to register within
     /// this time (`None`: keep trying).
     pub register_timeout: Option<Duration>,
+    /// Threads each job's matrix products use.
+    pub threads_per_job: ThreadsPerJob,
 }
 
 mod held;
@@ -263,7 +265,7 @@ async fn run_leased(
     ));
     let trainer = {
         let (leases, id, dir, resume) = (leases.clone(), job.job_id.clone(), dir.clone(), leased.has_checkpoint);
-        let (train_steps, stop) = (spec.train_steps, stop.clone());
+        let (train_steps, stop, threads_per_job) = (spec.train_steps, stop.clone(), opts.threads_per_job);
         std::thread::Builder::new().name(format!("train-{id}")).spawn(move || {
             let mut on_progress = |p: Progress| {
                 if let (Progress::Train { records, .. }, Some(h)) = (p, lock(&leases).get_mut(&id)) {
@@ -281,7 +283,13 @@ async fn run_leased(
                     h.progress.0 = done;
                 }
             };
-            run_job_until(&spec, Some(&dir), resume, &mut on_progress, &stop)
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let share = || cores / lock(&leases).len().max(1);
+            let threads = match threads_per_job {
+                ThreadsPerJob::Fixed(n) => Threads::fixed(n),
+                ThreadsPerJob::Auto => Threads { max: cores, now: Some(&share) },
+            };
+            run_job_with(&spec, Some(&dir), resume, &mut on_progress, &stop, &threads)
         })?
     };
     let outcome = tokio::task::spawn_blocking(move || trainer.join())

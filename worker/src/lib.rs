@@ -36,4 +36,4 @@ pub mod update;
 
 pub use config::{DdpgConfig, JobSpec, SpecError, RESULT_VERSION};
 pub use record::{EpisodeRecord, Traces};
-pub use runner::{run_job, run_job_until, JobError, JobOutput, Progress};
+pub use runner::{run_job, run_job_until, run_job_with, JobError, JobOutput, Progress, Threads, ThreadsPerJob};

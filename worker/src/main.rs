@@ -44,6 +44,12 @@ struct JoinArgs {
     /// Jobs to run at once, each on its own thread (1 to 4096).
     #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
     jobs: usize,
+    /// Threads each job's matrix products use: a count (1 to 256), or
+    /// `auto` for the cores shared among the jobs running, so that a
+    /// sweep's last jobs use the cores the others left. The results are
+    /// bit-identical whatever the count.
+    #[arg(long, default_value = "1")]
+    threads_per_job: worker::ThreadsPerJob,
     /// Keep waiting for work when every sweep is finished.
     #[arg(long)]
     wait: bool,
@@ -156,6 +162,7 @@ fn join(args: JoinArgs) -> anyhow::Result<()> {
         keep_work: args.keep_work,
         tls_ca,
         register_timeout: (!args.wait).then_some(args.register_timeout),
+        threads_per_job: args.threads_per_job,
     };
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {

@@ -1,6 +1,6 @@
 //! A three-layer perceptron (in → h1 → h2 → out, ReLU hidden layers) with
-//! its parameters in one flat `f32` buffer; its batched passes are in
-//! [`crate::pass`].
+//! its parameters in one flat `f32` buffer; its batched passes are in the
+//! `pass` module, which builds on this one.
 //!
 //! Why not candle-nn's `Linear` plus autograd: a DDPG update is dominated by
 //! per-op overhead on these tiny 64-wide nets, not by arithmetic. Keeping the

@@ -26,6 +26,8 @@ pub struct Pass {
     x: [Vec<f32>; 3],
     /// The output, `batch × dims[3]`.
     out: Vec<f32>,
+    /// Threads a product may use.
+    threads: usize,
 }
 
 /// Offsets of `[W_k; b_k]` in the flat parameters.
@@ -50,7 +52,13 @@ impl Pass {
             v.iter_mut().skip(dims[k]).step_by(w).for_each(|one| *one = 1.0);
             v
         });
-        Self { dims, batch, x, out: vec![0.0; batch * dims[3]] }
+        Self { dims, batch, x, out: vec![0.0; batch * dims[3]], threads: 1 }
+    }
+
+    /// How many threads of the current rayon pool a product may use; the
+    /// bits do not depend on it.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
     }
 
     /// The `dims[0]` inputs of row `r`, to be written before [`Self::forward`].
@@ -68,19 +76,19 @@ impl Pass {
     pub fn forward(&mut self, net: &Mlp) {
         let d = net.dims();
         assert_eq!(d, self.dims, "a pass runs nets of its own dims");
-        let (p, off, b) = (net.params(), offsets(&d), self.batch);
+        let (p, off, b, t) = (net.params(), offsets(&d), self.batch, self.threads);
         let [x0, x1, x2] = &mut self.x;
-        hidden_layer(&d, 0, b, &p[off[0]..], x0, x1);
-        hidden_layer(&d, 1, b, &p[off[1]..], x1, x2);
-        matmul(&mut self.out, d[3], x2, View::rows(b, d[2] + 1), &p[off[2]..], layer(&d, 2).0);
+        hidden_layer(&d, 0, b, &p[off[0]..], x0, x1, t);
+        hidden_layer(&d, 1, b, &p[off[1]..], x1, x2, t);
+        matmul(&mut self.out, d[3], x2, View::rows(b, d[2] + 1), &p[off[2]..], layer(&d, 2).0, t);
     }
 }
 
 /// Hidden layer `k`: `relu([x, 1] @ [W; b])` into the next layer's input,
 /// its ones column left as it is.
-fn hidden_layer(d: &Dims, k: usize, batch: usize, wb: &[f32], input: &[f32], output: &mut [f32]) {
+fn hidden_layer(d: &Dims, k: usize, batch: usize, wb: &[f32], input: &[f32], output: &mut [f32], threads: usize) {
     let w = d[k + 1] + 1;
-    matmul(output, w, input, View::rows(batch, d[k] + 1), wb, layer(d, k).0);
+    matmul(output, w, input, View::rows(batch, d[k] + 1), wb, layer(d, k).0, threads);
     crate::simd::wide(
         #[inline(always)]
         || {
@@ -101,6 +109,8 @@ pub struct Backward {
     dz2: Vec<f32>,
     /// `dL/dx`, `batch × dims[0]`.
     dx: Vec<f32>,
+    /// Threads a product may use.
+    threads: usize,
 }
 
 /// `g *= 1[h > 0]` row by row, `h` read from a layer input of width `w`.
@@ -128,16 +138,23 @@ impl Backward {
             dz1: vec![0.0; batch * dims[1]],
             dz2: vec![0.0; batch * dims[2]],
             dx: vec![0.0; batch * dims[0]],
+            threads: 1,
         }
+    }
+
+    /// As [`Pass::set_threads`].
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
     }
 
     /// `dz2` and `dz1` from `d_out` (`batch × dims[3]`).
     fn hidden(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32]) {
         let (d, b, p, off) = (self.dims, self.batch, net.params(), offsets(&self.dims));
         assert!(net.dims() == d && pass.dims == d && pass.batch == b, "backward: dims or batch differ");
-        matmul(&mut self.dz2, d[2], d_out, View::rows(b, d[3]), &p[off[2]..], layer(&d, 2).1.t());
+        let t = self.threads;
+        matmul(&mut self.dz2, d[2], d_out, View::rows(b, d[3]), &p[off[2]..], layer(&d, 2).1.t(), t);
         relu_grad(&mut self.dz2, d[2], &pass.x[2], d[2] + 1);
-        matmul(&mut self.dz1, d[1], &self.dz2, View::rows(b, d[2]), &p[off[1]..], layer(&d, 1).1.t());
+        matmul(&mut self.dz1, d[1], &self.dz2, View::rows(b, d[2]), &p[off[1]..], layer(&d, 1).1.t(), t);
         relu_grad(&mut self.dz1, d[1], &pass.x[1], d[1] + 1);
     }
 
@@ -150,7 +167,7 @@ impl Backward {
         let parts: [(&[f32], usize); 3] = [(&self.dz1, d[1]), (&self.dz2, d[2]), (d_out, d[3])];
         for (k, (dz, cols)) in parts.into_iter().enumerate() {
             let x = View::rows(b, d[k] + 1).t();
-            matmul(&mut grad[off[k]..], cols, &pass.x[k], x, dz, View::rows(b, cols));
+            matmul(&mut grad[off[k]..], cols, &pass.x[k], x, dz, View::rows(b, cols), self.threads);
         }
     }
 
@@ -159,7 +176,7 @@ impl Backward {
     pub fn input_grad(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32]) -> &[f32] {
         self.hidden(net, pass, d_out);
         let (d, b) = (self.dims, self.batch);
-        matmul(&mut self.dx, d[0], &self.dz1, View::rows(b, d[1]), net.params(), layer(&d, 0).1.t());
+        matmul(&mut self.dx, d[0], &self.dz1, View::rows(b, d[1]), net.params(), layer(&d, 0).1.t(), self.threads);
         &self.dx
     }
 }

@@ -180,10 +180,17 @@ impl Replay {
         for col in [&mut b.s, &mut b.s_next, &mut b.u, &mut b.r, &mut b.discount] {
             col.clear();
         }
+        // A state as an array: a copy of known length is a few vector moves,
+        // where a slice's is a call to memmove per row.
+        let state = |col: &[f32], i: usize| -> [f32; STATE_DIM] {
+            let mut row = [0.0; STATE_DIM];
+            row.copy_from_slice(&col[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            row
+        };
         for _ in 0..n {
             let i = rng.random_range(0..len);
-            b.s.extend_from_slice(&self.s[i * STATE_DIM..(i + 1) * STATE_DIM]);
-            b.s_next.extend_from_slice(&self.s_next[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            b.s.extend_from_slice(&state(&self.s, i));
+            b.s_next.extend_from_slice(&state(&self.s_next, i));
             b.u.push(self.u[i]);
             b.r.push(self.r[i]);
             b.discount.push(gamma * (1.0 - self.terminated[i]));

@@ -139,6 +139,107 @@ pub fn run_job_until(
     progress: &mut dyn FnMut(Progress),
     stop: &AtomicBool,
 ) -> Result<JobOutput, JobError> {
+    run(spec, checkpoints, resume, progress, stop, &Threads::ONE)
+}
+
+/// How many threads a job's matrix products may use: `max`, or with `now`
+/// as many as it says (clamped to `1..=max`), asked again every
+/// [`PROGRESS_EVERY`] training steps (a worker gives a job more as the
+/// sweep's last jobs leave cores idle). The bits of the job do not depend
+/// on either ([`crate::gemm::matmul`]).
+#[derive(Clone, Copy)]
+pub struct Threads<'a> {
+    /// The size of the job's thread pool.
+    pub max: usize,
+    /// Threads to use from now on; `None`: always `max`.
+    pub now: Option<&'a (dyn Fn() -> usize + Sync)>,
+}
+
+impl Threads<'static> {
+    /// One thread: no pool.
+    pub const ONE: Self = Self::fixed(1);
+
+    /// Always `n` threads.
+    pub const fn fixed(n: usize) -> Self {
+        Threads { max: if n == 0 { 1 } else { n }, now: None }
+    }
+}
+
+/// The `--threads-per-job` of `worker join`: a number of threads, or
+/// `auto`, the worker's cores shared among the jobs it is running.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ThreadsPerJob {
+    /// This many threads each (1, the default: no pool).
+    Fixed(usize),
+    /// `cores / jobs running` each, at least 1, decided again every
+    /// [`PROGRESS_EVERY`] steps.
+    Auto,
+}
+
+impl Default for ThreadsPerJob {
+    /// One thread a job (our choice): on a machine whose vCPUs are
+    /// hyperthreads of few cores, as the CI's, a second thread on a
+    /// product costs more than it saves (README, "Training speed").
+    fn default() -> Self {
+        Self::Fixed(1)
+    }
+}
+
+/// The most threads `--threads-per-job` takes.
+pub const MAX_THREADS_PER_JOB: usize = 256;
+
+impl std::str::FromStr for ThreadsPerJob {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "auto" {
+            return Ok(Self::Auto);
+        }
+        match s.parse::<usize>() {
+            Ok(n @ 1..=MAX_THREADS_PER_JOB) => Ok(Self::Fixed(n)),
+            _ => Err(format!("'{s}' is neither 'auto' nor a thread count from 1 to {MAX_THREADS_PER_JOB}")),
+        }
+    }
+}
+
+impl Threads<'_> {
+    fn current(&self) -> usize {
+        let max = self.max.max(1);
+        self.now.map_or(max, |now| now().clamp(1, max))
+    }
+}
+
+/// [`run_job_until`] with `threads` for the matrix products: with more
+/// than one, the job runs inside a rayon pool of `threads.max` threads.
+pub fn run_job_with(
+    spec: &JobSpec,
+    checkpoints: Option<&Path>,
+    resume: bool,
+    progress: &mut (dyn FnMut(Progress) + Send),
+    stop: &AtomicBool,
+    threads: &Threads,
+) -> Result<JobOutput, JobError> {
+    if threads.max <= 1 {
+        return run(spec, checkpoints, resume, progress, stop, &Threads::ONE);
+    }
+    let pool =
+        rayon::ThreadPoolBuilder::new().num_threads(threads.max).thread_name(|i| format!("job-products-{i}")).build();
+    match pool {
+        Ok(pool) => pool.install(|| run(spec, checkpoints, resume, progress, stop, threads)),
+        Err(e) => {
+            tracing::warn!("no thread pool for the job ({e}): it runs on one thread");
+            run(spec, checkpoints, resume, progress, stop, &Threads::ONE)
+        }
+    }
+}
+
+fn run(
+    spec: &JobSpec,
+    checkpoints: Option<&Path>,
+    resume: bool,
+    progress: &mut dyn FnMut(Progress),
+    stop: &AtomicBool,
+    threads: &Threads,
+) -> Result<JobOutput, JobError> {
     spec.validate()?;
     let seeds = Seeds::of(spec.seed);
     let (mut agent, mut st) = match (resume, checkpoints) {
@@ -163,6 +264,7 @@ pub fn run_job_until(
 
     let cfg = spec.env_config();
     let mut ws = Workspace::new(&agent);
+    ws.set_threads(threads.current());
     while st.step < spec.train_steps {
         let obs = match st.obs {
             Some(o) => o,
@@ -191,6 +293,7 @@ pub fn run_job_until(
             });
         }
         if st.step % PROGRESS_EVERY == 0 || st.step == spec.train_steps {
+            ws.set_threads(threads.current());
             let recent = &st.records[st.records.len().saturating_sub(RECENT)..];
             let recent_return = (!recent.is_empty())
                 .then(|| recent.iter().map(|r| r.episode_return).sum::<f64>() / recent.len() as f64);

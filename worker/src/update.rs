@@ -14,7 +14,7 @@ use sim_core::STATE_DIM;
 use crate::adam::NonFinite;
 use crate::agent::{AgentError, Ddpg, UpdateStats};
 use crate::pass::{Backward, Pass};
-use crate::replay::Batch;
+use crate::replay::{Batch, Transition};
 
 /// The buffers of an update, sized for one agent's nets and batch.
 #[derive(Debug, Clone)]
@@ -37,6 +37,8 @@ pub struct Workspace {
     td: Vec<f32>,
     d: Vec<f32>,
     u: Vec<f32>,
+    /// As set by [`Self::set_threads`].
+    threads: usize,
 }
 
 impl Workspace {
@@ -58,7 +60,19 @@ impl Workspace {
             td: rows(),
             d: rows(),
             u: rows(),
+            threads: 1,
         }
+    }
+
+    /// How many threads of the current rayon pool each product may use
+    /// (1 to start with); the bits do not depend on it.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads;
+        for p in [&mut self.actor_next, &mut self.critic_next, &mut self.critic, &mut self.actor] {
+            p.set_threads(threads);
+        }
+        self.critic_bw.set_threads(threads);
+        self.actor_bw.set_threads(threads);
     }
 
     /// Whether these buffers fit `agent` (a workspace made for another
@@ -71,10 +85,21 @@ impl Workspace {
 }
 
 impl Ddpg {
+    /// Stores a transition and, once a batch is available, runs one update.
+    pub fn observe(&mut self, t: &Transition, ws: &mut Workspace) -> Result<Option<UpdateStats>, AgentError> {
+        self.replay.push(t);
+        if self.replay.len() < self.cfg.batch_size {
+            return Ok(None);
+        }
+        self.update(ws).map(Some)
+    }
+
     /// One gradient update of critic and actor, then the soft updates.
     pub fn update(&mut self, ws: &mut Workspace) -> Result<UpdateStats, AgentError> {
         if !ws.fits(self) {
+            let threads = ws.threads;
             *ws = Workspace::new(self);
+            ws.set_threads(threads);
         }
         let n = self.cfg.batch_size;
         let nf = n as f32;
@@ -150,4 +175,61 @@ fn finite(what: &str, v: f32) -> Result<(), AgentError> {
 
 fn diverged(what: &str, e: NonFinite) -> AgentError {
     AgentError::Diverged { what: format!("{what} ({e})") }
+}
+
+#[cfg(test)]
+mod tests {
+    use sim_core::EnvConfig;
+
+    use super::*;
+    use crate::config::DdpgConfig;
+
+    fn agent(seed: u64) -> Ddpg {
+        let cfg = DdpgConfig { batch_size: 4, replay_capacity: 100, ..DdpgConfig::default() };
+        Ddpg::new(cfg, &EnvConfig::default(), seed)
+    }
+
+    fn transition(k: usize, terminated: bool) -> Transition {
+        let x = (k as f32 * 0.37).sin();
+        Transition {
+            s: [x; STATE_DIM],
+            u: x,
+            r: 0.1 * x,
+            terminated: f32::from(u8::from(terminated)),
+            s_next: [-x; STATE_DIM],
+        }
+    }
+
+    #[test]
+    fn updates_start_with_a_full_batch_and_move_targets_by_tau() {
+        let mut a = agent(2);
+        let mut ws = Workspace::new(&a);
+        for k in 0..3 {
+            assert!(a.observe(&transition(k, false), &mut ws).unwrap().is_none());
+        }
+        let before = (a.actor_target.clone(), a.critic.clone());
+        let stats = a.observe(&transition(3, true), &mut ws).unwrap().expect("a batch is available");
+        assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_finite());
+        assert_ne!(a.critic, before.1);
+        // target' = (1 - tau) target + tau actor'.
+        let (t0, t1, online) = (before.0.params()[5], a.actor_target.params()[5], a.actor.params()[5]);
+        assert!((t1 - (0.999 * t0 + 0.001 * online)).abs() < 1e-9);
+        assert_eq!((a.actor_opt.t, a.critic_opt.t), (1, 1));
+    }
+
+    #[test]
+    fn terminal_transitions_do_not_bootstrap() {
+        // All transitions terminal with r = 0.5: the critic target is exactly
+        // 0.5 whatever Q' says, so the first TD errors are Q - 0.5.
+        let mut a = agent(3);
+        for k in 0..4 {
+            a.replay.push(&Transition { r: 0.5, ..transition(k, true) });
+        }
+        let mut b = crate::replay::Batch::default();
+        a.replay.sample_into(4, 0.99, &mut a.rng.clone(), &mut b);
+        assert!(b.discount.iter().all(|&d| d == 0.0));
+        // Initial Q is ~0 (output layer in ±3e-3): loss close to 0.25.
+        let stats = a.update(&mut Workspace::new(&a)).unwrap();
+        assert!((stats.critic_loss - 0.25).abs() < 0.08, "{}", stats.critic_loss);
+    }
 }

@@ -114,6 +114,15 @@ fn bad_flags_exit_2_with_a_message_naming_the_problem() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(needle), "{args:?}: {err}");
     }
+    for bad in ["0", "257", "many"] {
+        let o = Command::new(env!("CARGO_BIN_EXE_worker"))
+            .args(["join", "--coordinator", "127.0.0.1:1", "--threads-per-job", bad])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "--threads-per-job {bad}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("--threads-per-job") && err.contains("'auto'"), "{bad}: {err}");
+    }
     let missing_tmp = tmp("missing");
     let missing = missing_tmp.path();
     let o = train(&["--wj", "0", "--seed", "1", "--resume", missing.to_str().unwrap()]);

@@ -4,7 +4,9 @@
 use std::fs;
 use std::path::Path;
 
-use worker::{run_job, JobOutput, JobSpec};
+use std::sync::atomic::AtomicBool;
+
+use worker::{run_job, run_job_with, JobOutput, JobSpec, Threads};
 
 fn spec(w_j: f64, seed: u64) -> JobSpec {
     JobSpec { train_steps: 2000, test_steps: 3000, checkpoint_every: 500, ..JobSpec::study(w_j, seed) }
@@ -154,4 +156,22 @@ fn a_short_job_gives_the_bits_pinned_before_the_speed_work() {
     );
     assert_eq!(metrics, pinned);
     assert_eq!((out.records.len(), digest(&out)), (35, 0x38ff_0d07_5cf7_f9f9));
+}
+
+/// The same job with its products split over 2 and 4 threads, and with a
+/// count that changes as it runs (as `--threads-per-job auto` does when
+/// other jobs end), gives the single-threaded bits.
+#[test]
+fn the_thread_count_does_not_change_the_bits() {
+    let s = spec(0.00075, 3);
+    let want = run(&s, None, false);
+    let stop = AtomicBool::new(false);
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let changing = || 1 + calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % 4;
+    for threads in [Threads::fixed(2), Threads::fixed(4), Threads { max: 4, now: Some(&changing) }] {
+        let got = run_job_with(&s, None, false, &mut |_| {}, &stop, &threads).expect("job runs");
+        assert_eq!(got.metrics, want.metrics, "{} threads", threads.max);
+        assert_eq!(digest(&got), digest(&want), "{} threads", threads.max);
+    }
+    assert!(calls.into_inner() >= 2, "the count was asked for again as the job ran");
 }
