@@ -14,7 +14,7 @@
 //! memory unused for a second, which still cost 10 faults per 100 steps; a
 //! training process, whose working set is steady, purges nothing
 //! ([`keep_memory`]). The allocators were measured against each other
-//! (README, "Training speed").
+//! (README, "worker: one (w_j, seed) job").
 //!
 //! Each binary declares `#[global_allocator] static GLOBAL: Allocator =
 //! ALLOCATOR;` with these, so that the choice is made here once.

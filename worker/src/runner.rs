@@ -179,7 +179,7 @@ pub enum ThreadsPerJob {
 impl Default for ThreadsPerJob {
     /// One thread a job (our choice): on a machine whose vCPUs are
     /// hyperthreads of few cores, as the CI's, a second thread on a
-    /// product costs more than it saves (README, "Training speed").
+    /// product saves nothing (README, "Threads for a sweep's tail").
     fn default() -> Self {
         Self::Fixed(1)
     }
