@@ -26,8 +26,6 @@ pub struct Pass {
     x: [Vec<f32>; 3],
     /// The output, `batch × dims[3]`.
     out: Vec<f32>,
-    /// Threads a product may use.
-    threads: usize,
 }
 
 /// Offsets of `[W_k; b_k]` in the flat parameters.
@@ -52,13 +50,7 @@ impl Pass {
             v.iter_mut().skip(dims[k]).step_by(w).for_each(|one| *one = 1.0);
             v
         });
-        Self { dims, batch, x, out: vec![0.0; batch * dims[3]], threads: 1 }
-    }
-
-    /// How many threads of the current rayon pool a product may use; the
-    /// bits do not depend on it.
-    pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
+        Self { dims, batch, x, out: vec![0.0; batch * dims[3]] }
     }
 
     /// The `dims[0]` inputs of row `r`, to be written before [`Self::forward`].
@@ -72,11 +64,13 @@ impl Pass {
         &self.out
     }
 
-    /// The forward pass of `net` on the inputs written.
-    pub fn forward(&mut self, net: &Mlp) {
+    /// The forward pass of `net` on the inputs written, each product on up
+    /// to `threads` threads of the current rayon pool (the bits do not
+    /// depend on it).
+    pub fn forward(&mut self, net: &Mlp, threads: usize) {
         let d = net.dims();
         assert_eq!(d, self.dims, "a pass runs nets of its own dims");
-        let (p, off, b, t) = (net.params(), offsets(&d), self.batch, self.threads);
+        let (p, off, b, t) = (net.params(), offsets(&d), self.batch, threads);
         let [x0, x1, x2] = &mut self.x;
         hidden_layer(&d, 0, b, &p[off[0]..], x0, x1, t);
         hidden_layer(&d, 1, b, &p[off[1]..], x1, x2, t);
@@ -109,8 +103,6 @@ pub struct Backward {
     dz2: Vec<f32>,
     /// `dL/dx`, `batch × dims[0]`.
     dx: Vec<f32>,
-    /// Threads a product may use.
-    threads: usize,
 }
 
 /// `g *= 1[h > 0]` row by row, `h` read from a layer input of width `w`.
@@ -138,20 +130,13 @@ impl Backward {
             dz1: vec![0.0; batch * dims[1]],
             dz2: vec![0.0; batch * dims[2]],
             dx: vec![0.0; batch * dims[0]],
-            threads: 1,
         }
     }
 
-    /// As [`Pass::set_threads`].
-    pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
-    }
-
     /// `dz2` and `dz1` from `d_out` (`batch × dims[3]`).
-    fn hidden(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32]) {
+    fn hidden(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32], t: usize) {
         let (d, b, p, off) = (self.dims, self.batch, net.params(), offsets(&self.dims));
         assert!(net.dims() == d && pass.dims == d && pass.batch == b, "backward: dims or batch differ");
-        let t = self.threads;
         matmul(&mut self.dz2, d[2], d_out, View::rows(b, d[3]), &p[off[2]..], layer(&d, 2).1.t(), t);
         relu_grad(&mut self.dz2, d[2], &pass.x[2], d[2] + 1);
         matmul(&mut self.dz1, d[1], &self.dz2, View::rows(b, d[2]), &p[off[1]..], layer(&d, 1).1.t(), t);
@@ -159,24 +144,25 @@ impl Backward {
     }
 
     /// The gradient of every parameter of `net`, in its flat layout, into
-    /// `grad`, from `d_out = dL/d(out)` of `pass`.
-    pub fn param_grads(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32], grad: &mut [f32]) {
-        self.hidden(net, pass, d_out);
+    /// `grad`, from `d_out = dL/d(out)` of `pass`; `threads` as in
+    /// [`Pass::forward`].
+    pub fn param_grads(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32], grad: &mut [f32], threads: usize) {
+        self.hidden(net, pass, d_out, threads);
         let (d, b, off) = (self.dims, self.batch, offsets(&self.dims));
         assert_eq!(grad.len(), net.params().len(), "backward: gradient buffer size");
         let parts: [(&[f32], usize); 3] = [(&self.dz1, d[1]), (&self.dz2, d[2]), (d_out, d[3])];
         for (k, (dz, cols)) in parts.into_iter().enumerate() {
             let x = View::rows(b, d[k] + 1).t();
-            matmul(&mut grad[off[k]..], cols, &pass.x[k], x, dz, View::rows(b, cols), self.threads);
+            matmul(&mut grad[off[k]..], cols, &pass.x[k], x, dz, View::rows(b, cols), threads);
         }
     }
 
     /// `dL/dx` (`batch × dims[0]`) from `d_out`, for the actor's gradient
     /// through the critic: no parameter gradient is formed.
-    pub fn input_grad(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32]) -> &[f32] {
-        self.hidden(net, pass, d_out);
+    pub fn input_grad(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32], threads: usize) -> &[f32] {
+        self.hidden(net, pass, d_out, threads);
         let (d, b) = (self.dims, self.batch);
-        matmul(&mut self.dx, d[0], &self.dz1, View::rows(b, d[1]), net.params(), layer(&d, 0).1.t(), self.threads);
+        matmul(&mut self.dx, d[0], &self.dz1, View::rows(b, d[1]), net.params(), layer(&d, 0).1.t(), threads);
         &self.dx
     }
 }

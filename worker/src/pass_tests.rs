@@ -64,11 +64,11 @@ fn run(net: &Mlp, x: &[f32], d_out: &[f32], b: usize) -> (Vec<f32>, Vec<f32>, Ve
     for r in 0..b {
         pass.input_row(r).copy_from_slice(&x[r * d[0]..(r + 1) * d[0]]);
     }
-    pass.forward(net);
+    pass.forward(net, 1);
     let mut bw = Backward::new(d, b);
     let mut grad = vec![f32::NAN; net.params().len()];
-    bw.param_grads(net, &pass, d_out, &mut grad);
-    let dx = bw.input_grad(net, &pass, d_out).to_vec();
+    bw.param_grads(net, &pass, d_out, &mut grad, 1);
+    let dx = bw.input_grad(net, &pass, d_out, 1).to_vec();
     (pass.out().to_vec(), grad, dx)
 }
 
@@ -97,7 +97,7 @@ fn a_pass_reused_gives_the_same_bits_and_keeps_its_ones_columns() {
         for r in 0..4 {
             pass.input_row(r).copy_from_slice(&x[r * 3..r * 3 + 3]);
         }
-        pass.forward(&net);
+        pass.forward(&net, 1);
         assert_eq!(bits(pass.out()), bits(&first.0), "round {round}");
         for (k, w) in [4, 6, 5].into_iter().enumerate() {
             assert!(pass.x[k].iter().skip(w - 1).step_by(w).all(|&one| one == 1.0));
@@ -111,7 +111,7 @@ fn batched_and_batch_one_forward_agree() {
     let x = [0.3f32, -1.2, 0.7];
     let mut pass = Pass::new(m.dims(), 1);
     pass.input_row(0).copy_from_slice(&x);
-    pass.forward(&m);
+    pass.forward(&m, 1);
     let mut one = [0f32; 2];
     m.forward_one(&x, &mut one);
     for (a, b) in pass.out().iter().zip(one) {
@@ -130,7 +130,7 @@ fn analytic_gradients_match_finite_differences() {
         for r in 0..2 {
             pass.input_row(r).copy_from_slice(&x[r * 3..r * 3 + 3]);
         }
-        pass.forward(m);
+        pass.forward(m, 1);
         pass.out().iter().zip(&c).map(|(o, c)| f64::from(o * c)).sum()
     };
     let (_, g, gx) = run(&m, &x, &c, 2);

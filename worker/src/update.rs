@@ -37,7 +37,7 @@ pub struct Workspace {
     td: Vec<f32>,
     d: Vec<f32>,
     u: Vec<f32>,
-    /// As set by [`Self::set_threads`].
+    /// Threads each product may use, as set by [`Self::set_threads`].
     threads: usize,
 }
 
@@ -67,12 +67,7 @@ impl Workspace {
     /// How many threads of the current rayon pool each product may use
     /// (1 to start with); the bits do not depend on it.
     pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads;
-        for p in [&mut self.actor_next, &mut self.critic_next, &mut self.critic, &mut self.actor] {
-            p.set_threads(threads);
-        }
-        self.critic_bw.set_threads(threads);
-        self.actor_bw.set_threads(threads);
+        self.threads = threads.max(1);
     }
 
     /// Whether these buffers fit `agent` (a workspace made for another
@@ -97,11 +92,9 @@ impl Ddpg {
     /// One gradient update of critic and actor, then the soft updates.
     pub fn update(&mut self, ws: &mut Workspace) -> Result<UpdateStats, AgentError> {
         if !ws.fits(self) {
-            let threads = ws.threads;
-            *ws = Workspace::new(self);
-            ws.set_threads(threads);
+            *ws = Workspace { threads: ws.threads, ..Workspace::new(self) };
         }
-        let n = self.cfg.batch_size;
+        let (n, t) = (self.cfg.batch_size, ws.threads);
         let nf = n as f32;
         let tau = self.cfg.tau as f32;
         self.replay.sample_into(n, self.cfg.gamma as f32, &mut self.rng, &mut ws.batch);
@@ -117,17 +110,17 @@ impl Ddpg {
         }
 
         // Critic target, forward only: y = Q'(s', tanh mu'(s')) * discount + r.
-        ws.actor_next.forward(&self.actor_target);
+        ws.actor_next.forward(&self.actor_target, t);
         for r in 0..n {
             ws.critic_next.input_row(r)[STATE_DIM] = ws.actor_next.out()[r].tanh();
         }
-        ws.critic_next.forward(&self.critic_target);
+        ws.critic_next.forward(&self.critic_target, t);
         for (r, y) in ws.y.iter_mut().enumerate() {
             *y = ws.critic_next.out()[r] * b.discount[r] + b.r[r];
         }
 
         // Critic step on the mean squared TD error.
-        ws.critic.forward(&self.critic);
+        ws.critic.forward(&self.critic, t);
         for ((td, q), y) in ws.td.iter_mut().zip(ws.critic.out()).zip(&ws.y) {
             *td = q - y;
         }
@@ -136,28 +129,28 @@ impl Ddpg {
         for (d, e) in ws.d.iter_mut().zip(&ws.td) {
             *d = 2.0 * e / nf;
         }
-        ws.critic_bw.param_grads(&self.critic, &ws.critic, &ws.d, &mut ws.critic_grad);
+        ws.critic_bw.param_grads(&self.critic, &ws.critic, &ws.d, &mut ws.critic_grad, t);
         self.critic_opt
             .step_tracked(self.critic.params_mut(), &ws.critic_grad, self.critic_target.params_mut(), tau)
             .map_err(|e| diverged("critic gradient", e))?;
 
         // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
-        ws.actor.forward(&self.actor);
+        ws.actor.forward(&self.actor, t);
         for (r, (u, z)) in ws.u.iter_mut().zip(ws.actor.out()).enumerate() {
             *u = z.tanh();
             ws.critic.input_row(r)[STATE_DIM] = *u;
         }
-        ws.critic.forward(&self.critic);
+        ws.critic.forward(&self.critic, t);
         let actor_loss = -ws.critic.out().iter().sum::<f32>() / nf;
         finite("actor loss", actor_loss)?;
         ws.d.fill(1.0);
-        let dx = ws.critic_bw.input_grad(&self.critic, &ws.critic, &ws.d);
+        let dx = ws.critic_bw.input_grad(&self.critic, &ws.critic, &ws.d, t);
         // dL/dz = -(1/n) dQ/du * (1 - u^2).
         for (r, (d, u)) in ws.d.iter_mut().zip(&ws.u).enumerate() {
             let dq_du = dx[r * (STATE_DIM + 1) + STATE_DIM];
             *d = -dq_du * (1.0 - u * u) / nf;
         }
-        ws.actor_bw.param_grads(&self.actor, &ws.actor, &ws.d, &mut ws.actor_grad);
+        ws.actor_bw.param_grads(&self.actor, &ws.actor, &ws.d, &mut ws.actor_grad, t);
         self.actor_opt
             .step_tracked(self.actor.params_mut(), &ws.actor_grad, self.actor_target.params_mut(), tau)
             .map_err(|e| diverged("actor gradient", e))?;
