@@ -130,6 +130,18 @@ async fn main() -> anyhow::Result<()> {
         }
         None => Vec::new(),
     };
+    // How late this process's own runtime wakes: a task asleep 1 ms at a
+    // time, timing how much longer it took; the generator's share of the
+    // latencies above.
+    let late = tokio::spawn(async move {
+        let mut late = Vec::new();
+        while Instant::now() < deadline {
+            let t = Instant::now();
+            tokio::time::sleep(Duration::from_millis(1)).await;
+            late.push(t.elapsed().saturating_sub(Duration::from_millis(1)).as_micros() as u64);
+        }
+        late
+    });
     let mut tasks = Vec::new();
     for k in 0..workers {
         let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
@@ -211,6 +223,11 @@ async fn main() -> anyhow::Result<()> {
         tokio::task::spawn_blocking(move || t.join()).await?.map_err(|_| anyhow::anyhow!("the uploaders panicked"))?;
     }
     let elapsed = start.elapsed().as_secs_f64();
+    let mut late = late.await?;
+    // The server's own view of the same calls, from its `/metrics`: what
+    // it took from a request's arrival to its answer, apart from the load
+    // generator's share of the CPU and of the wait.
+    let served = served_p99(url.trim_start_matches("http://")).await?;
     match server {
         Server::InProcess(stop, task) => {
             let _ = stop.send(());
@@ -238,6 +255,14 @@ async fn main() -> anyhow::Result<()> {
             pct(v, 1.0)
         );
     }
+    let (hb, lease) = (served.get("Heartbeat"), served.get("Lease"));
+    let ms = |v: Option<&f64>| v.map_or("-".to_owned(), |v| format!("{:.1} ms", v * 1000.0));
+    println!("  served (the server's own histogram, p99 bucket bound): heartbeat {}, lease {}", ms(hb), ms(lease));
+    println!(
+        "  the generator's own wake-up lateness: p50 {:.2} ms, p99 {:.2} ms",
+        pct(&mut late, 0.5),
+        pct(&mut late, 0.99)
+    );
     println!("  durable transitions (lease + complete, each flushed): {:.0}/s", durable as f64 / elapsed);
     let mut u = uploaded.lock().await;
     if u.bytes > 0 {
@@ -265,4 +290,33 @@ async fn main() -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// Each gRPC method's p99 as the server timed it: the upper bound of the
+/// histogram bucket (`mergesweep_request_seconds`) that holds it, by the
+/// method's short name.
+async fn served_p99(addr: &str) -> anyhow::Result<std::collections::BTreeMap<String, f64>> {
+    let mut conn = tokio::io::BufReader::new(tokio::net::TcpStream::connect(addr).await?);
+    let (code, body) = load_dashboards::fetch(&mut conn, "/metrics", None).await?;
+    anyhow::ensure!(code == 200, "/metrics answered {code}");
+    // (method, code) -> [(le, cumulative count)]
+    let mut buckets: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
+    for line in String::from_utf8_lossy(&body).lines() {
+        let Some(rest) = line.strip_prefix("mergesweep_request_seconds_bucket{") else { continue };
+        let Some((labels, count)) = rest.split_once("} ") else { continue };
+        let label = |k: &str| labels.split(',').find_map(|l| l.strip_prefix(k)).map(|v| v.trim_matches('"').to_owned());
+        let (Some(method), Some(le), Some("0")) = (label("method="), label("le="), label("code=").as_deref()) else {
+            continue;
+        };
+        let Some(method) = method.rsplit('/').next().map(str::to_owned) else { continue };
+        let le = if le == "+Inf" { f64::INFINITY } else { le.parse()? };
+        buckets.entry(method).or_default().push((le, count.trim().parse()?));
+    }
+    Ok(buckets
+        .into_iter()
+        .filter_map(|(method, b)| {
+            let total = b.iter().map(|x| x.1).fold(0.0, f64::max);
+            b.iter().find(|(_, c)| *c >= 0.99 * total).map(|(le, _)| (method, *le))
+        })
+        .collect())
 }

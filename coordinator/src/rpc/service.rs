@@ -137,12 +137,18 @@ impl Rpc for Service {
         let whole = chunks.complete().map_err(chunk_status)?;
         let by = convert::lease_ref(whole.job().cloned())?;
         self.as_worker(&key, &by.worker)?;
-        // The one copy of the bytes, into whole files, is bulk work too.
-        self.call_bulk(move |s| {
-            let ckpt = whole.assemble();
-            s.put_checkpoint(&by, ckpt.step, &ckpt.files)
-        })
-        .await?;
+        // Memory only, inline; the bytes (their one copy into whole files
+        // too) on the bulk threads, which take no lock; the commit at
+        // normal priority (`sched::scheduler::checkpoints`).
+        self.state.holds(&by).map_err(status_of)?;
+        let staging = by.clone();
+        let step = self
+            .call_bulk(move |s| {
+                let ckpt = whole.assemble();
+                s.stage_checkpoint(&staging, ckpt.step, &ckpt.files).map(|()| ckpt.step)
+            })
+            .await?;
+        self.call(move |s| s.commit_checkpoint(&by, step)).await?;
         Ok(Response::new(pb::Ack {}))
     }
 
@@ -153,13 +159,16 @@ impl Rpc for Service {
         let by = convert::lease_ref(Some(req.into_inner()))?;
         self.as_worker(&key, &by.worker)?;
         let (job, reference) = (by.job.clone(), convert::pb_ref(&by.worker, &by.job, by.attempt));
+        // The head in memory, inline; the bytes on the bulk threads.
+        let head = self.state.checkpoint_head(&by).map_err(status_of)?;
+        let head = head.ok_or_else(|| Status::not_found(format!("job {job} has no checkpoint")))?;
         let chunks = self
             .call_bulk(move |s| {
                 let files = |c: StoredCheckpoint| c.files.into_iter().map(|(n, d)| (n, d.into())).collect();
-                Ok(s.checkpoint(&by)?.map(|c| proto::checkpoint_chunks_of(reference, c.step, files(c))))
+                let c = s.store().checkpoint_files(&by.job, head)?;
+                Ok(proto::checkpoint_chunks_of(reference, c.step, files(c)))
             })
-            .await?
-            .ok_or_else(|| Status::not_found(format!("job {job} has no checkpoint")))?;
+            .await?;
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok)))))
     }
 

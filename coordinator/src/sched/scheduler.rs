@@ -28,7 +28,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::{Mutex, MutexGuard};
 
-use worker::{checkpoint, JobSpec};
+use worker::JobSpec;
 
 use super::error::CoordError;
 use super::ids::{Attempt, JobId, RunKey, SweepId, WorkerId};
@@ -41,9 +41,7 @@ use super::run_files;
 use super::runs::{self, Detail, SweepData};
 use super::session::{self, SessionKey};
 use super::snapshot::{JobStatus, Snapshot, SweepStatus};
-use super::store::{
-    CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, StoredCheckpoint, WorkerRecord,
-};
+use super::store::{CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, WorkerRecord};
 use super::sweep_file::Sweep;
 use super::write_order::WriteOrder;
 
@@ -434,63 +432,6 @@ impl Scheduler {
         Ok(LeaseReply::Job { job: Box::new(job), spec: spec?, has_checkpoint })
     }
 
-    /// Stores a checkpoint uploaded by the lease holder: its bytes are
-    /// staged under the attempt with no lock held, then the head that
-    /// points at them is committed if the attempt still holds the lease.
-    pub fn put_checkpoint(&self, by: &LeaseRef, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
-        checkpoint::check_files(step, files.iter().map(|(name, _)| name.as_str()))
-            .map_err(|e| CoordError::Invalid { field: "file".into(), reason: e.to_string() })?;
-        self.lock().table.check(&by.job, &by.worker, by.attempt)?;
-        self.store.stage_checkpoint(&by.job, by.attempt, files)?;
-        let inner = self.lock();
-        let row = match inner.table.check(&by.job, &by.worker, by.attempt) {
-            Ok(row) => row.clone(),
-            Err(e) => {
-                // Superseded while its bytes were written: nothing will point
-                // at them. The committed head may still be this attempt's
-                // own (from before it lost the lease): then only the nets
-                // and state of this step go, since its replay chunks are
-                // that head's too (extra ones are ignored by the loader).
-                let head = inner.heads.get(&by.job).copied();
-                drop(inner);
-                match head {
-                    Some(h) if h.attempt == Some(by.attempt) => {
-                        if h.step != step {
-                            self.store.discard_step(&by.job, by.attempt, step)?;
-                        }
-                    }
-                    _ => self.store.discard_checkpoint(&by.job, Some(by.attempt))?,
-                }
-                return Err(e.into());
-            }
-        };
-        let head = CheckpointHead { attempt: Some(by.attempt), step };
-        let mut inner = inner;
-        let before = inner.heads.insert(by.job.clone(), head);
-        self.write_behind(inner, |s| s.commit_checkpoint(&row, head))?;
-        self.store.flush()?;
-        // The new head is durable: what it replaced can go (a crash before
-        // this leaves files unreferenced, never a head without its files).
-        match before {
-            Some(old) if old.attempt != head.attempt => self.store.discard_checkpoint(&by.job, old.attempt)?,
-            Some(old) if old.step != head.step => self.store.discard_step(&by.job, by.attempt, old.step)?,
-            _ => {}
-        }
-        Ok(())
-    }
-
-    /// The newest checkpoint, for the lease holder resuming the job.
-    pub fn checkpoint(&self, by: &LeaseRef) -> Result<Option<StoredCheckpoint>, CoordError> {
-        let head = {
-            let inner = self.lock();
-            inner.table.check(&by.job, &by.worker, by.attempt)?;
-            inner.heads.get(&by.job).copied()
-        };
-        // Only the holder commits a new head, and it downloads before it
-        // trains, so these files stay put while they are read.
-        Ok(head.map(|h| self.store.checkpoint_files(&by.job, h)).transpose()?)
-    }
-
     /// A succeeded run's final networks and metrics as files
     /// ([`run_files::run_files`]); the store is read with no lock held.
     pub fn run_files(&self, job: &JobId) -> Result<Vec<(String, Vec<u8>)>, CoordError> {
@@ -787,6 +728,9 @@ mod adapt;
 
 #[path = "scheduler_shared.rs"]
 mod shared;
+
+#[path = "scheduler_checkpoints.rs"]
+mod checkpoints;
 pub use revise::Retried;
 
 /// Job `i` of `sweep`, queued, as a submission or revision adds it.

@@ -354,6 +354,42 @@ fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() 
 }
 
 #[test]
+fn a_checkpoints_bytes_move_in_and_out_while_another_thread_holds_the_table_lock() {
+    // The bulk threads run at a low OS priority, so they must never hold
+    // the table lock (`scheduler_checkpoints`): here it is held by this
+    // thread throughout, and the bytes still move.
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let by = by(&w, &job);
+    c.put_checkpoint(&by, 50, &ckpt(50, 1)).unwrap();
+    let head = c.checkpoint_head(&by).unwrap().expect("a head at step 50");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::scope(|s| {
+        let held = c.lock();
+        s.spawn(|| {
+            let read = c.store().checkpoint_files(&by.job, head).map(|f| f.files);
+            let staged = c.stage_checkpoint(&by, 100, &ckpt(100, 2));
+            let _ = tx.send((read, staged));
+        });
+        let moved = rx.recv_timeout(std::time::Duration::from_secs(60));
+        // Released before any assertion, so that a failure cannot leave
+        // the thread waiting on it.
+        drop(held);
+        let (read, staged) = moved.expect("the bytes waited for the table lock");
+        assert_eq!(read.unwrap(), ckpt(50, 1));
+        staged.unwrap();
+    });
+    // Staged bytes are no checkpoint until their head is committed.
+    assert_eq!(c.checkpoint(&by).unwrap().unwrap().step, 50);
+    c.commit_checkpoint(&by, 100).unwrap();
+    let now = c.checkpoint(&by).unwrap().unwrap();
+    assert_eq!((now.step, &now.files[now.files.len() - 2..]), (100, &ckpt(100, 2)[1..]));
+}
+
+#[test]
 fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoint() {
     let d = dir();
     let c = open(d.path(), 0);

@@ -9,14 +9,13 @@
 //! taken without waiting, so the table lock is never held across a write.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::thread::Thread;
 
 /// The order's state.
 #[derive(Default)]
 struct State {
-    /// The next ticket to hand out.
-    next: u64,
     /// The ticket being served.
     serving: u64,
     /// Holders asleep until their turn. Each turn wakes only the next
@@ -28,6 +27,13 @@ struct State {
 /// Hands out tickets and serves them in order.
 #[derive(Default)]
 pub(super) struct WriteOrder {
+    /// The next ticket to hand out. An atomic, not a field of `state`:
+    /// tickets are taken under the table lock, and `state` is the lock
+    /// that hundreds of waiting writers take and retake, so taking it
+    /// there nested the two, and a heartbeat waited for the table lock
+    /// while its holder waited for `state` behind them (measured: table
+    /// lock holds of up to 10 ms in the load bench with uploads).
+    next: AtomicU64,
     state: Mutex<State>,
 }
 
@@ -49,15 +55,14 @@ impl WriteOrder {
     /// The next place in the order. Call it under the table lock: the
     /// order of tickets is the order of transitions.
     pub(super) fn ticket(&self) -> Ticket {
-        let mut s = self.state();
-        s.next += 1;
-        Ticket(s.next - 1)
+        // The caller's lock orders the tickets; the atomic only counts.
+        Ticket(self.next.fetch_add(1, Ordering::Relaxed))
     }
 
     /// Tickets handed out so far.
     #[cfg(test)]
     pub(super) fn issued(&self) -> u64 {
-        self.state().next
+        self.next.load(Ordering::Relaxed)
     }
 
     /// Waits until every earlier ticket's turn has ended.

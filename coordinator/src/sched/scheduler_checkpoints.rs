@@ -1,0 +1,120 @@
+//! Checkpoints in and out of the scheduler, in phases that say which may
+//! take the table lock.
+//!
+//! The bytes of an upload or a download move on threads at a low OS
+//! priority (`sched::bulk_pool`), so that they take only the CPU that
+//! heartbeats and leases leave. Such a thread must never hold the table
+//! lock: the kernel may leave it waiting for the CPU while it does, and
+//! then every heartbeat waits for it too, however short the section (a
+//! priority inversion). So each transfer is cut in three:
+//! - a memory-only check under the lock ([`Scheduler::holds`],
+//!   [`Scheduler::checkpoint_head`]), which the caller makes where
+//!   heartbeats are answered;
+//! - the bytes, with no lock ([`Scheduler::stage_checkpoint`],
+//!   [`crate::sched::store::Store::checkpoint_files`]), on the low-priority threads;
+//! - for an upload, the commit of the head that points at them
+//!   ([`Scheduler::commit_checkpoint`]), under the lock and in a write
+//!   turn, at normal priority.
+//!
+//! [`Scheduler::put_checkpoint`] and [`Scheduler::checkpoint`] run the
+//! phases in turn on one thread, for callers that have no such threads.
+//! A child module of `scheduler`, so it reads `Inner` without widening it.
+
+use worker::checkpoint;
+
+use super::Scheduler;
+use crate::sched::error::CoordError;
+use crate::sched::requests::LeaseRef;
+use crate::sched::store::{CheckpointHead, StoredCheckpoint};
+
+impl Scheduler {
+    /// Whether `by` holds its job's lease now. Memory only.
+    pub fn holds(&self, by: &LeaseRef) -> Result<(), CoordError> {
+        self.lock().table.check(&by.job, &by.worker, by.attempt)?;
+        Ok(())
+    }
+
+    /// Checks an upload's file names and stages its bytes under its
+    /// attempt, where no head points at them yet. Takes no lock (module
+    /// docs); the caller checked [`Scheduler::holds`] first, so that a
+    /// stale attempt stores nothing.
+    pub fn stage_checkpoint(&self, by: &LeaseRef, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
+        check_names(step, files)?;
+        self.store.stage_checkpoint(&by.job, by.attempt, files)?;
+        Ok(())
+    }
+
+    /// Commits the head that points at the files staged for `step`, if
+    /// `by` still holds the lease, and drops what that head replaced; a
+    /// superseded upload's files are dropped instead.
+    pub fn commit_checkpoint(&self, by: &LeaseRef, step: u64) -> Result<(), CoordError> {
+        let inner = self.lock();
+        let row = match inner.table.check(&by.job, &by.worker, by.attempt) {
+            Ok(row) => row.clone(),
+            Err(e) => {
+                // Superseded while its bytes were written: nothing will point
+                // at them. The committed head may still be this attempt's
+                // own (from before it lost the lease): then only the nets
+                // and state of this step go, since its replay chunks are
+                // that head's too (extra ones are ignored by the loader).
+                let head = inner.heads.get(&by.job).copied();
+                drop(inner);
+                match head {
+                    Some(h) if h.attempt == Some(by.attempt) => {
+                        if h.step != step {
+                            self.store.discard_step(&by.job, by.attempt, step)?;
+                        }
+                    }
+                    _ => self.store.discard_checkpoint(&by.job, Some(by.attempt))?,
+                }
+                return Err(e.into());
+            }
+        };
+        let head = CheckpointHead { attempt: Some(by.attempt), step };
+        let mut inner = inner;
+        let before = inner.heads.insert(by.job.clone(), head);
+        self.write_behind(inner, |s| s.commit_checkpoint(&row, head))?;
+        self.store.flush()?;
+        // The new head is durable: what it replaced can go (a crash before
+        // this leaves files unreferenced, never a head without its files).
+        match before {
+            Some(old) if old.attempt != head.attempt => self.store.discard_checkpoint(&by.job, old.attempt)?,
+            Some(old) if old.step != head.step => self.store.discard_step(&by.job, by.attempt, old.step)?,
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// Stores a checkpoint uploaded by the lease holder, all phases on the
+    /// calling thread: its bytes are staged under the attempt with no lock
+    /// held, then the head that points at them is committed if the attempt
+    /// still holds the lease.
+    pub fn put_checkpoint(&self, by: &LeaseRef, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
+        check_names(step, files)?;
+        self.holds(by)?;
+        self.stage_checkpoint(by, step, files)?;
+        self.commit_checkpoint(by, step)
+    }
+
+    /// The head of the newest checkpoint, if `by` holds the lease. Memory
+    /// only; its files are read with [`crate::sched::store::Store::checkpoint_files`]. Only the
+    /// holder commits a new head, and it downloads before it trains, so
+    /// those files stay put while they are read.
+    pub fn checkpoint_head(&self, by: &LeaseRef) -> Result<Option<CheckpointHead>, CoordError> {
+        let inner = self.lock();
+        inner.table.check(&by.job, &by.worker, by.attempt)?;
+        Ok(inner.heads.get(&by.job).copied())
+    }
+
+    /// The newest checkpoint, for the lease holder resuming the job.
+    pub fn checkpoint(&self, by: &LeaseRef) -> Result<Option<StoredCheckpoint>, CoordError> {
+        let head = self.checkpoint_head(by)?;
+        Ok(head.map(|h| self.store().checkpoint_files(&by.job, h)).transpose()?)
+    }
+}
+
+/// Refuses file names outside the worker's checkpoint layout.
+fn check_names(step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
+    checkpoint::check_files(step, files.iter().map(|(name, _)| name.as_str()))
+        .map_err(|e| CoordError::Invalid { field: "file".into(), reason: e.to_string() })
+}
