@@ -308,7 +308,7 @@ async fn served_p99(addr: &str) -> anyhow::Result<std::collections::BTreeMap<Str
         let (Some(method), Some(le), Some("0")) = (label("method="), label("le="), label("code=").as_deref()) else {
             continue;
         };
-        let Some(method) = method.rsplit('/').next().map(str::to_owned) else { continue };
+        let method = method.rsplit_once('/').map_or(method.clone(), |(_, short)| short.to_owned());
         let le = if le == "+Inf" { f64::INFINITY } else { le.parse()? };
         buckets.entry(method).or_default().push((le, count.trim().parse()?));
     }

@@ -11,7 +11,8 @@
 //!   [`Scheduler::checkpoint_head`]), which the caller makes where
 //!   heartbeats are answered;
 //! - the bytes, with no lock ([`Scheduler::stage_checkpoint`],
-//!   [`crate::sched::store::Store::checkpoint_files`]), on the low-priority threads;
+//!   [`crate::sched::store::Store::checkpoint_files`]), on the
+//!   low-priority threads;
 //! - for an upload, the commit of the head that points at them
 //!   ([`Scheduler::commit_checkpoint`]), under the lock and in a write
 //!   turn, at normal priority.
@@ -90,16 +91,16 @@ impl Scheduler {
     /// held, then the head that points at them is committed if the attempt
     /// still holds the lease.
     pub fn put_checkpoint(&self, by: &LeaseRef, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
-        check_names(step, files)?;
         self.holds(by)?;
         self.stage_checkpoint(by, step, files)?;
         self.commit_checkpoint(by, step)
     }
 
     /// The head of the newest checkpoint, if `by` holds the lease. Memory
-    /// only; its files are read with [`crate::sched::store::Store::checkpoint_files`]. Only the
-    /// holder commits a new head, and it downloads before it trains, so
-    /// those files stay put while they are read.
+    /// only; its files are read with
+    /// [`crate::sched::store::Store::checkpoint_files`]. Only the holder
+    /// commits a new head, and it downloads before it trains, so those
+    /// files stay put while they are read.
     pub fn checkpoint_head(&self, by: &LeaseRef) -> Result<Option<CheckpointHead>, CoordError> {
         let inner = self.lock();
         inner.table.check(&by.job, &by.worker, by.attempt)?;
