@@ -24,10 +24,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
-use sled::transaction::{TransactionError, Transactional};
+use sled::transaction::TransactionError;
 
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
+use crate::sched::sled_gate;
 use crate::sched::store_bulk::Bulk;
 use crate::sched::store_open::{self, Seal};
 use crate::sched::store_records;
@@ -318,7 +319,7 @@ impl Store {
             }
             None if new => {
                 meta.insert("format", FORMAT)?;
-                db.flush()?;
+                sled_gate::flush(&db)?;
             }
             None => {
                 return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
@@ -350,7 +351,7 @@ impl Store {
     /// Returns whether it was new.
     pub(crate) fn put_sweep_if_new(&self, sweep: &Sweep, jobs: &[Job]) -> Result<bool, StoreError> {
         let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
-        let created = (&self.sweeps, &self.jobs).transaction(|(s, j)| {
+        let created = sled_gate::transaction(&(&self.sweeps, &self.jobs), |(s, j)| {
             if s.get(sweep.id.0.as_bytes())?.is_some() {
                 return Ok(false);
             }
@@ -369,7 +370,7 @@ impl Store {
     /// revision is still the one it revised).
     pub(crate) fn put_revision(&self, sweep: &Sweep, jobs: &[Job]) -> Result<(), StoreError> {
         let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
-        (&self.sweeps, &self.jobs).transaction(|(s, j)| {
+        sled_gate::transaction(&(&self.sweeps, &self.jobs), |(s, j)| {
             s.insert(sweep.id.0.as_bytes(), value.as_slice())?;
             for (job, row) in jobs.iter().zip(&rows) {
                 j.insert(job.id.0.as_bytes(), row.as_slice())?;
@@ -382,17 +383,20 @@ impl Store {
 
     /// Removes a sweep with its job rows and results, in one transaction.
     pub(crate) fn delete_sweep(&self, sweep: &SweepId, jobs: &[JobId]) -> Result<(), StoreError> {
-        (&self.sweeps, &self.jobs, &self.results, &self.records, &self.traces).transaction(|(s, j, r, rec, t)| {
-            s.remove(sweep.0.as_bytes())?;
-            for id in jobs {
-                let key = id.0.as_bytes();
-                j.remove(key)?;
-                r.remove(key)?;
-                rec.remove(key)?;
-                t.remove(key)?;
-            }
-            Ok(())
-        })?;
+        sled_gate::transaction(
+            &(&self.sweeps, &self.jobs, &self.results, &self.records, &self.traces),
+            |(s, j, r, rec, t)| {
+                s.remove(sweep.0.as_bytes())?;
+                for id in jobs {
+                    let key = id.0.as_bytes();
+                    j.remove(key)?;
+                    r.remove(key)?;
+                    rec.remove(key)?;
+                    t.remove(key)?;
+                }
+                Ok(())
+            },
+        )?;
         self.wrote();
         Ok(())
     }
@@ -451,7 +455,7 @@ impl Store {
         // The run is over: its checkpoints retire in the same transaction.
         let plan = self.retirement(&job.id, kept)?;
         let trees = (&self.results, &self.records, &self.traces, &self.jobs, &self.checkpoints, &self.replay);
-        trees.transaction(|(r, rec, t, j, c, rp)| {
+        sled_gate::transaction(&trees, |(r, rec, t, j, c, rp)| {
             r.insert(key, result.metrics.as_slice())?;
             rec.insert(key, result.records.as_slice())?;
             t.insert(key, result.traces.as_slice())?;
@@ -535,7 +539,7 @@ impl Store {
         // The number lands with this flush; the seal names it once it has.
         self.meta.insert("seq", &(*seq + 1).to_be_bytes())?;
         let start = std::time::Instant::now();
-        self.db.flush()?;
+        sled_gate::flush(&self.db)?;
         self.sync.times.observe(start.elapsed());
         *seq += 1;
         if let Some(seal) = &self.seal {

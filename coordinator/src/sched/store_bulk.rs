@@ -24,6 +24,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, RwLock, RwLockReadGuard, TryLockError};
 
+use super::sled_gate;
 use super::store::StoreError;
 use super::store_bulk_layout::{self as layout, Generation};
 
@@ -139,7 +140,7 @@ impl Bulk {
 
     /// Makes every write so far durable.
     pub(super) fn flush(&self) -> Result<(), StoreError> {
-        self.live().db.flush()?;
+        sled_gate::flush(&self.live().db)?;
         Ok(())
     }
 
@@ -226,7 +227,7 @@ impl Bulk {
             done.copied += v.len() as u64;
             fresh.pieces.insert(k, v)?;
         }
-        fresh.db.flush()?;
+        sled_gate::flush(&fresh.db)?;
         layout::point(&self.root, next)?;
         let replaced = std::mem::replace(&mut *live, fresh);
         drop(live);

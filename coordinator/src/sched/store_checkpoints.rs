@@ -5,13 +5,14 @@
 //! its final networks stay, as `<job>/final/ckpt-<step>/nets.safetensors`.
 
 use serde::{Deserialize, Serialize};
-use sled::transaction::{ConflictableTransactionError, Transactional, TransactionalTree};
+use sled::transaction::{ConflictableTransactionError, TransactionalTree};
 use sled::IVec;
 use worker::checkpoint::{self, FileKind};
 
 use super::{dec, enc, Store, StoreError};
 use crate::sched::ids::{Attempt, JobId};
 use crate::sched::jobs::Job;
+use crate::sched::sled_gate;
 use crate::sched::store_bulk::Pointer;
 
 /// A job's newest stored checkpoint.
@@ -70,7 +71,7 @@ impl Store {
         let pointers =
             files.iter().zip(&keys).map(|((_, bytes), key)| bulk.put(key, bytes)).collect::<Result<Vec<_>, _>>()?;
         bulk.flush()?;
-        (&self.checkpoints, &self.replay).transaction(|(c, r)| {
+        sled_gate::transaction(&(&self.checkpoints, &self.replay), |(c, r)| {
             for (((name, _), key), pointer) in files.iter().zip(&keys).zip(&pointers) {
                 let tree = if is_replay(name) { r } else { c };
                 tree.insert(key.as_slice(), pointer.as_slice())?;
@@ -85,7 +86,7 @@ impl Store {
     pub(crate) fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
         let id = &job.id.0;
         let (head, row) = (enc(&head), enc(job));
-        (&self.checkpoints, &self.jobs).transaction(|(c, j)| {
+        sled_gate::transaction(&(&self.checkpoints, &self.jobs), |(c, j)| {
             c.insert(format!("{id}/head").as_bytes(), head.as_slice())?;
             j.insert(id.as_bytes(), row.as_slice())?;
             Ok(())
@@ -308,7 +309,7 @@ impl Store {
     pub(crate) fn retire(&self, job: &Job, kept: KeptNets) -> Result<(), StoreError> {
         let plan = self.retirement(&job.id, kept)?;
         let row = enc(job);
-        (&self.checkpoints, &self.replay, &self.jobs).transaction(|(c, r, j)| {
+        sled_gate::transaction(&(&self.checkpoints, &self.replay, &self.jobs), |(c, r, j)| {
             plan.apply(c, r)?;
             j.insert(job.id.0.as_bytes(), row.as_slice())?;
             Ok(())
