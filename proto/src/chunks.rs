@@ -9,6 +9,14 @@ use crate::v1;
 /// Size of the data pieces a checkpoint is streamed in, both ways.
 pub const CHUNK_BYTES: usize = 1 << 20;
 
+/// The most chunks a stream of at most `limit` bytes may take: one per
+/// 4 KiB of the limit, plus 1,024 (each file's last, short chunk). A
+/// sender cuts its files into [`CHUNK_BYTES`] chunks, so this never binds
+/// it; 263,168 for [`MAX_CHECKPOINT_BYTES`].
+pub fn most_chunks(limit: usize) -> usize {
+    limit / (4 << 10) + 1024
+}
+
 /// Largest checkpoint either side accepts in one stream: the coordinator on
 /// upload, a worker on download (so whatever was stored comes back).
 pub const MAX_CHECKPOINT_BYTES: usize = 1 << 30;
@@ -51,6 +59,12 @@ pub enum ChunkError {
         /// The receiver's limit.
         limit: usize,
     },
+    /// More chunks than a stream of this size may take ([`most_chunks`]).
+    #[error("checkpoint stream of more than {most} chunks")]
+    TooManyChunks {
+        /// The most it may take.
+        most: usize,
+    },
     /// A chunk names no file.
     #[error("`file` is required")]
     NoFileName,
@@ -85,6 +99,7 @@ pub struct Assembled {
 pub struct ChunkAssembler {
     limit: usize,
     total: usize,
+    chunks: usize,
     first: Option<(Option<v1::JobRef>, u64)>,
     files: Vec<(String, Vec<Bytes>)>,
     last: bool,
@@ -93,7 +108,7 @@ pub struct ChunkAssembler {
 impl ChunkAssembler {
     /// An assembler that accepts at most `limit` data bytes.
     pub fn new(limit: usize) -> Self {
-        Self { limit, total: 0, first: None, files: Vec::new(), last: false }
+        Self { limit, total: 0, chunks: 0, first: None, files: Vec::new(), last: false }
     }
 
     /// Adds one chunk; returns whether it was the last.
@@ -103,6 +118,13 @@ impl ChunkAssembler {
         }
         if chunk.file.is_empty() {
             return Err(ChunkError::NoFileName);
+        }
+        // A stream of empty or tiny chunks would grow the kept pieces and
+        // names without bound while its data stays under the limit.
+        self.chunks += 1;
+        let most = most_chunks(self.limit);
+        if self.chunks > most {
+            return Err(ChunkError::TooManyChunks { most });
         }
         self.total = self.total.saturating_add(chunk.data.len());
         if self.total > self.limit {
@@ -145,6 +167,16 @@ impl Complete {
     /// The job, from the first chunk.
     pub fn job(&self) -> Option<&v1::JobRef> {
         self.job.as_ref()
+    }
+
+    /// The training step, from the first chunk.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// `(file name, its pieces as received)` in stream order, uncopied.
+    pub fn into_files(self) -> Vec<(String, Vec<Bytes>)> {
+        self.files
     }
 
     /// Copies the bytes into files of their exact size.
@@ -212,5 +244,23 @@ mod tests {
         assert_eq!(after.push(chunks[0].clone()), Err(ChunkError::AfterLast));
         chunks[0].file.clear();
         assert_eq!(ChunkAssembler::new(100).push(chunks[0].clone()), Err(ChunkError::NoFileName));
+    }
+
+    #[test]
+    fn a_stream_of_empty_chunks_is_cut_off_at_its_chunk_count() {
+        assert_eq!(most_chunks(MAX_CHECKPOINT_BYTES), 263_168);
+        let limit = 40 << 10;
+        let most = most_chunks(limit);
+        assert_eq!(most, 1034);
+        let mut asm = ChunkAssembler::new(limit);
+        let empty = |i: usize| v1::CheckpointChunk { file: format!("f{}", i % 2), ..Default::default() };
+        for i in 0..most {
+            assert_eq!(asm.push(empty(i)), Ok(false));
+        }
+        assert_eq!(asm.push(empty(most)), Err(ChunkError::TooManyChunks { most }));
+        // A file cut the sender's way never comes near it.
+        let files = vec![("a".to_owned(), vec![5u8; 3 * CHUNK_BYTES])];
+        let mut big = ChunkAssembler::new(MAX_CHECKPOINT_BYTES);
+        assert!(checkpoint_chunks(job(), 1, &files).into_iter().all(|c| big.push(c).is_ok()));
     }
 }

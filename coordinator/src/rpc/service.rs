@@ -79,7 +79,9 @@ type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::CheckpointChunk, Status>
 
 fn chunk_status(e: proto::ChunkError) -> Status {
     match e {
-        proto::ChunkError::TooLarge { .. } => Status::resource_exhausted(e.to_string()),
+        proto::ChunkError::TooLarge { .. } | proto::ChunkError::TooManyChunks { .. } => {
+            Status::resource_exhausted(e.to_string())
+        }
         _ => Status::invalid_argument(e.to_string()),
     }
 }
@@ -137,17 +139,12 @@ impl Rpc for Service {
         let whole = chunks.complete().map_err(chunk_status)?;
         let by = convert::lease_ref(whole.job().cloned())?;
         self.as_worker(&key, &by.worker)?;
-        // Memory only, inline; the bytes (their one copy into whole files
-        // too) on the bulk threads, which take no lock; the commit at
-        // normal priority (`sched::scheduler::checkpoints`).
+        // Memory only, inline; the bytes, in the chunks they came in
+        // (`sched::file_bytes`), on the bulk threads, which take no lock;
+        // the commit at normal priority (`sched::scheduler::checkpoints`).
         self.state.holds(&by).map_err(status_of)?;
-        let staging = by.clone();
-        let step = self
-            .call_bulk(move |s| {
-                let ckpt = whole.assemble();
-                s.stage_checkpoint(&staging, ckpt.step, &ckpt.files).map(|()| ckpt.step)
-            })
-            .await?;
+        let (staging, step) = (by.clone(), whole.step());
+        self.call_bulk(move |s| s.stage_checkpoint(&staging, step, &whole.into_files())).await?;
         self.call(move |s| s.commit_checkpoint(&by, step)).await?;
         Ok(Response::new(pb::Ack {}))
     }

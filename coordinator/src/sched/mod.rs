@@ -6,6 +6,7 @@ pub mod attempts;
 pub mod blocking;
 pub mod bulk_pool;
 pub mod error;
+pub mod file_bytes;
 pub mod fsync_times;
 pub mod ids;
 pub mod jobs;

@@ -39,7 +39,7 @@ use super::plausible;
 use super::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use super::run_files;
 use super::runs::{self, Detail, SweepData};
-use super::session::{self, SessionKey};
+use super::session::{self, SessionKey, Sessions};
 use super::snapshot::{JobStatus, Snapshot, SweepStatus};
 use super::store::{CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, WorkerRecord};
 use super::sweep_file::Sweep;
@@ -107,6 +107,9 @@ struct Inner {
 pub struct Scheduler {
     store: Store,
     inner: Mutex<Inner>,
+    /// Workers' key digests, for the check every worker call makes first,
+    /// outside the table lock.
+    sessions: Sessions,
     /// Turns at writing the store: see the module docs.
     writes: WriteOrder,
     /// The turn at changing a sweep's record (a revision, or an adaptive
@@ -156,6 +159,10 @@ impl Scheduler {
             }
         }
         let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
+        let sessions = Sessions::default();
+        for w in workers.values() {
+            sessions.bind(w.id.clone(), &w.session_digest);
+        }
         let inner = Inner {
             table,
             specs,
@@ -186,8 +193,8 @@ impl Scheduler {
         store.event(&format!("coordinator started at {now}"))?;
         let compaction = Compaction::default();
         let growing = Mutex::new(());
-        let state =
-            Self { store, inner: Mutex::new(inner), writes: WriteOrder::default(), growing, lease_ttl, compaction };
+        let writes = WriteOrder::default();
+        let state = Self { store, inner: Mutex::new(inner), sessions, writes, growing, lease_ttl, compaction };
         state.shrink();
         // A crash may fall between a result and the decision after it:
         // every adaptive sweep decides again, from what is stored.
@@ -340,16 +347,17 @@ impl Scheduler {
             session_digest: key.digest(),
         };
         self.lock().workers.insert(id.clone(), rec.clone());
+        self.sessions.bind(id.clone(), &rec.session_digest);
         self.store.put_worker(&rec)?;
         self.store.flush()?;
         Ok((id, key))
     }
 
-    /// Whether `key` is the session key of `worker`. Memory only.
+    /// Whether `key` is the session key of `worker`. Memory only, and
+    /// never waits for the table lock ([`Sessions`]).
     pub fn authenticate(&self, worker: &WorkerId, key: Option<&str>) -> Result<(), CoordError> {
-        let inner = self.lock();
-        let w = inner.workers.get(worker).ok_or_else(|| not_found("worker", &worker.0))?;
-        Ok(session::check(&worker.0, &w.session_digest, key)?)
+        let digest = self.sessions.digest(worker).ok_or_else(|| not_found("worker", &worker.0))?;
+        Ok(session::check(&worker.0, &digest, key)?)
     }
 
     fn touch(inner: &mut Inner, worker: &WorkerId, now: Millis) -> Result<(), CoordError> {
@@ -460,13 +468,14 @@ impl Scheduler {
             let seconds = row.latest().and_then(|r| r.seconds(None)).unwrap_or(0.0);
             inner.pace.finished(&by.job, row.progress.1, seconds);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
+            let grow = inner.adaptive_holders(&by.job);
             self.write_behind(inner, |s| {
                 s.put_result(&row, &encoded, kept)?;
                 s.event(&event)
             })?;
             self.store.flush()?;
             self.shrink();
-            self.grow_after(&by.job);
+            self.grow_after(&grow);
         }
         Ok(done)
     }
@@ -486,6 +495,8 @@ impl Scheduler {
             inner.heads.remove(&by.job);
         }
         let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
+        let finished = row.as_ref().is_some_and(|r| r.state.is_final());
+        let grow = if finished { inner.adaptive_holders(&by.job) } else { Vec::new() };
         self.write_behind(inner, |s| {
             match (&row, over) {
                 (Some(row), true) => s.retire(row, kept)?,
@@ -497,9 +508,7 @@ impl Scheduler {
         if over {
             self.shrink();
         }
-        if row.is_some_and(|r| r.state.is_final()) {
-            self.grow_after(&by.job);
-        }
+        self.grow_after(&grow);
         Ok(())
     }
 
@@ -561,13 +570,12 @@ impl Scheduler {
         }
         // A run given up after its last expiry has finished, as far as an
         // adaptive sweep's decision goes.
-        let given_up: Vec<JobId> = {
+        let grow: Vec<SweepId> = {
             let inner = self.lock();
-            touched.iter().filter(|id| inner.table.get(id).is_some_and(|j| j.state.is_final())).cloned().collect()
+            let given_up = touched.iter().filter(|id| inner.table.get(id).is_some_and(|j| j.state.is_final()));
+            given_up.flat_map(|id| inner.adaptive_holders(id)).collect()
         };
-        for id in &given_up {
-            self.grow_after(id);
-        }
+        self.grow_after(&grow);
         Ok(touched.len())
     }
 

@@ -13,20 +13,29 @@
 
 use std::collections::HashMap;
 
-use super::{lock, new_job, Scheduler};
+use super::{lock, new_job, Inner, Scheduler};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, RunKey, SweepId};
 use crate::sched::revision::run_key;
 use crate::sched::standing::{self, Standing};
 
+impl Inner {
+    /// The adaptive sweeps that show `job`: those its finish may grow.
+    pub(super) fn adaptive_holders(&self, job: &JobId) -> Vec<SweepId> {
+        let holders = self.holders.get(job).map(Vec::as_slice).unwrap_or_default();
+        holders.iter().filter(|s| self.sweeps.get(*s).is_some_and(|e| e.adaptive)).cloned().collect()
+    }
+}
+
 impl Scheduler {
-    /// Grows the sweeps that show `job`, which just finished, if they are
-    /// adaptive. The finish is durable already, so a failure here is
-    /// logged, not the caller's: the next finish, or a restart, decides
-    /// again.
-    pub(super) fn grow_after(&self, job: &JobId) {
-        let sweeps = self.lock().holders.get(job).cloned().unwrap_or_default();
-        for sweep in &sweeps {
+    /// Grows `sweeps`, the adaptive ones that show a run that just
+    /// finished ([`Inner::adaptive_holders`], read in the finish's own
+    /// critical section, so that a finish of a sweep that is not adaptive
+    /// takes the table lock no more). The finish is durable already, so a
+    /// failure here is logged, not the caller's: the next finish, or a
+    /// restart, decides again.
+    pub(super) fn grow_after(&self, sweeps: &[SweepId]) {
+        for sweep in sweeps {
             self.grow_logged(sweep);
         }
     }

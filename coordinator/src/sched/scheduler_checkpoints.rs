@@ -25,6 +25,7 @@ use worker::checkpoint;
 
 use super::Scheduler;
 use crate::sched::error::CoordError;
+use crate::sched::file_bytes::FileBytes;
 use crate::sched::requests::LeaseRef;
 use crate::sched::store::{CheckpointHead, StoredCheckpoint};
 
@@ -39,7 +40,12 @@ impl Scheduler {
     /// attempt, where no head points at them yet. Takes no lock (module
     /// docs); the caller checked [`Scheduler::holds`] first, so that a
     /// stale attempt stores nothing.
-    pub fn stage_checkpoint(&self, by: &LeaseRef, step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
+    pub fn stage_checkpoint(
+        &self,
+        by: &LeaseRef,
+        step: u64,
+        files: &[(String, impl FileBytes)],
+    ) -> Result<(), CoordError> {
         check_names(step, files)?;
         self.store.stage_checkpoint(&by.job, by.attempt, files)?;
         Ok(())
@@ -115,7 +121,7 @@ impl Scheduler {
 }
 
 /// Refuses file names outside the worker's checkpoint layout.
-fn check_names(step: u64, files: &[(String, Vec<u8>)]) -> Result<(), CoordError> {
+fn check_names(step: u64, files: &[(String, impl FileBytes)]) -> Result<(), CoordError> {
     checkpoint::check_files(step, files.iter().map(|(name, _)| name.as_str()))
         .map_err(|e| CoordError::Invalid { field: "file".into(), reason: e.to_string() })
 }

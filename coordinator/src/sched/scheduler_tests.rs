@@ -75,6 +75,22 @@ fn a_session_outlives_a_restart_and_only_its_key_opens_it() {
 }
 
 #[test]
+fn a_session_check_does_not_wait_for_the_table_lock() {
+    let d = dir();
+    let c = std::sync::Arc::new(open(d.path(), 0));
+    let (w, key) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let held = c.lock();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let checker = c.clone();
+    std::thread::spawn(move || {
+        let _ = tx.send(checker.authenticate(&w, Some(&key.0)).is_ok());
+    });
+    // With the table lock held here, a check that needed it never answers.
+    assert_eq!(rx.recv_timeout(std::time::Duration::from_secs(30)), Ok(true));
+    drop(held);
+}
+
+#[test]
 fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
     let d = dir();
     let c = open(d.path(), 0);

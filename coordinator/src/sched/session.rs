@@ -5,8 +5,13 @@
 //! of the data directory lets nobody act as a worker either, and a worker
 //! keeps its session across coordinator restarts.
 
+use std::collections::HashMap;
+use std::sync::{Arc, RwLock};
+
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
+
+use super::ids::WorkerId;
 
 /// A session key: 128 random bits, in hex. Only its holder sees it.
 #[derive(Clone, PartialEq, Eq)]
@@ -49,6 +54,27 @@ pub enum SessionError {
     Unbound(String),
 }
 
+/// Every registered worker's key digest, kept apart from the job table:
+/// each call made as a worker checks its key first, and under load that
+/// check waited behind completions for the table's lock, once more per
+/// heartbeat and lease. Workers are added (at open and on register), never
+/// removed, so readers share the lock but for a register.
+#[derive(Default)]
+pub struct Sessions(RwLock<HashMap<WorkerId, Arc<str>>>);
+
+impl Sessions {
+    /// Records (or replaces) `worker`'s digest.
+    pub fn bind(&self, worker: WorkerId, digest: &str) {
+        self.0.write().unwrap_or_else(|p| p.into_inner()).insert(worker, digest.into());
+    }
+
+    /// The digest of `worker`'s key, if it registered.
+    pub fn digest(&self, worker: &WorkerId) -> Option<Arc<str>> {
+        // Cloned out, so the hash is computed with no lock held.
+        self.0.read().unwrap_or_else(|p| p.into_inner()).get(worker).cloned()
+    }
+}
+
 /// Checks `presented` against the stored digest of worker `id`'s key.
 pub fn check(id: &str, stored_digest: &str, presented: Option<&str>) -> Result<(), SessionError> {
     if stored_digest.is_empty() {
@@ -86,5 +112,17 @@ mod tests {
         // The digest itself is not a key.
         assert_eq!(check("w", &stored, Some(&stored)), Err(SessionError::Wrong("w".into())));
         assert_eq!(check("w", "", Some(&key.0)), Err(SessionError::Unbound("w".into())));
+    }
+
+    #[test]
+    fn sessions_hold_the_latest_digest_of_each_worker() {
+        let s = Sessions::default();
+        let (a, b) = (WorkerId("a".into()), WorkerId("b".into()));
+        assert_eq!(s.digest(&a), None);
+        s.bind(a.clone(), "d1");
+        s.bind(b.clone(), "d2");
+        s.bind(a.clone(), "d3");
+        assert_eq!(s.digest(&a).as_deref(), Some("d3"));
+        assert_eq!(s.digest(&b).as_deref(), Some("d2"));
     }
 }

@@ -24,6 +24,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, RwLock, RwLockReadGuard, TryLockError};
 
+use super::file_bytes::{for_each_piece, FileBytes};
 use super::sled_gate;
 use super::store::StoreError;
 use super::store_bulk_layout::{self as layout, Generation};
@@ -123,14 +124,15 @@ impl Bulk {
 
     /// Writes `bytes` under `key`; returns the pointer to commit. Not
     /// durable until [`Bulk::flush`].
-    pub(super) fn put(&self, key: &[u8], bytes: &[u8]) -> Result<Vec<u8>, StoreError> {
+    pub(super) fn put(&self, key: &[u8], bytes: &(impl FileBytes + ?Sized)) -> Result<Vec<u8>, StoreError> {
         let live = self.live();
         let mut n = 0u32;
-        for piece in bytes.chunks(PIECE) {
-            live.pieces.insert(piece_key(key, n), piece)?;
+        for_each_piece(bytes, PIECE, |piece| {
+            live.pieces.insert(piece_key(key, n), piece.as_ref())?;
             n += 1;
-        }
-        Ok(Pointer { len: bytes.len() as u64, pieces: n }.encode())
+            Ok::<_, StoreError>(())
+        })?;
+        Ok(Pointer { len: bytes.total() as u64, pieces: n }.encode())
     }
 
     /// Bytes its database takes on disk.
@@ -258,7 +260,7 @@ mod tests {
         let bytes: Vec<u8> = (0..(3 * PIECE + 17)).map(|i| (i % 251) as u8).collect();
         let p = Pointer::decode(&b.put(b"j/a000001/x", &bytes).unwrap()).unwrap();
         assert_eq!(p, Pointer { len: bytes.len() as u64, pieces: 4 });
-        b.put(b"j/a000001/y", b"small").unwrap();
+        b.put(b"j/a000001/y", &b"small"[..]).unwrap();
         assert_eq!(b.get(b"j/a000001/x", p).unwrap(), bytes);
         assert_eq!(
             b.files().unwrap(),
@@ -270,6 +272,25 @@ mod tests {
         // The bytes themselves (an older store's values) are no pointer.
         assert_eq!(Pointer::decode(b"{\"step\": 1}"), None);
         assert_eq!(Pointer::decode(&[0x50, 1, 0, 0, 0, 0, 0, 0, b'{']), None);
+    }
+
+    #[test]
+    fn a_file_in_wire_chunks_is_stored_as_the_whole_file_is() {
+        let d = tempfile::tempdir().unwrap();
+        let b = Bulk::open(d.path()).unwrap();
+        let bytes: Vec<u8> = (0..(5 * PIECE + 333)).map(|i| (i % 241) as u8).collect();
+        // Chunks of 2.5 pieces, so that pieces straddle them.
+        let chunks: Vec<bytes::Bytes> = bytes.chunks(5 * PIECE / 2).map(bytes::Bytes::copy_from_slice).collect();
+        let whole = b.put(b"j/a000001/whole", &bytes).unwrap();
+        let cut = b.put(b"j/a000001/cut", &chunks).unwrap();
+        assert_eq!(cut, whole, "the same pointer");
+        let p = Pointer::decode(&cut).unwrap();
+        assert_eq!(p.pieces, 6);
+        assert_eq!(b.get(b"j/a000001/cut", p).unwrap(), bytes);
+        let sizes = |key: &[u8]| -> Vec<usize> {
+            (0..p.pieces).map(|i| b.live().pieces.get(piece_key(key, i)).unwrap().unwrap().len()).collect()
+        };
+        assert_eq!(sizes(b"j/a000001/cut"), sizes(b"j/a000001/whole"));
     }
 
     #[test]
@@ -304,7 +325,7 @@ mod tests {
         names.sort();
         assert_eq!(names, ["CURRENT", "gen-000002"]);
         // Writes go to the new generation, and survive a reopen.
-        let q = Pointer::decode(&b.put(b"k/a000001/nets", b"after").unwrap()).unwrap();
+        let q = Pointer::decode(&b.put(b"k/a000001/nets", &b"after"[..]).unwrap()).unwrap();
         b.flush().unwrap();
         drop(b);
         let b = Bulk::open(d.path()).unwrap();

@@ -10,6 +10,7 @@ use sled::IVec;
 use worker::checkpoint::{self, FileKind};
 
 use super::{dec, enc, Store, StoreError};
+use crate::sched::file_bytes::FileBytes;
 use crate::sched::ids::{Attempt, JobId};
 use crate::sched::jobs::Job;
 use crate::sched::sled_gate;
@@ -59,7 +60,7 @@ impl Store {
         &self,
         job: &JobId,
         attempt: Attempt,
-        files: &[(String, Vec<u8>)],
+        files: &[(String, impl FileBytes)],
     ) -> Result<(), StoreError> {
         let scope = scope(job, Some(attempt));
         let keys: Vec<Vec<u8>> = files.iter().map(|(name, _)| format!("{scope}{name}").into_bytes()).collect();
