@@ -113,6 +113,18 @@ impl ChunkAssembler {
 
     /// Adds one chunk; returns whether it was the last.
     pub fn push(&mut self, chunk: v1::CheckpointChunk) -> Result<bool, ChunkError> {
+        let last = self.check(&chunk)?;
+        match self.files.last_mut() {
+            Some((name, pieces)) if *name == chunk.file => pieces.push(chunk.data),
+            _ => self.files.push((chunk.file, vec![chunk.data])),
+        }
+        Ok(last)
+    }
+
+    /// Checks one chunk against the stream so far, as [`Self::push`] does,
+    /// but keeps none of its bytes: for a receiver that stores each chunk
+    /// as it arrives. Returns whether it was the last.
+    pub fn check(&mut self, chunk: &v1::CheckpointChunk) -> Result<bool, ChunkError> {
         if self.last {
             return Err(ChunkError::AfterLast);
         }
@@ -130,13 +142,19 @@ impl ChunkAssembler {
         if self.total > self.limit {
             return Err(ChunkError::TooLarge { limit: self.limit });
         }
-        self.first.get_or_insert((chunk.job, chunk.step));
-        match self.files.last_mut() {
-            Some((name, pieces)) if *name == chunk.file => pieces.push(chunk.data),
-            _ => self.files.push((chunk.file, vec![chunk.data])),
-        }
+        self.first.get_or_insert_with(|| (chunk.job.clone(), chunk.step));
         self.last = chunk.last;
         Ok(chunk.last)
+    }
+
+    /// Whether the chunks so far make a whole stream: at least one, the
+    /// last marked so.
+    pub fn whole(&self) -> Result<(), ChunkError> {
+        self.first.as_ref().ok_or(ChunkError::Empty)?;
+        if !self.last {
+            return Err(ChunkError::Incomplete);
+        }
+        Ok(())
     }
 
     /// The checkpoint, once its `last` chunk has arrived.
@@ -147,10 +165,8 @@ impl ChunkAssembler {
     /// The stream, once its `last` chunk has arrived, its bytes not yet
     /// put together.
     pub fn complete(self) -> Result<Complete, ChunkError> {
+        self.whole()?;
         let (job, step) = self.first.ok_or(ChunkError::Empty)?;
-        if !self.last {
-            return Err(ChunkError::Incomplete);
-        }
         Ok(Complete { job, step, files: self.files })
     }
 }

@@ -296,17 +296,27 @@ pub enum LayoutError {
 pub fn check_files<'a>(step: u64, names: impl IntoIterator<Item = &'a str>) -> Result<(), LayoutError> {
     let mut has = (false, false);
     for name in names {
-        match FileKind::of(name) {
-            Some(FileKind::Replay { .. }) => {}
-            Some(FileKind::Nets { step: s }) if s == step => has.0 = true,
-            Some(FileKind::State { step: s }) if s == step => has.1 = true,
-            _ => return Err(LayoutError::Foreign { name: name.to_owned(), step }),
+        match check_name(step, name)? {
+            FileKind::Replay { .. } => {}
+            FileKind::Nets { .. } => has.0 = true,
+            FileKind::State { .. } => has.1 = true,
         }
     }
     if has != (true, true) {
         return Err(LayoutError::Incomplete(step));
     }
     Ok(())
+}
+
+/// What file `name` is in a checkpoint of `step`, if it is one
+/// ([`check_files`] checks the whole set): a receiver checks each name as
+/// it arrives, before it stores the file's bytes.
+pub fn check_name(step: u64, name: &str) -> Result<FileKind, LayoutError> {
+    match FileKind::of(name) {
+        Some(k @ FileKind::Replay { .. }) => Ok(k),
+        Some(k @ (FileKind::Nets { step: s } | FileKind::State { step: s })) if s == step => Ok(k),
+        _ => Err(LayoutError::Foreign { name: name.to_owned(), step }),
+    }
 }
 
 /// Installs a checkpoint received as `(name, bytes)` files into `dir` and

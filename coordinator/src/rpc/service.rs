@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use proto::v1::coordinator_server::Coordinator as Rpc;
 use proto::v1::{self as pb};
-use tokio_stream::{Stream, StreamExt};
+use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{self, required, status_of};
@@ -67,6 +67,9 @@ impl Service {
     }
 }
 
+#[path = "upload.rs"]
+mod upload;
+
 /// The session key a request carries, if any.
 fn session_of<T>(req: &Request<T>) -> Option<String> {
     req.metadata().get(proto::SESSION_HEADER).and_then(|v| v.to_str().ok()).map(str::to_owned)
@@ -77,7 +80,7 @@ const STATUS_PAGE: usize = 5_000;
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::CheckpointChunk, Status>> + Send>>;
 
-fn chunk_status(e: proto::ChunkError) -> Status {
+pub(super) fn chunk_status(e: proto::ChunkError) -> Status {
     match e {
         proto::ChunkError::TooLarge { .. } | proto::ChunkError::TooManyChunks { .. } => {
             Status::resource_exhausted(e.to_string())
@@ -128,24 +131,9 @@ impl Rpc for Service {
         &self,
         req: Request<Streaming<pb::CheckpointChunk>>,
     ) -> Result<Response<pb::Ack>, Status> {
+        // Stored as it arrives, on the bulk threads (`upload`).
         let key = session_of(&req);
-        let mut stream = req.into_inner();
-        let mut chunks = proto::ChunkAssembler::new(proto::MAX_CHECKPOINT_BYTES);
-        while let Some(chunk) = stream.next().await {
-            if chunks.push(chunk?).map_err(chunk_status)? {
-                break;
-            }
-        }
-        let whole = chunks.complete().map_err(chunk_status)?;
-        let by = convert::lease_ref(whole.job().cloned())?;
-        self.as_worker(&key, &by.worker)?;
-        // Memory only, inline; the bytes, in the chunks they came in
-        // (`sched::file_bytes`), on the bulk threads, which take no lock;
-        // the commit at normal priority (`sched::scheduler::checkpoints`).
-        self.state.holds(&by).map_err(status_of)?;
-        let (staging, step) = (by.clone(), whole.step());
-        self.call_bulk(move |s| s.stage_checkpoint(&staging, step, &whole.into_files())).await?;
-        self.call(move |s| s.commit_checkpoint(&by, step)).await?;
+        self.receive(key, req.into_inner()).await?;
         Ok(Response::new(pb::Ack {}))
     }
 

@@ -725,6 +725,10 @@ fn sanitize(host: &str) -> String {
 #[path = "scheduler_tests.rs"]
 mod tests;
 
+#[cfg(test)]
+#[path = "scheduler_upload_tests.rs"]
+mod upload_tests;
+
 #[path = "scheduler_views.rs"]
 mod views;
 
@@ -739,6 +743,7 @@ mod shared;
 
 #[path = "scheduler_checkpoints.rs"]
 mod checkpoints;
+pub use checkpoints::Upload;
 pub use revise::Retried;
 
 /// Job `i` of `sweep`, queued, as a submission or revision adds it.

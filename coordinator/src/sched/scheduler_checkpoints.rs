@@ -10,7 +10,8 @@
 //! - a memory-only check under the lock ([`Scheduler::holds`],
 //!   [`Scheduler::checkpoint_head`]), which the caller makes where
 //!   heartbeats are answered;
-//! - the bytes, with no lock ([`Scheduler::stage_checkpoint`],
+//! - the bytes, with no lock ([`Scheduler::stage_part`] as an upload
+//!   arrives, [`Scheduler::stage_checkpoint`] for a whole one,
 //!   [`crate::sched::store::Store::checkpoint_files`]), on the
 //!   low-priority threads;
 //! - for an upload, the commit of the head that points at them
@@ -27,13 +28,63 @@ use super::Scheduler;
 use crate::sched::error::CoordError;
 use crate::sched::file_bytes::FileBytes;
 use crate::sched::requests::LeaseRef;
-use crate::sched::store::{CheckpointHead, StoredCheckpoint};
+use crate::sched::store::{CheckpointHead, Staging, StoredCheckpoint};
+
+/// An upload staged as it arrives ([`Scheduler::stage_part`]).
+#[derive(Debug)]
+pub struct Upload {
+    step: u64,
+    staging: Staging,
+}
+
+impl Upload {
+    /// The checkpoint's training step.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+}
 
 impl Scheduler {
     /// Whether `by` holds its job's lease now. Memory only.
     pub fn holds(&self, by: &LeaseRef) -> Result<(), CoordError> {
         self.lock().table.check(&by.job, &by.worker, by.attempt)?;
         Ok(())
+    }
+
+    /// Starts staging `by`'s checkpoint of `step` as it arrives. The
+    /// caller checked [`Scheduler::holds`] first, so that a stale attempt
+    /// stores nothing.
+    pub fn stage_begin(&self, by: &LeaseRef, step: u64) -> Upload {
+        Upload { step, staging: self.store.stage_begin(&by.job, by.attempt) }
+    }
+
+    /// Checks the name of an upload's next part and stages its bytes.
+    /// Takes no lock (module docs). A name that is no file of the
+    /// checkpoint, or a file named again after another, is refused before
+    /// any of its bytes are stored.
+    pub fn stage_part(&self, up: &mut Upload, name: &str, bytes: &(impl FileBytes + ?Sized)) -> Result<(), CoordError> {
+        checkpoint::check_name(up.step, name).map_err(invalid_file)?;
+        if up.staging.closed(name) {
+            let reason = format!("`{name}` comes twice in one checkpoint, with another file between");
+            return Err(CoordError::Invalid { field: "file".into(), reason });
+        }
+        Ok(self.store.stage_part(&mut up.staging, name, bytes)?)
+    }
+
+    /// Removes what a cut-short or refused upload stored.
+    pub fn stage_abort(&self, up: Upload) {
+        self.store.stage_abort(up.staging);
+    }
+
+    /// Checks that an upload is a whole checkpoint, and makes its files
+    /// durable under its attempt, where no head points at them yet
+    /// ([`Scheduler::commit_checkpoint`] then does). Takes no lock.
+    pub fn stage_finish(&self, up: Upload) -> Result<(), CoordError> {
+        if let Err(e) = checkpoint::check_files(up.step, up.staging.names()) {
+            self.store.stage_abort(up.staging);
+            return Err(invalid_file(e));
+        }
+        Ok(self.store.stage_finish(up.staging)?)
     }
 
     /// Checks an upload's file names and stages its bytes under its
@@ -122,6 +173,9 @@ impl Scheduler {
 
 /// Refuses file names outside the worker's checkpoint layout.
 fn check_names(step: u64, files: &[(String, impl FileBytes)]) -> Result<(), CoordError> {
-    checkpoint::check_files(step, files.iter().map(|(name, _)| name.as_str()))
-        .map_err(|e| CoordError::Invalid { field: "file".into(), reason: e.to_string() })
+    checkpoint::check_files(step, files.iter().map(|(name, _)| name.as_str())).map_err(invalid_file)
+}
+
+fn invalid_file(e: checkpoint::LayoutError) -> CoordError {
+    CoordError::Invalid { field: "file".into(), reason: e.to_string() }
 }

@@ -578,11 +578,14 @@ impl Store {
     }
 }
 
+#[path = "store_staging.rs"]
+mod staging;
 #[path = "store_usage.rs"]
 mod usage;
 pub use super::store_bulk::Compacted;
 pub(crate) use checkpoints::KeptNets;
 pub use checkpoints::{CheckpointHead, StoredCheckpoint};
+pub(crate) use staging::Staging;
 pub use usage::{Amount, Collected, Compaction, Usage};
 
 #[cfg(test)]

@@ -46,7 +46,7 @@ pub(super) struct Pointer {
 }
 
 impl Pointer {
-    fn encode(self) -> Vec<u8> {
+    pub(super) fn encode(self) -> Vec<u8> {
         let mut v = MAGIC.to_vec();
         v.extend_from_slice(&self.len.to_be_bytes());
         v.extend_from_slice(&self.pieces.to_be_bytes());
@@ -62,6 +62,15 @@ impl Pointer {
             len: u64::from_be_bytes(len.try_into().unwrap_or_default()),
             pieces: u32::from_be_bytes(pieces.try_into().unwrap_or_default()),
         })
+    }
+}
+
+/// Bytes held from a file's last part, then its next part.
+struct Joined<'a, F: ?Sized>(&'a [u8], &'a F);
+
+impl<F: FileBytes + ?Sized> FileBytes for Joined<'_, F> {
+    fn slices(&self) -> impl Iterator<Item = &[u8]> {
+        std::iter::once(self.0).chain(self.1.slices())
     }
 }
 
@@ -125,14 +134,37 @@ impl Bulk {
     /// Writes `bytes` under `key`; returns the pointer to commit. Not
     /// durable until [`Bulk::flush`].
     pub(super) fn put(&self, key: &[u8], bytes: &(impl FileBytes + ?Sized)) -> Result<Vec<u8>, StoreError> {
+        let (pieces, _) = self.put_from(key, 0, &[], bytes, false)?;
+        Ok(Pointer { len: bytes.total() as u64, pieces }.encode())
+    }
+
+    /// Writes the pieces of `held` followed by `bytes` under `key`, from
+    /// piece `first` on, for a file that arrives in parts: with `hold`, a
+    /// last piece short of [`PIECE`] is not written but handed back, to
+    /// start the next part, so the pieces are those of the whole file.
+    /// Returns the pieces written and the bytes held.
+    pub(super) fn put_from(
+        &self,
+        key: &[u8],
+        first: u32,
+        held: &[u8],
+        bytes: &(impl FileBytes + ?Sized),
+        hold: bool,
+    ) -> Result<(u32, Vec<u8>), StoreError> {
         let live = self.live();
-        let mut n = 0u32;
-        for_each_piece(bytes, PIECE, |piece| {
-            live.pieces.insert(piece_key(key, n), piece.as_ref())?;
-            n += 1;
+        let joined = Joined(held, bytes);
+        let whole = (joined.total() / PIECE) as u32;
+        let (mut n, mut tail) = (0u32, Vec::new());
+        for_each_piece(&joined, PIECE, |piece| {
+            if hold && n == whole {
+                tail = piece.into_owned();
+            } else {
+                live.pieces.insert(piece_key(key, first + n), piece.as_ref())?;
+                n += 1;
+            }
             Ok::<_, StoreError>(())
         })?;
-        Ok(Pointer { len: bytes.total() as u64, pieces: n }.encode())
+        Ok((n, tail))
     }
 
     /// Bytes its database takes on disk.

@@ -10,7 +10,6 @@ use sled::IVec;
 use worker::checkpoint::{self, FileKind};
 
 use super::{dec, enc, Store, StoreError};
-use crate::sched::file_bytes::FileBytes;
 use crate::sched::ids::{Attempt, JobId};
 use crate::sched::jobs::Job;
 use crate::sched::sled_gate;
@@ -50,37 +49,6 @@ impl Store {
                 .map_err(|_| StoreError::Corrupt { tree: "checkpoints", reason: format!("bad step of {id}") })?,
         );
         Ok(Some(CheckpointHead { attempt: None, step }))
-    }
-
-    /// Stages the files of `attempt`'s checkpoint, in one transaction: the
-    /// replay chunks, the nets and the state. Nothing reads them until
-    /// [`Store::commit_checkpoint`]. `files` are `(name, bytes)` with names
-    /// of the worker's layout, checked by the caller.
-    pub(crate) fn stage_checkpoint(
-        &self,
-        job: &JobId,
-        attempt: Attempt,
-        files: &[(String, impl FileBytes)],
-    ) -> Result<(), StoreError> {
-        let scope = scope(job, Some(attempt));
-        let keys: Vec<Vec<u8>> = files.iter().map(|(name, _)| format!("{scope}{name}").into_bytes()).collect();
-        // Never let a queued removal take bytes that are written anew.
-        self.pending.lock().unwrap_or_else(|p| p.into_inner()).retain(|k| !keys.contains(k));
-        // The bytes are durable in the checkpoint database before the
-        // pointers to them are written here.
-        let bulk = self.bulk()?;
-        let pointers =
-            files.iter().zip(&keys).map(|((_, bytes), key)| bulk.put(key, bytes)).collect::<Result<Vec<_>, _>>()?;
-        bulk.flush()?;
-        sled_gate::transaction(&(&self.checkpoints, &self.replay), |(c, r)| {
-            for (((name, _), key), pointer) in files.iter().zip(&keys).zip(&pointers) {
-                let tree = if is_replay(name) { r } else { c };
-                tree.insert(key.as_slice(), pointer.as_slice())?;
-            }
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
     }
 
     /// Points the job at a staged checkpoint, with its row, atomically.
@@ -335,13 +303,13 @@ impl Store {
 
 /// The key prefix of an attempt's checkpoint files (`None`: the first
 /// layout's).
-fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
+pub(super) fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
     match attempt {
         Some(a) => format!("{job}/a{:06}/", a.0),
         None => format!("{job}/"),
     }
 }
 
-fn is_replay(name: &str) -> bool {
+pub(super) fn is_replay(name: &str) -> bool {
     matches!(FileKind::of(name), Some(FileKind::Replay { .. }))
 }
