@@ -185,16 +185,6 @@ impl Complete {
         self.job.as_ref()
     }
 
-    /// The training step, from the first chunk.
-    pub fn step(&self) -> u64 {
-        self.step
-    }
-
-    /// `(file name, its pieces as received)` in stream order, uncopied.
-    pub fn into_files(self) -> Vec<(String, Vec<Bytes>)> {
-        self.files
-    }
-
     /// Copies the bytes into files of their exact size.
     pub fn assemble(self) -> Assembled {
         let files = self

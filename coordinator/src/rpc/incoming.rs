@@ -180,9 +180,10 @@ impl AsyncRead for Conn {
             }
             Poll::Pending => {
                 self.this_turn = 0;
-                match self.silent_too_long(cx) {
-                    true => Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "client silent"))),
-                    false => Poll::Pending,
+                if self.silent_too_long(cx) {
+                    Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "client silent")))
+                } else {
+                    Poll::Pending
                 }
             }
             other => other,

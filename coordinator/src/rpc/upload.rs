@@ -58,19 +58,17 @@ impl Service {
         upload: &mut Option<Upload>,
     ) -> Result<(), Status> {
         let mut checks = proto::ChunkAssembler::new(proto::MAX_CHECKPOINT_BYTES);
-        let (mut by, mut part) = (None, Part::default());
+        let mut part = Part::default();
         while let Some(chunk) = stream.next().await {
             let chunk = chunk?;
             let last = checks.check(&chunk).map_err(chunk_status)?;
             let up = match upload.take() {
                 Some(up) => up,
                 None => {
-                    let holder = convert::lease_ref(chunk.job.clone())?;
-                    self.as_worker(&key, &holder.worker)?;
-                    self.state.holds(&holder).map_err(status_of)?;
-                    let up = self.state.stage_begin(&holder, chunk.step);
-                    by = Some(holder);
-                    up
+                    let by = convert::lease_ref(chunk.job.clone())?;
+                    self.as_worker(&key, &by.worker)?;
+                    self.state.holds(&by).map_err(status_of)?;
+                    self.state.stage_begin(&by, chunk.step)
                 }
             };
             let up = if part.file != chunk.file && !part.chunks.is_empty() {
@@ -91,8 +89,8 @@ impl Service {
             }
         }
         checks.whole().map_err(chunk_status)?;
-        let (Some(by), Some(up)) = (by, upload.take()) else { return Err(chunk_status(proto::ChunkError::Empty)) };
-        let step = up.step();
+        let Some(up) = upload.take() else { return Err(chunk_status(proto::ChunkError::Empty)) };
+        let (by, step) = (up.by().clone(), up.step());
         // Past here the staged files are flushed and pointed at; a failure
         // leaves them for the attempt's discard or `gc`.
         self.call_bulk(move |s| s.stage_finish(up)).await?;

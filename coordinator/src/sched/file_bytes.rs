@@ -2,8 +2,7 @@
 //! pieces they arrived in over the wire. An upload's chunks go into the
 //! checkpoint database as they are, cut into its pieces, and are never
 //! first copied into one buffer of the file's size: for a 150 MB replay
-//! that copy was 150 MB of freshly faulted, zeroed pages per upload, an
-//! eighth of the server's CPU under the load bench's checkpoint traffic.
+//! that copy was 150 MB of freshly faulted, zeroed pages per upload.
 
 use std::borrow::Cow;
 

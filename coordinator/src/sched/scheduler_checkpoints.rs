@@ -33,11 +33,17 @@ use crate::sched::store::{CheckpointHead, Staging, StoredCheckpoint};
 /// An upload staged as it arrives ([`Scheduler::stage_part`]).
 #[derive(Debug)]
 pub struct Upload {
+    by: LeaseRef,
     step: u64,
     staging: Staging,
 }
 
 impl Upload {
+    /// Whose it is.
+    pub fn by(&self) -> &LeaseRef {
+        &self.by
+    }
+
     /// The checkpoint's training step.
     pub fn step(&self) -> u64 {
         self.step
@@ -55,7 +61,7 @@ impl Scheduler {
     /// caller checked [`Scheduler::holds`] first, so that a stale attempt
     /// stores nothing.
     pub fn stage_begin(&self, by: &LeaseRef, step: u64) -> Upload {
-        Upload { step, staging: self.store.stage_begin(&by.job, by.attempt) }
+        Upload { by: by.clone(), step, staging: self.store.stage_begin(&by.job, by.attempt) }
     }
 
     /// Checks the name of an upload's next part and stages its bytes.
