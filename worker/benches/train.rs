@@ -5,14 +5,17 @@
 //!   the product ships, `worker::alloc`) and minor page faults
 //!   (`getrusage`) per 10,000 steps;
 //! - the cost of one DDPG update alone, and its split into the matrix
-//!   products (`worker::gemm`, timed from inside) and everything else;
+//!   products (`worker::gemm`, timed from inside) and everything else, on
+//!   `gemm`'s kernel and on the AVX-512 one, alternated; training
+//!   throughput on both too;
 //! - one job's training throughput with its products on 1, 2 and 4
 //!   threads (its own pool, whatever `RAYON_NUM_THREADS` says);
 //! - test throughput: deterministic batch-1 policy plus env;
 //! - checkpoint write time and size with a full 1.5M-transition replay.
 //!
 //! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the last,
-//! `-- --update-only` to stop after the update, for a profiler).
+//! `-- --update-only` to time only the update, on the kernel that ships, for
+//! a profiler).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -90,32 +93,25 @@ fn main() {
     for _ in 0..n / 10 {
         agent.update(&mut ws).expect("update");
     }
-    let t = Instant::now();
-    for _ in 0..n {
-        agent.update(&mut ws).expect("update");
+    // Each kernel in turn, alternated, so that both see this machine as it
+    // is: `gemm`'s AVX2 kernel alone, then with the AVX-512 one (the same
+    // bits, `worker::gemm::avx512`) where this CPU has it.
+    let kernels: &[(bool, &str)] = &[(false, "gemm's kernel"), (true, "with the AVX-512 kernel")];
+    worker::gemm::wide_kernel(true);
+    let wide = worker::gemm::wide_kernel_runs();
+    // For a profiler (`--update-only`), only the kernel that ships.
+    let update_only = args.iter().any(|a| a == "--update-only");
+    for _ in 0..2 {
+        for &(on, label) in kernels.iter().filter(|(on, _)| if update_only { *on == wide } else { !on || wide }) {
+            worker::gemm::wide_kernel(on);
+            time_update(&mut agent, &mut ws, n, label);
+        }
     }
-    let update_us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
-    println!("ddpg update (batch 128, 64x64 nets): {update_us:.1} us");
-    // The same updates again, the products timed from inside (two clock
-    // reads a product, some 25 products an update).
-    worker::gemm::profile(true);
-    let t = Instant::now();
-    for _ in 0..n {
-        agent.update(&mut ws).expect("update");
+    worker::gemm::wide_kernel(true);
+    if !wide {
+        println!("  (this CPU has no AVX-512: every product runs on gemm's kernel)");
     }
-    let total = t.elapsed().as_secs_f64() * 1e6 / n as f64;
-    let (spent, flops) = worker::gemm::profiled();
-    worker::gemm::profile(false);
-    let gemm_us = spent.as_secs_f64() * 1e6 / n as f64;
-    println!(
-        "  split: matrix products {gemm_us:.1} us ({:.1} MFLOP at {:.1} GFLOP/s), the rest {:.1} us = {:.1}% of the update \
-         (target: under 15%)",
-        flops as f64 / n as f64 / 1e6,
-        flops as f64 / spent.as_secs_f64() / 1e9,
-        total - gemm_us,
-        100.0 * (total - gemm_us) / total
-    );
-    if args.iter().any(|a| a == "--update-only") {
+    if update_only {
         return; // for profiling the update alone
     }
 
@@ -133,6 +129,14 @@ fn main() {
     .expect("job");
     let secs = t.elapsed().as_secs_f64();
     println!("training: {steps} steps in {secs:.2} s = {:.0} steps/s (one update per step)", steps as f64 / secs);
+    if wide {
+        worker::gemm::wide_kernel(false);
+        let t = Instant::now();
+        run_job(&spec, None, false, &mut |_| {}).expect("job");
+        let secs = t.elapsed().as_secs_f64();
+        println!("training on gemm's kernel alone: {steps} steps in {secs:.2} s = {:.0} steps/s", steps as f64 / secs);
+        worker::gemm::wide_kernel(true);
+    }
     if let [(a0, f0), (a1, f1)] = marks[..] {
         println!(
             "training, steady state (steps 20k-30k): {} allocations and {} minor page faults per 10k steps \
@@ -176,6 +180,34 @@ fn main() {
     if full && !args.iter().any(|a| a == "--skip-checkpoint") {
         checkpoint_bench();
     }
+}
+
+/// Times `n` updates, then `n` more with the products timed from inside
+/// (two clock reads a product, some 25 products an update).
+fn time_update(agent: &mut Ddpg, ws: &mut Workspace, n: usize, label: &str) {
+    let t = Instant::now();
+    for _ in 0..n {
+        agent.update(ws).expect("update");
+    }
+    let update_us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    println!("ddpg update (batch 128, 64x64 nets), {label}: {update_us:.1} us");
+    worker::gemm::profile(true);
+    let t = Instant::now();
+    for _ in 0..n {
+        agent.update(ws).expect("update");
+    }
+    let total = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    let (spent, flops) = worker::gemm::profiled();
+    worker::gemm::profile(false);
+    let gemm_us = spent.as_secs_f64() * 1e6 / n as f64;
+    println!(
+        "  split: matrix products {gemm_us:.1} us ({:.1} MFLOP at {:.1} GFLOP/s), the rest {:.1} us = {:.1}% of the update \
+         (target: under 15%)",
+        flops as f64 / n as f64 / 1e6,
+        flops as f64 / spent.as_secs_f64() / 1e9,
+        total - gemm_us,
+        100.0 * (total - gemm_us) / total
+    );
 }
 
 /// A 1.5M-transition replay checkpointed twice: the first checkpoint

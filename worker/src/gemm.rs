@@ -8,11 +8,17 @@
 //! kernel `gemm` picks, and so the order in which each output element is
 //! summed, depends only on the shapes and the strides it is given, so the
 //! same call on the same views gives candle's bits without its overhead.
+//!
+//! On a CPU with AVX-512 the larger products run on a kernel of our own
+//! ([`avx512`]) that sums every element as `gemm` does, twice as wide.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use gemm::Parallelism;
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 /// Whether [`matmul`] times itself, for the training bench's split of an
 /// update into its products and the rest; off, it costs one relaxed load.
@@ -21,6 +27,25 @@ static PROFILING: AtomicBool = AtomicBool::new(false);
 /// profiling.
 static SPENT_NS: AtomicU64 = AtomicU64::new(0);
 static FLOPS: AtomicU64 = AtomicU64::new(0);
+/// Whether [`matmul`] may use the AVX-512 kernel (on by default; the
+/// training bench turns it off to time `gemm` alone on the same machine).
+static WIDE: AtomicBool = AtomicBool::new(true);
+
+/// Lets [`matmul`] use its AVX-512 kernel where the CPU has one (`true`,
+/// the default), or sends every product to `gemm`. The bits are the same
+/// either way.
+pub fn wide_kernel(on: bool) {
+    WIDE.store(on, Ordering::Relaxed);
+}
+
+/// Whether [`matmul`] runs products on its AVX-512 kernel: allowed, and
+/// this CPU has AVX-512.
+pub fn wide_kernel_runs() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return WIDE.load(Ordering::Relaxed) && avx512::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    return false;
+}
 
 /// Turns the timing of [`matmul`] on or off, and zeroes its totals.
 pub fn profile(on: bool) {
@@ -83,7 +108,27 @@ impl View {
 /// the small ones, where a split costs more than it saves, are not.
 pub const THREADED_MIN_WORK: usize = 1 << 18;
 
-/// `dst = lhs @ rhs`, with `dst` a contiguous `lhs.rows × rhs.cols` matrix
+/// What a product does to each element `x` of its output before it is
+/// stored; each is the op candle's tensors ran after the product, with the
+/// same bits.
+#[derive(Debug, Clone, Copy)]
+pub enum Then<'a> {
+    /// Stores `x`.
+    Store,
+    /// A ReLU: `max(x, 0)`.
+    Relu,
+    /// A ReLU's gradient through its output `h`: `x * 1[h > 0]`, with `h`
+    /// the element in the same row and column of this matrix, whose rows
+    /// are the given distance apart.
+    Gate(&'a [f32], usize),
+}
+
+/// [`matmul_then`], storing the product as it is.
+pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View, threads: usize) {
+    matmul_then(dst, dst_rs, lhs, l, rhs, r, threads, Then::Store);
+}
+
+/// `dst = then(lhs @ rhs)`, with `dst` a contiguous `lhs.rows × rhs.cols` matrix
 /// whose rows are `dst_rs` apart (`rhs.cols` for a plain matrix; more to
 /// write into a wider buffer, leaving the columns past `rhs.cols` alone).
 ///
@@ -93,26 +138,101 @@ pub const THREADED_MIN_WORK: usize = 1 << 18;
 /// sums run in the same order whichever thread runs them, so the bits do
 /// not depend on the thread count (a test checks 1 against 2 and 4).
 ///
+/// The AVX-512 kernel applies `then` to its registers before storing
+/// them; after `gemm`, a pass over the output does.
+///
 /// Panics if the shapes do not chain or a view reaches past its slice:
 /// those are bugs of the caller, and the check is what makes the call into
 /// `gemm` sound.
-pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View, threads: usize) {
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_then(
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    l: View,
+    rhs: &[f32],
+    r: View,
+    threads: usize,
+    then: Then,
+) {
     let (m, n, k) = (l.rows, r.cols, l.cols);
     assert_eq!(k, r.rows, "matmul: {m}x{k} @ {}x{n}", r.rows);
     let out = View { rows: m, cols: n, rs: dst_rs, cs: 1 };
     assert!(dst_rs >= n && out.span() <= dst.len(), "matmul: destination too small");
     assert!(l.span() <= lhs.len() && r.span() <= rhs.len(), "matmul: an operand view exceeds its buffer");
+    if let Then::Gate(h, h_rs) = then {
+        let gate = View { rows: m, cols: n, rs: h_rs, cs: 1 };
+        assert!(h_rs >= n && gate.span() <= h.len(), "matmul: the gate is smaller than the output");
+    }
     if m == 0 || n == 0 {
         return;
     }
     let started = PROFILING.load(Ordering::Relaxed).then(Instant::now);
     if k == 0 {
-        // candle returns zeros here without calling gemm.
+        // candle returns zeros here without calling gemm; `then` leaves
+        // zeros as they are.
         for row in dst.chunks_mut(dst_rs).take(m) {
             row[..n].fill(0.0);
         }
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    let wide = threads <= 1 && avx512::same_sums(m, n, k, l, r) && wide_kernel_runs();
+    #[cfg(not(target_arch = "x86_64"))]
+    let wide = false;
+    if wide {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has AVX-512 (`wide_kernel_runs`), and the views
+        // and the gate are inside their slices (asserted above).
+        unsafe {
+            avx512::matmul(dst, dst_rs, lhs, l, rhs, r, then)
+        };
+    } else {
+        gemm_crate(dst, dst_rs, lhs, l, rhs, r, threads);
+    }
+    // The split the bench prints counts a pass after `gemm` as the rest,
+    // as it was when the passes ran it.
+    if let Some(t) = started {
+        SPENT_NS.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+    }
+    if !wide {
+        after(dst, dst_rs, m, n, then);
+    }
+}
+
+/// `then` over the `m × n` output in `dst`, after `gemm`: plain zipped
+/// loops that vectorize once inlined into [`crate::simd::wide`].
+fn after(dst: &mut [f32], dst_rs: usize, m: usize, n: usize, then: Then) {
+    match then {
+        Then::Store => {}
+        Then::Relu => crate::simd::wide(
+            #[inline(always)]
+            || {
+                for row in dst.chunks_mut(dst_rs).take(m) {
+                    row[..n].iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            },
+        ),
+        // A select of 1 or 0, then the multiply: no branch (the mask
+        // pattern is random, so a branch mispredicts).
+        Then::Gate(h, h_rs) => crate::simd::wide(
+            #[inline(always)]
+            || {
+                for (g, h) in dst.chunks_mut(dst_rs).zip(h.chunks(h_rs)).take(m) {
+                    for (g, &h) in g[..n].iter_mut().zip(&h[..n]) {
+                        *g *= if h > 0.0 { 1.0 } else { 0.0 };
+                    }
+                }
+            },
+        ),
+    }
+}
+
+/// The product on the `gemm` crate, as candle calls it; the views are
+/// checked by [`matmul`], and `k` is not 0.
+fn gemm_crate(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View, threads: usize) {
+    let (m, n, k) = (l.rows, r.cols, l.cols);
     let parallelism = if threads > 1 {
         static THRESHOLD: std::sync::Once = std::sync::Once::new();
         THRESHOLD.call_once(|| gemm::set_threading_threshold(THREADED_MIN_WORK));
@@ -121,7 +241,7 @@ pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32],
         Parallelism::None
     };
     // SAFETY: every offset gemm reads or writes is inside the views, which
-    // the asserts above keep inside their slices; `dst` is borrowed
+    // the asserts of `matmul` keep inside their slices; `dst` is borrowed
     // mutably, so it aliases neither operand. The arguments are candle's:
     // alpha 0 with read_dst false (dst is overwritten, never read), beta 1.
     unsafe {
@@ -146,10 +266,6 @@ pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32],
             false,
             parallelism,
         );
-    }
-    if let Some(t) = started {
-        SPENT_NS.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
-        FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     }
 }
 

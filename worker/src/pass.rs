@@ -14,7 +14,7 @@
 //! [`crate::gemm`] on the views candle's tensors had, ReLU is
 //! `max(v, 0)`, and its derivative multiplies by `1[h > 0]`.
 
-use crate::gemm::{matmul, View};
+use crate::gemm::{matmul, matmul_then, Then, View};
 use crate::mlp::{Dims, Mlp};
 
 /// One batched forward pass through a net of fixed dims and batch size.
@@ -81,16 +81,8 @@ impl Pass {
 /// Hidden layer `k`: `relu([x, 1] @ [W; b])` into the next layer's input,
 /// its ones column left as it is.
 fn hidden_layer(d: &Dims, k: usize, batch: usize, wb: &[f32], input: &[f32], output: &mut [f32], threads: usize) {
-    let w = d[k + 1] + 1;
-    matmul(output, w, input, View::rows(batch, d[k] + 1), wb, layer(d, k).0, threads);
-    crate::simd::wide(
-        #[inline(always)]
-        || {
-            for row in output.chunks_exact_mut(w) {
-                row[..d[k + 1]].iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-        },
-    );
+    let view = View::rows(batch, d[k] + 1);
+    matmul_then(output, d[k + 1] + 1, input, view, wb, layer(d, k).0, threads, Then::Relu);
 }
 
 /// Gradient buffers for backward passes through nets of one shape.
@@ -103,22 +95,6 @@ pub struct Backward {
     dz2: Vec<f32>,
     /// `dL/dx`, `batch × dims[0]`.
     dx: Vec<f32>,
-}
-
-/// `g *= 1[h > 0]` row by row, `h` read from a layer input of width `w`.
-/// A select of 1 or 0, then the multiply: no branch (the mask pattern is
-/// random, so a branch mispredicts), and it vectorizes.
-fn relu_grad(g: &mut [f32], cols: usize, h: &[f32], w: usize) {
-    crate::simd::wide(
-        #[inline(always)]
-        || {
-            for (g, h) in g.chunks_exact_mut(cols).zip(h.chunks_exact(w)) {
-                for (g, &h) in g.iter_mut().zip(&h[..cols]) {
-                    *g *= if h > 0.0 { 1.0 } else { 0.0 };
-                }
-            }
-        },
-    );
 }
 
 impl Backward {
@@ -137,10 +113,11 @@ impl Backward {
     fn hidden(&mut self, net: &Mlp, pass: &Pass, d_out: &[f32], t: usize) {
         let (d, b, p, off) = (self.dims, self.batch, net.params(), offsets(&self.dims));
         assert!(net.dims() == d && pass.dims == d && pass.batch == b, "backward: dims or batch differ");
-        matmul(&mut self.dz2, d[2], d_out, View::rows(b, d[3]), &p[off[2]..], layer(&d, 2).1.t(), t);
-        relu_grad(&mut self.dz2, d[2], &pass.x[2], d[2] + 1);
-        matmul(&mut self.dz1, d[1], &self.dz2, View::rows(b, d[2]), &p[off[1]..], layer(&d, 1).1.t(), t);
-        relu_grad(&mut self.dz1, d[1], &pass.x[1], d[1] + 1);
+        // Each ReLU's gradient, `1[h > 0]`, read from the next layer's input.
+        let (w2, g2) = (layer(&d, 2).1.t(), Then::Gate(&pass.x[2], d[2] + 1));
+        matmul_then(&mut self.dz2, d[2], d_out, View::rows(b, d[3]), &p[off[2]..], w2, t, g2);
+        let (w1, g1) = (layer(&d, 1).1.t(), Then::Gate(&pass.x[1], d[1] + 1));
+        matmul_then(&mut self.dz1, d[1], &self.dz2, View::rows(b, d[2]), &p[off[1]..], w1, t, g1);
     }
 
     /// The gradient of every parameter of `net`, in its flat layout, into

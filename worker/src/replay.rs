@@ -39,6 +39,8 @@ pub struct Batch {
     pub discount: Vec<f32>,
     /// `B × STATE_DIM`.
     pub s_next: Vec<f32>,
+    /// The rows drawn, in draw order.
+    rows: Vec<usize>,
 }
 
 /// The ring buffer.
@@ -175,11 +177,20 @@ impl Replay {
 
     /// Samples `n` rows uniformly with replacement into `b`, one draw of
     /// `rng` per row.
+    ///
+    /// The rows are drawn first and their memory prefetched a few rows
+    /// ahead of the copy: in a replay of a million rows nearly every row is
+    /// a cache miss, and so the misses overlap instead of coming one after
+    /// another.
     pub fn sample_into(&self, n: usize, gamma: f32, rng: &mut ChaCha8Rng, b: &mut Batch) {
+        /// Rows prefetched ahead of the one copied (our choice).
+        const AHEAD: usize = 8;
         let len = self.len();
         for col in [&mut b.s, &mut b.s_next, &mut b.u, &mut b.r, &mut b.discount] {
             col.clear();
         }
+        b.rows.clear();
+        b.rows.extend((0..n).map(|_| rng.random_range(0..len)));
         // A state as an array: a copy of known length is a few vector moves,
         // where a slice's is a call to memmove per row.
         let state = |col: &[f32], i: usize| -> [f32; STATE_DIM] {
@@ -187,13 +198,41 @@ impl Replay {
             row.copy_from_slice(&col[i * STATE_DIM..(i + 1) * STATE_DIM]);
             row
         };
-        for _ in 0..n {
-            let i = rng.random_range(0..len);
+        for &i in b.rows.iter().take(AHEAD) {
+            self.prefetch(i);
+        }
+        for (k, &i) in b.rows.iter().enumerate() {
+            if let Some(&ahead) = b.rows.get(k + AHEAD) {
+                self.prefetch(ahead);
+            }
             b.s.extend_from_slice(&state(&self.s, i));
             b.s_next.extend_from_slice(&state(&self.s_next, i));
             b.u.push(self.u[i]);
             b.r.push(self.r[i]);
             b.discount.push(gamma * (1.0 - self.terminated[i]));
+        }
+    }
+
+    /// Asks the CPU to bring row `i` into its cache (a hint: nothing is
+    /// read, no value changes).
+    #[inline]
+    fn prefetch(&self, i: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let states = [&self.s[i * STATE_DIM..], &self.s_next[i * STATE_DIM..]];
+            // SAFETY: SSE is in every x86-64 CPU; a prefetch of an address
+            // inside a slice reads nothing a program can see.
+            unsafe {
+                for state in states {
+                    // A state spans up to two cache lines.
+                    _mm_prefetch::<_MM_HINT_T0>(state.as_ptr().cast());
+                    _mm_prefetch::<_MM_HINT_T0>(state[STATE_DIM - 1..].as_ptr().cast());
+                }
+                for col in [&self.u, &self.r, &self.terminated] {
+                    _mm_prefetch::<_MM_HINT_T0>(col[i..].as_ptr().cast());
+                }
+            }
         }
     }
 

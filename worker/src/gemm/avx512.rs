@@ -1,0 +1,418 @@
+//! The update's larger matrix products on AVX-512, with the bits of the
+//! `gemm` crate's kernel.
+//!
+//! Why a kernel of our own: `gemm` 0.19 uses AVX-512 only on nightly Rust,
+//! so on stable it runs AVX2, half the width a core like this machine's
+//! has. Why the same bits: on the products that `gemm` sends to its main
+//! kernel with the inner dimension in one pass (see [`same_sums`]), it
+//! sums every output element as one chain of fused multiply-adds over the
+//! inner index, in increasing order, from +0, and stores the chain times
+//! one. This kernel runs that same chain in each lane of a 16-wide vector.
+//! A fused multiply-add rounds once whatever the vector width, so every
+//! element gets the same bits (a test compares the two on random shapes
+//! and strides). Everything else goes to `gemm` as before.
+
+use std::arch::x86_64::*;
+use std::cell::RefCell;
+
+use super::{Then, View};
+
+/// f32 lanes of a 512-bit vector.
+const LANES: usize = 16;
+/// Rows of the output a block sums at once.
+const ROWS: usize = 6;
+/// Vectors of columns a block sums at once: 6 × 4 accumulators, 4 right
+/// operands and a broadcast fill 29 of the 32 vector registers.
+const VECTORS: usize = 4;
+/// The inner dimension `gemm` sums in one pass for any shape: its
+/// blocking takes the whole of it up to 512 (`kernel_params`).
+const ONE_PASS: usize = 512;
+
+thread_local! {
+    /// A right operand whose columns are not contiguous, copied row-major;
+    /// kept, so that a warm product allocates nothing.
+    static PACKED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Whether `gemm` sums each output element of `m × k @ k × n` as one
+/// fused chain in its main kernel, as this one does. It does not for an
+/// inner dimension of 2 or less (`gevv`), a single row or column (its
+/// matrix-vector kernels), a contiguous dot-product layout with at most
+/// 256 outputs (its horizontal kernel), or an inner dimension past one
+/// pass.
+pub(super) fn same_sums(m: usize, n: usize, k: usize, l: View, r: View) -> bool {
+    let horizontal = l.cs == 1 && r.rs == 1 && m * n <= 256;
+    (3..=ONE_PASS).contains(&k) && m > 1 && n > 1 && !horizontal
+}
+
+/// Whether this CPU has AVX-512 (std caches the answer).
+pub(super) fn available() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+}
+
+/// `dst = then(lhs @ rhs)` as [`super::matmul_then`] says, on a product
+/// for which [`same_sums`] holds.
+///
+/// # Safety
+/// [`available`] must hold, and the views and the gate must lie inside
+/// their slices, as `super::matmul_then` asserts.
+pub(super) unsafe fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View, then: Then) {
+    let (m, n, k) = (l.rows, r.cols, l.cols);
+    let lhs = Operand { at: lhs.as_ptr(), rs: l.rs, cs: l.cs };
+    let out = Out { at: dst.as_mut_ptr(), rs: dst_rs, then: Epilogue::of(then) };
+    if r.cs == 1 {
+        // SAFETY: as the caller promises.
+        unsafe { products(m, n, k, lhs, rhs.as_ptr(), r.rs, out) };
+        return;
+    }
+    PACKED.with_borrow_mut(|packed| {
+        if packed.len() < k * n {
+            packed.resize(k * n, 0.0);
+        }
+        // SAFETY: as the caller promises; `packed` holds k rows of n.
+        unsafe {
+            pack(packed.as_mut_ptr(), rhs, r);
+            products(m, n, k, lhs, packed.as_ptr(), n, out);
+        }
+    });
+}
+
+/// Copies the matrix `r` of `rhs` row-major into `packed`. A transposed
+/// matrix (`r.rs == 1`, the update's case) goes in 8 × 8 blocks
+/// transposed in registers, the edges element by element.
+///
+/// Why not gathers: on this machine's CPU a 16-lane gather cost more
+/// than the product it fed (the mitigation of Intel's gather data
+/// sampling flaw makes them slow), and a copy that writes across the rows
+/// of its destination stalls on its stores.
+///
+/// # Safety
+/// As [`matmul`]; `packed` holds `r.rows × r.cols` elements.
+#[target_feature(enable = "avx512f")]
+unsafe fn pack(packed: *mut f32, rhs: &[f32], r: View) {
+    let (k, n) = (r.rows, r.cols);
+    let (k8, n8) = if r.rs == 1 { (k / 8 * 8, n / 8 * 8) } else { (0, 0) };
+    for j in (0..n8).step_by(8) {
+        for p in (0..k8).step_by(8) {
+            // SAFETY: rows j..j+8 of the transposed matrix, columns
+            // p..p+8, are inside the view; the block of packed is inside k × n.
+            unsafe { transpose8(rhs.as_ptr().add(j * r.cs + p), r.cs, packed.add(p * n + j), n) };
+        }
+    }
+    for p in 0..k {
+        // The columns the blocks left, then the rows they left.
+        let from = if p < k8 { n8 } else { 0 };
+        for j in from..n {
+            // SAFETY: row p of packed; the caller checked the view.
+            unsafe { *packed.add(p * n + j) = rhs[p * r.rs + j * r.cs] };
+        }
+    }
+}
+
+/// Writes the transpose of the 8 × 8 block at `src` (rows `src_rs`
+/// apart) to `dst` (rows `dst_rs` apart): the classic unpack, shuffle
+/// and lane-swap sequence.
+///
+/// # Safety
+/// Both blocks must be inside their buffers.
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose8(src: *const f32, src_rs: usize, dst: *mut f32, dst_rs: usize) {
+    // SAFETY: the caller's.
+    let row = |i: usize| unsafe { _mm256_loadu_ps(src.add(i * src_rs)) };
+    let (r0, r1, r2, r3, r4, r5, r6, r7) = (row(0), row(1), row(2), row(3), row(4), row(5), row(6), row(7));
+    let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+    let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+    let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
+    let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
+    let (u0, u1) = (_mm256_shuffle_ps::<0x44>(t0, t2), _mm256_shuffle_ps::<0xee>(t0, t2));
+    let (u2, u3) = (_mm256_shuffle_ps::<0x44>(t1, t3), _mm256_shuffle_ps::<0xee>(t1, t3));
+    let (u4, u5) = (_mm256_shuffle_ps::<0x44>(t4, t6), _mm256_shuffle_ps::<0xee>(t4, t6));
+    let (u6, u7) = (_mm256_shuffle_ps::<0x44>(t5, t7), _mm256_shuffle_ps::<0xee>(t5, t7));
+    let out = [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ];
+    for (i, v) in out.into_iter().enumerate() {
+        // SAFETY: the caller's.
+        unsafe { _mm256_storeu_ps(dst.add(i * dst_rs), v) };
+    }
+}
+
+/// A left operand: where it starts, and its row and column strides.
+#[derive(Clone, Copy)]
+struct Operand {
+    at: *const f32,
+    rs: usize,
+    cs: usize,
+}
+
+/// The output: where it starts, its row stride, and what is done to it.
+#[derive(Clone, Copy)]
+struct Out {
+    at: *mut f32,
+    rs: usize,
+    then: Epilogue,
+}
+
+/// [`Then`] as the kernel reads it.
+#[derive(Clone, Copy)]
+enum Epilogue {
+    Store,
+    Relu,
+    /// The gate's element for the output's first one, and its row stride.
+    Gate(*const f32, usize),
+}
+
+impl Epilogue {
+    fn of(then: Then) -> Self {
+        match then {
+            Then::Store => Self::Store,
+            Then::Relu => Self::Relu,
+            Then::Gate(h, rs) => Self::Gate(h.as_ptr(), rs),
+        }
+    }
+
+    /// The same for the block whose first element is at row `i`, column `j`.
+    fn at(self, i: usize, j: usize) -> Self {
+        match self {
+            Self::Gate(h, rs) => Self::Gate(h.wrapping_add(i * rs + j), rs),
+            other => other,
+        }
+    }
+}
+
+/// Every block of the output: column strips up to 64 wide, each cut into
+/// blocks of up to six rows.
+#[target_feature(enable = "avx512f")]
+unsafe fn products(m: usize, n: usize, k: usize, lhs: Operand, rhs: *const f32, rhs_rs: usize, out: Out) {
+    let mut j = 0;
+    while j < n {
+        let width = (n - j).min(VECTORS * LANES);
+        let vectors = width.div_ceil(LANES);
+        let last = width - (vectors - 1) * LANES;
+        let mask: __mmask16 = if last == LANES { u16::MAX } else { (1u16 << last) - 1 };
+        let mut i = 0;
+        while i < m {
+            let rows = (m - i).min(ROWS);
+            let at = Operand { at: lhs.at.wrapping_add(i * lhs.rs), ..lhs };
+            let b = Block {
+                k,
+                lhs: at,
+                rhs: rhs.wrapping_add(j),
+                rhs_rs,
+                dst: Out { at: out.at.wrapping_add(i * out.rs + j), rs: out.rs, then: out.then.at(i, j) },
+                mask,
+            };
+            // SAFETY: the block's rows and columns are inside the product.
+            unsafe {
+                match (rows, vectors) {
+                    (6, 4) => b.run::<6, 4>(),
+                    (6, 3) => b.run::<6, 3>(),
+                    (6, 2) => b.run::<6, 2>(),
+                    (6, _) => b.run::<6, 1>(),
+                    (5, 4) => b.run::<5, 4>(),
+                    (5, 3) => b.run::<5, 3>(),
+                    (5, 2) => b.run::<5, 2>(),
+                    (5, _) => b.run::<5, 1>(),
+                    (4, 4) => b.run::<4, 4>(),
+                    (4, 3) => b.run::<4, 3>(),
+                    (4, 2) => b.run::<4, 2>(),
+                    (4, _) => b.run::<4, 1>(),
+                    (3, 4) => b.run::<3, 4>(),
+                    (3, 3) => b.run::<3, 3>(),
+                    (3, 2) => b.run::<3, 2>(),
+                    (3, _) => b.run::<3, 1>(),
+                    (2, 4) => b.run::<2, 4>(),
+                    (2, 3) => b.run::<2, 3>(),
+                    (2, 2) => b.run::<2, 2>(),
+                    (2, _) => b.run::<2, 1>(),
+                    (_, 4) => b.run::<1, 4>(),
+                    (_, 3) => b.run::<1, 3>(),
+                    (_, 2) => b.run::<1, 2>(),
+                    (_, _) => b.run::<1, 1>(),
+                }
+            }
+            i += rows;
+        }
+        j += width;
+    }
+}
+
+/// One block of the output, `R` rows by `V` vectors of columns, the last
+/// vector's lanes past the output masked off.
+struct Block {
+    k: usize,
+    lhs: Operand,
+    rhs: *const f32,
+    rhs_rs: usize,
+    dst: Out,
+    mask: __mmask16,
+}
+
+impl Block {
+    /// Sums the block: for each inner index in order, each accumulator
+    /// takes one fused multiply-add, as `gemm`'s do.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn run<const R: usize, const V: usize>(&self) {
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        let mut b = [_mm512_setzero_ps(); V];
+        for p in 0..self.k {
+            let row = self.rhs.wrapping_add(p * self.rhs_rs);
+            for (v, b) in b.iter_mut().enumerate() {
+                let mask = if v + 1 == V { self.mask } else { u16::MAX };
+                // SAFETY: the unmasked lanes are inside row p's columns;
+                // masked lanes are not read.
+                *b = unsafe { _mm512_maskz_loadu_ps(mask, row.add(v * LANES)) };
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: row r, column p of the left operand.
+                let a = _mm512_set1_ps(unsafe { *self.lhs.at.add(r * self.lhs.rs + p * self.lhs.cs) });
+                for (acc, b) in acc.iter_mut().zip(&b) {
+                    *acc = _mm512_fmadd_ps(a, *b, *acc);
+                }
+            }
+        }
+        let zero = _mm512_setzero_ps();
+        for (r, acc) in acc.iter().enumerate() {
+            let row = self.dst.at.wrapping_add(r * self.dst.rs);
+            for (v, &acc) in acc.iter().enumerate() {
+                let mask = if v + 1 == V { self.mask } else { u16::MAX };
+                // The ops of `super::after`, lane by lane: `max(x, 0)` keeps
+                // its second operand, 0, where x is NaN, as `f32::max`
+                // does; the gate is a select of 1 or 0, then a multiply.
+                let x = match self.dst.then {
+                    Epilogue::Store => acc,
+                    Epilogue::Relu => _mm512_max_ps(acc, zero),
+                    Epilogue::Gate(h, rs) => {
+                        // SAFETY: the unmasked lanes are inside the gate's
+                        // row r, as the caller asserted.
+                        let h = unsafe { _mm512_maskz_loadu_ps(mask, h.add(r * rs + v * LANES)) };
+                        let open = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(h, zero);
+                        _mm512_mul_ps(acc, _mm512_mask_blend_ps(open, zero, _mm512_set1_ps(1.0)))
+                    }
+                };
+                // SAFETY: the unmasked lanes are inside the output's row r.
+                unsafe { _mm512_mask_storeu_ps(row.add(v * LANES), mask, x) };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::gemm_crate;
+    use super::*;
+
+    /// A small deterministic generator (SplitMix64), for shapes and values.
+    struct Mix(u64);
+
+    impl Mix {
+        fn next(&mut self) -> u64 {
+            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n as u64) as usize
+        }
+        /// Values of many magnitudes and both signs, some zero, so that
+        /// sums cancel and round.
+        fn value(&mut self) -> f32 {
+            match self.below(8) {
+                0 => 0.0,
+                1 => -0.0,
+                _ => {
+                    let mantissa = (self.next() >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
+                    mantissa * 2f32.powi(self.below(20) as i32 - 10)
+                }
+            }
+        }
+    }
+
+    fn check(m: usize, n: usize, k: usize, lt: bool, rt: bool, pad: usize, mix: &mut Mix) {
+        let a: Vec<f32> = (0..m * k).map(|_| mix.value()).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| mix.value()).collect();
+        let l = if lt { View::rows(k, m).t() } else { View::rows(m, k) };
+        let r = if rt { View::rows(n, k).t() } else { View::rows(k, n) };
+        assert!(same_sums(m, n, k, l, r), "{m}x{k} @ {k}x{n}");
+        let dst_rs = n + pad;
+        let mut want = vec![9.0f32; m * dst_rs];
+        gemm_crate(&mut want, dst_rs, &a, l, &b, r, 1);
+        // A gate of both signs, zeros and NaNs, rows one wider than the output.
+        let gate: Vec<f32> = (0..m * (n + 1)).map(|i| if i % 7 == 3 { f32::NAN } else { mix.value() }).collect();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for then in [Then::Store, Then::Relu, Then::Gate(&gate, n + 1)] {
+            let mut want = want.clone();
+            super::super::after(&mut want, dst_rs, m, n, then);
+            let mut got = vec![9.0f32; m * dst_rs];
+            // SAFETY: the views and the gate are their buffers' own.
+            unsafe { matmul(&mut got, dst_rs, &a, l, &b, r, then) };
+            let what = format!("{m}x{k} @ {k}x{n}, lhs transposed {lt}, rhs transposed {rt}, rows {dst_rs} apart");
+            assert_eq!(bits(&got), bits(&want), "{what}, {then:?}");
+        }
+    }
+
+    #[test]
+    fn every_element_has_the_bits_gemm_gives_it() {
+        if !available() {
+            eprintln!("this CPU has no AVX-512: the kernel is never used here, nothing to compare");
+            return;
+        }
+        let mut mix = Mix(7);
+        // The update's own shapes, then the edges of `same_sums` and of
+        // the blocking (1 to 6 rows left, 1 to 16 lanes of the last vector,
+        // strips past 64 columns, the longest one-pass inner dimension).
+        let fixed = [
+            (128, 64, 13, false, false),
+            (128, 64, 65, false, false),
+            (128, 64, 64, false, true),
+            (128, 12, 64, false, true),
+            (13, 64, 128, true, false),
+            (65, 64, 128, true, false),
+            (16, 17, 3, false, true),
+            (2, 129, 3, false, false),
+            (7, 2, 512, true, true),
+        ];
+        for (m, n, k, lt, rt) in fixed {
+            for pad in [0, 3] {
+                check(m, n, k, lt, rt, pad, &mut mix);
+            }
+        }
+        let mut tried = 0;
+        while tried < 300 {
+            let (m, n, k) = (2 + mix.below(80), 2 + mix.below(150), 3 + mix.below(200));
+            let (lt, rt) = (mix.below(2) == 1, mix.below(2) == 1);
+            let (l, r) = (
+                if lt { View::rows(k, m).t() } else { View::rows(m, k) },
+                if rt { View::rows(n, k).t() } else { View::rows(k, n) },
+            );
+            if same_sums(m, n, k, l, r) {
+                check(m, n, k, lt, rt, mix.below(2) * 5, &mut mix);
+                tried += 1;
+            }
+        }
+    }
+
+    #[test]
+    fn gemms_other_kernels_are_left_to_gemm() {
+        let (row, col) = (View::rows(128, 1), View::rows(1, 64));
+        assert!(!same_sums(128, 64, 1, row, col), "an inner dimension of 1 is gevv's");
+        assert!(!same_sums(128, 1, 65, View::rows(128, 65), View::rows(65, 1)), "one column is gemv's");
+        assert!(!same_sums(1, 64, 65, View::rows(1, 65), View::rows(65, 64)), "one row is gemv's");
+        assert!(
+            !same_sums(16, 16, 8, View::rows(16, 8), View::rows(16, 8).t()),
+            "256 dot products are the horizontal kernel's"
+        );
+        assert!(same_sums(16, 16, 8, View::rows(16, 8), View::rows(8, 16)), "a row-major right operand is not");
+        assert!(!same_sums(64, 64, 513, View::rows(64, 513), View::rows(513, 64)), "past one pass the sums are split");
+    }
+}
