@@ -211,31 +211,13 @@ unsafe fn products(m: usize, n: usize, k: usize, lhs: Operand, rhs: *const f32, 
             };
             // SAFETY: the block's rows and columns are inside the product.
             unsafe {
-                match (rows, vectors) {
-                    (6, 4) => b.run::<6, 4>(),
-                    (6, 3) => b.run::<6, 3>(),
-                    (6, 2) => b.run::<6, 2>(),
-                    (6, _) => b.run::<6, 1>(),
-                    (5, 4) => b.run::<5, 4>(),
-                    (5, 3) => b.run::<5, 3>(),
-                    (5, 2) => b.run::<5, 2>(),
-                    (5, _) => b.run::<5, 1>(),
-                    (4, 4) => b.run::<4, 4>(),
-                    (4, 3) => b.run::<4, 3>(),
-                    (4, 2) => b.run::<4, 2>(),
-                    (4, _) => b.run::<4, 1>(),
-                    (3, 4) => b.run::<3, 4>(),
-                    (3, 3) => b.run::<3, 3>(),
-                    (3, 2) => b.run::<3, 2>(),
-                    (3, _) => b.run::<3, 1>(),
-                    (2, 4) => b.run::<2, 4>(),
-                    (2, 3) => b.run::<2, 3>(),
-                    (2, 2) => b.run::<2, 2>(),
-                    (2, _) => b.run::<2, 1>(),
-                    (_, 4) => b.run::<1, 4>(),
-                    (_, 3) => b.run::<1, 3>(),
-                    (_, 2) => b.run::<1, 2>(),
-                    (_, _) => b.run::<1, 1>(),
+                match rows {
+                    6 => b.run_rows::<6>(vectors),
+                    5 => b.run_rows::<5>(vectors),
+                    4 => b.run_rows::<4>(vectors),
+                    3 => b.run_rows::<3>(vectors),
+                    2 => b.run_rows::<2>(vectors),
+                    _ => b.run_rows::<1>(vectors),
                 }
             }
             i += rows;
@@ -256,6 +238,21 @@ struct Block {
 }
 
 impl Block {
+    /// [`Self::run`] with `R` rows and the vectors given (1 to 4).
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn run_rows<const R: usize>(&self, vectors: usize) {
+        // SAFETY: the caller's.
+        unsafe {
+            match vectors {
+                4 => self.run::<R, 4>(),
+                3 => self.run::<R, 3>(),
+                2 => self.run::<R, 2>(),
+                _ => self.run::<R, 1>(),
+            }
+        }
+    }
+
     /// Sums the block: for each inner index in order, each accumulator
     /// takes one fused multiply-add, as `gemm`'s do.
     #[target_feature(enable = "avx512f")]
