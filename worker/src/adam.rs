@@ -67,8 +67,13 @@ impl Adam {
         target: &mut [f32],
         tau: f32,
     ) -> Result<(), NonFinite> {
-        // A non-short-circuiting fold vectorizes; the search runs only on failure.
-        if !grad.iter().fold(true, |ok, g| ok & g.is_finite()) {
+        // A non-short-circuiting fold vectorizes, for the widest unit the
+        // CPU has; the search runs only on failure.
+        let finite = crate::simd::wide(
+            #[inline(always)]
+            || grad.iter().fold(true, |ok, g| ok & g.is_finite()),
+        );
+        if !finite {
             let index = grad.iter().position(|g| !g.is_finite()).unwrap_or_default();
             return Err(NonFinite { index });
         }

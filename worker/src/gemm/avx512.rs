@@ -7,8 +7,9 @@
 //! kernel with the inner dimension in one pass (see [`same_sums`]), it
 //! sums every output element as one chain of fused multiply-adds over the
 //! inner index, in increasing order, from +0, and stores the chain times
-//! one. This kernel runs that same chain in each lane of a 16-wide vector.
-//! A fused multiply-add rounds once whatever the vector width, so every
+//! one; with an inner dimension of 1 it multiplies once (`gevv`). This
+//! kernel runs the same ops in each lane of a 16-wide vector. A multiply
+//! or a fused multiply-add rounds once whatever the vector width, so every
 //! element gets the same bits (a test compares the two on random shapes
 //! and strides). Everything else goes to `gemm` as before.
 
@@ -34,15 +35,16 @@ thread_local! {
     static PACKED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Whether `gemm` sums each output element of `m × k @ k × n` as one
-/// fused chain in its main kernel, as this one does. It does not for an
-/// inner dimension of 2 or less (`gevv`), a single row or column (its
-/// matrix-vector kernels), a contiguous dot-product layout with at most
-/// 256 outputs (its horizontal kernel), or an inner dimension past one
-/// pass.
+/// Whether `gemm` computes each output element of `m × k @ k × n` as
+/// this kernel does: one multiply for an inner dimension of 1 (`gevv`),
+/// or one fused chain for 3 up to one pass (its main kernel). It does
+/// otherwise for an inner dimension of 2 (`gevv` again), a single row or
+/// column (its matrix-vector kernels), a contiguous dot-product layout
+/// with at most 256 outputs (its horizontal kernel, which it tries
+/// first), or an inner dimension past one pass.
 pub(super) fn same_sums(m: usize, n: usize, k: usize, l: View, r: View) -> bool {
     let horizontal = l.cs == 1 && r.rs == 1 && m * n <= 256;
-    (3..=ONE_PASS).contains(&k) && m > 1 && n > 1 && !horizontal
+    (k == 1 || (3..=ONE_PASS).contains(&k)) && m > 1 && n > 1 && !horizontal
 }
 
 /// Whether this CPU has AVX-512 (std caches the answer).
@@ -238,6 +240,35 @@ struct Block {
 }
 
 impl Block {
+    /// Row `p` of the right operand's block, the last vector's lanes past
+    /// the output zero.
+    ///
+    /// # Safety
+    /// Row `p` must be inside the product.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn rhs_row<const V: usize>(&self, p: usize) -> [__m512; V] {
+        let row = self.rhs.wrapping_add(p * self.rhs_rs);
+        std::array::from_fn(|v| {
+            let mask = if v + 1 == V { self.mask } else { u16::MAX };
+            // SAFETY: the unmasked lanes are inside row p's columns;
+            // masked lanes are not read.
+            unsafe { _mm512_maskz_loadu_ps(mask, row.add(v * LANES)) }
+        })
+    }
+
+    /// The left operand's element at row `r` of the block, column `p`, in
+    /// every lane.
+    ///
+    /// # Safety
+    /// It must be inside the product.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn lhs_at(&self, r: usize, p: usize) -> __m512 {
+        // SAFETY: the caller's.
+        _mm512_set1_ps(unsafe { *self.lhs.at.add(r * self.lhs.rs + p * self.lhs.cs) })
+    }
+
     /// [`Self::run`] with `R` rows and the vectors given (1 to 4).
     #[target_feature(enable = "avx512f")]
     #[inline]
@@ -259,20 +290,28 @@ impl Block {
     #[inline]
     unsafe fn run<const R: usize, const V: usize>(&self) {
         let mut acc = [[_mm512_setzero_ps(); V]; R];
-        let mut b = [_mm512_setzero_ps(); V];
-        for p in 0..self.k {
-            let row = self.rhs.wrapping_add(p * self.rhs_rs);
-            for (v, b) in b.iter_mut().enumerate() {
-                let mask = if v + 1 == V { self.mask } else { u16::MAX };
-                // SAFETY: the unmasked lanes are inside row p's columns;
-                // masked lanes are not read.
-                *b = unsafe { _mm512_maskz_loadu_ps(mask, row.add(v * LANES)) };
-            }
+        if self.k == 1 {
+            // `gevv`'s one multiply (a fused one from +0 would turn a
+            // product of -0 into +0).
+            // SAFETY: the block is inside the product.
+            let b = unsafe { self.rhs_row::<V>(0) };
             for (r, acc) in acc.iter_mut().enumerate() {
-                // SAFETY: row r, column p of the left operand.
-                let a = _mm512_set1_ps(unsafe { *self.lhs.at.add(r * self.lhs.rs + p * self.lhs.cs) });
+                // SAFETY: as above.
+                let a = unsafe { self.lhs_at(r, 0) };
                 for (acc, b) in acc.iter_mut().zip(&b) {
-                    *acc = _mm512_fmadd_ps(a, *b, *acc);
+                    *acc = _mm512_mul_ps(a, *b);
+                }
+            }
+        } else {
+            for p in 0..self.k {
+                // SAFETY: the block is inside the product.
+                let b = unsafe { self.rhs_row::<V>(p) };
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    // SAFETY: as above.
+                    let a = unsafe { self.lhs_at(r, p) };
+                    for (acc, b) in acc.iter_mut().zip(&b) {
+                        *acc = _mm512_fmadd_ps(a, *b, *acc);
+                    }
                 }
             }
         }
@@ -370,6 +409,7 @@ mod tests {
         // strips past 64 columns, the longest one-pass inner dimension).
         let fixed = [
             (128, 64, 13, false, false),
+            (128, 64, 1, false, true),
             (128, 64, 65, false, false),
             (128, 64, 64, false, true),
             (128, 12, 64, false, true),
@@ -386,7 +426,8 @@ mod tests {
         }
         let mut tried = 0;
         while tried < 300 {
-            let (m, n, k) = (2 + mix.below(80), 2 + mix.below(150), 3 + mix.below(200));
+            let k = if mix.below(8) == 0 { 1 } else { 3 + mix.below(200) };
+            let (m, n) = (2 + mix.below(80), 2 + mix.below(150));
             let (lt, rt) = (mix.below(2) == 1, mix.below(2) == 1);
             let (l, r) = (
                 if lt { View::rows(k, m).t() } else { View::rows(m, k) },
@@ -402,7 +443,9 @@ mod tests {
     #[test]
     fn gemms_other_kernels_are_left_to_gemm() {
         let (row, col) = (View::rows(128, 1), View::rows(1, 64));
-        assert!(!same_sums(128, 64, 1, row, col), "an inner dimension of 1 is gevv's");
+        assert!(same_sums(128, 64, 1, row, col), "an inner dimension of 1 is gevv's multiply");
+        let two = (View::rows(128, 2), View::rows(2, 64));
+        assert!(!same_sums(128, 64, 2, two.0, two.1), "an inner dimension of 2 is gevv's two");
         assert!(!same_sums(128, 1, 65, View::rows(128, 65), View::rows(65, 1)), "one column is gemv's");
         assert!(!same_sums(1, 64, 65, View::rows(1, 65), View::rows(65, 64)), "one row is gemv's");
         assert!(
