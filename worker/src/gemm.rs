@@ -101,8 +101,8 @@ impl View {
     }
 }
 
-/// The least work (`m n k`) that `gemm` splits over threads when asked to
-/// (our choice). Its default, 48 · 48 · 256, is above every product of an
+/// The least work (`m n k`) that `gemm`, or the AVX-512 kernel, splits
+/// over threads when asked to (our choice). Its default, 48 · 48 · 256, is above every product of an
 /// update, so it would never split one; at 2^18 the 64-wide hidden
 /// layers' products (about 85% of an update's operations) are split, and
 /// the small ones, where a split costs more than it saves, are not.
@@ -132,11 +132,12 @@ pub fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32],
 /// whose rows are `dst_rs` apart (`rhs.cols` for a plain matrix; more to
 /// write into a wider buffer, leaving the columns past `rhs.cols` alone).
 ///
-/// With `threads` above 1, `gemm` splits the product over that many tasks
-/// of the current rayon pool. It splits the output into blocks of rows
-/// and columns within each pass over the inner dimension, and each block's
-/// sums run in the same order whichever thread runs them, so the bits do
-/// not depend on the thread count (a test checks 1 against 2 and 4).
+/// With `threads` above 1, the product is split over that many tasks of
+/// the current rayon pool: `gemm` splits the output into blocks of rows
+/// and columns within each pass over the inner dimension, the AVX-512
+/// kernel into bands of rows. Each element's sum runs in the same order
+/// whichever thread runs it, so the bits do not depend on the thread
+/// count (tests check 1 against 2, 3 and 4).
 ///
 /// The AVX-512 kernel applies `then` to its registers before storing
 /// them; after `gemm`, a pass over the output does.
@@ -177,7 +178,7 @@ pub fn matmul_then(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    let wide = threads <= 1 && avx512::same_sums(m, n, k, l, r) && wide_kernel_runs();
+    let wide = avx512::same_sums(m, n, k, l, r) && wide_kernel_runs();
     #[cfg(not(target_arch = "x86_64"))]
     let wide = false;
     if wide {
@@ -185,7 +186,7 @@ pub fn matmul_then(
         // SAFETY: the CPU has AVX-512 (`wide_kernel_runs`), and the views
         // and the gate are inside their slices (asserted above).
         unsafe {
-            avx512::matmul(dst, dst_rs, lhs, l, rhs, r, then)
+            avx512::matmul((dst, dst_rs), (lhs, l), (rhs, r), then, threads)
         };
     } else {
         gemm_crate(dst, dst_rs, lhs, l, rhs, r, threads);

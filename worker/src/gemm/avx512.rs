@@ -53,30 +53,93 @@ pub(super) fn available() -> bool {
 }
 
 /// `dst = then(lhs @ rhs)` as [`super::matmul_then`] says, on a product
-/// for which [`same_sums`] holds.
+/// for which [`same_sums`] holds, split over `threads` tasks of the
+/// current rayon pool when it is large enough (see [`split`]).
 ///
 /// # Safety
 /// [`available`] must hold, and the views and the gate must lie inside
 /// their slices, as `super::matmul_then` asserts.
-pub(super) unsafe fn matmul(dst: &mut [f32], dst_rs: usize, lhs: &[f32], l: View, rhs: &[f32], r: View, then: Then) {
+pub(super) unsafe fn matmul(
+    (dst, dst_rs): (&mut [f32], usize),
+    (lhs, l): (&[f32], View),
+    (rhs, r): (&[f32], View),
+    then: Then,
+    threads: usize,
+) {
     let (m, n, k) = (l.rows, r.cols, l.cols);
     let lhs = Operand { at: lhs.as_ptr(), rs: l.rs, cs: l.cs };
     let out = Out { at: dst.as_mut_ptr(), rs: dst_rs, then: Epilogue::of(then) };
+    let tasks = if m * n * k >= super::THREADED_MIN_WORK { threads.max(1) } else { 1 };
     if r.cs == 1 {
         // SAFETY: as the caller promises.
-        unsafe { products(m, n, k, lhs, rhs.as_ptr(), r.rs, out) };
+        unsafe { split(Product { m, n, k, lhs, rhs: rhs.as_ptr(), rhs_rs: r.rs, out }, tasks) };
         return;
     }
-    PACKED.with_borrow_mut(|packed| {
-        if packed.len() < k * n {
-            packed.resize(k * n, 0.0);
+    // Taken out, not borrowed, across the product: a thread that waits for
+    // its bands may run another task meanwhile, which may pack too.
+    let mut packed = PACKED.take();
+    if packed.len() < k * n {
+        packed.resize(k * n, 0.0);
+    }
+    // SAFETY: as the caller promises; `packed` holds k rows of n.
+    unsafe {
+        pack(packed.as_mut_ptr(), rhs, r);
+        split(Product { m, n, k, lhs, rhs: packed.as_ptr(), rhs_rs: n, out }, tasks);
+    }
+    PACKED.set(packed);
+}
+
+/// A product on raw pointers, as the blocks read it.
+#[derive(Clone, Copy)]
+struct Product {
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: Operand,
+    rhs: *const f32,
+    rhs_rs: usize,
+    out: Out,
+}
+
+// SAFETY: the tasks of [`split`] read the operands and write disjoint rows
+// of the output, and the scope ends before the borrows they came from.
+unsafe impl Send for Product {}
+unsafe impl Sync for Product {}
+
+/// Runs the product as `tasks` bands of whole blocks of rows, each on a
+/// task of the current rayon pool; one band runs here. Each element's sum
+/// is the same whichever band holds it, so the bits do not depend on the
+/// count.
+///
+/// # Safety
+/// As [`matmul`].
+unsafe fn split(p: Product, tasks: usize) {
+    let band = p.m.div_ceil(tasks).div_ceil(ROWS) * ROWS;
+    if tasks <= 1 || band >= p.m {
+        // SAFETY: the caller's, and the CPU has AVX-512.
+        unsafe { products(p.m, p.n, p.k, p.lhs, p.rhs, p.rhs_rs, p.out) };
+        return;
+    }
+    rayon::scope(|s| {
+        for i in (band..p.m).step_by(band) {
+            // SAFETY: the caller's.
+            s.spawn(move |_| unsafe { rows(p, i, band) });
         }
-        // SAFETY: as the caller promises; `packed` holds k rows of n.
-        unsafe {
-            pack(packed.as_mut_ptr(), rhs, r);
-            products(m, n, k, lhs, packed.as_ptr(), n, out);
-        }
+        // SAFETY: the caller's.
+        unsafe { rows(p, 0, band) };
     });
+}
+
+/// Rows `i..i + band` of the product (fewer at its end), which no other
+/// band writes.
+///
+/// # Safety
+/// As [`matmul`].
+unsafe fn rows(p: Product, i: usize, band: usize) {
+    let lhs = Operand { at: p.lhs.at.wrapping_add(i * p.lhs.rs), ..p.lhs };
+    let out = Out { at: p.out.at.wrapping_add(i * p.out.rs), rs: p.out.rs, then: p.out.then.at(i, 0) };
+    // SAFETY: the caller's, and the CPU has AVX-512.
+    unsafe { products(band.min(p.m - i), p.n, p.k, lhs, p.rhs, p.rhs_rs, out) };
 }
 
 /// Copies the matrix `r` of `rhs` row-major into `packed`. A transposed
@@ -374,7 +437,10 @@ mod tests {
         }
     }
 
-    fn check(m: usize, n: usize, k: usize, lt: bool, rt: bool, pad: usize, mix: &mut Mix) {
+    /// Checks one product against `gemm`'s, on one thread and split over
+    /// three of `pool` (when it is large enough to split).
+    #[allow(clippy::too_many_arguments)]
+    fn check(m: usize, n: usize, k: usize, lt: bool, rt: bool, pad: usize, mix: &mut Mix, pool: &rayon::ThreadPool) {
         let a: Vec<f32> = (0..m * k).map(|_| mix.value()).collect();
         let b: Vec<f32> = (0..k * n).map(|_| mix.value()).collect();
         let l = if lt { View::rows(k, m).t() } else { View::rows(m, k) };
@@ -389,11 +455,17 @@ mod tests {
         for then in [Then::Store, Then::Relu, Then::Gate(&gate, n + 1)] {
             let mut want = want.clone();
             super::super::after(&mut want, dst_rs, m, n, then);
-            let mut got = vec![9.0f32; m * dst_rs];
-            // SAFETY: the views and the gate are their buffers' own.
-            unsafe { matmul(&mut got, dst_rs, &a, l, &b, r, then) };
-            let what = format!("{m}x{k} @ {k}x{n}, lhs transposed {lt}, rhs transposed {rt}, rows {dst_rs} apart");
-            assert_eq!(bits(&got), bits(&want), "{what}, {then:?}");
+            for (threads, pool) in [(1, None), (3, Some(pool))] {
+                let mut got = vec![9.0f32; m * dst_rs];
+                // SAFETY: the views and the gate are their buffers' own.
+                let mut run = || unsafe { matmul((&mut got, dst_rs), (&a, l), (&b, r), then, threads) };
+                match pool {
+                    Some(pool) => pool.install(run),
+                    None => run(),
+                }
+                let what = format!("{m}x{k} @ {k}x{n}, lhs transposed {lt}, rhs transposed {rt}, rows {dst_rs} apart");
+                assert_eq!(bits(&got), bits(&want), "{what}, {then:?}, {threads} threads");
+            }
         }
     }
 
@@ -404,6 +476,7 @@ mod tests {
             return;
         }
         let mut mix = Mix(7);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
         // The update's own shapes, then the edges of `same_sums` and of
         // the blocking (1 to 6 rows left, 1 to 16 lanes of the last vector,
         // strips past 64 columns, the longest one-pass inner dimension).
@@ -421,7 +494,7 @@ mod tests {
         ];
         for (m, n, k, lt, rt) in fixed {
             for pad in [0, 3] {
-                check(m, n, k, lt, rt, pad, &mut mix);
+                check(m, n, k, lt, rt, pad, &mut mix, &pool);
             }
         }
         let mut tried = 0;
@@ -434,7 +507,7 @@ mod tests {
                 if rt { View::rows(n, k).t() } else { View::rows(k, n) },
             );
             if same_sums(m, n, k, l, r) {
-                check(m, n, k, lt, rt, mix.below(2) * 5, &mut mix);
+                check(m, n, k, lt, rt, mix.below(2) * 5, &mut mix, &pool);
                 tried += 1;
             }
         }
