@@ -92,7 +92,7 @@ impl Ddpg {
     pub fn policy(&self, s: &[f32; STATE_DIM]) -> f32 {
         let mut z = [0f32];
         self.actor.forward_one(s, &mut z);
-        z[0].tanh()
+        crate::tanh::tanh(z[0])
     }
 
     /// The exploring policy: `u` plus Gaussian noise, clipped to [-1, 1].

@@ -211,7 +211,9 @@ fn after(dst: &mut [f32], dst_rs: usize, m: usize, n: usize, then: Then) {
             #[inline(always)]
             || {
                 for row in dst.chunks_mut(dst_rs).take(m) {
-                    row[..n].iter_mut().for_each(|v| *v = v.max(0.0));
+                    for v in &mut row[..n] {
+                        *v = v.max(0.0);
+                    }
                 }
             },
         ),

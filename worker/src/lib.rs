@@ -32,6 +32,7 @@ pub mod replay;
 mod retry;
 pub mod runner;
 pub mod simd;
+pub mod tanh;
 pub mod update;
 
 pub use config::{DdpgConfig, JobSpec, SpecError, RESULT_VERSION};

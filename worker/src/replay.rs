@@ -25,20 +25,17 @@ pub struct Transition {
     pub s_next: [f32; STATE_DIM],
 }
 
-/// A sampled mini-batch, row-major columns; reused from one sample to the
-/// next, so that sampling allocates nothing once the buffers have grown.
+/// A sampled mini-batch's scalars (its states go where the caller puts
+/// them, see [`Replay::sample_into`]); reused from one sample to the next,
+/// so that sampling allocates nothing once the buffers have grown.
 #[derive(Debug, Clone, Default)]
 pub struct Batch {
-    /// `B × STATE_DIM`.
-    pub s: Vec<f32>,
     /// `B`.
     pub u: Vec<f32>,
     /// `B`.
     pub r: Vec<f32>,
     /// `gamma * (1 - terminated)`, `B`.
     pub discount: Vec<f32>,
-    /// `B × STATE_DIM`.
-    pub s_next: Vec<f32>,
     /// The rows drawn, in draw order.
     rows: Vec<usize>,
 }
@@ -175,29 +172,34 @@ impl Replay {
         self.pushed += 1;
     }
 
-    /// Samples `n` rows uniformly with replacement into `b`, one draw of
-    /// `rng` per row.
+    /// Samples `n` rows uniformly with replacement, one draw of `rng` per
+    /// row: their scalars into `b`, and each row's state and next state
+    /// handed to `states` with the row's place in the batch, so that they
+    /// are copied once, straight to where the networks read them.
     ///
     /// The rows are drawn first and their memory prefetched a few rows
     /// ahead of the copy: in a replay of a million rows nearly every row is
     /// a cache miss, and so the misses overlap instead of coming one after
     /// another.
-    pub fn sample_into(&self, n: usize, gamma: f32, rng: &mut ChaCha8Rng, b: &mut Batch) {
+    pub fn sample_into(
+        &self,
+        n: usize,
+        gamma: f32,
+        rng: &mut ChaCha8Rng,
+        b: &mut Batch,
+        mut states: impl FnMut(usize, &[f32; STATE_DIM], &[f32; STATE_DIM]),
+    ) {
         /// Rows prefetched ahead of the one copied (our choice).
         const AHEAD: usize = 8;
         let len = self.len();
-        for col in [&mut b.s, &mut b.s_next, &mut b.u, &mut b.r, &mut b.discount] {
+        for col in [&mut b.u, &mut b.r, &mut b.discount] {
             col.clear();
         }
         b.rows.clear();
         b.rows.extend((0..n).map(|_| rng.random_range(0..len)));
-        // A state as an array: a copy of known length is a few vector moves,
+        // Rows as arrays: a copy of known length is a few vector moves,
         // where a slice's is a call to memmove per row.
-        let state = |col: &[f32], i: usize| -> [f32; STATE_DIM] {
-            let mut row = [0.0; STATE_DIM];
-            row.copy_from_slice(&col[i * STATE_DIM..(i + 1) * STATE_DIM]);
-            row
-        };
+        let (s, s_next) = (self.s.as_chunks::<STATE_DIM>().0, self.s_next.as_chunks::<STATE_DIM>().0);
         for &i in b.rows.iter().take(AHEAD) {
             self.prefetch(i);
         }
@@ -205,8 +207,7 @@ impl Replay {
             if let Some(&ahead) = b.rows.get(k + AHEAD) {
                 self.prefetch(ahead);
             }
-            b.s.extend_from_slice(&state(&self.s, i));
-            b.s_next.extend_from_slice(&state(&self.s_next, i));
+            states(k, &s[i], &s_next[i]);
             b.u.push(self.u[i]);
             b.r.push(self.r[i]);
             b.discount.push(gamma * (1.0 - self.terminated[i]));
@@ -314,12 +315,18 @@ mod tests {
         assert_eq!((rb.len(), rb.pushed()), (3, 5));
         assert_eq!(rb.u, vec![3.0, 4.0, 2.0]);
         let mut b = Batch::default();
-        rb.sample_into(8, 0.99, &mut ChaCha8Rng::seed_from_u64(1), &mut b);
-        assert_eq!((b.s.len(), b.u.len(), b.discount.len(), b.s_next.len()), (8 * STATE_DIM, 8, 8, 8 * STATE_DIM));
-        for (u, &d) in b.u.iter().zip(&b.discount) {
-            // Odd k terminated: discount 0; even k: gamma.
+        let mut states = vec![];
+        rb.sample_into(8, 0.99, &mut ChaCha8Rng::seed_from_u64(1), &mut b, |k, s, s_next| {
+            states.push((k, s[0], s_next[0]))
+        });
+        assert_eq!((b.u.len(), b.discount.len(), states.len()), (8, 8, 8));
+        for ((u, &d), &(k, s, s_next)) in b.u.iter().zip(&b.discount).zip(&states) {
+            // Odd k terminated: discount 0; even k: gamma. Each row's
+            // states are its own, in draw order.
             assert_eq!(d, if *u as usize % 2 == 1 { 0.0 } else { 0.99 });
+            assert_eq!((s, s_next), (*u, *u + 0.5), "row {k}");
         }
+        assert!(states.iter().enumerate().all(|(i, &(k, ..))| i == k));
     }
 
     #[test]

@@ -15,6 +15,7 @@ use crate::adam::NonFinite;
 use crate::agent::{AgentError, Ddpg, UpdateStats};
 use crate::pass::{Backward, Pass};
 use crate::replay::{Batch, Transition};
+use crate::tanh::tanh_into;
 
 /// The buffers of an update, sized for one agent's nets and batch.
 #[derive(Debug, Clone)]
@@ -97,22 +98,25 @@ impl Ddpg {
         let (n, t) = (self.cfg.batch_size, ws.threads);
         let nf = n as f32;
         let tau = self.cfg.tau as f32;
-        self.replay.sample_into(n, self.cfg.gamma as f32, &mut self.rng, &mut ws.batch);
+        // Each state straight into the passes that read it.
+        let (actor, critic, actor_next, critic_next) =
+            (&mut ws.actor, &mut ws.critic, &mut ws.actor_next, &mut ws.critic_next);
+        self.replay.sample_into(n, self.cfg.gamma as f32, &mut self.rng, &mut ws.batch, |r, s, s_next| {
+            actor_next.input_row(r).copy_from_slice(s_next);
+            critic_next.input_row(r)[..STATE_DIM].copy_from_slice(s_next);
+            actor.input_row(r).copy_from_slice(s);
+            critic.input_row(r)[..STATE_DIM].copy_from_slice(s);
+        });
         let b = &ws.batch;
-        for r in 0..n {
-            let (s, s_next) = (&b.s[r * STATE_DIM..][..STATE_DIM], &b.s_next[r * STATE_DIM..][..STATE_DIM]);
-            ws.actor_next.input_row(r).copy_from_slice(s_next);
-            ws.critic_next.input_row(r)[..STATE_DIM].copy_from_slice(s_next);
-            ws.actor.input_row(r).copy_from_slice(s);
-            let sa = ws.critic.input_row(r);
-            sa[..STATE_DIM].copy_from_slice(s);
-            sa[STATE_DIM] = b.u[r];
+        for (r, &u) in b.u.iter().enumerate() {
+            ws.critic.input_row(r)[STATE_DIM] = u;
         }
 
         // Critic target, forward only: y = Q'(s', tanh mu'(s')) * discount + r.
         ws.actor_next.forward(&self.actor_target, t);
-        for r in 0..n {
-            ws.critic_next.input_row(r)[STATE_DIM] = ws.actor_next.out()[r].tanh();
+        tanh_into(&mut ws.u, ws.actor_next.out());
+        for (r, &u) in ws.u.iter().enumerate() {
+            ws.critic_next.input_row(r)[STATE_DIM] = u;
         }
         ws.critic_next.forward(&self.critic_target, t);
         for (r, y) in ws.y.iter_mut().enumerate() {
@@ -136,9 +140,9 @@ impl Ddpg {
 
         // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
         ws.actor.forward(&self.actor, t);
-        for (r, (u, z)) in ws.u.iter_mut().zip(ws.actor.out()).enumerate() {
-            *u = z.tanh();
-            ws.critic.input_row(r)[STATE_DIM] = *u;
+        tanh_into(&mut ws.u, ws.actor.out());
+        for (r, &u) in ws.u.iter().enumerate() {
+            ws.critic.input_row(r)[STATE_DIM] = u;
         }
         ws.critic.forward(&self.critic, t);
         let actor_loss = -ws.critic.out().iter().sum::<f32>() / nf;
@@ -219,7 +223,7 @@ mod tests {
             a.replay.push(&Transition { r: 0.5, ..transition(k, true) });
         }
         let mut b = crate::replay::Batch::default();
-        a.replay.sample_into(4, 0.99, &mut a.rng.clone(), &mut b);
+        a.replay.sample_into(4, 0.99, &mut a.rng.clone(), &mut b, |_, _, _| {});
         assert!(b.discount.iter().all(|&d| d == 0.0));
         // Initial Q is ~0 (output layer in ±3e-3): loss close to 0.25.
         let stats = a.update(&mut Workspace::new(&a)).unwrap();
