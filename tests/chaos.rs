@@ -14,7 +14,13 @@ use serde_json::Value;
 
 use crate::util::{export, join, reference, signal, tmp, wait_until, Coordinator, COORDINATOR};
 
-const BUDGETS: [&str; 3] = ["16000", "1000", "2000"];
+/// Enough training that the sweep outlasts every kill: between two kills
+/// the workers run on for at least a heartbeat before the test sees their
+/// progress, and at some 8,000 steps/s a worker on an AVX-512 core,
+/// 16,000 steps a job were done before the last kills. With 48,000 a job
+/// the last kill came at 41,000 of 192,000 steps; the kills take the same
+/// steps whatever the budget, so 32,000 leaves three times what they need.
+const BUDGETS: [&str; 3] = ["32000", "1000", "2000"];
 const WORKER_KILLS: usize = 20;
 const COORDINATOR_KILLS: usize = 5;
 
@@ -90,7 +96,10 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
             c = Coordinator::start(&data, port, &ttl);
         }
     }
-    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers");
+    // How close the sweep came to finishing before the last kill: the
+    // margin that BUDGETS leaves.
+    let budget = 4 * BUDGETS[0].parse::<u64>().unwrap();
+    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers, {last} of {budget} training steps seen at the last kill, {:.0} s", start.elapsed().as_secs_f64());
     wait_until("every job to succeed", Duration::from_secs(300), || {
         try_status(&url).is_some_and(|s| s["counts"]["succeeded"].as_u64() == Some(4))
     });

@@ -65,15 +65,21 @@ fn two_workers_finish_a_2x2_sweep_with_worker_train_metrics() {
 /// A one-job sweep long enough to be interrupted between checkpoints.
 fn long_sweep(dir: &Path) -> PathBuf {
     let path = dir.join("long.toml");
+    let [train, test, every] = LONG_BUDGETS;
     std::fs::write(
         &path,
-        "name = \"long\"\nw_j = [0.00075]\nseeds = [3]\ntrain_steps = 16000\ntest_steps = 1000\ncheckpoint_every = 2000\n",
+        format!(
+            "name = \"long\"\nw_j = [0.00075]\nseeds = [3]\ntrain_steps = {train}\ntest_steps = {test}\ncheckpoint_every = {every}\n"
+        ),
     )
     .unwrap();
     path
 }
 
-const LONG_BUDGETS: [&str; 3] = ["16000", "1000", "2000"];
+/// Long enough that a worker is still training when a test, which sees
+/// its progress a heartbeat late, stops it partway (at some 8,000 steps/s
+/// on an AVX-512 core, 16,000 steps were over before the signal came).
+const LONG_BUDGETS: [&str; 3] = ["32000", "1000", "2000"];
 
 /// Stops `c` and checks that the long sweep's one stored result equals an
 /// uninterrupted `worker train`.
