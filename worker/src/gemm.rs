@@ -102,10 +102,11 @@ impl View {
 }
 
 /// The least work (`m n k`) that `gemm`, or the AVX-512 kernel, splits
-/// over threads when asked to (our choice). Its default, 48 · 48 · 256, is above every product of an
-/// update, so it would never split one; at 2^18 the 64-wide hidden
-/// layers' products (about 85% of an update's operations) are split, and
-/// the small ones, where a split costs more than it saves, are not.
+/// over threads when asked to (our choice). `gemm`'s default,
+/// 48 · 48 · 256, is above every product of an update, so it would never
+/// split one; at 2^18 the 64-wide hidden layers' products (about 85% of an
+/// update's operations) are split, and the small ones, where a split costs
+/// more than it saves, are not.
 pub const THREADED_MIN_WORK: usize = 1 << 18;
 
 /// What a product does to each element `x` of its output before it is

@@ -59,6 +59,15 @@ impl Pass {
         &mut self.x[0][r * w..r * w + self.dims[0]]
     }
 
+    /// Input `c` of every row, from `values` (one a row).
+    pub fn set_input_column(&mut self, c: usize, values: &[f32]) {
+        assert!(c < self.dims[0] && values.len() == self.batch, "pass: input column {c} of {} rows", values.len());
+        let w = self.dims[0] + 1;
+        for (row, &v) in self.x[0].chunks_exact_mut(w).zip(values) {
+            row[c] = v;
+        }
+    }
+
     /// The output of the last forward pass, `batch × dims[3]`.
     pub fn out(&self) -> &[f32] {
         &self.out

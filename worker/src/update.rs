@@ -33,7 +33,8 @@ pub struct Workspace {
     actor_bw: Backward,
     critic_grad: Vec<f32>,
     actor_grad: Vec<f32>,
-    /// Per-row scratch: the critic target, the TD errors, `dL/dq`, `u`.
+    /// Per-row scratch: the critic target, the TD errors, `dL/dq`, and the
+    /// actions `u` (the target's `tanh mu'(s')`, then `tanh mu(s)`).
     y: Vec<f32>,
     td: Vec<f32>,
     d: Vec<f32>,
@@ -108,16 +109,12 @@ impl Ddpg {
             critic.input_row(r)[..STATE_DIM].copy_from_slice(s);
         });
         let b = &ws.batch;
-        for (r, &u) in b.u.iter().enumerate() {
-            ws.critic.input_row(r)[STATE_DIM] = u;
-        }
+        ws.critic.set_input_column(STATE_DIM, &b.u);
 
         // Critic target, forward only: y = Q'(s', tanh mu'(s')) * discount + r.
         ws.actor_next.forward(&self.actor_target, t);
         tanh_into(&mut ws.u, ws.actor_next.out());
-        for (r, &u) in ws.u.iter().enumerate() {
-            ws.critic_next.input_row(r)[STATE_DIM] = u;
-        }
+        ws.critic_next.set_input_column(STATE_DIM, &ws.u);
         ws.critic_next.forward(&self.critic_target, t);
         for (r, y) in ws.y.iter_mut().enumerate() {
             *y = ws.critic_next.out()[r] * b.discount[r] + b.r[r];
@@ -141,9 +138,7 @@ impl Ddpg {
         // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
         ws.actor.forward(&self.actor, t);
         tanh_into(&mut ws.u, ws.actor.out());
-        for (r, &u) in ws.u.iter().enumerate() {
-            ws.critic.input_row(r)[STATE_DIM] = u;
-        }
+        ws.critic.set_input_column(STATE_DIM, &ws.u);
         ws.critic.forward(&self.critic, t);
         let actor_loss = -ws.critic.out().iter().sum::<f32>() / nf;
         finite("actor loss", actor_loss)?;
