@@ -15,6 +15,7 @@ mod chaos;
 mod clients;
 mod dashboard;
 mod http;
+mod intake;
 mod partition;
 mod queries;
 mod sessions;

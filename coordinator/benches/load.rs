@@ -14,7 +14,10 @@
 //! With `--dashboards=N`, N open dashboards refresh a stored 100-run
 //! sweep's page every 2 s meanwhile (see `load_dashboards.rs`).
 //!
-//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process] [--uploads] [--dashboards=N]`.
+//! `--checkpoint-mb-per-s=N` gives the coordinator that budget for
+//! checkpoint bytes (`rpc::intake`) instead of its default.
+//!
+//! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process] [--uploads] [--dashboards=N] [--checkpoint-mb-per-s=N]`.
 
 mod load_dashboards;
 mod load_uploads;
@@ -23,6 +26,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use coordinator::rpc::incoming::Limits;
+use coordinator::rpc::intake;
 use coordinator::rpc::server::{self, Options};
 use coordinator::sched::jobs::now_ms;
 use coordinator::sched::store::Store;
@@ -75,6 +79,9 @@ async fn main() -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&dir);
     let sweep = sweep_toml(workers * seconds as usize + 100);
     let in_process = std::env::args().any(|a| a == "--in-process");
+    // The coordinator's checkpoint budget, if not its default.
+    let intake_mb: Option<u64> =
+        std::env::args().find_map(|a| a.strip_prefix("--checkpoint-mb-per-s=").and_then(|n| n.parse().ok()));
     let dashboards: usize =
         std::env::args().find_map(|a| a.strip_prefix("--dashboards=").and_then(|n| n.parse().ok())).unwrap_or(0);
     let watched_sweep = if dashboards > 0 { Some(load_dashboards::store(&dir)?) } else { None };
@@ -84,19 +91,25 @@ async fn main() -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let url = format!("http://{}", listener.local_addr()?);
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let opts = Options { token: None, heartbeat_ms: 1000, tls: None, limits: Limits::for_this_process() };
+        let opts = Options {
+            token: None,
+            heartbeat_ms: 1000,
+            tls: None,
+            limits: Limits::for_this_process(),
+            checkpoint_mb_per_s: intake_mb.unwrap_or(intake::DEFAULT_MB_PER_S),
+        };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;
         }));
         (url, Server::InProcess(stop_tx, task), jobs)
     } else {
         // The real `coordinator serve` in its own process, as deployed.
-        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_coordinator"))
-            .args(["serve", "--listen", "127.0.0.1:0", "--data"])
-            .arg(&dir)
-            .env("RUST_LOG", "warn")
-            .stderr(std::process::Stdio::piped())
-            .spawn()?;
+        let mut serve = std::process::Command::new(env!("CARGO_BIN_EXE_coordinator"));
+        serve.args(["serve", "--listen", "127.0.0.1:0", "--data"]).arg(&dir);
+        if let Some(mb) = intake_mb {
+            serve.arg(format!("--checkpoint-mb-per-s={mb}"));
+        }
+        let mut child = serve.env("RUST_LOG", "warn").stderr(std::process::Stdio::piped()).spawn()?;
         let stderr = child.stderr.take().ok_or_else(|| anyhow::anyhow!("no stderr"))?;
         let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stderr));
         let addr = loop {
@@ -116,12 +129,13 @@ async fn main() -> anyhow::Result<()> {
         (url, Server::Process(child), jobs)
     };
 
+    let uploads = std::env::args().any(|a| a == "--uploads");
+    let payload = uploads.then(load_uploads::payload);
     let samples = Arc::new(Mutex::new(Samples::default()));
     let deadline = Instant::now() + Duration::from_secs(seconds);
     let metrics = serde_json::to_string(&sim_core::RunMetrics::default())?;
     let uploaded = Arc::new(Mutex::new(load_uploads::Uploaded::default()));
-    let uploaders =
-        std::env::args().any(|a| a == "--uploads").then(|| load_uploads::spawn(&url, deadline, uploaded.clone()));
+    let uploaders = payload.map(|p| load_uploads::spawn(&url, deadline, p, uploaded.clone()));
     let watched = Arc::new(Mutex::new(load_dashboards::Watched::default()));
     let viewers = match &watched_sweep {
         Some(id) => {
@@ -265,14 +279,15 @@ async fn main() -> anyhow::Result<()> {
     );
     println!("  durable transitions (lease + complete, each flushed): {:.0}/s", durable as f64 / elapsed);
     let mut u = uploaded.lock().await;
-    if u.bytes > 0 {
+    if uploads {
         println!(
-            "  uploads: {} full (150 MB) p50 {:.0} ms, {} incremental (10 MB) p50 {:.0} ms, {:.0} MB/s, {} errors",
+            "  uploads: {} full (150 MB) p50 {:.0} ms, {} incremental (10 MB) p50 {:.0} ms finished; {:.0} MB/s sent (budget {}), {} errors",
             u.full.len(),
             pct(&mut u.full, 0.5),
             u.incremental.len(),
             pct(&mut u.incremental, 0.5),
-            u.bytes as f64 / 1e6 / elapsed,
+            load_uploads::sent() as f64 / 1e6 / seconds as f64,
+            intake_mb.map_or("the default".to_owned(), |mb| format!("{mb} MB/s")),
             u.errors
         );
     }

@@ -9,9 +9,11 @@
 //! does not delay the measured workers' calls on this one. They still send
 //! as fast as the CPU left allows, and the report says how fast that was.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use prost::bytes::Bytes;
 use proto::auth::BearerToken;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
@@ -24,10 +26,18 @@ pub struct Uploaded {
     pub full: Vec<u64>,
     /// Wall times of the incremental uploads, µs.
     pub incremental: Vec<u64>,
-    /// Bytes uploaded.
+    /// Bytes of the uploads that finished.
     pub bytes: u64,
     /// Uploads refused or failed.
     pub errors: u64,
+}
+
+/// Chunk bytes handed to the transport, finished uploads or not.
+static SENT: AtomicU64 = AtomicU64::new(0);
+
+/// Chunk bytes handed to the transport so far.
+pub fn sent() -> u64 {
+    SENT.load(Ordering::Relaxed)
 }
 
 /// Lowers the calling thread's priority to the least (nice 19).
@@ -38,11 +48,31 @@ fn lowest_priority() {
     }
 }
 
-/// Starts the uploaders on their own low-priority runtime; they stop at
-/// `deadline`, and so does the returned thread. Their heartbeats, which
-/// keep their leases, run on the caller's runtime, as on a machine of
-/// their own they would not wait for the bytes.
-pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>>) -> std::thread::JoinHandle<()> {
+/// The bytes of a full replay upload, made before the measured window
+/// opens: making them is a worker's work, on another machine. (Made in the
+/// window, 3.5 GB of them at the lowest priority, they took the generator's
+/// memory map and its CPU while it timed the other workers' calls.) An
+/// incremental upload sends its first [`INCREMENTAL`] bytes.
+pub fn payload() -> Bytes {
+    Bytes::from((0..FULL).map(|i| (i * 31) as u8).collect::<Vec<u8>>())
+}
+
+/// A full upload's replay bytes: a 1.5M-step run's.
+const FULL: usize = 150_000_000;
+/// An incremental upload's.
+const INCREMENTAL: usize = 10_000_000;
+
+/// Starts the uploaders on their own low-priority runtime, sending slices
+/// of `payload`; they stop at `deadline`, cutting any upload still in
+/// flight, and so does the returned thread. Their heartbeats, which keep
+/// their leases, run on the caller's runtime, as on a machine of their own
+/// they would not wait for the bytes.
+pub fn spawn(
+    url: &str,
+    deadline: Instant,
+    payload: Bytes,
+    out: Arc<tokio::sync::Mutex<Uploaded>>,
+) -> std::thread::JoinHandle<()> {
     let url = url.to_owned();
     let beats = tokio::runtime::Handle::current();
     std::thread::spawn(move || {
@@ -57,9 +87,10 @@ pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>
             let mut tasks = Vec::new();
             for k in 0..70 {
                 let (url, out, beats) = (url.clone(), out.clone(), beats.clone());
-                let (full, bytes) = if k < 20 { (true, 150_000_000) } else { (false, 10_000_000) };
+                let (full, payload) =
+                    if k < 20 { (true, payload.clone()) } else { (false, payload.slice(..INCREMENTAL)) };
                 tasks.push(tokio::spawn(async move {
-                    if let Err(e) = upload_until(&url, k, bytes, deadline, full, &out, &beats).await {
+                    if let Err(e) = upload_until(&url, k, payload, deadline, full, &out, &beats).await {
                         eprintln!("uploader {k}: {e}");
                         out.lock().await.errors += 1;
                     }
@@ -75,7 +106,7 @@ pub fn spawn(url: &str, deadline: Instant, out: Arc<tokio::sync::Mutex<Uploaded>
 async fn upload_until(
     url: &str,
     k: usize,
-    bytes: usize,
+    payload: Bytes,
     deadline: Instant,
     full: bool,
     out: &tokio::sync::Mutex<Uploaded>,
@@ -105,9 +136,9 @@ async fn upload_until(
             }
         })
     };
-    // Made once; each upload's chunks are slices of it, as a worker's are
-    // of the files it read.
-    let payload = prost::bytes::Bytes::from((0..bytes).map(|i| (i * 31 + k) as u8).collect::<Vec<u8>>());
+    // Each upload's chunks are slices of the payload, as a worker's are of
+    // the files it read.
+    let (nets, state) = (Bytes::from(vec![1; 160_000]), Bytes::from(vec![2; 100_000]));
     let mut step = 0u64;
     while Instant::now() < deadline {
         step += 1;
@@ -116,12 +147,18 @@ async fn upload_until(
         let start = if full { 0 } else { step - 1 };
         let files = vec![
             (replay_file_name(start * 1000, step * 1000), payload.clone()),
-            (FileKind::Nets { step: step * 1000 }.name(), vec![1; 160_000].into()),
-            (FileKind::State { step: step * 1000 }.name(), vec![2; 100_000].into()),
+            (FileKind::Nets { step: step * 1000 }.name(), nets.clone()),
+            (FileKind::State { step: step * 1000 }.name(), state.clone()),
         ];
         let chunks = proto::checkpoint_chunks_of(job.clone(), step * 1000, files);
         let t = Instant::now();
-        let r = c.upload_checkpoint(tokio_stream::iter(chunks)).await;
+        // One in flight at the deadline is cut there: the figures are the
+        // measured window's.
+        let counted = chunks.into_iter().inspect(|c| {
+            SENT.fetch_add(c.data.len() as u64, Ordering::Relaxed);
+        });
+        let up = c.upload_checkpoint(tokio_stream::iter(counted));
+        let Ok(r) = tokio::time::timeout_at(deadline.into(), up).await else { break };
         let took = t.elapsed().as_micros() as u64;
         let mut o = out.lock().await;
         match r {
@@ -133,7 +170,7 @@ async fn upload_until(
                 continue;
             }
         }
-        o.bytes += bytes as u64;
+        o.bytes += payload.len() as u64;
     }
     beat.abort();
     Ok(())

@@ -92,6 +92,7 @@ pub async fn run_local(
         heartbeat_ms: (opts.lease_ttl_ms / 3).max(50),
         tls: None,
         limits: Limits::for_this_process(),
+        checkpoint_mb_per_s: crate::rpc::intake::DEFAULT_MB_PER_S,
     };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
         let _ = server_stop_rx.await;

@@ -12,6 +12,7 @@ use tokio::net::TcpListener;
 use tonic::{Request, Status};
 
 use super::incoming::{self, Limits};
+use super::intake::Intake;
 use super::service::Service;
 use super::tls::{self, TlsError};
 use crate::sched::jobs::now_ms;
@@ -29,6 +30,9 @@ pub struct Options {
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
     /// Bounds on the connections kept.
     pub limits: Limits,
+    /// Checkpoint bytes taken in a second, MB; 0 is no limit
+    /// ([`super::intake`]).
+    pub checkpoint_mb_per_s: u64,
 }
 
 /// Checks `authorization: Bearer <token>` in constant time.
@@ -91,7 +95,8 @@ pub async fn run(
     // TLS is ours (`rpc::tls`), for an ALPN that offers HTTP/1.1 too.
     let tls = acceptor(&opts)?;
     let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
-    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms)?)
+    let intake = Intake::new(opts.checkpoint_mb_per_s).map_err(anyhow::Error::msg)?;
+    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms, intake)?)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     // HTTP/2 pings find peers that vanished without closing.

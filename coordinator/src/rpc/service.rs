@@ -12,6 +12,7 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{self, required, status_of};
+use super::intake::Intake;
 use crate::sched::blocking::blocking;
 use crate::sched::bulk_pool::{BulkPool, BulkThreads};
 use crate::sched::error::CoordError;
@@ -29,12 +30,15 @@ pub struct Service {
     heartbeat_ms: u64,
     /// Where checkpoint bytes move.
     bulk: BulkPool,
+    /// How fast uploads are taken in.
+    intake: Intake,
 }
 
 impl Service {
-    /// A service over `state`; workers are told to heartbeat every `heartbeat_ms`.
-    pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64) -> std::io::Result<Self> {
-        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(BulkThreads::default())? })
+    /// A service over `state`; workers are told to heartbeat every
+    /// `heartbeat_ms`, and uploads draw on `intake`.
+    pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64, intake: Intake) -> std::io::Result<Self> {
+        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(BulkThreads::default())?, intake })
     }
 
     /// Runs scheduler work that moves checkpoint bytes on the bulk threads,

@@ -61,6 +61,8 @@ impl Service {
         let mut part = Part::default();
         while let Some(chunk) = stream.next().await {
             let chunk = chunk?;
+            // Until the budget has room, the stream is not read on.
+            self.intake.take(chunk.data.len()).await;
             let last = checks.check(&chunk).map_err(chunk_status)?;
             let up = match upload.take() {
                 Some(up) => up,

@@ -9,6 +9,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use coordinator::analysis::bootstrap::Bootstrap;
 use coordinator::output::pareto::{Format, UnknownMetric};
 use coordinator::rpc::client::Endpoint;
+use coordinator::rpc::intake;
 
 /// A metric's name, checked against the metric table.
 fn metric_name(s: &str) -> Result<&'static str, UnknownMetric> {
@@ -361,6 +362,11 @@ pub struct ServeArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Checkpoint bytes taken in a second, in MB, over all uploads; 0 is
+    /// no limit. Uploads faster than this slowed completions and
+    /// heartbeats on a 2-vCPU machine (README, "Load").
+    #[arg(long, default_value_t = intake::DEFAULT_MB_PER_S, value_parser = clap::value_parser!(u64).range(0..=intake::MAX_MB_PER_S))]
+    pub checkpoint_mb_per_s: u64,
 }
 
 #[cfg(test)]
@@ -389,6 +395,24 @@ mod tests {
                     panic!("example `{ex}` does not parse: {e}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_checkpoint_budget_defaults_and_is_bounded() {
+        let budget = |extra: &[&str]| {
+            let words = [&["coordinator", "serve", "--data", "d"][..], extra].concat();
+            Cli::try_parse_from(words).map(|cli| match cli.command {
+                Command::Serve(a) => a.checkpoint_mb_per_s,
+                _ => unreachable!("parsed as serve"),
+            })
+        };
+        assert_eq!(budget(&[]).unwrap(), intake::DEFAULT_MB_PER_S);
+        assert_eq!(budget(&["--checkpoint-mb-per-s", "0"]).unwrap(), 0);
+        assert_eq!(budget(&["--checkpoint-mb-per-s", "250"]).unwrap(), 250);
+        for bad in ["1000001", "-1", "fast"] {
+            let e = budget(&[&format!("--checkpoint-mb-per-s={bad}")]).unwrap_err().to_string();
+            assert!(e.contains("--checkpoint-mb-per-s"), "{bad}: {e}");
         }
     }
 }

@@ -296,7 +296,13 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         )),
         _ => None,
     };
-    let opts = Options { token, heartbeat_ms: (ttl / 3).max(50), tls, limits: Limits::for_this_process() };
+    let opts = Options {
+        token,
+        heartbeat_ms: (ttl / 3).max(50),
+        tls,
+        limits: Limits::for_this_process(),
+        checkpoint_mb_per_s: a.checkpoint_mb_per_s,
+    };
     // Everything that can be refused is refused before the store is
     // touched or "listening" is printed.
     server::check(&opts).context("--tls-cert and --tls-key do not make a TLS identity")?;
