@@ -379,6 +379,19 @@ async fn report(
 /// Uploads each checkpoint as it appears: the replay chunks not sent yet,
 /// then the nets and state. A refused upload (superseded attempt) stops
 /// the job.
+/// The newest of `first` and what `rx` holds already. Only the newest
+/// checkpoint queued is worth sending: its upload holds every replay row
+/// since the last one stored ([`checkpoint::files_since`]), and an older
+/// one's nets may be gone from disk. So a coordinator that takes bytes
+/// slowly (its checkpoint budget) gets one upload, not a backlog.
+fn newest<T>(first: T, rx: &mut mpsc::UnboundedReceiver<T>) -> T {
+    let mut newest = first;
+    while let Ok(newer) = rx.try_recv() {
+        newest = newer;
+    }
+    newest
+}
+
 async fn upload_loop(
     client: Client,
     patience: Patience,
@@ -389,7 +402,8 @@ async fn upload_loop(
 ) -> Result<(), Status> {
     let mut sent_until = 0u64;
     let mut result = Ok(());
-    while let Some((step, pushed)) = rx.recv().await {
+    while let Some(next) = rx.recv().await {
+        let (step, pushed) = newest(next, &mut rx);
         let files = match checkpoint::files_since(&dir, step, sent_until, pushed) {
             Ok(f) => f,
             Err(e) => {
@@ -442,4 +456,22 @@ async fn download(
         .context("installing the coordinator's checkpoint")?;
     tracing::info!(job = %job.job_id, step, "resuming from the coordinator's checkpoint");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_newest_queued_checkpoint_is_sent() {
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        for k in 2..=4u64 {
+            tx.send((k * 1000, k * 900)).unwrap();
+        }
+        assert_eq!(newest((1000, 900), &mut rx), (4000, 3600));
+        // Nothing else queued: the one received is the newest.
+        assert_eq!(newest((5000, 4500), &mut rx), (5000, 4500));
+        tx.send((6000, 5400)).unwrap();
+        assert_eq!(newest((5000, 4500), &mut rx), (6000, 5400));
+    }
 }
