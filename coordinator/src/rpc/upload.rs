@@ -61,18 +61,18 @@ impl Service {
         let mut part = Part::default();
         while let Some(chunk) = stream.next().await {
             let chunk = chunk?;
-            // Until the budget has room, the stream is not read on.
-            self.intake.take(chunk.data.len()).await;
             let last = checks.check(&chunk).map_err(chunk_status)?;
-            let up = match upload.take() {
-                Some(up) => up,
-                None => {
-                    let by = convert::lease_ref(chunk.job.clone())?;
-                    self.as_worker(&key, &by.worker)?;
-                    self.state.holds(&by).map_err(status_of)?;
-                    self.state.stage_begin(&by, chunk.step)
-                }
-            };
+            if upload.is_none() {
+                let by = convert::lease_ref(chunk.job.clone())?;
+                self.as_worker(&key, &by.worker)?;
+                self.state.holds(&by).map_err(status_of)?;
+                *upload = Some(self.state.stage_begin(&by, chunk.step));
+            }
+            // Until the budget has room, the stream is not read on. Taken
+            // once the sender is known to hold the lease, so that no one
+            // else's stream spends it.
+            self.intake.take(chunk.data.len()).await;
+            let Some(up) = upload.take() else { return Err(Status::internal("an upload lost its staging")) };
             let up = if part.file != chunk.file && !part.chunks.is_empty() {
                 self.store_part(up, std::mem::take(&mut part)).await?
             } else {
