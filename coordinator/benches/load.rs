@@ -79,9 +79,10 @@ async fn main() -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&dir);
     let sweep = sweep_toml(workers * seconds as usize + 100);
     let in_process = std::env::args().any(|a| a == "--in-process");
-    // The coordinator's checkpoint budget, if not its default.
-    let intake_mb: Option<u64> =
-        std::env::args().find_map(|a| a.strip_prefix("--checkpoint-mb-per-s=").and_then(|n| n.parse().ok()));
+    // The coordinator's checkpoint budget, MB/s.
+    let budget = std::env::args()
+        .find_map(|a| a.strip_prefix("--checkpoint-mb-per-s=").and_then(|n| n.parse().ok()))
+        .unwrap_or(intake::DEFAULT_MB_PER_S);
     let dashboards: usize =
         std::env::args().find_map(|a| a.strip_prefix("--dashboards=").and_then(|n| n.parse().ok())).unwrap_or(0);
     let watched_sweep = if dashboards > 0 { Some(load_dashboards::store(&dir)?) } else { None };
@@ -96,7 +97,7 @@ async fn main() -> anyhow::Result<()> {
             heartbeat_ms: 1000,
             tls: None,
             limits: Limits::for_this_process(),
-            checkpoint_mb_per_s: intake_mb.unwrap_or(intake::DEFAULT_MB_PER_S),
+            checkpoint_mb_per_s: budget,
         };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;
@@ -104,12 +105,13 @@ async fn main() -> anyhow::Result<()> {
         (url, Server::InProcess(stop_tx, task), jobs)
     } else {
         // The real `coordinator serve` in its own process, as deployed.
-        let mut serve = std::process::Command::new(env!("CARGO_BIN_EXE_coordinator"));
-        serve.args(["serve", "--listen", "127.0.0.1:0", "--data"]).arg(&dir);
-        if let Some(mb) = intake_mb {
-            serve.arg(format!("--checkpoint-mb-per-s={mb}"));
-        }
-        let mut child = serve.env("RUST_LOG", "warn").stderr(std::process::Stdio::piped()).spawn()?;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_coordinator"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--data"])
+            .arg(&dir)
+            .arg(format!("--checkpoint-mb-per-s={budget}"))
+            .env("RUST_LOG", "warn")
+            .stderr(std::process::Stdio::piped())
+            .spawn()?;
         let stderr = child.stderr.take().ok_or_else(|| anyhow::anyhow!("no stderr"))?;
         let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stderr));
         let addr = loop {
@@ -281,13 +283,12 @@ async fn main() -> anyhow::Result<()> {
     let mut u = uploaded.lock().await;
     if uploads {
         println!(
-            "  uploads: {} full (150 MB) p50 {:.0} ms, {} incremental (10 MB) p50 {:.0} ms finished; {:.0} MB/s sent (budget {}), {} errors",
+            "  uploads: {} full (150 MB) p50 {:.0} ms, {} incremental (10 MB) p50 {:.0} ms finished; {:.0} MB/s sent (budget {budget} MB/s, 0 is none), {} errors",
             u.full.len(),
             pct(&mut u.full, 0.5),
             u.incremental.len(),
             pct(&mut u.incremental, 0.5),
             load_uploads::sent() as f64 / 1e6 / seconds as f64,
-            intake_mb.map_or("the default".to_owned(), |mb| format!("{mb} MB/s")),
             u.errors
         );
     }

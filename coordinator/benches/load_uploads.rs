@@ -26,8 +26,6 @@ pub struct Uploaded {
     pub full: Vec<u64>,
     /// Wall times of the incremental uploads, µs.
     pub incremental: Vec<u64>,
-    /// Bytes of the uploads that finished.
-    pub bytes: u64,
     /// Uploads refused or failed.
     pub errors: u64,
 }
@@ -170,7 +168,6 @@ async fn upload_until(
                 continue;
             }
         }
-        o.bytes += payload.len() as u64;
     }
     beat.abort();
     Ok(())

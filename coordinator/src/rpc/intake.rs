@@ -9,9 +9,9 @@
 //! threads that store the bytes. Taken as fast as they came (some 60 to
 //! 100 MB/s on the 2-vCPU development machine), uploads slowed completions
 //! to a median of 14 to 35 s and put heartbeat p99 at 45 to 225 ms
-//! (README, "Load"). A budget keeps the store's flushes short and CPU free for the
-//! calls that must be fast; a checkpoint is only the restart point of a
-//! job that is still training, so it can wait.
+//! (README, "Load"). A budget keeps the store's flushes short and CPU
+//! free for the calls that must be fast; a checkpoint is only the restart
+//! point of a job that is still training, so it can wait.
 //!
 //! The budget is a virtual clock (the generic cell rate algorithm): each
 //! chunk takes the next `bytes / rate` of it and waits until its share
