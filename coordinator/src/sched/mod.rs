@@ -3,6 +3,7 @@
 //! store. Names no protobuf or tonic type.
 
 pub mod attempts;
+mod blob_sync;
 pub mod blocking;
 pub mod bulk_pool;
 pub mod error;

@@ -26,6 +26,7 @@ use std::sync::{Arc, Mutex};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use sled::transaction::TransactionError;
 
+use crate::sched::blob_sync::BlobSync;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
 use crate::sched::sled_gate;
@@ -174,6 +175,9 @@ struct Durability {
     flushing: Mutex<u64>,
     /// How long each fsync of the store took.
     times: super::fsync_times::FsyncTimes,
+    /// The blob files each flush makes durable too, which sled does not
+    /// ([`super::blob_sync`]); `None` only in `Default`.
+    blobs: Option<BlobSync>,
 }
 
 /// The store.
@@ -325,7 +329,7 @@ impl Store {
                 return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
             }
         }
-        let sync = Durability { flushing: Mutex::new(recovered), ..Default::default() };
+        let sync = Durability { flushing: Mutex::new(recovered), blobs: Some(BlobSync::new(at)), ..Default::default() };
         Ok(Self {
             sync: Arc::new(sync),
             seal: None,
@@ -540,6 +544,12 @@ impl Store {
         self.meta.insert("seq", &(*seq + 1).to_be_bytes())?;
         let start = std::time::Instant::now();
         sled_gate::flush(&self.db)?;
+        // Before the flush counts: the log it made durable may point at them.
+        if let Some(blobs) = &self.sync.blobs {
+            blobs
+                .sync()
+                .map_err(|e| StoreError::Access { path: "the store's blob files".into(), reason: e.to_string() })?;
+        }
         self.sync.times.observe(start.elapsed());
         *seq += 1;
         if let Some(seal) = &self.seal {

@@ -291,3 +291,27 @@ fn sweeps_stored_before_revisions_open_and_revise_and_two_of_one_name_are_named(
     let r = c.submit(&T.replace("\"t\"", "\"u\"").replace("seeds = 2", "seeds = 3")).unwrap();
     assert_eq!((r.sweep, r.revised.map(|v| (v.added, v.kept, v.dropped))), (other, Some((1, 2, 0))));
 }
+
+#[test]
+fn a_flush_makes_the_blob_of_a_big_result_durable_too() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Store::open(d.path()).unwrap();
+    // A 1.5M-step run's records: some 15,000, over sled's blob threshold
+    // even packed.
+    let records = (0..15_000u64)
+        .map(|i| worker::EpisodeRecord {
+            end_step: 100 * (i + 1),
+            episode_return: -(i as f64) / 7.0,
+            length: 100,
+            outcome: sim_core::Outcome::Success,
+        })
+        .collect();
+    let r = JobResult { metrics: Default::default(), records, traces_json: "[]".into() };
+    s.put_result(&job(), &Store::encode_result(&r), KeptNets::default()).unwrap();
+    s.flush().unwrap();
+    let blobs = s.sync.blobs.as_ref().unwrap();
+    let on_disk = std::fs::read_dir(d.path().join("blobs")).unwrap().count();
+    assert!(on_disk > 0, "the records made no blob file: the test tests nothing");
+    assert_eq!(blobs.unsynced(), Vec::<std::ffi::OsString>::new(), "a flushed store left blob files unsynced");
+    assert_eq!(s.result(&job().id).unwrap(), Some(r));
+}
