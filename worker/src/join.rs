@@ -376,9 +376,6 @@ async fn report(
     }
 }
 
-/// Uploads each checkpoint as it appears: the replay chunks not sent yet,
-/// then the nets and state. A refused upload (superseded attempt) stops
-/// the job.
 /// The newest of `first` and what `rx` holds already. Only the newest
 /// checkpoint queued is worth sending: its upload holds every replay row
 /// since the last one stored ([`checkpoint::files_since`]), and an older
@@ -392,6 +389,9 @@ fn newest<T>(first: T, rx: &mut mpsc::UnboundedReceiver<T>) -> T {
     newest
 }
 
+/// Uploads each checkpoint as it appears: the replay chunks not sent yet,
+/// then the nets and state. A refused upload (superseded attempt) stops
+/// the job.
 async fn upload_loop(
     client: Client,
     patience: Patience,

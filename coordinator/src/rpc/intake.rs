@@ -9,9 +9,12 @@
 //! threads that store the bytes. Taken as fast as they came (some 60 to
 //! 100 MB/s on the 2-vCPU development machine), uploads slowed completions
 //! to a median of 14 to 35 s and put heartbeat p99 at 45 to 225 ms
-//! (README, "Load"). A budget keeps the store's flushes short and CPU
-//! free for the calls that must be fast; a checkpoint is only the restart
-//! point of a job that is still training, so it can wait.
+//! (README, "Load"). A budget bounds how many checkpoint bytes a second
+//! compete with those calls; a checkpoint is only the restart point of a
+//! job that is still training, so it can wait. It bounds the rate, not
+//! the coupling: stored even at 16 MB/s, checkpoint bytes still stall
+//! completions for seconds (README, "Load", the correction of
+//! 2026-12-18).
 //!
 //! The budget is a virtual clock (the generic cell rate algorithm): each
 //! chunk takes the next `bytes / rate` of it and waits until its share
@@ -23,11 +26,11 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 
-/// The default budget, MB/s (our choice): at it, the load bench with
-/// uploads kept completions under 0.45 s at p99, where 32 MB/s let them
-/// reach 17 to 26 s (README, "Load"). It moves a 1.5M-step run's 150 MB
-/// replay in under ten seconds; `--checkpoint-mb-per-s` raises it for a
-/// coordinator with the cores and disk to spare.
+/// The default budget, MB/s (our choice): it moves a 1.5M-step run's
+/// 150 MB replay in under ten seconds. (The load bench's 20 s runs at it
+/// kept completions under 0.45 s at p99 only because they stored no
+/// checkpoint byte: README, "Load".) `--checkpoint-mb-per-s` raises it
+/// for a coordinator with the cores and disk to spare.
 pub const DEFAULT_MB_PER_S: u64 = 16;
 
 /// The most a budget may be, MB/s: past it, say 0 (none).

@@ -167,7 +167,6 @@ fn open_error(path: &str, e: sled::Error) -> StoreError {
 /// Group commit: writes bump `written`; a flush makes everything written
 /// before it started durable, so a writer whose write is already covered by
 /// a finished (or running) flush does not fsync again.
-#[derive(Default)]
 struct Durability {
     written: AtomicU64,
     durable: AtomicU64,
@@ -176,8 +175,8 @@ struct Durability {
     /// How long each fsync of the store took.
     times: super::fsync_times::FsyncTimes,
     /// The blob files each flush makes durable too, which sled does not
-    /// ([`super::blob_sync`]); `None` only in `Default`.
-    blobs: Option<BlobSync>,
+    /// ([`super::blob_sync`]).
+    blobs: BlobSync,
 }
 
 /// The store.
@@ -329,7 +328,13 @@ impl Store {
                 return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
             }
         }
-        let sync = Durability { flushing: Mutex::new(recovered), blobs: Some(BlobSync::new(at)), ..Default::default() };
+        let sync = Durability {
+            written: AtomicU64::default(),
+            durable: AtomicU64::default(),
+            flushing: Mutex::new(recovered),
+            times: Default::default(),
+            blobs: BlobSync::new(at),
+        };
         Ok(Self {
             sync: Arc::new(sync),
             seal: None,
@@ -545,11 +550,10 @@ impl Store {
         let start = std::time::Instant::now();
         sled_gate::flush(&self.db)?;
         // Before the flush counts: the log it made durable may point at them.
-        if let Some(blobs) = &self.sync.blobs {
-            blobs
-                .sync()
-                .map_err(|e| StoreError::Access { path: "the store's blob files".into(), reason: e.to_string() })?;
-        }
+        self.sync
+            .blobs
+            .sync()
+            .map_err(|e| StoreError::Access { path: "the store's blob files".into(), reason: e.to_string() })?;
         self.sync.times.observe(start.elapsed());
         *seq += 1;
         if let Some(seal) = &self.seal {
