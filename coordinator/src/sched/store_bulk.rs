@@ -22,7 +22,8 @@
 //! name keys, never offsets, so none changes.
 
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, RwLock, RwLockReadGuard, TryLockError};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, TryLockError};
 
 use super::file_bytes::{for_each_piece, FileBytes};
 use super::sled_gate;
@@ -113,6 +114,40 @@ pub(super) struct Bulk {
     live: RwLock<Live>,
     /// Held by the one compaction at a time.
     compacting: Mutex<()>,
+    /// Bytes written by uploads still under way ([`Staged`]): live, though
+    /// no pointer names them yet.
+    staged: Arc<AtomicU64>,
+    /// What the last compaction left beyond the live bytes it was told of
+    /// (pieces no pointer names, sled's own overhead): a copy cannot remove
+    /// it, so it never counts as dead again (else every later check would
+    /// copy it anew).
+    residue: AtomicU64,
+}
+
+/// The bytes one upload has written so far, counted in its database's
+/// staged bytes until it is dropped: once its pointers are committed, or
+/// its pieces removed, or however else it ends.
+#[derive(Debug, Default)]
+pub(super) struct Staged {
+    on: Option<Arc<AtomicU64>>,
+    bytes: u64,
+}
+
+impl Staged {
+    /// Counts `bytes` more, written into `bulk`.
+    pub(super) fn add(&mut self, bulk: &Bulk, bytes: u64) {
+        bulk.staged.fetch_add(bytes, Ordering::SeqCst);
+        self.on.get_or_insert_with(|| bulk.staged.clone());
+        self.bytes += bytes;
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        if let Some(on) = &self.on {
+            on.fetch_sub(self.bytes, Ordering::SeqCst);
+        }
+    }
 }
 
 impl Bulk {
@@ -124,7 +159,17 @@ impl Bulk {
         if new {
             layout::point(&root, generation)?;
         }
-        Ok(Self { root, live: RwLock::new(live), compacting: Mutex::new(()) })
+        Ok(Self::with(root, live))
+    }
+
+    fn with(root: PathBuf, live: Live) -> Self {
+        Self {
+            root,
+            live: RwLock::new(live),
+            compacting: Mutex::new(()),
+            staged: Arc::default(),
+            residue: AtomicU64::new(0),
+        }
     }
 
     fn live(&self) -> RwLockReadGuard<'_, Live> {
@@ -221,11 +266,14 @@ impl Bulk {
         Ok(out)
     }
 
-    /// Compacts the database if `worth` says so of its bytes on disk;
-    /// `None` if it did not, or if another compaction is under way.
+    /// Compacts the database if `worth` says so of its bytes on disk
+    /// (less the last compaction's residue) and its live bytes: those
+    /// `pointed` names, and those uploads under way have staged. `None` if
+    /// it did not, or if another compaction is under way.
     pub(super) fn compact_if(
         &self,
-        worth: impl FnOnce(u64) -> Result<bool, StoreError>,
+        pointed: impl FnOnce() -> Result<u64, StoreError>,
+        worth: impl FnOnce(u64, u64) -> bool,
     ) -> Result<Option<Compacted>, StoreError> {
         let _one = match self.compacting.try_lock() {
             Ok(guard) => guard,
@@ -233,10 +281,13 @@ impl Bulk {
             Err(TryLockError::WouldBlock) => return Ok(None),
         };
         let disk = layout::disk_bytes(&self.live().generation.path(&self.root));
-        if !worth(disk)? {
+        let live = pointed()? + self.staged.load(Ordering::SeqCst);
+        if !worth(disk.saturating_sub(self.residue.load(Ordering::SeqCst)), live) {
             return Ok(None);
         }
-        self.compact().map(Some)
+        let done = self.compact()?;
+        self.residue.store(done.after.saturating_sub(live), Ordering::SeqCst);
+        Ok(Some(done))
     }
 
     /// Copies every piece into a new generation and makes it live, so that
@@ -336,15 +387,16 @@ mod tests {
         b.flush().unwrap();
         b.remove(b"j/a000001/replay").unwrap();
         b.flush().unwrap();
-        assert_eq!(b.compact_if(|_| Ok(false)).unwrap(), None);
+        assert_eq!(b.compact_if(|| Ok(0), |_, _| false).unwrap(), None);
         let mut seen = 0;
         let done = b
-            .compact_if(|disk| {
-                Ok({
+            .compact_if(
+                || Ok(0),
+                |disk, _| {
                     seen = disk;
                     true
-                })
-            })
+                },
+            )
             .unwrap()
             .unwrap();
         assert!(seen >= 48 << 20, "{seen}");
@@ -373,11 +425,10 @@ mod tests {
         let p = {
             // That release kept the sled database in `checkpoints/` itself.
             let db = sled::Config::new().path(&root).segment_size(SEGMENT).open().unwrap();
-            let old = Bulk {
-                root: root.clone(),
-                live: RwLock::new(Live { generation: Generation(0), pieces: db.open_tree("pieces").unwrap(), db }),
-                compacting: Mutex::new(()),
-            };
+            let old = Bulk::with(
+                root.clone(),
+                Live { generation: Generation(0), pieces: db.open_tree("pieces").unwrap(), db },
+            );
             let p = old.put(b"j/final/nets", &bytes).unwrap();
             old.flush().unwrap();
             Pointer::decode(&p).unwrap()
@@ -385,7 +436,7 @@ mod tests {
         let b = Bulk::open(d.path()).unwrap();
         assert_eq!(b.get(b"j/final/nets", p).unwrap(), bytes);
         assert!(root.join("conf").is_file() && !root.join("CURRENT").exists());
-        b.compact_if(|_| Ok(true)).unwrap().unwrap();
+        b.compact_if(|| Ok(0), |_, _| true).unwrap().unwrap();
         let mut names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
         names.sort();
         assert_eq!(names, ["CURRENT", "gen-000001"]);

@@ -12,7 +12,7 @@ use super::{Store, StoreError};
 use crate::sched::file_bytes::FileBytes;
 use crate::sched::ids::{Attempt, JobId};
 use crate::sched::sled_gate;
-use crate::sched::store_bulk::Pointer;
+use crate::sched::store_bulk::{Pointer, Staged};
 
 /// One checkpoint's files as far as they have arrived
 /// ([`Store::stage_part`]).
@@ -22,6 +22,9 @@ pub(crate) struct Staging {
     /// Files whose bytes are all written: name, key and pointer.
     done: Vec<(String, Vec<u8>, Vec<u8>)>,
     open: Option<Open>,
+    /// Its bytes written so far, live for a compaction's reckoning until
+    /// it ends, though no pointer names them yet.
+    staged: Staged,
 }
 
 /// The file being written.
@@ -51,7 +54,7 @@ impl Staging {
 impl Store {
     /// Starts staging a checkpoint of `attempt` of `job`.
     pub(crate) fn stage_begin(&self, job: &JobId, attempt: Attempt) -> Staging {
-        Staging { scope: scope(job, Some(attempt)), done: Vec::new(), open: None }
+        Staging { scope: scope(job, Some(attempt)), done: Vec::new(), open: None, staged: Staged::default() }
     }
 
     /// Writes the next part of file `name` (a new file if the one before
@@ -71,6 +74,7 @@ impl Store {
             st.open = Some(Open { name: name.to_owned(), key, len: 0, pieces: 0, held: Vec::new() });
         }
         let Some(open) = st.open.as_mut() else { return Ok(()) };
+        st.staged.add(bulk, bytes.total() as u64);
         let (n, held) = bulk.put_from(&open.key, open.pieces, &open.held, bytes, true)?;
         open.pieces += n;
         open.len += bytes.total() as u64;

@@ -315,3 +315,32 @@ fn a_flush_makes_the_blob_of_a_big_result_durable_too() {
     assert_eq!(blobs.unsynced(), Vec::<std::ffi::OsString>::new(), "a flushed store left blob files unsynced");
     assert_eq!(s.result(&job().id).unwrap(), Some(r));
 }
+
+#[test]
+fn bytes_of_uploads_under_way_are_live_and_what_a_compaction_keeps_is_never_copied_again() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Store::open(d.path()).unwrap();
+    let policy = Compaction { min_dead: 4 << 20, dead_per_live: 3, max_live: u64::MAX };
+    let big: Vec<u8> = (0..(12 << 20)).map(|i: u32| (i.wrapping_mul(2654435761) >> 11) as u8).collect();
+    let flush = || s.bulk().unwrap().flush().unwrap();
+    // An upload under way: its 12 MiB are written, and no pointer names
+    // them yet. Counted dead, they made every check copy the database.
+    let mut st = s.stage_begin(&job().id, Attempt(1));
+    s.stage_part(&mut st, &checkpoint::replay_file_name(0, 100), &big[..]).unwrap();
+    flush();
+    assert_eq!(s.compact_checkpoints_if(policy).unwrap(), None, "an upload's bytes are live");
+    // Cut short, they are dead: one compaction drops them.
+    s.stage_abort(st);
+    flush();
+    let dropped = s.compact_checkpoints_if(policy).unwrap().expect("the aborted upload's bytes are dead");
+    assert_eq!(dropped.copied, 0, "{dropped:?}");
+    // Pieces no pointer names (a crash's, until `gc`) are copied once;
+    // then what the copy kept is not dead again.
+    s.bulk().unwrap().put(b"orphan/a000001/x", &big[..]).unwrap();
+    flush();
+    let kept = s.compact_checkpoints_if(policy).unwrap().expect("the first copy");
+    assert_eq!(kept.copied, big.len() as u64);
+    for _ in 0..3 {
+        assert_eq!(s.compact_checkpoints_if(policy).unwrap(), None, "copied again for the same orphans");
+    }
+}

@@ -280,10 +280,13 @@ impl Store {
     }
 
     /// Compacts the checkpoint database if `policy` says it pays: once
-    /// runs have retired most of what it held. `None` if it did not (or in
-    /// a read-only open, which has none).
+    /// runs have retired most of what it held. Live are the bytes pointers
+    /// name and those uploads under way have written: counted dead, the
+    /// latter made every completion copy the whole database while
+    /// checkpoints streamed in (25 compactions in 30 s of the load bench).
+    /// `None` if it did not (or in a read-only open, which has none).
     pub fn compact_checkpoints_if(&self, policy: Compaction) -> Result<Option<Compacted>, StoreError> {
         let Ok(bulk) = self.bulk() else { return Ok(None) };
-        bulk.compact_if(|disk| Ok(policy.worth(disk, self.pointed_bytes()?)))
+        bulk.compact_if(|| self.pointed_bytes(), |disk, live| policy.worth(disk, live))
     }
 }
