@@ -1,7 +1,11 @@
 //! The coordinator under load: N simulated workers (default 1,000) in one
 //! load-generator process, each on its own connection, heartbeat once a
-//! second and lease and complete tiny jobs, against a real server on
-//! loopback with a real sled directory. Reports RPC latency percentiles,
+//! second and lease and complete a tiny job a second, against a real
+//! server on loopback with a real sled directory. As in `worker join`,
+//! heartbeats keep their own schedule: a slow completion delays its
+//! worker's next lease, not its heartbeats (before, each waited for the
+//! completion ahead of it, was not timed meanwhile, and then went in a
+//! burst with the missed ones). Reports RPC latency percentiles,
 //! errors, and the rate of durable (flushed) sled transitions.
 //!
 //! The server is the real `coordinator serve` binary in its own process, as
@@ -189,18 +193,40 @@ async fn main() -> anyhow::Result<()> {
             // As a worker does: every later call carries the session key.
             let session = proto::auth::BearerToken::default().with_session(&reg.session_key);
             let Ok(session) = session else { return };
-            let mut c = CoordinatorClient::with_interceptor(channel, session);
-            let mut held: Option<pb::JobRef> = None;
+            let c = CoordinatorClient::with_interceptor(channel, session);
+            // As a worker does (`worker::join`): heartbeats on a schedule of
+            // their own, reporting the lease held, whatever its job calls
+            // are waiting for; so a slow completion delays no heartbeat.
+            let held: Arc<std::sync::Mutex<Option<pb::JobRef>>> = Default::default();
+            let beats = {
+                let (mut c, held, worker_id) = (c.clone(), held.clone(), reg.worker_id.clone());
+                tokio::spawn(async move {
+                    let (mut times, mut errors) = (Vec::new(), 0u64);
+                    let mut tick = tokio::time::interval(Duration::from_secs(1));
+                    while Instant::now() < deadline {
+                        tick.tick().await;
+                        let job = held.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                        let leases = job.map(|j| pb::LeaseProgress { job: Some(j), ..Default::default() });
+                        let t = Instant::now();
+                        let req =
+                            pb::HeartbeatRequest { worker_id: worker_id.clone(), leases: leases.into_iter().collect() };
+                        let r = c.heartbeat(req).await;
+                        times.push(t.elapsed().as_micros() as u64);
+                        errors += u64::from(r.is_err());
+                    }
+                    (times, errors)
+                })
+            };
+            // Its job loop: a tiny job a second, completed and the next
+            // leased. A completion that takes longer than the period delays
+            // the next round, rather than bunching the missed ones.
+            let mut c = c;
             let mut tick = tokio::time::interval(Duration::from_secs(1));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             while Instant::now() < deadline {
                 tick.tick().await;
-                let t = Instant::now();
-                let leases =
-                    held.iter().map(|j| pb::LeaseProgress { job: Some(j.clone()), ..Default::default() }).collect();
-                let r = c.heartbeat(pb::HeartbeatRequest { worker_id: reg.worker_id.clone(), leases }).await;
-                mine.heartbeat.push(t.elapsed().as_micros() as u64);
-                mine.errors += u64::from(r.is_err());
-                if let Some(job) = held.take() {
+                let job = held.lock().unwrap_or_else(|p| p.into_inner()).take();
+                if let Some(job) = job {
                     let t = Instant::now();
                     let req = pb::CompleteRequest {
                         job: Some(job),
@@ -216,10 +242,19 @@ async fn main() -> anyhow::Result<()> {
                 let r = c.lease(pb::LeaseRequest { worker_id: reg.worker_id.clone() }).await;
                 mine.lease.push(t.elapsed().as_micros() as u64);
                 match r.map(|r| r.into_inner().reply) {
-                    Ok(Some(pb::lease_response::Reply::Job(j))) => held = j.job,
+                    Ok(Some(pb::lease_response::Reply::Job(j))) => {
+                        *held.lock().unwrap_or_else(|p| p.into_inner()) = j.job;
+                    }
                     Ok(_) => {}
                     Err(_) => mine.errors += 1,
                 }
+            }
+            match beats.await {
+                Ok((times, errors)) => {
+                    mine.heartbeat = times;
+                    mine.errors += errors;
+                }
+                Err(_) => mine.errors += 1,
             }
             let mut s = samples.lock().await;
             s.heartbeat.extend(mine.heartbeat);
