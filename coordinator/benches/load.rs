@@ -21,6 +21,8 @@
 //! `--checkpoint-mb-per-s=N` gives the coordinator that budget for
 //! checkpoint bytes (`rpc::intake`) instead of its default.
 //!
+//! It also reports the CPU time the hypervisor stole meanwhile.
+//!
 //! Run: `cargo bench -p coordinator --bench load [-- WORKERS SECONDS] [--in-process] [--uploads] [--dashboards=N] [--checkpoint-mb-per-s=N]`.
 
 mod load_dashboards;
@@ -138,6 +140,7 @@ async fn main() -> anyhow::Result<()> {
     let uploads = std::env::args().any(|a| a == "--uploads");
     let payload = uploads.then(load_uploads::payload);
     let samples = Arc::new(Mutex::new(Samples::default()));
+    let stolen_before = stolen_s();
     let deadline = Instant::now() + Duration::from_secs(seconds);
     let metrics = serde_json::to_string(&sim_core::RunMetrics::default())?;
     let uploaded = Arc::new(Mutex::new(load_uploads::Uploaded::default()));
@@ -274,6 +277,7 @@ async fn main() -> anyhow::Result<()> {
         tokio::task::spawn_blocking(move || t.join()).await?.map_err(|_| anyhow::anyhow!("the uploaders panicked"))?;
     }
     let elapsed = start.elapsed().as_secs_f64();
+    let stolen = stolen_before.zip(stolen_s()).map(|(a, b)| b - a);
     let mut late = late.await?;
     // The server's own view of the same calls, from its `/metrics`: what
     // it took from a request's arrival to its answer, apart from the load
@@ -315,6 +319,13 @@ async fn main() -> anyhow::Result<()> {
         pct(&mut late, 0.99)
     );
     println!("  durable transitions (lease + complete, each flushed): {:.0}/s", durable as f64 / elapsed);
+    if let Some(stolen) = stolen {
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        println!(
+            "  CPU time the hypervisor gave other guests meanwhile (steal): {stolen:.1} s of {:.0} s on {cpus} CPUs",
+            elapsed * cpus as f64
+        );
+    }
     let mut u = uploaded.lock().await;
     if uploads {
         println!(
@@ -341,6 +352,19 @@ async fn main() -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// The CPU time this machine's hypervisor has spent running others while
+/// this guest had work (`steal` in `/proc/stat`), in seconds; `None` off
+/// Linux. On the shared development VM it ranged from nothing to half of
+/// a run's CPU time, and with it the latencies: runs are comparable only
+/// at similar steal.
+fn stolen_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let ticks: f64 = stat.lines().next()?.split_whitespace().nth(8)?.parse().ok()?;
+    // SAFETY: sysconf reads a constant of the system.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (hz > 0).then(|| ticks / hz as f64)
 }
 
 /// Each gRPC method's p99 as the server timed it: the upper bound of the
