@@ -3,18 +3,15 @@
 //! chunk beyond the budget waits, and so does its stream: HTTP/2 flow
 //! control then stops its sender after one window, so nothing piles up.
 //!
-//! Why: every metadata transaction in the process waits for every flush
-//! under way, in either database (sled's process-wide lock,
-//! `sched::sled_gate`), and heartbeats and leases share the CPU with the
-//! threads that store the bytes. Taken as fast as they came (some 60 to
-//! 100 MB/s on the 2-vCPU development machine), uploads slowed completions
-//! to a median of 14 to 35 s and put heartbeat p99 at 45 to 225 ms
-//! (README, "Load"). A budget bounds how many checkpoint bytes a second
-//! compete with those calls; a checkpoint is only the restart point of a
-//! job that is still training, so it can wait. It bounds the rate, not
-//! the coupling: stored even at 16 MB/s, checkpoint bytes still stall
-//! completions for seconds (README, "Load", the correction of
-//! 2026-12-18).
+//! Why: heartbeats, leases and completions share the CPU and the disk
+//! with the threads that store the bytes. Taken as fast as they came (some
+//! 60 to 100 MB/s on the 2-vCPU development machine), uploads slowed
+//! completions to a median of 14 to 35 s and put heartbeat p99 at 45 to
+//! 225 ms (README, "Load"; then every metadata transaction also waited
+//! for every flush under way, which no longer holds). A budget bounds how
+//! many checkpoint bytes a second compete with those calls; a checkpoint
+//! is only the restart point of a job that is still training, so it can
+//! wait.
 //!
 //! The budget is a virtual clock (the generic cell rate algorithm): each
 //! chunk takes the next `bytes / rate` of it and waits until its share

@@ -21,7 +21,6 @@ pub mod run_info;
 pub mod runs;
 pub mod scheduler;
 pub mod session;
-mod sled_gate;
 pub mod snapshot;
 pub mod standing;
 pub mod store;

@@ -291,7 +291,7 @@ impl Scheduler {
         let own: Vec<usize> = (0..sweep.jobs.len()).filter(|&i| sweep.owns(i)).collect();
         let jobs: Vec<Job> = own.iter().map(|&i| new_job(&sweep, i, &sweep.jobs[i])).collect();
         let (n, shared) = (sweep.jobs.len(), sweep.shared.len());
-        // The store decides "new" in one transaction, so two racing
+        // The store decides "new" in one write turn, so two racing
         // submissions of one sweep store its jobs once.
         let created = self.store.put_sweep_if_new(&sweep, &jobs)?;
         if created {

@@ -421,7 +421,7 @@ fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoin
     drop(c);
 
     // After a restart: the finished runs' replay and checkpoints are gone,
-    // in the transaction that recorded their end; their nets stay.
+    // in the change that recorded their end; their nets stay.
     let c = open(d.path(), 2);
     let s = c.store();
     for job in [done, diverged] {

@@ -3,7 +3,8 @@
 //! `checkpoints` (each job's newest nets and state), `replay` (each job's
 //! replay chunks), `results` (metrics, training records, traces) and
 //! `events` (an append-only log). Writes that must land together, such as a
-//! sweep with its jobs or a result with its job's state, are one transaction.
+//! sweep with its jobs or a result with its job's state, are one change,
+//! atomic without sled transactions ([`change`]).
 //!
 //! A checkpoint is written in two steps, so that its bytes never wait on
 //! (or hold up) the job table: its files are staged under the uploading
@@ -24,12 +25,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
-use sled::transaction::TransactionError;
 
 use crate::sched::blob_sync::BlobSync;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::Job;
-use crate::sched::sled_gate;
 use crate::sched::store_bulk::Bulk;
 use crate::sched::store_open::{self, Seal};
 use crate::sched::store_records;
@@ -100,15 +99,6 @@ pub enum StoreError {
         /// The decode error.
         reason: String,
     },
-}
-
-impl From<TransactionError<StoreError>> for StoreError {
-    fn from(e: TransactionError<StoreError>) -> Self {
-        match e {
-            TransactionError::Abort(e) => e,
-            TransactionError::Storage(e) => StoreError::Sled(e),
-        }
-    }
 }
 
 /// A registered worker.
@@ -194,6 +184,8 @@ pub struct Store {
     /// Keys whose bytes go from `bulk` once their pointers' removal is
     /// durable (at the next flush).
     pending: Arc<Mutex<Vec<Vec<u8>>>>,
+    /// The write turn ([`Store::writing`]).
+    turns: Arc<Mutex<()>>,
     db: sled::Db,
     meta: sled::Tree,
     sweeps: sled::Tree,
@@ -322,7 +314,7 @@ impl Store {
             }
             None if new => {
                 meta.insert("format", FORMAT)?;
-                sled_gate::flush(&db)?;
+                db.flush()?;
             }
             None => {
                 return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
@@ -335,12 +327,13 @@ impl Store {
             times: Default::default(),
             blobs: BlobSync::new(at),
         };
-        Ok(Self {
+        let store = Self {
             sync: Arc::new(sync),
             seal: None,
             _scratch: None,
             bulk: None,
             pending: Arc::default(),
+            turns: Arc::default(),
             sweeps: db.open_tree("sweeps")?,
             jobs: db.open_tree("jobs")?,
             workers: db.open_tree("workers")?,
@@ -352,62 +345,51 @@ impl Store {
             events: db.open_tree("events")?,
             meta,
             db,
-        })
+        };
+        store.redo()?;
+        Ok(store)
     }
 
     /// Stores a sweep and its jobs together, unless the sweep is stored
     /// already (then nothing is written: its jobs may have moved on).
     /// Returns whether it was new.
     pub(crate) fn put_sweep_if_new(&self, sweep: &Sweep, jobs: &[Job]) -> Result<bool, StoreError> {
-        let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
-        let created = sled_gate::transaction(&(&self.sweeps, &self.jobs), |(s, j)| {
-            if s.get(sweep.id.0.as_bytes())?.is_some() {
-                return Ok(false);
-            }
-            s.insert(sweep.id.0.as_bytes(), value.as_slice())?;
-            for (job, row) in jobs.iter().zip(&rows) {
-                j.insert(job.id.0.as_bytes(), row.as_slice())?;
-            }
-            Ok(true)
-        })?;
-        self.wrote();
-        Ok(created)
+        let change = Self::sweep_change(sweep, jobs);
+        let turn = self.writing();
+        if self.sweeps.get(sweep.id.0.as_bytes())?.is_some() {
+            return Ok(false);
+        }
+        turn.apply(&change)?;
+        Ok(true)
     }
 
     /// Stores a revised sweep with the job rows it adds or changes, in one
-    /// transaction (the scheduler has checked, in memory, that the sweep's
+    /// change (the scheduler has checked, in memory, that the sweep's
     /// revision is still the one it revised).
     pub(crate) fn put_revision(&self, sweep: &Sweep, jobs: &[Job]) -> Result<(), StoreError> {
-        let (value, rows): (Vec<u8>, Vec<Vec<u8>>) = (enc(sweep), jobs.iter().map(enc).collect());
-        sled_gate::transaction(&(&self.sweeps, &self.jobs), |(s, j)| {
-            s.insert(sweep.id.0.as_bytes(), value.as_slice())?;
-            for (job, row) in jobs.iter().zip(&rows) {
-                j.insert(job.id.0.as_bytes(), row.as_slice())?;
-            }
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
+        self.apply(&Self::sweep_change(sweep, jobs))
     }
 
-    /// Removes a sweep with its job rows and results, in one transaction.
+    /// A sweep with the job rows it adds or changes.
+    fn sweep_change(sweep: &Sweep, jobs: &[Job]) -> Change {
+        let mut c = Change::default();
+        c.put(Tree::Sweeps, sweep.id.0.as_bytes(), enc(sweep));
+        for job in jobs {
+            c.put(Tree::Jobs, job.id.0.as_bytes(), enc(job));
+        }
+        c
+    }
+
+    /// Removes a sweep with its job rows and results, atomically.
     pub(crate) fn delete_sweep(&self, sweep: &SweepId, jobs: &[JobId]) -> Result<(), StoreError> {
-        sled_gate::transaction(
-            &(&self.sweeps, &self.jobs, &self.results, &self.records, &self.traces),
-            |(s, j, r, rec, t)| {
-                s.remove(sweep.0.as_bytes())?;
-                for id in jobs {
-                    let key = id.0.as_bytes();
-                    j.remove(key)?;
-                    r.remove(key)?;
-                    rec.remove(key)?;
-                    t.remove(key)?;
-                }
-                Ok(())
-            },
-        )?;
-        self.wrote();
-        Ok(())
+        let mut c = Change::default();
+        c.remove(Tree::Sweeps, sweep.0.as_bytes());
+        for id in jobs {
+            for tree in [Tree::Jobs, Tree::Results, Tree::Records, Tree::Traces] {
+                c.remove(tree, id.0.as_bytes());
+            }
+        }
+        self.apply(&c)
     }
 
     /// A sweep.
@@ -428,6 +410,7 @@ impl Store {
     /// Writes job rows. Each row stands alone, so they are plain inserts: a
     /// sled batch takes a tree-wide lock that waits for running flushes.
     pub fn put_jobs<'a>(&self, jobs: impl IntoIterator<Item = &'a Job>) -> Result<(), StoreError> {
+        let _turn = self.writing();
         for job in jobs {
             self.jobs.insert(job.id.0.as_bytes(), enc(job))?;
         }
@@ -457,23 +440,21 @@ impl Store {
     }
 
     /// Records a result together with its job's new state: metrics,
-    /// training records and traces in their own trees, in one transaction.
+    /// training records and traces in their own trees, atomically.
     pub(crate) fn put_result(&self, job: &Job, result: &EncodedResult, kept: KeptNets) -> Result<(), StoreError> {
         let key = job.id.0.as_bytes();
-        let row = enc(job);
-        // The run is over: its checkpoints retire in the same transaction.
+        let turn = self.writing();
+        // The run is over: its checkpoints retire in the same change.
         let plan = self.retirement(&job.id, kept)?;
-        let trees = (&self.results, &self.records, &self.traces, &self.jobs, &self.checkpoints, &self.replay);
-        sled_gate::transaction(&trees, |(r, rec, t, j, c, rp)| {
-            r.insert(key, result.metrics.as_slice())?;
-            rec.insert(key, result.records.as_slice())?;
-            t.insert(key, result.traces.as_slice())?;
-            j.insert(key, row.as_slice())?;
-            plan.apply(c, rp)?;
-            Ok(())
-        })?;
+        let mut c = Change::default();
+        c.put(Tree::Results, key, result.metrics.as_slice());
+        c.put(Tree::Records, key, result.records.as_slice());
+        c.put(Tree::Traces, key, result.traces.as_slice());
+        c.put(Tree::Jobs, key, enc(job));
+        plan.add_to(&mut c);
+        turn.apply(&c)?;
+        drop(turn);
         self.forget(plan.removed());
-        self.wrote();
         Ok(())
     }
 
@@ -548,7 +529,7 @@ impl Store {
         // The number lands with this flush; the seal names it once it has.
         self.meta.insert("seq", &(*seq + 1).to_be_bytes())?;
         let start = std::time::Instant::now();
-        sled_gate::flush(&self.db)?;
+        self.db.flush()?;
         // Before the flush counts: the log it made durable may point at them.
         self.sync
             .blobs
@@ -592,11 +573,14 @@ impl Store {
     }
 }
 
+#[path = "store_change.rs"]
+mod change;
 #[path = "store_staging.rs"]
 mod staging;
 #[path = "store_usage.rs"]
 mod usage;
 pub use super::store_bulk::Compacted;
+use change::{Change, Tree};
 pub(crate) use checkpoints::KeptNets;
 pub use checkpoints::{CheckpointHead, StoredCheckpoint};
 pub(crate) use staging::Staging;

@@ -26,7 +26,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, TryLockError};
 
 use super::file_bytes::{for_each_piece, FileBytes};
-use super::sled_gate;
 use super::store::StoreError;
 use super::store_bulk_layout::{self as layout, Generation};
 
@@ -219,7 +218,7 @@ impl Bulk {
 
     /// Makes every write so far durable.
     pub(super) fn flush(&self) -> Result<(), StoreError> {
-        sled_gate::flush(&self.live().db)?;
+        self.live().db.flush()?;
         Ok(())
     }
 
@@ -312,7 +311,7 @@ impl Bulk {
             done.copied += v.len() as u64;
             fresh.pieces.insert(k, v)?;
         }
-        sled_gate::flush(&fresh.db)?;
+        fresh.db.flush()?;
         layout::point(&self.root, next)?;
         let replaced = std::mem::replace(&mut *live, fresh);
         drop(live);

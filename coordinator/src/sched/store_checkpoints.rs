@@ -5,14 +5,13 @@
 //! its final networks stay, as `<job>/final/ckpt-<step>/nets.safetensors`.
 
 use serde::{Deserialize, Serialize};
-use sled::transaction::{ConflictableTransactionError, TransactionalTree};
 use sled::IVec;
 use worker::checkpoint::{self, FileKind};
 
+use super::change::{Change, Tree};
 use super::{dec, enc, Store, StoreError};
 use crate::sched::ids::{Attempt, JobId};
 use crate::sched::jobs::Job;
-use crate::sched::sled_gate;
 use crate::sched::store_bulk::Pointer;
 
 /// A job's newest stored checkpoint.
@@ -54,14 +53,10 @@ impl Store {
     /// Points the job at a staged checkpoint, with its row, atomically.
     pub(crate) fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
         let id = &job.id.0;
-        let (head, row) = (enc(&head), enc(job));
-        sled_gate::transaction(&(&self.checkpoints, &self.jobs), |(c, j)| {
-            c.insert(format!("{id}/head").as_bytes(), head.as_slice())?;
-            j.insert(id.as_bytes(), row.as_slice())?;
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
+        let mut c = Change::default();
+        c.put(Tree::Checkpoints, format!("{id}/head"), enc(&head));
+        c.put(Tree::Jobs, id.as_bytes(), enc(job));
+        self.apply(&c)
     }
 
     /// Deletes the files of one attempt's checkpoints (`None`: those of the
@@ -70,6 +65,7 @@ impl Store {
         let scope = scope(job, attempt);
         let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
         let mut gone = Vec::new();
+        let turn = self.writing();
         for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
             let key = key?;
             self.replay.remove(&key)?;
@@ -86,6 +82,7 @@ impl Store {
                 self.checkpoints.remove(format!("{scope}{base}").as_bytes())?;
             }
         }
+        drop(turn);
         self.wrote();
         self.forget(gone);
         Ok(())
@@ -98,9 +95,11 @@ impl Store {
         let keys: Vec<Vec<u8>> = [FileKind::Nets { step }, FileKind::State { step }]
             .map(|k| format!("{scope}{}", k.name()).into_bytes())
             .into();
+        let turn = self.writing();
         for key in &keys {
             self.checkpoints.remove(key)?;
         }
+        drop(turn);
         self.wrote();
         self.forget(keys);
         Ok(())
@@ -121,6 +120,7 @@ impl Store {
     pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
         let prefix = scope(job, None);
         let mut gone = Vec::new();
+        let turn = self.writing();
         for tree in [&self.replay, &self.checkpoints] {
             for key in tree.scan_prefix(prefix.as_bytes()).keys() {
                 let key = key?;
@@ -128,6 +128,7 @@ impl Store {
                 gone.push(key.to_vec());
             }
         }
+        drop(turn);
         self.wrote();
         self.forget(gone);
         Ok(())
@@ -189,8 +190,8 @@ impl Store {
     }
 }
 
-/// What retiring a finished job's checkpoints removes and keeps, read
-/// before the transaction that records its end.
+/// What retiring a finished job's checkpoints removes and keeps, read in
+/// the write turn of the change that records its end.
 #[derive(Debug, Default)]
 pub(crate) struct Retirement {
     /// Keys to remove from `checkpoints`: heads and every staged file.
@@ -207,22 +208,17 @@ impl Retirement {
         self.checkpoints.iter().chain(&self.replay).map(|k| k.to_vec()).collect()
     }
 
-    /// Applies it inside a transaction over `checkpoints` and `replay`.
-    pub(crate) fn apply(
-        &self,
-        c: &TransactionalTree,
-        r: &TransactionalTree,
-    ) -> Result<(), ConflictableTransactionError<StoreError>> {
+    /// Adds its removals and the kept nets' pointer to `c`.
+    pub(super) fn add_to(&self, c: &mut Change) {
         for k in &self.checkpoints {
-            c.remove(k)?;
+            c.remove(Tree::Checkpoints, k);
         }
         for k in &self.replay {
-            r.remove(k)?;
+            c.remove(Tree::Replay, k);
         }
         if let Some((k, v)) = &self.keep {
-            c.insert(k.as_bytes(), v.clone())?;
+            c.put(Tree::Checkpoints, k, v.clone());
         }
-        Ok(())
     }
 }
 
@@ -274,16 +270,15 @@ impl Store {
     }
 
     /// Retires a finished job's checkpoints ([`Store::retirement`]) and
-    /// writes its row, in one transaction.
+    /// writes its row, in one change.
     pub(crate) fn retire(&self, job: &Job, kept: KeptNets) -> Result<(), StoreError> {
+        let turn = self.writing();
         let plan = self.retirement(&job.id, kept)?;
-        let row = enc(job);
-        sled_gate::transaction(&(&self.checkpoints, &self.replay, &self.jobs), |(c, r, j)| {
-            plan.apply(c, r)?;
-            j.insert(job.id.0.as_bytes(), row.as_slice())?;
-            Ok(())
-        })?;
-        self.wrote();
+        let mut c = Change::default();
+        plan.add_to(&mut c);
+        c.put(Tree::Jobs, job.id.0.as_bytes(), enc(job));
+        turn.apply(&c)?;
+        drop(turn);
         self.forget(plan.removed());
         Ok(())
     }

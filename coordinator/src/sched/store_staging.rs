@@ -2,16 +2,16 @@
 //! the checkpoint database as soon as they are received, so an upload
 //! holds at most one part in memory, never the whole checkpoint (20 full
 //! replays in flight held 3 GB). The order of [`super::checkpoints`]
-//! holds: the pointers are committed, in one transaction, only once every
+//! holds: the pointers are committed, in one change, only once every
 //! file's bytes are flushed; an upload cut short has its pieces removed
 //! ([`Store::stage_abort`]), and a crash leaves pieces that no pointer
 //! names, which `gc` removes.
 
+use super::change::{Change, Tree};
 use super::checkpoints::{is_replay, scope};
 use super::{Store, StoreError};
 use crate::sched::file_bytes::FileBytes;
 use crate::sched::ids::{Attempt, JobId};
-use crate::sched::sled_gate;
 use crate::sched::store_bulk::{Pointer, Staged};
 
 /// One checkpoint's files as far as they have arrived
@@ -92,20 +92,17 @@ impl Store {
     }
 
     /// Makes every staged byte durable, then writes the pointers to them,
-    /// in one transaction. Nothing reads them until
+    /// in one change. Nothing reads them until
     /// [`Store::commit_checkpoint`].
     pub(crate) fn stage_finish(&self, mut st: Staging) -> Result<(), StoreError> {
         self.close(&mut st)?;
         self.bulk()?.flush()?;
-        sled_gate::transaction(&(&self.checkpoints, &self.replay), |(c, r)| {
-            for (name, key, pointer) in &st.done {
-                let tree = if is_replay(name) { r } else { c };
-                tree.insert(key.as_slice(), pointer.as_slice())?;
-            }
-            Ok(())
-        })?;
-        self.wrote();
-        Ok(())
+        let mut c = Change::default();
+        for (name, key, pointer) in &st.done {
+            let tree = if is_replay(name) { Tree::Replay } else { Tree::Checkpoints };
+            c.put(tree, key, pointer.as_slice());
+        }
+        self.apply(&c)
     }
 
     /// Removes what `st` wrote, for an upload that ends without its last
