@@ -196,7 +196,7 @@ async fn main() -> anyhow::Result<()> {
             // As a worker does: every later call carries the session key.
             let session = proto::auth::BearerToken::default().with_session(&reg.session_key);
             let Ok(session) = session else { return };
-            let c = CoordinatorClient::with_interceptor(channel, session);
+            let mut c = CoordinatorClient::with_interceptor(channel, session);
             // As a worker does (`worker::join`): heartbeats on a schedule of
             // their own, reporting the lease held, whatever its job calls
             // are waiting for; so a slow completion delays no heartbeat.
@@ -223,7 +223,6 @@ async fn main() -> anyhow::Result<()> {
             // Its job loop: a tiny job a second, completed and the next
             // leased. A completion that takes longer than the period delays
             // the next round, rather than bunching the missed ones.
-            let mut c = c;
             let mut tick = tokio::time::interval(Duration::from_secs(1));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             while Instant::now() < deadline {

@@ -463,7 +463,7 @@ impl Scheduler {
             let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
             // Its checkpoints retire with the result (`Store::put_result`),
             // and its stored records supersede the live curve.
-            inner.heads.remove(&by.job);
+            let freed = inner.heads.remove(&by.job).is_some();
             inner.live.remove(&by.job);
             let seconds = row.latest().and_then(|r| r.seconds(None)).unwrap_or(0.0);
             inner.pace.finished(&by.job, row.progress.1, seconds);
@@ -474,7 +474,10 @@ impl Scheduler {
                 s.event(&event)
             })?;
             self.store.flush()?;
-            self.shrink();
+            // Only a run that had a checkpoint leaves bytes dead.
+            if freed {
+                self.shrink();
+            }
             self.grow_after(&grow);
         }
         Ok(done)
@@ -491,9 +494,7 @@ impl Scheduler {
         // checkpoints retire with its row. Any other failure keeps the
         // newest checkpoint, for the retry or for `gc`.
         let over = row.as_ref().is_some_and(|r| matches!(r.state, JobState::Failed { diverged: true }));
-        if over {
-            inner.heads.remove(&by.job);
-        }
+        let freed = over && inner.heads.remove(&by.job).is_some();
         let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
         let finished = row.as_ref().is_some_and(|r| r.state.is_final());
         let grow = if finished { inner.adaptive_holders(&by.job) } else { Vec::new() };
@@ -505,7 +506,7 @@ impl Scheduler {
             s.event(&event)
         })?;
         self.store.flush()?;
-        if over {
+        if freed {
             self.shrink();
         }
         self.grow_after(&grow);

@@ -267,12 +267,13 @@ impl Bulk {
 
     /// Compacts the database if `worth` says so of its bytes on disk
     /// (less the last compaction's residue) and its live bytes: those
-    /// `pointed` names, and those uploads under way have staged. `None` if
-    /// it did not, or if another compaction is under way.
+    /// `pointed` names, and those uploads under way have staged (`worth`
+    /// never says yes to more live bytes where it said no to fewer). `None`
+    /// if it did not, or if another compaction is under way.
     pub(super) fn compact_if(
         &self,
         pointed: impl FnOnce() -> Result<u64, StoreError>,
-        worth: impl FnOnce(u64, u64) -> bool,
+        mut worth: impl FnMut(u64, u64) -> bool,
     ) -> Result<Option<Compacted>, StoreError> {
         let _one = match self.compacting.try_lock() {
             Ok(guard) => guard,
@@ -280,8 +281,14 @@ impl Bulk {
             Err(TryLockError::WouldBlock) => return Ok(None),
         };
         let disk = layout::disk_bytes(&self.live().generation.path(&self.root));
+        let disk = disk.saturating_sub(self.residue.load(Ordering::SeqCst));
+        // Not worth it with nothing live is not worth it at all: then the
+        // pointers, which every completion would scan, are never read.
+        if !worth(disk, 0) {
+            return Ok(None);
+        }
         let live = pointed()? + self.staged.load(Ordering::SeqCst);
-        if !worth(disk.saturating_sub(self.residue.load(Ordering::SeqCst)), live) {
+        if !worth(disk, live) {
             return Ok(None);
         }
         let done = self.compact()?;
@@ -334,6 +341,28 @@ impl Bulk {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sched::store::Compaction;
+
+    #[test]
+    fn a_database_too_small_to_pay_a_compaction_never_has_its_pointers_counted() {
+        let d = tempfile::tempdir().unwrap();
+        let b = Bulk::open(d.path()).unwrap();
+        b.put(b"j/a000001/x", &vec![7u8; 3 * PIECE][..]).unwrap();
+        b.flush().unwrap();
+        let policy = Compaction::default();
+        let counted = || -> Result<u64, StoreError> { panic!("every completion would count the pointers") };
+        assert_eq!(b.compact_if(counted, |disk, live| policy.worth(disk, live)).unwrap(), None);
+        // Where it may pay, they are counted.
+        let gc = Compaction::GC;
+        let small = Compaction { min_dead: 0, ..gc };
+        let mut asked = false;
+        let live = || {
+            asked = true;
+            Ok(u64::MAX)
+        };
+        assert_eq!(b.compact_if(live, |disk, live| small.worth(disk, live)).unwrap(), None);
+        assert!(asked, "the pointers were not counted where a compaction may pay");
+    }
 
     #[test]
     fn files_go_in_pieces_and_come_back_whole() {
