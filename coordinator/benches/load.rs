@@ -165,13 +165,23 @@ async fn main() -> anyhow::Result<()> {
         }
         late
     });
+    // Every worker's calls keep a phase of their own, spread evenly over
+    // the second, from its first heartbeat a second after its connect.
+    // (Timed from when its registration returned instead, the schedules
+    // bunched wherever registrations came back together at the start, and
+    // stayed bunched for the run: bursts of hundreds of calls at one phase
+    // of each second, and idle CPUs between, which differed from run to run
+    // and put heartbeat p99 anywhere from 2 to 10 ms at zero steal.)
+    let spread = tokio::time::Instant::now();
     let mut tasks = Vec::new();
     for k in 0..workers {
         let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
+        let phase = Duration::from_millis((k as u64 * 1000) / workers as u64);
+        let first = spread + phase + Duration::from_secs(1);
         tasks.push(tokio::spawn(async move {
             let mut mine = Samples::default();
-            // Spread connects and the workers' schedules over the first second.
-            tokio::time::sleep(Duration::from_millis((k as u64 * 1000) / workers as u64)).await;
+            // Spread connects over the first second.
+            tokio::time::sleep_until(spread + phase).await;
             let channel = match tonic::transport::Endpoint::from_shared(url).map(|e| e.connect_lazy()) {
                 Ok(c) => c,
                 Err(e) => {
@@ -205,7 +215,7 @@ async fn main() -> anyhow::Result<()> {
                 let (mut c, held, worker_id) = (c.clone(), held.clone(), reg.worker_id.clone());
                 tokio::spawn(async move {
                     let (mut times, mut errors) = (Vec::new(), 0u64);
-                    let mut tick = tokio::time::interval(Duration::from_secs(1));
+                    let mut tick = tokio::time::interval_at(first, Duration::from_secs(1));
                     while Instant::now() < deadline {
                         tick.tick().await;
                         let job = held.lock().unwrap_or_else(|p| p.into_inner()).clone();
@@ -223,7 +233,7 @@ async fn main() -> anyhow::Result<()> {
             // Its job loop: a tiny job a second, completed and the next
             // leased. A completion that takes longer than the period delays
             // the next round, rather than bunching the missed ones.
-            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            let mut tick = tokio::time::interval_at(first, Duration::from_secs(1));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             while Instant::now() < deadline {
                 tick.tick().await;
