@@ -292,16 +292,19 @@ async fn main() -> anyhow::Result<()> {
     // it took from a request's arrival to its answer, apart from the load
     // generator's share of the CPU and of the wait.
     let served = served_p99(url.trim_start_matches("http://")).await?;
-    match server {
+    let peak_mb = match server {
         Server::InProcess(stop, task) => {
             let _ = stop.send(());
             task.await??;
+            None
         }
         Server::Process(mut child) => {
+            let peak = peak_rss_mb(child.id());
             child.kill()?;
             child.wait()?;
+            peak
         }
-    }
+    };
 
     let mut s = Arc::try_unwrap(samples).map_err(|_| anyhow::anyhow!("samples still shared"))?.into_inner();
     let total = s.heartbeat.len() + s.lease.len() + s.complete.len();
@@ -334,6 +337,9 @@ async fn main() -> anyhow::Result<()> {
             "  CPU time the hypervisor gave other guests meanwhile (steal): {stolen:.1} s of {:.0} s on {cpus} CPUs",
             elapsed * cpus as f64
         );
+    }
+    if let Some(mb) = peak_mb {
+        println!("  the coordinator's peak memory (VmHWM): {mb:.0} MB");
     }
     let mut u = uploaded.lock().await;
     if uploads {
@@ -374,6 +380,15 @@ fn stolen_s() -> Option<f64> {
     // SAFETY: sysconf reads a constant of the system.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
     (hz > 0).then(|| ticks / hz as f64)
+}
+
+/// The most memory process `pid` has held (its `VmHWM`), in MB; `None`
+/// where `/proc` does not say.
+fn peak_rss_mb(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: f64 =
+        status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().strip_suffix("kB")?.trim().parse().ok()?;
+    Some(kb * 1024.0 / 1e6)
 }
 
 /// Each gRPC method's p99 as the server timed it: the upper bound of the

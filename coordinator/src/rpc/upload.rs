@@ -16,10 +16,13 @@ use super::convert::{self, status_of};
 use super::{chunk_status, Service};
 use crate::sched::scheduler::{Scheduler, Upload};
 
-/// Bytes an upload gathers before they are stored (our choice): large
-/// enough that a part costs the bulk threads one hand-off per 64 pieces,
-/// small enough that 100 uploads at once hold under 1 GB.
-pub const PART_BYTES: usize = 8 << 20;
+/// Bytes an upload gathers before they are stored (our choice): one
+/// chunk ([`proto::CHUNK_BYTES`]), a hand-off to the bulk threads per 64
+/// pieces, so that 100 uploads at once hold about 100 MB. With 8 MiB parts,
+/// uploads that share the intake's budget slowly filled parts they held
+/// for half a minute each, and the coordinator's memory grew with the bytes
+/// taken in (README, "Load").
+pub const PART_BYTES: usize = 1 << 20;
 
 /// The part being gathered: consecutive chunks of one file.
 #[derive(Default)]

@@ -11,6 +11,13 @@
 //! own, at a lower OS priority (`nice`), do that work one file set at a
 //! time each: a heartbeat's thread preempts them whenever it wakes, and the
 //! bytes move in the CPU time heartbeats and leases leave.
+//!
+//! Checkpoint bytes get one thread (our choice): however many uploads
+//! arrive, they then take at most one core from the async threads. sled
+//! stores some 260 MB/s from one thread, sixteen times the intake's
+//! default budget. In the load bench, heartbeat p99 with uploads was 1.4
+//! to 2.3 times the figure without them (median 1.9) with one thread,
+//! against 2.2 and 2.4 with two (README, "Load").
 
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
@@ -28,9 +35,9 @@ pub struct BulkThreads {
 }
 
 impl Default for BulkThreads {
-    /// Two threads, at niceness +10.
+    /// One thread, at niceness +10.
     fn default() -> Self {
-        Self { threads: 2, nice: 10 }
+        Self { threads: 1, nice: 10 }
     }
 }
 

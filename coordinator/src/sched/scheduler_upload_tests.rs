@@ -39,7 +39,7 @@ fn an_upload_in_parts_is_stored_as_the_whole_one_is() {
         (FileKind::State { step: 50 }.name(), Vec::new()),
     ];
     let mut up = c.stage_begin(&r, 50);
-    // Parts that cut pieces (128 KiB) anywhere, one of them empty.
+    // Parts that cut pieces (16 KiB) anywhere, one of them empty.
     for part in cut(&replay, &[1, 131_072, 131_072, 200_001]) {
         c.stage_part(&mut up, &files[0].0, &part).unwrap();
     }

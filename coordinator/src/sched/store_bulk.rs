@@ -7,9 +7,18 @@
 //! segment that records its removal fills up, and reads back in full every
 //! time it recovers the log. A store that had seen a study's checkpoints
 //! kept 24 GB of dead blobs and took 11 s to open. Here every file is cut
-//! into 128 KiB pieces inside 16 MiB segments, so no node reaches the blob
+//! into [`PIECE`]s inside 16 MiB segments, so no node reaches the blob
 //! threshold: pieces live in the log, and sled's segment cleaner reuses
 //! their space once they are removed.
+//!
+//! Why pieces this small: sled's cache keeps in memory, of each of its 256
+//! shards, at least the page it touched last, whatever its capacity, and a
+//! leaf holds up to 16 pieces. With 128 KiB pieces sled kept nearly every
+//! piece written, 514 MB after 1 GiB even with a 32 MiB cache, and the
+//! coordinator's memory grew with the bytes uploaded; with 16 KiB pieces
+//! and [`CACHE`], 94 MB, at the same write speed (README, "Load"). Pieces
+//! are read back in order and joined, so a database written with other
+//! sizes reads the same.
 //!
 //! The metadata store keeps, under each file's key, a small pointer (the
 //! file's length and piece count). The order makes every crash safe: bytes
@@ -31,8 +40,13 @@ use super::store_bulk_layout::{self as layout, Generation};
 
 /// Where the pieces live, inside the store's directory.
 pub(super) const DIR: &str = "checkpoints";
-const PIECE: usize = 128 << 10;
+/// The bytes of each piece but a file's last (our choice: see above).
+const PIECE: usize = 16 << 10;
 const SEGMENT: usize = 16 << 20;
+/// sled's cache capacity for this database (our choice). Pieces are read
+/// only when a job resumes, once each, so a cache buys nothing; at this
+/// size each of sled's 256 shards keeps about one leaf, the last it touched.
+const CACHE: u64 = 32 << 20;
 /// Starts every pointer; no safetensors file or JSON document can start so.
 const MAGIC: &[u8; 16] = b"mergesweep-bulk\x01";
 
@@ -90,7 +104,7 @@ struct Live {
 
 impl Live {
     fn open(root: &Path, generation: Generation) -> Result<Self, StoreError> {
-        let db = sled::Config::new().path(generation.path(root)).segment_size(SEGMENT).open()?;
+        let db = sled::Config::new().path(generation.path(root)).segment_size(SEGMENT).cache_capacity(CACHE).open()?;
         Ok(Self { generation, pieces: db.open_tree("pieces")?, db })
     }
 }
@@ -383,6 +397,25 @@ mod tests {
         // The bytes themselves (an older store's values) are no pointer.
         assert_eq!(Pointer::decode(b"{\"step\": 1}"), None);
         assert_eq!(Pointer::decode(&[0x50, 1, 0, 0, 0, 0, 0, 0, b'{']), None);
+    }
+
+    #[test]
+    fn a_file_in_the_pieces_of_the_release_before_reads_the_same_and_survives_a_compaction() {
+        let d = tempfile::tempdir().unwrap();
+        let b = Bulk::open(d.path()).unwrap();
+        // That release cut files into 128 KiB pieces.
+        let before = 128 << 10;
+        assert_ne!(before, PIECE);
+        let bytes: Vec<u8> = (0..(2 * before + 99)).map(|i| (i % 239) as u8).collect();
+        let key = b"j/a000001/replay";
+        for (i, piece) in bytes.chunks(before).enumerate() {
+            b.live().pieces.insert(piece_key(key, i as u32), piece).unwrap();
+        }
+        let p = Pointer { len: bytes.len() as u64, pieces: 3 };
+        assert_eq!(b.get(key, p).unwrap(), bytes);
+        b.flush().unwrap();
+        b.compact_if(|| Ok(0), |_, _| true).unwrap().unwrap();
+        assert_eq!(b.get(key, p).unwrap(), bytes);
     }
 
     #[test]
