@@ -17,12 +17,12 @@ use super::{chunk_status, Service};
 use crate::sched::scheduler::{Scheduler, Upload};
 
 /// Bytes an upload gathers before they are stored (our choice): one
-/// chunk ([`proto::CHUNK_BYTES`]), a hand-off to the bulk threads per 64
-/// pieces, so that 100 uploads at once hold about 100 MB. With 8 MiB parts,
+/// chunk as senders cut them, a hand-off to the bulk thread per 64 pieces,
+/// so that 100 uploads at once hold about 100 MB. With 8 MiB parts,
 /// uploads that share the intake's budget slowly filled parts they held
 /// for half a minute each, and the coordinator's memory grew with the bytes
 /// taken in (README, "Load").
-pub const PART_BYTES: usize = 1 << 20;
+pub const PART_BYTES: usize = proto::CHUNK_BYTES;
 
 /// The part being gathered: consecutive chunks of one file.
 #[derive(Default)]

@@ -7,9 +7,9 @@
 //! copies, checksums and writes every byte), and twenty at once used to be
 //! twenty blocking threads beside the two that run the async handlers; the
 //! kernel shared the CPU evenly among them, and a heartbeat, answered in
-//! microseconds, waited seconds for its turn. Here a few threads of their
-//! own, at a lower OS priority (`nice`), do that work one file set at a
-//! time each: a heartbeat's thread preempts them whenever it wakes, and the
+//! microseconds, waited seconds for its turn. Here threads of their own,
+//! at a lower OS priority (`nice`), do that work one file set at a time
+//! each: a heartbeat's thread preempts them whenever it wakes, and the
 //! bytes move in the CPU time heartbeats and leases leave.
 //!
 //! Checkpoint bytes get one thread (our choice): however many uploads
