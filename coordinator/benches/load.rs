@@ -12,8 +12,9 @@
 //! deployed; `--in-process` runs it on the load generator's runtime instead.
 //!
 //! With `--uploads`, checkpoint traffic goes on meanwhile (see
-//! `load_uploads.rs`): 20 more workers upload 150 MB full-replay
-//! checkpoints and 50 upload 10 MB incremental ones.
+//! `load_uploads.rs`): 20 of the workers upload 150 MB full-replay
+//! checkpoints and 50 upload 10 MB incremental ones, each for the job it
+//! leased, heartbeating meanwhile like the others.
 //!
 //! With `--dashboards=N`, N open dashboards refresh a stored 100-run
 //! sweep's page every 2 s meanwhile (see `load_dashboards.rs`).
@@ -54,6 +55,8 @@ struct Samples {
     heartbeat: Vec<u64>,
     lease: Vec<u64>,
     complete: Vec<u64>,
+    /// The uploaders' heartbeats (also in `heartbeat`).
+    uploader_heartbeat: Vec<u64>,
     errors: u64,
 }
 
@@ -144,7 +147,7 @@ async fn main() -> anyhow::Result<()> {
     let deadline = Instant::now() + Duration::from_secs(seconds);
     let metrics = serde_json::to_string(&sim_core::RunMetrics::default())?;
     let uploaded = Arc::new(Mutex::new(load_uploads::Uploaded::default()));
-    let uploaders = payload.map(|p| load_uploads::spawn(&url, deadline, p, uploaded.clone()));
+    let upload_rt = payload.as_ref().map(|_| load_uploads::runtime()).transpose()?;
     let watched = Arc::new(Mutex::new(load_dashboards::Watched::default()));
     let viewers = match &watched_sweep {
         Some(id) => {
@@ -176,13 +179,21 @@ async fn main() -> anyhow::Result<()> {
     let mut tasks = Vec::new();
     for k in 0..workers {
         let (url, samples, metrics) = (url.clone(), samples.clone(), metrics.clone());
+        // An uploader's runtime, bytes and tally.
+        let upload = match (&upload_rt, &payload) {
+            (Some(rt), Some(p)) => {
+                load_uploads::uploader(k, workers).map(|u| (u, rt.handle().clone(), p.clone(), uploaded.clone()))
+            }
+            _ => None,
+        };
+        let uploader = upload.is_some();
         let phase = Duration::from_millis((k as u64 * 1000) / workers as u64);
         let first = spread + phase + Duration::from_secs(1);
         tasks.push(tokio::spawn(async move {
             let mut mine = Samples::default();
             // Spread connects over the first second.
             tokio::time::sleep_until(spread + phase).await;
-            let channel = match tonic::transport::Endpoint::from_shared(url).map(|e| e.connect_lazy()) {
+            let channel = match tonic::transport::Endpoint::from_shared(url.clone()).map(|e| e.connect_lazy()) {
                 Ok(c) => c,
                 Err(e) => {
                     eprintln!("connect: {e}");
@@ -206,7 +217,7 @@ async fn main() -> anyhow::Result<()> {
             // As a worker does: every later call carries the session key.
             let session = proto::auth::BearerToken::default().with_session(&reg.session_key);
             let Ok(session) = session else { return };
-            let mut c = CoordinatorClient::with_interceptor(channel, session);
+            let mut c = CoordinatorClient::with_interceptor(channel, session.clone());
             // As a worker does (`worker::join`): heartbeats on a schedule of
             // their own, reporting the lease held, whatever its job calls
             // are waiting for; so a slow completion delays no heartbeat.
@@ -230,6 +241,22 @@ async fn main() -> anyhow::Result<()> {
                     (times, errors)
                 })
             };
+            // An uploader leases one job and uploads its checkpoints for
+            // the rest of the run.
+            if let Some((u, rt, payload, out)) = upload {
+                tokio::time::sleep_until(first).await;
+                let t = Instant::now();
+                let r = c.lease(pb::LeaseRequest { worker_id: reg.worker_id.clone() }).await;
+                mine.lease.push(t.elapsed().as_micros() as u64);
+                match r.map(|r| r.into_inner().reply) {
+                    Ok(Some(pb::lease_response::Reply::Job(pb::LeasedJob { job: Some(job), .. }))) => {
+                        *held.lock().unwrap_or_else(|p| p.into_inner()) = Some(job.clone());
+                        let up = load_uploads::upload_until(url, u, session, job, payload, deadline, out);
+                        mine.errors += u64::from(rt.spawn(up).await.is_err());
+                    }
+                    _ => mine.errors += 1,
+                }
+            }
             // Its job loop: a tiny job a second, completed and the next
             // leased. A completion that takes longer than the period delays
             // the next round, rather than bunching the missed ones.
@@ -263,6 +290,9 @@ async fn main() -> anyhow::Result<()> {
             }
             match beats.await {
                 Ok((times, errors)) => {
+                    if uploader {
+                        mine.uploader_heartbeat = times.clone();
+                    }
                     mine.heartbeat = times;
                     mine.errors += errors;
                 }
@@ -272,6 +302,7 @@ async fn main() -> anyhow::Result<()> {
             s.heartbeat.extend(mine.heartbeat);
             s.lease.extend(mine.lease);
             s.complete.extend(mine.complete);
+            s.uploader_heartbeat.extend(mine.uploader_heartbeat);
             s.errors += mine.errors;
         }));
     }
@@ -282,8 +313,8 @@ async fn main() -> anyhow::Result<()> {
     for v in viewers {
         v.await?;
     }
-    if let Some(t) = uploaders {
-        tokio::task::spawn_blocking(move || t.join()).await?.map_err(|_| anyhow::anyhow!("the uploaders panicked"))?;
+    if let Some(rt) = upload_rt {
+        rt.shutdown_background();
     }
     let elapsed = start.elapsed().as_secs_f64();
     let stolen = stolen_before.zip(stolen_s()).map(|(a, b)| b - a);
@@ -343,6 +374,15 @@ async fn main() -> anyhow::Result<()> {
     }
     let mut u = uploaded.lock().await;
     if uploads {
+        let mut b = std::mem::take(&mut s.uploader_heartbeat);
+        println!(
+            "  the {} uploaders' heartbeats (in those above too): n={} p50 {:.2} ms  p99 {:.2} ms  max {:.2} ms",
+            (0..workers).filter_map(|k| load_uploads::uploader(k, workers)).count(),
+            b.len(),
+            pct(&mut b, 0.5),
+            pct(&mut b, 0.99),
+            pct(&mut b, 1.0)
+        );
         println!(
             "  uploads: {} full (150 MB) p50 {:.0} ms, {} incremental (10 MB) p50 {:.0} ms finished; {:.0} MB/s sent (budget {budget} MB/s, 0 is none), {} errors",
             u.full.len(),

@@ -1,9 +1,10 @@
-//! Checkpoint traffic for the load benchmark (`--uploads`): 20 workers
-//! upload 150 MB full-replay checkpoints back to back, and 50 upload 10 MB
-//! incremental ones, each for a job it leased, while the other workers
-//! heartbeat and lease.
+//! Checkpoint traffic for the load benchmark (`--uploads`): of the bench's
+//! 1,000 workers, 20 upload 150 MB full-replay checkpoints back to back and
+//! 50 upload 10 MB incremental ones, each for the job it leased, while the
+//! others heartbeat and lease. They heartbeat as every worker does, timed
+//! with the others, on a connection of their own, as `worker join` does.
 //!
-//! The uploaders stand for other machines: they run on a runtime of their
+//! The uploads stand for other machines: they run on a runtime of their
 //! own whose threads have the lowest OS priority, so that making and
 //! encoding their bytes (as much CPU as the coordinator's storing them)
 //! does not delay the measured workers' calls on this one. They still send
@@ -11,7 +12,7 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use prost::bytes::Bytes;
 use proto::auth::BearerToken;
@@ -60,80 +61,53 @@ const FULL: usize = 150_000_000;
 /// An incremental upload's.
 const INCREMENTAL: usize = 10_000_000;
 
-/// Starts the uploaders on their own low-priority runtime, sending slices
-/// of `payload`; they stop at `deadline`, cutting any upload still in
-/// flight, and so does the returned thread. Their heartbeats, which keep
-/// their leases, run on the caller's runtime, as on a machine of their own
-/// they would not wait for the bytes.
-pub fn spawn(
-    url: &str,
-    deadline: Instant,
-    payload: Bytes,
-    out: Arc<tokio::sync::Mutex<Uploaded>>,
-) -> std::thread::JoinHandle<()> {
-    let url = url.to_owned();
-    let beats = tokio::runtime::Handle::current();
-    std::thread::spawn(move || {
-        lowest_priority();
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .on_thread_start(lowest_priority)
-            .build()
-            .expect("a runtime for the uploaders");
-        rt.block_on(async move {
-            let mut tasks = Vec::new();
-            for k in 0..70 {
-                let (url, out, beats) = (url.clone(), out.clone(), beats.clone());
-                let (full, payload) =
-                    if k < 20 { (true, payload.clone()) } else { (false, payload.slice(..INCREMENTAL)) };
-                tasks.push(tokio::spawn(async move {
-                    if let Err(e) = upload_until(&url, k, payload, deadline, full, &out, &beats).await {
-                        eprintln!("uploader {k}: {e}");
-                        out.lock().await.errors += 1;
-                    }
-                }));
-            }
-            for t in tasks {
-                let _ = t.await;
-            }
-        });
-    })
+/// Workers that upload: 20 full, then incremental.
+pub const UPLOADERS: usize = 70;
+/// Of them, those that upload full replays.
+const FULL_UPLOADERS: usize = 20;
+
+/// Which uploader worker `k` of `workers` is in a run with `--uploads`, if
+/// any: every `workers / UPLOADERS`-th worker, so that their calls, like
+/// everyone's, keep phases spread over the second; at most half of a
+/// short run's, which then still leases and completes.
+pub fn uploader(k: usize, workers: usize) -> Option<usize> {
+    let n = UPLOADERS.min(workers / 2);
+    let every = workers / n.max(1);
+    (n > 0 && k.is_multiple_of(every) && k / every < n).then_some(k / every)
 }
 
-async fn upload_until(
-    url: &str,
+/// The runtime the uploads run on: threads of their own, at the lowest
+/// priority. Shut it down with `shutdown_background`.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().on_thread_start(lowest_priority).build()
+}
+
+/// Uploads checkpoints for `job`, leased by uploader `k` with session
+/// `session`, one after another from slices of `payload`, until
+/// `deadline` (one in flight then is cut there: the figures are the
+/// measured window's). As `worker join` does, on a connection of its own:
+/// the worker's heartbeats and leases go on theirs meanwhile.
+pub async fn upload_until(
+    url: String,
     k: usize,
+    session: BearerToken,
+    job: pb::JobRef,
     payload: Bytes,
     deadline: Instant,
-    full: bool,
-    out: &tokio::sync::Mutex<Uploaded>,
-    beats: &tokio::runtime::Handle,
-) -> anyhow::Result<()> {
-    let channel = tonic::transport::Endpoint::from_shared(url.to_owned())?.connect_lazy();
-    let req = pb::RegisterRequest { protocol_version: proto::PROTOCOL_VERSION, hostname: format!("up{k}"), slots: 1 };
-    let reg = CoordinatorClient::new(channel.clone()).register(req).await?.into_inner();
-    let mut c = CoordinatorClient::with_interceptor(channel, BearerToken::default().with_session(&reg.session_key)?)
-        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
-    let leased = c.lease(pb::LeaseRequest { worker_id: reg.worker_id.clone() }).await?.into_inner();
-    let Some(pb::lease_response::Reply::Job(leased)) = leased.reply else { anyhow::bail!("no job to upload for") };
-    let job = leased.job.ok_or_else(|| anyhow::anyhow!("no job ref"))?;
-    // The job's lease must outlive the run: heartbeat it meanwhile.
-    let beat = {
-        let (worker, job) = (reg.worker_id.clone(), job.clone());
-        let endpoint = tonic::transport::Endpoint::from_shared(url.to_owned())?;
-        let session = BearerToken::default().with_session(&reg.session_key)?;
-        beats.spawn(async move {
-            // A connection of its own, driven by this runtime.
-            let mut c = CoordinatorClient::with_interceptor(endpoint.connect_lazy(), session);
-            let mut tick = tokio::time::interval(Duration::from_secs(1));
-            loop {
-                tick.tick().await;
-                let leases = vec![pb::LeaseProgress { job: Some(job.clone()), ..Default::default() }];
-                let _ = c.heartbeat(pb::HeartbeatRequest { worker_id: worker.clone(), leases }).await;
-            }
-        })
+    out: Arc<tokio::sync::Mutex<Uploaded>>,
+) {
+    let full = k < FULL_UPLOADERS;
+    let payload = if full { payload } else { payload.slice(..INCREMENTAL) };
+    let channel = match tonic::transport::Endpoint::from_shared(url) {
+        Ok(e) => e.connect_lazy(),
+        Err(e) => {
+            eprintln!("uploader {k}: {e}");
+            out.lock().await.errors += 1;
+            return;
+        }
     };
+    let mut c =
+        CoordinatorClient::with_interceptor(channel, session).max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     // Each upload's chunks are slices of the payload, as a worker's are of
     // the files it read.
     let (nets, state) = (Bytes::from(vec![1; 160_000]), Bytes::from(vec![2; 100_000]));
@@ -156,7 +130,7 @@ async fn upload_until(
             SENT.fetch_add(c.data.len() as u64, Ordering::Relaxed);
         });
         let up = c.upload_checkpoint(tokio_stream::iter(counted));
-        let Ok(r) = tokio::time::timeout_at(deadline.into(), up).await else { break };
+        let Ok(r) = tokio::time::timeout_at(deadline.into(), up).await else { return };
         let took = t.elapsed().as_micros() as u64;
         let mut o = out.lock().await;
         match r {
@@ -165,10 +139,7 @@ async fn upload_until(
             Err(e) => {
                 eprintln!("upload {k}: {e}");
                 o.errors += 1;
-                continue;
             }
         }
     }
-    beat.abort();
-    Ok(())
 }

@@ -3,7 +3,7 @@
 //! `https://` (a given CA, else the system's roots), and the failures that
 //! retrying cannot mend told apart from those it can.
 
-use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
 /// Why an endpoint could not be made.
 #[derive(Debug, thiserror::Error)]
@@ -44,6 +44,34 @@ pub fn endpoint(url: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, EndpointEr
         None => ClientTlsConfig::new().with_native_roots(),
     };
     endpoint.tls_config(tls).map_err(EndpointError::Tls)
+}
+
+/// A worker's two connections to a coordinator, made lazily (each
+/// reconnects by itself after the coordinator restarts).
+///
+/// Why two: HTTP/2 counts every stream's bytes against one flow-control
+/// window per connection, and the coordinator takes checkpoint bytes at
+/// its budget (`--checkpoint-mb-per-s`). An upload waiting its turn there
+/// leaves a stream window of unread bytes (1 MiB) in its connection's
+/// window, which is no larger, and bytes queued in one TCP socket leave in
+/// order. On one connection, a worker's heartbeats waited for its
+/// upload's next turn: in the load bench with 70 uploads sharing the
+/// budget, p99 200 ms and up to 4.5 s (README, "Load"); with more
+/// uploads, the wait would outlast the lease.
+#[derive(Debug, Clone)]
+pub struct Channels {
+    /// For the calls that keep and end leases: register, heartbeat,
+    /// lease, complete, fail, release.
+    pub calls: Channel,
+    /// For checkpoint uploads and downloads.
+    pub bytes: Channel,
+}
+
+impl Channels {
+    /// Two connections to `endpoint`.
+    pub fn lazy(endpoint: &Endpoint) -> Self {
+        Self { calls: endpoint.connect_lazy(), bytes: endpoint.connect_lazy() }
+    }
 }
 
 /// `url`, with `http://` in front if it names no scheme.

@@ -8,6 +8,9 @@
 //! backoff and jitter. A revoked lease (expired, superseded, cancelled)
 //! stops its job. On shutdown every job checkpoints, uploads, and releases
 //! its lease.
+//!
+//! Checkpoint bytes go on a connection of their own ([`Clients`]), so that
+//! no heartbeat waits behind them.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -58,6 +61,17 @@ mod held;
 
 type Client = proto::auth::Client<Channel>;
 
+/// The clients of this worker's two connections ([`proto::endpoint::Channels`]),
+/// both calling as this worker.
+#[derive(Clone)]
+struct Clients {
+    /// Calls that keep and end leases: heartbeat, lease, complete, fail,
+    /// release.
+    calls: Client,
+    /// Checkpoint uploads and downloads.
+    bytes: Client,
+}
+
 type Leases = Arc<Mutex<HashMap<String, Held>>>;
 
 fn lock(l: &Leases) -> std::sync::MutexGuard<'_, HashMap<String, Held>> {
@@ -75,8 +89,8 @@ fn client(channel: &Channel, credentials: BearerToken) -> Client {
 pub async fn join(opts: JoinOptions, mut shutdown: watch::Receiver<bool>) -> anyhow::Result<()> {
     let token = BearerToken::new(opts.token.as_deref()).context("the bearer token")?;
     // A lazy channel reconnects by itself after the coordinator restarts.
-    let channel = proto::endpoint::endpoint(&opts.url, opts.tls_ca.as_deref())?.connect_lazy();
-    let client = client(&channel, token.clone());
+    let channels = proto::endpoint::Channels::lazy(&proto::endpoint::endpoint(&opts.url, opts.tls_ca.as_deref())?);
+    let client = client(&channels.calls, token.clone());
     let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_owned()).unwrap_or_else(|_| "host".into());
     let mut patience = Patience::new(&shutdown, false);
     patience.until = opts.register_timeout.map(|t| tokio::time::Instant::now() + t);
@@ -104,19 +118,22 @@ pub async fn join(opts: JoinOptions, mut shutdown: watch::Receiver<bool>) -> any
     tracing::info!(worker = %reg.worker_id, "registered");
     // Every call from now on is made as this worker: it carries the key.
     let session = token.with_session(&reg.session_key).context("the session key from the coordinator")?;
-    let client = self::client(&channel, session);
+    let clients = Clients {
+        calls: self::client(&channels.calls, session.clone()),
+        bytes: self::client(&channels.bytes, session),
+    };
     let worker_id = reg.worker_id.clone();
     let leases: Leases = Arc::default();
 
     let heartbeat = tokio::spawn(heartbeats(
-        client.clone(),
+        clients.calls.clone(),
         worker_id.clone(),
         leases.clone(),
         Duration::from_millis(reg.heartbeat_ms.max(10)),
     ));
     let mut slots = Vec::new();
     for _ in 0..opts.jobs.max(1) {
-        let (c, w, l, o, s) = (client.clone(), worker_id.clone(), leases.clone(), opts.clone(), shutdown.clone());
+        let (c, w, l, o, s) = (clients.clone(), worker_id.clone(), leases.clone(), opts.clone(), shutdown.clone());
         slots.push(tokio::spawn(async move { slot(c, w, l, o, s).await }));
     }
     let stop_all = {
@@ -187,7 +204,7 @@ async fn heartbeats(client: Client, worker_id: String, leases: Leases, every: Du
 
 /// One job slot: lease, run, report, repeat.
 async fn slot(
-    client: Client,
+    clients: Clients,
     worker_id: String,
     leases: Leases,
     opts: JoinOptions,
@@ -198,7 +215,7 @@ async fn slot(
             return Ok(());
         }
         let reply = retry("lease", Patience::new(&shutdown, false), || {
-            let mut c = client.clone();
+            let mut c = clients.calls.clone();
             let req = pb::LeaseRequest { worker_id: worker_id.clone() };
             async move { c.lease(req).await.map(|r| r.into_inner()) }
         })
@@ -209,7 +226,7 @@ async fn slot(
             Err(s) => return Err(anyhow::Error::new(s).context("leasing a job")),
         };
         match reply.reply {
-            Some(pb::lease_response::Reply::Job(job)) => run_leased(&client, &leases, &opts, &shutdown, job).await?,
+            Some(pb::lease_response::Reply::Job(job)) => run_leased(&clients, &leases, &opts, &shutdown, job).await?,
             Some(pb::lease_response::Reply::Done(_)) if !opts.wait => return Ok(()),
             _ => tokio::time::sleep(Duration::from_millis(500)).await,
         }
@@ -217,7 +234,7 @@ async fn slot(
 }
 
 async fn run_leased(
-    client: &Client,
+    clients: &Clients,
     leases: &Leases,
     opts: &JoinOptions,
     shutdown: &watch::Receiver<bool>,
@@ -233,14 +250,14 @@ async fn run_leased(
         Ok(spec) => spec,
         Err(reason) => {
             tracing::error!(job = %job.job_id, "refusing the job: {reason}");
-            return report(client, shutdown, &job, fail(&job, reason, false)).await.map(drop);
+            return report(&clients.calls, shutdown, &job, fail(&job, reason, false)).await.map(drop);
         }
     };
     let attempt_dir = opts.work_dir.join(format!("{}-a{}", job.job_id, job.attempt));
     let dir = attempt_dir.join("checkpoints");
     tokio::fs::create_dir_all(&dir).await.with_context(|| format!("creating {}", dir.display()))?;
     if leased.has_checkpoint {
-        match download(client, shutdown, &job, &dir).await {
+        match download(&clients.bytes, shutdown, &job, &dir).await {
             Ok(()) => {}
             // The lease expires and the job goes to another worker.
             Err(e) if *shutdown.borrow() => {
@@ -256,7 +273,7 @@ async fn run_leased(
     lock(leases).insert(job.job_id.clone(), Held::new(job.clone(), spec.train_steps + spec.test_steps, stop.clone()));
     let (ckpt_tx, ckpt_rx) = mpsc::unbounded_channel();
     let uploader = tokio::spawn(upload_loop(
-        client.clone(),
+        clients.bytes.clone(),
         Patience::new(shutdown, true),
         job.clone(),
         dir.clone(),
@@ -319,7 +336,7 @@ async fn run_leased(
     // Once the coordinator has this attempt's end (or has moved on from
     // it), nothing reads its directory again: a later attempt downloads
     // the coordinator's checkpoint into a directory of its own.
-    if report(client, shutdown, &job, request).await? && !opts.keep_work {
+    if report(&clients.calls, shutdown, &job, request).await? && !opts.keep_work {
         if let Err(e) = tokio::fs::remove_dir_all(&attempt_dir).await {
             tracing::warn!(job = %job.job_id, "removing {}: {e}", attempt_dir.display());
         }
