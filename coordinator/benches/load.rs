@@ -290,19 +290,18 @@ async fn main() -> anyhow::Result<()> {
             }
             match beats.await {
                 Ok((times, errors)) => {
-                    if uploader {
-                        mine.uploader_heartbeat = times.clone();
-                    }
                     mine.heartbeat = times;
                     mine.errors += errors;
                 }
                 Err(_) => mine.errors += 1,
             }
             let mut s = samples.lock().await;
+            if uploader {
+                s.uploader_heartbeat.extend_from_slice(&mine.heartbeat);
+            }
             s.heartbeat.extend(mine.heartbeat);
             s.lease.extend(mine.lease);
             s.complete.extend(mine.complete);
-            s.uploader_heartbeat.extend(mine.uploader_heartbeat);
             s.errors += mine.errors;
         }));
     }
