@@ -75,7 +75,7 @@ fn a_weight_whose_ci_is_too_wide_gets_the_next_seed_until_max_seeds() {
     assert_eq!(c.snapshot(Some(&s), 11).unwrap().sweeps[0].note, note);
     // A store no coordinator serves (`status --data`) says the same.
     drop(c);
-    let store = crate::sched::store::Store::open_existing(d.path()).unwrap();
+    let store = crate::sched::store::once_released(|| crate::sched::store::Store::open_existing(d.path())).unwrap();
     assert_eq!(crate::sched::snapshot::from_store(&store, Some(&s)).unwrap().sweeps[0].note, note);
 }
 

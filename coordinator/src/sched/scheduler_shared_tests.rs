@@ -83,7 +83,7 @@ fn a_run_two_sweeps_hold_is_trained_once_and_shown_in_both_after_a_restart_too()
     assert!(matches!(c.lease(&w, 11).unwrap(), LeaseReply::Done), "nothing to train after a restart");
     drop(c);
     // A store no coordinator serves reads the same.
-    let store = crate::sched::store::Store::open_existing(d.path()).unwrap();
+    let store = crate::sched::store::once_released(|| crate::sched::store::Store::open_existing(d.path())).unwrap();
     let snap = snapshot::from_store(&store, Some(&b)).unwrap();
     let listed: Vec<(JobId, SweepId, Vec<SweepId>)> = snap.jobs.into_iter().map(|j| (j.id, j.sweep, j.also)).collect();
     assert_eq!(listed.len(), 4);

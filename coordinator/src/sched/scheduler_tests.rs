@@ -5,7 +5,7 @@
 use super::*;
 use crate::analysis::aggregate::RunState;
 use crate::sched::jobs::TableError;
-use crate::sched::store::JobResult;
+use crate::sched::store::{once_released, JobResult};
 
 pub(super) const SWEEP: &str =
     "name = \"t\"\nw_j = [0.0, 0.01]\nseeds = 2\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n";
@@ -18,19 +18,10 @@ pub(super) fn by(w: &WorkerId, job: &Job) -> LeaseRef {
     LeaseRef { worker: w.clone(), job: job.id.clone(), attempt: job.attempt }
 }
 
-/// Opens the store in `d`, waiting (up to 10 s) for a previous handle's
-/// background threads to release sled's file lock.
+/// Opens the store in `d`, once a dropped handle has let go of its lock.
 pub(super) fn open(d: &std::path::Path, now: Millis) -> Scheduler {
-    let start = std::time::Instant::now();
-    loop {
-        match Store::open(d) {
-            Ok(store) => return Scheduler::open(store, 1_000, now).unwrap(),
-            Err(_) if start.elapsed() < std::time::Duration::from_secs(10) => {
-                std::thread::sleep(std::time::Duration::from_millis(20));
-            }
-            Err(e) => panic!("opening {}: {e}", d.display()),
-        }
-    }
+    let store = once_released(|| Store::open(d)).unwrap_or_else(|e| panic!("opening {}: {e}", d.display()));
+    Scheduler::open(store, 1_000, now).unwrap()
 }
 
 pub(super) fn result(collisions: f64) -> JobResult {
@@ -63,7 +54,7 @@ fn a_session_outlives_a_restart_and_only_its_key_opens_it() {
         let c = open(d.path(), 0);
         c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap()
     };
-    let stored = Store::open_existing(d.path()).unwrap().workers().unwrap();
+    let stored = once_released(|| Store::open_existing(d.path())).unwrap().workers().unwrap();
     assert_eq!(stored[0].session_digest, key.digest(), "the store keeps the digest");
     assert!(!format!("{stored:?}").contains(&key.0), "and never the key");
     let c = open(d.path(), 1);

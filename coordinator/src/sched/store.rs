@@ -589,3 +589,19 @@ pub use usage::{Amount, Collected, Compaction, Usage};
 #[cfg(test)]
 #[path = "store_tests.rs"]
 mod tests;
+
+/// Runs `open` until sled's lock on the directory is free, for up to 10 s.
+/// A handle dropped in this process can hold it a moment longer: its last
+/// log write may still be running on sled's I/O pool, which owns the file.
+#[cfg(test)]
+pub(crate) fn once_released<T>(open: impl Fn() -> Result<T, StoreError>) -> Result<T, StoreError> {
+    let start = std::time::Instant::now();
+    loop {
+        match open() {
+            Err(StoreError::Locked { .. }) if start.elapsed() < std::time::Duration::from_secs(10) => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => return other,
+        }
+    }
+}

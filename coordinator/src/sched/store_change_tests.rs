@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::{Change, Store, StoreError, Tree};
+use crate::sched::store::once_released;
 
 /// A result's change as `put_result` makes it: three result trees, the
 /// row, and a retirement's removals and kept nets.
@@ -66,7 +67,7 @@ fn a_change_a_crash_cut_short_after_any_write_is_applied_whole_at_the_next_open(
             assert_eq!(value(&s, Tree::Jobs, b"j1").as_deref(), Some(&b"leased"[..]), "cut after {done}");
         }
         drop(s);
-        let s = Store::open(d.path()).unwrap();
+        let s = once_released(|| Store::open(d.path())).unwrap();
         assert_result_landed(&s, &format!("reopened after a cut after {done} of {ops} writes"));
         assert!(!s.redo().unwrap(), "a second redo found work");
     }
@@ -102,7 +103,7 @@ fn a_damaged_change_record_keeps_the_store_closed_and_says_why() {
     s.put_change_record(&record).unwrap();
     s.flush().unwrap();
     drop(s);
-    let e = match Store::open(d.path()) {
+    let e = match once_released(|| Store::open(d.path())) {
         Err(e) => e,
         Ok(_) => panic!("a store with a damaged change record opened"),
     };

@@ -136,21 +136,7 @@ mod tests {
     use std::path::PathBuf;
 
     use super::*;
-    use crate::sched::store::Store;
-
-    /// Opens with `open`, waiting (up to 10 s) for a dropped handle's
-    /// background threads to let go of sled's lock.
-    fn retry<T>(open: impl Fn() -> Result<T, StoreError>) -> Result<T, StoreError> {
-        let start = std::time::Instant::now();
-        loop {
-            match open() {
-                Err(StoreError::Locked { .. }) if start.elapsed() < std::time::Duration::from_secs(10) => {
-                    std::thread::sleep(std::time::Duration::from_millis(20));
-                }
-                other => return other,
-            }
-        }
-    }
+    use crate::sched::store::{once_released, Store};
 
     /// Every file under `dir` with its bytes.
     fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
@@ -180,7 +166,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         store_with_events(d.path(), 5);
         assert_eq!(sealed(d.path()).unwrap(), 5);
-        let s = retry(|| Store::open(d.path())).unwrap();
+        let s = once_released(|| Store::open(d.path())).unwrap();
         assert_eq!(s.events().unwrap().len(), 5);
         s.event("one more").unwrap();
         s.flush().unwrap();
@@ -192,7 +178,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         store_with_events(d.path(), 3);
         let before = files(d.path());
-        let s = retry(|| Store::open_existing(d.path())).unwrap();
+        let s = once_released(|| Store::open_existing(d.path())).unwrap();
         assert_eq!(s.events().unwrap().len(), 3);
         drop(s);
         assert_eq!(files(d.path()), before, "sled recovered a scratch copy, not the store");
@@ -212,7 +198,8 @@ mod tests {
         }
         std::fs::write(&db, bytes).unwrap();
         let before = files(d.path());
-        for e in [retry(|| Store::open(d.path())).err(), retry(|| Store::open_existing(d.path())).err()] {
+        for e in [once_released(|| Store::open(d.path())).err(), once_released(|| Store::open_existing(d.path())).err()]
+        {
             let e = e.expect("refused");
             assert!(matches!(e, StoreError::Damaged { .. }), "{e}");
             assert!(e.to_string().contains("before flush 20"), "{e}");
@@ -225,14 +212,14 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         store_with_events(d.path(), 2);
         std::fs::remove_file(d.path().join(SEAL_FILE)).unwrap();
-        let s = retry(|| Store::open(d.path())).unwrap();
+        let s = once_released(|| Store::open(d.path())).unwrap();
         assert_eq!(s.events().unwrap().len(), 2);
         s.event("x").unwrap();
         s.flush().unwrap();
         assert_eq!(sealed(d.path()).unwrap(), 3);
         drop(s);
         std::fs::write(d.path().join(SEAL_FILE), "garbage").unwrap();
-        let e = retry(|| Store::open(d.path())).err().expect("refused");
+        let e = once_released(|| Store::open(d.path())).err().expect("refused");
         assert!(matches!(e, StoreError::Damaged { .. }) && e.to_string().contains("seal"), "{e}");
     }
 }

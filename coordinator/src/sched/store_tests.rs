@@ -130,8 +130,7 @@ fn read_only_opens_find_a_sweep_data_directory_and_never_create_a_store() {
     let data = d.path().join("data");
     drop(Store::open(&data.join("store")).unwrap());
     std::fs::create_dir_all(data.join("plots")).unwrap();
-    let e = Store::open_existing(&data).err();
-    assert!(e.is_none() || matches!(e, Some(StoreError::Locked { .. })), "{e:?}");
+    once_released(|| Store::open_existing(&data)).unwrap();
 }
 
 #[test]
@@ -181,20 +180,6 @@ fn du_sorts_bytes_by_kind_and_gc_retires_finished_runs_and_removes_orphans() {
     assert_eq!(s.collect_garbage().unwrap(), Collected::default(), "a second collection finds nothing");
 }
 
-/// Opens the store in `d`, waiting for a dropped handle's threads to let go
-/// of sled's lock.
-fn reopen(d: &std::path::Path) -> Store {
-    let start = std::time::Instant::now();
-    loop {
-        match Store::open(d) {
-            Err(StoreError::Locked { .. }) if start.elapsed() < std::time::Duration::from_secs(10) => {
-                std::thread::sleep(std::time::Duration::from_millis(20));
-            }
-            other => return other.unwrap(),
-        }
-    }
-}
-
 #[test]
 fn checkpoint_bytes_live_in_their_own_database_and_leave_it_after_their_pointers() {
     use worker::checkpoint::replay_file_name;
@@ -228,7 +213,7 @@ fn checkpoint_bytes_live_in_their_own_database_and_leave_it_after_their_pointers
         s.flush().unwrap();
         assert_eq!(s.bulk().unwrap().files().unwrap().len(), 6, "attempt 1's bytes outlive the crash");
     }
-    let s = reopen(d.path());
+    let s = once_released(|| Store::open(d.path())).unwrap();
     let u = s.usage(d.path()).unwrap();
     assert_eq!(u.orphans.values, 3, "{u:?}");
     assert!(u.orphans.bytes >= 300_000 && u.checkpoints_on_disk > 0, "{u:?}");
@@ -279,7 +264,7 @@ fn sweeps_stored_before_revisions_open_and_revise_and_two_of_one_name_are_named(
         s.flush().unwrap();
         (one, two, other)
     };
-    let c = Scheduler::open(Store::open(d.path()).unwrap(), 1_000, 0).unwrap();
+    let c = Scheduler::open(once_released(|| Store::open(d.path())).unwrap(), 1_000, 0).unwrap();
     // Each is its first revision; resubmitting one is idempotent.
     let again = c.submit(&T.replace("seeds = 2", "seeds = [5]")).unwrap();
     assert_eq!((again.sweep, again.created), (two.clone(), false));
