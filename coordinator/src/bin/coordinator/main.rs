@@ -47,6 +47,8 @@ async fn main() -> ExitCode {
     if local {
         // Its workers train in this process.
         worker::alloc::keep_memory();
+    } else if matches!(cli.command, Command::Serve(_)) {
+        worker::alloc::keep_memory_while_serving();
     }
     proto::cli::init_logging(default);
     match run(cli).await {
