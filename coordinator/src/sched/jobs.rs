@@ -239,7 +239,7 @@ impl JobState {
 
 /// All jobs, by id, with indexes of the queued and the leased ones, so
 /// leasing and expiry cost O(log n) and O(leased) rather than a scan of
-/// every job. Queued jobs are leased in the order they were added (ids
+/// every job, and expiry O(1) until a lease may be due. Queued jobs are leased in the order they were added (ids
 /// are content keys, whose order means nothing), or in the order
 /// [`JobTable::rank`] gives after a restart.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -247,6 +247,12 @@ pub(crate) struct JobTable {
     jobs: BTreeMap<JobId, Job>,
     queued: BTreeSet<(u64, JobId)>,
     leased: BTreeSet<JobId>,
+    /// No lease ends before this ([`JobTable::expire`] skips its scan until
+    /// then): lowered wherever a lease's end is set, raised only by a scan.
+    /// The lease ticker runs four times a second under the scheduler's lock,
+    /// and a scan of 1,000 leases among 60,000 jobs takes 0.15 to 0.2 ms
+    /// even with warm caches (README, "Load").
+    expiry_floor: Millis,
     /// Each job's place in the lease order.
     ranks: HashMap<JobId, u64>,
     next_rank: u64,
@@ -318,7 +324,8 @@ impl JobTable {
             Some(JobState::Queued) => {
                 self.queued.insert((rank, id.clone()));
             }
-            Some(JobState::Leased { .. }) => {
+            Some(JobState::Leased { lease_until, .. }) => {
+                self.expiry_floor = self.expiry_floor.min(*lease_until);
                 self.leased.insert(id.clone());
             }
             _ => {}
@@ -405,6 +412,8 @@ impl JobTable {
         if let JobState::Leased { lease_until, .. } = &mut job.state {
             *lease_until = now + ttl;
         }
+        // Later than before but for a clock set back.
+        self.expiry_floor = self.expiry_floor.min(now + ttl);
         Ok(())
     }
 
@@ -475,7 +484,12 @@ impl JobTable {
 
     /// Expires every lease past its time; returns the jobs it touched.
     pub fn expire(&mut self, now: Millis) -> Vec<JobId> {
+        if now <= self.expiry_floor {
+            debug_assert!(self.lease_ends().all(|end| end >= now), "a lease ends before the expiry floor");
+            return Vec::new();
+        }
         let mut touched = Vec::new();
+        let mut floor = Millis::MAX;
         for id in &self.leased {
             let Some(job) = self.jobs.get_mut(id) else { continue };
             if let JobState::Leased { worker, attempt, lease_until } = &job.state {
@@ -484,9 +498,12 @@ impl JobTable {
                     attempts::end(&mut job.history, *attempt, now, Ending::Expired);
                     Self::count_failure(job);
                     touched.push(id.clone());
+                } else {
+                    floor = floor.min(*lease_until);
                 }
             }
         }
+        self.expiry_floor = floor;
         for id in &touched {
             self.reindex(id);
         }
@@ -501,6 +518,15 @@ impl JobTable {
                 *lease_until = now + ttl;
             }
         }
+        self.expiry_floor = self.expiry_floor.min(now + ttl);
+    }
+
+    /// When each lease ends.
+    fn lease_ends(&self) -> impl Iterator<Item = Millis> + '_ {
+        self.leased.iter().filter_map(|id| match self.jobs.get(id).map(|j| &j.state) {
+            Some(JobState::Leased { lease_until, .. }) => Some(*lease_until),
+            _ => None,
+        })
     }
 
     /// Cancels the open jobs among `ids` at `now`, recording `reason`;

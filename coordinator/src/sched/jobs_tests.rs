@@ -105,6 +105,43 @@ fn release_requeues_without_a_failure_and_regrace_extends_leases() {
 }
 
 #[test]
+fn expiry_skips_its_scan_until_the_earliest_lease_ends_whatever_moved_it_sooner() {
+    let mut t = table(4, 3);
+    let a = t.lease(&w("a"), 10_000, TTL).unwrap();
+    // The scan finds the earliest end, 25 s; until then there is none.
+    assert!(t.expire(11_000).is_empty());
+    assert!(t.expire(25_000).is_empty());
+    // A lease that ends sooner (its leaser's clock behind) is found,
+    let b = t.lease(&w("b"), 0, TTL).unwrap();
+    assert_eq!(t.expire(15_001), vec![b.id.clone()]);
+    // and so is a renewal by a clock set back (to end at 16 s),
+    t.heartbeat(&a.id, &w("a"), a.attempt, (1, 100), 1_000, TTL).unwrap();
+    assert_eq!(t.expire(16_001), vec![a.id.clone()]);
+    // and a restart's grace that shortens a lease (45 s to 35 s),
+    let c = t.lease(&w("c"), 30_000, TTL).unwrap();
+    assert!(t.expire(31_000).is_empty());
+    t.regrace(20_000, TTL);
+    assert!(t.expire(35_000).is_empty());
+    assert_eq!(t.expire(35_001), vec![c.id.clone()]);
+    // and a leased row added after a scan that found no lease at all.
+    assert!(t.expire(40_000).is_empty());
+    let sweep = SweepId::from("s");
+    let d = Job {
+        id: JobId::of(&sweep, 99),
+        sweep,
+        state: JobState::Leased { worker: w("d"), attempt: Attempt(1), lease_until: 41_000 },
+        attempt: Attempt(1),
+        failures: 0,
+        max_attempts: 3,
+        reasons: vec![],
+        progress: (0, 100),
+        history: Vec::new(),
+    };
+    t.insert(d.clone());
+    assert_eq!(t.expire(41_001), vec![d.id]);
+}
+
+#[test]
 fn cancel_closes_open_jobs_of_the_sweep() {
     let mut t = table(3, 3);
     let j = t.lease(&w("a"), 0, TTL).unwrap();

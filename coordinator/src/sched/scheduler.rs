@@ -551,14 +551,18 @@ impl Scheduler {
     /// Expires leases past their time, and writes the rows heartbeats
     /// changed since the last tick (without a flush).
     pub fn tick(&self, now: Millis) -> Result<usize, CoordError> {
+        // Inside the lock, only what cannot wait: heartbeats queue on it.
         let mut inner = self.lock();
         let touched = inner.table.expire(now);
-        let dirty: Vec<JobId> = inner.dirty.drain().filter(|id| !touched.contains(id)).collect();
+        // Swapped out whole (as many again will come by the next tick).
+        let room = HashSet::with_capacity(inner.dirty.len());
+        let dirty = std::mem::replace(&mut inner.dirty, room);
         let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         self.write_behind(inner, |s| {
             s.put_jobs(&rows)?;
             touched.iter().try_for_each(|id| s.event(&format!("job {id}: lease expired")))
         })?;
+        let dirty: Vec<JobId> = dirty.into_iter().filter(|id| !touched.contains(id)).collect();
         // Heartbeat-renewed rows only carry progress for status readers, and
         // there can be thousands: a few at a time, each row as it is now.
         for batch in dirty.chunks(DIRTY_BATCH) {
