@@ -239,9 +239,10 @@ impl JobState {
 
 /// All jobs, by id, with indexes of the queued and the leased ones, so
 /// leasing and expiry cost O(log n) and O(leased) rather than a scan of
-/// every job, and expiry O(1) until a lease may be due. Queued jobs are leased in the order they were added (ids
-/// are content keys, whose order means nothing), or in the order
-/// [`JobTable::rank`] gives after a restart.
+/// every job, and expiry O(1) until a lease may be due. Queued jobs are
+/// leased in the order they were added (ids are content keys, whose order
+/// means nothing), or in the order [`JobTable::rank`] gives after a
+/// restart.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub(crate) struct JobTable {
     jobs: BTreeMap<JobId, Job>,
@@ -250,7 +251,7 @@ pub(crate) struct JobTable {
     /// No lease ends before this ([`JobTable::expire`] skips its scan until
     /// then): lowered wherever a lease's end is set, raised only by a scan.
     /// The lease ticker runs four times a second under the scheduler's lock,
-    /// and a scan of 1,000 leases among 60,000 jobs takes 0.15 to 0.2 ms
+    /// and a scan of 1,000 leases among 60,000 jobs takes 0.14 to 0.20 ms
     /// even with warm caches (README, "Load").
     expiry_floor: Millis,
     /// Each job's place in the lease order.
