@@ -20,6 +20,14 @@
 //! are read back in order and joined, so a database written with other
 //! sizes reads the same.
 //!
+//! Why empty keys first: sled splits a leaf past 16 entries, writing both
+//! halves whole, and cleans segments whose live share has fallen under
+//! half by writing their live pages again. Pieces appended one by one were
+//! written 4.1 times over (65 MB/s to the log for 16 MB/s taken in, load
+//! bench with uploads). Each part's keys now go in empty first, so the
+//! leaves split while they hold no bytes, then each piece replaces its
+//! key's value in a leaf that no longer grows: 2.0 times (README, "Load").
+//!
 //! The metadata store keeps, under each file's key, a small pointer (the
 //! file's length and piece count). The order makes every crash safe: bytes
 //! are flushed here before the pointer is committed there; a pointer is
@@ -212,6 +220,13 @@ impl Bulk {
         let live = self.live();
         let joined = Joined(held, bytes);
         let whole = (joined.total() / PIECE) as u32;
+        // Every whole piece's key goes in first, empty, so that the leaves
+        // split while they hold no bytes; each piece then replaces its
+        // key's value in a leaf that no longer grows (see the module's
+        // doc: "Why empty keys first").
+        for i in 0..whole {
+            live.pieces.insert(piece_key(key, first + i), &[][..])?;
+        }
         let (mut n, mut tail) = (0u32, Vec::new());
         for_each_piece(&joined, PIECE, |piece| {
             if hold && n == whole {
@@ -435,6 +450,34 @@ mod tests {
             (0..p.pieces).map(|i| b.live().pieces.get(piece_key(key, i)).unwrap().unwrap().len()).collect()
         };
         assert_eq!(sizes(b"j/a000001/cut"), sizes(b"j/a000001/whole"));
+    }
+
+    #[test]
+    fn a_file_stored_in_parts_grows_the_log_by_less_than_twice_its_bytes() {
+        let d = tempfile::tempdir().unwrap();
+        let b = Bulk::open(d.path()).unwrap();
+        let empty = b.size_on_disk().unwrap();
+        // 48 MiB in 1 MiB parts, as uploads store them, each part's last
+        // piece cut short and held for the next.
+        let part: Vec<u8> = (0..(1 << 20) + 77).map(|i: u32| (i.wrapping_mul(2654435761) >> 11) as u8).collect();
+        let key = b"j/a000001/replay";
+        let (mut first, mut held) = (0u32, Vec::new());
+        for _ in 0..48 {
+            let (n, tail) = b.put_from(key, first, &held, &part[..], true).unwrap();
+            (first, held) = (first + n, tail);
+        }
+        let (n, _) = b.put_from(key, first, &held, &[][..], false).unwrap();
+        b.flush().unwrap();
+        let p = Pointer { len: 48 * part.len() as u64, pieces: first + n };
+        assert_eq!(b.get(key, p).unwrap(), part.repeat(48));
+        let pieces: Vec<usize> = b.live().pieces.scan_prefix(&key[..]).values().map(|v| v.unwrap().len()).collect();
+        assert_eq!(pieces.len(), p.pieces as usize, "no key beyond the file's pieces");
+        let (last, whole) = pieces.split_last().unwrap();
+        assert!(whole.iter().all(|&l| l == PIECE) && (1..=PIECE).contains(last), "no empty piece is left");
+        // Appended piece by piece, pieces grew the log by 3.2 times their
+        // bytes (163 MB here); with their keys first, 1.5 times (73 MB).
+        let grew = b.size_on_disk().unwrap() - empty;
+        assert!(grew < 2 * p.len, "the log grew {grew} bytes for {} stored", p.len);
     }
 
     #[test]
