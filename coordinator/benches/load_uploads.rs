@@ -79,7 +79,12 @@ pub fn uploader(k: usize, workers: usize) -> Option<usize> {
 /// The runtime the uploads run on: threads of their own, at the lowest
 /// priority. Shut it down with `shutdown_background`.
 pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().on_thread_start(lowest_priority).build()
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("uploader")
+        .enable_all()
+        .on_thread_start(lowest_priority)
+        .build()
 }
 
 /// Uploads checkpoints for `job`, leased by uploader `k` with session
