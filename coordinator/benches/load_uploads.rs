@@ -5,8 +5,9 @@
 //! with the others, on a connection of their own, as `worker join` does.
 //!
 //! The uploads stand for other machines: they run on a runtime of their
-//! own whose threads have the lowest OS priority, so that making and
-//! encoding their bytes (as much CPU as the coordinator's storing them)
+//! own whose threads have the lowest OS priority (`SCHED_IDLE`: a CPU that
+//! runs only them counts as idle for a thread that wakes), so that making
+//! and encoding their bytes (as much CPU as the coordinator's storing them)
 //! does not delay the measured workers' calls on this one. They still send
 //! as fast as the CPU left allows, and the report says how fast that was.
 
@@ -39,12 +40,10 @@ pub fn sent() -> u64 {
     SENT.load(Ordering::Relaxed)
 }
 
-/// Lowers the calling thread's priority to the least (nice 19).
+/// Lowers the calling thread's priority to the least: `SCHED_IDLE`, as the
+/// coordinator's background threads.
 fn lowest_priority() {
-    // SAFETY: setpriority(2) on the calling thread's own id.
-    unsafe {
-        libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19);
-    }
+    coordinator::sched::os_priority::demote_current(coordinator::sched::os_priority::ThreadClass::Idle);
 }
 
 /// The bytes of a full replay upload, made before the measured window

@@ -16,6 +16,7 @@ use super::intake::Intake;
 use super::service::Service;
 use super::tls::{self, TlsError};
 use crate::sched::jobs::now_ms;
+use crate::sched::os_priority;
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
 
@@ -80,10 +81,19 @@ pub async fn run(
         let state = state.clone();
         tokio::spawn(async move {
             let mut every = tokio::time::interval(Duration::from_millis(250));
-            loop {
+            for n in 0u64.. {
                 every.tick().await;
                 let s = state.clone();
-                match tokio::task::spawn_blocking(move || s.tick(now_ms())).await {
+                match tokio::task::spawn_blocking(move || {
+                    // sled starts its I/O threads as it needs them, from
+                    // any thread: demoted here once a second.
+                    if n % 4 == 0 {
+                        os_priority::demote_threads_named(os_priority::SLED_IO_PREFIX, os_priority::BACKGROUND);
+                    }
+                    s.tick(now_ms())
+                })
+                .await
+                {
                     Ok(Ok(n)) if n > 0 => tracing::info!(expired = n, "leases expired"),
                     Ok(Err(e)) => tracing::error!(error = %e, "lease expiry failed"),
                     _ => {}

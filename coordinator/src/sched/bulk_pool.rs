@@ -8,9 +8,10 @@
 //! twenty blocking threads beside the two that run the async handlers; the
 //! kernel shared the CPU evenly among them, and a heartbeat, answered in
 //! microseconds, waited seconds for its turn. Here threads of their own,
-//! at a lower OS priority (`nice`), do that work one file set at a time
-//! each: a heartbeat's thread preempts them whenever it wakes, and the
-//! bytes move in the CPU time heartbeats and leases leave.
+//! demoted ([`super::os_priority`]: checkpoint bytes at `SCHED_IDLE`, the
+//! web at niceness +10), do that work one file set at a time each: a
+//! heartbeat's thread preempts them whenever it wakes, and the bytes move
+//! in the CPU time heartbeats and leases leave.
 //!
 //! Checkpoint bytes get one thread (our choice): however many uploads
 //! arrive, they then take at most one core from the async threads. sled
@@ -22,22 +23,23 @@
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 
+use super::os_priority::{self, ThreadClass};
+
 type Task = Box<dyn FnOnce() + Send>;
 
-/// How the pool is sized (our choice): threads, and the `nice` increment
-/// they run at.
+/// How the pool is sized (our choice): threads, and how they are demoted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BulkThreads {
     /// Threads; uploads and downloads beyond them queue.
     pub threads: usize,
-    /// Added to the process's niceness for them (0 to 19).
-    pub nice: i32,
+    /// Their OS scheduling class.
+    pub class: ThreadClass,
 }
 
 impl Default for BulkThreads {
-    /// One thread, at niceness +10.
+    /// One thread, of class [`os_priority::BACKGROUND`].
     fn default() -> Self {
-        Self { threads: 1, nice: 10 }
+        Self { threads: 1, class: os_priority::BACKGROUND }
     }
 }
 
@@ -54,7 +56,7 @@ impl BulkPool {
         for i in 0..cfg.threads.max(1) {
             let rx = rx.clone();
             std::thread::Builder::new().name(format!("bulk-{i}")).spawn(move || {
-                lower_priority(cfg.nice);
+                os_priority::demote_current(cfg.class);
                 loop {
                     // The lock is held only to take the next task.
                     let next = rx.lock().unwrap_or_else(|p| p.into_inner()).recv();
@@ -88,36 +90,23 @@ impl Drop for BulkPool {
     }
 }
 
-/// Lowers the calling thread's priority by `nice` (Linux: `setpriority`
-/// on a thread id affects that thread alone). Best effort: a failure
-/// leaves it as it was.
-fn lower_priority(nice: i32) {
-    #[cfg(target_os = "linux")]
-    // SAFETY: plain syscalls on the calling thread's own id.
-    unsafe {
-        let tid = libc::gettid() as libc::id_t;
-        *libc::__errno_location() = 0;
-        let now = libc::getpriority(libc::PRIO_PROCESS, tid);
-        if *libc::__errno_location() == 0 {
-            libc::setpriority(libc::PRIO_PROCESS, tid, (now + nice).min(19));
-        }
-    }
-    #[cfg(not(target_os = "linux"))]
-    let _ = nice;
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn niceness() -> i32 {
-        // SAFETY: as in `lower_priority`.
+        // SAFETY: plain syscalls on the calling thread's own id.
         unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
+    }
+
+    fn policy() -> i32 {
+        // SAFETY: as in `niceness`.
+        unsafe { libc::sched_getscheduler(0) }
     }
 
     #[tokio::test]
     async fn tasks_run_on_lower_priority_threads_and_return_their_values() {
-        let pool = BulkPool::start(BulkThreads { threads: 2, nice: 5 }).unwrap();
+        let pool = BulkPool::start(BulkThreads { threads: 2, class: ThreadClass::Nice(5) }).unwrap();
         let base = niceness();
         let (name, nice) = pool.run(|| (std::thread::current().name().map(str::to_owned), niceness())).await.unwrap();
         assert!(name.is_some_and(|n| n.starts_with("bulk-")));
@@ -128,5 +117,12 @@ mod tests {
         }
         assert_eq!(pool.run(|| -> u8 { panic!("a task that panics") }).await, None);
         assert_eq!(pool.run(|| 7).await, Some(7), "a panicking task takes only itself down");
+    }
+
+    #[tokio::test]
+    async fn the_default_pool_runs_at_the_idle_class() {
+        let pool = BulkPool::start(BulkThreads::default()).unwrap();
+        assert_eq!(pool.run(policy).await, Some(libc::SCHED_IDLE));
+        assert_eq!(policy(), libc::SCHED_OTHER, "the caller's thread is untouched");
     }
 }

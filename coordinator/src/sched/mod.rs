@@ -12,6 +12,7 @@ pub mod fsync_times;
 pub mod ids;
 pub mod jobs;
 pub mod live;
+pub mod os_priority;
 pub mod pace;
 pub mod plausible;
 pub mod requests;

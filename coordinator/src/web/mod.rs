@@ -19,11 +19,13 @@ use axum::Router;
 use crate::sched::bulk_pool::{BulkPool, BulkThreads};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{ImplausibleId, MAX_ID};
+use crate::sched::os_priority::ThreadClass;
 use crate::sched::scheduler::Scheduler;
 
-/// The web's thread (our choice): one, at niceness +10, like the bulk
-/// threads of checkpoint bytes.
-const WEB_THREADS: BulkThreads = BulkThreads { threads: 1, nice: 10 };
+/// The web's thread (our choice): one, at niceness +10. Not idle-class
+/// like checkpoint bytes: people wait for pages, and a coordinator busy
+/// answering workers should still serve them.
+const WEB_THREADS: BulkThreads = BulkThreads { threads: 1, class: ThreadClass::Nice(10) };
 
 mod api;
 pub mod metrics;
