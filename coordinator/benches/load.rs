@@ -107,6 +107,7 @@ async fn main() -> anyhow::Result<()> {
             tls: None,
             limits: Limits::for_this_process(),
             checkpoint_mb_per_s: budget,
+            background: coordinator::sched::os_priority::Demotion::DEDICATED,
         };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;

@@ -93,6 +93,8 @@ pub async fn run_local(
         tls: None,
         limits: Limits::for_this_process(),
         checkpoint_mb_per_s: crate::rpc::intake::DEFAULT_MB_PER_S,
+        // The workers train in this process, on every CPU.
+        background: crate::sched::os_priority::Demotion::SHARED,
     };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
         let _ = server_stop_rx.await;

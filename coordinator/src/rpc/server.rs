@@ -16,7 +16,7 @@ use super::intake::Intake;
 use super::service::Service;
 use super::tls::{self, TlsError};
 use crate::sched::jobs::now_ms;
-use crate::sched::os_priority;
+use crate::sched::os_priority::{self, Demotion};
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
 
@@ -34,6 +34,8 @@ pub struct Options {
     /// Checkpoint bytes taken in a second, MB; 0 is no limit
     /// ([`super::intake`]).
     pub checkpoint_mb_per_s: u64,
+    /// How the background threads are demoted ([`os_priority`]).
+    pub background: Demotion,
 }
 
 /// Checks `authorization: Bearer <token>` in constant time.
@@ -79,6 +81,7 @@ pub async fn run(
 
     let ticker = {
         let state = state.clone();
+        let sled_io = opts.background.sled_io;
         tokio::spawn(async move {
             let mut every = tokio::time::interval(Duration::from_millis(250));
             for n in 0u64.. {
@@ -87,8 +90,8 @@ pub async fn run(
                 match tokio::task::spawn_blocking(move || {
                     // sled starts its I/O threads as it needs them, from
                     // any thread: demoted here once a second.
-                    if n % 4 == 0 {
-                        os_priority::demote_threads_named(os_priority::SLED_IO_PREFIX, os_priority::BACKGROUND);
+                    if let Some(class) = sled_io.filter(|_| n % 4 == 0) {
+                        os_priority::demote_threads_named(os_priority::SLED_IO_PREFIX, class);
                     }
                     s.tick(now_ms())
                 })
@@ -106,7 +109,7 @@ pub async fn run(
     let tls = acceptor(&opts)?;
     let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
     let intake = Intake::new(opts.checkpoint_mb_per_s).map_err(anyhow::Error::msg)?;
-    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms, intake)?)
+    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms, intake, opts.background.bulk)?)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     // HTTP/2 pings find peers that vanished without closing.

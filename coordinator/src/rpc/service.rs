@@ -18,6 +18,7 @@ use crate::sched::bulk_pool::{BulkPool, BulkThreads};
 use crate::sched::error::CoordError;
 use crate::sched::ids::{JobId, SweepId, WorkerId};
 use crate::sched::jobs::now_ms;
+use crate::sched::os_priority::ThreadClass;
 use crate::sched::requests::LeaseReply;
 use crate::sched::runs::Detail;
 use crate::sched::scheduler::Scheduler;
@@ -36,9 +37,11 @@ pub struct Service {
 
 impl Service {
     /// A service over `state`; workers are told to heartbeat every
-    /// `heartbeat_ms`, and uploads draw on `intake`.
-    pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64, intake: Intake) -> std::io::Result<Self> {
-        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(BulkThreads::default())?, intake })
+    /// `heartbeat_ms`, uploads draw on `intake`, and checkpoint bytes move
+    /// on a thread of class `bulk`.
+    pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64, intake: Intake, bulk: ThreadClass) -> std::io::Result<Self> {
+        let threads = BulkThreads { class: bulk, ..BulkThreads::default() };
+        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(threads)?, intake })
     }
 
     /// Runs scheduler work that moves checkpoint bytes on the bulk threads,

@@ -37,9 +37,9 @@ pub struct BulkThreads {
 }
 
 impl Default for BulkThreads {
-    /// One thread, of class [`os_priority::BACKGROUND`].
+    /// One thread, of class [`os_priority::Demotion::DEDICATED`]'s.
     fn default() -> Self {
-        Self { threads: 1, class: os_priority::BACKGROUND }
+        Self { threads: 1, class: os_priority::Demotion::DEDICATED.bulk }
     }
 }
 

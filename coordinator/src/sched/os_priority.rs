@@ -16,9 +16,11 @@
 //! The cost: under `SCHED_IDLE` a thread gets almost no CPU while every CPU
 //! has other work (weight 3 against nice 0's 1,024), so on a saturated
 //! coordinator checkpoint bytes and durable flushes slow down before
-//! heartbeats do. They still progress (tested below). sled spawns its I/O
-//! threads itself, from whichever thread needs one, so they are found by
-//! name and demoted after they start ([`demote_threads_named`]).
+//! heartbeats do. They still progress (tested below). That is why a
+//! coordinator that shares its machine with its own training workers
+//! (`coordinator sweep`) keeps the milder [`Demotion::SHARED`]. sled spawns
+//! its I/O threads itself, from whichever thread needs one, so they are
+//! found by name and demoted after they start ([`demote_threads_named`]).
 
 /// How a background thread is demoted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -29,8 +31,25 @@ pub enum ThreadClass {
     Nice(i32),
 }
 
-/// The class of the bulk threads and of sled's I/O threads (our choice).
-pub const BACKGROUND: ThreadClass = ThreadClass::Idle;
+/// How the coordinator's background threads are demoted, by where it runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Demotion {
+    /// The bulk thread of checkpoint bytes.
+    pub bulk: ThreadClass,
+    /// sled's I/O threads, if they are demoted at all.
+    pub sled_io: Option<ThreadClass>,
+}
+
+impl Demotion {
+    /// A coordinator on a machine of its own (`serve`; our choice): both
+    /// idle-class.
+    pub const DEDICATED: Self = Self { bulk: ThreadClass::Idle, sled_io: Some(ThreadClass::Idle) };
+    /// A coordinator that shares its machine with its own workers
+    /// (`coordinator sweep`), whose training keeps every CPU busy: there
+    /// idle-class threads would barely run, so the bulk thread is at
+    /// niceness +10 and sled's threads are left as they are.
+    pub const SHARED: Self = Self { bulk: ThreadClass::Nice(10), sled_io: None };
+}
 
 /// Threads of this name prefix are sled's I/O threads.
 pub const SLED_IO_PREFIX: &str = "sled-io";

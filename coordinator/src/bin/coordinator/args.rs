@@ -367,6 +367,12 @@ pub struct ServeArgs {
     /// heartbeats on a 2-vCPU machine (README, "Load").
     #[arg(long, default_value_t = intake::DEFAULT_MB_PER_S, value_parser = clap::value_parser!(u64).range(0..=intake::MAX_MB_PER_S))]
     pub checkpoint_mb_per_s: u64,
+    /// Workers train on this machine too: demote the threads that store
+    /// checkpoint bytes by niceness (+10), not to Linux's idle class, which
+    /// barely runs while training keeps every CPU busy (README, "Background
+    /// threads in the idle class").
+    #[arg(long)]
+    pub shares_machine: bool,
 }
 
 #[cfg(test)]
@@ -398,15 +404,18 @@ mod tests {
         }
     }
 
+    /// `coordinator serve --data d` with `extra`, parsed.
+    fn serve(extra: &[&str]) -> Result<ServeArgs, clap::Error> {
+        let words = [&["coordinator", "serve", "--data", "d"][..], extra].concat();
+        Cli::try_parse_from(words).map(|cli| match cli.command {
+            Command::Serve(a) => a,
+            _ => unreachable!("parsed as serve"),
+        })
+    }
+
     #[test]
     fn the_checkpoint_budget_defaults_and_is_bounded() {
-        let budget = |extra: &[&str]| {
-            let words = [&["coordinator", "serve", "--data", "d"][..], extra].concat();
-            Cli::try_parse_from(words).map(|cli| match cli.command {
-                Command::Serve(a) => a.checkpoint_mb_per_s,
-                _ => unreachable!("parsed as serve"),
-            })
-        };
+        let budget = |extra: &[&str]| serve(extra).map(|a| a.checkpoint_mb_per_s);
         assert_eq!(budget(&[]).unwrap(), intake::DEFAULT_MB_PER_S);
         assert_eq!(budget(&["--checkpoint-mb-per-s", "0"]).unwrap(), 0);
         assert_eq!(budget(&["--checkpoint-mb-per-s", "250"]).unwrap(), 250);
@@ -414,5 +423,13 @@ mod tests {
             let e = budget(&[&format!("--checkpoint-mb-per-s={bad}")]).unwrap_err().to_string();
             assert!(e.contains("--checkpoint-mb-per-s"), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn a_coordinator_has_its_machine_unless_told_it_shares_it() {
+        let shares = |extra: &[&str]| serve(extra).map(|a| a.shares_machine);
+        assert!(!shares(&[]).unwrap());
+        assert!(shares(&["--shares-machine"]).unwrap());
+        assert!(shares(&["--shares-machine=yes"]).is_err(), "a switch takes no value");
     }
 }

@@ -28,6 +28,7 @@ use coordinator::rpc::server::{self, Options};
 use coordinator::sched::error::CoordError;
 use coordinator::sched::ids::{JobId, SweepId};
 use coordinator::sched::jobs::now_ms;
+use coordinator::sched::os_priority::Demotion;
 use coordinator::sched::runs::{self, Detail, SweepData};
 use coordinator::sched::snapshot::{self, Snapshot};
 use coordinator::sched::store::{Store, StoreError};
@@ -304,6 +305,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         tls,
         limits: Limits::for_this_process(),
         checkpoint_mb_per_s: a.checkpoint_mb_per_s,
+        background: if a.shares_machine { Demotion::SHARED } else { Demotion::DEDICATED },
     };
     // Everything that can be refused is refused before the store is
     // touched or "listening" is printed.
