@@ -10,7 +10,7 @@
 //! held a CPU queued behind another async thread on the other one: in the
 //! load bench, heartbeat p99 with uploads was about twice the figure without
 //! them, and with these threads (and the bench's uploaders) at `SCHED_IDLE`
-//! it came down by about a third (README, "Load": "Idle class"). A 100 µs
+//! it came down to 1.2 times (README, "Load": "Idle class"). A 100 µs
 //! scheduler slice for the same threads changed nothing.
 //!
 //! The cost: under `SCHED_IDLE` a thread gets almost no CPU while every CPU
