@@ -84,13 +84,13 @@ pub async fn run(
         let sled_io = opts.background.sled_io;
         tokio::spawn(async move {
             let mut every = tokio::time::interval(Duration::from_millis(250));
-            for n in 0u64.. {
+            for round in 0u64.. {
                 every.tick().await;
                 let s = state.clone();
                 match tokio::task::spawn_blocking(move || {
                     // sled starts its I/O threads as it needs them, from
                     // any thread: demoted here once a second.
-                    if let Some(class) = sled_io.filter(|_| n % 4 == 0) {
+                    if let Some(class) = sled_io.filter(|_| round % 4 == 0) {
                         os_priority::demote_threads_named(os_priority::SLED_IO_PREFIX, class);
                     }
                     s.tick(now_ms())

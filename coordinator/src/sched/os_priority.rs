@@ -25,7 +25,7 @@
 /// How a background thread is demoted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ThreadClass {
-    /// `SCHED_IDLE` (Linux; elsewhere, niceness +19).
+    /// `SCHED_IDLE` (Linux only; elsewhere the thread is left as it is).
     Idle,
     /// Added to the process's niceness (0 to 19).
     Nice(i32),
