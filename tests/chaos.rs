@@ -3,7 +3,16 @@
 //! drawn from a fixed seed, so a failure replays). Every job must end
 //! bit-identical to a fault-free `worker train`, with exactly one recorded
 //! completion each in the event log.
+//!
+//! The test, not the machine's speed, decides how far training gets
+//! between kills: every worker pauses its job at each progress report
+//! ([`Pauses`]), and the test releases a few pauses before each kill. It
+//! lets at most three jobs past their last training step (to their test
+//! phase, result and report, where kills land too) until the kills are
+//! done. So the sweep cannot finish before its kills on however fast a
+//! CPU, and on a slow one the kills wait for the steps they chose.
 
+use std::collections::HashSet;
 use std::path::Path;
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -12,15 +21,16 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
 
-use crate::util::{export, join, reference, signal, tmp, wait_until, Coordinator, COORDINATOR};
+use crate::util::{export, join_with, reference, signal, tmp, wait_until, Coordinator, Pauses, COORDINATOR};
 
-/// Enough training that the sweep outlasts every kill: between two kills
-/// the workers run on for at least a heartbeat before the test sees their
-/// progress, and at some 8,000 steps/s a worker on an AVX-512 core,
-/// 16,000 steps a job were done before the last kills. With 48,000 a job
-/// the last kill came at 41,000 of 192,000 steps; the kills take the same
-/// steps whatever the budget, so 32,000 leaves three times what they need.
+/// Sixteen checkpoints a job: kills land before, during and after them,
+/// and resumed attempts replay the steps since the last one stored.
 const BUDGETS: [&str; 3] = ["32000", "1000", "2000"];
+/// Pauses released between two kills: the training they let happen.
+const RELEASES: std::ops::RangeInclusive<usize> = 2..=8;
+/// Jobs that may go past their last training step while kills remain:
+/// all but one, so the sweep cannot end before its kills.
+const MAY_FINISH: usize = 3;
 const WORKER_KILLS: usize = 20;
 const COORDINATOR_KILLS: usize = 5;
 
@@ -35,8 +45,32 @@ fn progress(s: &Value) -> u64 {
     s["jobs"].as_array().map_or(0, |jobs| jobs.iter().filter_map(|j| j["step"].as_u64()).sum())
 }
 
-fn spawn_worker(url: &str, dir: &Path, n: usize) -> Child {
-    join(url, &dir.join(format!("w{n}")), &dir.join(format!("w{n}.log")))
+/// Worker `n`, pausing at each progress report until released.
+fn spawn_worker(url: &str, dir: &Path, n: usize, pauses: &Pauses) -> Child {
+    join_with(url, &dir.join(format!("w{n}")), &dir.join(format!("w{n}.log")), &pauses.env("every"))
+}
+
+/// Releases up to `n` held jobs, each drawn by `rng` from those that may
+/// go on: held short of their last training step `train`, or among the
+/// [`MAY_FINISH`] jobs let past it (`finishing`, which a release there
+/// joins). Returns early when no held job may go on: the kill comes then.
+fn release_some(pauses: &Pauses, rng: &mut ChaCha8Rng, n: usize, train: u64, finishing: &mut HashSet<String>) {
+    for _ in 0..n {
+        let mut held = Vec::new();
+        wait_until("a job held at a pause", Duration::from_secs(120), || {
+            held = pauses.held();
+            !held.is_empty()
+        });
+        held.retain(|p| p.step < train || finishing.contains(&p.job) || finishing.len() < MAY_FINISH);
+        if held.is_empty() {
+            return;
+        }
+        let p = &held[rng.random_range(0..held.len())];
+        if p.step >= train {
+            finishing.insert(p.job.clone());
+        }
+        pauses.release(p);
+    }
 }
 
 #[test]
@@ -56,11 +90,13 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
     let mut c = Coordinator::start(&dir.join("data"), 0, &ttl);
     assert!(c.cli(&["submit", sweep.to_str().unwrap()]).status.success());
     let url = c.url.clone();
+    let train: u64 = BUDGETS[0].parse().unwrap();
+    let pauses = Pauses::new(dir);
     let mut spawned = 0;
     let mut workers: Vec<Child> = (0..2)
         .map(|_| {
             spawned += 1;
-            spawn_worker(&url, dir, spawned)
+            spawn_worker(&url, dir, spawned, &pauses)
         })
         .collect();
 
@@ -68,38 +104,44 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
     let (mut worker_kills, mut coordinator_kills) = (0, 0);
     let start = Instant::now();
     let mut last = 0;
+    let mut finishing = HashSet::new();
+    let mut finished = 0;
     while worker_kills < WORKER_KILLS || coordinator_kills < COORDINATOR_KILLS {
         assert!(start.elapsed() < Duration::from_secs(400), "chaos did not finish its kills in time");
-        // A random point: some more training done since the last kill.
-        let ahead = rng.random_range(200..1500);
+        // A random point: some more training done since the last kill,
+        // the kill landing on a job held at a pause or on one training on.
+        let ahead = rng.random_range(RELEASES);
+        release_some(&pauses, &mut rng, ahead, train, &mut finishing);
         let mut done = false;
-        wait_until("progress between kills", Duration::from_secs(120), || match try_status(&url) {
+        wait_until("the coordinator's status", Duration::from_secs(120), || match try_status(&url) {
             Some(s) => {
-                done = s["counts"]["succeeded"].as_u64() == Some(4);
-                done || progress(&s) >= last + ahead
+                finished = s["counts"]["succeeded"].as_u64().unwrap_or(0);
+                done = finished == 4;
+                last = last.max(progress(&s));
+                true
             }
             None => false,
         });
-        last = try_status(&url).map_or(last, |s| progress(&s));
         assert!(!done, "the sweep finished after {worker_kills} worker and {coordinator_kills} coordinator kills");
         if worker_kills < WORKER_KILLS && (coordinator_kills >= COORDINATOR_KILLS || rng.random_bool(0.75)) {
             let i = rng.random_range(0..workers.len());
             let mut victim = workers.swap_remove(i);
             signal(victim.id() as libc::pid_t, libc::SIGKILL);
             let _ = victim.wait();
+            pauses.forget(victim.id());
             worker_kills += 1;
             spawned += 1;
-            workers.push(spawn_worker(&url, dir, spawned));
+            workers.push(spawn_worker(&url, dir, spawned, &pauses));
         } else {
             let (data, port) = c.kill();
             coordinator_kills += 1;
             c = Coordinator::start(&data, port, &ttl);
         }
     }
-    // How close the sweep came to finishing before the last kill: the
-    // margin that BUDGETS leaves.
-    let budget = 4 * BUDGETS[0].parse::<u64>().unwrap();
-    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers, {last} of {budget} training steps seen at the last kill, {:.0} s", start.elapsed().as_secs_f64());
+    pauses.release_all();
+    // How far the sweep had come at the last kill.
+    let budget = 4 * train;
+    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers, {last} of {budget} training steps and {finished} of 4 jobs done at the last kill, {:.0} s", start.elapsed().as_secs_f64());
     wait_until("every job to succeed", Duration::from_secs(300), || {
         try_status(&url).is_some_and(|s| s["counts"]["succeeded"].as_u64() == Some(4))
     });

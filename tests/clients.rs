@@ -14,7 +14,7 @@ use serde_json::Value;
 use sim_core::STATE_DIM;
 use worker::config::JobSpec;
 
-use crate::util::{exited_ok, join, root, tmp, wait_until, Coordinator};
+use crate::util::{exited_ok, join, root, tmp, wait_until, Coordinator, CI_BUDGETS};
 
 /// The clients' interpreter, or `None` (skip) outside CI when missing.
 fn python() -> Option<PathBuf> {
@@ -57,8 +57,9 @@ fn grpcio_reflects_both_versions_with_health_and_opens_a_runs_downloaded_nets() 
 
     // One run at the CI budgets, then its files.
     let sweep = dir.path().join("one.toml");
+    let [train, test, every] = CI_BUDGETS;
     let toml =
-        "name = \"one\"\nw_j = [0.0]\nseeds = 1\ntrain_steps = 3000\ntest_steps = 1000\ncheckpoint_every = 1000\n";
+        format!("name = \"one\"\nw_j = [0.0]\nseeds = 1\ntrain_steps = {train}\ntest_steps = {test}\ncheckpoint_every = {every}\n");
     std::fs::write(&sweep, toml).unwrap();
     let o = c.cli(&["submit", sweep.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -76,7 +77,8 @@ fn grpcio_reflects_both_versions_with_health_and_opens_a_runs_downloaded_nets() 
 
     // The worker's own nets: the same (w_j, seed, budgets) trains the same
     // bits here, whose last checkpoint holds them in the flat layout.
-    let spec = JobSpec { train_steps: 3000, test_steps: 1000, checkpoint_every: 1000, ..JobSpec::study(0.0, 1) };
+    let [train, test, every] = CI_BUDGETS.map(|b| b.parse::<u64>().unwrap());
+    let spec = JobSpec { train_steps: train, test_steps: test, checkpoint_every: every, ..JobSpec::study(0.0, 1) };
     let ckpt = dir.path().join("reference");
     worker::run_job(&spec, Some(&ckpt), false, &mut |_| {}).unwrap();
     let (agent, _) = worker::checkpoint::load(&ckpt).unwrap();
@@ -103,7 +105,7 @@ fn grpcio_reflects_both_versions_with_health_and_opens_a_runs_downloaded_nets() 
     let meta = &actor["metadata"];
     assert_eq!(
         (&meta["format"], &meta["w_j"], &meta["seed"], &meta["step"]),
-        (&"mergesweep.nets/1".into(), &"0.0".into(), &"1".into(), &"3000".into())
+        (&"mergesweep.nets/1".into(), &"0.0".into(), &"1".into(), &CI_BUDGETS[0].into())
     );
     assert!(meta["observation_normalisation"].as_str().unwrap().contains("every speed / 29.06"), "{meta}");
     assert_eq!(opened["metrics"]["job_id"], run.as_str());

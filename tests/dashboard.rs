@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
-use crate::util::{tmp, worker_bin, Coordinator};
+use crate::util::{tmp, worker_bin, Coordinator, Pauses};
 
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
 const XSS: &str = "<script>alert(1)</script>";
@@ -162,9 +162,13 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         b.until("a refresh", long, "return document.querySelector('main h1').dataset.old === undefined").await;
         let kept = "const f = document.querySelectorAll('#figures'); return f.length === 1 && f[0] === window.fig && f[0].dataset.keep === undefined && f[0].querySelector('svg') !== null";
         assert_eq!(b.js(kept).await, json!(true), "the figures were kept in place");
+        // The worker holds its first job at its first progress report, so
+        // that the page shows a run in progress however fast it trains.
+        let pauses = Pauses::new(dir);
         let mut worker = Command::new(worker_bin())
             .args(["join", "--coordinator", &c.url, "--token-file", token_file.to_str().unwrap()])
             .args(["--work-dir", dir.join("work").to_str().unwrap()])
+            .envs(pauses.env("every"))
             .env("RAYON_NUM_THREADS", "1")
             .stdout(Stdio::null())
             .stderr(Stdio::null())
@@ -173,6 +177,7 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         let progress = "return Array.from(document.querySelectorAll('table.runs progress')).map(p => +p.value).reduce((a, v) => a + v, 0)";
         let before = b.js(progress).await;
         b.until("progress without a reload", long, &format!("{{ const p = (() => {{ {progress} }})(); return window.notReloaded === true && p > {before}; }}")).await;
+        pauses.release_all();
 
         // Once finished: one IQM point per w_j, and the page stops polling.
         b.until("the finished sweep", long, "return document.querySelector('main').dataset.live === '0' && window.notReloaded === true").await;

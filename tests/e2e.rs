@@ -77,9 +77,8 @@ fn long_sweep(dir: &Path) -> PathBuf {
     path
 }
 
-/// Long enough that a worker is still training when a test, which sees
-/// its progress a heartbeat late, stops it partway (at some 8,000 steps/s
-/// on an AVX-512 core, 16,000 steps were over before the signal came).
+/// Several checkpoints long: the tests that interrupt it pause its worker
+/// at a chosen step ([`Pauses`]) and act while the job is held there.
 const LONG_BUDGETS: [&str; 3] = ["32000", "1000", "2000"];
 
 /// Stops `c` and checks that the long sweep's one stored result equals an
@@ -102,7 +101,9 @@ fn a_worker_killed_mid_job_is_resumed_elsewhere_bit_identically() {
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
     let o = c.cli(&["submit", long_sweep(dir).to_str().unwrap()]);
     assert!(o.status.success());
-    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    let pauses = Pauses::new(dir);
+    let mut a = join_with(&c.url, &dir.join("wa"), &dir.join("a.log"), &pauses.env("5000"));
+    pauses.wait("the job held past two checkpoints", 1);
     wait_until("two checkpoints' worth of progress", Duration::from_secs(300), || step_of(&c) >= 5000);
     a.kill().unwrap(); // SIGKILL
     a.wait().unwrap();
@@ -127,13 +128,18 @@ fn a_coordinator_killed_and_restarted_loses_nothing_and_counts_nothing_twice() {
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
     let ci = root().join("examples/ci.toml");
     assert!(c.cli(&["submit", ci.to_str().unwrap()]).status.success());
-    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
-    let mut b = join(&c.url, &dir.join("wb"), &dir.join("b.log"));
+    // Both workers hold their first jobs at their first progress report,
+    // so that the kill finds the sweep mid-way however fast they train.
+    let pauses = Pauses::new(dir);
+    let mut a = join_with(&c.url, &dir.join("wa"), &dir.join("a.log"), &pauses.env("every"));
+    let mut b = join_with(&c.url, &dir.join("wb"), &dir.join("b.log"), &pauses.env("every"));
+    pauses.wait("both workers' jobs held", 2);
     wait_until("some progress", Duration::from_secs(120), || {
         job_field(&c.status(), "step").iter().any(|s| s.as_u64().unwrap() > 0)
     });
     let (data, port) = c.kill(); // SIGKILL
     let c = Coordinator::start(&data, port, &["--lease-ttl", "2s"]);
+    pauses.release_all();
     exited_ok(&mut a, Duration::from_secs(300));
     exited_ok(&mut b, Duration::from_secs(300));
     let status = c.status();
@@ -151,7 +157,9 @@ fn a_zombie_worker_is_fenced_and_the_result_comes_from_the_new_attempt() {
     let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "2s"]);
     assert!(c.cli(&["submit", long_sweep(dir).to_str().unwrap()]).status.success());
-    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    let pauses = Pauses::new(dir);
+    let mut a = join_with(&c.url, &dir.join("wa"), &dir.join("a.log"), &pauses.env("3000"));
+    pauses.wait("the job held mid-training", 1);
     wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
     let pid = a.id() as libc::pid_t;
     signal(pid, libc::SIGSTOP);
@@ -424,7 +432,10 @@ fn sigterm_checkpoints_and_releases_and_the_job_resumes_elsewhere() {
     let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &[]);
     assert!(c.cli(&["submit", long_sweep(dir).to_str().unwrap()]).status.success());
-    let mut a = join(&c.url, &dir.join("wa"), &dir.join("a.log"));
+    // Held mid-training when the signal comes: the stop ends the pause.
+    let pauses = Pauses::new(dir);
+    let mut a = join_with(&c.url, &dir.join("wa"), &dir.join("a.log"), &pauses.env("3000"));
+    pauses.wait("the job held mid-training", 1);
     wait_until("progress", Duration::from_secs(120), || step_of(&c) >= 3000);
     signal(a.id() as libc::pid_t, libc::SIGTERM);
     exited_ok(&mut a, Duration::from_secs(60));

@@ -10,7 +10,7 @@ use std::time::Duration;
 use coordinator::fixture::{self, Fixture};
 use serde_json::Value;
 
-use crate::util::{exited_ok, join, tmp, wait_until, Coordinator};
+use crate::util::{exited_ok, join_with, tmp, wait_until, Coordinator, Pauses};
 
 /// `GET path` with an optional bearer token: the status code and body.
 fn get(port: u16, path: &str, token: Option<&str>) -> (u16, String) {
@@ -182,7 +182,10 @@ fn a_running_job_draws_a_live_curve_and_every_attempt_is_data() {
     let run = c.run_ids(&id, &[]).remove(0);
     let curve_path = format!("/api/v1/runs/{run}/curve.json");
     assert_eq!(get(c.port, &curve_path, None).0, 404, "queued: no curve yet");
-    let mut worker = join(&c.url, &dir.join("work"), &dir.join("worker.log"));
+    // Held at step 2000 while the test reads what a watcher sees.
+    let pauses = Pauses::new(dir);
+    let mut worker = join_with(&c.url, &dir.join("work"), &dir.join("worker.log"), &pauses.env("2000"));
+    pauses.wait("the job held mid-training", 1);
 
     // While it trains: points in step order, each the mean of its episodes.
     let mut curve = Value::Null;
@@ -208,6 +211,7 @@ fn a_running_job_draws_a_live_curve_and_every_attempt_is_data() {
     assert!(attempts[0]["ended"].is_null() || attempts[0]["ended"]["how"] == "Succeeded", "{attempts}");
 
     // Finished: the stored records take over, and the attempt has its end.
+    pauses.release_all();
     exited_ok(&mut worker, Duration::from_secs(300));
     assert_eq!(get(c.port, &curve_path, None).0, 404);
     let (_, attempts) = get(c.port, &format!("/api/v1/runs/{run}/attempts.json"), None);

@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use crate::util::{announced, exited_ok, reference, tmp, wait_until, worker_bin, COORDINATOR};
+use crate::util::{announced, exited_ok, reference, tmp, wait_until, worker_bin, Pauses, COORDINATOR};
 
 fn ip(args: &[&str]) -> Output {
     Command::new("ip").args(args).output().expect("the ip command (iproute2)")
@@ -135,12 +135,14 @@ fn status(hosts: &Hosts, s: &Serve) -> Value {
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
-/// `worker join` on worker host `n`, reaching the coordinator over its link.
-fn join(hosts: &Hosts, s: &Serve, n: usize, dir: &Path) -> Child {
+/// `worker join` on worker host `n`, reaching the coordinator over its
+/// link, with `env` added (a [`Pauses::env`]).
+fn join(hosts: &Hosts, s: &Serve, n: usize, dir: &Path, env: &[(&str, String)]) -> Child {
     let url = format!("http://10.213.{n}.1:{}", s.port);
     hosts
         .exec(&hosts.workers[n - 1], &worker_bin())
         .args(["join", "--coordinator", &url, "--work-dir", dir.join(format!("w{n}")).to_str().unwrap()])
+        .envs(env.iter().map(|(k, v)| (k, v)))
         .env("RAYON_NUM_THREADS", "1")
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
@@ -178,6 +180,24 @@ fn assert_results_exact_and_counted_once(data: &Path, budgets: [&str; 3], n: usi
     }
 }
 
+/// The one job of the first test: eight checkpoints.
+const LONG: [&str; 3] = ["16000", "1000", "2000"];
+/// The four jobs of the second: four checkpoints each.
+const FOUR: [&str; 3] = ["8000", "1000", "2000"];
+
+/// A sweep file of `name` over `w_j` and `seeds` at `budgets`.
+fn sweep_file(name: &str, grid: &str, budgets: [&str; 3]) -> String {
+    let [train, test, every] = budgets;
+    format!("name = \"{name}\"\n{grid}\ntrain_steps = {train}\ntest_steps = {test}\ncheckpoint_every = {every}\n")
+}
+
+/// A training step past the first checkpoint of `budgets` and short of
+/// the end: where a test holds a job it cuts off.
+fn mid_training(budgets: [&str; 3]) -> String {
+    let (train, every): (u64, u64) = (budgets[0].parse().unwrap(), budgets[2].parse().unwrap());
+    (every + (train - every) / 8).to_string()
+}
+
 #[test]
 fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_identically() {
     let Some(hosts) = Hosts::new("p", 2) else { return };
@@ -185,28 +205,35 @@ fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_i
     let dir = tmp_dir.path();
     let s = serve(&hosts, &dir.join("data"));
     let sweep = dir.join("long.toml");
-    std::fs::write(
-        &sweep,
-        "name = \"long\"\nw_j = [0.00075]\nseeds = [3]\ntrain_steps = 16000\ntest_steps = 1000\ncheckpoint_every = 2000\n",
-    )
-    .unwrap();
+    std::fs::write(&sweep, sweep_file("long", "w_j = [0.00075]\nseeds = [3]", LONG)).unwrap();
     assert!(cli(&hosts, &s, &["submit", sweep.to_str().unwrap()]).status.success());
     let step = |v: &Value| jobs(v)[0]["step"].as_u64().unwrap();
     let attempt = |v: &Value| jobs(v)[0]["attempt"].as_u64().unwrap();
 
-    let mut a = join(&hosts, &s, 1, dir);
-    wait_until("a checkpoint's worth of progress", Duration::from_secs(300), || step(&status(&hosts, &s)) >= 3000);
+    // Worker 1 is held mid-training when its link goes, and worker 2 once
+    // it has resumed the job, until worker 1 has come back and been refused.
+    let pauses = Pauses::new(dir);
+    let mut a = join(&hosts, &s, 1, dir, &pauses.env(&mid_training(LONG)));
+    let held = pauses.wait("worker 1's job held mid-training", 1);
+    wait_until("a checkpoint's worth of progress", Duration::from_secs(300), || {
+        step(&status(&hosts, &s)) >= held[0].step / 1000 * 1000
+    });
     hosts.set_link(1, false);
     // Past the 3 s lease: the coordinator requeues the job, attempt 2.
     wait_until("the lease to expire", Duration::from_secs(60), || {
         let st = status(&hosts, &s);
         jobs(&st)[0]["state"] == "queued" && attempt(&st) == 1 || attempt(&st) >= 2
     });
-    let mut b = join(&hosts, &s, 2, dir);
+    let mut b = join(&hosts, &s, 2, dir, &pauses.env("every"));
     wait_until("worker 2 to take attempt 2", Duration::from_secs(60), || attempt(&status(&hosts, &s)) >= 2);
     // Worker 1 comes back while worker 2 runs the job: its heartbeats and
     // uploads for attempt 1 are refused, and it stops.
     hosts.set_link(1, true);
+    let refused = |log: &str| log.contains("lease revoked") || log.contains("refused");
+    wait_until("worker 1's attempt refused", Duration::from_secs(120), || {
+        refused(&std::fs::read_to_string(dir.join("w1.log")).unwrap())
+    });
+    pauses.release_all();
     exited_ok(&mut b, Duration::from_secs(300));
     exited_ok(&mut a, Duration::from_secs(120));
     let st = status(&hosts, &s);
@@ -219,7 +246,7 @@ fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_i
     let log2 = std::fs::read_to_string(dir.join("w2.log")).unwrap();
     assert!(log2.contains("resuming from the coordinator's checkpoint"), "{log2}");
     drop(s);
-    assert_results_exact_and_counted_once(&dir.join("data"), ["16000", "1000", "2000"], 1);
+    assert_results_exact_and_counted_once(&dir.join("data"), LONG, 1);
 }
 
 #[test]
@@ -229,17 +256,13 @@ fn a_coordinator_cut_off_from_every_worker_for_a_while_finishes_every_job_once()
     let dir = tmp_dir.path();
     let s = serve(&hosts, &dir.join("data"));
     let sweep = dir.join("four.toml");
-    std::fs::write(
-        &sweep,
-        "name = \"four\"\nw_j = [0.0, 0.015]\nseeds = [1, 2]\ntrain_steps = 8000\ntest_steps = 1000\ncheckpoint_every = 2000\n",
-    )
-    .unwrap();
+    std::fs::write(&sweep, sweep_file("four", "w_j = [0.0, 0.015]\nseeds = [1, 2]", FOUR)).unwrap();
     assert!(cli(&hosts, &s, &["submit", sweep.to_str().unwrap()]).status.success());
-    let mut a = join(&hosts, &s, 1, dir);
-    let mut b = join(&hosts, &s, 2, dir);
-    wait_until("both workers past a checkpoint", Duration::from_secs(300), || {
-        jobs(&status(&hosts, &s)).iter().filter(|j| j["step"].as_u64().unwrap() >= 2500).count() >= 2
-    });
+    // Both held past a checkpoint when the links go.
+    let pauses = Pauses::new(dir);
+    let mut a = join(&hosts, &s, 1, dir, &pauses.env(&mid_training(FOUR)));
+    let mut b = join(&hosts, &s, 2, dir, &pauses.env(&mid_training(FOUR)));
+    pauses.wait("both workers' jobs held past a checkpoint", 2);
     hosts.set_link(1, false);
     hosts.set_link(2, false);
     // Every lease expires while nobody can reach the coordinator.
@@ -248,10 +271,11 @@ fn a_coordinator_cut_off_from_every_worker_for_a_while_finishes_every_job_once()
     });
     hosts.set_link(1, true);
     hosts.set_link(2, true);
+    pauses.release_all();
     exited_ok(&mut a, Duration::from_secs(300));
     exited_ok(&mut b, Duration::from_secs(300));
     let st = status(&hosts, &s);
     assert_eq!(st["counts"]["succeeded"], 4, "{st}");
     drop(s);
-    assert_results_exact_and_counted_once(&dir.join("data"), ["8000", "1000", "2000"], 4);
+    assert_results_exact_and_counted_once(&dir.join("data"), FOUR, 4);
 }

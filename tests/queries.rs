@@ -10,7 +10,8 @@ use coordinator::output::pareto::{export_columns, PARETO_COLUMNS};
 use serde_json::Value;
 
 use crate::util::{
-    announced, export, in_a_terminal, reference, root, signal, tmp, wait_until, Coordinator, CI_BUDGETS, COORDINATOR,
+    announced, export, in_a_terminal, reference, root, signal, tmp, wait_until, Coordinator, Pauses, CI_BUDGETS,
+    COORDINATOR,
 };
 
 fn ok(args: &[&str]) -> String {
@@ -187,11 +188,13 @@ fn status_shows_each_sweep_and_watching_in_a_terminal_redraws_in_place() {
     assert!(text.ends_with("workers alive: 0; no workers, so no eta: open jobs wait for `worker join`\n"), "{text}");
 }
 
-/// Starts `coordinator sweep`, returning the child and its coordinator URL.
-fn local_sweep(file: &str, data: &std::path::Path) -> (std::process::Child, String) {
+/// Starts `coordinator sweep` with `env` added (a [`Pauses::env`]),
+/// returning the child and its coordinator URL.
+fn local_sweep(file: &str, data: &std::path::Path, env: &[(&str, String)]) -> (std::process::Child, String) {
     let mut child = Command::new(COORDINATOR)
         .args(["sweep", file, "--local-workers", "2", "--lease-ttl", "2s", "--reps", "2000", "--data"])
         .arg(data)
+        .envs(env.iter().map(|(k, v)| (k, v)))
         .env("RAYON_NUM_THREADS", "1")
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
@@ -210,20 +213,24 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
     let ci = root().join("examples/ci.toml");
     let ci = ci.to_str().unwrap();
 
-    // Interrupt once a checkpoint exists, as Ctrl-C would.
-    let (child, url) = local_sweep(ci, &data);
+    // Interrupt once a checkpoint exists, as Ctrl-C would: the local
+    // workers hold their jobs at their first progress report (the stop
+    // ends the pause), so the sweep is mid-way however fast they train.
+    let pauses = Pauses::new(dir);
+    let (child, url) = local_sweep(ci, &data, &pauses.env("every"));
+    let held = pauses.wait("a job held mid-training", 1).remove(0).step;
     wait_until("a job to pass its first checkpoint", Duration::from_secs(300), || {
         let o = Command::new(COORDINATOR).args(["status", "--json", "--coordinator", &url]).output().unwrap();
         let s: Value = serde_json::from_slice(&o.stdout).unwrap_or(Value::Null);
-        s["jobs"].as_array().is_some_and(|j| j.iter().any(|j| j["step"].as_u64() >= Some(1000)))
+        s["jobs"].as_array().is_some_and(|j| j.iter().any(|j| j["step"].as_u64() >= Some(held)))
     });
     signal(child.id() as libc::pid_t, libc::SIGINT);
     let first = child.wait_with_output().unwrap();
     let code = first.status.code();
-    // 130: interrupted; 0 only if the last job finished meanwhile.
-    assert!(code == Some(130) || code == Some(0), "exit {code:?}");
+    // 130: interrupted (held mid-way, the sweep cannot have finished).
+    assert_eq!(code, Some(130), "exit {code:?}");
 
-    let (child, _) = local_sweep(ci, &data);
+    let (child, _) = local_sweep(ci, &data, &[]);
     let done = child.wait_with_output().unwrap();
     assert!(done.status.success(), "exit {:?}", done.status);
     let table = String::from_utf8(done.stdout).unwrap();
@@ -232,7 +239,7 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
         assert!(data.join("plots").join(f).exists(), "{f} missing");
     }
     // A third run has nothing left to do and prints the same table.
-    let (child, _) = local_sweep(ci, &data);
+    let (child, _) = local_sweep(ci, &data, &[]);
     let again = child.wait_with_output().unwrap();
     assert_eq!(String::from_utf8(again.stdout).unwrap(), table);
 

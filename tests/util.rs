@@ -1,6 +1,12 @@
 //! Helpers shared by the end-to-end tests: the binaries, temporary
 //! directories, polling with a deadline, a `coordinator serve` process,
-//! `worker join` and `worker train` processes, and stored results.
+//! `worker join` and `worker train` processes, stored results, and pause
+//! points that hold a job where a test needs it.
+//!
+//! No test may depend on how fast the machine trains: one that needs a job
+//! mid-training (to signal, kill, cut off or read it) pauses the job there
+//! ([`Pauses`]) and acts while it is held, never on a step it hopes to
+//! catch in passing.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -108,8 +114,14 @@ impl Drop for Coordinator {
 }
 
 pub fn join(url: &str, work: &Path, log: &Path) -> Child {
+    join_with(url, work, log, &[])
+}
+
+/// [`join`] with more environment: a [`Pauses::env`], say.
+pub fn join_with(url: &str, work: &Path, log: &Path, env: &[(&str, String)]) -> Child {
     Command::new(worker_bin())
         .args(["join", "--coordinator", url, "--work-dir", work.to_str().unwrap()])
+        .envs(env.iter().map(|(k, v)| (k, v)))
         .env("RAYON_NUM_THREADS", "1")
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
@@ -195,4 +207,92 @@ pub fn in_a_terminal(cmd: &mut Command) -> Vec<u8> {
     }
     assert!(child.wait().unwrap().success(), "{cmd:?} failed");
     out
+}
+
+/// The pause points of the processes a test starts (the worker's
+/// `test-hooks` feature, `worker::pause`): a process started with
+/// [`Pauses::env`] holds each job at the steps named until the test
+/// releases it. Pausing only waits: a paused job ends bit-identical.
+pub struct Pauses {
+    dir: PathBuf,
+}
+
+/// One job held at a pause point.
+#[derive(Debug, Clone)]
+pub struct Paused {
+    /// The process holding it.
+    pub pid: u32,
+    /// The training step it is held after.
+    pub step: u64,
+    /// Its job, as `w_j=W seed=N`.
+    pub job: String,
+    path: PathBuf,
+}
+
+impl Pauses {
+    /// Pause files under `parent` (a test's temporary directory).
+    pub fn new(parent: &Path) -> Self {
+        let dir = parent.join("pauses");
+        std::fs::create_dir_all(&dir).unwrap();
+        Self { dir }
+    }
+
+    /// The environment that pauses a process's jobs `at` training steps:
+    /// `"3000"`, `"1000,5000"`, or `"every"` (each progress report: every
+    /// 1,000 steps and the last).
+    pub fn env(&self, at: &str) -> Vec<(&'static str, String)> {
+        vec![("MERGESWEEP_PAUSE_DIR", self.dir.to_str().unwrap().to_owned()), ("MERGESWEEP_PAUSE_AT", at.to_owned())]
+    }
+
+    /// The jobs held now, in the order they paused within each process.
+    pub fn held(&self) -> Vec<Paused> {
+        let mut held: Vec<(u64, Paused)> = std::fs::read_dir(&self.dir)
+            .unwrap()
+            .flatten()
+            .filter_map(|e| {
+                let path = e.path();
+                let name = path.file_name()?.to_str()?.strip_suffix(".paused")?.to_owned();
+                let (pid, seq) = name.split_once('-')?;
+                // Gone between listing and reading: released meanwhile.
+                let text = std::fs::read_to_string(&path).ok()?;
+                let field = |key: &str| {
+                    text.split_whitespace().find_map(|f| f.strip_prefix(key)?.strip_prefix('=')?.parse::<u64>().ok())
+                };
+                let job = text.split_whitespace().filter(|f| !f.starts_with("step=")).collect::<Vec<_>>().join(" ");
+                Some((seq.parse().ok()?, Paused { pid: pid.parse().ok()?, step: field("step")?, job, path }))
+            })
+            .collect();
+        held.sort_by_key(|(seq, p)| (p.pid, *seq));
+        held.into_iter().map(|(_, p)| p).collect()
+    }
+
+    /// Waits until at least `n` jobs are held, and returns them.
+    pub fn wait(&self, what: &str, n: usize) -> Vec<Paused> {
+        let mut held = Vec::new();
+        wait_until(what, Duration::from_secs(300), || {
+            held = self.held();
+            held.len() >= n
+        });
+        held
+    }
+
+    /// Lets one held job go on.
+    pub fn release(&self, p: &Paused) {
+        let _ = std::fs::remove_file(&p.path);
+    }
+
+    /// Lets every held job go on, and every later pause pass at once.
+    pub fn release_all(&self) {
+        std::fs::write(self.dir.join("released"), "").unwrap();
+        for p in self.held() {
+            self.release(&p);
+        }
+    }
+
+    /// Forgets the pauses of a process that was killed while holding them.
+    pub fn forget(&self, pid: u32) {
+        for p in self.held().into_iter().filter(|p| p.pid == pid) {
+            self.release(&p);
+        }
+    }
 }

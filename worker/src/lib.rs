@@ -13,6 +13,8 @@
 //! - [`checkpoint`]: exact, incremental checkpoints on disk, and their layout.
 //! - [`output`]: the files a local job writes.
 //! - [`alloc`]: the global allocator the binaries that train declare.
+//! - `pause`: pause points for the tests (feature `test-hooks`, off in
+//!   every product build).
 //! - [`join`]: the gRPC client that leases and runs jobs (retrying, with
 //!   `retry`, while the coordinator is away).
 
@@ -27,6 +29,8 @@ pub mod join;
 pub mod mlp;
 pub mod output;
 pub mod pass;
+#[cfg(feature = "test-hooks")]
+pub mod pause;
 pub mod record;
 pub mod replay;
 mod retry;

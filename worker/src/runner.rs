@@ -299,6 +299,8 @@ fn run(
                 .then(|| recent.iter().map(|r| r.episode_return).sum::<f64>() / recent.len() as f64);
             progress(Progress::Train { step: st.step, total: spec.train_steps, records: &st.records, recent_return });
         }
+        #[cfg(feature = "test-hooks")]
+        crate::pause::at(st.step, st.step % PROGRESS_EVERY == 0 || st.step == spec.train_steps, spec, stop);
         let stopping = stop.load(Ordering::Relaxed);
         if let Some(dir) = checkpoints {
             if stopping || st.step % spec.checkpoint_every == 0 || st.step == spec.train_steps {

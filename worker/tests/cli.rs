@@ -60,7 +60,7 @@ fn out_writes_metrics_training_curve_traces_and_checkpoints() {
     assert!(curve.lines().count() > 10);
     let traces: Vec<_> = fs::read_dir(dir.join("traces")).unwrap().collect();
     assert!(!traces.is_empty());
-    assert_eq!(fs::read_to_string(dir.join("checkpoints/LATEST")).unwrap(), "ckpt-000000003000");
+    assert_eq!(fs::read_to_string(dir.join("checkpoints/LATEST")).unwrap(), format!("ckpt-{:0>12}", SMALL[5]));
 }
 
 fn wait_for(path: &Path, limit: Duration) {
@@ -80,15 +80,23 @@ fn killed_with_sigkill_and_resumed_gives_identical_metrics() {
 
     let dir_tmp = tmp("killed");
     let dir = dir_tmp.path();
+    // Held two checkpoints in (the `test-hooks` pause points), so that the
+    // kill comes mid-training however fast the machine trains.
+    let pauses_tmp = tmp("pauses");
+    let pauses = pauses_tmp.path();
+    let held_at = 2 * args[9].parse::<u64>().unwrap();
     let mut child = Command::new(WORKER)
         .arg("train")
         .args(args)
         .args(["--out", dir.to_str().unwrap(), "--json"])
         .env("RAYON_NUM_THREADS", "1")
+        .env("MERGESWEEP_PAUSE_DIR", pauses)
+        .env("MERGESWEEP_PAUSE_AT", held_at.to_string())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
+    wait_for(&pauses.join(format!("{}-0.paused", child.id())), Duration::from_secs(300));
     wait_for(&dir.join("checkpoints/LATEST"), Duration::from_secs(300));
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();

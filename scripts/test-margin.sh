@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# Shows that the tests do not depend on how fast the machine trains: runs
+# the README's test command in a clean clone of HEAD, as another CPU sees it.
+#
+#   scripts/test-margin.sh fast   every test job's budgets divided by 4
+#                                 (train, test and checkpoint steps), as a
+#                                 CPU four times faster sees them
+#   scripts/test-margin.sh slow   a CPU hog on every core, as a CPU twice
+#                                 slower (or a shared node) sees it
+#
+# Extra arguments go to `cargo test` (a test name, say). CARGO_TARGET_DIR
+# may point at an existing build to save compiling the dependencies again.
+#
+# The budgets divided are those of the jobs the tests train through the
+# binaries: the sweep files and budget arrays of tests/, examples/ci.toml
+# and worker/tests/cli.rs. worker/tests/learning.rs (a learning threshold
+# after 200,000 steps) and resume.rs (in-process, nothing waits on it) keep
+# theirs: their budgets are what they check, not a guess at a speed.
+set -euo pipefail
+mode="${1:-}"
+case "$mode" in
+  fast | slow) shift ;;
+  *)
+    echo "usage: $0 fast|slow [cargo test arguments]" >&2
+    exit 2
+    ;;
+esac
+repo="$(cd "$(dirname "$0")/.." && pwd)"
+clone="$(mktemp -d -t mergesweep-margin-XXXXXX)"
+hogs=()
+cleanup() {
+  for pid in "${hogs[@]}"; do kill "$pid" 2>/dev/null || true; done
+  rm -rf "$clone"
+}
+trap cleanup EXIT
+git clone -q "$repo" "$clone"
+cd "$clone"
+# The Python environments the tests use, shared with the checkout's where
+# it has them (.ci/run makes them), else installed here.
+for venv in .venv-sumo .venv-clients; do
+  if [ -d "$repo/$venv" ]; then ln -s "$repo/$venv" "$venv"; fi
+done
+bash scripts/install-sumo.sh >/dev/null
+bash scripts/install-python-clients.sh >/dev/null
+
+if [ "$mode" = fast ]; then
+  python3 - <<'EOF'
+import glob, re
+
+def quarter(m):
+    return str(max(1, int(m) // 4))
+
+files = sorted(glob.glob("tests/*.rs")) + ["examples/ci.toml", "worker/tests/cli.rs"]
+patterns = [
+    # `train_steps = 3000` in sweep files and the tests' inline ones.
+    (re.compile(r"\b(train_steps|test_steps|checkpoint_every) = (\d+)"), lambda m: f"{m[1]} = {quarter(m[2])}"),
+    # Budget arrays: `[&str; 3] = ["32000", "1000", "2000"]`.
+    (re.compile(r'\[&str; 3\] = \["(\d+)", "(\d+)", "(\d+)"\]'),
+     lambda m: '[&str; 3] = ["{}", "{}", "{}"]'.format(*(quarter(m[i]) for i in (1, 2, 3)))),
+    # `worker train` flags: `"--train-steps", "20000"`.
+    (re.compile(r'"--(train-steps|test-steps|checkpoint-every)", "(\d+)"'), lambda m: f'"--{m[1]}", "{quarter(m[2])}"'),
+]
+changed = 0
+for path in files:
+    text = open(path).read()
+    for pattern, to in patterns:
+        text, n = pattern.subn(to, text)
+        changed += n
+    open(path, "w").write(text)
+print(f"test-margin: {changed} budgets divided by 4")
+EOF
+else
+  for _ in $(seq "$(nproc)"); do
+    (while :; do :; done) &
+    hogs+=("$!")
+  done
+  echo "test-margin: ${#hogs[@]} CPU hogs running"
+fi
+
+CI="${CI:-true}" cargo test --workspace "$@"
