@@ -250,3 +250,30 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
         assert_eq!(metrics, reference(&w_j.to_string(), &seed.to_string(), CI_BUDGETS), "w_j {w_j} seed {seed}");
     }
 }
+
+/// The ids that `download --help` and the docs' examples name are those
+/// `examples/ci.toml` really gets (ids are content hashes, the same on every
+/// machine), so that a user can paste them.
+#[test]
+fn the_help_and_the_docs_name_the_ids_examples_ci_toml_gets() {
+    let tmp_dir = tmp("ids");
+    let c = Coordinator::start(&tmp_dir.path().join("data"), 0, &[]);
+    let o = c.cli(&["submit", root().join("examples/ci.toml").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sweep = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
+    let runs = c.run_ids(&sweep, &[]);
+    let help = Command::new(COORDINATOR).args(["download", "--help"]).output().unwrap();
+    let help = String::from_utf8(help.stdout).unwrap();
+    let named: Vec<&str> = help
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("coordinator download ")?.split_whitespace().next())
+        .collect();
+    assert!(!named.is_empty(), "{help}");
+    for id in named {
+        assert!(runs.iter().any(|r| r == id), "`download --help` names {id}, not a run of ci.toml: {runs:?}");
+    }
+    for doc in ["docs/http-api.md", "docs/guide.md"] {
+        let text = std::fs::read_to_string(root().join(doc)).unwrap();
+        assert!(text.contains(&sweep) && text.contains(&runs[0]), "{doc} names other ids than {sweep} and {}", runs[0]);
+    }
+}

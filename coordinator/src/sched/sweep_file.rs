@@ -418,4 +418,55 @@ max_runs = 200
         let most = OK.replace("seeds = 2", "seeds = 50000");
         assert_eq!(SweepFile::parse(&most).unwrap().into_sweep().unwrap().jobs.len(), MAX_RUNS);
     }
+
+    /// Every key a sweep file takes, as a path (`ddpg.hidden`,
+    /// `env.road.entry_d`), from the types serde reads it into.
+    fn config_keys() -> Vec<String> {
+        let adaptive = "[adaptive]\nmin_seeds = 2\nmax_seeds = 3\nci_width = { avg_jerk = 1.0 }\nmax_runs = 8\n";
+        let mut file = SweepFile::parse(&format!("{}\n{adaptive}", OK.replace("seeds = 2\n", ""))).unwrap();
+        file.seeds = Some(Seeds::Count(2));
+        fn walk(prefix: &str, v: &serde_json::Value, out: &mut Vec<String>) {
+            match v.as_object() {
+                // `ci_width` is a table of metrics, the user's keys.
+                Some(map) if !prefix.ends_with("ci_width") => {
+                    for (k, v) in map {
+                        let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                        walk(&path, v, out);
+                    }
+                }
+                _ => out.push(prefix.to_owned()),
+            }
+        }
+        let mut keys = Vec::new();
+        walk("", &serde_json::to_value(&file).unwrap(), &mut keys);
+        keys
+    }
+
+    #[test]
+    fn every_config_key_is_in_the_reference() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/reference/config.md");
+        let doc = std::fs::read_to_string(&path).unwrap();
+        // The reference's sections, by the table a key sits in.
+        let section = |title: &str| {
+            let start = doc.find(&format!("\n## {title}")).unwrap_or_else(|| panic!("no section `{title}`"));
+            let rest = &doc[start + 4..];
+            rest[..rest.find("\n## ").unwrap_or(rest.len())].to_owned()
+        };
+        let (top, ddpg, env, adaptive) =
+            (section("Sweep file"), section("`[ddpg]`"), section("`[env]`"), section("`[adaptive]`"));
+        let keys = config_keys();
+        assert!(keys.len() > 50, "{keys:?}");
+        for key in &keys {
+            let (table, name) = match key.split_once('.') {
+                Some(("ddpg", rest)) => (&ddpg, rest),
+                Some(("env", rest)) => (&env, rest),
+                Some(("adaptive", rest)) => (&adaptive, rest),
+                _ => (&top, key.as_str()),
+            };
+            assert!(table.contains(&format!("| `{name}` |")), "`{key}` is missing from {}", path.display());
+        }
+        for table in ["ddpg", "env", "adaptive"] {
+            assert!(top.contains(&format!("| `[{table}]` |")), "`[{table}]` is missing from the top-level table");
+        }
+    }
 }
