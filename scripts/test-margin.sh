@@ -48,12 +48,15 @@ if [ "$mode" = fast ]; then
 import glob, re
 
 def quarter(m):
-    return str(max(1, int(m) // 4))
+    # A zero stays zero: it is a bad-input case, not a budget.
+    n = int(m)
+    return str(n if n == 0 else max(1, n // 4))
 
 files = sorted(glob.glob("tests/*.rs")) + ["examples/ci.toml", "worker/tests/cli.rs"]
 patterns = [
-    # `train_steps = 3000` in sweep files and the tests' inline ones.
-    (re.compile(r"\b(train_steps|test_steps|checkpoint_every) = (\d+)"), lambda m: f"{m[1]} = {quarter(m[2])}"),
+    # `train_steps = 3000` in sweep files and the tests' inline ones, where
+    # it follows a `\n` escape (so no word boundary before it).
+    (re.compile(r"(train_steps|test_steps|checkpoint_every) = (\d+)"), lambda m: f"{m[1]} = {quarter(m[2])}"),
     # Budget arrays: `[&str; 3] = ["32000", "1000", "2000"]`.
     (re.compile(r'\[&str; 3\] = \["(\d+)", "(\d+)", "(\d+)"\]'),
      lambda m: '[&str; 3] = ["{}", "{}", "{}"]'.format(*(quarter(m[i]) for i in (1, 2, 3)))),
