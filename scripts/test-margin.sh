@@ -8,7 +8,8 @@
 #   scripts/test-margin.sh slow   a CPU hog on every core, as a CPU twice
 #                                 slower (or a shared node) sees it
 #
-# Extra arguments go to `cargo test` (a test name, say). CARGO_TARGET_DIR
+# Extra arguments go to `cargo test` before its `--` (`-p worker`, say),
+# and every test binary runs even when one fails. CARGO_TARGET_DIR
 # may point at an existing build to save compiling the dependencies again.
 #
 # The budgets divided are those of the jobs the tests train through the
@@ -80,4 +81,12 @@ else
   echo "test-margin: ${#hogs[@]} CPU hogs running"
 fi
 
-CI="${CI:-true}" cargo test --workspace "$@"
+# With the budgets divided, two tests must fail: they pin the content ids
+# of examples/ci.toml (a hash of its budgets, among the rest), which is what
+# they check, not a speed.
+skip=()
+if [ "$mode" = fast ]; then
+  skip=(--skip an_adaptive_sweep_starts_at_min_seeds_and_leaves_other_ids_as_they_were
+    --skip the_help_and_the_docs_name_the_ids_examples_ci_toml_gets)
+fi
+CI="${CI:-true}" cargo test --workspace --no-fail-fast "$@" -- "${skip[@]}"
