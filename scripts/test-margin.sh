@@ -13,10 +13,12 @@
 # may point at an existing build to save compiling the dependencies again.
 #
 # The budgets divided are those of the jobs the tests train through the
-# binaries: the sweep files and budget arrays of tests/, examples/ci.toml
-# and worker/tests/cli.rs. worker/tests/learning.rs (a learning threshold
-# after 200,000 steps) and resume.rs (in-process, nothing waits on it) keep
-# theirs: their budgets are what they check, not a guess at a speed.
+# binaries: the sweep files and budget arrays of tests/, examples/ci.toml,
+# and the job worker/tests/cli.rs kills mid-training. The other jobs of
+# cli.rs (what a budget's outputs hold), worker/tests/learning.rs (a
+# learning threshold after 200,000 steps) and resume.rs (in-process,
+# nothing waits on it) keep theirs: their budgets are what they check, not
+# a guess at a speed.
 set -euo pipefail
 mode="${1:-}"
 case "$mode" in
@@ -53,7 +55,7 @@ def quarter(m):
     n = int(m)
     return str(n if n == 0 else max(1, n // 4))
 
-files = sorted(glob.glob("tests/*.rs")) + ["examples/ci.toml", "worker/tests/cli.rs"]
+files = sorted(glob.glob("tests/*.rs")) + ["examples/ci.toml"]
 patterns = [
     # `train_steps = 3000` in sweep files and the tests' inline ones, where
     # it follows a `\n` escape (so no word boundary before it).
@@ -64,13 +66,24 @@ patterns = [
     # `worker train` flags: `"--train-steps", "20000"`.
     (re.compile(r'"--(train-steps|test-steps|checkpoint-every)", "(\d+)"'), lambda m: f'"--{m[1]}", "{quarter(m[2])}"'),
 ]
-changed = 0
-for path in files:
-    text = open(path).read()
+def divide(text):
+    global changed
     for pattern, to in patterns:
         text, n = pattern.subn(to, text)
         changed += n
-    open(path, "w").write(text)
+    return text
+
+changed = 0
+for path in files:
+    text = open(path).read()
+    open(path, "w").write(divide(text))
+# In worker/tests/cli.rs only the job that is killed mid-training: the
+# others check what their budget's outputs hold (rows, the last checkpoint).
+path = "worker/tests/cli.rs"
+text = open(path).read()
+start = text.index("fn killed_with_sigkill_and_resumed_gives_identical_metrics")
+end = text.index("\n}\n", start)
+open(path, "w").write(text[:start] + divide(text[start:end]) + text[end:])
 print(f"test-margin: {changed} budgets divided by 4")
 EOF
 else

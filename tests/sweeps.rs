@@ -87,8 +87,11 @@ fn a_run_two_sweeps_hold_is_trained_once_and_exported_by_both() {
     let c = Coordinator::start(&dir.join("data"), 0, &[]);
     let (one, two) = (dir.join("grow.toml"), dir.join("other.toml"));
     std::fs::write(&one, TWO_SEEDS).unwrap();
-    std::fs::write(&two, TWO_SEEDS.replace("grow", "other").replace("[0.0]", "[0.0, 0.015]").replace("= 2", "= [2]"))
-        .unwrap();
+    std::fs::write(
+        &two,
+        TWO_SEEDS.replace("grow", "other").replace("[0.0]", "[0.0, 0.015]").replace("seeds = 2", "seeds = [2]"),
+    )
+    .unwrap();
     let first = ok(&c.cli(&["submit", one.to_str().unwrap()])).split_whitespace().nth(1).unwrap().to_owned();
     let out = ok(&c.cli(&["submit", two.to_str().unwrap()]));
     let second = out.split_whitespace().nth(1).unwrap().to_owned();
