@@ -105,6 +105,8 @@ fn a_worker_killed_mid_job_is_resumed_elsewhere_bit_identically() {
     let mut a = join_with(&c.url, &dir.join("wa"), &dir.join("a.log"), &pauses.env("5000"));
     pauses.wait("the job held past two checkpoints", 1);
     wait_until("two checkpoints' worth of progress", Duration::from_secs(300), || step_of(&c) >= 5000);
+    let run = job_field(&c.status(), "job_id")[0].as_str().unwrap().to_owned();
+    wait_until("the second checkpoint stored", Duration::from_secs(300), || c.committed_checkpoint(&run) >= Some(4000));
     a.kill().unwrap(); // SIGKILL
     a.wait().unwrap();
     assert!(step_of(&c) < 16000, "killed too late");

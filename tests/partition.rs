@@ -13,7 +13,9 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use crate::util::{announced, exited_ok, reference, tmp, wait_until, worker_bin, Pauses, COORDINATOR};
+use crate::util::{
+    announced, committed_checkpoint, exited_ok, reference, tmp, wait_until, worker_bin, Pauses, COORDINATOR,
+};
 
 fn ip(args: &[&str]) -> Output {
     Command::new("ip").args(args).output().expect("the ip command (iproute2)")
@@ -129,6 +131,15 @@ fn cli(hosts: &Hosts, s: &Serve, args: &[&str]) -> Output {
     hosts.exec(&hosts.coordinator, Path::new(COORDINATOR)).args(args).args(["--coordinator", &url]).output().unwrap()
 }
 
+/// `run`'s page, fetched on the coordinator host over its loopback.
+fn run_page(hosts: &Hosts, s: &Serve, run: &str) -> String {
+    let url = format!("http://127.0.0.1:{}/runs/{run}", s.port);
+    let script = format!("import urllib.request; print(urllib.request.urlopen({url:?}).read().decode())");
+    let o = hosts.exec(&hosts.coordinator, Path::new("python3")).args(["-c", &script]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
 fn status(hosts: &Hosts, s: &Serve) -> Value {
     let o = cli(hosts, s, &["status", "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -217,6 +228,12 @@ fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_i
     let held = pauses.wait("worker 1's job held mid-training", 1);
     wait_until("a checkpoint's worth of progress", Duration::from_secs(300), || {
         step(&status(&hosts, &s)) >= held[0].step / 1000 * 1000
+    });
+    // Stored at the coordinator before the link goes, for worker 2 to resume.
+    let run = jobs(&status(&hosts, &s))[0]["job_id"].as_str().unwrap().to_owned();
+    let every: u64 = LONG[2].parse().unwrap();
+    wait_until("a checkpoint stored", Duration::from_secs(300), || {
+        committed_checkpoint(&run_page(&hosts, &s, &run)) >= Some(every)
     });
     hosts.set_link(1, false);
     // Past the 3 s lease: the coordinator requeues the job, attempt 2.

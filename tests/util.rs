@@ -99,6 +99,12 @@ impl Coordinator {
         jobs.as_array().unwrap().iter().map(|j| j["job_id"].as_str().unwrap().to_owned()).collect()
     }
 
+    /// The training step of the checkpoint the coordinator has committed
+    /// for `run`, as its run page says.
+    pub fn committed_checkpoint(&self, run: &str) -> Option<u64> {
+        committed_checkpoint(&http_get(self.port, &format!("/runs/{run}")))
+    }
+
     pub fn kill(mut self) -> (PathBuf, u16) {
         self.child.kill().unwrap();
         self.child.wait().unwrap();
@@ -111,6 +117,25 @@ impl Drop for Coordinator {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// The body of `GET path` from a plaintext, tokenless coordinator on
+/// loopback `port`.
+pub fn http_get(port: u16, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).unwrap();
+    raw.split_once("\r\n\r\n").map(|(_, body)| body.to_owned()).unwrap_or_default()
+}
+
+/// The step of the committed checkpoint a run page names, if any. A test
+/// that needs a job to resume from the coordinator's checkpoint waits for
+/// it: uploads go on beside training, and a loaded machine stores them
+/// late.
+pub fn committed_checkpoint(run_page: &str) -> Option<u64> {
+    run_page.split("committed at training step ").nth(1)?.split(';').next()?.trim().parse().ok()
 }
 
 pub fn join(url: &str, work: &Path, log: &Path) -> Child {
