@@ -3,32 +3,19 @@
 //! for the same question; a running job's live curve and its attempts, from
 //! a real worker. Requests are plain HTTP/1.1 over a TCP socket.
 
-use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
 use serde_json::Value;
 
-use crate::util::{exited_ok, join_with, tmp, wait_until, Coordinator, Pauses};
+use crate::util::{exited_ok, get_with, join_with, tmp, wait_until, Coordinator, Pauses};
 
 /// `GET path` with an optional bearer token: the status code and body.
 fn get(port: u16, path: &str, token: Option<&str>) -> (u16, String) {
     let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
     let (code, _, body) = get_with(port, path, &auth);
     (code, body)
-}
-
-/// `GET path` with `extra` header lines (each ending in CRLF): the status
-/// code, the head and the body.
-fn get_with(port: u16, path: &str, extra: &str) -> (u16, String, String) {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{extra}Connection: close\r\n\r\n").unwrap();
-    let mut raw = String::new();
-    s.read_to_string(&mut raw).unwrap();
-    let (head, body) = raw.split_once("\r\n\r\n").unwrap();
-    let code = head.split_whitespace().nth(1).unwrap().parse().unwrap();
-    (code, head.to_owned(), body.to_owned())
 }
 
 /// Writes a 2 x 2 sweep into `data`, three runs finished (20 records

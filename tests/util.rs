@@ -8,7 +8,7 @@
 //! ([`Pauses`]) and acts while it is held, never on a step it hopes to
 //! catch in passing.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStderr, Command, Output, Stdio};
 use std::sync::mpsc;
@@ -122,12 +122,19 @@ impl Drop for Coordinator {
 /// The body of `GET path` from a plaintext, tokenless coordinator on
 /// loopback `port`.
 pub fn http_get(port: u16, path: &str) -> String {
-    use std::io::{Read, Write};
+    get_with(port, path, "").2
+}
+
+/// `GET path` with `extra` header lines (each ending in CRLF): the status
+/// code, the head and the body.
+pub fn get_with(port: u16, path: &str, extra: &str) -> (u16, String, String) {
     let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{extra}Connection: close\r\n\r\n").unwrap();
     let mut raw = String::new();
     s.read_to_string(&mut raw).unwrap();
-    raw.split_once("\r\n\r\n").map(|(_, body)| body.to_owned()).unwrap_or_default()
+    let (head, body) = raw.split_once("\r\n\r\n").unwrap();
+    let code = head.split_whitespace().nth(1).unwrap().parse().unwrap();
+    (code, head.to_owned(), body.to_owned())
 }
 
 /// The step of the committed checkpoint a run page names, if any. A test
