@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
-use coordinator::output::pareto::{export_columns, PARETO_COLUMNS};
+use coordinator::output::report::{export_columns, PARETO_COLUMNS};
 use serde_json::Value;
 
 use crate::util::{

@@ -32,11 +32,11 @@ mod load_uploads;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use coordinator::model::jobs::now_ms;
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::intake;
 use coordinator::rpc::server::{self, Options};
-use coordinator::sched::jobs::now_ms;
-use coordinator::sched::store::Store;
+use coordinator::store::Store;
 use coordinator::Scheduler;
 use proto::v1 as pb;
 use proto::v1::coordinator_client::CoordinatorClient;
@@ -107,7 +107,7 @@ async fn main() -> anyhow::Result<()> {
             tls: None,
             limits: Limits::for_this_process(),
             checkpoint_mb_per_s: budget,
-            background: coordinator::sched::os_priority::Demotion::DEDICATED,
+            background: coordinator::runtime::priority::Demotion::DEDICATED,
         };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;

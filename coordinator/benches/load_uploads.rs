@@ -43,7 +43,7 @@ pub fn sent() -> u64 {
 /// Lowers the calling thread's priority to the least: `SCHED_IDLE`, as the
 /// coordinator's background threads.
 fn lowest_priority() {
-    coordinator::sched::os_priority::demote_current(coordinator::sched::os_priority::ThreadClass::Idle);
+    coordinator::runtime::priority::demote_current(coordinator::runtime::priority::ThreadClass::Idle);
 }
 
 /// The bytes of a full replay upload, made before the measured window

@@ -12,9 +12,9 @@ use std::time::Instant;
 use coordinator::analysis::aggregate;
 use coordinator::analysis::bootstrap::Bootstrap;
 use coordinator::fixture::{self, Fixture};
-use coordinator::output::pareto::{self as report, Format};
-use coordinator::sched::runs::{self as results, Detail};
-use coordinator::sched::store::Store;
+use coordinator::output::report::{self as report, Format};
+use coordinator::query::runs::{self as results, Detail};
+use coordinator::store::Store;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);

@@ -11,11 +11,11 @@ use sim_core::trace::{TracePoint, TraceRow};
 use sim_core::{Outcome, RunMetrics};
 use worker::EpisodeRecord;
 
-use crate::sched::error::CoordError;
-use crate::sched::ids::SweepId;
+use crate::error::CoordError;
+use crate::model::ids::SweepId;
 use crate::sched::requests::{LeaseRef, LeaseReply};
 use crate::sched::scheduler::Scheduler;
-use crate::sched::store::{JobResult, Store};
+use crate::store::{JobResult, Store};
 
 /// What to store.
 #[derive(Debug, Clone)]

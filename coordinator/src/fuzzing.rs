@@ -10,9 +10,9 @@ use prost::Message;
 use proto::v1 as pb;
 use worker::JobSpec;
 
+use crate::model::sweep_file::{SweepFile, MAX_RUNS};
 use crate::rpc::convert;
 use crate::sched::plausible;
-use crate::sched::sweep_file::{SweepFile, MAX_RUNS};
 
 /// A harness: arbitrary bytes in, a panic only on a broken invariant.
 pub type Harness = fn(&[u8]);

@@ -22,15 +22,20 @@
 //! parses flags and calls these layers.
 
 pub mod analysis;
+pub mod error;
 #[cfg(feature = "fixture")]
 pub mod fixture;
 #[cfg(any(test, feature = "fuzzing"))]
 pub mod fuzzing;
 pub mod local_sweep;
+pub mod model;
 pub mod output;
+pub mod query;
 pub mod rpc;
+pub mod runtime;
 pub mod sched;
+pub mod store;
 pub mod web;
 
-pub use sched::error::CoordError;
+pub use error::CoordError;
 pub use sched::scheduler::Scheduler;

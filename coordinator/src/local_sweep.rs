@@ -18,14 +18,14 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tokio::sync::watch;
 use worker::join::{join, JoinOptions};
 
+use crate::model::ids::SweepId;
+use crate::model::jobs::{now_ms, Phase};
+use crate::query::runs::{Detail, SweepData};
 use crate::rpc::incoming::Limits;
 use crate::rpc::server::{self, Options};
-use crate::sched::ids::SweepId;
-use crate::sched::jobs::{now_ms, Phase};
 use crate::sched::requests::LeaseRef;
-use crate::sched::runs::{Detail, SweepData};
 use crate::sched::scheduler::Scheduler;
-use crate::sched::store::Store;
+use crate::store::Store;
 
 /// How to run a local sweep.
 #[derive(Debug, Clone)]
@@ -64,7 +64,7 @@ pub async fn run_local(
     stop: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<LocalOutcome> {
     // A sweep file that will be refused makes no data directory.
-    crate::sched::sweep_file::SweepFile::parse(toml_text)?.into_sweep()?;
+    crate::model::sweep_file::SweepFile::parse(toml_text)?.into_sweep()?;
     std::fs::create_dir_all(&opts.data).with_context(|| format!("creating {}", opts.data.display()))?;
     let store_path = store_dir(&opts.data);
     let store = Store::open(&store_path).with_context(|| format!("opening {}", store_path.display()))?;
@@ -94,7 +94,7 @@ pub async fn run_local(
         limits: Limits::for_this_process(),
         checkpoint_mb_per_s: crate::rpc::intake::DEFAULT_MB_PER_S,
         // The workers train in this process, on every CPU.
-        background: crate::sched::os_priority::Demotion::SHARED,
+        background: crate::runtime::priority::Demotion::SHARED,
     };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
         let _ = server_stop_rx.await;

@@ -4,8 +4,8 @@
 
 use std::collections::HashMap;
 
-use crate::sched::jobs::Phase;
-use crate::sched::snapshot::{JobStatus, Snapshot};
+use crate::model::jobs::Phase;
+use crate::query::snapshot::{JobStatus, Snapshot};
 
 /// Jobs per phase, every phase named.
 fn counts<'a>(jobs: impl Iterator<Item = &'a JobStatus> + Clone) -> String {
@@ -110,8 +110,8 @@ pub fn to_json(s: &Snapshot) -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sched::ids::{Attempt, JobId, SweepId};
-    use crate::sched::snapshot::SweepStatus;
+    use crate::model::ids::{Attempt, JobId, SweepId};
+    use crate::query::snapshot::SweepStatus;
 
     fn job(sweep: &str, i: usize, phase: Phase, step: u64) -> JobStatus {
         JobStatus {
@@ -173,7 +173,7 @@ mod tests {
     #[test]
     fn a_finished_job_keeps_its_worker_and_wall_time() {
         let mut snap = snapshot(1, None);
-        snap.jobs[0].worker = Some(crate::sched::ids::WorkerId("w-host-1".into()));
+        snap.jobs[0].worker = Some(crate::model::ids::WorkerId("w-host-1".into()));
         snap.jobs[0].seconds = Some(318.4);
         let table = jobs_text(&snap);
         let row = table.lines().nth(1).unwrap();

@@ -1,7 +1,7 @@
 //! `coordinator du` and `coordinator gc`, for people: a store's bytes by
 //! kind, and what a collection removed.
 
-use crate::sched::store::{Collected, Usage};
+use crate::store::{Collected, Usage};
 
 fn mb(bytes: u64) -> String {
     format!("{:.1} MB", bytes as f64 / 1e6)
@@ -46,7 +46,7 @@ pub fn collected(c: &Collected) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sched::store::{Amount, Compacted};
+    use crate::store::{Amount, Compacted};
 
     #[test]
     fn gc_says_what_it_removed_and_compacted() {

@@ -10,12 +10,12 @@ use proto::v1::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
 
 use super::convert;
-use crate::sched::error::CoordError;
-use crate::sched::ids::{JobId, SweepId};
+use crate::error::CoordError;
+use crate::model::ids::{JobId, SweepId};
+use crate::query::runs::{Detail, SweepData};
+use crate::query::snapshot::Snapshot;
 use crate::sched::requests::Submitted;
-use crate::sched::runs::{Detail, SweepData};
 use crate::sched::scheduler::Retried;
-use crate::sched::snapshot::Snapshot;
 
 /// Where a coordinator is and how to reach it.
 #[derive(Debug, Clone)]

@@ -6,15 +6,15 @@ use proto::v1 as pb;
 use tonic::Status;
 
 use crate::analysis::aggregate::{Run, RunState};
-use crate::sched::error::CoordError;
-use crate::sched::ids::{Attempt, JobId, SweepId, WorkerId};
-use crate::sched::jobs::TableError;
+use crate::error::CoordError;
+use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::model::jobs::TableError;
+use crate::query::runs::{RunData, SweepData};
+use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
 use crate::sched::live::EpisodeEnd;
 use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Revised, Submitted};
-use crate::sched::runs::{RunData, SweepData};
 use crate::sched::scheduler::Retried;
-use crate::sched::snapshot::{JobStatus, Snapshot, SweepStatus};
-use crate::sched::store::JobResult;
+use crate::store::JobResult;
 
 /// Maps every coordinator error to its gRPC status.
 pub fn status_of(e: CoordError) -> Status {
@@ -285,8 +285,8 @@ pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sched::jobs::Phase;
-    use crate::sched::run_info::RunInfo;
+    use crate::model::jobs::Phase;
+    use crate::query::run_info::RunInfo;
 
     #[test]
     fn a_snapshot_survives_the_wire_and_an_unknown_state_is_refused() {

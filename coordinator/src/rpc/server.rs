@@ -15,8 +15,8 @@ use super::incoming::{self, Limits};
 use super::intake::Intake;
 use super::service::Service;
 use super::tls::{self, TlsError};
-use crate::sched::jobs::now_ms;
-use crate::sched::os_priority::{self, Demotion};
+use crate::model::jobs::now_ms;
+use crate::runtime::priority::{self, Demotion};
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
 
@@ -91,7 +91,7 @@ pub async fn run(
                     // sled starts its I/O threads as it needs them, from
                     // any thread: demoted here once a second.
                     if let Some(class) = sled_io.filter(|_| round % 4 == 0) {
-                        os_priority::demote_threads_named(os_priority::SLED_IO_PREFIX, class);
+                        priority::demote_threads_named(priority::SLED_IO_PREFIX, class);
                     }
                     s.tick(now_ms())
                 })

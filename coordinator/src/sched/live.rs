@@ -6,7 +6,7 @@
 
 use std::collections::VecDeque;
 
-use super::error::CoordError;
+use crate::error::CoordError;
 
 /// Most points a live curve keeps.
 pub const MAX_POINTS: usize = 1024;

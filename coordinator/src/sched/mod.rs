@@ -1,33 +1,12 @@
-//! Jobs and their lifecycle: typed ids, the job state machine, sweep files,
-//! the sled store, and the scheduler that writes the table through to the
-//! store. Names no protobuf or tonic type.
+//! The scheduler: the job table in memory, written through to the store in
+//! the order its transitions happened ([`write_order`]), with the pace of
+//! each lease ([`pace`]), live training curves ([`live`]), the plausibility
+//! of reports ([`plausible`]) and the requests it answers ([`requests`]).
+//! Names no protobuf or tonic type.
 
-pub mod attempts;
-mod blob_sync;
-pub mod blocking;
-pub mod bulk_pool;
-pub mod error;
-pub mod file_bytes;
-pub mod fsync_times;
-pub mod ids;
-pub mod jobs;
 pub mod live;
-pub mod os_priority;
 pub mod pace;
 pub mod plausible;
 pub mod requests;
-pub mod revision;
-pub mod run_files;
-pub mod run_info;
-pub mod runs;
 pub mod scheduler;
-pub mod session;
-pub mod snapshot;
-pub mod standing;
-pub mod store;
-mod store_bulk;
-mod store_bulk_layout;
-mod store_open;
-mod store_records;
-pub mod sweep_file;
 mod write_order;

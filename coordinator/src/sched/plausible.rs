@@ -6,7 +6,7 @@
 use sim_core::RunMetrics;
 use worker::JobSpec;
 
-use super::error::CoordError;
+use crate::error::CoordError;
 
 /// Slack for sums and bounds computed in floating point.
 const EPS: f64 = 1e-9;

@@ -3,9 +3,9 @@
 
 use worker::JobSpec;
 
-use super::ids::{Attempt, JobId, SweepId, WorkerId};
-use super::jobs::Job;
-use super::live::EpisodeEnd;
+use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::model::jobs::Job;
+use crate::sched::live::EpisodeEnd;
 
 /// The answer to a lease request.
 #[derive(Debug, Clone, PartialEq)]

@@ -9,13 +9,13 @@ use axum::routing::get;
 use axum::Router;
 
 use super::{call, ApiError, Web};
-use crate::output::pareto::{self, Format, TableView};
+use crate::error::CoordError;
+use crate::model::ids::{JobId, SweepId};
+use crate::model::jobs::now_ms;
+use crate::output::report::{self, Format, TableView};
 use crate::output::status;
-use crate::sched::error::CoordError;
-use crate::sched::ids::{JobId, SweepId};
-use crate::sched::jobs::now_ms;
-use crate::sched::runs::{Detail, SweepData};
-use crate::sched::store::JobResult;
+use crate::query::runs::{Detail, SweepData};
+use crate::store::JobResult;
 
 /// The API's routes.
 pub(super) fn routes() -> Router<Web> {
@@ -69,7 +69,7 @@ async fn result(web: &Web, id: String) -> Result<JobResult, ApiError> {
 
 async fn records_csv(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let r = result(&web, id).await?;
-    Ok(body("text/csv; charset=utf-8", rendered(pareto::records_csv(&r.records))?))
+    Ok(body("text/csv; charset=utf-8", rendered(report::records_csv(&r.records))?))
 }
 
 async fn records_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
@@ -118,7 +118,7 @@ async fn data(web: &Web, id: String) -> Result<SweepData, ApiError> {
     call(web, move |s| s.results(Some(&id), Detail::Metrics)).await
 }
 
-fn rendered(r: Result<String, pareto::OutputError>) -> Result<String, ApiError> {
+fn rendered(r: Result<String, report::OutputError>) -> Result<String, ApiError> {
     r.map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
 }
 
@@ -128,7 +128,7 @@ async fn pareto_json(State(web): State<Web>, Path(id): Path<String>) -> Result<R
     let reports = web.reports.clone();
     let text = call(&web, move |s| {
         let a = reports.get(s, &id, &s.snapshot(Some(&id), now_ms())?)?;
-        Ok(pareto::pareto(&a.report, a.targets.as_ref().as_ref(), Format::Json, &TableView::default()))
+        Ok(report::pareto(&a.report, a.targets.as_ref().as_ref(), Format::Json, &TableView::default()))
     })
     .await?;
     Ok(body("application/json", rendered(text)?))
@@ -136,10 +136,10 @@ async fn pareto_json(State(web): State<Web>, Path(id): Path<String>) -> Result<R
 
 async fn export_csv(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let d = data(&web, id).await?;
-    Ok(body("text/csv; charset=utf-8", rendered(pareto::export(&d, Format::Csv))?))
+    Ok(body("text/csv; charset=utf-8", rendered(report::export(&d, Format::Csv))?))
 }
 
 async fn export_json(State(web): State<Web>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let d = data(&web, id).await?;
-    Ok(body("application/json", rendered(pareto::export(&d, Format::Json))?))
+    Ok(body("application/json", rendered(report::export(&d, Format::Json))?))
 }

@@ -19,10 +19,10 @@ use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
 use prometheus_client::metrics::MetricType;
 use prometheus_client::registry::Registry;
 
-use crate::sched::error::CoordError;
-use crate::sched::fsync_times::FsyncReading;
-use crate::sched::jobs::{now_ms, Phase};
+use crate::error::CoordError;
+use crate::model::jobs::{now_ms, Phase};
 use crate::sched::scheduler::Scheduler;
+use crate::store::fsync_times::FsyncReading;
 
 /// Longest request path kept as a `method` label; longer ones, and paths
 /// no route answers, count as `other`, so clients cannot grow the label

@@ -16,10 +16,10 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
 
-use crate::sched::bulk_pool::{BulkPool, BulkThreads};
-use crate::sched::error::CoordError;
-use crate::sched::ids::{ImplausibleId, MAX_ID};
-use crate::sched::os_priority::ThreadClass;
+use crate::error::CoordError;
+use crate::model::ids::{ImplausibleId, MAX_ID};
+use crate::runtime::bulk_pool::{BulkPool, BulkThreads};
+use crate::runtime::priority::ThreadClass;
 use crate::sched::scheduler::Scheduler;
 
 /// The web's thread (our choice): one, at niceness +10. Not idle-class
@@ -28,16 +28,16 @@ use crate::sched::scheduler::Scheduler;
 const WEB_THREADS: BulkThreads = BulkThreads { threads: 1, class: ThreadClass::Nice(10) };
 
 mod api;
+mod dashboard;
+mod login;
 pub mod metrics;
-mod pages;
 mod reports;
-mod session;
 
 /// What the handlers share.
 #[derive(Clone)]
 struct Web {
     state: Arc<Scheduler>,
-    gate: session::Gate,
+    gate: login::Gate,
     metrics: Arc<metrics::Metrics>,
     reports: Arc<reports::Reports>,
     pool: Arc<BulkPool>,
@@ -82,7 +82,7 @@ pub fn router(
     metrics: Arc<metrics::Metrics>,
 ) -> std::io::Result<Router> {
     let pool = Arc::new(BulkPool::start(WEB_THREADS)?);
-    let web = Web { state, gate: session::Gate::new(token, tls), metrics, reports: Default::default(), pool };
+    let web = Web { state, gate: login::Gate::new(token, tls), metrics, reports: Default::default(), pool };
     let api = Router::new()
         .route("/metrics", get(api::prometheus))
         .merge(api::routes())
@@ -90,7 +90,7 @@ pub fn router(
     Ok(Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .merge(api)
-        .merge(pages::routes(web.clone()))
+        .merge(dashboard::routes(web.clone()))
         .with_state(web))
 }
 

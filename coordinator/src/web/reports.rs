@@ -12,13 +12,13 @@ use std::sync::{Arc, Mutex, OnceLock};
 use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::Report;
 use crate::analysis::bootstrap::Bootstrap;
+use crate::error::CoordError;
+use crate::model::ids::{JobId, SweepId};
+use crate::model::jobs::Phase;
 use crate::output::pages::Figures;
-use crate::sched::error::CoordError;
-use crate::sched::ids::{JobId, SweepId};
-use crate::sched::jobs::Phase;
-use crate::sched::runs::{Detail, SweepData};
+use crate::query::runs::{Detail, SweepData};
+use crate::query::snapshot::Snapshot;
 use crate::sched::scheduler::Scheduler;
-use crate::sched::snapshot::Snapshot;
 
 /// Most sweeps kept; past it, the cache starts afresh (an entry costs a
 /// query and an aggregation to rebuild, nothing more).
@@ -61,7 +61,7 @@ fn tag(sweep: &SweepId, key: &Key) -> Arc<str> {
     for (id, phase) in key {
         parts.extend([id.0.as_bytes(), phase.as_str().as_bytes()]);
     }
-    super::session::digest(&parts)[..16].into()
+    super::login::digest(&parts)[..16].into()
 }
 
 impl Reports {

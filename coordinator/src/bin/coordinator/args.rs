@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use coordinator::analysis::bootstrap::Bootstrap;
-use coordinator::output::pareto::{Format, UnknownMetric};
+use coordinator::output::report::{Format, UnknownMetric};
 use coordinator::rpc::client::Endpoint;
 use coordinator::rpc::intake;
 

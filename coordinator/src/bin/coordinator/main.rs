@@ -19,20 +19,20 @@ use clap::Parser;
 use coordinator::analysis::adaptive::Targets;
 use coordinator::analysis::aggregate::Report;
 use coordinator::analysis::stats;
+use coordinator::error::CoordError;
 use coordinator::local_sweep::{self, LocalOptions};
-use coordinator::output::pareto::{TableView, UnknownMetric};
-use coordinator::output::{errors, pareto, plot, status as view, terminal, usage};
+use coordinator::model::ids::{JobId, SweepId};
+use coordinator::model::jobs::now_ms;
+use coordinator::model::sweep_file::SweepError;
+use coordinator::output::report::{TableView, UnknownMetric};
+use coordinator::output::{explain, plot, report, status as view, terminal, usage};
+use coordinator::query::runs::{self, Detail, SweepData};
+use coordinator::query::snapshot::{self, Snapshot};
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
-use coordinator::sched::error::CoordError;
-use coordinator::sched::ids::{JobId, SweepId};
-use coordinator::sched::jobs::now_ms;
-use coordinator::sched::os_priority::Demotion;
-use coordinator::sched::runs::{self, Detail, SweepData};
-use coordinator::sched::snapshot::{self, Snapshot};
-use coordinator::sched::store::{Store, StoreError};
-use coordinator::sched::sweep_file::SweepError;
+use coordinator::runtime::priority::Demotion;
+use coordinator::store::{Store, StoreError};
 use coordinator::Scheduler;
 
 // `coordinator sweep` trains its workers in this process.
@@ -55,7 +55,7 @@ async fn main() -> ExitCode {
     match run(cli).await {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {}", errors::describe(e.as_ref()));
+            eprintln!("error: {}", explain::describe(e.as_ref()));
             ExitCode::from(exit_code(&e))
         }
     }
@@ -154,7 +154,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Export { sweep, format, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            print!("{}", pareto::export(&data, format.into())?);
+            print!("{}", report::export(&data, format.into())?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Download { run, out, conn } => {
@@ -169,7 +169,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let table = TableView::new(&metrics, width)?;
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
             let (report, targets) = aggregate(&data, &boot);
-            print!("{}", pareto::pareto(&report, targets.as_ref(), format.into(), &table)?);
+            print!("{}", report::pareto(&report, targets.as_ref(), format.into(), &table)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { sweep, metric, a, b, conn } => {
@@ -269,8 +269,8 @@ async fn local_sweep(
     let (report, targets) = aggregate(&runs, boot);
     print!(
         "{}{}",
-        pareto::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() }),
-        targets.as_ref().map(pareto::targets_text).unwrap_or_default()
+        report::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() }),
+        targets.as_ref().map(report::targets_text).unwrap_or_default()
     );
     let out = data.join("plots");
     let files = plot::plot_all(&runs, &report, &out)?;

@@ -8,11 +8,11 @@ use worker::{EpisodeRecord, Traces};
 
 use super::chart::{Axis, Chart, Mark};
 use super::{esc, num, page, progress, weight, Frame};
+use crate::model::attempts::Attempted;
+use crate::model::jobs::{Millis, Phase};
 use crate::output::plot::{smooth, SMOOTHING};
-use crate::sched::attempts::Attempted;
-use crate::sched::jobs::{Millis, Phase};
+use crate::query::snapshot::JobStatus;
 use crate::sched::live::LiveCurve;
-use crate::sched::snapshot::JobStatus;
 
 /// Most episodes drawn as dots on a training curve (the moving average
 /// uses them all).

@@ -9,12 +9,12 @@ use std::fmt::Write;
 use super::chart::{Axis, Chart, Mark};
 use super::{esc, num, page, progress, seed_colour, weight, Frame};
 use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
+use crate::model::ids::JobId;
+use crate::model::jobs::Phase;
 use crate::output::plot::staircase;
 use crate::output::status::hms;
-use crate::sched::ids::JobId;
-use crate::sched::jobs::Phase;
-use crate::sched::runs::SweepData;
-use crate::sched::snapshot::{JobStatus, Snapshot};
+use crate::query::runs::SweepData;
+use crate::query::snapshot::{JobStatus, Snapshot};
 
 /// The grey of dominated IQM points and of the attainment band.
 const GREY: &str = "#9aa0a6";

@@ -8,7 +8,7 @@ use super::{Drawn, Figure, FONT};
 use crate::analysis::aggregate::{Group, Report, RunState};
 use crate::analysis::pareto::Point;
 use crate::analysis::stats::Summary;
-use crate::sched::runs::SweepData;
+use crate::query::runs::SweepData;
 
 /// Episodes in the moving average of the training curves: the same as
 /// in a running job's recent return.

@@ -21,7 +21,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::analysis::aggregate::Report;
-use crate::sched::runs::SweepData;
+use crate::query::runs::SweepData;
 
 pub use figures::{representative, smooth, staircase, SMOOTHING};
 

@@ -1,0 +1,182 @@
+//! Status as the scheduler sees it, in domain types: sweeps, jobs by
+//! phase, workers alive and an ETA. The live scheduler builds it from
+//! memory; [`from_store`] builds it from a stopped coordinator's store.
+//! `rpc` carries it over the wire and `output` renders it.
+
+use std::collections::{HashMap, HashSet};
+
+use crate::error::CoordError;
+use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::model::jobs::{Job, JobState, JobTable, Millis, Phase};
+use crate::query::standing;
+use crate::store::Store;
+
+/// One sweep in a snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepStatus {
+    /// Its id.
+    pub id: SweepId,
+    /// Its name.
+    pub name: String,
+    /// Whether it was cancelled.
+    pub cancelled: bool,
+    /// An adaptive sweep's standing from its latest decision; empty
+    /// otherwise, and in a store no coordinator serves.
+    pub note: String,
+}
+
+/// One job in a snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobStatus {
+    /// Its id.
+    pub id: JobId,
+    /// The sweep it is listed under: its own, unless only other sweeps
+    /// show it (a run is stored once, however many sweeps share it).
+    pub sweep: SweepId,
+    /// The other sweeps whose views show it too.
+    pub also: Vec<SweepId>,
+    /// Its weight.
+    pub w_j: f64,
+    /// Its seed.
+    pub seed: u64,
+    /// Its state by name.
+    pub phase: Phase,
+    /// Its latest attempt (0 before the first lease).
+    pub attempt: Attempt,
+    /// The worker of its latest attempt: the holder while leased.
+    pub worker: Option<WorkerId>,
+    /// Its latest attempt's wall seconds: so far while leased (when the
+    /// coordinator is live), in all once succeeded.
+    pub seconds: Option<f64>,
+    /// Steps done (training then test).
+    pub step: u64,
+    /// Steps in all.
+    pub total: u64,
+    /// The reason of its latest failed attempt, if any.
+    pub detail: String,
+}
+
+impl JobStatus {
+    /// The status of `job`, whose grid point is `(w_j, seed)`, at `now`
+    /// (`None` for a store no coordinator serves).
+    pub fn of(job: &Job, w_j: f64, seed: u64, now: Option<Millis>) -> Self {
+        let leased = matches!(job.state, JobState::Leased { .. });
+        // The running attempt, or the one that ended the job; a job queued
+        // again shows no worker or time.
+        let ran = job.latest().filter(|_| leased || job.state.is_final());
+        Self {
+            id: job.id.clone(),
+            sweep: job.sweep.clone(),
+            also: vec![],
+            w_j,
+            seed,
+            phase: job.state.phase(),
+            attempt: job.attempt,
+            worker: match &job.state {
+                JobState::Leased { worker, .. } => Some(worker.clone()),
+                _ => ran.map(|r| r.worker.clone()),
+            },
+            seconds: match job.state {
+                JobState::Leased { .. } => ran.and_then(|r| r.seconds(now)),
+                _ => job.succeeded().and_then(|r| r.seconds(None)),
+            },
+            step: job.progress.0,
+            total: job.progress.1,
+            detail: job.reasons.last().cloned().unwrap_or_default(),
+        }
+    }
+}
+
+impl JobStatus {
+    /// The same, listed under `holders`, the sweeps that show it.
+    pub fn shown_in(mut self, holders: &[SweepId]) -> Self {
+        if !holders.is_empty() && !holders.contains(&self.sweep) {
+            self.sweep = holders[0].clone();
+        }
+        self.also = holders.iter().filter(|s| **s != self.sweep).cloned().collect();
+        self
+    }
+
+    /// Whether sweep `id`'s view shows it.
+    pub fn in_sweep(&self, id: &SweepId) -> bool {
+        &self.sweep == id || self.also.contains(id)
+    }
+}
+
+/// A status snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    /// Sweeps, in id order.
+    pub sweeps: Vec<SweepStatus>,
+    /// Jobs, in id order.
+    pub jobs: Vec<JobStatus>,
+    /// Workers heard from within three lease times.
+    pub workers_alive: u32,
+    /// Seconds to finish at the rate seen since the coordinator started.
+    pub eta_seconds: Option<f64>,
+    /// For a page of jobs: the last job listed, when more follow.
+    pub next_page: Option<JobId>,
+}
+
+impl Snapshot {
+    /// Jobs per phase, every phase listed.
+    pub fn counts(&self) -> Vec<(Phase, usize)> {
+        Phase::ALL.iter().map(|&p| (p, self.jobs.iter().filter(|j| j.phase == p).count())).collect()
+    }
+
+    /// Whether a job may still run.
+    pub fn any_open(&self) -> bool {
+        self.jobs.iter().any(|j| j.phase.is_open())
+    }
+}
+
+/// A snapshot of a store no coordinator is serving, read without writing.
+pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, CoordError> {
+    let sweeps = store.sweeps()?;
+    let root = match sweep {
+        Some(id) => match sweeps.iter().find(|s| s.answers_to(id)) {
+            Some(s) => Some(s.id.clone()),
+            None => return Err(CoordError::NotFound { what: "sweep", id: id.0.clone() }),
+        },
+        None => None,
+    };
+    let sweep = root.as_ref();
+    // Only the runs of each sweep's current revision are in its views, and
+    // a shared run is in each of its sweeps'.
+    let (mut points, mut holders) = (HashMap::new(), HashMap::<JobId, Vec<SweepId>>::new());
+    for s in &sweeps {
+        for (id, spec) in s.current() {
+            holders.entry(id.clone()).or_default().push(s.id.clone());
+            points.insert(id, (spec.w_j, spec.seed));
+        }
+    }
+    // In memory only: older rows say "failed" for a cancelled job.
+    let shown: Vec<Job> = store.jobs()?.into_iter().filter(|j| points.contains_key(&j.id)).collect();
+    let mut table = JobTable::from_jobs(shown);
+    table.upgrade_cancelled();
+    let (mut closed, mut jobs, mut seen) = (HashSet::new(), vec![], HashSet::new());
+    // Sweep by sweep in grid order, each run once, as a served listing.
+    let order = sweeps.iter().flat_map(|s| s.current().map(|(id, _)| id)).filter(|id| seen.insert(id.clone()));
+    for j in order.collect::<Vec<_>>().iter().filter_map(|id| table.get(id)) {
+        let held = holders.get(&j.id).map_or(&[][..], Vec::as_slice);
+        if j.state == JobState::Cancelled {
+            closed.extend(held.iter().cloned());
+        }
+        if sweep.is_none_or(|id| held.contains(id)) {
+            let (w_j, seed) = points.get(&j.id).copied().unwrap_or((f64::NAN, 0));
+            jobs.push(JobStatus::of(j, w_j, seed, None).shown_in(held));
+        }
+    }
+    let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
+    // An adaptive sweep's standing, as the scheduler's last decision has it
+    // (the rows are copied only when a listed sweep is adaptive).
+    let adaptive = sweeps.iter().any(|s| wanted(&s.id) && s.file.adaptive.is_some());
+    let rows: Vec<Job> = if adaptive { table.jobs().cloned().collect() } else { vec![] };
+    let mut listed = Vec::new();
+    for s in sweeps.into_iter().filter(|s| wanted(&s.id)) {
+        let note = standing::standing(store, &s, &rows)?.map(|st| st.note).unwrap_or_default();
+        listed.push(SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name, note });
+    }
+    let sweeps = listed;
+    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None })
+}

@@ -1,0 +1,45 @@
+//! Where an adaptive sweep stands: the rule of
+//! [`crate::analysis::adaptive`] applied to its stored runs. The scheduler
+//! grows a sweep by it after every finish, and a store no coordinator
+//! serves (`status --data`) shows the same note from it, as both read the
+//! same stored results.
+
+use crate::analysis::adaptive::{self, Plan};
+use crate::analysis::bootstrap::Bootstrap;
+
+use crate::error::CoordError;
+use crate::model::jobs::{Job, JobState};
+use crate::model::sweep_file::Sweep;
+use crate::query::runs::{self, Detail};
+use crate::store::Store;
+
+/// The note of a sweep that a cancelled run holds back.
+pub const PAUSED: &str = "adaptive, paused: a run was cancelled; `coordinator retry` resumes it";
+
+/// An adaptive sweep's standing.
+pub struct Standing {
+    /// The rule's decision; `None` while a cancelled run pauses the sweep.
+    pub plan: Option<Plan>,
+    /// What `status` says of it.
+    pub note: String,
+}
+
+/// Where `sweep` stands, `rows` giving its current runs' states; `None`
+/// for a sweep without `[adaptive]`.
+pub fn standing(store: &Store, sweep: &Sweep, rows: &[Job]) -> Result<Option<Standing>, CoordError> {
+    let Some(cfg) = &sweep.file.adaptive else { return Ok(None) };
+    let current: Vec<&Job> = {
+        let ids: std::collections::HashSet<_> = sweep.current().map(|(id, _)| id).collect();
+        rows.iter().filter(|j| ids.contains(&j.id)).collect()
+    };
+    if current.iter().any(|j| j.state == JobState::Cancelled) {
+        return Ok(Some(Standing { plan: None, note: PAUSED.to_owned() }));
+    }
+    // The runs as `pareto` reads them, so the rule decides from the very
+    // inputs of the intervals it reports.
+    let runs = runs::collect(store, sweep, rows, Detail::Metrics)?.plain_runs();
+    let weights: Vec<f64> = sweep.file.w_j.iter().chain(&sweep.refined).copied().collect();
+    let plan = adaptive::decide(cfg, sweep.file.w_j.len(), &weights, &runs, Bootstrap::default());
+    let note = plan.summary(cfg);
+    Ok(Some(Standing { plan: Some(plan), note }))
+}

@@ -1,0 +1,760 @@
+//! The scheduler: the job table in memory, written through to the store on
+//! every transition, plus the worker registry. Every method takes the
+//! current time, so the whole scheduler runs in tests without a clock or a
+//! socket; the gRPC service is a thin adapter over it.
+//!
+//! Every transition that matters after a crash (submit, register,
+//! checkpoint, result, failure, release, expiry, cancel, and a "done"
+//! answer) is flushed to disk before it is acknowledged, outside the table's
+//! lock, so concurrent requests share one fsync. Heartbeats and leases are
+//! not flushed, nor even written at once (the next [`Scheduler::tick`]
+//! writes their rows): a lost renewal is harmless, since a restart gives every live
+//! lease a fresh grace period, and a lost lease only means the job is queued
+//! again; its worker learns at its next heartbeat that the lease is gone and
+//! stops, and no result ever depends on an unflushed lease.
+//!
+//! Lock discipline: the table lock guards memory only, and no store call
+//! runs under it, nor any wait for one. A transition changes memory under
+//! the table lock and takes a ticket there, then releases the lock and
+//! writes its rows in its ticket's turn ([`Scheduler::write_behind`],
+//! [`crate::sched::write_order`]): rows reach the store in the order their
+//! transitions happened, while heartbeats (memory only) never wait on the
+//! store. Checkpoint bytes move in no lock and no turn: they are staged
+//! under their attempt, and only the small head that points at them is
+//! committed, after the attempt is checked again; a finished run's final
+//! nets are copied before its transition, and only their pointer is
+//! committed with its result.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::sync::{Mutex, MutexGuard};
+
+use worker::JobSpec;
+
+use crate::error::CoordError;
+use crate::model::ids::{Attempt, JobId, RunKey, SweepId, WorkerId};
+use crate::model::jobs::{now_ms, Completion, Job, JobState, JobTable, Millis, CANCELLED};
+use crate::model::sweep_file::Sweep;
+use crate::model::worker_keys::{self, SessionKey, Sessions};
+use crate::query::run_files;
+use crate::query::runs::{self, Detail, SweepData};
+use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
+use crate::sched::live::{self, LiveCurve};
+use crate::sched::pace::{OpenJob, Pace};
+use crate::sched::plausible;
+use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
+use crate::sched::write_order::WriteOrder;
+use crate::store::{CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, WorkerRecord};
+
+/// The most sweeps stored at once, so that the sweep list of a status
+/// answer stays far inside the message limit.
+pub const MAX_SWEEPS: usize = 10_000;
+
+/// Heartbeat-dirty rows written per write-lock acquisition by
+/// [`Scheduler::tick`].
+const DIRTY_BATCH: usize = 32;
+
+/// A stored sweep, as memory keeps it.
+struct SweepEntry {
+    name: String,
+    /// Its current revision's content id.
+    current: SweepId,
+    /// Its current revision's runs, in grid order: its own and those it
+    /// shares ([`Sweep::shared`]).
+    members: Vec<JobId>,
+    /// Whether it has an `[adaptive]` table: only then does a finish
+    /// read its record to decide.
+    adaptive: bool,
+}
+
+impl SweepEntry {
+    /// What memory keeps of `sweep`.
+    fn of(sweep: &Sweep) -> Self {
+        Self {
+            name: sweep.file.name.clone(),
+            current: sweep.current_id().clone(),
+            members: sweep.current().map(|(id, _)| id).collect(),
+            adaptive: sweep.file.adaptive.is_some(),
+        }
+    }
+}
+
+struct Inner {
+    table: JobTable,
+    specs: HashMap<JobId, JobSpec>,
+    /// Sweeps by id, for snapshots and revisions.
+    sweeps: BTreeMap<SweepId, SweepEntry>,
+    /// The sweep each later revision's content id names.
+    aliases: HashMap<SweepId, SweepId>,
+    /// The sweeps whose current revision shows each run (`shared`); a
+    /// run with none is dropped: stored, in no view.
+    holders: HashMap<JobId, Vec<SweepId>>,
+    /// Every sweep's own runs by key, for later sweeps to share.
+    by_key: HashMap<RunKey, JobId>,
+    /// Where each adaptive sweep stands, from its latest decision.
+    notes: HashMap<SweepId, String>,
+    /// Each job's committed checkpoint.
+    heads: HashMap<JobId, CheckpointHead>,
+    workers: HashMap<WorkerId, WorkerRecord>,
+    /// Jobs whose progress changed in memory only (heartbeats).
+    dirty: HashSet<JobId>,
+    /// How fast jobs go, for the ETA.
+    pace: Pace,
+    /// Running jobs' training curves, from heartbeats.
+    live: HashMap<JobId, LiveCurve>,
+}
+
+/// The scheduler's state.
+pub struct Scheduler {
+    store: Store,
+    inner: Mutex<Inner>,
+    /// Workers' key digests, for the check every worker call makes first,
+    /// outside the table lock.
+    sessions: Sessions,
+    /// Turns at writing the store: see the module docs.
+    writes: WriteOrder,
+    /// The turn at changing a sweep's record (a revision, or an adaptive
+    /// sweep growing): each reads the record, decides, and writes it back
+    /// in its turn, so none decides from a record another is changing.
+    growing: Mutex<()>,
+    /// Lease time to live, ms.
+    pub lease_ttl: Millis,
+    /// When the checkpoint database is compacted.
+    compaction: Compaction,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding a lock cannot leave the table half-updated
+    // (each transition is one assignment), so poisoning is ignored.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn not_found(what: &'static str, id: &str) -> CoordError {
+    CoordError::NotFound { what, id: id.to_owned() }
+}
+
+impl Scheduler {
+    /// Loads everything from `store`; live leases get a fresh `lease_ttl`
+    /// from `now`, so workers that outlived a coordinator restart keep them.
+    pub fn open(store: Store, lease_ttl: Millis, now: Millis) -> Result<Self, CoordError> {
+        let mut table = JobTable::from_jobs(store.jobs()?);
+        table.regrace(now, lease_ttl);
+        table.upgrade_cancelled();
+        store.put_jobs(table.jobs())?;
+        let (mut specs, mut sweeps, mut aliases) = (HashMap::new(), BTreeMap::new(), HashMap::new());
+        let stored = store.sweeps()?;
+        for sweep in &stored {
+            // A shared run's spec is its owner's.
+            for (i, spec) in sweep.jobs.iter().enumerate().filter(|(i, _)| sweep.owns(*i)) {
+                specs.insert(sweep.run_id(i), spec.clone());
+            }
+            for alias in &sweep.revisions {
+                aliases.insert(alias.clone(), sweep.id.clone());
+            }
+            sweeps.insert(sweep.id.clone(), SweepEntry::of(sweep));
+        }
+        let mut heads = HashMap::new();
+        for job in table.jobs() {
+            if let Some(head) = store.checkpoint_head(&job.id)? {
+                heads.insert(job.id.clone(), head);
+            }
+        }
+        let workers: HashMap<_, _> = store.workers()?.into_iter().map(|w| (w.id.clone(), w)).collect();
+        let sessions = Sessions::default();
+        for w in workers.values() {
+            sessions.bind(w.id.clone(), &w.session_digest);
+        }
+        let inner = Inner {
+            table,
+            specs,
+            sweeps,
+            aliases,
+            holders: HashMap::new(),
+            by_key: HashMap::new(),
+            notes: HashMap::new(),
+            heads,
+            workers,
+            dirty: HashSet::new(),
+            pace: Pace::default(),
+            live: HashMap::new(),
+        };
+        let mut inner = inner;
+        for sweep in &stored {
+            inner.index_keys(sweep);
+        }
+        // Leases go sweep by sweep, each in the order its runs were added.
+        inner.table.rank(
+            stored
+                .iter()
+                .flat_map(|s| (0..s.jobs.len()).filter(|&i| s.owns(i)).map(|i| s.run_id(i)))
+                .collect::<Vec<_>>()
+                .iter(),
+        );
+        inner.rebuild_holders();
+        store.event(&format!("coordinator started at {now}"))?;
+        let compaction = Compaction::default();
+        let growing = Mutex::new(());
+        let writes = WriteOrder::default();
+        let state = Self { store, inner: Mutex::new(inner), sessions, writes, growing, lease_ttl, compaction };
+        state.shrink();
+        // A crash may fall between a result and the decision after it:
+        // every adaptive sweep decides again, from what is stored.
+        state.grow_all();
+        Ok(state)
+    }
+
+    /// The same, compacting the checkpoint database by `policy` instead of
+    /// the default.
+    pub fn with_compaction(mut self, policy: Compaction) -> Self {
+        self.compaction = policy;
+        self.shrink();
+        self
+    }
+
+    /// Compacts the checkpoint database once retired runs have left most
+    /// of its file dead ([`Compaction`]). Called
+    /// with no lock held, after the retirement is durable; a failure costs
+    /// disk only, so it is logged and never the caller's.
+    fn shrink(&self) {
+        let t = std::time::Instant::now();
+        match self.store.compact_checkpoints_if(self.compaction) {
+            Ok(Some(c)) => tracing::info!(
+                before_mb = c.before / 1_000_000,
+                after_mb = c.after / 1_000_000,
+                live_mb = c.copied / 1_000_000,
+                ms = t.elapsed().as_millis() as u64,
+                "compacted the checkpoint database"
+            ),
+            Ok(None) => {}
+            Err(e) => tracing::warn!(error = %e, "compacting the checkpoint database failed; it stays as it was"),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        lock(&self.inner)
+    }
+
+    /// Releases the table lock and runs `write` on the store in transition
+    /// order: the ticket is taken before `inner` is dropped, the turn
+    /// waited for after.
+    fn write_behind<T>(
+        &self,
+        inner: MutexGuard<'_, Inner>,
+        write: impl FnOnce(&Store) -> Result<T, StoreError>,
+    ) -> Result<T, CoordError> {
+        let ticket = self.writes.ticket();
+        drop(inner);
+        let _turn = self.writes.wait(ticket);
+        Ok(write(&self.store)?)
+    }
+
+    /// The nets of `by`'s job's newest checkpoint, copied to its final
+    /// networks ahead of the transition that retires it, if `by` holds the
+    /// lease (else nothing: the transition will be refused or a duplicate).
+    fn keep_final_nets(&self, by: &LeaseRef) -> Result<KeptNets, CoordError> {
+        let head = {
+            let inner = self.lock();
+            let holder = inner.table.check(&by.job, &by.worker, by.attempt).is_ok();
+            inner.heads.get(&by.job).copied().filter(|_| holder)
+        };
+        Ok(self.store.keep_final_nets(&by.job, head)?)
+    }
+
+    /// The store, for read-only queries.
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// Validates and stores a sweep, or revises the stored one of its name
+    /// ([`Scheduler::submit_with`], refusing a change of what its runs are).
+    pub fn submit(&self, toml_text: &str) -> Result<Submitted, CoordError> {
+        self.submit_with(toml_text, false, now_ms())
+    }
+
+    /// Stores a new sweep and its jobs; `sweep` is known by no name yet.
+    /// Runs another sweep stored already are shared, not made again. Called
+    /// in the turn at changing sweep records.
+    fn create(&self, mut sweep: Sweep) -> Result<Submitted, CoordError> {
+        {
+            let inner = self.lock();
+            let stored = inner.sweeps.len();
+            if stored >= MAX_SWEEPS {
+                let reason = format!("{stored} sweeps are stored, the most there may be; delete some first");
+                return Err(CoordError::Invalid { field: "sweep".into(), reason });
+            }
+            let found = inner.elsewhere(sweep.keys.iter(), &sweep.id);
+            for (i, key) in sweep.keys.iter().enumerate() {
+                if let Some(id) = found.get(key) {
+                    sweep.shared.insert(i as u32, id.clone());
+                }
+            }
+        }
+        let own: Vec<usize> = (0..sweep.jobs.len()).filter(|&i| sweep.owns(i)).collect();
+        let jobs: Vec<Job> = own.iter().map(|&i| new_job(&sweep, i, &sweep.jobs[i])).collect();
+        let (n, shared) = (sweep.jobs.len(), sweep.shared.len());
+        // The store decides "new" in one write turn, so two racing
+        // submissions of one sweep store its jobs once.
+        let created = self.store.put_sweep_if_new(&sweep, &jobs)?;
+        if created {
+            let mut inner = self.lock();
+            for (job, &i) in jobs.into_iter().zip(&own) {
+                inner.specs.insert(job.id.clone(), sweep.jobs[i].clone());
+                inner.table.insert(job);
+            }
+            inner.index_keys(&sweep);
+            let entry = SweepEntry::of(&sweep);
+            let members = entry.members.clone();
+            inner.sweeps.insert(sweep.id.clone(), entry);
+            inner.hold(&sweep.id, &members);
+            // A shared run another sweep cancelled is wanted again.
+            let why = format!("wanted by sweep {}", sweep.id);
+            let back: Vec<JobId> =
+                sweep.shared.values().filter(|id| inner.table.requeue_cancelled(id, &why)).cloned().collect();
+            let back: Vec<Job> = back.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+            let event = format!("sweep {} submitted: {n} jobs, {shared} of them shared with other sweeps", sweep.id);
+            self.write_behind(inner, |s| {
+                s.put_jobs(&back)?;
+                s.event(&event)
+            })?;
+        }
+        self.store.flush()?;
+        Ok(Submitted { sweep: sweep.id, jobs: n, created, revised: None, shared })
+    }
+
+    /// Registers a worker speaking `protocol_version`; returns its public id
+    /// and the secret key of its session ([`crate::model::worker_keys`]).
+    pub fn register(
+        &self,
+        protocol_version: u32,
+        hostname: &str,
+        slots: u32,
+        now: Millis,
+    ) -> Result<(WorkerId, SessionKey), CoordError> {
+        if protocol_version != proto::PROTOCOL_VERSION {
+            return Err(CoordError::Version { got: protocol_version, want: proto::PROTOCOL_VERSION });
+        }
+        if slots == 0 {
+            return Err(CoordError::Invalid { field: "slots".into(), reason: "must be at least 1".into() });
+        }
+        // Random, so ids never collide across restarts; the session key,
+        // not the id, is what lets a client act as the worker.
+        let id = WorkerId(format!("w-{:032x}-{}", rand::random::<u128>(), sanitize(hostname)));
+        let key = SessionKey::random();
+        let rec = WorkerRecord {
+            id: id.clone(),
+            hostname: hostname.to_owned(),
+            slots,
+            last_seen: now,
+            session_digest: key.digest(),
+        };
+        self.lock().workers.insert(id.clone(), rec.clone());
+        self.sessions.bind(id.clone(), &rec.session_digest);
+        self.store.put_worker(&rec)?;
+        self.store.flush()?;
+        Ok((id, key))
+    }
+
+    /// Whether `key` is the session key of `worker`. Memory only, and
+    /// never waits for the table lock ([`Sessions`]).
+    pub fn authenticate(&self, worker: &WorkerId, key: Option<&str>) -> Result<(), CoordError> {
+        let digest = self.sessions.digest(worker).ok_or_else(|| not_found("worker", &worker.0))?;
+        Ok(worker_keys::check(&worker.0, &digest, key)?)
+    }
+
+    fn touch(inner: &mut Inner, worker: &WorkerId, now: Millis) -> Result<(), CoordError> {
+        let w = inner.workers.get_mut(worker).ok_or_else(|| not_found("worker", &worker.0))?;
+        w.last_seen = now;
+        Ok(())
+    }
+
+    /// Renews the worker's leases; returns those it must stop. Only memory
+    /// changes: the renewed rows are written by the next [`Scheduler::tick`].
+    pub fn heartbeat(
+        &self,
+        worker: &WorkerId,
+        leases: &[LeaseProgress],
+        now: Millis,
+    ) -> Result<Vec<(JobId, Attempt)>, CoordError> {
+        let mut inner = self.lock();
+        Self::touch(&mut inner, worker, now)?;
+        // All or nothing: a report that cannot be true renews no lease.
+        for l in leases {
+            let train_steps = inner.specs.get(&l.job).map_or(u64::MAX, |s| s.train_steps);
+            live::check(l.episodes, &l.recent, train_steps)?;
+        }
+        let mut revoked = Vec::new();
+        for l in leases {
+            match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
+                Ok(()) => {
+                    inner.dirty.insert(l.job.clone());
+                    let train_steps = inner.specs.get(&l.job).map_or(0, |s| s.train_steps);
+                    inner.pace.observe(&l.job, l.attempt, l.step, train_steps, now);
+                    if !l.recent.is_empty() {
+                        Self::plot(&mut inner, l);
+                    }
+                }
+                Err(_) => revoked.push((l.job.clone(), l.attempt)),
+            }
+        }
+        Ok(revoked)
+    }
+
+    /// Adds a heartbeat's episodes to the job's live curve; forgets the
+    /// curves of finished jobs once they outnumber the leased ones.
+    fn plot(inner: &mut Inner, l: &LeaseProgress) {
+        inner.live.entry(l.job.clone()).or_default().add(l.episodes, &l.recent);
+        if inner.live.len() > 2 * inner.table.leased_count() + 16 {
+            let table = &inner.table;
+            inner.live.retain(|id, _| table.get(id).is_some_and(|j| !j.state.is_final()));
+        }
+    }
+
+    /// Leases the next queued job to `worker`.
+    pub fn lease(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
+        let reply = self.lease_in_memory(worker, now)?;
+        if reply == LeaseReply::Done {
+            // "Done" may rest on a completion another request has not made
+            // durable yet: flush before a worker exits on it.
+            self.store.flush()?;
+        }
+        Ok(reply)
+    }
+
+    /// [`Scheduler::lease`] without its store work, so that it can run on
+    /// an async thread, as heartbeats do: the caller flushes the store
+    /// before it passes on a `Done`.
+    pub fn lease_in_memory(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
+        let mut inner = self.lock();
+        Self::touch(&mut inner, worker, now)?;
+        let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
+            return Ok(if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done });
+        };
+        let spec = inner.specs.get(&job.id).cloned().map(Box::new).ok_or_else(|| not_found("job spec", &job.id.0));
+        let has_checkpoint = inner.heads.contains_key(&job.id);
+        // A lease is not flushed (module docs), so its row need not be
+        // written now either: the next tick writes it, as it is then, like
+        // a heartbeat's renewal. So a lease never waits on sled, whose
+        // writes can take a few hundred ms while checkpoints stream in.
+        inner.dirty.insert(job.id.clone());
+        drop(inner);
+        tracing::debug!(job = %job.id, attempt = %job.attempt, %worker, "leased");
+        Ok(LeaseReply::Job { job: Box::new(job), spec: spec?, has_checkpoint })
+    }
+
+    /// A succeeded run's final networks and metrics as files
+    /// ([`run_files::run_files`]); the store is read with no lock held.
+    pub fn run_files(&self, job: &JobId) -> Result<Vec<(String, Vec<u8>)>, CoordError> {
+        let (row, spec) = {
+            let inner = self.lock();
+            let row = inner.table.get(job).cloned().ok_or_else(|| not_found("run", &job.0))?;
+            (row, inner.specs.get(job).cloned().ok_or_else(|| not_found("run", &job.0))?)
+        };
+        run_files::run_files(&self.store, &row, &spec)
+    }
+
+    /// Records a job's result, exactly once, at `now`.
+    pub fn complete(&self, by: &LeaseRef, result: &JobResult, now: Millis) -> Result<Completion, CoordError> {
+        let encoded = Store::encode_result(result);
+        let kept = self.keep_final_nets(by)?;
+        let mut inner = self.lock();
+        let spec = inner.specs.get(&by.job).ok_or_else(|| not_found("job", &by.job.0))?;
+        plausible::check_metrics(&result.metrics, spec)?;
+        let done = inner.table.complete(&by.job, &by.worker, by.attempt, now)?;
+        if done == Completion::Recorded {
+            let row = inner.table.get(&by.job).cloned().ok_or_else(|| not_found("job", &by.job.0))?;
+            // Its checkpoints retire with the result (`Store::put_result`),
+            // and its stored records supersede the live curve.
+            let freed = inner.heads.remove(&by.job).is_some();
+            inner.live.remove(&by.job);
+            let seconds = row.latest().and_then(|r| r.seconds(None)).unwrap_or(0.0);
+            inner.pace.finished(&by.job, row.progress.1, seconds);
+            let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
+            let grow = inner.adaptive_holders(&by.job);
+            self.write_behind(inner, |s| {
+                s.put_result(&row, &encoded, kept)?;
+                s.event(&event)
+            })?;
+            self.store.flush()?;
+            // Only a run that had a checkpoint leaves bytes dead.
+            if freed {
+                self.shrink();
+            }
+            self.grow_after(&grow);
+        }
+        Ok(done)
+    }
+
+    /// Records a failed attempt, at `now`.
+    pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool, now: Millis) -> Result<(), CoordError> {
+        let reason = truncate(reason, MAX_REASON_BYTES);
+        let kept = if diverged { self.keep_final_nets(by)? } else { KeptNets::default() };
+        let mut inner = self.lock();
+        inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged, now)?;
+        let row = inner.table.get(&by.job).cloned();
+        // A divergence is the seed's result: the run is over, and its
+        // checkpoints retire with its row. Any other failure keeps the
+        // newest checkpoint, for the retry or for `gc`.
+        let over = row.as_ref().is_some_and(|r| matches!(r.state, JobState::Failed { diverged: true }));
+        let freed = over && inner.heads.remove(&by.job).is_some();
+        let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
+        let finished = row.as_ref().is_some_and(|r| r.state.is_final());
+        let grow = if finished { inner.adaptive_holders(&by.job) } else { Vec::new() };
+        self.write_behind(inner, |s| {
+            match (&row, over) {
+                (Some(row), true) => s.retire(row, kept)?,
+                _ => s.put_jobs(row.as_ref())?,
+            }
+            s.event(&event)
+        })?;
+        self.store.flush()?;
+        if freed {
+            self.shrink();
+        }
+        self.grow_after(&grow);
+        Ok(())
+    }
+
+    /// The holder gives a job back, at `now`.
+    pub fn release(&self, by: &LeaseRef, now: Millis) -> Result<(), CoordError> {
+        let mut inner = self.lock();
+        inner.table.release(&by.job, &by.worker, by.attempt, now)?;
+        let row = inner.table.get(&by.job).cloned();
+        self.write_behind(inner, |s| s.put_jobs(row.as_ref()))?;
+        self.store.flush()?;
+        Ok(())
+    }
+
+    /// Cancels a sweep's open jobs at `now`; returns how many were closed.
+    pub fn cancel(&self, sweep: &SweepId, now: Millis) -> Result<usize, CoordError> {
+        let mut inner = self.lock();
+        let sweep = &Self::root(&inner, sweep)?;
+        // Runs another sweep (not cancelled) shows too go on for it.
+        let members = inner.sweeps.get(sweep).map(|e| e.members.clone()).unwrap_or_default();
+        let (mine, shared): (Vec<JobId>, Vec<JobId>) =
+            members.into_iter().partition(|id| !inner.wanted_elsewhere(id, sweep));
+        let touched = inner.table.close(&mine, CANCELLED, now);
+        let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+        let open = shared.iter().filter(|id| inner.table.get(id).is_some_and(|j| !j.state.is_final())).count();
+        let event = format!(
+            "sweep {sweep} cancelled: {} open jobs closed, {open} left open for other sweeps that show them",
+            touched.len()
+        );
+        self.write_behind(inner, |s| {
+            s.put_jobs(&rows)?;
+            s.event(&event)
+        })?;
+        self.store.flush()?;
+        // An adaptive sweep's standing says it is paused.
+        self.grow_logged(sweep);
+        Ok(touched.len())
+    }
+
+    /// Expires leases past their time, and writes the rows heartbeats
+    /// changed since the last tick (without a flush).
+    pub fn tick(&self, now: Millis) -> Result<usize, CoordError> {
+        // Inside the lock, only what cannot wait: heartbeats queue on it.
+        let mut inner = self.lock();
+        let touched = inner.table.expire(now);
+        // Swapped out whole (as many again will come by the next tick).
+        let room = HashSet::with_capacity(inner.dirty.len());
+        let dirty = std::mem::replace(&mut inner.dirty, room);
+        let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+        self.write_behind(inner, |s| {
+            s.put_jobs(&rows)?;
+            touched.iter().try_for_each(|id| s.event(&format!("job {id}: lease expired")))
+        })?;
+        let dirty: Vec<JobId> = dirty.into_iter().filter(|id| !touched.contains(id)).collect();
+        // Heartbeat-renewed rows only carry progress for status readers, and
+        // there can be thousands: a few at a time, each row as it is now.
+        for batch in dirty.chunks(DIRTY_BATCH) {
+            let inner = self.lock();
+            let rows: Vec<Job> = batch.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+            self.write_behind(inner, |s| s.put_jobs(&rows))?;
+        }
+        if !touched.is_empty() {
+            self.store.flush()?;
+        }
+        // A run given up after its last expiry has finished, as far as an
+        // adaptive sweep's decision goes.
+        let grow: Vec<SweepId> = {
+            let inner = self.lock();
+            let given_up = touched.iter().filter(|id| inner.table.get(id).is_some_and(|j| j.state.is_final()));
+            given_up.flat_map(|id| inner.adaptive_holders(id)).collect()
+        };
+        self.grow_after(&grow);
+        Ok(touched.len())
+    }
+
+    /// A sweep's runs as stored, with their states from the live table.
+    pub fn results(&self, sweep: Option<&SweepId>, detail: Detail) -> Result<SweepData, CoordError> {
+        let sweeps = self.store.sweeps()?;
+        let chosen = runs::pick(&sweeps, sweep)?;
+        let jobs: Vec<Job> = {
+            let inner = self.lock();
+            inner.sweeps.get(&chosen.id).map(|e| inner.member_rows(e)).unwrap_or_default()
+        };
+        runs::collect(&self.store, chosen, &jobs, detail)
+    }
+
+    /// Sweeps, jobs and live workers, optionally for one sweep; from memory.
+    pub fn snapshot(&self, sweep: Option<&SweepId>, now: Millis) -> Result<Snapshot, CoordError> {
+        self.snapshot_page(sweep, None, usize::MAX, now)
+    }
+
+    /// One job's pace in training and in testing, from heartbeats.
+    pub fn pace(&self) -> (Option<f64>, Option<f64>) {
+        self.lock().pace.rates()
+    }
+
+    /// A page of [`Scheduler::snapshot`]: at most `limit` jobs after
+    /// `after`; the first page (`after` is `None`) alone lists the sweeps.
+    pub fn snapshot_page(
+        &self,
+        sweep: Option<&SweepId>,
+        after: Option<&JobId>,
+        limit: usize,
+        now: Millis,
+    ) -> Result<Snapshot, CoordError> {
+        let inner = self.lock();
+        let root = sweep.map(|id| Self::root(&inner, id)).transpose()?;
+        let sweep = root.as_ref();
+        let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
+        let sweeps = match after {
+            Some(_) => vec![],
+            None => inner
+                .sweeps
+                .iter()
+                .filter(|(id, _)| wanted(id))
+                .map(|(id, e)| SweepStatus {
+                    id: id.clone(),
+                    name: e.name.clone(),
+                    cancelled: inner.cancelled(e),
+                    note: inner.notes.get(id).cloned().unwrap_or_default(),
+                })
+                .collect(),
+        };
+        let order = inner.listing(sweep);
+        let start = match after {
+            None => 0,
+            Some(a) => {
+                1 + order.iter().position(|id| *id == a).ok_or_else(|| CoordError::Invalid {
+                    field: "page_token".into(),
+                    reason: format!("{a} is in no page of this listing (deleted since?): start from the first page"),
+                })?
+            }
+        };
+        let mut listed = order[start.min(order.len())..].iter().filter_map(|id| inner.table.get(id));
+        let jobs: Vec<JobStatus> = listed.by_ref().take(limit).map(|j| inner.status(j, now)).collect();
+        let next_page = listed.next().and(jobs.last().map(|j| j.id.clone()));
+        let horizon = 3 * self.lease_ttl;
+        let workers_alive =
+            inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
+        let open = inner.table.jobs().filter(|j| !j.state.is_final()).map(|j| OpenJob {
+            step: j.progress.0,
+            train_steps: inner.specs.get(&j.id).map_or(0, |s| s.train_steps),
+            total: j.progress.1,
+            leased: matches!(j.state, JobState::Leased { .. }),
+        });
+        let eta_seconds = inner.pace.eta(open);
+        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page })
+    }
+
+    /// Deletes a sweep: its jobs, results and checkpoints; refused while a
+    /// job of it is leased, unless `force` (its worker is then told to stop
+    /// at its next heartbeat, and its reports find no job). Returns the jobs
+    /// removed.
+    pub fn delete(&self, sweep: &SweepId, force: bool) -> Result<usize, CoordError> {
+        // The turn at changing sweep records: no sweep comes to share a run
+        // of this one while it goes.
+        let _turn = lock(&self.growing);
+        let mut inner = self.lock();
+        let sweep = &Self::root(&inner, sweep)?;
+        inner.check_unshared(sweep)?;
+        let leased = inner.table.jobs().filter(|j| &j.sweep == sweep && matches!(j.state, JobState::Leased { .. }));
+        let leased = leased.count();
+        if leased > 0 && !force {
+            return Err(CoordError::Invalid {
+                field: "sweep".into(),
+                reason: format!("{leased} of its jobs are running; cancel it first, or pass --force"),
+            });
+        }
+        let jobs = inner.table.remove_sweep(sweep);
+        inner.sweeps.remove(sweep);
+        inner.aliases.retain(|_, root| root != sweep);
+        let gone: HashSet<&JobId> = jobs.iter().map(|j| &j.id).collect();
+        inner.by_key.retain(|_, id| !gone.contains(id));
+        inner.rebuild_holders();
+        for job in &jobs {
+            inner.specs.remove(&job.id);
+            inner.heads.remove(&job.id);
+            inner.dirty.remove(&job.id);
+            inner.pace.forget(&job.id);
+        }
+        let ids: Vec<JobId> = jobs.iter().map(|j| j.id.clone()).collect();
+        let event = format!("sweep {sweep} deleted: {} jobs", ids.len());
+        self.write_behind(inner, |s| {
+            s.delete_sweep(sweep, &ids)?;
+            s.event(&event)
+        })?;
+        self.store.flush()?;
+        // The sweep is gone for good: its checkpoint bytes go after.
+        for id in &ids {
+            self.store.discard_all_checkpoints(id)?;
+        }
+        Ok(ids.len())
+    }
+}
+
+/// The longest failure reason kept, in bytes: the rest of a longer one
+/// (a worker controls it) is cut.
+const MAX_REASON_BYTES: usize = 2000;
+
+/// `text` cut to at most `max` bytes, on a character boundary.
+fn truncate(text: &str, max: usize) -> String {
+    if text.len() <= max {
+        return text.to_owned();
+    }
+    let end = (0..=max).rev().find(|&i| text.is_char_boundary(i)).unwrap_or(0);
+    format!("{}…", &text[..end])
+}
+
+fn sanitize(host: &str) -> String {
+    let s: String = host.chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').take(32).collect();
+    if s.is_empty() {
+        "host".into()
+    } else {
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests;
+
+#[cfg(test)]
+mod upload_tests;
+
+mod views;
+
+mod revise;
+
+mod adapt;
+
+mod shared;
+
+mod checkpoints;
+pub use checkpoints::Upload;
+pub use revise::Retried;
+
+/// Job `i` of `sweep`, queued, as a submission or revision adds it.
+fn new_job(sweep: &Sweep, i: usize, spec: &JobSpec) -> Job {
+    Job {
+        id: sweep.run_id(i),
+        sweep: sweep.id.clone(),
+        state: JobState::Queued,
+        attempt: Attempt(0),
+        failures: 0,
+        max_attempts: sweep.file.max_attempts,
+        reasons: vec![],
+        progress: (0, spec.train_steps + spec.test_steps),
+        history: Vec::new(),
+    }
+}

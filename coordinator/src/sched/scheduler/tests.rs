@@ -1,0 +1,544 @@
+//! The scheduler on a real sled directory, without a socket: protocol
+//! versions, cancellation, checkpoints of superseded attempts, the lock
+//! discipline, and result queries across a restart.
+
+use super::*;
+use crate::analysis::aggregate::RunState;
+use crate::model::jobs::TableError;
+use crate::store::{once_released, JobResult};
+
+pub(super) const SWEEP: &str =
+    "name = \"t\"\nw_j = [0.0, 0.01]\nseeds = 2\ntrain_steps = 100\ntest_steps = 10\ncheckpoint_every = 50\n";
+
+pub(super) fn dir() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}
+
+pub(super) fn by(w: &WorkerId, job: &Job) -> LeaseRef {
+    LeaseRef { worker: w.clone(), job: job.id.clone(), attempt: job.attempt }
+}
+
+/// Opens the store in `d`, once a dropped handle has let go of its lock.
+pub(super) fn open(d: &std::path::Path, now: Millis) -> Scheduler {
+    let store = once_released(|| Store::open(d)).unwrap_or_else(|e| panic!("opening {}: {e}", d.display()));
+    Scheduler::open(store, 1_000, now).unwrap()
+}
+
+pub(super) fn result(collisions: f64) -> JobResult {
+    JobResult {
+        metrics: sim_core::RunMetrics {
+            episodes: 4,
+            collision_rate: collisions,
+            success_rate: 1.0 - collisions,
+            ..Default::default()
+        },
+        records: vec![],
+        traces_json: "[]".into(),
+    }
+}
+
+#[test]
+fn a_worker_of_another_protocol_version_is_refused_and_not_stored() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let e = c.register(proto::PROTOCOL_VERSION + 1, "h", 1, 0).unwrap_err();
+    assert!(matches!(e, CoordError::Version { got, want } if got == want + 1 && want == proto::PROTOCOL_VERSION));
+    assert!(c.store().workers().unwrap().is_empty());
+    assert!(c.register(proto::PROTOCOL_VERSION, "h", 1, 0).is_ok());
+}
+
+#[test]
+fn a_session_outlives_a_restart_and_only_its_key_opens_it() {
+    let d = dir();
+    let (w, key) = {
+        let c = open(d.path(), 0);
+        c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap()
+    };
+    let stored = once_released(|| Store::open_existing(d.path())).unwrap().workers().unwrap();
+    assert_eq!(stored[0].session_digest, key.digest(), "the store keeps the digest");
+    assert!(!format!("{stored:?}").contains(&key.0), "and never the key");
+    let c = open(d.path(), 1);
+    c.authenticate(&w, Some(&key.0)).unwrap();
+    assert!(matches!(
+        c.authenticate(&w, None),
+        Err(CoordError::Session(crate::model::worker_keys::SessionError::Missing))
+    ));
+    assert!(matches!(c.authenticate(&w, Some("nope")), Err(CoordError::Session(_))));
+    let unknown = WorkerId("w-unknown".into());
+    assert!(matches!(c.authenticate(&unknown, Some(&key.0)), Err(CoordError::NotFound { .. })));
+}
+
+#[test]
+fn a_session_check_does_not_wait_for_the_table_lock() {
+    let d = dir();
+    let c = std::sync::Arc::new(open(d.path(), 0));
+    let (w, key) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let held = c.lock();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let checker = c.clone();
+    std::thread::spawn(move || {
+        let _ = tx.send(checker.authenticate(&w, Some(&key.0)).is_ok());
+    });
+    // With the table lock held here, a check that needed it never answers.
+    assert_eq!(rx.recv_timeout(std::time::Duration::from_secs(30)), Ok(true));
+    drop(held);
+}
+
+#[test]
+fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let Submitted { sweep, jobs: n, .. } = c.submit(SWEEP).unwrap();
+    assert_eq!(n, 4);
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
+    let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
+    let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
+
+    assert_eq!(c.cancel(&sweep, 3).unwrap(), 3, "the leased job and the two queued ones");
+    let progress = LeaseProgress {
+        job: running.id.clone(),
+        attempt: running.attempt,
+        step: 5,
+        total: 110,
+        episodes: 0,
+        recent: vec![],
+    };
+    assert_eq!(c.heartbeat(&w, &[progress], 3).unwrap(), vec![(running.id.clone(), running.attempt)]);
+    assert_eq!(c.lease(&w, 4).unwrap(), LeaseReply::Done);
+    let late = c.complete(&by(&w, &running), &result(0.5), 9);
+    assert!(late.is_err(), "a cancelled attempt cannot report");
+
+    let snap = c.snapshot(Some(&sweep), 5).unwrap();
+    assert!(snap.sweeps[0].cancelled, "marked cancelled");
+    let data = c.results(Some(&sweep), Detail::Metrics).unwrap();
+    let states: Vec<RunState> = data.runs.iter().map(|r| r.run.state).collect();
+    assert_eq!(states, [RunState::Succeeded, RunState::Failed, RunState::Failed, RunState::Failed]);
+    assert_eq!(data.runs[0].run.metrics.unwrap().collision_rate, 0.25);
+    assert!(matches!(c.cancel(&SweepId("nope".into()), 5), Err(CoordError::NotFound { .. })));
+}
+
+#[test]
+fn results_of_a_partial_sweep_survive_a_restart() {
+    let d = dir();
+    let sweep = {
+        let c = open(d.path(), 0);
+        let sweep = c.submit(SWEEP).unwrap().sweep;
+        let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+        let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+        c.complete(&by(&w, &job), &result(0.75), 9).unwrap();
+        let LeaseReply::Job { .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
+        sweep
+    };
+    let c = open(d.path(), 10);
+    let data = c.results(None, Detail::Full).unwrap();
+    assert_eq!(data.id, sweep);
+    assert_eq!(data.grid, vec![0.0, 0.01]);
+    let states: Vec<RunState> = data.runs.iter().map(|r| r.run.state).collect();
+    assert_eq!(states, [RunState::Succeeded, RunState::Pending, RunState::Pending, RunState::Pending]);
+    assert_eq!(data.runs[0].run.metrics.unwrap().collision_rate, 0.75);
+    assert_eq!(crate::query::runs::from_store(c.store(), Some(&sweep), Detail::Metrics).unwrap().runs.len(), 4);
+}
+
+/// Submits [`SWEEP`] and leases three of its jobs to one worker.
+fn three_leased(c: &Scheduler) -> (WorkerId, Vec<Job>) {
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
+    let jobs = (0..3)
+        .map(|_| match c.lease(&w, 1).unwrap() {
+            LeaseReply::Job { job, .. } => *job,
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    (w, jobs)
+}
+
+pub(super) fn ckpt(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
+    use worker::checkpoint::{replay_file_name, FileKind};
+    vec![
+        (replay_file_name(0, step), vec![tag; 8]),
+        (FileKind::Nets { step }.name(), vec![tag; 3]),
+        (FileKind::State { step }.name(), vec![tag; 2]),
+    ]
+}
+
+#[test]
+fn checkpoints_of_a_superseded_attempt_are_refused_and_a_new_attempt_replaces_the_old_files() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job: first, has_checkpoint, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    assert!(!has_checkpoint);
+    c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
+    assert_eq!(c.checkpoint(&by(&w, &first)).unwrap().unwrap().files, ckpt(50, 1));
+
+    // The lease expires; the job is leased again, with its checkpoint.
+    assert_eq!(c.tick(1 + 10_000).unwrap(), 1);
+    let LeaseReply::Job { job: second, has_checkpoint, .. } = c.lease(&w, 10_001).unwrap() else { panic!("no job") };
+    assert_eq!((second.id.clone(), has_checkpoint), (first.id.clone(), true));
+    let late = c.put_checkpoint(&by(&w, &first), 100, &ckpt(100, 9));
+    assert!(matches!(late, Err(CoordError::Table(TableError::Stale { .. }))), "{late:?}");
+    assert_eq!(c.checkpoint(&by(&w, &second)).unwrap().unwrap().files, ckpt(50, 1), "the zombie changed nothing");
+
+    c.put_checkpoint(&by(&w, &second), 100, &ckpt(100, 2)).unwrap();
+    assert_eq!(c.checkpoint(&by(&w, &second)).unwrap().unwrap().files, ckpt(100, 2));
+    drop(c);
+    let c = open(d.path(), 20_000);
+    assert_eq!(c.store().checkpoint(&second.id).unwrap().unwrap().files, ckpt(100, 2), "the head survives a restart");
+}
+
+#[test]
+fn checkpoint_files_outside_the_layout_are_refused_before_anything_is_stored() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let mut escape = ckpt(50, 1);
+    escape[0].0 = "replay-0-1/../../../../x.safetensors".into();
+    let mut wrong_step = ckpt(50, 1);
+    wrong_step[1].0 = worker::checkpoint::FileKind::Nets { step: 49 }.name();
+    for files in [escape, wrong_step, ckpt(50, 1)[..2].to_vec()] {
+        let e = c.put_checkpoint(&by(&w, &job), 50, &files).unwrap_err();
+        assert!(matches!(&e, CoordError::Invalid { field, .. } if field == "file"), "{e}");
+    }
+    assert_eq!(c.store().checkpoint(&job.id).unwrap(), None);
+}
+
+#[test]
+fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_waiting_their_turn() {
+    let d = dir();
+    let c = std::sync::Arc::new(open(d.path(), 0));
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
+    let LeaseReply::Job { job: beating, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let LeaseReply::Job { job: released, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    // A slow store write holds its turn...
+    let writing = c.writes.wait(c.writes.ticket());
+    // ...and a release, written behind it, waits for its own.
+    let (c1, by1) = (c.clone(), by(&w, &released));
+    let issued = c.writes.issued();
+    let waiting = std::thread::spawn(move || c1.release(&by1, 3));
+    let start = std::time::Instant::now();
+    while c.writes.issued() == issued {
+        assert!(start.elapsed() < std::time::Duration::from_secs(10), "the release never took its ticket");
+        std::thread::yield_now();
+    }
+    let (tx, rx) = std::sync::mpsc::channel();
+    let c2 = c.clone();
+    std::thread::spawn(move || {
+        let beat = LeaseProgress {
+            job: beating.id.clone(),
+            attempt: beating.attempt,
+            step: 7,
+            total: 110,
+            episodes: 0,
+            recent: vec![],
+        };
+        let revoked = c2.heartbeat(&w, &[beat], 2).unwrap();
+        let step = c2.snapshot(None, 3).unwrap().jobs.iter().map(|j| j.step).max();
+        let _ = tx.send((revoked, step));
+    });
+    let got = rx.recv_timeout(std::time::Duration::from_secs(10)).expect("the heartbeat waited on the store");
+    assert_eq!(got, (vec![], Some(7)));
+    assert!(!waiting.is_finished(), "the release waits for its turn");
+    drop(writing);
+    waiting.join().unwrap().unwrap();
+}
+
+#[test]
+fn an_implausible_result_is_refused_and_nothing_of_it_is_stored() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    assert!(w.0.starts_with("w-") && w.0.len() == 2 + 32 + 2, "128 random bits, then the host: {w}");
+    assert_ne!(w, c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0);
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let mut bad = result(0.25);
+    (bad.metrics.collision_rate, bad.metrics.avg_jerk) = (-5.0, 1e308);
+    let e = c.complete(&by(&w, &job), &bad, 9).unwrap_err();
+    assert!(matches!(&e, CoordError::Invalid { field, .. } if field.starts_with("metrics.")), "{e}");
+    assert_eq!(c.store().result(&job.id).unwrap(), None);
+    assert!(matches!(c.snapshot(None, 2).unwrap().jobs[0].phase, crate::model::jobs::Phase::Leased), "still running");
+    assert_eq!(c.complete(&by(&w, &job), &result(0.25), 9).unwrap(), Completion::Recorded);
+}
+
+#[test]
+fn status_pages_list_every_job_once_in_order_and_the_sweeps_first() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    c.submit(&SWEEP.replace("seeds = 2", "seeds = 3").replace("[0.0, 0.01]", "[0.02, 0.03]").replace("\"t\"", "\"u\""))
+        .unwrap();
+    let whole = c.snapshot(None, 1).unwrap();
+    assert_eq!((whole.jobs.len(), whole.sweeps.len(), whole.next_page.clone()), (10, 2, None));
+    let (mut after, mut pages, mut jobs) = (None, 0, vec![]);
+    loop {
+        let page = c.snapshot_page(None, after.as_ref(), 3, 1).unwrap();
+        assert_eq!(page.sweeps.len(), if pages == 0 { 2 } else { 0 }, "sweeps on the first page only");
+        assert!(page.jobs.len() <= 3);
+        jobs.extend(page.jobs);
+        pages += 1;
+        match page.next_page {
+            Some(next) => after = Some(next),
+            None => break,
+        }
+    }
+    assert_eq!((pages, jobs), (4, whole.jobs));
+}
+
+#[test]
+fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_sweep() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let sweep = c.submit(SWEEP).unwrap().sweep;
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
+    c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
+    let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
+    // Submitted after both leases, so that both are the first sweep's.
+    let other = SWEEP.replace("seeds = 2", "seeds = 3").replace("[0.0, 0.01]", "[0.02, 0.03]");
+    let keep = c.submit(&other.replace("\"t\"", "\"u\"")).unwrap().sweep;
+    let e = c.delete(&sweep, false).unwrap_err();
+    assert!(matches!(&e, CoordError::Invalid { reason, .. } if reason.contains("--force")), "{e}");
+    assert_eq!(c.delete(&sweep, true).unwrap(), 4);
+    assert!(matches!(c.delete(&sweep, true), Err(CoordError::NotFound { .. })));
+    let beat = LeaseProgress {
+        job: running.id.clone(),
+        attempt: running.attempt,
+        step: 1,
+        total: 110,
+        episodes: 0,
+        recent: vec![],
+    };
+    assert_eq!(c.heartbeat(&w, &[beat], 3).unwrap().len(), 1, "its worker is told to stop");
+    assert!(matches!(c.release(&by(&w, &running), 5), Err(CoordError::Table(TableError::UnknownJob(_)))));
+    assert_eq!(c.store().result(&first.id).unwrap(), None);
+    assert_eq!(c.store().checkpoint(&first.id).unwrap(), None);
+    drop(c);
+    let c = open(d.path(), 10);
+    let snap = c.snapshot(None, 11).unwrap();
+    assert_eq!(snap.sweeps.iter().map(|s| s.id.clone()).collect::<Vec<_>>(), [keep]);
+    assert!(snap.jobs.iter().all(|j| j.sweep != sweep) && snap.jobs.len() == 6);
+}
+
+#[test]
+fn a_long_failure_reason_is_cut() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.fail(&by(&w, &job), &"é".repeat(100_000), false, 5).unwrap();
+    let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
+    assert!(detail.len() < 2100 && detail.ends_with('…'), "{} bytes", detail.len());
+}
+
+#[test]
+fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
+    c.put_checkpoint(&by(&w, &first), 60, &ckpt(60, 1)).unwrap();
+    // The attempt's step-50 nets and state went when step 60 was committed.
+    let keys = c.store().checkpoint_keys(&first.id).unwrap();
+    assert!(keys.iter().all(|k| !k.contains("ckpt-000000000050")), "{keys:?}");
+    assert_eq!(c.checkpoint(&by(&w, &first)).unwrap().unwrap().step, 60);
+
+    // The lease expires; the zombie uploads again, after the next lease.
+    assert_eq!(c.tick(1 + 10_000).unwrap(), 1);
+    let LeaseReply::Job { job: second, has_checkpoint: true, .. } = c.lease(&w, 10_001).unwrap() else {
+        panic!("no job with a checkpoint")
+    };
+    assert!(c.put_checkpoint(&by(&w, &first), 70, &ckpt(70, 9)).is_err());
+    let resumed = c.checkpoint(&by(&w, &second)).unwrap().unwrap();
+    let n = resumed.files.len();
+    assert_eq!(resumed.step, 60);
+    assert_eq!(&resumed.files[n - 2..], &ckpt(60, 1)[1..], "the head the new attempt resumes is whole");
+}
+
+#[test]
+fn a_checkpoints_bytes_move_in_and_out_while_another_thread_holds_the_table_lock() {
+    // The bulk threads run at a low OS priority, so they must never hold
+    // the table lock (`scheduler_checkpoints`): here it is held by this
+    // thread throughout, and the bytes still move.
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let by = by(&w, &job);
+    c.put_checkpoint(&by, 50, &ckpt(50, 1)).unwrap();
+    let head = c.checkpoint_head(&by).unwrap().expect("a head at step 50");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::scope(|s| {
+        let held = c.lock();
+        s.spawn(|| {
+            let read = c.store().checkpoint_files(&by.job, head).map(|f| f.files);
+            let staged = c.stage_checkpoint(&by, 100, &ckpt(100, 2));
+            let _ = tx.send((read, staged));
+        });
+        let moved = rx.recv_timeout(std::time::Duration::from_secs(60));
+        // Released before any assertion, so that a failure cannot leave
+        // the thread waiting on it.
+        drop(held);
+        let (read, staged) = moved.expect("the bytes waited for the table lock");
+        assert_eq!(read.unwrap(), ckpt(50, 1));
+        staged.unwrap();
+    });
+    // Staged bytes are no checkpoint until their head is committed.
+    assert_eq!(c.checkpoint(&by).unwrap().unwrap().step, 50);
+    c.commit_checkpoint(&by, 100).unwrap();
+    let now = c.checkpoint(&by).unwrap().unwrap();
+    assert_eq!((now.step, &now.files[now.files.len() - 2..]), (100, &ckpt(100, 2)[1..]));
+}
+
+#[test]
+fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoint() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let (w, jobs) = three_leased(&c);
+    for (n, job) in jobs.iter().enumerate() {
+        c.put_checkpoint(&by(&w, job), 50, &ckpt(50, n as u8)).unwrap();
+        c.put_checkpoint(&by(&w, job), 100, &ckpt(100, n as u8 + 10)).unwrap();
+    }
+    let (done, diverged, failed) = (&jobs[0], &jobs[1], &jobs[2]);
+    c.complete(&by(&w, done), &result(0.25), 9).unwrap();
+    c.fail(&by(&w, diverged), "nan", true, 5).unwrap();
+    c.fail(&by(&w, failed), "oom", false, 5).unwrap();
+    drop(c);
+
+    // After a restart: the finished runs' replay and checkpoints are gone,
+    // in the change that recorded their end; their nets stay.
+    let c = open(d.path(), 2);
+    let s = c.store();
+    for job in [done, diverged] {
+        assert_eq!(s.checkpoint(&job.id).unwrap(), None, "{}", job.id);
+        assert_eq!(
+            s.checkpoint_keys(&job.id).unwrap(),
+            vec![format!("{}/final/ckpt-000000000100/nets.safetensors", job.id)]
+        );
+        assert_eq!(s.final_nets(&job.id).unwrap().unwrap().0, 100);
+    }
+    assert_eq!(s.final_nets(&done.id).unwrap().unwrap().1, ckpt(100, 10)[1].1);
+    assert_eq!(s.result(&done.id).unwrap().unwrap().metrics.collision_rate, 0.25);
+    // A failed attempt that will be retried keeps its newest checkpoint.
+    let kept = s.checkpoint(&failed.id).unwrap().unwrap();
+    assert!(kept.step == 100 && kept.files.ends_with(&ckpt(100, 12)), "{kept:?}");
+    let LeaseReply::Job { job: retry, has_checkpoint, .. } = c.lease(&w, 3).unwrap_or(LeaseReply::Wait) else {
+        // The worker's registration is from before the restart: still valid.
+        panic!("the failed job is queued again")
+    };
+    assert_eq!((retry.id.clone(), has_checkpoint), (failed.id.clone(), true));
+}
+
+#[test]
+fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_nets() {
+    use worker::checkpoint::{replay_file_name, FileKind};
+    let d = dir();
+    // sled's file holds about 2.5 times the bytes written to it here.
+    let policy = Compaction { min_dead: 16 << 20, dead_per_live: 4, max_live: 64 << 20 };
+    let c = open(d.path(), 0).with_compaction(policy);
+    let (w, jobs) = three_leased(&c);
+    let replay: Vec<u8> = (0..(3 << 20)).map(|i: u32| (i.wrapping_mul(2654435761) >> 11) as u8).collect();
+    for (n, job) in jobs.iter().enumerate() {
+        let files = vec![
+            (replay_file_name(0, 100), replay.clone()),
+            (FileKind::Nets { step: 100 }.name(), vec![n as u8; 1000]),
+            (FileKind::State { step: 100 }.name(), vec![7; 10]),
+        ];
+        c.put_checkpoint(&by(&w, job), 100, &files).unwrap();
+    }
+    let root = d.path().join("checkpoints");
+    let current = || std::fs::read_to_string(root.join("CURRENT")).unwrap();
+    assert_eq!(current(), "gen-000001\n");
+    let grown = crate::store::bulk::layout::disk_bytes(&root);
+    assert!(grown > 9 << 20, "{grown}");
+    // One run retires: too few bytes are dead to copy the other two runs'
+    // for.
+    c.complete(&by(&w, &jobs[0]), &result(0.25), 9).unwrap();
+    assert_eq!(current(), "gen-000001\n");
+    // Then the others: only the nets are live, and the file shrinks to them.
+    c.complete(&by(&w, &jobs[1]), &result(0.5), 9).unwrap();
+    c.fail(&by(&w, &jobs[2]), "nan", true, 5).unwrap();
+    assert_eq!(current(), "gen-000002\n");
+    let names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert_eq!(names.len(), 2, "CURRENT and the one generation: {names:?}");
+    let shrunk = crate::store::bulk::layout::disk_bytes(&root);
+    assert!(shrunk < grown / 3, "{shrunk} of {grown}");
+    drop(c);
+    let c = open(d.path(), 2);
+    for (n, job) in jobs.iter().enumerate() {
+        assert_eq!(c.store().final_nets(&job.id).unwrap(), Some((100, vec![n as u8; 1000])), "{}", job.id);
+    }
+}
+
+#[test]
+fn the_eta_follows_the_reported_pace_of_each_phase() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let (w, jobs) = three_leased(&c);
+    assert_eq!(c.snapshot(None, 400).unwrap().eta_seconds, None, "no pace before two heartbeats");
+    let beat = |step| LeaseProgress {
+        job: jobs[0].id.clone(),
+        attempt: jobs[0].attempt,
+        step,
+        total: 110,
+        episodes: 0,
+        recent: vec![],
+    };
+    c.heartbeat(&w, &[beat(0)], 500).unwrap();
+    c.heartbeat(&w, &[beat(25)], 1_000).unwrap();
+    // 50 steps/s, the test phase taken at the same rate: the running job
+    // has 75 + 10 steps left (1.7 s), the other three 110 each (2.2 s);
+    // 8.3 s of work over the three running jobs.
+    let eta = c.snapshot(None, 1_000).unwrap().eta_seconds.unwrap();
+    assert!((eta - 8.3 / 3.0).abs() < 1e-9, "{eta}");
+}
+
+#[test]
+fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_nothing() {
+    use crate::sched::live::EpisodeEnd;
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let ep = |end_step, r| EpisodeEnd { end_step, episode_return: r };
+    let beat = |episodes, recent: Vec<EpisodeEnd>| LeaseProgress {
+        job: job.id.clone(),
+        attempt: job.attempt,
+        step: 60,
+        total: 110,
+        episodes,
+        recent,
+    };
+    c.heartbeat(&w, &[beat(2, vec![ep(20, -3.0), ep(45, -1.0)])], 2).unwrap();
+    c.heartbeat(&w, &[beat(3, vec![ep(60, 1.0)])], 3).unwrap();
+    let curve = c.live_curve(&job.id).unwrap();
+    assert_eq!(curve.points().iter().map(|p| p.end_step).collect::<Vec<_>>(), [20, 45, 60]);
+    assert_eq!(c.recent_returns([&job.id]).get(&job.id), Some(&-1.0), "(-3 - 1 + 1) / 3");
+
+    // Past the 100 training steps: the whole heartbeat is refused, and the
+    // lease is not renewed by it.
+    let lease_until = |c: &Scheduler| match c.job(&job.id).unwrap().state {
+        JobState::Leased { lease_until, .. } => lease_until,
+        other => panic!("{other:?}"),
+    };
+    let before = lease_until(&c);
+    let e = c.heartbeat(&w, &[beat(4, vec![ep(101, 0.0)])], 500).unwrap_err();
+    assert!(e.to_string().contains("leases.recent_episodes"), "{e}");
+    assert_eq!((lease_until(&c), c.live_curve(&job.id).unwrap().points().len()), (before, 3));
+
+    c.complete(&by(&w, &job), &result(0.0), 9).unwrap();
+    assert!(c.live_curve(&job.id).is_none(), "the stored records take over");
+    let history = c.job(&job.id).unwrap().history;
+    assert_eq!(history.len(), 1);
+    assert!(history[0].succeeded() && history[0].seconds(None) == Some(0.008), "{history:?}");
+}

@@ -1,0 +1,310 @@
+//! The store's checkpoints: staged under the uploading attempt, committed
+//! through `<job>/head`, read by following the head, discarded by attempt;
+//! and the first layout's (`<job>/step`, files under `<job>/`), still read.
+//! A finished run's are retired: its replay and checkpoints go, and only
+//! its final networks stay, as `<job>/final/ckpt-<step>/nets.safetensors`.
+
+use serde::{Deserialize, Serialize};
+use sled::IVec;
+use worker::checkpoint::{self, FileKind};
+
+use super::change::{Change, Tree};
+use super::{dec, enc, Store, StoreError};
+use crate::model::ids::{Attempt, JobId};
+use crate::model::jobs::Job;
+use crate::store::bulk::Pointer;
+
+/// A job's newest stored checkpoint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredCheckpoint {
+    /// Its training step.
+    pub step: u64,
+    /// `(file name, bytes)`: replay chunks first, in order, then
+    /// `ckpt-<step>/nets.safetensors` and `ckpt-<step>/state.json`.
+    pub files: Vec<(String, Vec<u8>)>,
+}
+
+/// Where a job's committed checkpoint is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CheckpointHead {
+    /// The attempt whose staged files it is; `None` in a store of the first
+    /// layout, whose files have no attempt in their keys.
+    pub attempt: Option<Attempt>,
+    /// Its training step.
+    pub step: u64,
+}
+
+impl Store {
+    /// A job's committed checkpoint, if any.
+    pub fn checkpoint_head(&self, job: &JobId) -> Result<Option<CheckpointHead>, StoreError> {
+        let id = &job.0;
+        if let Some(v) = self.checkpoints.get(format!("{id}/head"))? {
+            return dec("checkpoints", &v).map(Some);
+        }
+        let Some(step) = self.checkpoints.get(format!("{id}/step"))? else { return Ok(None) };
+        let step = u64::from_be_bytes(
+            step.as_ref()
+                .try_into()
+                .map_err(|_| StoreError::Corrupt { tree: "checkpoints", reason: format!("bad step of {id}") })?,
+        );
+        Ok(Some(CheckpointHead { attempt: None, step }))
+    }
+
+    /// Points the job at a staged checkpoint, with its row, atomically.
+    pub(crate) fn commit_checkpoint(&self, job: &Job, head: CheckpointHead) -> Result<(), StoreError> {
+        let id = &job.id.0;
+        let mut c = Change::default();
+        c.put(Tree::Checkpoints, format!("{id}/head"), enc(&head));
+        c.put(Tree::Jobs, id.as_bytes(), enc(job));
+        self.apply(&c)
+    }
+
+    /// Deletes the files of one attempt's checkpoints (`None`: those of the
+    /// first layout): a superseded head, or staged files never committed.
+    pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
+        let scope = scope(job, attempt);
+        let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
+        let mut gone = Vec::new();
+        let turn = self.writing();
+        for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
+            let key = key?;
+            self.replay.remove(&key)?;
+            gone.push(key.to_vec());
+        }
+        if attempt.is_some() {
+            for key in self.checkpoints.scan_prefix(scope.as_bytes()).keys() {
+                let key = key?;
+                self.checkpoints.remove(&key)?;
+                gone.push(key.to_vec());
+            }
+        } else {
+            for base in ["step", checkpoint::NETS_FILE, checkpoint::STATE_FILE] {
+                self.checkpoints.remove(format!("{scope}{base}").as_bytes())?;
+            }
+        }
+        drop(turn);
+        self.wrote();
+        self.forget(gone);
+        Ok(())
+    }
+
+    /// Deletes the nets and state of one step of an attempt: a superseded
+    /// step of the same attempt (its replay chunks belong to later steps).
+    pub(crate) fn discard_step(&self, job: &JobId, attempt: Attempt, step: u64) -> Result<(), StoreError> {
+        let scope = scope(job, Some(attempt));
+        let keys: Vec<Vec<u8>> = [FileKind::Nets { step }, FileKind::State { step }]
+            .map(|k| format!("{scope}{}", k.name()).into_bytes())
+            .into();
+        let turn = self.writing();
+        for key in &keys {
+            self.checkpoints.remove(key)?;
+        }
+        drop(turn);
+        self.wrote();
+        self.forget(keys);
+        Ok(())
+    }
+
+    /// The keys of a job in the `checkpoints` tree (for tests).
+    #[cfg(test)]
+    pub(crate) fn checkpoint_keys(&self, job: &JobId) -> Result<Vec<String>, StoreError> {
+        let prefix = scope(job, None);
+        self.checkpoints
+            .scan_prefix(prefix.as_bytes())
+            .keys()
+            .map(|k| Ok(String::from_utf8_lossy(&k?).into_owned()))
+            .collect()
+    }
+
+    /// Deletes every checkpoint file and the head of a job that is gone.
+    pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
+        let prefix = scope(job, None);
+        let mut gone = Vec::new();
+        let turn = self.writing();
+        for tree in [&self.replay, &self.checkpoints] {
+            for key in tree.scan_prefix(prefix.as_bytes()).keys() {
+                let key = key?;
+                tree.remove(&key)?;
+                gone.push(key.to_vec());
+            }
+        }
+        drop(turn);
+        self.wrote();
+        self.forget(gone);
+        Ok(())
+    }
+
+    /// The files of the checkpoint `head` of `job`: replay chunks in order,
+    /// then the nets and the state, named as the worker writes them.
+    pub fn checkpoint_files(&self, job: &JobId, head: CheckpointHead) -> Result<StoredCheckpoint, StoreError> {
+        let scope = scope(job, head.attempt);
+        let replay_prefix = if head.attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
+        let mut files = Vec::new();
+        for kv in self.replay.scan_prefix(replay_prefix.as_bytes()) {
+            let (k, v) = kv?;
+            let bytes = self.file_bytes(&k, &v)?;
+            files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), bytes));
+        }
+        let step = head.step;
+        files.extend(self.checkpoint_files_named(job, head, &[FileKind::Nets { step }, FileKind::State { step }])?);
+        Ok(StoredCheckpoint { step, files })
+    }
+
+    /// A checkpoint file's bytes from its value here: a pointer into the
+    /// checkpoint database, or (stores of earlier releases) the bytes.
+    fn file_bytes(&self, key: &[u8], value: &[u8]) -> Result<Vec<u8>, StoreError> {
+        match Pointer::decode(value) {
+            Some(pointer) => self.bulk()?.get(key, pointer),
+            None => Ok(value.to_vec()),
+        }
+    }
+
+    /// The nets or state files `kinds` of the checkpoint `head` of `job`.
+    fn checkpoint_files_named(
+        &self,
+        job: &JobId,
+        head: CheckpointHead,
+        kinds: &[FileKind],
+    ) -> Result<Vec<(String, Vec<u8>)>, StoreError> {
+        let scope = scope(job, head.attempt);
+        let mut files = Vec::new();
+        for kind in kinds {
+            let name = kind.name();
+            // The first layout keyed the nets and state by their base name.
+            let key = match head.attempt {
+                Some(_) => format!("{scope}{name}"),
+                None => format!("{scope}{}", name.rsplit('/').next().unwrap_or_default()),
+            };
+            let v = self.checkpoints.get(key.as_bytes())?.ok_or_else(|| StoreError::Corrupt {
+                tree: "checkpoints",
+                reason: format!("checkpoint {} of {job} has no {name}", head.step),
+            })?;
+            files.push((name, self.file_bytes(key.as_bytes(), &v)?));
+        }
+        Ok(files)
+    }
+
+    /// A job's newest checkpoint, if any.
+    pub fn checkpoint(&self, job: &JobId) -> Result<Option<StoredCheckpoint>, StoreError> {
+        self.checkpoint_head(job)?.map(|head| self.checkpoint_files(job, head)).transpose()
+    }
+}
+
+/// What retiring a finished job's checkpoints removes and keeps, read in
+/// the write turn of the change that records its end.
+#[derive(Debug, Default)]
+pub(crate) struct Retirement {
+    /// Keys to remove from `checkpoints`: heads and every staged file.
+    checkpoints: Vec<IVec>,
+    /// Keys to remove from `replay`.
+    replay: Vec<IVec>,
+    /// The final networks to keep: key and bytes.
+    keep: Option<(String, IVec)>,
+}
+
+impl Retirement {
+    /// The keys it removes, whose bytes go once that is durable.
+    pub(crate) fn removed(&self) -> Vec<Vec<u8>> {
+        self.checkpoints.iter().chain(&self.replay).map(|k| k.to_vec()).collect()
+    }
+
+    /// Adds its removals and the kept nets' pointer to `c`.
+    pub(super) fn add_to(&self, c: &mut Change) {
+        for k in &self.checkpoints {
+            c.remove(Tree::Checkpoints, k);
+        }
+        for k in &self.replay {
+            c.remove(Tree::Replay, k);
+        }
+        if let Some((k, v)) = &self.keep {
+            c.put(Tree::Checkpoints, k, v.clone());
+        }
+    }
+}
+
+/// The final networks a retirement keeps: key and pointer, their bytes
+/// already durable in the checkpoint database.
+#[derive(Debug, Default)]
+pub(crate) struct KeptNets(Option<(String, IVec)>);
+
+/// The prefix of a job's final networks.
+fn final_prefix(job: &JobId) -> String {
+    format!("{job}/final/")
+}
+
+impl Store {
+    /// Copies the nets of `job`'s checkpoint `head` to its final networks
+    /// in the checkpoint database, durably, ahead of the retirement that
+    /// commits their pointer. Call it with no lock held (it moves bytes); if
+    /// no retirement follows, the copy is an orphan for `gc`.
+    pub(crate) fn keep_final_nets(&self, job: &JobId, head: Option<CheckpointHead>) -> Result<KeptNets, StoreError> {
+        let Some(head) = head else { return Ok(KeptNets::default()) };
+        let nets = self.checkpoint_files_named(job, head, &[FileKind::Nets { step: head.step }])?;
+        let Some((name, bytes)) = nets.into_iter().next() else { return Ok(KeptNets::default()) };
+        let key = format!("{}{name}", final_prefix(job));
+        let bulk = self.bulk()?;
+        // Pieces of an earlier copy that was never committed.
+        bulk.remove(key.as_bytes())?;
+        let pointer = bulk.put(key.as_bytes(), &bytes)?;
+        bulk.flush()?;
+        Ok(KeptNets(Some((key, IVec::from(pointer)))))
+    }
+
+    /// What retiring `job` removes and keeps: everything under the job in
+    /// `checkpoints` and `replay` goes, but for the final networks `kept`
+    /// ([`Store::keep_final_nets`]) and any kept before. Reads keys only.
+    pub(crate) fn retirement(&self, job: &JobId, kept: KeptNets) -> Result<Retirement, StoreError> {
+        let keep = kept.0;
+        let (all, fin) = (scope(job, None), final_prefix(job));
+        let mut out = Retirement { keep, ..Default::default() };
+        for k in self.checkpoints.scan_prefix(all.as_bytes()).keys() {
+            let k = k?;
+            if !k.starts_with(fin.as_bytes()) {
+                out.checkpoints.push(k);
+            }
+        }
+        for k in self.replay.scan_prefix(all.as_bytes()).keys() {
+            out.replay.push(k?);
+        }
+        Ok(out)
+    }
+
+    /// Retires a finished job's checkpoints ([`Store::retirement`]) and
+    /// writes its row, in one change.
+    pub(crate) fn retire(&self, job: &Job, kept: KeptNets) -> Result<(), StoreError> {
+        let turn = self.writing();
+        let plan = self.retirement(&job.id, kept)?;
+        let mut c = Change::default();
+        plan.add_to(&mut c);
+        c.put(Tree::Jobs, job.id.0.as_bytes(), enc(job));
+        turn.apply(&c)?;
+        drop(turn);
+        self.forget(plan.removed());
+        Ok(())
+    }
+
+    /// A finished run's final networks: its step and the nets file.
+    pub fn final_nets(&self, job: &JobId) -> Result<Option<(u64, Vec<u8>)>, StoreError> {
+        let prefix = final_prefix(job);
+        let Some(kv) = self.checkpoints.scan_prefix(prefix.as_bytes()).next() else { return Ok(None) };
+        let (k, v) = kv?;
+        let name = String::from_utf8_lossy(&k[prefix.len()..]).into_owned();
+        match FileKind::of(&name) {
+            Some(FileKind::Nets { step }) => Ok(Some((step, self.file_bytes(&k, &v)?))),
+            _ => Err(StoreError::Corrupt { tree: "checkpoints", reason: format!("final nets of {job} named {name}") }),
+        }
+    }
+}
+
+/// The key prefix of an attempt's checkpoint files (`None`: the first
+/// layout's).
+pub(super) fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
+    match attempt {
+        Some(a) => format!("{job}/a{:06}/", a.0),
+        None => format!("{job}/"),
+    }
+}
+
+pub(super) fn is_replay(name: &str) -> bool {
+    matches!(FileKind::of(name), Some(FileKind::Replay { .. }))
+}

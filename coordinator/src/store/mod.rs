@@ -1,0 +1,608 @@
+//! All coordinator state in sled, one tree per keyspace: `sweeps`, `jobs`
+//! (the job table rows, leases and attempts included), `workers`,
+//! `checkpoints` (each job's newest nets and state), `replay` (each job's
+//! replay chunks), `results` (metrics, training records, traces) and
+//! `events` (an append-only log). Writes that must land together, such as a
+//! sweep with its jobs or a result with its job's state, are one change,
+//! atomic without sled transactions ([`change`]).
+//!
+//! A checkpoint is written in two steps, so that its bytes never wait on
+//! (or hold up) the job table: its files are staged under the uploading
+//! attempt, `<job>/a<attempt>/<file>` in `replay` and `checkpoints`, and then
+//! `<job>/head` (attempt and step) is committed with the job row. Readers
+//! follow the head, so a staged checkpoint that is never committed (a
+//! superseded attempt) is never read. Stores of the first layout (files
+//! under `<job>/`, the step in `<job>/step`) are still read.
+//!
+//! A directory that is not a coordinator store, or is one of another format
+//! version, or a store damaged so that opening it would lose acknowledged
+//! writes, is refused before anything is written to it ([`store_open`]).
+//!
+//! [`store_open`]: crate::store::open
+
+mod blob_sync;
+pub(crate) mod bulk;
+pub mod file_bytes;
+pub mod fsync_times;
+mod open;
+mod records;
+
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+
+use crate::model::ids::{JobId, SweepId, WorkerId};
+use crate::model::jobs::Job;
+use crate::model::sweep_file::Sweep;
+use crate::store::blob_sync::BlobSync;
+use crate::store::bulk::Bulk;
+use open::Seal;
+
+/// What this build writes in `meta/format`.
+pub const FORMAT: &str = "mergesweep-coordinator/1";
+
+/// Why the store failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The directory holds something else.
+    #[error("{path} is not a coordinator data directory: {reason}")]
+    NotOurs {
+        /// The directory.
+        path: String,
+        /// What was found.
+        reason: String,
+    },
+    /// A read-only command was pointed at a path with no store in it.
+    #[error("{path} holds no coordinator store ({reason}); pass the --data directory of `serve` or `sweep`")]
+    Missing {
+        /// The path.
+        path: String,
+        /// What is there instead.
+        reason: &'static str,
+    },
+    /// Another process holds the store (sled locks it).
+    #[error(
+        "{path} is in use by another process (a running coordinator?): stop it, or query it with --coordinator URL"
+    )]
+    Locked {
+        /// The directory.
+        path: String,
+    },
+    /// The directory or its files cannot be read or written.
+    #[error("cannot open {path}: {reason}")]
+    Access {
+        /// The directory.
+        path: String,
+        /// The operating system's reason.
+        reason: String,
+    },
+    /// sled found its files damaged.
+    #[error("{path} is damaged: {reason}")]
+    Damaged {
+        /// The directory.
+        path: String,
+        /// sled's reason.
+        reason: String,
+    },
+    /// The directory was written by an incompatible version.
+    #[error("{path} holds store format `{found}`, this coordinator reads `{FORMAT}`")]
+    Incompatible {
+        /// The directory.
+        path: String,
+        /// The format found.
+        found: String,
+    },
+    /// sled failed.
+    #[error("store: {0}")]
+    Sled(#[from] sled::Error),
+    /// A stored value does not decode.
+    #[error("store: corrupt value in `{tree}`: {reason}")]
+    Corrupt {
+        /// The tree.
+        tree: &'static str,
+        /// The decode error.
+        reason: String,
+    },
+}
+
+/// A registered worker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerRecord {
+    /// Its id.
+    pub id: WorkerId,
+    /// Its host, as it said.
+    pub hostname: String,
+    /// Jobs it runs at once.
+    pub slots: u32,
+    /// Last time it was heard from, ms since the epoch.
+    pub last_seen: u64,
+    /// SHA-256 of its session key, hex ([`crate::model::worker_keys`]); empty in
+    /// records of releases before sessions.
+    #[serde(default)]
+    pub session_digest: String,
+}
+
+/// A result encoded for the store, done before any lock is taken.
+#[derive(Debug, Clone)]
+pub(crate) struct EncodedResult {
+    metrics: Vec<u8>,
+    records: Vec<u8>,
+    traces: Vec<u8>,
+}
+
+/// The result of a finished job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobResult {
+    /// `sim_core::RunMetrics`.
+    pub metrics: sim_core::RunMetrics,
+    /// Training records as JSON (`worker::EpisodeRecord`s).
+    pub records: Vec<worker::EpisodeRecord>,
+    /// Named traces as JSON.
+    pub traces_json: String,
+}
+
+/// Says what kept sled from opening `path`: a lock held by another
+/// process, permissions, or damage.
+fn open_error(path: &str, e: sled::Error) -> StoreError {
+    let path = path.to_owned();
+    match e {
+        // sled words its failed `flock` so, wrapping EWOULDBLOCK.
+        sled::Error::Io(io)
+            if io.kind() == std::io::ErrorKind::WouldBlock || io.to_string().contains("acquire lock") =>
+        {
+            StoreError::Locked { path }
+        }
+        sled::Error::Io(io) => StoreError::Access { path, reason: io.to_string() },
+        sled::Error::Corruption { .. } => StoreError::Damaged { path, reason: e.to_string() },
+        other => StoreError::Sled(other),
+    }
+}
+
+/// Group commit: writes bump `written`; a flush makes everything written
+/// before it started durable, so a writer whose write is already covered by
+/// a finished (or running) flush does not fsync again.
+struct Durability {
+    written: AtomicU64,
+    durable: AtomicU64,
+    /// The number of the last flush, under the lock that serialises them.
+    flushing: Mutex<u64>,
+    /// How long each fsync of the store took.
+    times: crate::store::fsync_times::FsyncTimes,
+    /// The blob files each flush makes durable too, which sled does not
+    /// ([`crate::store::blob_sync`]).
+    blobs: BlobSync,
+}
+
+/// The store.
+#[derive(Clone)]
+pub struct Store {
+    sync: Arc<Durability>,
+    /// Where each flush is sealed; `None` for a read-only scratch copy.
+    seal: Option<Arc<Seal>>,
+    /// The scratch copy a read-only open queries, removed with the last
+    /// handle.
+    _scratch: Option<Arc<tempfile::TempDir>>,
+    /// The checkpoint bytes ([`crate::store::bulk`]); `None` in a read-only
+    /// open, which never reads them.
+    bulk: Option<Arc<Bulk>>,
+    /// Keys whose bytes go from `bulk` once their pointers' removal is
+    /// durable (at the next flush).
+    pending: Arc<Mutex<Vec<Vec<u8>>>>,
+    /// The write turn ([`Store::writing`]).
+    turns: Arc<Mutex<()>>,
+    db: sled::Db,
+    meta: sled::Tree,
+    sweeps: sled::Tree,
+    jobs: sled::Tree,
+    workers: sled::Tree,
+    checkpoints: sled::Tree,
+    replay: sled::Tree,
+    results: sled::Tree,
+    records: sled::Tree,
+    traces: sled::Tree,
+    events: sled::Tree,
+}
+
+/// A `results` value: the metrics alone, so that queries of a sweep's front
+/// never decode training records. Stores written before records had trees
+/// of their own keep them here too.
+#[derive(Serialize, Deserialize)]
+struct StoredResult {
+    metrics: sim_core::RunMetrics,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    records: Option<Vec<worker::EpisodeRecord>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    traces_json: Option<String>,
+}
+
+#[derive(Deserialize)]
+struct MetricsOnly {
+    metrics: sim_core::RunMetrics,
+}
+
+fn enc<T: Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).expect("store values always serialise")
+}
+
+fn dec<T: DeserializeOwned>(tree: &'static str, bytes: &[u8]) -> Result<T, StoreError> {
+    serde_json::from_slice(bytes).map_err(|e| StoreError::Corrupt { tree, reason: e.to_string() })
+}
+
+impl Store {
+    /// Opens the store that `dir` holds, for the commands that only read:
+    /// `dir` is a store (`serve --data`), or a data directory of `coordinator
+    /// sweep`, whose store is `dir/store`. A path with no store is refused;
+    /// none is created. The queries read a recovered scratch copy, so that
+    /// the store itself is never written.
+    pub fn open_existing(dir: &Path) -> Result<Self, StoreError> {
+        let found = Self::locate(dir)?;
+        open::check_unlocked(&found)?;
+        let scratch = open::scratch_copy(&found)?;
+        let mut store = Self::open_db(scratch.path(), &found, false)?;
+        store._scratch = Some(Arc::new(scratch));
+        Ok(store)
+    }
+
+    /// The store that `dir` holds: `dir` itself (`serve --data`) or
+    /// `dir/store` (`sweep --data`). A path with no store is refused.
+    pub fn locate(dir: &Path) -> Result<std::path::PathBuf, StoreError> {
+        if dir.join("conf").is_file() {
+            return Ok(dir.to_owned());
+        }
+        if dir.join("store").join("conf").is_file() {
+            return Ok(dir.join("store"));
+        }
+        let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
+            Err(_) if !dir.exists() => "it does not exist",
+            Err(_) => "it cannot be read",
+            Ok(true) => "it is empty",
+            Ok(false) => "it holds other files",
+        };
+        Err(StoreError::Missing { path: dir.display().to_string(), reason })
+    }
+
+    /// Opens (or creates) the store in `dir`. An existing store is first
+    /// recovered on a scratch copy: one that fails there is refused and
+    /// left as it was.
+    pub fn open(dir: &Path) -> Result<Self, StoreError> {
+        let path = dir.display().to_string();
+        let mut exists = false;
+        if dir.exists() {
+            if !dir.is_dir() {
+                return Err(StoreError::NotOurs { path, reason: "it is a file".into() });
+            }
+            let entries: Vec<_> = std::fs::read_dir(dir)
+                .map_err(|e| StoreError::NotOurs { path: path.clone(), reason: e.to_string() })?
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect();
+            exists = entries.iter().any(|e| e == "conf");
+            if !entries.is_empty() && !exists {
+                let reason = format!("it holds other files ({})", entries.join(", "));
+                return Err(StoreError::NotOurs { path, reason });
+            }
+        }
+        if exists {
+            open::check_unlocked(dir)?;
+            let scratch = open::scratch_copy(dir)?;
+            drop(Self::open_db(scratch.path(), dir, false)?);
+        }
+        let mut store = Self::open_db(dir, dir, !exists)?;
+        store.seal = Some(Arc::new(Seal::open(dir)?));
+        store.bulk = Some(Arc::new(Bulk::open(dir)?));
+        Ok(store)
+    }
+
+    /// Lets sled open (and recover) the store files in `at`, which are
+    /// those of the store in `dir` or a copy of them, and checks the format
+    /// marker and the seal. Only a `new` store gets the marker.
+    fn open_db(at: &Path, dir: &Path, new: bool) -> Result<Self, StoreError> {
+        let path = dir.display().to_string();
+        let db = sled::open(at).map_err(|e| open_error(&path, e))?;
+        let meta = db.open_tree("meta")?;
+        let recovered = match meta.get("seq")? {
+            Some(v) => u64::from_be_bytes(v.as_ref().try_into().map_err(|_| StoreError::Damaged {
+                path: path.clone(),
+                reason: "its flush sequence number is not 8 bytes".into(),
+            })?),
+            None => 0,
+        };
+        open::check_seal(dir, recovered)?;
+        match meta.get("format")? {
+            Some(found) if found.as_ref() == FORMAT.as_bytes() => {}
+            Some(found) => {
+                return Err(StoreError::Incompatible { path, found: String::from_utf8_lossy(&found).into_owned() })
+            }
+            None if db.tree_names().len() > 2 || !db.is_empty() => {
+                return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
+            }
+            None if new => {
+                meta.insert("format", FORMAT)?;
+                db.flush()?;
+            }
+            None => {
+                return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
+            }
+        }
+        let sync = Durability {
+            written: AtomicU64::default(),
+            durable: AtomicU64::default(),
+            flushing: Mutex::new(recovered),
+            times: Default::default(),
+            blobs: BlobSync::new(at),
+        };
+        let store = Self {
+            sync: Arc::new(sync),
+            seal: None,
+            _scratch: None,
+            bulk: None,
+            pending: Arc::default(),
+            turns: Arc::default(),
+            sweeps: db.open_tree("sweeps")?,
+            jobs: db.open_tree("jobs")?,
+            workers: db.open_tree("workers")?,
+            checkpoints: db.open_tree("checkpoints")?,
+            replay: db.open_tree("replay")?,
+            results: db.open_tree("results")?,
+            records: db.open_tree("records")?,
+            traces: db.open_tree("traces")?,
+            events: db.open_tree("events")?,
+            meta,
+            db,
+        };
+        store.redo()?;
+        Ok(store)
+    }
+
+    /// Stores a sweep and its jobs together, unless the sweep is stored
+    /// already (then nothing is written: its jobs may have moved on).
+    /// Returns whether it was new.
+    pub(crate) fn put_sweep_if_new(&self, sweep: &Sweep, jobs: &[Job]) -> Result<bool, StoreError> {
+        let change = Self::sweep_change(sweep, jobs);
+        let turn = self.writing();
+        if self.sweeps.get(sweep.id.0.as_bytes())?.is_some() {
+            return Ok(false);
+        }
+        turn.apply(&change)?;
+        Ok(true)
+    }
+
+    /// Stores a revised sweep with the job rows it adds or changes, in one
+    /// change (the scheduler has checked, in memory, that the sweep's
+    /// revision is still the one it revised).
+    pub(crate) fn put_revision(&self, sweep: &Sweep, jobs: &[Job]) -> Result<(), StoreError> {
+        self.apply(&Self::sweep_change(sweep, jobs))
+    }
+
+    /// A sweep with the job rows it adds or changes.
+    fn sweep_change(sweep: &Sweep, jobs: &[Job]) -> Change {
+        let mut c = Change::default();
+        c.put(Tree::Sweeps, sweep.id.0.as_bytes(), enc(sweep));
+        for job in jobs {
+            c.put(Tree::Jobs, job.id.0.as_bytes(), enc(job));
+        }
+        c
+    }
+
+    /// Removes a sweep with its job rows and results, atomically.
+    pub(crate) fn delete_sweep(&self, sweep: &SweepId, jobs: &[JobId]) -> Result<(), StoreError> {
+        let mut c = Change::default();
+        c.remove(Tree::Sweeps, sweep.0.as_bytes());
+        for id in jobs {
+            for tree in [Tree::Jobs, Tree::Results, Tree::Records, Tree::Traces] {
+                c.remove(tree, id.0.as_bytes());
+            }
+        }
+        self.apply(&c)
+    }
+
+    /// A sweep.
+    pub fn sweep(&self, id: &SweepId) -> Result<Option<Sweep>, StoreError> {
+        self.sweeps.get(id.0.as_bytes())?.map(|v| dec("sweeps", &v)).transpose()
+    }
+
+    /// Every sweep.
+    pub fn sweeps(&self) -> Result<Vec<Sweep>, StoreError> {
+        self.sweeps.iter().values().map(|v| dec("sweeps", &v?)).collect()
+    }
+
+    /// Every job row.
+    pub fn jobs(&self) -> Result<Vec<Job>, StoreError> {
+        self.jobs.iter().values().map(|v| dec("jobs", &v?)).collect()
+    }
+
+    /// Writes job rows. Each row stands alone, so they are plain inserts: a
+    /// sled batch takes a tree-wide lock that waits for running flushes.
+    pub fn put_jobs<'a>(&self, jobs: impl IntoIterator<Item = &'a Job>) -> Result<(), StoreError> {
+        let _turn = self.writing();
+        for job in jobs {
+            self.jobs.insert(job.id.0.as_bytes(), enc(job))?;
+        }
+        self.wrote();
+        Ok(())
+    }
+
+    /// Writes a worker.
+    pub(crate) fn put_worker(&self, w: &WorkerRecord) -> Result<(), StoreError> {
+        self.workers.insert(w.id.0.as_bytes(), enc(w))?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// Every worker.
+    pub fn workers(&self) -> Result<Vec<WorkerRecord>, StoreError> {
+        self.workers.iter().values().map(|v| dec("workers", &v?)).collect()
+    }
+
+    /// Encodes a result for [`Store::put_result`].
+    pub(crate) fn encode_result(result: &JobResult) -> EncodedResult {
+        EncodedResult {
+            metrics: enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None }),
+            records: records::pack(&result.records),
+            traces: result.traces_json.as_bytes().to_vec(),
+        }
+    }
+
+    /// Records a result together with its job's new state: metrics,
+    /// training records and traces in their own trees, atomically.
+    pub(crate) fn put_result(&self, job: &Job, result: &EncodedResult, kept: KeptNets) -> Result<(), StoreError> {
+        let key = job.id.0.as_bytes();
+        let turn = self.writing();
+        // The run is over: its checkpoints retire in the same change.
+        let plan = self.retirement(&job.id, kept)?;
+        let mut c = Change::default();
+        c.put(Tree::Results, key, result.metrics.as_slice());
+        c.put(Tree::Records, key, result.records.as_slice());
+        c.put(Tree::Traces, key, result.traces.as_slice());
+        c.put(Tree::Jobs, key, enc(job));
+        plan.add_to(&mut c);
+        turn.apply(&c)?;
+        drop(turn);
+        self.forget(plan.removed());
+        Ok(())
+    }
+
+    /// A job's result, records and traces included.
+    pub fn result(&self, job: &JobId) -> Result<Option<JobResult>, StoreError> {
+        let key = job.0.as_bytes();
+        let Some(stored) = self.results.get(key)?.map(|v| dec::<StoredResult>("results", &v)).transpose()? else {
+            return Ok(None);
+        };
+        let records = match self.records.get(key)? {
+            Some(v) => records::unpack(&v).map_err(|reason| StoreError::Corrupt { tree: "records", reason })?,
+            None => stored.records.unwrap_or_default(),
+        };
+        let traces_json = match self.traces.get(key)? {
+            Some(v) => String::from_utf8(v.to_vec())
+                .map_err(|e| StoreError::Corrupt { tree: "traces", reason: e.to_string() })?,
+            None => stored.traces_json.unwrap_or_default(),
+        };
+        Ok(Some(JobResult { metrics: stored.metrics, records, traces_json }))
+    }
+
+    /// A job's test metrics alone: what aggregation reads.
+    pub fn metrics(&self, job: &JobId) -> Result<Option<sim_core::RunMetrics>, StoreError> {
+        Ok(self
+            .results
+            .get(job.0.as_bytes())?
+            .map(|v| dec::<MetricsOnly>("results", &v))
+            .transpose()?
+            .map(|m| m.metrics))
+    }
+
+    /// Appends to the event log.
+    pub(crate) fn event(&self, text: &str) -> Result<(), StoreError> {
+        let id = self.db.generate_id()?;
+        self.events.insert(id.to_be_bytes(), text.as_bytes())?;
+        self.wrote();
+        Ok(())
+    }
+
+    /// The event log, oldest first.
+    pub fn events(&self) -> Result<Vec<String>, StoreError> {
+        self.events.iter().values().map(|v| Ok(String::from_utf8_lossy(&v?).into_owned())).collect()
+    }
+
+    fn wrote(&self) {
+        self.sync.written.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// How long the store's fsyncs have taken.
+    pub fn fsync_times(&self) -> crate::store::fsync_times::FsyncReading {
+        self.sync.times.read()
+    }
+
+    /// Bytes the store's databases take on disk, as sled counts them.
+    pub fn disk_bytes(&self) -> u64 {
+        let bulk = self.bulk.as_ref().and_then(|b| b.size_on_disk().ok()).unwrap_or(0);
+        self.db.size_on_disk().unwrap_or(0) + bulk
+    }
+
+    /// Makes every write so far durable (fsync), sharing one flush among
+    /// concurrent callers.
+    pub fn flush(&self) -> Result<(), StoreError> {
+        let target = self.sync.written.load(Ordering::SeqCst);
+        if self.sync.durable.load(Ordering::SeqCst) >= target {
+            return Ok(());
+        }
+        let mut seq = self.sync.flushing.lock().unwrap_or_else(|p| p.into_inner());
+        if self.sync.durable.load(Ordering::SeqCst) >= target {
+            return Ok(()); // the flush we waited for covered our write
+        }
+        let covered = self.sync.written.load(Ordering::SeqCst);
+        // The number lands with this flush; the seal names it once it has.
+        self.meta.insert("seq", &(*seq + 1).to_be_bytes())?;
+        let start = std::time::Instant::now();
+        self.db.flush()?;
+        // Before the flush counts: the log it made durable may point at them.
+        self.sync
+            .blobs
+            .sync()
+            .map_err(|e| StoreError::Access { path: "the store's blob files".into(), reason: e.to_string() })?;
+        self.sync.times.observe(start.elapsed());
+        *seq += 1;
+        if let Some(seal) = &self.seal {
+            seal.write(*seq).map_err(|e| StoreError::Access { path: "seal".into(), reason: e.to_string() })?;
+        }
+        self.sync.durable.fetch_max(covered, Ordering::SeqCst);
+        // Pointers removed before this flush are gone for good: so can
+        // their bytes be. (Lost on a crash, they are orphans for `gc`.)
+        let gone = std::mem::take(&mut *self.pending.lock().unwrap_or_else(|p| p.into_inner()));
+        if let Some(bulk) = &self.bulk {
+            for key in gone {
+                bulk.remove(&key)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+mod checkpoints;
+impl Store {
+    /// Queues the bytes of checkpoint files whose pointers were just
+    /// removed, for removal after the next flush.
+    pub(crate) fn forget(&self, keys: impl IntoIterator<Item = Vec<u8>>) {
+        if self.bulk.is_some() {
+            self.pending.lock().unwrap_or_else(|p| p.into_inner()).extend(keys);
+        }
+    }
+
+    /// The checkpoint database, or why there is none.
+    fn bulk(&self) -> Result<&Bulk, StoreError> {
+        self.bulk.as_deref().ok_or_else(|| StoreError::Corrupt {
+            tree: "checkpoints",
+            reason: "checkpoint bytes are not opened by a read-only open".into(),
+        })
+    }
+}
+
+mod change;
+mod staging;
+mod usage;
+pub use crate::store::bulk::Compacted;
+use change::{Change, Tree};
+pub(crate) use checkpoints::KeptNets;
+pub use checkpoints::{CheckpointHead, StoredCheckpoint};
+pub(crate) use staging::Staging;
+pub use usage::{Amount, Collected, Compaction, Usage};
+
+#[cfg(test)]
+mod tests;
+
+/// Runs `open` until sled's lock on the directory is free, for up to 10 s.
+/// A handle dropped in this process can hold it a moment longer: its last
+/// log write may still be running on sled's I/O pool, which owns the file.
+#[cfg(test)]
+pub(crate) fn once_released<T>(open: impl Fn() -> Result<T, StoreError>) -> Result<T, StoreError> {
+    let start = std::time::Instant::now();
+    loop {
+        match open() {
+            Err(StoreError::Locked { .. }) if start.elapsed() < std::time::Duration::from_secs(10) => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => return other,
+        }
+    }
+}

@@ -1,0 +1,252 @@
+//! The dashboard's routes: the pages of [`crate::output::pages`], the
+//! login, the one action the CLI has (cancel a sweep, a POST with a CSRF
+//! token), and the embedded stylesheet and script. Every page answer
+//! carries a Content-Security-Policy that allows only this origin's own
+//! script and style files.
+
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{Html, IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use axum::{Form, Router};
+use serde::Deserialize;
+
+use super::{call, ApiError, Web};
+use crate::analysis::aggregate::METRICS;
+use crate::model::ids::{JobId, SweepId};
+use crate::model::jobs::now_ms;
+use crate::output::pages::{self, Frame, RunPage, WorkerRow};
+
+/// The header in which `live.js` names the figures its sweep page shows
+/// (their `data-tag`), so that the refresh leaves them out when they are
+/// still current: they are most of a study's page.
+const FIGURES_HEADER: &str = "x-mergesweep-figures";
+/// Most event lines a page lists (the newest).
+const MAX_EVENTS: usize = 500;
+/// Largest form a page posts (a login token, a CSRF token).
+const MAX_FORM_BYTES: usize = 8 * 1024;
+
+const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; \
+                   form-action 'self'; frame-ancestors 'none'; base-uri 'none'";
+const STYLE: &str = include_str!("assets/style.css");
+const SCRIPT: &str = include_str!("assets/live.js");
+
+/// Why a page failed: an HTML page with the status.
+struct PageError(ApiError);
+
+impl<E: Into<ApiError>> From<E> for PageError {
+    fn from(e: E) -> Self {
+        Self(e.into())
+    }
+}
+
+impl IntoResponse for PageError {
+    fn into_response(self) -> Response {
+        let ApiError(code, text) = self.0;
+        let main = format!("<h1>{}</h1><p>{}</p>", code, pages::esc(&text));
+        (code, Html(pages::page(&Frame::default(), &code.to_string(), &main, false))).into_response()
+    }
+}
+
+/// The page routes; the ones behind the login when a token is set.
+pub(super) fn routes(web: Web) -> Router<Web> {
+    let guarded = Router::new()
+        .route("/", get(sweeps))
+        .route("/sweeps/{id}", get(sweep))
+        .route("/sweeps/{id}/cancel", post(cancel))
+        .route("/runs/{id}", get(run))
+        .route("/workers", get(workers))
+        .route("/events", get(events))
+        .route("/logout", post(logout))
+        .route_layer(middleware::from_fn_with_state(web, logged_in));
+    Router::new()
+        .route("/login", get(|| async { Html(pages::login(false)) }).post(login))
+        .route("/static/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE) }))
+        .route("/static/live.js", get(|| async { asset("text/javascript; charset=utf-8", SCRIPT) }))
+        .merge(guarded)
+        .layer(DefaultBodyLimit::max(MAX_FORM_BYTES))
+        .layer(middleware::map_response(secure_headers))
+}
+
+fn asset(content_type: &'static str, text: &'static str) -> Response {
+    ([(header::CONTENT_TYPE, content_type), (header::CACHE_CONTROL, "max-age=300")], text).into_response()
+}
+
+async fn secure_headers(mut resp: Response) -> Response {
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static(CSP));
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
+    h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));
+    resp
+}
+
+/// Sends a browser without the session cookie to the login page (a GET),
+/// or refuses it (anything else).
+async fn logged_in(State(web): State<Web>, req: Request, next: Next) -> Response {
+    if web.gate.admits(req.headers()) {
+        return next.run(req).await;
+    }
+    if req.method() == Method::GET {
+        return Redirect::to("/login").into_response();
+    }
+    PageError(ApiError(StatusCode::FORBIDDEN, "log in first".into())).into_response()
+}
+
+fn frame(web: &Web) -> Frame {
+    Frame { csrf: web.gate.csrf(), login: web.gate.needs_login() }
+}
+
+#[derive(Deserialize)]
+struct LoginForm {
+    token: String,
+}
+
+async fn login(State(web): State<Web>, Form(form): Form<LoginForm>) -> Response {
+    match web.gate.login_cookie() {
+        Some(cookie) if web.gate.token_matches(form.token.trim()) => {
+            let mut resp = Redirect::to("/").into_response();
+            if let Ok(v) = HeaderValue::from_str(&cookie) {
+                resp.headers_mut().insert(header::SET_COOKIE, v);
+            }
+            resp
+        }
+        // No token set: nothing to log in to.
+        None => Redirect::to("/").into_response(),
+        Some(_) => (StatusCode::UNAUTHORIZED, Html(pages::login(true))).into_response(),
+    }
+}
+
+#[derive(Deserialize)]
+struct CsrfForm {
+    csrf: String,
+}
+
+fn checked_form(web: &Web, form: &CsrfForm) -> Result<(), PageError> {
+    if web.gate.csrf_ok(&form.csrf) {
+        Ok(())
+    } else {
+        Err(ApiError(StatusCode::FORBIDDEN, "the form's CSRF token is stale or missing: reload the page".into()).into())
+    }
+}
+
+async fn logout(State(web): State<Web>, Form(form): Form<CsrfForm>) -> Result<Response, PageError> {
+    checked_form(&web, &form)?;
+    let mut resp = Redirect::to("/login").into_response();
+    if let Ok(v) = HeaderValue::from_str(&web.gate.logout_cookie()) {
+        resp.headers_mut().insert(header::SET_COOKIE, v);
+    }
+    Ok(resp)
+}
+
+async fn cancel(
+    State(web): State<Web>,
+    Path(id): Path<String>,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    checked_form(&web, &form)?;
+    let id = SweepId::from_client("sweep", id)?;
+    let target = format!("/sweeps/{id}");
+    let n = call(&web, move |s| s.cancel(&id, now_ms())).await?;
+    tracing::info!(jobs = n, "sweep cancelled from the dashboard");
+    Ok(Redirect::to(&target).into_response())
+}
+
+async fn sweeps(State(web): State<Web>) -> Result<Html<String>, PageError> {
+    let snap = call(&web, |s| s.snapshot(None, now_ms())).await?;
+    Ok(Html(pages::sweeps(&frame(&web), &snap)))
+}
+
+async fn sweep(State(web): State<Web>, Path(id): Path<String>, headers: HeaderMap) -> Result<Response, PageError> {
+    let id = SweepId::from_client("sweep", id)?;
+    // The tag of the figures the browser shows, if `live.js` names one;
+    // longer than a tag is none.
+    let has: Option<String> =
+        headers.get(FIGURES_HEADER).and_then(|v| v.to_str().ok()).filter(|v| v.len() <= 64).map(str::to_owned);
+    let f = frame(&web);
+    let reports = web.reports.clone();
+    let html = call(&web, move |s| {
+        let snap = s.snapshot(Some(&id), now_ms())?;
+        let a = reports.get(s, &id, &snap)?;
+        let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.data));
+        let recent = s.recent_returns(snap.jobs.iter().map(|j| &j.id));
+        let shown = pages::Shown { figures, tag: &a.tag, kept: has.as_deref() == Some(&*a.tag) };
+        Ok(pages::sweep(&f, &snap, &a.report, &a.data, &shown, &recent))
+    })
+    .await?;
+    // The answer depends on the header: no cache may give one for the other.
+    Ok(([(header::VARY, FIGURES_HEADER), (header::CACHE_CONTROL, "no-store")], Html(html)).into_response())
+}
+
+async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<String>, PageError> {
+    let id = JobId::from_client("run", id)?;
+    let f = frame(&web);
+    let html = call(&web, move |s| {
+        let job = s.job(&id)?;
+        let status = &s.job_status(&id, now_ms())?;
+        // The sweep it is listed under, for its name: no job rows needed.
+        let snap = s.snapshot_page(Some(&status.sweep), None, 0, now_ms())?;
+        let result = s.store().result(&id)?;
+        let live = s.live_curve(&id);
+        let traces: worker::Traces =
+            result.as_ref().and_then(|r| serde_json::from_str(&r.traces_json).ok()).unwrap_or_default();
+        let metrics = result
+            .as_ref()
+            .map(|r| METRICS.iter().map(|m| (m.label, (m.read)(&r.metrics), m.unit)).collect())
+            .unwrap_or_default();
+        let page = RunPage {
+            status,
+            sweep_name: snap.sweeps.first().map_or("", |w| w.name.as_str()),
+            history: &job.history,
+            live: live.as_ref(),
+            metrics,
+            records: result.as_ref().map_or(&[], |r| r.records.as_slice()),
+            traces: &traces,
+            checkpoint: s.checkpoint_step(&id),
+            now: Some(now_ms()),
+        };
+        Ok(pages::run(&f, &page))
+    })
+    .await?;
+    Ok(Html(html))
+}
+
+async fn workers(State(web): State<Web>) -> Result<Html<String>, PageError> {
+    let now = now_ms();
+    let rows: Vec<WorkerRow> = web
+        .state
+        .workers(now)
+        .into_iter()
+        .map(|w| WorkerRow {
+            id: w.record.id.0,
+            host: w.record.hostname,
+            slots: w.record.slots,
+            leases: w.leases,
+            seen_ago: now.saturating_sub(w.record.last_seen) as f64 / 1000.0,
+            alive: w.alive,
+        })
+        .collect();
+    Ok(Html(pages::workers(&frame(&web), &rows)))
+}
+
+#[derive(Deserialize)]
+struct EventQuery {
+    #[serde(default)]
+    sweep: String,
+}
+
+async fn events(State(web): State<Web>, Query(q): Query<EventQuery>) -> Result<Html<String>, PageError> {
+    let filter = if q.sweep.is_empty() { None } else { Some(SweepId::from_client("sweep", q.sweep)?) };
+    let f = frame(&web);
+    let html = call(&web, move |s| {
+        let sweeps: Vec<(String, String)> = s.store().sweeps()?.into_iter().map(|s| (s.id.0, s.file.name)).collect();
+        let all = s.store().events()?;
+        let mut lines: Vec<String> =
+            all.into_iter().filter(|l| filter.as_ref().is_none_or(|id| l.contains(&id.0))).collect();
+        let skip = lines.len().saturating_sub(MAX_EVENTS);
+        lines.drain(..skip);
+        Ok(pages::events(&f, &lines, filter.as_ref().map(|s| s.0.as_str()), &sweeps))
+    })
+    .await?;
+    Ok(Html(html))
+}
