@@ -4,8 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, WorkerId};
-use crate::model::jobs::Millis;
 
 /// Most attempts a job's row keeps; older ones are dropped first. The
 /// retry budget (`max_attempts`) is far below it, so only releases reach it.

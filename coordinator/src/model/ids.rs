@@ -4,6 +4,11 @@
 use std::fmt;
 
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use worker::{DdpgConfig, JobSpec};
+
+/// Milliseconds since the Unix epoch.
+pub type Millis = u64;
 
 macro_rules! string_id {
     ($(#[$doc:meta])* $name:ident) => {
@@ -119,4 +124,34 @@ impl JobId {
     pub fn of(sweep: &SweepId, index: usize) -> Self {
         Self(format!("{sweep}-{index:04}"))
     }
+}
+
+/// What a run's key hashes: everything that decides its result, and
+/// nothing else (`checkpoint_every` does not, as resume is bit-identical).
+#[derive(Serialize)]
+struct Content<'a> {
+    version: u32,
+    seed: u64,
+    train_steps: u64,
+    test_steps: u64,
+    ddpg: &'a DdpgConfig,
+    env: sim_core::EnvConfig,
+}
+
+/// The key of `spec` under result version `version`.
+pub fn run_key(spec: &JobSpec, version: u32) -> RunKey {
+    let mut env = spec.env_config();
+    // `+ 0.0`: -0 and 0 are one weight, as the grid's duplicate check has it.
+    env.reward.w_j += 0.0;
+    let content = Content {
+        version,
+        seed: spec.seed,
+        train_steps: spec.train_steps,
+        test_steps: spec.test_steps,
+        ddpg: &spec.ddpg,
+        env,
+    };
+    // Plain structs of numbers and strings: serialising cannot fail.
+    let bytes = serde_json::to_vec(&content).expect("a run's content serialises");
+    RunKey(hex(&Sha256::digest(&bytes)[..8]))
 }

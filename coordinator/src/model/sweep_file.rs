@@ -14,8 +14,8 @@ use sha2::{Digest, Sha256};
 use crate::analysis::adaptive::Adaptive;
 use worker::{DdpgConfig, JobSpec};
 
+use crate::model::ids::run_key;
 use crate::model::ids::{hex, JobId, RunKey, SweepId};
-use crate::model::revision::run_key;
 
 /// Why a sweep file was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -82,7 +82,8 @@ fn default_max_attempts() -> u32 {
 }
 
 /// A validated sweep: its id and its jobs in grid order (`w_j` major).
-/// As stored, it may have been revised ([`crate::model::revision`]): then `file`
+/// As stored, it may have been revised (a file submitted again under its
+/// name; see the `revision` module): then `file`
 /// is its current revision's, and `jobs` every run it has held.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sweep {

@@ -6,8 +6,9 @@
 use std::collections::{HashMap, HashSet};
 
 use crate::error::CoordError;
+use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
-use crate::model::jobs::{Job, JobState, JobTable, Millis, Phase};
+use crate::model::jobs::{Job, JobState, JobTable, Phase};
 use crate::query::standing;
 use crate::store::Store;
 

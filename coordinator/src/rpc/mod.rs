@@ -5,6 +5,7 @@
 //! [`intake`], and the client side of the user subcommands ([`client`]).
 
 pub mod client;
+mod conn;
 pub mod convert;
 pub mod incoming;
 pub mod intake;

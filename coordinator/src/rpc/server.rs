@@ -16,7 +16,7 @@ use super::intake::Intake;
 use super::service::Service;
 use super::tls::{self, TlsError};
 use crate::model::jobs::now_ms;
-use crate::runtime::priority::{self, Demotion};
+use crate::runtime::priority::Demotion;
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
 
@@ -34,7 +34,7 @@ pub struct Options {
     /// Checkpoint bytes taken in a second, MB; 0 is no limit
     /// ([`super::intake`]).
     pub checkpoint_mb_per_s: u64,
-    /// How the background threads are demoted ([`os_priority`]).
+    /// How the background threads are demoted ([`crate::runtime::priority`]).
     pub background: Demotion,
 }
 
@@ -81,22 +81,12 @@ pub async fn run(
 
     let ticker = {
         let state = state.clone();
-        let sled_io = opts.background.sled_io;
         tokio::spawn(async move {
             let mut every = tokio::time::interval(Duration::from_millis(250));
-            for round in 0u64.. {
+            loop {
                 every.tick().await;
                 let s = state.clone();
-                match tokio::task::spawn_blocking(move || {
-                    // sled starts its I/O threads as it needs them, from
-                    // any thread: demoted here once a second.
-                    if let Some(class) = sled_io.filter(|_| round % 4 == 0) {
-                        priority::demote_threads_named(priority::SLED_IO_PREFIX, class);
-                    }
-                    s.tick(now_ms())
-                })
-                .await
-                {
+                match tokio::task::spawn_blocking(move || s.tick(now_ms())).await {
                     Ok(Ok(n)) if n > 0 => tracing::info!(expired = n, "leases expired"),
                     Ok(Err(e)) => tracing::error!(error = %e, "lease expiry failed"),
                     _ => {}

@@ -19,7 +19,7 @@ use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
 use tonic::transport::server::{Connected, TcpConnectInfo};
 
-use super::incoming::Conn;
+use super::conn::Conn;
 
 /// Why a certificate and key make no TLS server.
 #[derive(Debug, thiserror::Error)]

@@ -11,8 +11,8 @@
 
 use std::collections::HashMap;
 
+use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, JobId};
-use crate::model::jobs::Millis;
 
 /// The weight of the newest sample in a phase's moving average: enough to
 /// follow a warm-up ending within a few heartbeats, little enough that one

@@ -369,8 +369,8 @@ pub struct ServeArgs {
     pub checkpoint_mb_per_s: u64,
     /// Workers train on this machine too: demote the threads that store
     /// checkpoint bytes by niceness (+10), not to Linux's idle class, which
-    /// barely runs while training keeps every CPU busy (README, "Background
-    /// threads in the idle class").
+    /// barely runs while training keeps every CPU busy (docs/design/protocol.md,
+    /// "Thread priorities").
     #[arg(long)]
     pub shares_machine: bool,
 }

@@ -16,10 +16,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use serde::{Deserialize, Serialize};
 
 use crate::model::attempts::{self, Attempted, Ending, LegacyRan};
-use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
-
-/// Milliseconds since the Unix epoch.
-pub type Millis = u64;
+use crate::model::ids::{Attempt, JobId, Millis, SweepId, WorkerId};
 
 /// The clock, for the callers of this time-passed-in state machine.
 pub fn now_ms() -> Millis {

@@ -14,42 +14,10 @@
 
 use std::collections::{HashMap, HashSet};
 
-use serde::Serialize;
-use sha2::{Digest, Sha256};
-use worker::{DdpgConfig, JobSpec};
+use worker::JobSpec;
 
-use crate::model::ids::{hex, JobId, RunKey, SweepId};
+use crate::model::ids::{run_key, JobId, RunKey, SweepId};
 use crate::model::sweep_file::{Sweep, SweepError, MAX_RUNS};
-
-/// What a run's key hashes: everything that decides its result, and
-/// nothing else (`checkpoint_every` does not, as resume is bit-identical).
-#[derive(Serialize)]
-struct Content<'a> {
-    version: u32,
-    seed: u64,
-    train_steps: u64,
-    test_steps: u64,
-    ddpg: &'a DdpgConfig,
-    env: sim_core::EnvConfig,
-}
-
-/// The key of `spec` under result version `version`.
-pub fn run_key(spec: &JobSpec, version: u32) -> RunKey {
-    let mut env = spec.env_config();
-    // `+ 0.0`: -0 and 0 are one weight, as the grid's duplicate check has it.
-    env.reward.w_j += 0.0;
-    let content = Content {
-        version,
-        seed: spec.seed,
-        train_steps: spec.train_steps,
-        test_steps: spec.test_steps,
-        ddpg: &spec.ddpg,
-        env,
-    };
-    // Plain structs of numbers and strings: serialising cannot fail.
-    let bytes = serde_json::to_vec(&content).expect("a run's content serialises");
-    RunKey(hex(&Sha256::digest(&bytes)[..8]))
-}
 
 /// What a revision did to its sweep's runs, as indices into the revised
 /// sweep's `jobs`.

@@ -1,3 +1,5 @@
+use worker::DdpgConfig;
+
 use super::*;
 use crate::model::sweep_file::SweepFile;
 

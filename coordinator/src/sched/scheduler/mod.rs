@@ -31,8 +31,9 @@ use std::sync::{Mutex, MutexGuard};
 use worker::JobSpec;
 
 use crate::error::CoordError;
+use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, JobId, RunKey, SweepId, WorkerId};
-use crate::model::jobs::{now_ms, Completion, Job, JobState, JobTable, Millis, CANCELLED};
+use crate::model::jobs::{now_ms, Completion, Job, JobState, JobTable, CANCELLED};
 use crate::model::sweep_file::Sweep;
 use crate::model::worker_keys::{self, SessionKey, Sessions};
 use crate::query::run_files;

@@ -7,8 +7,9 @@ use std::collections::HashMap;
 
 use super::{lock, not_found, Scheduler};
 use crate::error::CoordError;
+use crate::model::ids::Millis;
 use crate::model::ids::{JobId, WorkerId};
-use crate::model::jobs::{Job, JobState, Millis};
+use crate::model::jobs::{Job, JobState};
 use crate::query::snapshot::JobStatus;
 use crate::sched::live::LiveCurve;
 use crate::store::WorkerRecord;

@@ -15,8 +15,8 @@ use std::collections::HashMap;
 
 use super::{lock, new_job, Inner, Scheduler};
 use crate::error::CoordError;
+use crate::model::ids::run_key;
 use crate::model::ids::{JobId, RunKey, SweepId};
-use crate::model::revision::run_key;
 use crate::query::standing::{self, Standing};
 
 impl Inner {

@@ -8,8 +8,9 @@
 
 use super::{lock, new_job, not_found, Inner, Scheduler, SweepEntry};
 use crate::error::CoordError;
+use crate::model::ids::Millis;
 use crate::model::ids::{JobId, SweepId};
-use crate::model::jobs::{Job, JobState, Millis};
+use crate::model::jobs::{Job, JobState};
 use crate::model::revision::{self, Revision};
 use crate::model::sweep_file::{Sweep, SweepFile};
 use crate::sched::requests::{Revised, Submitted};

@@ -5,8 +5,9 @@
 use super::super::tests::{by, dir, open, result, SWEEP};
 use super::super::Scheduler;
 use crate::error::CoordError;
+use crate::model::ids::Millis;
 use crate::model::ids::{JobId, SweepId, WorkerId};
-use crate::model::jobs::{Millis, Phase};
+use crate::model::jobs::Phase;
 use crate::query::runs::{self, Detail};
 use crate::query::snapshot;
 use crate::sched::requests::{LeaseReply, Revised};
