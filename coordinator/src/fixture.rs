@@ -147,7 +147,7 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
     // Runs an earlier sweep of the store holds are shared, done already:
     // the history below is that of this sweep's own runs.
     let (id, jobs) = (submitted.sweep, submitted.jobs - submitted.shared);
-    let (worker, _) = state.register(proto::PROTOCOL_VERSION, "fixture", 1, 0)?;
+    let (worker, _) = state.register("fixture", 1, 0)?;
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     for i in 0..jobs {
         let pending = i >= jobs.saturating_sub(f.pending);

@@ -44,7 +44,8 @@ fn hex_digest(key: &str) -> String {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum SessionError {
     /// The call carried no session key.
-    #[error("no worker session key (metadata `{}`): register first", proto::SESSION_HEADER)]
+    /// (`rpc` names where the key goes on the wire.)
+    #[error("no worker session key: register first")]
     Missing,
     /// The key is not this worker's.
     #[error("the session key is not that of worker `{0}`")]

@@ -5,27 +5,36 @@
 
 use std::error::Error;
 
-/// What to try, if the chain shows a mistake we know.
-fn hint(chain: &[&(dyn Error + 'static)]) -> Option<&'static str> {
-    let refused = chain.iter().any(|e| {
-        e.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::ConnectionRefused)
-    });
-    if refused {
-        return Some(
-            "nothing is listening there: start `coordinator serve`, or check --coordinator (or COORDINATOR_URL)",
-        );
+/// What went wrong, as the client that made the call tells it
+/// (`rpc::client::fault`, which knows the transport's errors).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// Nothing listened at the address.
+    Refused,
+    /// The server's certificate was not trusted, or TLS failed otherwise.
+    Tls,
+    /// Anything else: no hint.
+    Other,
+}
+
+/// What to try, for the mistakes we know.
+fn hint(fault: Fault) -> Option<&'static str> {
+    match fault {
+        Fault::Refused => {
+            Some("nothing is listening there: start `coordinator serve`, or check --coordinator (or COORDINATOR_URL)")
+        }
+        Fault::Tls => Some(
+            "the coordinator's certificate was not trusted: pass --tls-ca FILE with the CA that signed it \
+             (or use an http:// URL for a coordinator without TLS)",
+        ),
+        Fault::Other => None,
     }
-    let tls = chain.first().is_some_and(|e| proto::endpoint::is_tls_failure(*e));
-    tls.then_some(
-        "the coordinator's certificate was not trusted: pass --tls-ca FILE with the CA that signed it \
-         (or use an http:// URL for a coordinator without TLS)",
-    )
 }
 
 /// `err` and its causes, `: `-separated, skipping a cause whose text the
 /// one before already says (transport errors repeat their source), then a
-/// hint on a line of its own.
-pub fn describe(err: &(dyn Error + 'static)) -> String {
+/// hint for `fault` on a line of its own.
+pub fn describe(err: &(dyn Error + 'static), fault: Fault) -> String {
     let mut chain = vec![err];
     let mut cur = err;
     while let Some(next) = cur.source() {
@@ -45,7 +54,7 @@ pub fn describe(err: &(dyn Error + 'static)) -> String {
         out += &t;
         last = t;
     }
-    if let Some(h) = hint(&chain) {
+    if let Some(h) = hint(fault) {
         out += "\nhint: ";
         out += h;
     }
@@ -71,7 +80,7 @@ mod tests {
             ))),
         );
         assert_eq!(
-            describe(&e),
+            describe(&e, Fault::Refused),
             "connecting to http://127.0.0.1:1: tcp connect error: Connection refused (os error 111)\n\
              hint: nothing is listening there: start `coordinator serve`, or check --coordinator (or COORDINATOR_URL)"
         );
@@ -81,6 +90,6 @@ mod tests {
     fn a_message_over_several_lines_stays_so_and_needs_no_hint() {
         let msg = "sweep file: w_j[1]\n  |\n6 | w_j = [0.0, -0.015]\n  |        ^ must be >= 0";
         let e = anyhow::Error::new(Link(msg.into(), None)).context("submitting sweep.toml");
-        assert_eq!(describe(e.as_ref()), format!("submitting sweep.toml: {msg}"));
+        assert_eq!(describe(e.as_ref(), Fault::Other), format!("submitting sweep.toml: {msg}"));
     }
 }

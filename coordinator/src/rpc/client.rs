@@ -12,6 +12,7 @@ use tonic::transport::Channel;
 use super::convert;
 use crate::error::CoordError;
 use crate::model::ids::{JobId, SweepId};
+use crate::output::explain::Fault;
 use crate::query::runs::{Detail, SweepData};
 use crate::query::snapshot::Snapshot;
 use crate::sched::requests::Submitted;
@@ -181,9 +182,29 @@ pub async fn health(ep: &Endpoint) -> Result<&'static str, ClientError> {
     Ok(ServingStatus::try_from(r.status).map_or("UNKNOWN", |s| s.as_str_name()))
 }
 
+/// What kind of failure `err` is, for [`crate::output::explain`]: a
+/// connection refused anywhere in its chain, or a failure in TLS.
+pub fn fault(err: &(dyn std::error::Error + 'static)) -> Fault {
+    let mut chain = std::iter::successors(Some(err), |e| e.source());
+    let refused = chain.any(|e| {
+        e.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::ConnectionRefused)
+    });
+    if refused {
+        Fault::Refused
+    } else if proto::endpoint::is_tls_failure(err) {
+        Fault::Tls
+    } else {
+        Fault::Other
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{0}")]
+    struct Link(String, #[source] Option<Box<dyn std::error::Error + Send + Sync>>);
 
     #[test]
     fn a_refusal_says_its_code_and_the_message_as_the_coordinator_wrote_it() {
@@ -191,5 +212,16 @@ mod tests {
         let e = ClientError::from(tonic::Status::invalid_argument(msg));
         assert_eq!(e.to_string(), format!("Client specified an invalid argument: {msg}"));
         assert!(std::error::Error::source(&e).is_none(), "the status is not said twice");
+    }
+
+    #[test]
+    fn a_refused_connection_deep_in_the_chain_and_a_tls_failure_are_told_apart() {
+        let io = std::io::Error::new(std::io::ErrorKind::ConnectionRefused, "Connection refused (os error 111)");
+        let refused = Link("connecting".into(), Some(Box::new(Link("tcp connect error".into(), Some(Box::new(io))))));
+        assert_eq!(fault(&refused), Fault::Refused);
+        let tls =
+            Link("connecting".into(), Some(Box::new(Link("invalid peer certificate: UnknownIssuer".into(), None))));
+        assert_eq!(fault(&tls), Fault::Tls);
+        assert_eq!(fault(&Link("sweep file: w_j[1]".into(), None)), Fault::Other);
     }
 }

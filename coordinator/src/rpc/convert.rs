@@ -9,6 +9,7 @@ use crate::analysis::aggregate::{Run, RunState};
 use crate::error::CoordError;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::model::jobs::TableError;
+use crate::model::worker_keys::SessionError;
 use crate::query::runs::{RunData, SweepData};
 use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
 use crate::sched::live::EpisodeEnd;
@@ -26,8 +27,20 @@ pub fn status_of(e: CoordError) -> Status {
             Status::failed_precondition(e.to_string())
         }
         CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Status::not_found(e.to_string()),
+        CoordError::Session(SessionError::Missing) => Status::unauthenticated(format!(
+            "no worker session key (metadata `{}`): register first",
+            proto::SESSION_HEADER
+        )),
         CoordError::Session(_) => Status::unauthenticated(e.to_string()),
         CoordError::Store(_) | CoordError::Panicked(_) => Status::internal(e.to_string()),
+    }
+}
+
+/// `failed_precondition` unless a worker speaks this build's protocol.
+pub fn protocol_version(got: u32) -> Result<(), Status> {
+    match got == proto::PROTOCOL_VERSION {
+        true => Ok(()),
+        false => Err(status_of(CoordError::Version { got, want: proto::PROTOCOL_VERSION })),
     }
 }
 

@@ -61,6 +61,11 @@ fn acceptor(opts: &Options) -> Result<Option<tokio_rustls::TlsAcceptor>, TlsErro
     opts.tls.as_ref().map(|(cert, key)| tls::acceptor(cert, key)).transpose()
 }
 
+/// The bearer rule of every call, gRPC or HTTP ([`crate::web::BearerCheck`]).
+fn check_bearer(authorization: Option<&[u8]>, token: &[u8]) -> Result<(), String> {
+    proto::auth::check_bearer(authorization, token).map_err(|e| e.to_string())
+}
+
 /// Serves until `shutdown` resolves.
 pub async fn run(
     listener: TcpListener,
@@ -117,7 +122,7 @@ pub async fn run(
     let all = grpc
         .routes()
         .into_axum_router()
-        .merge(crate::web::router(state.clone(), auth.0.clone(), opts.tls.is_some(), metrics.clone())?)
+        .merge(crate::web::router(state.clone(), auth.0.clone(), check_bearer, opts.tls.is_some(), metrics.clone())?)
         .fallback(crate::web::fallback)
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer));
     let result = builder

@@ -33,11 +33,17 @@ mod login;
 pub mod metrics;
 mod reports;
 
+/// How an API request's `Authorization` header is checked against the
+/// token: the rule gRPC calls meet, which `rpc` hands in (so that the web
+/// names no protocol type). `Err` says why, for the 401's body.
+pub type BearerCheck = fn(authorization: Option<&[u8]>, token: &[u8]) -> Result<(), String>;
+
 /// What the handlers share.
 #[derive(Clone)]
 struct Web {
     state: Arc<Scheduler>,
     gate: login::Gate,
+    check: BearerCheck,
     metrics: Arc<metrics::Metrics>,
     reports: Arc<reports::Reports>,
     pool: Arc<BulkPool>,
@@ -78,11 +84,12 @@ impl IntoResponse for ApiError {
 pub fn router(
     state: Arc<Scheduler>,
     token: Option<Arc<Vec<u8>>>,
+    check: BearerCheck,
     tls: bool,
     metrics: Arc<metrics::Metrics>,
 ) -> std::io::Result<Router> {
     let pool = Arc::new(BulkPool::start(WEB_THREADS)?);
-    let web = Web { state, gate: login::Gate::new(token, tls), metrics, reports: Default::default(), pool };
+    let web = Web { state, gate: login::Gate::new(token, tls), check, metrics, reports: Default::default(), pool };
     let api = Router::new()
         .route("/metrics", get(api::prometheus))
         .merge(api::routes())
@@ -115,9 +122,9 @@ pub fn is_grpc(headers: &HeaderMap) -> bool {
 async fn bearer(State(web): State<Web>, req: Request, next: Next) -> Response {
     let Some(want) = web.gate.token() else { return next.run(req).await };
     let got = req.headers().get(header::AUTHORIZATION).map(|v| v.as_bytes());
-    match proto::auth::check_bearer(got, want) {
+    match (web.check)(got, want) {
         Ok(()) => next.run(req).await,
-        Err(e) => ApiError(StatusCode::UNAUTHORIZED, e.to_string()).into_response(),
+        Err(e) => ApiError(StatusCode::UNAUTHORIZED, e).into_response(),
     }
 }
 

@@ -55,7 +55,7 @@ async fn main() -> ExitCode {
     match run(cli).await {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {}", explain::describe(e.as_ref()));
+            eprintln!("error: {}", explain::describe(e.as_ref(), client::fault(e.as_ref())));
             ExitCode::from(exit_code(&e))
         }
     }

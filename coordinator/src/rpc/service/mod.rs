@@ -99,8 +99,9 @@ pub(super) fn chunk_status(e: proto::ChunkError) -> Status {
 impl Rpc for Service {
     async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterResponse>, Status> {
         let r = req.into_inner();
-        let (version, host, slots) = (r.protocol_version, r.hostname, r.slots);
-        let (id, key) = self.call(move |s| s.register(version, &host, slots, now_ms())).await?;
+        convert::protocol_version(r.protocol_version)?;
+        let (host, slots) = (r.hostname, r.slots);
+        let (id, key) = self.call(move |s| s.register(&host, slots, now_ms())).await?;
         let (lease_ttl_ms, heartbeat_ms) = (self.state.lease_ttl, self.heartbeat_ms);
         Ok(Response::new(pb::RegisterResponse { worker_id: id.0, lease_ttl_ms, heartbeat_ms, session_key: key.0 }))
     }
@@ -264,5 +265,27 @@ impl Rpc for Service {
         let data = self.call(move |s| s.results(filter.as_ref(), detail)).await?;
         let msgs = convert::runs_to_pb(&data);
         Ok(Response::new(Box::pin(tokio_stream::iter(msgs.into_iter().map(Ok)))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::Store;
+
+    #[tokio::test]
+    async fn a_worker_of_another_protocol_version_is_refused_and_not_stored() {
+        let d = tempfile::tempdir().unwrap();
+        let state = Arc::new(Scheduler::open(Store::open(d.path()).unwrap(), 1_000, 0).unwrap());
+        let svc = Service::new(state.clone(), 1_000, Intake::new(0).unwrap(), ThreadClass::Nice(0)).unwrap();
+        let ask =
+            |protocol_version| Request::new(pb::RegisterRequest { protocol_version, hostname: "h".into(), slots: 1 });
+        let e = svc.register(ask(proto::PROTOCOL_VERSION + 1)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        let want = format!("{}", proto::PROTOCOL_VERSION);
+        let got = format!("{}", proto::PROTOCOL_VERSION + 1);
+        assert!(e.message().contains(&want) && e.message().contains(&got), "{}", e.message());
+        assert!(state.store().workers().unwrap().is_empty());
+        assert!(svc.register(ask(proto::PROTOCOL_VERSION)).await.is_ok());
     }
 }

@@ -323,16 +323,7 @@ impl Scheduler {
 
     /// Registers a worker speaking `protocol_version`; returns its public id
     /// and the secret key of its session ([`crate::model::worker_keys`]).
-    pub fn register(
-        &self,
-        protocol_version: u32,
-        hostname: &str,
-        slots: u32,
-        now: Millis,
-    ) -> Result<(WorkerId, SessionKey), CoordError> {
-        if protocol_version != proto::PROTOCOL_VERSION {
-            return Err(CoordError::Version { got: protocol_version, want: proto::PROTOCOL_VERSION });
-        }
+    pub fn register(&self, hostname: &str, slots: u32, now: Millis) -> Result<(WorkerId, SessionKey), CoordError> {
         if slots == 0 {
             return Err(CoordError::Invalid { field: "slots".into(), reason: "must be at least 1".into() });
         }

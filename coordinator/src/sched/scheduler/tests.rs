@@ -1,5 +1,4 @@
-//! The scheduler on a real sled directory, without a socket: protocol
-//! versions, cancellation, checkpoints of superseded attempts, the lock
+//! The scheduler on a real sled directory, without a socket: cancellation, checkpoints of superseded attempts, the lock
 //! discipline, and result queries across a restart.
 
 use super::*;
@@ -38,21 +37,11 @@ pub(super) fn result(collisions: f64) -> JobResult {
 }
 
 #[test]
-fn a_worker_of_another_protocol_version_is_refused_and_not_stored() {
-    let d = dir();
-    let c = open(d.path(), 0);
-    let e = c.register(proto::PROTOCOL_VERSION + 1, "h", 1, 0).unwrap_err();
-    assert!(matches!(e, CoordError::Version { got, want } if got == want + 1 && want == proto::PROTOCOL_VERSION));
-    assert!(c.store().workers().unwrap().is_empty());
-    assert!(c.register(proto::PROTOCOL_VERSION, "h", 1, 0).is_ok());
-}
-
-#[test]
 fn a_session_outlives_a_restart_and_only_its_key_opens_it() {
     let d = dir();
     let (w, key) = {
         let c = open(d.path(), 0);
-        c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap()
+        c.register("h", 1, 0).unwrap()
     };
     let stored = once_released(|| Store::open_existing(d.path())).unwrap().workers().unwrap();
     assert_eq!(stored[0].session_digest, key.digest(), "the store keeps the digest");
@@ -72,7 +61,7 @@ fn a_session_outlives_a_restart_and_only_its_key_opens_it() {
 fn a_session_check_does_not_wait_for_the_table_lock() {
     let d = dir();
     let c = std::sync::Arc::new(open(d.path(), 0));
-    let (w, key) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, key) = c.register("h", 1, 0).unwrap();
     let held = c.lock();
     let (tx, rx) = std::sync::mpsc::channel();
     let checker = c.clone();
@@ -90,7 +79,7 @@ fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
     let c = open(d.path(), 0);
     let Submitted { sweep, jobs: n, .. } = c.submit(SWEEP).unwrap();
     assert_eq!(n, 4);
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
+    let (w, _) = c.register("h", 2, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
     let LeaseReply::Job { job: running, .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
@@ -124,7 +113,7 @@ fn results_of_a_partial_sweep_survive_a_restart() {
     let sweep = {
         let c = open(d.path(), 0);
         let sweep = c.submit(SWEEP).unwrap().sweep;
-        let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+        let (w, _) = c.register("h", 1, 0).unwrap();
         let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
         c.complete(&by(&w, &job), &result(0.75), 9).unwrap();
         let LeaseReply::Job { .. } = c.lease(&w, 2).unwrap() else { panic!("no job") };
@@ -143,7 +132,7 @@ fn results_of_a_partial_sweep_survive_a_restart() {
 /// Submits [`SWEEP`] and leases three of its jobs to one worker.
 fn three_leased(c: &Scheduler) -> (WorkerId, Vec<Job>) {
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 3, 0).unwrap();
+    let (w, _) = c.register("h", 3, 0).unwrap();
     let jobs = (0..3)
         .map(|_| match c.lease(&w, 1).unwrap() {
             LeaseReply::Job { job, .. } => *job,
@@ -167,7 +156,7 @@ fn checkpoints_of_a_superseded_attempt_are_refused_and_a_new_attempt_replaces_th
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, has_checkpoint, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     assert!(!has_checkpoint);
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
@@ -193,7 +182,7 @@ fn checkpoint_files_outside_the_layout_are_refused_before_anything_is_stored() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let mut escape = ckpt(50, 1);
     escape[0].0 = "replay-0-1/../../../../x.safetensors".into();
@@ -211,7 +200,7 @@ fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_wa
     let d = dir();
     let c = std::sync::Arc::new(open(d.path(), 0));
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 2, 0).unwrap();
+    let (w, _) = c.register("h", 2, 0).unwrap();
     let LeaseReply::Job { job: beating, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let LeaseReply::Job { job: released, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     // A slow store write holds its turn...
@@ -252,9 +241,9 @@ fn an_implausible_result_is_refused_and_nothing_of_it_is_stored() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     assert!(w.0.starts_with("w-") && w.0.len() == 2 + 32 + 2, "128 random bits, then the host: {w}");
-    assert_ne!(w, c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0);
+    assert_ne!(w, c.register("h", 1, 0).unwrap().0);
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let mut bad = result(0.25);
     (bad.metrics.collision_rate, bad.metrics.avg_jerk) = (-5.0, 1e308);
@@ -294,7 +283,7 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
     let d = dir();
     let c = open(d.path(), 0);
     let sweep = c.submit(SWEEP).unwrap().sweep;
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
     c.complete(&by(&w, &first), &result(0.25), 9).unwrap();
@@ -330,7 +319,7 @@ fn a_long_failure_reason_is_cut() {
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.fail(&by(&w, &job), &"é".repeat(100_000), false, 5).unwrap();
     let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
@@ -342,7 +331,7 @@ fn a_zombie_whose_own_checkpoint_is_the_head_leaves_it_whole_and_old_steps_go() 
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job: first, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.put_checkpoint(&by(&w, &first), 50, &ckpt(50, 1)).unwrap();
     c.put_checkpoint(&by(&w, &first), 60, &ckpt(60, 1)).unwrap();
@@ -371,7 +360,7 @@ fn a_checkpoints_bytes_move_in_and_out_while_another_thread_holds_the_table_lock
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let by = by(&w, &job);
     c.put_checkpoint(&by, 50, &ckpt(50, 1)).unwrap();
@@ -508,7 +497,7 @@ fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let ep = |end_step, r| EpisodeEnd { end_step, episode_return: r };
     let beat = |episodes, recent: Vec<EpisodeEnd>| LeaseProgress {

@@ -11,7 +11,7 @@ use worker::checkpoint::{replay_file_name, FileKind};
 fn leased(d: &std::path::Path) -> (Scheduler, LeaseRef) {
     let c = open(d, 0);
     c.submit(SWEEP).unwrap();
-    let (w, _) = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let r = by(&w, &job);
     (c, r)

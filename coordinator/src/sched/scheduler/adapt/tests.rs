@@ -42,7 +42,7 @@ fn a_weight_whose_ci_is_too_wide_gets_the_next_seed_until_max_seeds() {
     let d = dir();
     let c = open(d.path(), 0);
     let s = c.submit(ADAPTIVE).unwrap().sweep;
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0;
+    let w = c.register("h", 1, 0).unwrap().0;
     // w_j 0: no collision in either seed, a CI of width 0 (met). w_j 0.01:
     // 0 and 0.25, whose IQM CI is [0, 0.25] (by hand: every resample's IQM
     // lies between the two values, and both extremes are drawn), so it
@@ -84,7 +84,7 @@ fn a_cancelled_adaptive_sweep_waits_for_its_retry_and_then_grows() {
     let d = dir();
     let c = open(d.path(), 0);
     let s = c.submit(ADAPTIVE).unwrap().sweep;
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0;
+    let w = c.register("h", 1, 0).unwrap().0;
     let rate = |w_j: f64, seed: u64| if w_j == 0.0 && seed == 2 { 0.25 } else { 0.0 };
     let LeaseReply::Job { job, spec, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     c.complete(&by(&w, &job), &result(rate(spec.w_j, spec.seed)), 2).unwrap();
@@ -102,7 +102,7 @@ fn a_front_gap_gets_a_new_weight_whose_runs_the_views_show() {
     let c = open(d.path(), 0);
     let file = ADAPTIVE.replace("max_seeds = 3", "max_seeds = 2").replace("max_runs", "refine_front = 1\nmax_runs");
     let s = c.submit(&file).unwrap().sweep;
-    let w = c.register(proto::PROTOCOL_VERSION, "h", 1, 0).unwrap().0;
+    let w = c.register("h", 1, 0).unwrap().0;
     // Two front points, (0, 2) at w_j 0 and (0.5, 1) at 0.01: the gap
     // between them takes w_j 0.005 (half of 0.01, as one side is 0).
     let done = finish_with(&c, &w, |w_j, _| {

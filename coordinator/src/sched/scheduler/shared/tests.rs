@@ -19,7 +19,7 @@ fn overlapping() -> String {
 }
 
 fn worker(c: &Scheduler) -> WorkerId {
-    c.register(proto::PROTOCOL_VERSION, "h", 4, 0).unwrap().0
+    c.register("h", 4, 0).unwrap().0
 }
 
 /// Leases and completes every queued job, each with collision rate
