@@ -14,7 +14,7 @@ use serde_json::Value;
 use sim_core::STATE_DIM;
 use worker::config::JobSpec;
 
-use crate::util::{exited_ok, join, root, tmp, wait_until, Coordinator, CI_BUDGETS};
+use crate::util::{exited_ok, join, root, tmp, under_ci, wait_until, Coordinator, CI_BUDGETS};
 
 /// The clients' interpreter, or `None` (skip) outside CI when missing.
 fn python() -> Option<PathBuf> {
@@ -25,7 +25,7 @@ fn python() -> Option<PathBuf> {
         return Some(py);
     }
     assert!(
-        !std::env::var("CI").is_ok_and(|v| v == "true"),
+        !under_ci(),
         "{} lacks the client packages under CI=true: run scripts/install-python-clients.sh",
         py.display()
     );

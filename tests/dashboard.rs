@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
-use crate::util::{tmp, worker_bin, Coordinator, Pauses};
+use crate::util::{tmp, under_ci, worker_bin, Coordinator, Pauses};
 
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
 const XSS: &str = "<script>alert(1)</script>";
@@ -111,7 +111,7 @@ fn post(port: u16, path: &str, cookie: &str, body: &str) -> u16 {
 #[test]
 fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
     if !Path::new(CHROMEDRIVER).exists() {
-        assert!(std::env::var("CI").is_err(), "CI needs {CHROMEDRIVER}: .ci/run installs chromium-driver");
+        assert!(!under_ci(), "CI needs {CHROMEDRIVER}: .ci/run installs chromium-driver");
         eprintln!("skipped: no {CHROMEDRIVER} (apt-get install chromium chromium-driver)");
         return;
     }

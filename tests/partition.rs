@@ -14,7 +14,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 use crate::util::{
-    announced, committed_checkpoint, exited_ok, reference, tmp, wait_until, worker_bin, Pauses, COORDINATOR,
+    announced, committed_checkpoint, exited_ok, reference, tmp, under_ci, wait_until, worker_bin, Pauses, COORDINATOR,
 };
 
 fn ip(args: &[&str]) -> Output {
@@ -41,7 +41,7 @@ impl Hosts {
         let made = ip(&["netns", "add", &coordinator]);
         if !made.status.success() {
             let why = String::from_utf8_lossy(&made.stderr).trim().to_owned();
-            assert!(std::env::var("CI").as_deref() != Ok("true"), "CI=true must be able to make namespaces: {why}");
+            assert!(!under_ci(), "CI=true must be able to make namespaces: {why}");
             eprintln!("skipping the partition test: cannot make network namespaces here ({why})");
             return None;
         }

@@ -18,6 +18,12 @@ use serde_json::Value;
 
 pub const COORDINATOR: &str = env!("CARGO_BIN_EXE_coordinator");
 
+/// Whether the tests run under CI (`CI=true`), where a test that cannot
+/// run here fails instead of skipping: CI installs everything they need.
+pub fn under_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true")
+}
+
 pub fn worker_bin() -> PathBuf {
     let p = Path::new(COORDINATOR).with_file_name("worker");
     assert!(p.exists(), "{} is missing: run `cargo test --workspace` (or `cargo build -p worker`)", p.display());

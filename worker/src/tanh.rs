@@ -134,6 +134,10 @@ pub fn tanh_into(out: &mut [f32], z: &[f32]) {
 mod tests {
     use super::*;
 
+    fn under_ci() -> bool {
+        std::env::var("CI").is_ok_and(|v| v == "true")
+    }
+
     /// Whether the platform's `tanhf` is glibc 2.36's, the one ported.
     fn libm_is_the_ported_one() -> bool {
         // SAFETY: gnu_get_libc_version returns a static C string.
@@ -195,7 +199,10 @@ mod tests {
     #[test]
     fn a_sample_of_floats_has_libms_bits() {
         if !libm_is_the_ported_one() {
-            eprintln!("the platform's tanhf is not glibc 2.36's: nothing to compare with");
+            // CI's machines run Debian 12, whose libc is glibc 2.36: there
+            // the comparison must run, or the port is unchecked.
+            assert!(!under_ci(), "CI=true: the platform's tanhf is not glibc 2.36's, so the port goes unchecked");
+            eprintln!("SKIPPED: the platform's tanhf is not glibc 2.36's: nothing to compare with");
             return;
         }
         // About 1M floats, spread over every exponent and both signs.

@@ -84,22 +84,18 @@ impl Seal {
 /// `db` file), before anything is copied. The lock is let go again so that
 /// sled can take it.
 pub(super) fn check_unlocked(dir: &Path) -> Result<(), StoreError> {
-    use std::os::fd::AsRawFd;
     let db = match std::fs::File::open(dir.join("db")) {
         Ok(f) => f,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
         Err(e) => return Err(access(dir, &e)),
     };
-    // SAFETY: flock(2) on a descriptor this function owns.
-    let rc = unsafe { libc::flock(db.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-    if rc != 0 {
-        let e = std::io::Error::last_os_error();
-        if e.kind() == std::io::ErrorKind::WouldBlock {
-            return Err(StoreError::Locked { path: dir.display().to_string() });
-        }
-        return Err(access(dir, &e));
+    // `try_lock` is flock(2) with LOCK_EX | LOCK_NB on Linux, the lock sled
+    // takes.
+    match db.try_lock() {
+        Ok(()) => Ok(()), // closing `db` releases the lock
+        Err(std::fs::TryLockError::WouldBlock) => Err(StoreError::Locked { path: dir.display().to_string() }),
+        Err(std::fs::TryLockError::Error(e)) => Err(access(dir, &e)),
     }
-    Ok(()) // closing `db` releases the lock
 }
 
 /// A scratch copy of the store in `dir` for sled to recover: `conf`, `db`

@@ -254,6 +254,12 @@ impl Epilogue {
 
 /// Every block of the output: column strips up to 64 wide, each cut into
 /// blocks of up to six rows.
+///
+/// # Safety
+/// The CPU must have AVX-512F ([`available`]). `lhs` must point at an
+/// `m` x `k` operand with its strides, `rhs` at `k` rows of at least `n`
+/// columns `rhs_rs` apart, and `out` at an `m` x `n` output (its gate
+/// likewise), all readable (`out` writable) for the whole product.
 #[target_feature(enable = "avx512f")]
 unsafe fn products(m: usize, n: usize, k: usize, lhs: Operand, rhs: *const f32, rhs_rs: usize, out: Out) {
     let mut j = 0;
@@ -333,6 +339,9 @@ impl Block {
     }
 
     /// [`Self::run`] with `R` rows and the vectors given (1 to 4).
+    ///
+    /// # Safety
+    /// As [`Self::run`]'s, with `vectors` for `V`.
     #[target_feature(enable = "avx512f")]
     #[inline]
     unsafe fn run_rows<const R: usize>(&self, vectors: usize) {
@@ -349,6 +358,11 @@ impl Block {
 
     /// Sums the block: for each inner index in order, each accumulator
     /// takes one fused multiply-add, as `gemm`'s do.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, and the block's `R` rows and `V`
+    /// vectors of columns (the last one's lanes up to `mask`), over all `k`
+    /// inner indices, must lie inside the operands and the output.
     #[target_feature(enable = "avx512f")]
     #[inline]
     unsafe fn run<const R: usize, const V: usize>(&self) {
@@ -472,7 +486,14 @@ mod tests {
     #[test]
     fn every_element_has_the_bits_gemm_gives_it() {
         if !available() {
-            eprintln!("this CPU has no AVX-512: the kernel is never used here, nothing to compare");
+            // Read apart from the kernel's own check, so that a check gone
+            // wrong cannot skip this test on a CPU that has AVX-512.
+            let listed = std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|c| {
+                c.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "avx512f"))
+            });
+            let under_ci = std::env::var("CI").is_ok_and(|v| v == "true");
+            assert!(!(under_ci && listed), "CI=true: /proc/cpuinfo lists avx512f, yet the kernel finds no AVX-512");
+            eprintln!("SKIPPED: this CPU has no AVX-512: the kernel is never used here, nothing to compare");
             return;
         }
         let mut mix = Mix(7);

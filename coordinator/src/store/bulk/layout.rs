@@ -120,12 +120,10 @@ pub(super) fn cleanup(root: &Path, live: Generation) -> Result<(), StoreError> {
 /// `dir`, which it holds an exclusive `flock` on while open; `false` if it
 /// did not.
 pub(super) fn closed(dir: &Path) -> bool {
-    use std::os::fd::AsRawFd;
     let Ok(db) = std::fs::File::open(dir.join("db")) else { return true };
     for _ in 0..500 {
-        // SAFETY: flock(2) on a descriptor this function owns; closing it
-        // releases the lock.
-        if unsafe { libc::flock(db.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
+        // flock(2), sled's lock; closing `db` releases it.
+        if db.try_lock().is_ok() {
             return true;
         }
         std::thread::sleep(std::time::Duration::from_millis(10));
