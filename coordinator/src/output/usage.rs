@@ -1,7 +1,9 @@
-//! `coordinator du` and `coordinator gc`, for people: a store's bytes by
-//! kind, and what a collection removed.
+//! `coordinator du`, `gc` and `migrate`, for people: a store's bytes by
+//! kind, what a collection removed, and what an upgrade rewrote.
 
-use crate::store::{Collected, Usage};
+use std::path::Path;
+
+use crate::store::{Collected, Upgraded, Usage, FORMAT};
 
 fn mb(bytes: u64) -> String {
     format!("{:.1} MB", bytes as f64 / 1e6)
@@ -43,9 +45,41 @@ pub fn collected(c: &Collected) -> String {
     out
 }
 
+/// `coordinator migrate`'s line: what opening `dir` upgraded, if anything.
+pub fn upgraded(dir: &Path, done: Option<Upgraded>) -> String {
+    let Some(u) = done else {
+        return format!("{} is a store of format {FORMAT} already: nothing to do", dir.display());
+    };
+    let moved = if u.generation { "; moved the checkpoint database into its first generation" } else { "" };
+    format!(
+        "upgraded {} to format {FORMAT}: split {} results, packed the records of {} runs, moved {} checkpoints of \
+         the first layout under attempt 0 and {} checkpoint files into the checkpoint database{moved}",
+        dir.display(),
+        u.results,
+        u.records,
+        u.heads,
+        u.files
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_upgrade_says_what_it_rewrote_and_a_current_store_says_so() {
+        let dir = Path::new("d");
+        let u = Upgraded { results: 1, records: 2, heads: 3, files: 4, generation: true };
+        assert_eq!(
+            upgraded(dir, Some(u)),
+            format!(
+                "upgraded d to format {FORMAT}: split 1 results, packed the records of 2 runs, moved 3 checkpoints of \
+                 the first layout under attempt 0 and 4 checkpoint files into the checkpoint database; moved the \
+                 checkpoint database into its first generation"
+            )
+        );
+        assert_eq!(upgraded(dir, None), format!("d is a store of format {FORMAT} already: nothing to do"));
+    }
     use crate::store::{Amount, Compacted};
 
     #[test]

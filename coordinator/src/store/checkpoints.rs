@@ -1,12 +1,11 @@
 //! The store's checkpoints: staged under the uploading attempt, committed
-//! through `<job>/head`, read by following the head, discarded by attempt;
-//! and the first layout's (`<job>/step`, files under `<job>/`), still read.
+//! through `<job>/head`, read by following the head, discarded by attempt.
 //! A finished run's are retired: its replay and checkpoints go, and only
 //! its final networks stay, as `<job>/final/ckpt-<step>/nets.safetensors`.
 
 use serde::{Deserialize, Serialize};
 use sled::IVec;
-use worker::checkpoint::{self, FileKind};
+use worker::checkpoint::FileKind;
 
 use super::change::{Change, Tree};
 use super::{dec, enc, Store, StoreError};
@@ -27,9 +26,10 @@ pub struct StoredCheckpoint {
 /// Where a job's committed checkpoint is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CheckpointHead {
-    /// The attempt whose staged files it is; `None` in a store of the first
-    /// layout, whose files have no attempt in their keys.
-    pub attempt: Option<Attempt>,
+    /// The attempt whose staged files it is (attempt 0: files a store of
+    /// the first layout kept with no attempt, moved by the upgrade,
+    /// [`super::migrate`]).
+    pub attempt: Attempt,
     /// Its training step.
     pub step: u64,
 }
@@ -37,17 +37,8 @@ pub struct CheckpointHead {
 impl Store {
     /// A job's committed checkpoint, if any.
     pub fn checkpoint_head(&self, job: &JobId) -> Result<Option<CheckpointHead>, StoreError> {
-        let id = &job.0;
-        if let Some(v) = self.checkpoints.get(format!("{id}/head"))? {
-            return dec("checkpoints", &v).map(Some);
-        }
-        let Some(step) = self.checkpoints.get(format!("{id}/step"))? else { return Ok(None) };
-        let step = u64::from_be_bytes(
-            step.as_ref()
-                .try_into()
-                .map_err(|_| StoreError::Corrupt { tree: "checkpoints", reason: format!("bad step of {id}") })?,
-        );
-        Ok(Some(CheckpointHead { attempt: None, step }))
+        let v = self.checkpoints.get(format!("{}/head", job.0))?;
+        v.map(|v| dec("checkpoints", &v)).transpose()
     }
 
     /// Points the job at a staged checkpoint, with its row, atomically.
@@ -59,27 +50,17 @@ impl Store {
         self.apply(&c)
     }
 
-    /// Deletes the files of one attempt's checkpoints (`None`: those of the
-    /// first layout): a superseded head, or staged files never committed.
-    pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Option<Attempt>) -> Result<(), StoreError> {
+    /// Deletes the files of one attempt's checkpoints: a superseded head,
+    /// or staged files never committed.
+    pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Attempt) -> Result<(), StoreError> {
         let scope = scope(job, attempt);
-        let replay_prefix = if attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
         let mut gone = Vec::new();
         let turn = self.writing();
-        for key in self.replay.scan_prefix(replay_prefix.as_bytes()).keys() {
-            let key = key?;
-            self.replay.remove(&key)?;
-            gone.push(key.to_vec());
-        }
-        if attempt.is_some() {
-            for key in self.checkpoints.scan_prefix(scope.as_bytes()).keys() {
+        for tree in [&self.replay, &self.checkpoints] {
+            for key in tree.scan_prefix(scope.as_bytes()).keys() {
                 let key = key?;
-                self.checkpoints.remove(&key)?;
+                tree.remove(&key)?;
                 gone.push(key.to_vec());
-            }
-        } else {
-            for base in ["step", checkpoint::NETS_FILE, checkpoint::STATE_FILE] {
-                self.checkpoints.remove(format!("{scope}{base}").as_bytes())?;
             }
         }
         drop(turn);
@@ -91,7 +72,7 @@ impl Store {
     /// Deletes the nets and state of one step of an attempt: a superseded
     /// step of the same attempt (its replay chunks belong to later steps).
     pub(crate) fn discard_step(&self, job: &JobId, attempt: Attempt, step: u64) -> Result<(), StoreError> {
-        let scope = scope(job, Some(attempt));
+        let scope = scope(job, attempt);
         let keys: Vec<Vec<u8>> = [FileKind::Nets { step }, FileKind::State { step }]
             .map(|k| format!("{scope}{}", k.name()).into_bytes())
             .into();
@@ -108,7 +89,7 @@ impl Store {
     /// The keys of a job in the `checkpoints` tree (for tests).
     #[cfg(test)]
     pub(crate) fn checkpoint_keys(&self, job: &JobId) -> Result<Vec<String>, StoreError> {
-        let prefix = scope(job, None);
+        let prefix = job_prefix(job);
         self.checkpoints
             .scan_prefix(prefix.as_bytes())
             .keys()
@@ -118,7 +99,7 @@ impl Store {
 
     /// Deletes every checkpoint file and the head of a job that is gone.
     pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
-        let prefix = scope(job, None);
+        let prefix = job_prefix(job);
         let mut gone = Vec::new();
         let turn = self.writing();
         for tree in [&self.replay, &self.checkpoints] {
@@ -138,9 +119,8 @@ impl Store {
     /// then the nets and the state, named as the worker writes them.
     pub fn checkpoint_files(&self, job: &JobId, head: CheckpointHead) -> Result<StoredCheckpoint, StoreError> {
         let scope = scope(job, head.attempt);
-        let replay_prefix = if head.attempt.is_some() { scope.clone() } else { format!("{scope}replay-") };
         let mut files = Vec::new();
-        for kv in self.replay.scan_prefix(replay_prefix.as_bytes()) {
+        for kv in self.replay.scan_prefix(scope.as_bytes()) {
             let (k, v) = kv?;
             let bytes = self.file_bytes(&k, &v)?;
             files.push((String::from_utf8_lossy(&k[scope.len()..]).into_owned(), bytes));
@@ -150,13 +130,14 @@ impl Store {
         Ok(StoredCheckpoint { step, files })
     }
 
-    /// A checkpoint file's bytes from its value here: a pointer into the
-    /// checkpoint database, or (stores of earlier releases) the bytes.
+    /// A checkpoint file's bytes from its value here, a pointer into the
+    /// checkpoint database.
     fn file_bytes(&self, key: &[u8], value: &[u8]) -> Result<Vec<u8>, StoreError> {
-        match Pointer::decode(value) {
-            Some(pointer) => self.bulk()?.get(key, pointer),
-            None => Ok(value.to_vec()),
-        }
+        let pointer = Pointer::decode(value).ok_or_else(|| StoreError::Corrupt {
+            tree: "checkpoints",
+            reason: format!("{} holds no pointer into the checkpoint database", String::from_utf8_lossy(key)),
+        })?;
+        self.bulk()?.get(key, pointer)
     }
 
     /// The nets or state files `kinds` of the checkpoint `head` of `job`.
@@ -170,11 +151,7 @@ impl Store {
         let mut files = Vec::new();
         for kind in kinds {
             let name = kind.name();
-            // The first layout keyed the nets and state by their base name.
-            let key = match head.attempt {
-                Some(_) => format!("{scope}{name}"),
-                None => format!("{scope}{}", name.rsplit('/').next().unwrap_or_default()),
-            };
+            let key = format!("{scope}{name}");
             let v = self.checkpoints.get(key.as_bytes())?.ok_or_else(|| StoreError::Corrupt {
                 tree: "checkpoints",
                 reason: format!("checkpoint {} of {job} has no {name}", head.step),
@@ -255,7 +232,7 @@ impl Store {
     /// ([`Store::keep_final_nets`]) and any kept before. Reads keys only.
     pub(crate) fn retirement(&self, job: &JobId, kept: KeptNets) -> Result<Retirement, StoreError> {
         let keep = kept.0;
-        let (all, fin) = (scope(job, None), final_prefix(job));
+        let (all, fin) = (job_prefix(job), final_prefix(job));
         let mut out = Retirement { keep, ..Default::default() };
         for k in self.checkpoints.scan_prefix(all.as_bytes()).keys() {
             let k = k?;
@@ -296,13 +273,14 @@ impl Store {
     }
 }
 
-/// The key prefix of an attempt's checkpoint files (`None`: the first
-/// layout's).
-pub(super) fn scope(job: &JobId, attempt: Option<Attempt>) -> String {
-    match attempt {
-        Some(a) => format!("{job}/a{:06}/", a.0),
-        None => format!("{job}/"),
-    }
+/// The key prefix of an attempt's checkpoint files.
+pub(super) fn scope(job: &JobId, attempt: Attempt) -> String {
+    format!("{job}/a{:06}/", attempt.0)
+}
+
+/// The key prefix of everything a job has in `checkpoints` and `replay`.
+pub(super) fn job_prefix(job: &JobId) -> String {
+    format!("{job}/")
 }
 
 pub(super) fn is_replay(name: &str) -> bool {

@@ -11,8 +11,8 @@
 //! attempt, `<job>/a<attempt>/<file>` in `replay` and `checkpoints`, and then
 //! `<job>/head` (attempt and step) is committed with the job row. Readers
 //! follow the head, so a staged checkpoint that is never committed (a
-//! superseded attempt) is never read. Stores of the first layout (files
-//! under `<job>/`, the step in `<job>/step`) are still read.
+//! superseded attempt) is never read. Stores of earlier layouts are
+//! upgraded when opened for writing, in one module ([`migrate`]).
 //!
 //! A directory that is not a coordinator store, or is one of another format
 //! version, or a store damaged so that opening it would lose acknowledged
@@ -24,6 +24,7 @@ mod blob_sync;
 pub(crate) mod bulk;
 pub mod file_bytes;
 pub mod fsync_times;
+mod migrate;
 mod open;
 mod records;
 
@@ -40,8 +41,9 @@ use crate::store::blob_sync::BlobSync;
 use crate::store::bulk::Bulk;
 use open::Seal;
 
-/// What this build writes in `meta/format`.
-pub const FORMAT: &str = "mergesweep-coordinator/1";
+/// What this build writes in `meta/format`. Format 1 stores are upgraded
+/// to it when opened for writing ([`migrate`]).
+pub const FORMAT: &str = "mergesweep-coordinator/2";
 
 /// Why the store failed.
 #[derive(Debug, thiserror::Error)]
@@ -93,6 +95,18 @@ pub enum StoreError {
         path: String,
         /// The format found.
         found: String,
+    },
+    /// A read-only command was pointed at a store of an earlier format,
+    /// which only an open for writing upgrades.
+    #[error(
+        "{path} holds a store of format `{found}` (an earlier release): upgrade it in place once with \
+         `coordinator migrate --data {path}` (or by starting `coordinator serve` or `sweep` on it), then query it"
+    )]
+    Outdated {
+        /// The directory.
+        path: String,
+        /// The format found.
+        found: &'static str,
     },
     /// sled failed.
     #[error("store: {0}")]
@@ -190,6 +204,8 @@ pub struct Store {
     /// Keys whose bytes go from `bulk` once their pointers' removal is
     /// durable (at the next flush).
     pending: Arc<Mutex<Vec<Vec<u8>>>>,
+    /// What opening it upgraded, if it was of an earlier format.
+    upgraded: Option<Upgraded>,
     /// The write turn ([`Store::writing`]).
     turns: Arc<Mutex<()>>,
     db: sled::Db,
@@ -206,19 +222,9 @@ pub struct Store {
 }
 
 /// A `results` value: the metrics alone, so that queries of a sweep's front
-/// never decode training records. Stores written before records had trees
-/// of their own keep them here too.
+/// never decode training records.
 #[derive(Serialize, Deserialize)]
 struct StoredResult {
-    metrics: sim_core::RunMetrics,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    records: Option<Vec<worker::EpisodeRecord>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    traces_json: Option<String>,
-}
-
-#[derive(Deserialize)]
-struct MetricsOnly {
     metrics: sim_core::RunMetrics,
 }
 
@@ -240,7 +246,10 @@ impl Store {
         let found = Self::locate(dir)?;
         open::check_unlocked(&found)?;
         let scratch = open::scratch_copy(&found)?;
-        let mut store = Self::open_db(scratch.path(), &found, false)?;
+        let (mut store, format_1) = Self::open_db(scratch.path(), &found, false)?;
+        if format_1 {
+            return Err(StoreError::Outdated { path: found.display().to_string(), found: migrate::FORMAT_1 });
+        }
         store._scratch = Some(Arc::new(scratch));
         Ok(store)
     }
@@ -289,16 +298,21 @@ impl Store {
             let scratch = open::scratch_copy(dir)?;
             drop(Self::open_db(scratch.path(), dir, false)?);
         }
-        let mut store = Self::open_db(dir, dir, !exists)?;
+        let (mut store, format_1) = Self::open_db(dir, dir, !exists)?;
         store.seal = Some(Arc::new(Seal::open(dir)?));
+        let generation = format_1 && migrate::checkpoint_dir(dir)?;
         store.bulk = Some(Arc::new(Bulk::open(dir)?));
+        if format_1 {
+            store.upgraded = Some(migrate::upgrade(&store, generation)?);
+        }
         Ok(store)
     }
 
     /// Lets sled open (and recover) the store files in `at`, which are
     /// those of the store in `dir` or a copy of them, and checks the format
-    /// marker and the seal. Only a `new` store gets the marker.
-    fn open_db(at: &Path, dir: &Path, new: bool) -> Result<Self, StoreError> {
+    /// marker and the seal; `true` with a store of format 1, which
+    /// [`migrate`] upgrades. Only a `new` store gets the marker.
+    fn open_db(at: &Path, dir: &Path, new: bool) -> Result<(Self, bool), StoreError> {
         let path = dir.display().to_string();
         let db = sled::open(at).map_err(|e| open_error(&path, e))?;
         let meta = db.open_tree("meta")?;
@@ -310,8 +324,9 @@ impl Store {
             None => 0,
         };
         open::check_seal(dir, recovered)?;
-        match meta.get("format")? {
-            Some(found) if found.as_ref() == FORMAT.as_bytes() => {}
+        let format_1 = match meta.get("format")? {
+            Some(found) if found.as_ref() == FORMAT.as_bytes() => false,
+            Some(found) if found.as_ref() == migrate::FORMAT_1.as_bytes() => true,
             Some(found) => {
                 return Err(StoreError::Incompatible { path, found: String::from_utf8_lossy(&found).into_owned() })
             }
@@ -321,11 +336,12 @@ impl Store {
             None if new => {
                 meta.insert("format", FORMAT)?;
                 db.flush()?;
+                false
             }
             None => {
                 return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
             }
-        }
+        };
         let sync = Durability {
             written: AtomicU64::default(),
             durable: AtomicU64::default(),
@@ -338,6 +354,7 @@ impl Store {
             seal: None,
             _scratch: None,
             bulk: None,
+            upgraded: None,
             pending: Arc::default(),
             turns: Arc::default(),
             sweeps: db.open_tree("sweeps")?,
@@ -353,7 +370,7 @@ impl Store {
             db,
         };
         store.redo()?;
-        Ok(store)
+        Ok((store, format_1))
     }
 
     /// Stores a sweep and its jobs together, unless the sweep is stored
@@ -439,7 +456,7 @@ impl Store {
     /// Encodes a result for [`Store::put_result`].
     pub(crate) fn encode_result(result: &JobResult) -> EncodedResult {
         EncodedResult {
-            metrics: enc(&StoredResult { metrics: result.metrics, records: None, traces_json: None }),
+            metrics: enc(&StoredResult { metrics: result.metrics }),
             records: records::pack(&result.records),
             traces: result.traces_json.as_bytes().to_vec(),
         }
@@ -472,12 +489,12 @@ impl Store {
         };
         let records = match self.records.get(key)? {
             Some(v) => records::unpack(&v).map_err(|reason| StoreError::Corrupt { tree: "records", reason })?,
-            None => stored.records.unwrap_or_default(),
+            None => Vec::new(),
         };
         let traces_json = match self.traces.get(key)? {
             Some(v) => String::from_utf8(v.to_vec())
                 .map_err(|e| StoreError::Corrupt { tree: "traces", reason: e.to_string() })?,
-            None => stored.traces_json.unwrap_or_default(),
+            None => String::new(),
         };
         Ok(Some(JobResult { metrics: stored.metrics, records, traces_json }))
     }
@@ -487,7 +504,7 @@ impl Store {
         Ok(self
             .results
             .get(job.0.as_bytes())?
-            .map(|v| dec::<MetricsOnly>("results", &v))
+            .map(|v| dec::<StoredResult>("results", &v))
             .transpose()?
             .map(|m| m.metrics))
     }
@@ -507,6 +524,11 @@ impl Store {
 
     fn wrote(&self) {
         self.sync.written.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// What opening the store upgraded: `None` when it was of this format.
+    pub fn upgraded(&self) -> Option<Upgraded> {
+        self.upgraded
     }
 
     /// How long the store's fsyncs have taken.
@@ -585,6 +607,7 @@ pub use crate::store::bulk::Compacted;
 use change::{Change, Tree};
 pub(crate) use checkpoints::KeptNets;
 pub use checkpoints::{CheckpointHead, StoredCheckpoint};
+pub use migrate::Upgraded;
 pub(crate) use staging::Staging;
 pub use usage::{Amount, Collected, Compaction, Usage};
 

@@ -11,8 +11,8 @@
 //! `n` returns as f64 bits; `n` outcome bytes ([`outcome_code`]); then per
 //! record two LEB128 varints, the end step's difference from the previous
 //! one's (zigzag, so any order survives) and the length. Every value comes
-//! back bit for bit. Values that do not start with the tag are JSON, as
-//! releases before this one stored them, and are read as such.
+//! back bit for bit. Stores of format 1 may hold JSON records, as releases
+//! before packing wrote them; the upgrade packs them ([`super::migrate`]).
 
 use sim_core::Outcome;
 use worker::EpisodeRecord;
@@ -86,11 +86,15 @@ pub(super) fn pack(records: &[EpisodeRecord]) -> Vec<u8> {
     out
 }
 
-/// Records from a stored value, packed or JSON; the error says what is
-/// wrong with it.
+/// Whether a stored value is packed records (else: JSON of format 1).
+pub(super) fn is_packed(bytes: &[u8]) -> bool {
+    bytes.starts_with(PACKED)
+}
+
+/// Records from a stored value; the error says what is wrong with it.
 pub(super) fn unpack(bytes: &[u8]) -> Result<Vec<EpisodeRecord>, String> {
     let Some(body) = bytes.strip_prefix(PACKED) else {
-        return serde_json::from_slice(bytes).map_err(|e| e.to_string());
+        return Err(format!("{} bytes that are not packed records", bytes.len()));
     };
     let (count, body) = body.split_first_chunk::<4>().ok_or("the record count is cut off")?;
     let n = u32::from_le_bytes(*count) as usize;
@@ -166,13 +170,6 @@ mod tests {
     }
 
     #[test]
-    fn json_of_earlier_releases_still_reads() {
-        let records = vec![rec(87, -12.5, 87, Outcome::Success), rec(150, 3.25, 63, Outcome::Collision)];
-        let json = serde_json::to_vec(&records).unwrap();
-        assert!(same_bits(&unpack(&json).unwrap(), &records));
-    }
-
-    #[test]
     fn damaged_values_are_refused_with_what_is_wrong() {
         let packed = pack(&[rec(87, -12.5, 87, Outcome::Success), rec(150, 3.25, 63, Outcome::Collision)]);
         let cut = |n: usize| unpack(&packed[..packed.len() - n]).unwrap_err();
@@ -189,6 +186,7 @@ mod tests {
         let mut huge = PACKED.to_vec();
         huge.extend_from_slice(&u32::MAX.to_le_bytes());
         assert!(unpack(&huge).unwrap_err().contains("4294967295 records"));
-        assert!(unpack(b"[{").is_err());
+        assert!(unpack(b"[{").unwrap_err().contains("not packed"));
+        assert!(!is_packed(b"[{") && is_packed(&packed));
     }
 }

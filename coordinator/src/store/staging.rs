@@ -54,7 +54,7 @@ impl Staging {
 impl Store {
     /// Starts staging a checkpoint of `attempt` of `job`.
     pub(crate) fn stage_begin(&self, job: &JobId, attempt: Attempt) -> Staging {
-        Staging { scope: scope(job, Some(attempt)), done: Vec::new(), open: None, staged: Staged::default() }
+        Staging { scope: scope(job, attempt), done: Vec::new(), open: None, staged: Staged::default() }
     }
 
     /// Writes the next part of file `name` (a new file if the one before

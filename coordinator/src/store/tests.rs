@@ -42,19 +42,6 @@ fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
     // Records are packed, not JSON (`store_records`).
     let packed = s.records.get(job().id.0.as_bytes()).unwrap().unwrap();
     assert!(packed.starts_with(b"\0rc1") && packed.len() == 4 + 4 + 9 + 2, "{packed:?}");
-
-    // Records as the release before packing stored them: JSON.
-    let json = JobId("json-0000".into());
-    s.results.insert(json.0.as_bytes(), raw).unwrap();
-    s.records.insert(json.0.as_bytes(), serde_json::to_vec(&r.records).unwrap()).unwrap();
-    s.traces.insert(json.0.as_bytes(), r.traces_json.as_bytes()).unwrap();
-    assert_eq!(s.result(&json).unwrap(), Some(r.clone()));
-
-    // A value of the first layout: everything in `results`.
-    let old = JobId("old-0000".into());
-    s.results.insert(old.0.as_bytes(), serde_json::to_vec(&r).unwrap()).unwrap();
-    assert_eq!(s.result(&old).unwrap(), Some(r.clone()));
-    assert_eq!(s.metrics(&old).unwrap(), Some(r.metrics));
 }
 
 fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
@@ -73,38 +60,17 @@ fn staged_checkpoints_are_read_only_once_committed_and_discarded_by_attempt() {
     let j = job();
     s.stage_checkpoint(&j.id, Attempt(1), &files(20, 1)).unwrap();
     assert_eq!(s.checkpoint(&j.id).unwrap(), None, "staged, not committed");
-    let head = CheckpointHead { attempt: Some(Attempt(1)), step: 20 };
+    let head = CheckpointHead { attempt: Attempt(1), step: 20 };
     s.commit_checkpoint(&j, head).unwrap();
     assert_eq!(s.checkpoint_head(&j.id).unwrap(), Some(head));
     assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 20, files: files(20, 1) }));
 
     // A later attempt stages and commits; the old files go.
     s.stage_checkpoint(&j.id, Attempt(2), &files(30, 2)).unwrap();
-    s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(2)), step: 30 }).unwrap();
-    s.discard_checkpoint(&j.id, Some(Attempt(1))).unwrap();
+    s.commit_checkpoint(&j, CheckpointHead { attempt: Attempt(2), step: 30 }).unwrap();
+    s.discard_checkpoint(&j.id, Attempt(1)).unwrap();
     assert_eq!(s.checkpoint(&j.id).unwrap(), Some(StoredCheckpoint { step: 30, files: files(30, 2) }));
     assert_eq!(s.replay.len() + s.checkpoints.len(), 2 + 3, "attempt 2's files and its head");
-}
-
-#[test]
-fn checkpoints_of_the_first_layout_are_read_and_discarded() {
-    let d = tempfile::tempdir().unwrap();
-    let s = Store::open(d.path()).unwrap();
-    let id = job().id;
-    let want = files(20, 7);
-    for (name, bytes) in &want {
-        match FileKind::of(name) {
-            Some(FileKind::Replay { .. }) => s.replay.insert(format!("{id}/{name}"), bytes.as_slice()),
-            _ => s.checkpoints.insert(format!("{id}/{}", name.rsplit('/').next().unwrap()), bytes.as_slice()),
-        }
-        .unwrap();
-    }
-    s.checkpoints.insert(format!("{id}/step"), 20u64.to_be_bytes().to_vec()).unwrap();
-    assert_eq!(s.checkpoint_head(&id).unwrap(), Some(CheckpointHead { attempt: None, step: 20 }));
-    assert_eq!(s.checkpoint(&id).unwrap(), Some(StoredCheckpoint { step: 20, files: want }));
-    s.discard_checkpoint(&id, None).unwrap();
-    assert_eq!(s.checkpoint(&id).unwrap(), None);
-    assert_eq!(s.replay.len() + s.checkpoints.len(), 0);
 }
 
 #[test]
@@ -145,7 +111,7 @@ fn du_sorts_bytes_by_kind_and_gc_retires_finished_runs_and_removes_orphans() {
             (FileKind::State { step }.name(), vec![3; 5]),
         ]
     };
-    let head = |a: u32, step: u64| CheckpointHead { attempt: Some(Attempt(a)), step };
+    let head = |a: u32, step: u64| CheckpointHead { attempt: Attempt(a), step };
     // A run that finished in a release that kept its checkpoints.
     let mut old = job();
     s.stage_checkpoint(&old.id, Attempt(1), &files(100, 1000)).unwrap();
@@ -195,7 +161,7 @@ fn checkpoint_bytes_live_in_their_own_database_and_leave_it_after_their_pointers
     {
         let s = Store::open(d.path()).unwrap();
         s.stage_checkpoint(&j.id, Attempt(1), &files).unwrap();
-        s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(1)), step: 10 }).unwrap();
+        s.commit_checkpoint(&j, CheckpointHead { attempt: Attempt(1), step: 10 }).unwrap();
         s.flush().unwrap();
         assert_eq!(s.checkpoint(&j.id).unwrap().unwrap().files, files);
         // The metadata store holds pointers only.
@@ -207,8 +173,8 @@ fn checkpoint_bytes_live_in_their_own_database_and_leave_it_after_their_pointers
         // Attempt 2's head replaces attempt 1's, and a crash comes after
         // the old pointers' removal, before their bytes'.
         s.stage_checkpoint(&j.id, Attempt(2), &files).unwrap();
-        s.commit_checkpoint(&j, CheckpointHead { attempt: Some(Attempt(2)), step: 10 }).unwrap();
-        s.discard_checkpoint(&j.id, Some(Attempt(1))).unwrap();
+        s.commit_checkpoint(&j, CheckpointHead { attempt: Attempt(2), step: 10 }).unwrap();
+        s.discard_checkpoint(&j.id, Attempt(1)).unwrap();
         std::mem::forget(s.pending.lock().unwrap().drain(..).collect::<Vec<_>>());
         s.flush().unwrap();
         assert_eq!(s.bulk().unwrap().files().unwrap().len(), 6, "attempt 1's bytes outlive the crash");

@@ -70,7 +70,7 @@ impl Amount {
 
     /// A checkpoint file's value: its pointer counts the bytes it points at.
     fn add_file(&mut self, key: &[u8], value: &[u8]) {
-        self.add_len(key, Pointer::decode(value).map_or(value.len() as u64, |p| p.len));
+        self.add_len(key, Pointer::decode(value).map_or(0, |p| p.len));
     }
 }
 
@@ -150,13 +150,11 @@ fn owner(key: &[u8], jobs: &HashMap<JobId, (Job, Option<CheckpointHead>)>) -> Ow
     if finished(row) {
         return Owner::Finished;
     }
-    if rest == "head" || rest == "step" {
+    if rest == "head" {
         return Owner::Live;
     }
-    let attempt_scoped = rest.starts_with('a') && rest.as_bytes().get(7) == Some(&b'/');
     match head {
-        Some(CheckpointHead { attempt: Some(a), .. }) if rest.starts_with(&format!("a{:06}/", a.0)) => Owner::Live,
-        Some(CheckpointHead { attempt: None, .. }) if !attempt_scoped => Owner::Live,
+        Some(CheckpointHead { attempt: a, .. }) if rest.starts_with(&format!("a{:06}/", a.0)) => Owner::Live,
         _ => Owner::Orphan,
     }
 }

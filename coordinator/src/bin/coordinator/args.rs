@@ -264,6 +264,15 @@ pub enum Command {
         #[arg(long)]
         data: PathBuf,
     },
+    /// Upgrade a stopped coordinator's store of an earlier format in place
+    /// (`serve` and `sweep` upgrade it on open too); a current one is left
+    /// as it is.
+    #[command(after_help = "Examples:\n  coordinator migrate --data mergesweep-data")]
+    Migrate {
+        /// The data directory of a stopped coordinator.
+        #[arg(long)]
+        data: PathBuf,
+    },
     /// The coordinator's event log, oldest first.
     #[command(after_help = "Examples:\n  coordinator events --data mergesweep-data | tail")]
     Events {

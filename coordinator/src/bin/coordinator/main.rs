@@ -82,9 +82,9 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             )
         });
         let file_refused = c.downcast_ref::<SweepError>().is_some();
-        let store_refused = c
-            .downcast_ref::<StoreError>()
-            .is_some_and(|e| matches!(e, StoreError::Missing { .. } | StoreError::NotOurs { .. }));
+        let store_refused = c.downcast_ref::<StoreError>().is_some_and(|e| {
+            matches!(e, StoreError::Missing { .. } | StoreError::NotOurs { .. } | StoreError::Outdated { .. })
+        });
         status_refused || coord_refused || file_refused || store_refused
     });
     if refused {
@@ -212,6 +212,12 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
             let done = open_store(&dir)?.collect_garbage().context("collecting")?;
             println!("{}", usage::collected(&done));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Migrate { data } => {
+            let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
+            let store = open_store(&dir)?;
+            println!("{}", usage::upgraded(&dir, store.upgraded()));
             Ok(ExitCode::SUCCESS)
         }
         Command::Events { data } => {

@@ -124,17 +124,17 @@ impl Scheduler {
                 let head = inner.heads.get(&by.job).copied();
                 drop(inner);
                 match head {
-                    Some(h) if h.attempt == Some(by.attempt) => {
+                    Some(h) if h.attempt == by.attempt => {
                         if h.step != step {
                             self.store.discard_step(&by.job, by.attempt, step)?;
                         }
                     }
-                    _ => self.store.discard_checkpoint(&by.job, Some(by.attempt))?,
+                    _ => self.store.discard_checkpoint(&by.job, by.attempt)?,
                 }
                 return Err(e.into());
             }
         };
-        let head = CheckpointHead { attempt: Some(by.attempt), step };
+        let head = CheckpointHead { attempt: by.attempt, step };
         let mut inner = inner;
         let before = inner.heads.insert(by.job.clone(), head);
         self.write_behind(inner, |s| s.commit_checkpoint(&row, head))?;

@@ -8,9 +8,9 @@
 //! pointing the file `CURRENT` at it: the rename that replaces `CURRENT` is
 //! the one atomic step. A crash before it leaves the old generation live
 //! and a partial new one, removed at the next open; a crash after it leaves
-//! the old one, removed likewise. Stores of the release before generations
-//! have the sled database in `checkpoints/` itself, generation 0, read as
-//! it is until its first compaction moves it into `gen-000001/`.
+//! the old one, removed likewise. (Stores of the release before
+//! generations kept the database in `checkpoints/` itself; the upgrade of
+//! format 1 stores moves it, `store::migrate`.)
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -29,11 +29,7 @@ pub(super) struct Generation(pub u32);
 impl Generation {
     /// Its directory under `root` (`<store>/checkpoints`).
     pub(super) fn path(self, root: &Path) -> PathBuf {
-        if self.0 == 0 {
-            root.to_owned()
-        } else {
-            root.join(self.name())
-        }
+        root.join(self.name())
     }
 
     /// The one after it.
@@ -72,10 +68,14 @@ pub(super) fn settle(root: &Path) -> Result<(Generation, bool), StoreError> {
             }
             (g, false)
         }
-        // No pointer: a store of the release before generations, or a new
-        // one (perhaps made before a crash, its first generation not yet
-        // pointed at).
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound && root.join("conf").is_file() => (Generation(0), false),
+        // sled's files in the root itself: a database of format 1 that was
+        // not upgraded. Removing them as leftovers would lose it.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && root.join("conf").is_file() => {
+            let reason = "its sled database is not in a generation (a store of format 1 not upgraded)".into();
+            return Err(StoreError::Damaged { path: root.display().to_string(), reason });
+        }
+        // No pointer: a new database (perhaps made before a crash, its
+        // first generation not yet pointed at).
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => (Generation(1), true),
         Err(e) => return Err(access(root, &e)),
     };
@@ -98,15 +98,10 @@ pub(super) fn point(root: &Path, g: Generation) -> Result<(), StoreError> {
 
 /// Removes everything under `root` but `live` and `CURRENT`: generations
 /// that were replaced or never made live, and a half-written `CURRENT`.
-/// For generation 0, sled's own files in `root` are what is live.
 pub(super) fn cleanup(root: &Path, live: Generation) -> Result<(), StoreError> {
     for entry in std::fs::read_dir(root).map_err(|e| access(root, &e))?.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let keep = match live {
-            Generation(0) => Generation::parse(&name).is_none() && name != NEXT,
-            g => name == CURRENT || name == g.name(),
-        };
-        if keep {
+        if name == CURRENT || name == live.name() {
             continue;
         }
         let path = entry.path();
@@ -192,20 +187,15 @@ mod tests {
     }
 
     #[test]
-    fn generation_zero_is_the_root_until_replaced() {
+    fn a_database_in_the_root_itself_is_refused_and_kept() {
         let d = tempfile::tempdir().unwrap();
         let root = d.path().to_owned();
         for f in ["conf", "db", "snap.0000000000001234"] {
             std::fs::write(root.join(f), "x").unwrap();
         }
-        std::fs::create_dir(root.join("gen-000001")).unwrap();
-        assert_eq!(settle(&root).unwrap(), (Generation(0), false));
+        let e = settle(&root).unwrap_err().to_string();
+        assert!(e.contains("format 1 not upgraded"), "{e}");
         assert_eq!(names(&root), ["conf", "db", "snap.0000000000001234"]);
-        std::fs::create_dir(root.join("gen-000001")).unwrap();
-        std::fs::write(root.join("gen-000001/conf"), "x").unwrap();
-        point(&root, Generation(1)).unwrap();
-        assert_eq!(settle(&root).unwrap(), (Generation(1), false));
-        assert_eq!(names(&root), ["CURRENT", "gen-000001"]);
     }
 
     #[test]

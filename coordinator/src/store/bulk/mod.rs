@@ -77,8 +77,8 @@ impl Pointer {
         v
     }
 
-    /// The pointer a metadata value holds; `None` for the bytes themselves
-    /// (stores written before the checkpoint database).
+    /// The pointer a metadata value holds; `None` for anything else (the
+    /// bytes themselves, in stores of format 1 before their upgrade).
     pub(super) fn decode(v: &[u8]) -> Option<Self> {
         let rest = v.strip_prefix(MAGIC)?;
         let (len, pieces) = (rest.get(..8)?, rest.get(8..12)?);
@@ -411,7 +411,7 @@ mod tests {
         b.remove(b"j/a000001/x").unwrap();
         assert!(matches!(b.get(b"j/a000001/x", p), Err(StoreError::Corrupt { .. })));
         assert_eq!(b.files().unwrap().len(), 1);
-        // The bytes themselves (an older store's values) are no pointer.
+        // Bytes that are not a pointer are none.
         assert_eq!(Pointer::decode(b"{\"step\": 1}"), None);
         assert_eq!(Pointer::decode(&[0x50, 1, 0, 0, 0, 0, 0, 0, b'{']), None);
     }
@@ -521,32 +521,5 @@ mod tests {
         let b = Bulk::open(d.path()).unwrap();
         assert_eq!(b.get(b"j/final/nets", p).unwrap(), kept);
         assert_eq!(b.get(b"k/a000001/nets", q).unwrap(), b"after");
-    }
-
-    #[test]
-    fn a_database_of_the_release_before_generations_is_read_then_moved() {
-        let d = tempfile::tempdir().unwrap();
-        let root = d.path().join(DIR);
-        let bytes: Vec<u8> = (0..(PIECE + 3)).map(|i| (i % 7) as u8).collect();
-        let p = {
-            // That release kept the sled database in `checkpoints/` itself.
-            let db = sled::Config::new().path(&root).segment_size(SEGMENT).open().unwrap();
-            let old = Bulk::with(
-                root.clone(),
-                Live { generation: Generation(0), pieces: db.open_tree("pieces").unwrap(), db },
-            );
-            let p = old.put(b"j/final/nets", &bytes).unwrap();
-            old.flush().unwrap();
-            Pointer::decode(&p).unwrap()
-        };
-        let b = Bulk::open(d.path()).unwrap();
-        assert_eq!(b.get(b"j/final/nets", p).unwrap(), bytes);
-        assert!(root.join("conf").is_file() && !root.join("CURRENT").exists());
-        b.compact_if(|| Ok(0), |_, _| true).unwrap().unwrap();
-        let mut names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
-        names.sort();
-        assert_eq!(names, ["CURRENT", "gen-000001"]);
-        drop(b);
-        assert_eq!(Bulk::open(d.path()).unwrap().get(b"j/final/nets", p).unwrap(), bytes);
     }
 }
