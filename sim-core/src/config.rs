@@ -293,7 +293,16 @@ impl EnvConfig {
         if dt > 1.0 {
             return Err(err("dt", dt, "must be at most 1 s"));
         }
+        self.validate_road()?;
+        self.validate_idm()?;
+        self.validate_traffic(dt)?;
+        self.validate_merger_and_episode(dt)?;
+        self.validate_sensing_and_reward()
+    }
 
+    /// The road and the control zone, which the sensing radius must fit
+    /// beside.
+    fn validate_road(&self) -> Result<(), ConfigError> {
         let r = &self.road;
         let len = Check::positive("road.vehicle_length", r.vehicle_length)?;
         Check::non_negative("road.junction_length", r.junction_length)?;
@@ -327,7 +336,10 @@ impl EnvConfig {
         if entry - exit < 2.0 * len {
             return Err(err("road.entry_d", entry, "road is shorter than two vehicles"));
         }
+        Ok(())
+    }
 
+    fn validate_idm(&self) -> Result<(), ConfigError> {
         let i = &self.idm;
         Check::positive("idm.a_max", i.a_max)?;
         let b = Check::positive("idm.b", i.b)?;
@@ -342,7 +354,10 @@ impl EnvConfig {
         Check::non_negative("idm.s0", i.s0)?;
         let h = Check::range("idm.headway_range", i.headway_range)?;
         Check::positive("idm.headway_range", h[0])?;
+        Ok(())
+    }
 
+    fn validate_traffic(&self, dt: f64) -> Result<(), ConfigError> {
         let t = &self.traffic;
         Check::positive("traffic.v_limit", t.v_limit)?;
         Check::positive("traffic.speed_factor_mean", t.speed_factor_mean)?;
@@ -355,7 +370,10 @@ impl EnvConfig {
         if !(0.0..=1.0).contains(&p) {
             return Err(err("traffic.spawn_probability", p, "must be in [0, 1]"));
         }
+        Ok(())
+    }
 
+    fn validate_merger_and_episode(&self, dt: f64) -> Result<(), ConfigError> {
         let m = &self.merger;
         if Check::finite("merger.a_min", m.a_min)? >= 0.0 {
             return Err(err("merger.a_min", m.a_min, "must be negative"));
@@ -371,7 +389,10 @@ impl EnvConfig {
             return Err(err("episode.max_steps", e.max_steps, "must be at least 1"));
         }
         Check::non_negative("episode.collision_gap", e.collision_gap)?;
+        Ok(())
+    }
 
+    fn validate_sensing_and_reward(&self) -> Result<(), ConfigError> {
         let s = &self.sensing;
         Check::positive("sensing.d_scale", s.d_scale)?;
         Check::positive("sensing.v_scale", s.v_scale)?;

@@ -29,6 +29,7 @@ use tonic::{Code, Status};
 use crate::checkpoint;
 use crate::retry::{retry, Patience};
 use crate::runner::{run_job_with, JobError, Progress, Threads, ThreadsPerJob};
+use crate::JobOutput;
 use crate::JobSpec;
 use held::Held;
 
@@ -243,10 +244,7 @@ async fn run_leased(
     let job = leased.job.context("lease without a job reference")?;
     // A spec this worker cannot run fails its job, not the worker: every
     // other worker would lease it next and die the same way.
-    let spec = serde_json::from_str::<JobSpec>(&leased.spec_json)
-        .map_err(|e| format!("unreadable job spec: {e}"))
-        .and_then(|spec| spec.validate().map(|()| spec).map_err(|e| e.to_string()));
-    let spec = match spec {
+    let spec = match spec_of(&leased.spec_json) {
         Ok(spec) => spec,
         Err(reason) => {
             tracing::error!(job = %job.job_id, "refusing the job: {reason}");
@@ -280,10 +278,60 @@ async fn run_leased(
         ckpt_rx,
         stop.clone(),
     ));
-    let trainer = {
-        let (leases, id, dir, resume) = (leases.clone(), job.job_id.clone(), dir.clone(), leased.has_checkpoint);
-        let (train_steps, stop, threads_per_job) = (spec.train_steps, stop.clone(), opts.threads_per_job);
+    let trainer =
+        Trainer { leases: leases.clone(), id: job.job_id.clone(), dir: dir.clone(), spec, stop: stop.clone() }.spawn(
+            leased.has_checkpoint,
+            opts.threads_per_job,
+            ckpt_tx,
+        )?;
+    let outcome = tokio::task::spawn_blocking(move || trainer.join())
+        .await?
+        .map_err(|_| anyhow::anyhow!("training thread panicked"))?;
+    // The trainer dropped its sender: the uploader drains and ends.
+    if let Err(s) = uploader.await? {
+        tracing::warn!(job = %job.job_id, "last checkpoint not stored: {}", s.message());
+    }
+    lock(leases).remove(&job.job_id);
+
+    let request = report_of(&job, outcome)?;
+    // Once the coordinator has this attempt's end (or has moved on from
+    // it), nothing reads its directory again: a later attempt downloads
+    // the coordinator's checkpoint into a directory of its own.
+    if report(&clients.calls, shutdown, &job, request).await? && !opts.keep_work {
+        if let Err(e) = tokio::fs::remove_dir_all(&attempt_dir).await {
+            tracing::warn!(job = %job.job_id, "removing {}: {e}", attempt_dir.display());
+        }
+    }
+    Ok(())
+}
+
+/// The job a lease names, if this worker can run it; else why not.
+fn spec_of(json: &str) -> Result<JobSpec, String> {
+    let spec = serde_json::from_str::<JobSpec>(json).map_err(|e| format!("unreadable job spec: {e}"))?;
+    spec.validate().map_err(|e| e.to_string())?;
+    Ok(spec)
+}
+
+/// One leased job's training, on a thread of its own: its progress goes
+/// to the job's entry in `leases`, its checkpoints to the uploader.
+struct Trainer {
+    leases: Leases,
+    id: String,
+    dir: PathBuf,
+    spec: JobSpec,
+    stop: Arc<AtomicBool>,
+}
+
+impl Trainer {
+    fn spawn(
+        self,
+        resume: bool,
+        threads_per_job: ThreadsPerJob,
+        ckpt_tx: mpsc::UnboundedSender<(u64, u64)>,
+    ) -> std::io::Result<std::thread::JoinHandle<Result<JobOutput, JobError>>> {
+        let Self { leases, id, dir, spec, stop } = self;
         std::thread::Builder::new().name(format!("train-{id}")).spawn(move || {
+            let train_steps = spec.train_steps;
             let mut on_progress = |p: Progress| {
                 if let (Progress::Train { records, .. }, Some(h)) = (p, lock(&leases).get_mut(&id)) {
                     h.trained(records);
@@ -307,18 +355,13 @@ async fn run_leased(
                 ThreadsPerJob::Auto => Threads { max: cores, now: Some(&share) },
             };
             run_job_with(&spec, Some(&dir), resume, &mut on_progress, &stop, &threads)
-        })?
-    };
-    let outcome = tokio::task::spawn_blocking(move || trainer.join())
-        .await?
-        .map_err(|_| anyhow::anyhow!("training thread panicked"))?;
-    // The trainer dropped its sender: the uploader drains and ends.
-    if let Err(s) = uploader.await? {
-        tracing::warn!(job = %job.job_id, "last checkpoint not stored: {}", s.message());
+        })
     }
-    lock(leases).remove(&job.job_id);
+}
 
-    let request = match outcome {
+/// What to tell the coordinator of a job's end.
+fn report_of(job: &pb::JobRef, outcome: Result<JobOutput, JobError>) -> anyhow::Result<Report> {
+    Ok(match outcome {
         Ok(out) => Report::Complete(pb::CompleteRequest {
             job: Some(job.clone()),
             metrics_json: serde_json::to_string(&out.metrics)?,
@@ -331,17 +374,8 @@ async fn run_leased(
             tracing::info!(job = %job.job_id, step, "stopped; releasing the lease");
             Report::Release(job.clone())
         }
-        Err(e) => fail(&job, e.to_string(), matches!(e, JobError::Diverged { .. })),
-    };
-    // Once the coordinator has this attempt's end (or has moved on from
-    // it), nothing reads its directory again: a later attempt downloads
-    // the coordinator's checkpoint into a directory of its own.
-    if report(&clients.calls, shutdown, &job, request).await? && !opts.keep_work {
-        if let Err(e) = tokio::fs::remove_dir_all(&attempt_dir).await {
-            tracing::warn!(job = %job.job_id, "removing {}: {e}", attempt_dir.display());
-        }
-    }
-    Ok(())
+        Err(e) => fail(job, e.to_string(), matches!(e, JobError::Diverged { .. })),
+    })
 }
 
 /// What a job slot tells the coordinator at the end of a job.

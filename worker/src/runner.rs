@@ -242,25 +242,7 @@ fn run(
 ) -> Result<JobOutput, JobError> {
     spec.validate()?;
     let seeds = Seeds::of(spec.seed);
-    let (mut agent, mut st) = match (resume, checkpoints) {
-        (true, Some(dir)) => {
-            let (agent, st) = checkpoint::load(dir)?;
-            if st.spec != *spec {
-                let reason = format!(
-                    "stored w_j {} seed {}, asked w_j {} seed {} (or budgets/configs differ)",
-                    st.spec.w_j, st.spec.seed, spec.w_j, spec.seed
-                );
-                return Err(JobError::Mismatch { dir: dir.to_owned(), reason });
-            }
-            (agent, st)
-        }
-        _ => {
-            let agent = Ddpg::new(spec.ddpg.clone(), &spec.env_config(), seeds.agent);
-            let env = MergeEnv::new(spec.env_config(), seeds.train_env).map_err(SpecError::from)?;
-            let st = State::fresh(spec, agent.rng.clone(), env);
-            (agent, st)
-        }
-    };
+    let (mut agent, mut st) = start(spec, checkpoints, resume, &seeds)?;
 
     let cfg = spec.env_config();
     let mut ws = Workspace::new(&agent);
@@ -320,6 +302,31 @@ fn run(
 
     let (metrics, traces) = test(&agent, spec, seeds.test_env, progress, stop)?;
     Ok(JobOutput { metrics, records: st.records, traces })
+}
+
+/// The agent and state a job starts from: its checkpoint in `checkpoints`
+/// when resuming (refused if it is another job's), else fresh from its
+/// seeds.
+fn start(spec: &JobSpec, checkpoints: Option<&Path>, resume: bool, seeds: &Seeds) -> Result<(Ddpg, State), JobError> {
+    match (resume, checkpoints) {
+        (true, Some(dir)) => {
+            let (agent, st) = checkpoint::load(dir)?;
+            if st.spec != *spec {
+                let reason = format!(
+                    "stored w_j {} seed {}, asked w_j {} seed {} (or budgets/configs differ)",
+                    st.spec.w_j, st.spec.seed, spec.w_j, spec.seed
+                );
+                return Err(JobError::Mismatch { dir: dir.to_owned(), reason });
+            }
+            Ok((agent, st))
+        }
+        _ => {
+            let agent = Ddpg::new(spec.ddpg.clone(), &spec.env_config(), seeds.agent);
+            let env = MergeEnv::new(spec.env_config(), seeds.train_env).map_err(SpecError::from)?;
+            let st = State::fresh(spec, agent.rng.clone(), env);
+            Ok((agent, st))
+        }
+    }
 }
 
 /// Runs the deterministic policy for `test_steps` control steps. An episode

@@ -6,6 +6,9 @@
 //! are in [`args`]; everything else is the library's.
 
 mod args;
+mod commands;
+
+use commands::*;
 
 use std::io::Write;
 use std::path::Path;
@@ -14,25 +17,21 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use args::{BootArgs, Cli, Command, Conn, ServeArgs};
+use args::{BootArgs, Cli, Command, ServeArgs};
 use clap::Parser;
-use coordinator::analysis::adaptive::Targets;
-use coordinator::analysis::aggregate::Report;
-use coordinator::analysis::stats;
 use coordinator::error::CoordError;
 use coordinator::local_sweep::{self, LocalOptions};
 use coordinator::model::ids::{JobId, SweepId};
 use coordinator::model::jobs::now_ms;
 use coordinator::model::sweep_file::SweepError;
-use coordinator::output::report::{TableView, UnknownMetric};
-use coordinator::output::{explain, plot, report, status as view, terminal, usage};
-use coordinator::query::runs::{self, Detail, SweepData};
-use coordinator::query::snapshot::{self, Snapshot};
+use coordinator::output::report::TableView;
+use coordinator::output::{explain, plot, report, terminal};
+use coordinator::query::runs::Detail;
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
 use coordinator::runtime::priority::Demotion;
-use coordinator::store::{Store, StoreError};
+use coordinator::store::StoreError;
 use coordinator::Scheduler;
 
 // `coordinator sweep` trains its workers in this process.
@@ -97,61 +96,10 @@ fn exit_code(e: &anyhow::Error) -> u8 {
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Serve(a) => serve(a).await.map(|()| ExitCode::SUCCESS),
-        Command::Submit { file, new_revision, conn } => {
-            let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-            let r = client::submit(&mut connect(&conn).await?, text, new_revision).await?;
-            let shared = match r.shared {
-                0 => String::new(),
-                n => format!(" ({n} of them shared with other sweeps, trained once)"),
-            };
-            match (&r.revised, r.created) {
-                (Some(v), _) => println!(
-                    "sweep {} revised (revision {}): {} added{shared}, {} kept, {} dropped: {} jobs",
-                    r.sweep, v.number, v.added, v.kept, v.dropped, r.jobs
-                ),
-                (None, true) => println!("sweep {} submitted: {} jobs{shared}", r.sweep, r.jobs),
-                (None, false) => {
-                    println!("sweep {} already stored (resubmission is idempotent): {} jobs", r.sweep, r.jobs)
-                }
-            }
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Retry { sweep, diverged, conn } => {
-            let (id, r) = client::retry(&mut connect(&conn).await?, &sweep, diverged).await?;
-            println!(
-                "sweep {id}: {} runs queued again ({} failed, {} cancelled, {} diverged)",
-                r.total(),
-                r.failed,
-                r.cancelled,
-                r.diverged
-            );
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Status { sweep, json, watch, conn } => loop {
-            let s = status(&conn, sweep.as_deref()).await?;
-            if json {
-                println!("{}", view::to_json(&s));
-            } else {
-                // Watching in a terminal redraws in place: home, then clear.
-                if watch && std::io::IsTerminal::is_terminal(&std::io::stdout()) {
-                    print!("\x1b[H\x1b[2J");
-                }
-                print!("{}", view::status_text(&s));
-            }
-            if !watch || !s.any_open() {
-                return Ok(ExitCode::SUCCESS);
-            }
-            tokio::time::sleep(Duration::from_secs(2)).await;
-        },
-        Command::Jobs { sweep, json, conn } => {
-            let s = status(&conn, sweep.as_deref()).await?;
-            if json {
-                println!("{}", view::jobs_json(&s));
-            } else {
-                print!("{}", view::jobs_text(&s));
-            }
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Submit { file, new_revision, conn } => submit(&file, new_revision, &conn).await,
+        Command::Retry { sweep, diverged, conn } => retry(&sweep, diverged, &conn).await,
+        Command::Status { sweep, json, watch, conn } => watch_status(sweep.as_deref(), json, watch, &conn).await,
+        Command::Jobs { sweep, json, conn } => jobs(sweep.as_deref(), json, &conn).await,
         Command::Export { sweep, format, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
             print!("{}", report::export(&data, format.into())?);
@@ -172,25 +120,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             print!("{}", report::pareto(&report, targets.as_ref(), format.into(), &table)?);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Compare { sweep, metric, a, b, conn } => {
-            let read = sim_core::metric(metric).map(|m| m.read).ok_or_else(|| UnknownMetric(metric.into()))?;
-            let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
-                if !data.grid.contains(&w) {
-                    bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
-                }
-                Ok(data
-                    .runs
-                    .iter()
-                    .filter(|r| r.run.w_j == w)
-                    .filter_map(|r| r.run.metrics.as_ref().map(read))
-                    .collect())
-            };
-            let (x, y) = (sample(a)?, sample(b)?);
-            let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
-            println!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Compare { sweep, metric, a, b, conn } => compare(sweep, metric, a, b, &conn).await,
         Command::Plot { sweep, out, boot, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
             for f in plot::plot_all(&data, &aggregate(&data, &boot).0, &out)? {
@@ -201,25 +131,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sweep { file, local_workers, data, lease_ttl, boot } => {
             local_sweep(&file, local_workers, &data, lease_ttl, &boot).await
         }
-        Command::Du { data } => {
-            let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
-            // The checkpoint database is counted too: a writable open.
-            let usage = open_store(&dir)?.usage(&dir).context("reading the store")?;
-            print!("{}", usage::du(&usage));
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Gc { data } => {
-            let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
-            let done = open_store(&dir)?.collect_garbage().context("collecting")?;
-            println!("{}", usage::collected(&done));
-            Ok(ExitCode::SUCCESS)
-        }
-        Command::Migrate { data } => {
-            let dir = Store::locate(&data).with_context(|| format!("opening data directory {}", data.display()))?;
-            let store = open_store(&dir)?;
-            println!("{}", usage::upgraded(&dir, store.upgraded()));
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Du { data } => du(&data),
+        Command::Gc { data } => gc(&data),
+        Command::Migrate { data } => migrate(&data),
         Command::Events { data } => {
             for e in read_store(&data)?.events()? {
                 println!("{e}");
@@ -242,10 +156,6 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
-}
-
-fn aggregate(data: &SweepData, boot: &BootArgs) -> (Report, Option<Targets>) {
-    data.report(boot.bootstrap())
 }
 
 async fn local_sweep(
@@ -340,58 +250,4 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         tracing::info!("shutting down");
     };
     server::run(listener, state, opts, shutdown).await
-}
-
-fn open_store(dir: &Path) -> anyhow::Result<Store> {
-    Store::open(dir).with_context(|| format!("opening data directory {}", dir.display()))
-}
-
-/// The store of a stopped coordinator, for the commands that only read it.
-fn read_store(dir: &Path) -> anyhow::Result<Store> {
-    Store::open_existing(dir).with_context(|| format!("opening data directory {}", dir.display()))
-}
-
-/// Refuses `--data` for the subcommands that need a running coordinator.
-fn no_data(conn: &Conn) -> anyhow::Result<()> {
-    if conn.data.is_some() {
-        bail!("this command needs a running coordinator; --data serves status, jobs, pareto, export, compare and plot");
-    }
-    Ok(())
-}
-
-async fn connect(conn: &Conn) -> anyhow::Result<client::Client> {
-    no_data(conn)?;
-    Ok(client::connect(&conn.endpoint()).await?)
-}
-
-/// A status snapshot, from `--data` or over gRPC.
-async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<Snapshot> {
-    let sweep = sweep.map(SweepId::from);
-    if let Some(dir) = &conn.data {
-        return Ok(snapshot::from_store(&read_store(dir)?, sweep.as_ref())?);
-    }
-    Ok(client::status(&mut connect(conn).await?, sweep.as_ref()).await?)
-}
-
-/// Writes `files` into `out`; a name that is not a plain file name is
-/// refused before anything is written.
-fn write_files(out: &Path, files: &[(String, Vec<u8>)]) -> anyhow::Result<()> {
-    if let Some((bad, _)) = files.iter().find(|(n, _)| Path::new(n).file_name() != Some(std::ffi::OsStr::new(n))) {
-        bail!("the coordinator sent a file named {bad:?}, which is no plain file name");
-    }
-    std::fs::create_dir_all(out).with_context(|| format!("making {}", out.display()))?;
-    for (name, bytes) in files {
-        let path = out.join(name);
-        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
-        println!("{}", path.display());
-    }
-    Ok(())
-}
-
-/// A sweep's runs, from `--data` or over gRPC.
-async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
-    if let Some(dir) = &conn.data {
-        return Ok(runs::from_store(&read_store(dir)?, sweep, detail)?);
-    }
-    Ok(client::sweep_data(&mut connect(conn).await?, sweep, detail).await?)
 }

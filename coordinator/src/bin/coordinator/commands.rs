@@ -1,0 +1,192 @@
+//! The client and store subcommands' bodies, each a function that reads
+//! its flags, calls the library and prints; and the helpers they share
+//! (reaching a coordinator or a stopped one's store). `main` dispatches.
+
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use coordinator::analysis::adaptive::Targets;
+use coordinator::analysis::aggregate::Report;
+use coordinator::analysis::stats;
+use coordinator::model::ids::SweepId;
+use coordinator::output::report::UnknownMetric;
+use coordinator::output::{status as view, usage};
+use coordinator::query::runs::{self, Detail, SweepData};
+use coordinator::query::snapshot::{self, Snapshot};
+use coordinator::rpc::client;
+use coordinator::store::Store;
+
+use crate::args::{BootArgs, Conn};
+
+/// `submit`: sends the file and says what the coordinator made of it.
+pub async fn submit(file: &Path, new_revision: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
+    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let r = client::submit(&mut connect(conn).await?, text, new_revision).await?;
+    let shared = match r.shared {
+        0 => String::new(),
+        n => format!(" ({n} of them shared with other sweeps, trained once)"),
+    };
+    match (&r.revised, r.created) {
+        (Some(v), _) => println!(
+            "sweep {} revised (revision {}): {} added{shared}, {} kept, {} dropped: {} jobs",
+            r.sweep, v.number, v.added, v.kept, v.dropped, r.jobs
+        ),
+        (None, true) => println!("sweep {} submitted: {} jobs{shared}", r.sweep, r.jobs),
+        (None, false) => {
+            println!("sweep {} already stored (resubmission is idempotent): {} jobs", r.sweep, r.jobs)
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `retry`: queues a sweep's failed and cancelled runs again.
+pub async fn retry(sweep: &str, diverged: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
+    let (id, r) = client::retry(&mut connect(conn).await?, sweep, diverged).await?;
+    println!(
+        "sweep {id}: {} runs queued again ({} failed, {} cancelled, {} diverged)",
+        r.total(),
+        r.failed,
+        r.cancelled,
+        r.diverged
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `jobs`: every job of a snapshot.
+pub async fn jobs(sweep: Option<&str>, json: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
+    let s = status(conn, sweep).await?;
+    if json {
+        println!("{}", view::jobs_json(&s));
+    } else {
+        print!("{}", view::jobs_text(&s));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `compare`: P(metric at `a` < at `b`) over the seeds of both.
+pub async fn compare(
+    sweep: Option<String>,
+    metric: &'static str,
+    a: f64,
+    b: f64,
+    conn: &Conn,
+) -> anyhow::Result<ExitCode> {
+    let read = sim_core::metric(metric).map(|m| m.read).ok_or_else(|| UnknownMetric(metric.into()))?;
+    let data = sweep_data(conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
+    let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
+        if !data.grid.contains(&w) {
+            bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
+        }
+        Ok(data.runs.iter().filter(|r| r.run.w_j == w).filter_map(|r| r.run.metrics.as_ref().map(read)).collect())
+    };
+    let (x, y) = (sample(a)?, sample(b)?);
+    let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
+    println!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `du`: a store's bytes by kind (a writable open, so that the checkpoint
+/// database is counted too).
+pub fn du(data: &Path) -> anyhow::Result<ExitCode> {
+    let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
+    // The checkpoint database is counted too: a writable open.
+    let usage = open_store(&dir)?.usage(&dir).context("reading the store")?;
+    print!("{}", usage::du(&usage));
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `gc`: retires finished runs' checkpoints and removes orphans.
+pub fn gc(data: &Path) -> anyhow::Result<ExitCode> {
+    let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
+    let done = open_store(&dir)?.collect_garbage().context("collecting")?;
+    println!("{}", usage::collected(&done));
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `migrate`: upgrades a store of an earlier format in place.
+pub fn migrate(data: &Path) -> anyhow::Result<ExitCode> {
+    let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
+    let store = open_store(&dir)?;
+    println!("{}", usage::upgraded(&dir, store.upgraded()));
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `status`: one snapshot, or (`--watch`) one every 2 s until no job is open.
+pub async fn watch_status(sweep: Option<&str>, json: bool, watch: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
+    loop {
+        let s = status(conn, sweep).await?;
+        if json {
+            println!("{}", view::to_json(&s));
+        } else {
+            // Watching in a terminal redraws in place: home, then clear.
+            if watch && std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+                print!("\x1b[H\x1b[2J");
+            }
+            print!("{}", view::status_text(&s));
+        }
+        if !watch || !s.any_open() {
+            return Ok(ExitCode::SUCCESS);
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await;
+    }
+}
+
+pub fn aggregate(data: &SweepData, boot: &BootArgs) -> (Report, Option<Targets>) {
+    data.report(boot.bootstrap())
+}
+
+pub fn open_store(dir: &Path) -> anyhow::Result<Store> {
+    Store::open(dir).with_context(|| format!("opening data directory {}", dir.display()))
+}
+
+/// The store of a stopped coordinator, for the commands that only read it.
+pub fn read_store(dir: &Path) -> anyhow::Result<Store> {
+    Store::open_existing(dir).with_context(|| format!("opening data directory {}", dir.display()))
+}
+
+/// Refuses `--data` for the subcommands that need a running coordinator.
+pub fn no_data(conn: &Conn) -> anyhow::Result<()> {
+    if conn.data.is_some() {
+        bail!("this command needs a running coordinator; --data serves status, jobs, pareto, export, compare and plot");
+    }
+    Ok(())
+}
+
+pub async fn connect(conn: &Conn) -> anyhow::Result<client::Client> {
+    no_data(conn)?;
+    Ok(client::connect(&conn.endpoint()).await?)
+}
+
+/// A status snapshot, from `--data` or over gRPC.
+pub async fn status(conn: &Conn, sweep: Option<&str>) -> anyhow::Result<Snapshot> {
+    let sweep = sweep.map(SweepId::from);
+    if let Some(dir) = &conn.data {
+        return Ok(snapshot::from_store(&read_store(dir)?, sweep.as_ref())?);
+    }
+    Ok(client::status(&mut connect(conn).await?, sweep.as_ref()).await?)
+}
+
+/// Writes `files` into `out`; a name that is not a plain file name is
+/// refused before anything is written.
+pub fn write_files(out: &Path, files: &[(String, Vec<u8>)]) -> anyhow::Result<()> {
+    if let Some((bad, _)) = files.iter().find(|(n, _)| Path::new(n).file_name() != Some(std::ffi::OsStr::new(n))) {
+        bail!("the coordinator sent a file named {bad:?}, which is no plain file name");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("making {}", out.display()))?;
+    for (name, bytes) in files {
+        let path = out.join(name);
+        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+        println!("{}", path.display());
+    }
+    Ok(())
+}
+
+/// A sweep's runs, from `--data` or over gRPC.
+pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
+    if let Some(dir) = &conn.data {
+        return Ok(runs::from_store(&read_store(dir)?, sweep, detail)?);
+    }
+    Ok(client::sweep_data(&mut connect(conn).await?, sweep, detail).await?)
+}
