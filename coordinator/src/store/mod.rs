@@ -28,7 +28,6 @@ mod migrate;
 mod open;
 mod records;
 
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -157,23 +156,6 @@ pub struct JobResult {
     pub traces_json: String,
 }
 
-/// Says what kept sled from opening `path`: a lock held by another
-/// process, permissions, or damage.
-fn open_error(path: &str, e: sled::Error) -> StoreError {
-    let path = path.to_owned();
-    match e {
-        // sled words its failed `flock` so, wrapping EWOULDBLOCK.
-        sled::Error::Io(io)
-            if io.kind() == std::io::ErrorKind::WouldBlock || io.to_string().contains("acquire lock") =>
-        {
-            StoreError::Locked { path }
-        }
-        sled::Error::Io(io) => StoreError::Access { path, reason: io.to_string() },
-        sled::Error::Corruption { .. } => StoreError::Damaged { path, reason: e.to_string() },
-        other => StoreError::Sled(other),
-    }
-}
-
 /// Group commit: writes bump `written`; a flush makes everything written
 /// before it started durable, so a writer whose write is already covered by
 /// a finished (or running) flush does not fsync again.
@@ -237,142 +219,6 @@ fn dec<T: DeserializeOwned>(tree: &'static str, bytes: &[u8]) -> Result<T, Store
 }
 
 impl Store {
-    /// Opens the store that `dir` holds, for the commands that only read:
-    /// `dir` is a store (`serve --data`), or a data directory of `coordinator
-    /// sweep`, whose store is `dir/store`. A path with no store is refused;
-    /// none is created. The queries read a recovered scratch copy, so that
-    /// the store itself is never written.
-    pub fn open_existing(dir: &Path) -> Result<Self, StoreError> {
-        let found = Self::locate(dir)?;
-        open::check_unlocked(&found)?;
-        let scratch = open::scratch_copy(&found)?;
-        let (mut store, format_1) = Self::open_db(scratch.path(), &found, false)?;
-        if format_1 {
-            return Err(StoreError::Outdated { path: found.display().to_string(), found: migrate::FORMAT_1 });
-        }
-        store._scratch = Some(Arc::new(scratch));
-        Ok(store)
-    }
-
-    /// The store that `dir` holds: `dir` itself (`serve --data`) or
-    /// `dir/store` (`sweep --data`). A path with no store is refused.
-    pub fn locate(dir: &Path) -> Result<std::path::PathBuf, StoreError> {
-        if dir.join("conf").is_file() {
-            return Ok(dir.to_owned());
-        }
-        if dir.join("store").join("conf").is_file() {
-            return Ok(dir.join("store"));
-        }
-        let reason = match std::fs::read_dir(dir).map(|mut entries| entries.next().is_none()) {
-            Err(_) if !dir.exists() => "it does not exist",
-            Err(_) => "it cannot be read",
-            Ok(true) => "it is empty",
-            Ok(false) => "it holds other files",
-        };
-        Err(StoreError::Missing { path: dir.display().to_string(), reason })
-    }
-
-    /// Opens (or creates) the store in `dir`. An existing store is first
-    /// recovered on a scratch copy: one that fails there is refused and
-    /// left as it was.
-    pub fn open(dir: &Path) -> Result<Self, StoreError> {
-        let path = dir.display().to_string();
-        let mut exists = false;
-        if dir.exists() {
-            if !dir.is_dir() {
-                return Err(StoreError::NotOurs { path, reason: "it is a file".into() });
-            }
-            let entries: Vec<_> = std::fs::read_dir(dir)
-                .map_err(|e| StoreError::NotOurs { path: path.clone(), reason: e.to_string() })?
-                .flatten()
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .collect();
-            exists = entries.iter().any(|e| e == "conf");
-            if !entries.is_empty() && !exists {
-                let reason = format!("it holds other files ({})", entries.join(", "));
-                return Err(StoreError::NotOurs { path, reason });
-            }
-        }
-        if exists {
-            open::check_unlocked(dir)?;
-            let scratch = open::scratch_copy(dir)?;
-            drop(Self::open_db(scratch.path(), dir, false)?);
-        }
-        let (mut store, format_1) = Self::open_db(dir, dir, !exists)?;
-        store.seal = Some(Arc::new(Seal::open(dir)?));
-        let generation = format_1 && migrate::checkpoint_dir(dir)?;
-        store.bulk = Some(Arc::new(Bulk::open(dir)?));
-        if format_1 {
-            store.upgraded = Some(migrate::upgrade(&store, generation)?);
-        }
-        Ok(store)
-    }
-
-    /// Lets sled open (and recover) the store files in `at`, which are
-    /// those of the store in `dir` or a copy of them, and checks the format
-    /// marker and the seal; `true` with a store of format 1, which
-    /// [`migrate`] upgrades. Only a `new` store gets the marker.
-    fn open_db(at: &Path, dir: &Path, new: bool) -> Result<(Self, bool), StoreError> {
-        let path = dir.display().to_string();
-        let db = sled::open(at).map_err(|e| open_error(&path, e))?;
-        let meta = db.open_tree("meta")?;
-        let recovered = match meta.get("seq")? {
-            Some(v) => u64::from_be_bytes(v.as_ref().try_into().map_err(|_| StoreError::Damaged {
-                path: path.clone(),
-                reason: "its flush sequence number is not 8 bytes".into(),
-            })?),
-            None => 0,
-        };
-        open::check_seal(dir, recovered)?;
-        let format_1 = match meta.get("format")? {
-            Some(found) if found.as_ref() == FORMAT.as_bytes() => false,
-            Some(found) if found.as_ref() == migrate::FORMAT_1.as_bytes() => true,
-            Some(found) => {
-                return Err(StoreError::Incompatible { path, found: String::from_utf8_lossy(&found).into_owned() })
-            }
-            None if db.tree_names().len() > 2 || !db.is_empty() => {
-                return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
-            }
-            None if new => {
-                meta.insert("format", FORMAT)?;
-                db.flush()?;
-                false
-            }
-            None => {
-                return Err(StoreError::NotOurs { path, reason: "a sled database without our format marker".into() })
-            }
-        };
-        let sync = Durability {
-            written: AtomicU64::default(),
-            durable: AtomicU64::default(),
-            flushing: Mutex::new(recovered),
-            times: Default::default(),
-            blobs: BlobSync::new(at),
-        };
-        let store = Self {
-            sync: Arc::new(sync),
-            seal: None,
-            _scratch: None,
-            bulk: None,
-            upgraded: None,
-            pending: Arc::default(),
-            turns: Arc::default(),
-            sweeps: db.open_tree("sweeps")?,
-            jobs: db.open_tree("jobs")?,
-            workers: db.open_tree("workers")?,
-            checkpoints: db.open_tree("checkpoints")?,
-            replay: db.open_tree("replay")?,
-            results: db.open_tree("results")?,
-            records: db.open_tree("records")?,
-            traces: db.open_tree("traces")?,
-            events: db.open_tree("events")?,
-            meta,
-            db,
-        };
-        store.redo()?;
-        Ok((store, format_1))
-    }
-
     /// Stores a sweep and its jobs together, unless the sweep is stored
     /// already (then nothing is written: its jobs may have moved on).
     /// Returns whether it was new.

@@ -1,11 +1,12 @@
-//! Read-only views of the scheduler's memory for the dashboard: one job's
-//! row, the workers with their leases, a job's checkpoint step, and the
-//! live training curves. A
+//! Read-only views of the scheduler's memory: results and status
+//! snapshots (paged), the pace, and for the dashboard one job's row, the
+//! workers with their leases, a job's checkpoint step and the live
+//! training curves. A
 //! child module of `scheduler`, so it reads `Inner` without widening it.
 
 use std::collections::HashMap;
 
-use super::{lock, not_found, Scheduler};
+use super::*;
 use crate::error::CoordError;
 use crate::model::ids::Millis;
 use crate::model::ids::{JobId, WorkerId};
@@ -77,5 +78,81 @@ impl Scheduler {
             .collect();
         out.sort_by(|a, b| a.record.id.cmp(&b.record.id));
         out
+    }
+}
+
+impl Scheduler {
+    /// A sweep's runs as stored, with their states from the live table.
+    pub fn results(&self, sweep: Option<&SweepId>, detail: Detail) -> Result<SweepData, CoordError> {
+        let sweeps = self.store.sweeps()?;
+        let chosen = runs::pick(&sweeps, sweep)?;
+        let jobs: Vec<Job> = {
+            let inner = self.lock();
+            inner.sweeps.get(&chosen.id).map(|e| inner.member_rows(e)).unwrap_or_default()
+        };
+        runs::collect(&self.store, chosen, &jobs, detail)
+    }
+
+    /// Sweeps, jobs and live workers, optionally for one sweep; from memory.
+    pub fn snapshot(&self, sweep: Option<&SweepId>, now: Millis) -> Result<Snapshot, CoordError> {
+        self.snapshot_page(sweep, None, usize::MAX, now)
+    }
+
+    /// One job's pace in training and in testing, from heartbeats.
+    pub fn pace(&self) -> (Option<f64>, Option<f64>) {
+        self.lock().pace.rates()
+    }
+
+    /// A page of [`Scheduler::snapshot`]: at most `limit` jobs after
+    /// `after`; the first page (`after` is `None`) alone lists the sweeps.
+    pub fn snapshot_page(
+        &self,
+        sweep: Option<&SweepId>,
+        after: Option<&JobId>,
+        limit: usize,
+        now: Millis,
+    ) -> Result<Snapshot, CoordError> {
+        let inner = self.lock();
+        let root = sweep.map(|id| Self::root(&inner, id)).transpose()?;
+        let sweep = root.as_ref();
+        let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
+        let sweeps = match after {
+            Some(_) => vec![],
+            None => inner
+                .sweeps
+                .iter()
+                .filter(|(id, _)| wanted(id))
+                .map(|(id, e)| SweepStatus {
+                    id: id.clone(),
+                    name: e.name.clone(),
+                    cancelled: inner.cancelled(e),
+                    note: inner.notes.get(id).cloned().unwrap_or_default(),
+                })
+                .collect(),
+        };
+        let order = inner.listing(sweep);
+        let start = match after {
+            None => 0,
+            Some(a) => {
+                1 + order.iter().position(|id| *id == a).ok_or_else(|| CoordError::Invalid {
+                    field: "page_token".into(),
+                    reason: format!("{a} is in no page of this listing (deleted since?): start from the first page"),
+                })?
+            }
+        };
+        let mut listed = order[start.min(order.len())..].iter().filter_map(|id| inner.table.get(id));
+        let jobs: Vec<JobStatus> = listed.by_ref().take(limit).map(|j| inner.status(j, now)).collect();
+        let next_page = listed.next().and(jobs.last().map(|j| j.id.clone()));
+        let horizon = 3 * self.lease_ttl;
+        let workers_alive =
+            inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
+        let open = inner.table.jobs().filter(|j| !j.state.is_final()).map(|j| OpenJob {
+            step: j.progress.0,
+            train_steps: inner.specs.get(&j.id).map_or(0, |s| s.train_steps),
+            total: j.progress.1,
+            leased: matches!(j.state, JobState::Leased { .. }),
+        });
+        let eta_seconds = inner.pace.eta(open);
+        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page })
     }
 }

@@ -1,0 +1,353 @@
+//! [`JobTable`]: every job by id, indexed for leasing and expiry, and the
+//! transitions of the state machine its parent module describes.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+
+use super::*;
+
+/// All jobs, by id, with indexes of the queued and the leased ones, so
+/// leasing and expiry cost O(log n) and O(leased) rather than a scan of
+/// every job, and expiry O(1) until a lease may be due. Queued jobs are
+/// leased in the order they were added (ids are content keys, whose order
+/// means nothing), or in the order [`JobTable::rank`] gives after a
+/// restart.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct JobTable {
+    jobs: BTreeMap<JobId, Job>,
+    queued: BTreeSet<(u64, JobId)>,
+    leased: BTreeSet<JobId>,
+    /// No lease ends before this ([`JobTable::expire`] skips its scan until
+    /// then): lowered wherever a lease's end is set, raised only by a scan.
+    /// The lease ticker runs four times a second under the scheduler's lock,
+    /// and a scan of 1,000 leases among 60,000 jobs takes 0.14 to 0.20 ms
+    /// even with warm caches (README, "Load").
+    expiry_floor: Millis,
+    /// Each job's place in the lease order.
+    ranks: HashMap<JobId, u64>,
+    next_rank: u64,
+}
+
+impl JobTable {
+    /// A table holding `jobs`.
+    pub fn from_jobs(jobs: impl IntoIterator<Item = Job>) -> Self {
+        let mut t = Self::default();
+        for job in jobs {
+            t.insert(job);
+        }
+        t
+    }
+
+    /// Rows written before cancellation had a state of its own say
+    /// `Failed` with the reason [`CANCELLED`]: gives them their state.
+    /// Returns the rows changed.
+    pub fn upgrade_cancelled(&mut self) -> Vec<JobId> {
+        let mut touched = Vec::new();
+        for job in self.jobs.values_mut() {
+            if job.state == (JobState::Failed { diverged: false }) && job.reasons.last().is_some_and(|r| r == CANCELLED)
+            {
+                job.state = JobState::Cancelled;
+                touched.push(job.id.clone());
+            }
+        }
+        touched
+    }
+
+    /// Adds a job (no-op if it exists), last in the lease order.
+    pub fn insert(&mut self, job: Job) {
+        if self.jobs.contains_key(&job.id) {
+            return;
+        }
+        let id = job.id.clone();
+        self.jobs.insert(id.clone(), job);
+        self.ranks.insert(id.clone(), self.next_rank);
+        self.next_rank += 1;
+        self.reindex(&id);
+    }
+
+    /// Leases jobs in `order` (its unknown ids skipped), then the rest as
+    /// they were: a restart restores the order of the grids.
+    pub fn rank<'a>(&mut self, order: impl IntoIterator<Item = &'a JobId>) {
+        let mut ranks = HashMap::with_capacity(self.jobs.len());
+        for id in order.into_iter().filter(|id| self.jobs.contains_key(*id)) {
+            let next = ranks.len() as u64;
+            ranks.entry(id.clone()).or_insert(next);
+        }
+        let mut rest: Vec<(u64, JobId)> =
+            self.ranks.iter().filter(|(id, _)| !ranks.contains_key(*id)).map(|(id, r)| (*r, id.clone())).collect();
+        rest.sort();
+        for (_, id) in rest {
+            let next = ranks.len() as u64;
+            ranks.insert(id, next);
+        }
+        self.next_rank = ranks.len() as u64;
+        self.ranks = ranks;
+        self.queued = self.queued.iter().map(|(_, id)| (self.ranks[id], id.clone())).collect();
+    }
+
+    /// Puts `id` in the index its state belongs to.
+    fn reindex(&mut self, id: &JobId) {
+        let rank = self.ranks.get(id).copied().unwrap_or(u64::MAX);
+        self.queued.remove(&(rank, id.clone()));
+        self.leased.remove(id);
+        match self.jobs.get(id).map(|j| &j.state) {
+            Some(JobState::Queued) => {
+                self.queued.insert((rank, id.clone()));
+            }
+            Some(JobState::Leased { lease_until, .. }) => {
+                self.expiry_floor = self.expiry_floor.min(*lease_until);
+                self.leased.insert(id.clone());
+            }
+            _ => {}
+        }
+    }
+
+    /// A job.
+    pub fn get(&self, id: &JobId) -> Option<&Job> {
+        self.jobs.get(id)
+    }
+
+    /// All jobs in id order.
+    pub fn jobs(&self) -> impl Iterator<Item = &Job> {
+        self.jobs.values()
+    }
+
+    /// Removes a sweep's jobs; returns them.
+    pub fn remove_sweep(&mut self, sweep: &SweepId) -> Vec<Job> {
+        let ids: Vec<JobId> = self.jobs.values().filter(|j| &j.sweep == sweep).map(|j| j.id.clone()).collect();
+        ids.iter()
+            .filter_map(|id| {
+                let rank = self.ranks.remove(id).unwrap_or(u64::MAX);
+                self.queued.remove(&(rank, id.clone()));
+                self.leased.remove(id);
+                self.jobs.remove(id)
+            })
+            .collect()
+    }
+
+    /// How many jobs are leased.
+    pub fn leased_count(&self) -> usize {
+        self.leased.len()
+    }
+
+    /// Whether a job is queued or leased.
+    pub fn any_open(&self) -> bool {
+        !self.queued.is_empty() || !self.leased.is_empty()
+    }
+
+    fn job_mut(&mut self, id: &JobId) -> Result<&mut Job, TableError> {
+        self.jobs.get_mut(id).ok_or_else(|| TableError::UnknownJob(id.clone()))
+    }
+
+    /// Leases the first queued job to `worker` until `now + ttl`.
+    pub fn lease(&mut self, worker: &WorkerId, now: Millis, ttl: Millis) -> Option<Job> {
+        let (_, id) = self.queued.first()?.clone();
+        let job = self.jobs.get_mut(&id)?;
+        job.attempt = Attempt(job.attempt.0 + 1);
+        job.state = JobState::Leased { worker: worker.clone(), attempt: job.attempt, lease_until: now + ttl };
+        attempts::begin(&mut job.history, job.attempt, worker, now);
+        let out = job.clone();
+        self.reindex(&id);
+        Some(out)
+    }
+
+    /// Checks that `(worker, attempt)` holds the job's lease now.
+    pub fn check(&self, id: &JobId, worker: &WorkerId, attempt: Attempt) -> Result<&Job, TableError> {
+        let job = self.jobs.get(id).ok_or_else(|| TableError::UnknownJob(id.clone()))?;
+        match &job.state {
+            JobState::Leased { worker: w, attempt: a, .. } if w == worker && *a == attempt => Ok(job),
+            other => Err(TableError::Stale {
+                job: id.clone(),
+                attempt,
+                worker: worker.clone(),
+                current: job.attempt,
+                state: other.phase().as_str(),
+            }),
+        }
+    }
+
+    /// Renews a lease and records progress.
+    pub fn heartbeat(
+        &mut self,
+        id: &JobId,
+        worker: &WorkerId,
+        attempt: Attempt,
+        progress: (u64, u64),
+        now: Millis,
+        ttl: Millis,
+    ) -> Result<(), TableError> {
+        self.check(id, worker, attempt)?;
+        let job = self.job_mut(id)?;
+        job.progress = progress;
+        if let JobState::Leased { lease_until, .. } = &mut job.state {
+            *lease_until = now + ttl;
+        }
+        // Later than before but for a clock set back.
+        self.expiry_floor = self.expiry_floor.min(now + ttl);
+        Ok(())
+    }
+
+    /// Records the result of `attempt`, exactly once, at `now`.
+    pub fn complete(
+        &mut self,
+        id: &JobId,
+        worker: &WorkerId,
+        attempt: Attempt,
+        now: Millis,
+    ) -> Result<Completion, TableError> {
+        if let Some(Job { state: JobState::Succeeded { attempt: done }, .. }) = self.jobs.get(id) {
+            if *done == attempt {
+                return Ok(Completion::Duplicate);
+            }
+        }
+        self.check(id, worker, attempt)?;
+        let job = self.job_mut(id)?;
+        job.state = JobState::Succeeded { attempt };
+        job.progress.0 = job.progress.1;
+        attempts::end(&mut job.history, attempt, now, Ending::Succeeded);
+        self.reindex(id);
+        Ok(Completion::Recorded)
+    }
+
+    /// A failure reported at `now`. Divergence is final (it is the seed's
+    /// result); anything else is retried until `max_attempts` failures.
+    pub fn fail(
+        &mut self,
+        id: &JobId,
+        worker: &WorkerId,
+        attempt: Attempt,
+        reason: &str,
+        diverged: bool,
+        now: Millis,
+    ) -> Result<(), TableError> {
+        self.check(id, worker, attempt)?;
+        let job = self.job_mut(id)?;
+        job.reasons.push(format!("attempt {attempt} on {worker}: {reason}"));
+        let reason = reason.to_owned();
+        let how = if diverged { Ending::Diverged { reason } } else { Ending::Failed { reason } };
+        attempts::end(&mut job.history, attempt, now, how);
+        if diverged {
+            job.state = JobState::Failed { diverged: true };
+        } else {
+            Self::count_failure(job);
+        }
+        self.reindex(id);
+        Ok(())
+    }
+
+    /// The worker gives the job back at `now` (e.g. on SIGTERM): queued
+    /// again, with no failure counted.
+    pub fn release(&mut self, id: &JobId, worker: &WorkerId, attempt: Attempt, now: Millis) -> Result<(), TableError> {
+        self.check(id, worker, attempt)?;
+        let job = self.job_mut(id)?;
+        job.state = JobState::Queued;
+        attempts::end(&mut job.history, attempt, now, Ending::GivenBack);
+        self.reindex(id);
+        Ok(())
+    }
+
+    fn count_failure(job: &mut Job) {
+        job.failures += 1;
+        job.state =
+            if job.failures >= job.max_attempts { JobState::Failed { diverged: false } } else { JobState::Queued };
+    }
+
+    /// Expires every lease past its time; returns the jobs it touched.
+    pub fn expire(&mut self, now: Millis) -> Vec<JobId> {
+        if now <= self.expiry_floor {
+            debug_assert!(self.lease_ends().all(|end| end >= now), "a lease ends before the expiry floor");
+            return Vec::new();
+        }
+        let mut touched = Vec::new();
+        let mut floor = Millis::MAX;
+        for id in &self.leased {
+            let Some(job) = self.jobs.get_mut(id) else { continue };
+            if let JobState::Leased { worker, attempt, lease_until } = &job.state {
+                if *lease_until < now {
+                    job.reasons.push(format!("attempt {attempt} on {worker}: lease expired"));
+                    attempts::end(&mut job.history, *attempt, now, Ending::Expired);
+                    Self::count_failure(job);
+                    touched.push(id.clone());
+                } else {
+                    floor = floor.min(*lease_until);
+                }
+            }
+        }
+        self.expiry_floor = floor;
+        for id in &touched {
+            self.reindex(id);
+        }
+        touched
+    }
+
+    /// After a coordinator restart: every live lease gets `ttl` from now,
+    /// so workers that are still training can reconnect and renew.
+    pub fn regrace(&mut self, now: Millis, ttl: Millis) {
+        for job in self.jobs.values_mut() {
+            if let JobState::Leased { lease_until, .. } = &mut job.state {
+                *lease_until = now + ttl;
+            }
+        }
+        self.expiry_floor = self.expiry_floor.min(now + ttl);
+    }
+
+    /// When each lease ends.
+    fn lease_ends(&self) -> impl Iterator<Item = Millis> + '_ {
+        self.leased.iter().filter_map(|id| match self.jobs.get(id).map(|j| &j.state) {
+            Some(JobState::Leased { lease_until, .. }) => Some(*lease_until),
+            _ => None,
+        })
+    }
+
+    /// Cancels the open jobs among `ids` at `now`, recording `reason`;
+    /// returns the jobs it closed.
+    pub fn close(&mut self, ids: &[JobId], reason: &str, now: Millis) -> Vec<JobId> {
+        let mut touched = Vec::new();
+        for id in ids {
+            let Some(job) = self.jobs.get_mut(id).filter(|j| !j.state.is_final()) else { continue };
+            job.reasons.push(reason.to_owned());
+            if let JobState::Leased { attempt, .. } = job.state {
+                attempts::end(&mut job.history, attempt, now, Ending::Cancelled);
+            }
+            job.state = JobState::Cancelled;
+            touched.push(id.clone());
+        }
+        for id in &touched {
+            self.reindex(id);
+        }
+        touched
+    }
+
+    /// Queues job `id` again if it is cancelled, recording `why`; returns
+    /// whether it was.
+    pub fn requeue_cancelled(&mut self, id: &JobId, why: &str) -> bool {
+        self.get(id).is_some_and(|j| j.state == JobState::Cancelled) && self.requeue(id, false, why).is_some()
+    }
+
+    /// Queues failed, cancelled or (with `diverged`) diverged job `id`
+    /// again, with a fresh attempt budget: its failures are forgotten, its
+    /// reasons and history kept, and `why` added to its reasons. Attempt
+    /// numbers go on rising, so every earlier attempt's reports stay
+    /// fenced. Returns the state it left, or `None` if it was not one of
+    /// those.
+    pub fn requeue(&mut self, id: &JobId, diverged: bool, why: &str) -> Option<JobState> {
+        let job = self.jobs.get_mut(id)?;
+        let was = job.state.clone();
+        let retried = match job.state {
+            JobState::Failed { diverged: d } => !d || diverged,
+            JobState::Cancelled => true,
+            _ => false,
+        };
+        if !retried {
+            return None;
+        }
+        if was == (JobState::Failed { diverged: true }) {
+            // Its checkpoints retired with the divergence: it starts afresh.
+            job.progress.0 = 0;
+        }
+        job.state = JobState::Queued;
+        job.failures = 0;
+        job.reasons.push(why.to_owned());
+        self.reindex(id);
+        Some(was)
+    }
+}
