@@ -12,7 +12,7 @@ use coordinator::analysis::aggregate::Report;
 use coordinator::analysis::stats;
 use coordinator::model::ids::SweepId;
 use coordinator::output::report::UnknownMetric;
-use coordinator::output::{status as view, usage};
+use coordinator::output::{disk, status as view};
 use coordinator::query::runs::{self, Detail, SweepData};
 use coordinator::query::snapshot::{self, Snapshot};
 use coordinator::rpc::client;
@@ -93,7 +93,7 @@ pub fn du(data: &Path) -> anyhow::Result<ExitCode> {
     let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
     // The checkpoint database is counted too: a writable open.
     let usage = open_store(&dir)?.usage(&dir).context("reading the store")?;
-    print!("{}", usage::du(&usage));
+    print!("{}", disk::du(&usage));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -101,7 +101,7 @@ pub fn du(data: &Path) -> anyhow::Result<ExitCode> {
 pub fn gc(data: &Path) -> anyhow::Result<ExitCode> {
     let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
     let done = open_store(&dir)?.collect_garbage().context("collecting")?;
-    println!("{}", usage::collected(&done));
+    println!("{}", disk::collected(&done));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -109,7 +109,7 @@ pub fn gc(data: &Path) -> anyhow::Result<ExitCode> {
 pub fn migrate(data: &Path) -> anyhow::Result<ExitCode> {
     let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
     let store = open_store(&dir)?;
-    println!("{}", usage::upgraded(&dir, store.upgraded()));
+    println!("{}", disk::upgraded(&dir, store.upgraded()));
     Ok(ExitCode::SUCCESS)
 }
 

@@ -6,12 +6,12 @@ use std::collections::BTreeSet;
 
 use worker::EpisodeRecord;
 
-mod table;
+mod columns;
 use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::{Report, RunState, METRICS};
 use crate::analysis::stats::Summary;
 use crate::query::runs::SweepData;
-pub use table::{pareto_table, TableView, UnknownMetric};
+pub use columns::{pareto_table, TableView, UnknownMetric};
 
 /// Why an output could not be written.
 #[derive(Debug, thiserror::Error)]

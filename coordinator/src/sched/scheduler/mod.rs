@@ -392,9 +392,6 @@ fn sanitize(host: &str) -> String {
 #[cfg(test)]
 mod tests;
 
-#[cfg(test)]
-mod upload_tests;
-
 mod leases;
 mod views;
 

@@ -185,3 +185,6 @@ fn check_names(step: u64, files: &[(String, impl FileBytes)]) -> Result<(), Coor
 fn invalid_file(e: checkpoint::LayoutError) -> CoordError {
     CoordError::Invalid { field: "file".into(), reason: e.to_string() }
 }
+
+#[cfg(test)]
+mod tests;
