@@ -277,3 +277,42 @@ fn the_help_and_the_docs_name_the_ids_examples_ci_toml_gets() {
         assert!(text.contains(&sweep) && text.contains(&runs[0]), "{doc} names other ids than {sweep} and {}", runs[0]);
     }
 }
+
+/// A store of the format before this build's: the read-only queries refuse
+/// it (exit 2) and name `coordinator migrate`, which upgrades it in place;
+/// then every query answers as it did before the marker was set back.
+#[test]
+fn a_store_of_the_earlier_format_is_refused_by_queries_until_migrate_upgrades_it() {
+    let tmp_dir = tmp("migrate");
+    let data = tmp_dir.path().join("data");
+    let fx = Fixture {
+        grid: vec![0.0, 0.015],
+        seeds: 2,
+        records: 50,
+        trace_rows: 20,
+        pending: 0,
+        diverged: 0,
+        history: Default::default(),
+    };
+    fixture::write(&data, &fx).unwrap();
+    let d = data.to_str().unwrap();
+    let before = [ok(&["pareto", "--format", "json", "--data", d]), ok(&["export", "--data", d])];
+    assert!(ok(&["migrate", "--data", d]).contains("format mergesweep-coordinator/2 already: nothing to do"));
+    {
+        // As the release before the bump marked its stores.
+        let db = sled::open(&data).unwrap();
+        db.open_tree("meta").unwrap().insert("format", "mergesweep-coordinator/1").unwrap();
+        db.flush().unwrap();
+    }
+    let refused = Command::new(COORDINATOR).args(["status", "--data", d]).output().unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("mergesweep-coordinator/1") && err.contains(&format!("coordinator migrate --data {d}")),
+        "{err}"
+    );
+    let upgraded = ok(&["migrate", "--data", d]);
+    assert!(upgraded.starts_with(&format!("upgraded {d} to format mergesweep-coordinator/2")), "{upgraded}");
+    let after = [ok(&["pareto", "--format", "json", "--data", d]), ok(&["export", "--data", d])];
+    assert_eq!(before, after);
+}
