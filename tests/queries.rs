@@ -316,3 +316,32 @@ fn a_store_of_the_earlier_format_is_refused_by_queries_until_migrate_upgrades_it
     let after = [ok(&["pareto", "--format", "json", "--data", d]), ok(&["export", "--data", d])];
     assert_eq!(before, after);
 }
+
+/// `status` and `jobs` over gRPC gather every page of a sweep at the run
+/// limit (20 pages of 5,000): pages come in the sweep's grid order, not in
+/// the order of the ids, which the client once compared and so refused
+/// every sweep past two pages.
+#[test]
+fn status_and_jobs_gather_every_page_of_a_sweep_at_the_run_limit() {
+    let tmp_dir = tmp("pages");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let w_j: Vec<String> = (0..100).map(|i| format!("{:?}", f64::from(i) * 1e-4)).collect();
+    let file = dir.join("limit.toml");
+    let text = format!(
+        "name = \"limit\"\nw_j = [{}]\nseeds = 1000\ntrain_steps = 1\ntest_steps = 1\ncheckpoint_every = 1\n",
+        w_j.join(", ")
+    );
+    std::fs::write(&file, text).unwrap();
+    let o = c.cli(&["submit", file.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let status = c.status();
+    let ids: Vec<&str> = status["jobs"].as_array().unwrap().iter().map(|j| j["job_id"].as_str().unwrap()).collect();
+    assert_eq!(ids.len(), 100_000);
+    let distinct: std::collections::HashSet<&str> = ids.iter().copied().collect();
+    assert_eq!(distinct.len(), 100_000, "a job listed twice");
+    let o = c.cli(&["jobs", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let jobs: Vec<Value> = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(jobs.len(), 100_000);
+}

@@ -99,13 +99,20 @@ pub async fn connect(ep: &Endpoint) -> Result<Client, ClientError> {
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
 }
 
-/// A status snapshot, optionally of one sweep, gathered page by page.
+/// A status snapshot, optionally of one sweep, gathered page by page. The
+/// server pages in its listing order (a sweep's grid order), so a page
+/// token is an opaque place in it: pages advance while each token is new
+/// and each page holds jobs.
 pub async fn status(client: &mut Client, sweep: Option<&SweepId>) -> Result<Snapshot, ClientError> {
     let sweep_id = sweep.map(|s| s.0.clone()).unwrap_or_default();
     let mut all = status_page(client, &sweep_id, String::new()).await?;
+    let mut seen = std::collections::HashSet::new();
     while let Some(after) = all.next_page.take() {
+        if !seen.insert(after.clone()) {
+            return Err(ClientError::Rpc(tonic::Status::internal("status pages do not advance")));
+        }
         let page = status_page(client, &sweep_id, after.0.clone()).await?;
-        if page.next_page.as_ref().is_some_and(|next| next <= &after) {
+        if page.jobs.is_empty() && page.next_page.is_some() {
             return Err(ClientError::Rpc(tonic::Status::internal("status pages do not advance")));
         }
         all.jobs.extend(page.jobs);
