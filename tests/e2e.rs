@@ -410,7 +410,7 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
     // pandas.read_csv offers ALPN `http/1.1` alone) gets the JSON API.
     let sweep = String::from_utf8_lossy(&o.stdout).split_whitespace().nth(1).unwrap().to_owned();
     let script = format!(
-        "import http.client, ssl\nctx = ssl.create_default_context(cafile={ca:?})\nctx.set_alpn_protocols(['http/1.1'])\nc = http.client.HTTPSConnection('localhost', {port}, context=ctx)\nc.request('GET', '/api/v1/sweeps/{sweep}/export.csv', headers={{'Authorization': 'Bearer t0ken'}})\nr = c.getresponse()\nprint(c.sock.selected_alpn_protocol(), r.status)\nprint(r.read().decode())",
+        "import http.client, ssl\nctx = ssl.create_default_context(cafile={ca:?})\nctx.set_alpn_protocols(['http/1.1'])\nc = http.client.HTTPSConnection('localhost', {port}, context=ctx)\nc.request('GET', '/api/v1/sweeps/{sweep}/export.csv', headers={{'Authorization': 'Bearer t0ken'}})\nr = c.getresponse()\nprint(c.sock.selected_alpn_protocol(), r.status, r.getheader('Strict-Transport-Security'), r.getheader('X-Content-Type-Options'))\nprint(r.read().decode())",
         ca = p("ca.pem"),
         port = c.port
     );
@@ -418,7 +418,8 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
     let out = String::from_utf8_lossy(&py.stdout);
     assert!(py.status.success(), "{out}{}", String::from_utf8_lossy(&py.stderr));
     let mut lines = out.lines();
-    assert_eq!(lines.next(), Some("http/1.1 200"), "{out}");
+    // Over TLS, the API also says HSTS (a year) beside `nosniff`.
+    assert_eq!(lines.next(), Some("http/1.1 200 max-age=31536000 nosniff"), "{out}");
     assert!(lines.next().is_some_and(|l| l.starts_with("sweep_id,")), "{out}");
     assert_eq!(lines.filter(|l| !l.is_empty()).count(), 4, "one row per run: {out}");
 

@@ -117,6 +117,24 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert!(count("method=\"/mergesweep.v1.Coordinator/Results\",code=\"0\"").is_some(), "{m}");
     assert!(count("method=\"other\",code=\"404\"").is_some(), "{m}");
     assert!(!m.contains("/api/v1/nothing"), "an unknown path is no label");
+
+    // Every HTTP answer says `nosniff`, the refusals and the JSON 404 too;
+    // over plain HTTP, no HSTS.
+    let bearer = "Authorization: Bearer s3cret\r\n";
+    for (path, auth, code) in [
+        ("/healthz", "", 200),
+        ("/metrics", bearer, 200),
+        ("/metrics", "", 401),
+        ("/api/v1/sweeps", bearer, 200),
+        ("/api/v1/nothing", bearer, 404),
+        ("/nothing", "", 404),
+    ] {
+        let (got, head, _) = get_with(c.port, path, auth);
+        assert_eq!(got, code, "{path}: {head}");
+        let head = head.to_ascii_lowercase();
+        assert!(head.contains("\r\nx-content-type-options: nosniff"), "{path}: {head}");
+        assert!(!head.contains("strict-transport-security"), "{path}: {head}");
+    }
 }
 
 #[test]

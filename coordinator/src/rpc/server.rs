@@ -119,11 +119,12 @@ pub async fn run(
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection_v1alpha, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth.clone()));
+    let tls_on = opts.tls.is_some();
     let all = grpc
         .routes()
         .into_axum_router()
         .merge(crate::web::router(state.clone(), auth.0.clone(), check_bearer, opts.tls.is_some(), metrics.clone())?)
-        .fallback(crate::web::fallback)
+        .fallback(move |req| crate::web::fallback(req, tls_on))
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer));
     let result = builder
         .accept_http1(true)

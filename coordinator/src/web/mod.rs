@@ -98,19 +98,35 @@ pub fn router(
         .route("/healthz", get(|| async { "ok\n" }))
         .merge(api)
         .merge(dashboard::routes(web.clone()))
+        .layer(middleware::map_response(move |resp: Response| async move { http_headers(resp, tls) }))
         .with_state(web))
 }
 
+/// The headers every HTTP answer carries: `nosniff`, so that no browser
+/// reads a JSON or text answer as a page or script; and over TLS,
+/// `Strict-Transport-Security`, so that a browser that reached the
+/// dashboard once over HTTPS never falls back to plain HTTP.
+pub fn http_headers(mut resp: Response, tls: bool) -> Response {
+    let h = resp.headers_mut();
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, header::HeaderValue::from_static("nosniff"));
+    if tls {
+        // A year (our choice), the usual figure for a host that stays on TLS.
+        h.insert(header::STRICT_TRANSPORT_SECURITY, header::HeaderValue::from_static("max-age=31536000"));
+    }
+    resp
+}
+
 /// What no route answers: a gRPC call gets `unimplemented` as gRPC says
-/// (a trailers-only answer), anything else a JSON 404.
-pub async fn fallback(req: Request) -> Response {
+/// (a trailers-only answer), anything else a JSON 404 with the headers of
+/// every HTTP answer ([`http_headers`]).
+pub async fn fallback(req: Request, tls: bool) -> Response {
     if is_grpc(req.headers()) {
         let headers =
             [(header::CONTENT_TYPE, "application/grpc"), (header::HeaderName::from_static("grpc-status"), "12")];
         return (StatusCode::OK, headers).into_response();
     }
-    ApiError(StatusCode::NOT_FOUND, format!("no route {}", req.uri().path().chars().take(MAX_ID).collect::<String>()))
-        .into_response()
+    let path: String = req.uri().path().chars().take(MAX_ID).collect();
+    http_headers(ApiError(StatusCode::NOT_FOUND, format!("no route {path}")).into_response(), tls)
 }
 
 /// Whether a request (or response) is gRPC, by its content type.
