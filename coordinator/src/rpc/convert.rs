@@ -116,10 +116,13 @@ pub fn lease_reply(worker: &WorkerId, reply: LeaseReply) -> Result<pb::LeaseResp
     Ok(pb::LeaseResponse { reply: Some(reply) })
 }
 
-/// The result a worker reports.
+/// The result a worker reports. Every field is decoded here, at the door:
+/// traces are stored as the worker sent them, so a text that does not
+/// decode would otherwise be stored and break every later query of it.
 pub fn job_result(r: pb::CompleteRequest) -> Result<(LeaseRef, JobResult), Status> {
     let by = lease_ref(r.job)?;
     let bad = |field: &str, e: serde_json::Error| Status::invalid_argument(format!("`{field}` is not valid: {e}"));
+    serde_json::from_str::<worker::Traces>(&r.traces_json).map_err(|e| bad("traces_json", e))?;
     let result = JobResult {
         metrics: serde_json::from_str(&r.metrics_json).map_err(|e| bad("metrics_json", e))?,
         records: serde_json::from_str(&r.records_json).map_err(|e| bad("records_json", e))?,
@@ -300,6 +303,23 @@ mod tests {
     use super::*;
     use crate::model::jobs::Phase;
     use crate::query::run_info::RunInfo;
+
+    #[test]
+    fn a_completion_whose_traces_do_not_decode_is_refused_naming_the_field() {
+        let report = |traces_json: &str| pb::CompleteRequest {
+            job: Some(pb::JobRef { worker_id: "w".into(), job_id: "j".into(), attempt: 1 }),
+            metrics_json: serde_json::to_string(&sim_core::RunMetrics::default()).unwrap(),
+            records_json: "[]".into(),
+            traces_json: traces_json.into(),
+        };
+        for bad in ["{this is not json", "{}", "[[\"collision\", 3]]"] {
+            let e = job_result(report(bad)).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad}");
+            assert!(e.message().starts_with("`traces_json` is not valid"), "{bad}: {}", e.message());
+        }
+        let (_, ok) = job_result(report("[[\"collision\",[]]]")).unwrap();
+        assert_eq!(ok.traces_json, "[[\"collision\",[]]]", "stored as sent");
+    }
 
     #[test]
     fn a_snapshot_survives_the_wire_and_an_unknown_state_is_refused() {
