@@ -4,12 +4,24 @@
 
 use super::*;
 
+/// The most job slots a worker may register (our choice): far past any
+/// machine's cores, and a bound on what one registration may claim.
+pub const MAX_SLOTS: u32 = 1024;
+
+/// The longest hostname a worker may register, in bytes: a DNS name's.
+pub const MAX_HOSTNAME_BYTES: usize = 253;
+
 impl Scheduler {
-    /// Registers a worker speaking `protocol_version`; returns its public id
-    /// and the secret key of its session ([`crate::model::worker_keys`]).
+    /// Registers a worker; returns its public id and the secret key of its
+    /// session ([`crate::model::worker_keys`]).
     pub fn register(&self, hostname: &str, slots: u32, now: Millis) -> Result<(WorkerId, SessionKey), CoordError> {
-        if slots == 0 {
-            return Err(CoordError::Invalid { field: "slots".into(), reason: "must be at least 1".into() });
+        if !(1..=MAX_SLOTS).contains(&slots) {
+            let reason = format!("{slots} is not in 1..={MAX_SLOTS}");
+            return Err(CoordError::Invalid { field: "slots".into(), reason });
+        }
+        if hostname.len() > MAX_HOSTNAME_BYTES {
+            let reason = format!("{} bytes, at most {MAX_HOSTNAME_BYTES}", hostname.len());
+            return Err(CoordError::Invalid { field: "hostname".into(), reason });
         }
         // Random, so ids never collide across restarts; the session key,
         // not the id, is what lets a client act as the worker.
@@ -56,6 +68,13 @@ impl Scheduler {
         for l in leases {
             let train_steps = inner.specs.get(&l.job).map_or(u64::MAX, |s| s.train_steps);
             live::check(l.episodes, &l.recent, train_steps)?;
+            if let Some(s) = inner.specs.get(&l.job) {
+                let budget = s.train_steps + s.test_steps;
+                if l.step > budget || l.total > budget {
+                    let reason = format!("step {} of {} for a job of {budget} steps", l.step, l.total);
+                    return Err(CoordError::Invalid { field: "leases.step".into(), reason });
+                }
+            }
         }
         let mut revoked = Vec::new();
         for l in leases {

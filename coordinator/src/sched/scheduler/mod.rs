@@ -393,6 +393,7 @@ fn sanitize(host: &str) -> String {
 mod tests;
 
 mod leases;
+pub use leases::{MAX_HOSTNAME_BYTES, MAX_SLOTS};
 mod views;
 
 mod revise;

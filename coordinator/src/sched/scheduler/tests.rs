@@ -347,3 +347,36 @@ fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_
     assert_eq!(history.len(), 1);
     assert!(history[0].succeeded() && history[0].seconds(None) == Some(0.008), "{history:?}");
 }
+
+#[test]
+fn registrations_and_heartbeats_past_their_bounds_are_refused_and_change_nothing() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    for (host, slots, field) in
+        [("h", 0, "slots"), ("h", MAX_SLOTS + 1, "slots"), ("h", u32::MAX, "slots"), (&*"x".repeat(254), 1, "hostname")]
+    {
+        let e = c.register(host, slots, 0).unwrap_err();
+        assert!(matches!(&e, CoordError::Invalid { field: f, .. } if f == field), "{e}");
+    }
+    assert!(c.store().workers().unwrap().is_empty(), "no refused registration is stored");
+    assert!(c.register(&"x".repeat(253), MAX_SLOTS, 0).is_ok());
+    let (w, _) = c.register("h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    let beat = |step, total| LeaseProgress {
+        job: job.id.clone(),
+        attempt: job.attempt,
+        step,
+        total,
+        episodes: 0,
+        recent: vec![],
+    };
+    // SWEEP's runs have 100 + 10 steps.
+    for (step, total) in [(1_000_000_000_000_000, 110), (111, 110), (5, 111)] {
+        let e = c.heartbeat(&w, &[beat(step, total)], 2).unwrap_err();
+        assert!(matches!(&e, CoordError::Invalid { field, .. } if field == "leases.step"), "{e}");
+    }
+    assert_eq!(c.job(&job.id).unwrap().progress.0, 0, "a refused heartbeat moves nothing");
+    assert!(c.heartbeat(&w, &[beat(110, 110)], 3).unwrap().is_empty());
+    assert_eq!(c.job(&job.id).unwrap().progress.0, 110);
+}
