@@ -601,3 +601,41 @@ fn idle_connections_past_the_fd_limit_neither_spin_the_coordinator_nor_lock_out_
     assert!(cpu < 0.5 * waited + 0.5, "the coordinator spun: {cpu:.2} s of CPU in {waited:.2} s");
     drop(idle);
 }
+
+/// Inputs read without a bound, or refused as a failure rather than as
+/// the user's mistake, before: each is refused with exit 2 and named,
+/// reading no further than its limit.
+#[test]
+fn unbounded_files_and_impossible_flags_are_refused_as_given() {
+    let tmp_dir = tmp("bounds");
+    let dir = tmp_dir.path();
+    let run = |args: &[&str]| {
+        let o = Command::new(COORDINATOR).args(args).output().unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (code, err) = run(&["submit", "/dev/zero", "--coordinator", "http://127.0.0.1:9"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("/dev/zero is over 1048576 bytes, the limit of a sweep file"), "{err}");
+    let latin1 = dir.join("latin1.toml");
+    std::fs::write(&latin1, b"name = \"caf\xe9\"\nw_j = [0.0]\nseeds = 1\n").unwrap();
+    let (code, err) = run(&["sweep", latin1.to_str().unwrap(), "--data", dir.join("d").to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("is not UTF-8 text (byte 11)"), "{err}");
+    assert!(!dir.join("d").exists(), "nothing made for a refused file");
+    let data = dir.join("data");
+    let (code, err) = run(&["serve", "--listen", "127.0.0.1:0", "--data", data.to_str().unwrap(), "--lease-ttl", "0s"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--lease-ttl must be at least 100ms"), "{err}");
+    let (code, err) =
+        run(&["serve", "--listen", "127.0.0.1:0", "--data", data.to_str().unwrap(), "--token-file", "/dev/zero"]);
+    assert_ne!(code, Some(0), "{err}");
+    assert!(err.contains("token file /dev/zero: over 4096 bytes"), "{err}");
+    std::fs::write(dir.join("token"), "s3cr\u{e9}t\n").unwrap();
+    let (code, err) = run(&["serve", "--listen", "127.0.0.1:0", "--data", data.to_str().unwrap(), "--token-file"]
+        .into_iter()
+        .chain([dir.join("token").to_str().unwrap()])
+        .collect::<Vec<_>>());
+    assert_ne!(code, Some(0), "{err}");
+    assert!(err.contains("only visible ASCII"), "{err}");
+    assert!(!data.exists(), "serve refused before it made a store");
+}

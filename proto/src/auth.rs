@@ -87,16 +87,40 @@ pub enum TokenFileError {
     /// It holds nothing but whitespace: a token that authenticates nobody.
     #[error("token file {} is empty", .0.display())]
     Empty(PathBuf),
+    /// It holds what no client could send as a token.
+    #[error("token file {}: {reason}", path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
 }
 
-/// Reads a bearer token file, trimmed. An empty file is refused, by the
-/// server and by every client alike.
+/// The longest token file read, in bytes (our choice): a token is a few
+/// dozen characters, and `--token-file /dev/zero` must not fill memory.
+pub const MAX_TOKEN_FILE_BYTES: u64 = 4096;
+
+/// Reads a bearer token file, trimmed. An empty file, one over
+/// [`MAX_TOKEN_FILE_BYTES`], and a token of anything but visible ASCII
+/// (what a client can send in a header) are refused, by the server and by
+/// every client alike.
 pub fn read_token_file(path: &Path) -> Result<String, TokenFileError> {
-    let text =
-        std::fs::read_to_string(path).map_err(|source| TokenFileError::Read { path: path.to_owned(), source })?;
+    use std::io::Read;
+    let read = |source| TokenFileError::Read { path: path.to_owned(), source };
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).and_then(|f| f.take(MAX_TOKEN_FILE_BYTES + 1).read_to_end(&mut bytes)).map_err(read)?;
+    let invalid = |reason: String| TokenFileError::Invalid { path: path.to_owned(), reason };
+    if bytes.len() as u64 > MAX_TOKEN_FILE_BYTES {
+        return Err(invalid(format!("over {MAX_TOKEN_FILE_BYTES} bytes")));
+    }
+    let text = String::from_utf8(bytes).map_err(|_| invalid("not UTF-8 text".into()))?;
     let token = text.trim();
     if token.is_empty() {
         return Err(TokenFileError::Empty(path.to_owned()));
+    }
+    if let Some(c) = token.chars().find(|c| !c.is_ascii_graphic()) {
+        return Err(invalid(format!("the token holds {c:?}; only visible ASCII characters can be sent")));
     }
     if readable_by_others(path) {
         // As ssh does with keys, but a warning: Kubernetes mounts secrets
@@ -141,5 +165,32 @@ mod tests {
         assert!(!readable_by_others(&good));
         std::fs::set_permissions(&good, std::fs::Permissions::from_mode(0o644)).unwrap();
         assert!(readable_by_others(&good));
+    }
+
+    #[test]
+    fn a_token_file_past_its_bound_or_holding_what_no_client_sends_is_refused() {
+        let tmp = tempfile::tempdir().unwrap();
+        let file = |name: &str, bytes: &[u8]| {
+            let p = tmp.path().join(name);
+            std::fs::write(&p, bytes).unwrap();
+            p
+        };
+        let reason = |p: &Path| match read_token_file(p) {
+            Err(TokenFileError::Invalid { reason, .. }) => reason,
+            other => panic!("{other:?}"),
+        };
+        // /dev/zero: read no further than the bound.
+        assert!(reason(Path::new("/dev/zero")).contains("over 4096 bytes"));
+        assert!(reason(&file("long", &[b'a'; 4097])).contains("over 4096 bytes"));
+        assert_eq!(read_token_file(&file("edge", &[b'a'; 4096])).unwrap().len(), 4096);
+        assert!(reason(&file("latin1", b"s3cr\xe9t")).contains("not UTF-8"));
+        assert!(reason(&file("accent", "s3cré".as_bytes())).contains("'é'"));
+        assert!(reason(&file("lines", b"s3cret\nmore\n")).contains("'\\n'"));
+        assert!(reason(&file("space", b"two words")).contains("' '"));
+        // Whatever the file accepts, a client can send.
+        for ok in ["s3cret", "A-Za-z0-9._~+/=!#$%&*"] {
+            let t = read_token_file(&file("ok", ok.as_bytes())).unwrap();
+            assert!(BearerToken::new(Some(&t)).is_ok(), "{t}");
+        }
     }
 }

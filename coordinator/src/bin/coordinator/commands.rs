@@ -22,7 +22,7 @@ use crate::args::{BootArgs, Conn};
 
 /// `submit`: sends the file and says what the coordinator made of it.
 pub async fn submit(file: &Path, new_revision: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
-    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let text = read_sweep_file(file)?;
     let r = client::submit(&mut connect(conn).await?, text, new_revision).await?;
     let shared = match r.shared {
         0 => String::new(),
@@ -189,4 +189,28 @@ pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) ->
         return Ok(runs::from_store(&read_store(dir)?, sweep, detail)?);
     }
     Ok(client::sweep_data(&mut connect(conn).await?, sweep, detail).await?)
+}
+
+/// A request refused as given (exit 2), for what the binary checks itself.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Refused(pub String);
+
+/// A sweep file's text, read no further than the limit of a sweep file
+/// (`submit /dev/zero` must not fill memory); one over it, or not UTF-8,
+/// is refused.
+pub fn read_sweep_file(file: &Path) -> anyhow::Result<String> {
+    use std::io::Read;
+    let limit = coordinator::model::sweep_file::MAX_FILE_BYTES;
+    let mut bytes = Vec::new();
+    std::fs::File::open(file)
+        .and_then(|f| f.take(limit as u64 + 1).read_to_end(&mut bytes))
+        .with_context(|| format!("reading {}", file.display()))?;
+    if bytes.len() > limit {
+        return Err(Refused(format!("{} is over {limit} bytes, the limit of a sweep file", file.display())).into());
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        Refused(format!("{} is not UTF-8 text (byte {at}); save it as UTF-8", file.display())).into()
+    })
 }

@@ -80,7 +80,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
                 CoordError::Invalid { .. } | CoordError::Id(_) | CoordError::Sweep(_) | CoordError::NotFound { .. }
             )
         });
-        let file_refused = c.downcast_ref::<SweepError>().is_some();
+        let file_refused = c.downcast_ref::<SweepError>().is_some() || c.downcast_ref::<Refused>().is_some();
         let store_refused = c.downcast_ref::<StoreError>().is_some_and(|e| {
             matches!(e, StoreError::Missing { .. } | StoreError::NotOurs { .. } | StoreError::Outdated { .. })
         });
@@ -165,7 +165,7 @@ async fn local_sweep(
     lease_ttl: Duration,
     boot: &BootArgs,
 ) -> anyhow::Result<ExitCode> {
-    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let text = read_sweep_file(file)?;
     let workers = match workers {
         Some(0) => bail!("--local-workers must be at least 1"),
         Some(n) => n,
@@ -206,7 +206,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     }
     let ttl = a.lease_ttl.as_millis() as u64;
     if ttl < 100 {
-        bail!("--lease-ttl must be at least 100ms");
+        return Err(Refused(format!("--lease-ttl must be at least 100ms, not {:?}", a.lease_ttl)).into());
     }
     let tls = match (&a.tls_cert, &a.tls_key) {
         (Some(c), Some(k)) => Some((
