@@ -218,6 +218,11 @@ impl SweepFile {
         if self.name.chars().any(char::is_control) {
             return Err(invalid("name", "must be printable (no control characters)"));
         }
+        if let Some(c) = self.name.chars().find(|&c| is_bidi_control(c)) {
+            let reason =
+                format!("must not hold U+{:04X}, a bidirectional control that reorders how it reads", c as u32);
+            return Err(invalid("name", reason));
+        }
         for (i, w) in self.w_j.iter().enumerate() {
             if !(w.is_finite() && *w >= 0.0) {
                 return Err(invalid(format!("w_j[{i}]"), format!("{w} is not a finite number >= 0")));
@@ -284,6 +289,12 @@ impl SweepFile {
             content_ids: true,
         })
     }
+}
+
+/// Whether `c` is a bidirectional control (Unicode's `Bidi_Control`): it
+/// can make a name shown in a table or page read other than it is.
+pub(crate) fn is_bidi_control(c: char) -> bool {
+    matches!(c, '\u{061C}' | '\u{200E}' | '\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}')
 }
 
 #[cfg(test)]
@@ -409,6 +420,11 @@ max_runs = 200
         let e = err(&OK.replace("name = \"t\"", &format!("name = \"{}\"", "x".repeat(MAX_NAME_BYTES + 1))));
         assert!(e.contains("`name`") && e.contains("limit is 200"), "{e}");
         assert!(err(&OK.replace("name = \"t\"", "name = \"a\\u0007b\"")).contains("printable"));
+        for bidi in ["\\u202E", "\\u2066", "\\u200F"] {
+            let e = err(&OK.replace("name = \"t\"", &format!("name = \"txt{bidi}exe\"")));
+            assert!(e.contains("bidirectional control"), "{bidi}: {e}");
+        }
+        assert!(SweepFile::parse(&OK.replace("name = \"t\"", "name = \"café — β\"")).unwrap().into_sweep().is_ok());
         let e = err(&format!("{OK}\n[ddpg]\nhidden = [100000000, 100000000]"));
         assert!(e.contains("ddpg.hidden"), "{e}");
         assert!(err(&OK.replace("train_steps = 1000", "train_steps = 9223372036854775807")).contains("train_steps"));

@@ -23,6 +23,12 @@ impl Scheduler {
             let reason = format!("{} bytes, at most {MAX_HOSTNAME_BYTES}", hostname.len());
             return Err(CoordError::Invalid { field: "hostname".into(), reason });
         }
+        // Shown in status and on the dashboard: nothing that reorders or
+        // rewrites what is around it.
+        if hostname.chars().any(|c| c.is_control() || crate::model::sweep_file::is_bidi_control(c)) {
+            let reason = "holds a control or bidirectional control character".into();
+            return Err(CoordError::Invalid { field: "hostname".into(), reason });
+        }
         // Random, so ids never collide across restarts; the session key,
         // not the id, is what lets a client act as the worker.
         let id = WorkerId(format!("w-{:032x}-{}", rand::random::<u128>(), sanitize(hostname)));

@@ -353,9 +353,14 @@ fn registrations_and_heartbeats_past_their_bounds_are_refused_and_change_nothing
     let d = dir();
     let c = open(d.path(), 0);
     c.submit(SWEEP).unwrap();
-    for (host, slots, field) in
-        [("h", 0, "slots"), ("h", MAX_SLOTS + 1, "slots"), ("h", u32::MAX, "slots"), (&*"x".repeat(254), 1, "hostname")]
-    {
+    for (host, slots, field) in [
+        ("h", 0, "slots"),
+        ("h", MAX_SLOTS + 1, "slots"),
+        ("h", u32::MAX, "slots"),
+        (&*"x".repeat(254), 1, "hostname"),
+        ("a\u{202E}b", 1, "hostname"),
+        ("a\nb", 1, "hostname"),
+    ] {
         let e = c.register(host, slots, 0).unwrap_err();
         assert!(matches!(&e, CoordError::Invalid { field: f, .. } if f == field), "{e}");
     }
