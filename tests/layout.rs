@@ -10,9 +10,9 @@
 //! - only the coordinator's `rpc` layer (and the binary, the fixtures and
 //!   the fuzz harnesses above it) names `proto`.
 //!
-//! Paths are read from the parsed token stream (doc comments are
-//! attributes there and are dropped), so a path inside a macro call counts
-//! and a path in prose does not.
+//! Paths are read from the parsed token stream, so a path inside a macro
+//! call counts; in doc comments, only the paths of intra-doc links
+//! (`` [`crate::…`] ``), which name an item as an import does.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -101,10 +101,14 @@ fn is_test_only(attrs: &[syn::Attribute]) -> bool {
 }
 
 /// The file's code as tokens: its items but those only built for tests,
-/// without doc comments.
-fn code_of(path: &Path) -> TokenStream {
+/// without doc comments; and the paths its intra-doc links name.
+fn code_of(path: &Path, links: &mut Vec<Vec<String>>) -> TokenStream {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let file = syn::parse_file(&text).unwrap_or_else(|e| panic!("{} does not parse: {e}", path.display()));
+    // The file's own doc comment (`//!`) is not an item.
+    for attr in file.attrs.iter().filter(|a| a.path().is_ident("doc")) {
+        doc_links(&attr.meta.to_token_stream().to_string(), links);
+    }
     let mut out = TokenStream::new();
     for item in file.items {
         let attrs = match &item {
@@ -125,11 +129,23 @@ fn code_of(path: &Path) -> TokenStream {
             item.to_tokens(&mut out);
         }
     }
-    strip_docs(out)
+    strip_docs(out, links)
 }
 
-/// `tokens` without `#[doc = …]` attributes.
-fn strip_docs(tokens: TokenStream) -> TokenStream {
+/// The paths of the intra-doc links in a doc comment's text: `` [`p`] ``
+/// whose `p` starts at `crate`, `super` or `self`.
+fn doc_links(text: &str, out: &mut Vec<Vec<String>>) {
+    for link in text.split("[`").skip(1).filter_map(|rest| rest.split_once("`]").map(|(p, _)| p)) {
+        let path: Vec<String> = link.split("::").map(|s| s.trim_end_matches("()").to_owned()).collect();
+        let plain = path.iter().all(|s| !s.is_empty() && s.chars().all(|c| c.is_alphanumeric() || c == '_'));
+        if plain && path.len() > 1 && matches!(path[0].as_str(), "crate" | "super" | "self") {
+            out.push(path);
+        }
+    }
+}
+
+/// `tokens` without `#[doc = …]` attributes, whose links go to `links`.
+fn strip_docs(tokens: TokenStream, links: &mut Vec<Vec<String>>) -> TokenStream {
     let trees: Vec<TokenTree> = tokens.into_iter().collect();
     let mut out = Vec::with_capacity(trees.len());
     let mut i = 0;
@@ -139,13 +155,14 @@ fn strip_docs(tokens: TokenStream) -> TokenStream {
                 && g.delimiter() == Delimiter::Bracket
                 && g.stream().into_iter().next().is_some_and(|t| t.to_string() == "doc");
             if is_doc {
+                doc_links(&g.stream().to_string(), links);
                 i += 2;
                 continue;
             }
         }
         out.push(match &trees[i] {
             TokenTree::Group(g) => {
-                let mut inner = proc_macro2::Group::new(g.delimiter(), strip_docs(g.stream()));
+                let mut inner = proc_macro2::Group::new(g.delimiter(), strip_docs(g.stream(), links));
                 inner.set_span(g.span());
                 TokenTree::Group(inner)
             }
@@ -261,7 +278,8 @@ fn read_crate(name: &str) -> Crate {
     let (mut edges, mut proto) = (BTreeMap::new(), BTreeMap::new());
     for (module, path) in &files {
         let mut paths = Vec::new();
-        paths_in(code_of(path), &mut paths);
+        let code = code_of(path, &mut paths);
+        paths_in(code, &mut paths);
         let named: &mut BTreeSet<Module> = edges.entry(module.clone()).or_default();
         for p in &paths {
             if p.first().is_some_and(|s| s == "proto") {
@@ -383,6 +401,8 @@ fn the_checker_finds_cycles_in_use_groups_and_macros() {
     let code: TokenStream =
         "use crate::{a::{self, X}, b::Y}; fn f() { assert!(matches!(x, super::c::Z)); }".parse().expect("tokens");
     paths_in(code, &mut paths);
+    doc_links("see [`crate::b::Y`] and [`Vec`], not `crate::d::e`", &mut paths);
+    assert_eq!(paths.last(), Some(&vec!["crate".to_string(), "b".into(), "Y".into()]));
     let files: BTreeMap<Module, PathBuf> =
         [vec!["a".to_string()], vec!["b".into()], vec!["d".into()], vec!["d".into(), "c".into()]]
             .into_iter()

@@ -27,8 +27,8 @@ pub struct StoredCheckpoint {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CheckpointHead {
     /// The attempt whose staged files it is (attempt 0: files a store of
-    /// the first layout kept with no attempt, moved by the upgrade,
-    /// [`super::migrate`]).
+    /// the first layout kept with no attempt, moved there by the upgrade
+    /// of format 1 stores).
     pub attempt: Attempt,
     /// Its training step.
     pub step: u64,
@@ -53,20 +53,7 @@ impl Store {
     /// Deletes the files of one attempt's checkpoints: a superseded head,
     /// or staged files never committed.
     pub(crate) fn discard_checkpoint(&self, job: &JobId, attempt: Attempt) -> Result<(), StoreError> {
-        let scope = scope(job, attempt);
-        let mut gone = Vec::new();
-        let turn = self.writing();
-        for tree in [&self.replay, &self.checkpoints] {
-            for key in tree.scan_prefix(scope.as_bytes()).keys() {
-                let key = key?;
-                tree.remove(&key)?;
-                gone.push(key.to_vec());
-            }
-        }
-        drop(turn);
-        self.wrote();
-        self.forget(gone);
-        Ok(())
+        self.discard_prefix(&scope(job, attempt))
     }
 
     /// Deletes the nets and state of one step of an attempt: a superseded
@@ -99,7 +86,12 @@ impl Store {
 
     /// Deletes every checkpoint file and the head of a job that is gone.
     pub(crate) fn discard_all_checkpoints(&self, job: &JobId) -> Result<(), StoreError> {
-        let prefix = job_prefix(job);
+        self.discard_prefix(&job_prefix(job))
+    }
+
+    /// Deletes every key under `prefix` in `replay` and `checkpoints`; their
+    /// bytes go after the next flush.
+    fn discard_prefix(&self, prefix: &str) -> Result<(), StoreError> {
         let mut gone = Vec::new();
         let turn = self.writing();
         for tree in [&self.replay, &self.checkpoints] {

@@ -12,7 +12,7 @@
 //! record two LEB128 varints, the end step's difference from the previous
 //! one's (zigzag, so any order survives) and the length. Every value comes
 //! back bit for bit. Stores of format 1 may hold JSON records, as releases
-//! before packing wrote them; the upgrade packs them ([`super::migrate`]).
+//! before packing wrote them; the upgrade of format 1 stores packs them.
 
 use sim_core::Outcome;
 use worker::EpisodeRecord;
