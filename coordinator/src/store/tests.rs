@@ -44,7 +44,9 @@ fn results_keep_metrics_apart_from_records_and_read_the_old_layout() {
     assert!(packed.starts_with(b"\0rc1") && packed.len() == 4 + 4 + 9 + 2, "{packed:?}");
 }
 
-fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
+/// A checkpoint's files at `step`, each byte `tag` (the migration tests
+/// write them too).
+pub(super) fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
     vec![
         (checkpoint::replay_file_name(0, 5), vec![tag; 5]),
         (checkpoint::replay_file_name(5, 9), vec![tag; 4]),

@@ -1,11 +1,12 @@
 //! Upgrades of format 1 stores on real sled directories: each earlier
 //! layout written as its release wrote it, then opened by this build.
 
-use worker::checkpoint::{self, FileKind};
+use worker::checkpoint::FileKind;
 
 use super::*;
 use crate::model::jobs::{Job, JobState};
 use crate::store::checkpoints::StoredCheckpoint;
+use crate::store::tests::files;
 use crate::store::{once_released, JobResult};
 
 fn job(id: &str) -> Job {
@@ -29,15 +30,6 @@ fn result() -> JobResult {
         records: vec![record],
         traces_json: "[[\"collision\",[]]]".into(),
     }
-}
-
-fn files(step: u64, tag: u8) -> Vec<(String, Vec<u8>)> {
-    vec![
-        (checkpoint::replay_file_name(0, 5), vec![tag; 5]),
-        (checkpoint::replay_file_name(5, 9), vec![tag; 4]),
-        (FileKind::Nets { step }.name(), vec![tag, 1]),
-        (FileKind::State { step }.name(), vec![tag, 2]),
-    ]
 }
 
 /// Writes in `d` a store of format 1 holding every earlier layout: `json`'s
