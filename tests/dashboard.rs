@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
-use crate::util::{tmp, under_ci, worker_bin, Coordinator, Pauses};
+use crate::util::{tmp, under_ci, wait_until, worker_bin, Coordinator, Pauses};
 
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
 const XSS: &str = "<script>alert(1)</script>";
@@ -143,6 +143,12 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         b.log_in("guess").await;
         b.until("the refusal", long, r#"return document.querySelector("p.error") !== null"#).await;
         assert_eq!(b.path().await, "/login");
+        // Right after a wrong token, even the right one waits out the
+        // backoff, and the page says so. Once a login from this address
+        // gets through again, the browser's does too.
+        b.log_in("s3cret").await;
+        b.until("the backoff's note", long, r#"return document.querySelector("p.error")?.textContent.includes("try again in") === true"#).await;
+        wait_until("the backoff to pass", long, || post(c.port, "/login", "", "token=s3cret") == 303);
         b.log_in("s3cret").await;
         b.until("the sweeps page", long, r#"return document.querySelector("h1")?.textContent === "Sweeps""#).await;
 

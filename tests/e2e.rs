@@ -11,6 +11,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
+mod access;
 mod chaos;
 mod clients;
 mod dashboard;

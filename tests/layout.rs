@@ -36,7 +36,7 @@ const LAYERS: &[(&str, &[&str])] = &[
     ("web", &["analysis", "model", "store", "error", "query", "sched", "runtime", "output"]),
     // `rpc::server` mounts `web` on the gRPC listener.
     ("rpc", &["analysis", "model", "store", "error", "query", "sched", "runtime", "web", "output"]),
-    ("local_sweep", &["analysis", "model", "store", "error", "query", "sched", "runtime", "rpc", "output"]),
+    ("local_sweep", &["analysis", "model", "store", "error", "query", "sched", "runtime", "web", "rpc", "output"]),
 ];
 
 /// Top-level modules of the coordinator that sit above every layer: test

@@ -108,6 +108,7 @@ async fn main() -> anyhow::Result<()> {
             limits: Limits::for_this_process(),
             checkpoint_mb_per_s: budget,
             background: coordinator::runtime::priority::Demotion::DEDICATED,
+            hosts: coordinator::web::AllowedHosts::defaults(),
         };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;

@@ -29,7 +29,8 @@
 //! - [`rpc`]: the gRPC service, its transport and the client; the only
 //!   layer that names protobuf types (the `proto` crate).
 //! - [`local_sweep`]: `coordinator sweep`, the whole product on one
-//!   machine, on top of `rpc` and `sched`.
+//!   machine, on top of `rpc`, `web` (the host names its dashboard
+//!   answers) and `sched`.
 //!
 //! `tests/layout.rs` checks these rules: no import cycle between files,
 //! each layer importing only those it may, and `proto` named in `rpc`

@@ -95,6 +95,7 @@ pub async fn run_local(
         checkpoint_mb_per_s: crate::rpc::intake::DEFAULT_MB_PER_S,
         // The workers train in this process, on every CPU.
         background: crate::runtime::priority::Demotion::SHARED,
+        hosts: crate::web::AllowedHosts::defaults(),
     };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
         let _ = server_stop_rx.await;

@@ -69,6 +69,13 @@ spec:
             - --token-file=/secrets/token
             - --tls-cert=/tls/tls.crt
             - --tls-key=/tls/tls.key
+            # The names browsers and Prometheus reach the dashboard and
+            # /metrics by inside the cluster; any other name is refused
+            # (DNS rebinding). IP addresses, localhost (kubectl
+            # port-forward) and the pod's own hostname always pass.
+            - --allowed-host=coordinator
+            - --allowed-host=.mergesweep.svc
+            - --allowed-host=.mergesweep.svc.cluster.local
           ports:
             - name: grpc
               containerPort: 50051

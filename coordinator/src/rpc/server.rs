@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use proto::v1::coordinator_server::CoordinatorServer;
 use tokio::net::TcpListener;
+use tonic::transport::server::TcpConnectInfo;
 use tonic::{Request, Status};
 
 use super::incoming::{self, Limits};
@@ -19,6 +20,7 @@ use crate::model::jobs::now_ms;
 use crate::runtime::priority::Demotion;
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
+use crate::web::{Access, AllowedHosts, Peer};
 
 /// Server options.
 #[derive(Debug, Clone)]
@@ -36,6 +38,8 @@ pub struct Options {
     pub checkpoint_mb_per_s: u64,
     /// How the background threads are demoted ([`crate::runtime::priority`]).
     pub background: Demotion,
+    /// The `Host` names the HTTP routes answer ([`crate::web::hosts`]).
+    pub hosts: AllowedHosts,
 }
 
 /// Checks `authorization: Bearer <token>` in constant time.
@@ -64,6 +68,16 @@ fn acceptor(opts: &Options) -> Result<Option<tokio_rustls::TlsAcceptor>, TlsErro
 /// The bearer rule of every call, gRPC or HTTP ([`crate::web::BearerCheck`]).
 fn check_bearer(authorization: Option<&[u8]>, token: &[u8]) -> Result<(), String> {
     proto::auth::check_bearer(authorization, token).map_err(|e| e.to_string())
+}
+
+/// Names the peer's address in a request's extensions as the web reads it
+/// ([`Peer`]), from the connection information tonic puts there.
+async fn with_peer(mut req: axum::extract::Request, next: axum::middleware::Next) -> axum::response::Response {
+    let addr = req.extensions().get::<TcpConnectInfo>().and_then(TcpConnectInfo::remote_addr);
+    if let Some(addr) = addr {
+        req.extensions_mut().insert(Peer(addr.ip()));
+    }
+    next.run(req).await
 }
 
 /// Serves until `shutdown` resolves.
@@ -120,12 +134,14 @@ pub async fn run(
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection_v1alpha, auth.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, auth.clone()));
     let tls_on = opts.tls.is_some();
+    let access = Access { token: auth.0.clone(), check: check_bearer, tls: tls_on, hosts: opts.hosts };
     let all = grpc
         .routes()
         .into_axum_router()
-        .merge(crate::web::router(state.clone(), auth.0.clone(), check_bearer, opts.tls.is_some(), metrics.clone())?)
+        .merge(crate::web::router(state.clone(), access, metrics.clone())?)
         .fallback(move |req| crate::web::fallback(req, tls_on))
-        .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer));
+        .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer))
+        .layer(axum::middleware::from_fn(with_peer));
     let result = builder
         .accept_http1(true)
         .add_routes(tonic::service::Routes::from(all))

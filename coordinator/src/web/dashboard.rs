@@ -4,7 +4,9 @@
 //! carries a Content-Security-Policy that allows only this origin's own
 //! script and style files.
 
-use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
+use std::time::Instant;
+
+use axum::extract::{DefaultBodyLimit, Extension, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Redirect, Response};
@@ -12,7 +14,8 @@ use axum::routing::{get, post};
 use axum::{Form, Router};
 use serde::Deserialize;
 
-use super::{call, ApiError, Web};
+use super::login::{Csrf, Login};
+use super::{call, ApiError, Peer, Web};
 use crate::analysis::aggregate::METRICS;
 use crate::model::ids::{JobId, SweepId};
 use crate::model::jobs::now_ms;
@@ -61,7 +64,7 @@ pub(super) fn routes(web: Web) -> Router<Web> {
         .route("/logout", post(logout))
         .route_layer(middleware::from_fn_with_state(web, logged_in));
     Router::new()
-        .route("/login", get(|| async { Html(pages::login(false)) }).post(login))
+        .route("/login", get(|| async { Html(pages::login(None)) }).post(login))
         .route("/static/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE) }))
         .route("/static/live.js", get(|| async { asset("text/javascript; charset=utf-8", SCRIPT) }))
         .merge(guarded)
@@ -81,10 +84,11 @@ async fn secure_headers(mut resp: Response) -> Response {
     resp
 }
 
-/// Sends a browser without the session cookie to the login page (a GET),
-/// or refuses it (anything else).
-async fn logged_in(State(web): State<Web>, req: Request, next: Next) -> Response {
-    if web.gate.admits(req.headers()) {
+/// Sends a browser without a live session to the login page (a GET), or
+/// refuses it (anything else); hands the pages its session's CSRF token.
+async fn logged_in(State(web): State<Web>, mut req: Request, next: Next) -> Response {
+    if let Some(csrf) = web.gate.admits(req.headers(), Instant::now()) {
+        req.extensions_mut().insert(csrf);
         return next.run(req).await;
     }
     if req.method() == Method::GET {
@@ -93,8 +97,8 @@ async fn logged_in(State(web): State<Web>, req: Request, next: Next) -> Response
     PageError(ApiError(StatusCode::FORBIDDEN, "log in first".into())).into_response()
 }
 
-fn frame(web: &Web) -> Frame {
-    Frame { csrf: web.gate.csrf(), login: web.gate.needs_login() }
+fn frame(web: &Web, csrf: Csrf) -> Frame {
+    Frame { csrf: csrf.0, login: web.gate.needs_login() }
 }
 
 #[derive(Deserialize)]
@@ -102,9 +106,10 @@ struct LoginForm {
     token: String,
 }
 
-async fn login(State(web): State<Web>, Form(form): Form<LoginForm>) -> Response {
-    match web.gate.login_cookie() {
-        Some(cookie) if web.gate.token_matches(form.token.trim()) => {
+async fn login(State(web): State<Web>, peer: Option<Extension<Peer>>, Form(form): Form<LoginForm>) -> Response {
+    let peer = peer.map(|Extension(Peer(ip))| ip);
+    match web.gate.login(form.token.trim(), peer, Instant::now()) {
+        Login::Admitted(cookie) => {
             let mut resp = Redirect::to("/").into_response();
             if let Ok(v) = HeaderValue::from_str(&cookie) {
                 resp.headers_mut().insert(header::SET_COOKIE, v);
@@ -112,8 +117,17 @@ async fn login(State(web): State<Web>, Form(form): Form<LoginForm>) -> Response 
             resp
         }
         // No token set: nothing to log in to.
-        None => Redirect::to("/").into_response(),
-        Some(_) => (StatusCode::UNAUTHORIZED, Html(pages::login(true))).into_response(),
+        Login::Open => Redirect::to("/").into_response(),
+        Login::Wrong => {
+            let page = pages::login(Some("That token is not this coordinator's."));
+            (StatusCode::UNAUTHORIZED, Html(page)).into_response()
+        }
+        Login::Wait(wait) => {
+            let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
+            let text = format!("Too many wrong tokens from this address: try again in {secs} s.");
+            let retry = [(header::RETRY_AFTER, secs.to_string())];
+            (StatusCode::TOO_MANY_REQUESTS, retry, Html(pages::login(Some(&text)))).into_response()
+        }
     }
 }
 
@@ -122,18 +136,23 @@ struct CsrfForm {
     csrf: String,
 }
 
-fn checked_form(web: &Web, form: &CsrfForm) -> Result<(), PageError> {
-    if web.gate.csrf_ok(&form.csrf) {
+fn checked_form(csrf: &Csrf, form: &CsrfForm) -> Result<(), PageError> {
+    if csrf.matches(&form.csrf) {
         Ok(())
     } else {
         Err(ApiError(StatusCode::FORBIDDEN, "the form's CSRF token is stale or missing: reload the page".into()).into())
     }
 }
 
-async fn logout(State(web): State<Web>, Form(form): Form<CsrfForm>) -> Result<Response, PageError> {
-    checked_form(&web, &form)?;
+async fn logout(
+    State(web): State<Web>,
+    Extension(csrf): Extension<Csrf>,
+    headers: HeaderMap,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    checked_form(&csrf, &form)?;
     let mut resp = Redirect::to("/login").into_response();
-    if let Ok(v) = HeaderValue::from_str(&web.gate.logout_cookie()) {
+    if let Ok(v) = HeaderValue::from_str(&web.gate.logout(&headers)) {
         resp.headers_mut().insert(header::SET_COOKIE, v);
     }
     Ok(resp)
@@ -141,10 +160,11 @@ async fn logout(State(web): State<Web>, Form(form): Form<CsrfForm>) -> Result<Re
 
 async fn cancel(
     State(web): State<Web>,
+    Extension(csrf): Extension<Csrf>,
     Path(id): Path<String>,
     Form(form): Form<CsrfForm>,
 ) -> Result<Response, PageError> {
-    checked_form(&web, &form)?;
+    checked_form(&csrf, &form)?;
     let id = SweepId::from_client("sweep", id)?;
     let target = format!("/sweeps/{id}");
     let n = call(&web, move |s| s.cancel(&id, now_ms())).await?;
@@ -152,18 +172,23 @@ async fn cancel(
     Ok(Redirect::to(&target).into_response())
 }
 
-async fn sweeps(State(web): State<Web>) -> Result<Html<String>, PageError> {
+async fn sweeps(State(web): State<Web>, Extension(csrf): Extension<Csrf>) -> Result<Html<String>, PageError> {
     let snap = call(&web, |s| s.snapshot(None, now_ms())).await?;
-    Ok(Html(pages::sweeps(&frame(&web), &snap)))
+    Ok(Html(pages::sweeps(&frame(&web, csrf), &snap)))
 }
 
-async fn sweep(State(web): State<Web>, Path(id): Path<String>, headers: HeaderMap) -> Result<Response, PageError> {
+async fn sweep(
+    State(web): State<Web>,
+    Extension(csrf): Extension<Csrf>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, PageError> {
     let id = SweepId::from_client("sweep", id)?;
     // The tag of the figures the browser shows, if `live.js` names one;
     // longer than a tag is none.
     let has: Option<String> =
         headers.get(FIGURES_HEADER).and_then(|v| v.to_str().ok()).filter(|v| v.len() <= 64).map(str::to_owned);
-    let f = frame(&web);
+    let f = frame(&web, csrf);
     let reports = web.reports.clone();
     let html = call(&web, move |s| {
         let snap = s.snapshot(Some(&id), now_ms())?;
@@ -178,9 +203,13 @@ async fn sweep(State(web): State<Web>, Path(id): Path<String>, headers: HeaderMa
     Ok(([(header::VARY, FIGURES_HEADER), (header::CACHE_CONTROL, "no-store")], Html(html)).into_response())
 }
 
-async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<String>, PageError> {
+async fn run(
+    State(web): State<Web>,
+    Extension(csrf): Extension<Csrf>,
+    Path(id): Path<String>,
+) -> Result<Html<String>, PageError> {
     let id = JobId::from_client("run", id)?;
-    let f = frame(&web);
+    let f = frame(&web, csrf);
     let html = call(&web, move |s| {
         let job = s.job(&id)?;
         let status = &s.job_status(&id, now_ms())?;
@@ -211,7 +240,7 @@ async fn run(State(web): State<Web>, Path(id): Path<String>) -> Result<Html<Stri
     Ok(Html(html))
 }
 
-async fn workers(State(web): State<Web>) -> Result<Html<String>, PageError> {
+async fn workers(State(web): State<Web>, Extension(csrf): Extension<Csrf>) -> Result<Html<String>, PageError> {
     let now = now_ms();
     let rows: Vec<WorkerRow> = web
         .state
@@ -226,7 +255,7 @@ async fn workers(State(web): State<Web>) -> Result<Html<String>, PageError> {
             alive: w.alive,
         })
         .collect();
-    Ok(Html(pages::workers(&frame(&web), &rows)))
+    Ok(Html(pages::workers(&frame(&web, csrf), &rows)))
 }
 
 #[derive(Deserialize)]
@@ -235,9 +264,13 @@ struct EventQuery {
     sweep: String,
 }
 
-async fn events(State(web): State<Web>, Query(q): Query<EventQuery>) -> Result<Html<String>, PageError> {
+async fn events(
+    State(web): State<Web>,
+    Extension(csrf): Extension<Csrf>,
+    Query(q): Query<EventQuery>,
+) -> Result<Html<String>, PageError> {
     let filter = if q.sweep.is_empty() { None } else { Some(SweepId::from_client("sweep", q.sweep)?) };
-    let f = frame(&web);
+    let f = frame(&web, csrf);
     let html = call(&web, move |s| {
         let sweeps: Vec<(String, String)> = s.store().sweeps()?.into_iter().map(|s| (s.id.0, s.file.name)).collect();
         let all = s.store().events()?;

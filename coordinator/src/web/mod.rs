@@ -1,7 +1,8 @@
 //! HTTP beside gRPC on the coordinator's own listener: `/healthz` (no
 //! token, for probes), `/metrics` ([`metrics`]), the JSON API under
-//! `/api/v1/` (`api`) and the dashboard's pages (`pages`, with the login
-//! and CSRF rules of `session`), with each sweep's aggregate cached per
+//! `/api/v1/` (`api`) and the dashboard's pages (`dashboard`, with the
+//! login and CSRF rules of `login`), all but `/healthz` only for the host
+//! names of [`hosts`], with each sweep's aggregate cached per
 //! change of its runs (`reports`). Handlers convert, call the scheduler off
 //! the async threads, and render with `output`; errors map to HTTP
 //! statuses in one place ([`ApiError`]).
@@ -29,9 +30,30 @@ const WEB_THREADS: BulkThreads = BulkThreads { threads: 1, class: ThreadClass::N
 
 mod api;
 mod dashboard;
+pub mod hosts;
 mod login;
 pub mod metrics;
 mod reports;
+
+pub use hosts::AllowedHosts;
+
+/// The address a request came from, which `rpc` puts in its extensions
+/// (the failed-login backoff is by peer).
+#[derive(Debug, Clone, Copy)]
+pub struct Peer(pub std::net::IpAddr);
+
+/// Who may reach the routes, and how.
+#[derive(Clone)]
+pub struct Access {
+    /// The bearer token of the API and the login, if any.
+    pub token: Option<Arc<Vec<u8>>>,
+    /// The bearer rule ([`BearerCheck`]).
+    pub check: BearerCheck,
+    /// Whether the listener serves TLS (so cookies are `Secure`).
+    pub tls: bool,
+    /// The `Host` names answered.
+    pub hosts: AllowedHosts,
+}
 
 /// How an API request's `Authorization` header is checked against the
 /// token: the rule gRPC calls meet, which `rpc` hands in (so that the web
@@ -78,26 +100,24 @@ impl IntoResponse for ApiError {
 }
 
 /// The routes: the API and `/metrics` behind the bearer token when one is
-/// set, the pages behind a login with it, `/healthz` open. `tls` says
-/// whether the listener serves TLS (so cookies are `Secure`). `metrics`
-/// is also what [`metrics::Metrics::layer`] records into.
-pub fn router(
-    state: Arc<Scheduler>,
-    token: Option<Arc<Vec<u8>>>,
-    check: BearerCheck,
-    tls: bool,
-    metrics: Arc<metrics::Metrics>,
-) -> std::io::Result<Router> {
+/// set, the pages behind a login with it, both for the allowed host names
+/// only; `/healthz` open. `metrics` is also what
+/// [`metrics::Metrics::layer`] records into.
+pub fn router(state: Arc<Scheduler>, access: Access, metrics: Arc<metrics::Metrics>) -> std::io::Result<Router> {
     let pool = Arc::new(BulkPool::start(WEB_THREADS)?);
+    let Access { token, check, tls, hosts } = access;
     let web = Web { state, gate: login::Gate::new(token, tls), check, metrics, reports: Default::default(), pool };
     let api = Router::new()
         .route("/metrics", get(api::prometheus))
         .merge(api::routes())
         .route_layer(middleware::from_fn_with_state(web.clone(), bearer));
-    Ok(Router::new()
-        .route("/healthz", get(|| async { "ok\n" }))
+    let named = Router::new()
         .merge(api)
         .merge(dashboard::routes(web.clone()))
+        .route_layer(middleware::from_fn_with_state(Arc::new(hosts), hosts::check));
+    Ok(Router::new()
+        .route("/healthz", get(|| async { "ok\n" }))
+        .merge(named)
         .layer(middleware::map_response(move |resp: Response| async move { http_headers(resp, tls) }))
         .with_state(web))
 }

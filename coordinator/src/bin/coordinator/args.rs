@@ -382,6 +382,13 @@ pub struct ServeArgs {
     /// "Thread priorities").
     #[arg(long)]
     pub shares_machine: bool,
+    /// A host name the dashboard and HTTP API answer to, besides IP
+    /// addresses, localhost and this machine's hostname: the name browsers
+    /// and Prometheus use (`.example.org` is that domain and its
+    /// subdomains, `*` any name). Repeat for more. Other names are refused
+    /// (421), which stops DNS rebinding; gRPC is not checked.
+    #[arg(long, value_name = "NAME")]
+    pub allowed_host: Vec<String>,
 }
 
 #[cfg(test)]

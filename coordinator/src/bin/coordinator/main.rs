@@ -32,6 +32,7 @@ use coordinator::rpc::incoming::Limits;
 use coordinator::rpc::server::{self, Options};
 use coordinator::runtime::priority::Demotion;
 use coordinator::store::StoreError;
+use coordinator::web::AllowedHosts;
 use coordinator::Scheduler;
 
 // `coordinator sweep` trains its workers in this process.
@@ -222,6 +223,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         limits: Limits::for_this_process(),
         checkpoint_mb_per_s: a.checkpoint_mb_per_s,
         background: if a.shares_machine { Demotion::SHARED } else { Demotion::DEDICATED },
+        hosts: AllowedHosts::new(&a.allowed_host).map_err(|e| Refused(e.to_string()))?,
     };
     // Everything that can be refused is refused before the store is
     // touched or "listening" is printed.

@@ -76,8 +76,9 @@ pub fn page(frame: &Frame, title: &str, main: &str, live: bool) -> String {
 }
 
 /// The login page; `failed` after a wrong token.
-pub fn login(failed: bool) -> String {
-    let note = if failed { r#"<p class="error">That token is not this coordinator's.</p>"# } else { "" };
+/// The login page, with `error` (plain text) above the form if given.
+pub fn login(error: Option<&str>) -> String {
+    let note = error.map(|e| format!(r#"<p class="error">{}</p>"#, esc(e))).unwrap_or_default();
     let main = format!(
         r#"<h1>Log in</h1>{note}<form method="post" action="/login" class="login">
 <label for="token">Token (the contents of the coordinator's <code>--token-file</code>)</label>
