@@ -220,6 +220,22 @@ fn bad_input_is_refused_and_changes_nothing() {
         assert!(o.status.code() == Some(2) && err.contains(needle), "{err}");
     }
 
+    // Refusals that quote a huge line, a deep nesting or a huge key fit
+    // the gRPC header that carries them: the field, not "h2 protocol
+    // error" (exit 1).
+    let list = vec!["0.001"; 4000].join(",");
+    for (edit, needle) in [
+        (text.replace("[0.0, 0.015]", &format!("[{list}, 0.0x1]")), "TOML parse error at line"),
+        (format!("{text}\nx = {}\n", "[".repeat(200_000)), "TOML parse error at line"),
+        (format!("{text}\n{} = 1\n", "k".repeat(30_000)), "(30000 characters)"),
+    ] {
+        std::fs::write(&bad, edit).unwrap();
+        let o = c.cli(&["submit", bad.to_str().unwrap(), &token[0], &token[1]]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code() == Some(2) && err.contains(needle), "{err}");
+        assert!(err.len() < 2048, "{} bytes: {err}", err.len());
+    }
+
     let huge = dir.join("huge.toml");
     std::fs::write(&huge, format!("# {}\n", "x".repeat(70 << 20))).unwrap();
     let o = c.cli(&["submit", huge.to_str().unwrap(), &token[0], &token[1]]);

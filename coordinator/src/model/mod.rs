@@ -6,6 +6,7 @@
 pub mod attempts;
 pub mod ids;
 pub mod jobs;
+pub mod quoted;
 pub mod revision;
 pub mod sweep_file;
 pub mod worker_keys;

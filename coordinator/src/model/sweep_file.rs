@@ -16,6 +16,7 @@ use worker::{DdpgConfig, JobSpec};
 
 use crate::model::ids::run_key;
 use crate::model::ids::{hex, JobId, RunKey, SweepId};
+use crate::model::quoted;
 
 /// Why a sweep file was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -142,16 +143,19 @@ impl SweepFile {
         if text.len() > MAX_FILE_BYTES {
             return Err(SweepError::Parse(format!("the file is {} bytes; the limit is {MAX_FILE_BYTES}", text.len())));
         }
-        let file: Self = toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))?;
+        let file: Self = toml::from_str(text).map_err(|e| SweepError::Parse(quoted::toml_error(&e, text)))?;
         // The grid owns `w_j`: a weight in `[env.reward]` would be
         // overwritten by it, run by run, so it is refused rather than
         // silently dropped. Only a file that parsed gets this far.
-        let table: toml::Table = toml::from_str(text).map_err(|e| SweepError::Parse(e.to_string()))?;
+        let table: toml::Table = toml::from_str(text).map_err(|e| SweepError::Parse(quoted::toml_error(&e, text)))?;
         let in_env = table.get("env").and_then(|e| e.get("reward")).and_then(|r| r.get("w_j"));
         if let Some(w) = in_env {
             return Err(invalid(
                 "env.reward.w_j",
-                format!("{w} is set, but the top-level `w_j` list gives every run its weight: remove it"),
+                format!(
+                    "{} is set, but the top-level `w_j` list gives every run its weight: remove it",
+                    quoted::brief(&w.to_string())
+                ),
             ));
         }
         Ok(file)

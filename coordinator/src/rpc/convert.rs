@@ -9,6 +9,7 @@ use crate::analysis::aggregate::{Run, RunState};
 use crate::error::CoordError;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::model::jobs::TableError;
+use crate::model::quoted::bounded;
 use crate::model::worker_keys::SessionError;
 use crate::query::runs::{RunData, SweepData};
 use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
@@ -17,23 +18,25 @@ use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Revised, Submi
 use crate::sched::scheduler::Retried;
 use crate::store::JobResult;
 
-/// Maps every coordinator error to its gRPC status.
+/// Maps every coordinator error to its gRPC status, its message bounded
+/// ([`bounded`]): gRPC carries it in a header, which a long quote of the
+/// input would overflow.
 pub fn status_of(e: CoordError) -> Status {
-    match &e {
-        CoordError::Invalid { .. } | CoordError::Id(_) | CoordError::Sweep(_) => {
-            Status::invalid_argument(e.to_string())
+    use tonic::Code;
+    let code = match &e {
+        CoordError::Invalid { .. } | CoordError::Id(_) | CoordError::Sweep(_) => Code::InvalidArgument,
+        CoordError::Version { .. } | CoordError::Table(TableError::Stale { .. }) => Code::FailedPrecondition,
+        CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Code::NotFound,
+        CoordError::Session(_) => Code::Unauthenticated,
+        CoordError::Store(_) | CoordError::Panicked(_) => Code::Internal,
+    };
+    let msg = match &e {
+        CoordError::Session(SessionError::Missing) => {
+            format!("no worker session key (metadata `{}`): register first", proto::SESSION_HEADER)
         }
-        CoordError::Version { .. } | CoordError::Table(TableError::Stale { .. }) => {
-            Status::failed_precondition(e.to_string())
-        }
-        CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Status::not_found(e.to_string()),
-        CoordError::Session(SessionError::Missing) => Status::unauthenticated(format!(
-            "no worker session key (metadata `{}`): register first",
-            proto::SESSION_HEADER
-        )),
-        CoordError::Session(_) => Status::unauthenticated(e.to_string()),
-        CoordError::Store(_) | CoordError::Panicked(_) => Status::internal(e.to_string()),
-    }
+        _ => e.to_string(),
+    };
+    Status::new(code, bounded(msg))
 }
 
 /// `failed_precondition` unless a worker speaks this build's protocol.
