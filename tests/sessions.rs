@@ -53,7 +53,7 @@ async fn act_as(c: &Client, worker: &str, job: &pb::JobRef) -> Vec<(&'static str
         (
             "fail",
             code(
-                e.fail(pb::FailRequest { job: Some(job.clone()), reason: "x".into(), diverged: false })
+                e.fail(pb::FailRequest { job: Some(job.clone()), reason: "x".into(), ..Default::default() })
                     .await
                     .map(|_| ()),
             ),

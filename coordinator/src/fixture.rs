@@ -13,6 +13,7 @@ use worker::EpisodeRecord;
 
 use crate::error::CoordError;
 use crate::model::ids::SweepId;
+use crate::model::jobs::Failure;
 use crate::sched::requests::{LeaseRef, LeaseReply};
 use crate::sched::scheduler::Scheduler;
 use crate::store::{JobResult, Store};
@@ -161,7 +162,7 @@ pub fn write(dir: &Path, f: &Fixture) -> Result<SweepId, CoordError> {
             continue; // left running, its checkpoints live
         }
         if i + f.diverged >= jobs.saturating_sub(f.pending) {
-            state.fail(&by, "diverged at step 500", true, 2)?;
+            state.fail(&by, &Failure::diverged("diverged at step 500"), 2)?;
             continue;
         }
         let records: Vec<EpisodeRecord> = (0..f.records)

@@ -186,6 +186,12 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
         workers_alive: 1,
         eta_seconds: 12.5,
         next_page_token: String::new(),
+        quarantined: vec![pb::QuarantinedWorker {
+            worker_id: "w-2".into(),
+            hostname: "node2".into(),
+            for_ms: 60_000,
+            reason: "3 faults of its own".into(),
+        }],
     };
     out.push(("convert", "status".into(), tagged(2, &|v| status.encode(v).expect("encodes"))));
     let run = |seed: u64| {

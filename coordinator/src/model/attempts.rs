@@ -34,6 +34,30 @@ pub struct Ended {
     pub how: Ending,
 }
 
+/// Whose fault a failure was. Only the job's count toward its
+/// `max_attempts`: a worker whose disk is full must not spend the retries
+/// of every job it touches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Blame {
+    /// The job's: its spec cannot run, or it diverged.
+    Job,
+    /// The worker's own: its disk, memory, a local I/O error, a signal.
+    Worker,
+    /// The coordinator's: it refused or lost what the job needed.
+    Coordinator,
+}
+
+impl Blame {
+    /// Its name in words.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Blame::Job => "job",
+            Blame::Worker => "worker",
+            Blame::Coordinator => "coordinator",
+        }
+    }
+}
+
 /// Why an attempt ended.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Ending {
@@ -46,6 +70,14 @@ pub enum Ending {
     },
     /// Training diverged: the seed's result, never retried.
     Diverged {
+        /// The worker's reason.
+        reason: String,
+    },
+    /// It failed through no fault of the job's (its worker's disk, say):
+    /// queued again with no failure counted.
+    Faulted {
+        /// Whose fault: [`Blame::Worker`] or [`Blame::Coordinator`].
+        by: Blame,
         /// The worker's reason.
         reason: String,
     },
@@ -64,6 +96,7 @@ impl Ending {
             Ending::Succeeded => "succeeded".to_owned(),
             Ending::Failed { reason } => format!("failed: {reason}"),
             Ending::Diverged { reason } => format!("diverged: {reason}"),
+            Ending::Faulted { by, reason } => format!("{} fault: {reason}", by.as_str()),
             Ending::Expired => "lease expired".to_owned(),
             Ending::GivenBack => "given back".to_owned(),
             Ending::Cancelled => "cancelled".to_owned(),
@@ -82,6 +115,15 @@ impl Attempted {
     /// Whether its result was recorded.
     pub fn succeeded(&self) -> bool {
         matches!(self.ended, Some(Ended { how: Ending::Succeeded, .. }))
+    }
+
+    /// Whether it ended in a failure of any kind on `worker`.
+    pub fn failed_on(&self, worker: &WorkerId) -> bool {
+        let failed = matches!(
+            self.ended,
+            Some(Ended { how: Ending::Failed { .. } | Ending::Faulted { .. } | Ending::Expired, .. })
+        );
+        failed && self.worker == *worker
     }
 }
 

@@ -46,6 +46,10 @@ pub fn status_text(s: &Snapshot) -> String {
         }
     }
     out += "\n";
+    for q in &s.quarantined {
+        let name = if q.hostname.is_empty() { String::new() } else { format!(" ({})", q.hostname) };
+        out += &format!("worker {}{name} quarantined for {}: {}\n", q.id, hms(q.for_ms as f64 / 1000.0), q.reason);
+    }
     out
 }
 
@@ -103,6 +107,9 @@ pub fn to_json(s: &Snapshot) -> serde_json::Value {
         "counts": s.counts().into_iter().map(|(p, c)| (p.as_str(), c)).collect::<HashMap<_, _>>(),
         "workers_alive": s.workers_alive,
         "eta_seconds": s.eta_seconds,
+        "quarantined": s.quarantined.iter().map(|q| serde_json::json!({
+            "worker_id": q.id, "hostname": q.hostname, "seconds_left": q.for_ms as f64 / 1000.0, "reason": q.reason,
+        })).collect::<Vec<_>>(),
         "jobs": jobs_json(s),
     })
 }
@@ -148,6 +155,7 @@ mod tests {
             workers_alive,
             eta_seconds,
             next_page: None,
+            quarantined: vec![],
         }
     }
 
@@ -181,5 +189,26 @@ mod tests {
         assert_eq!(jobs_json(&snap)[0]["worker_id"], "w-host-1");
         assert_eq!(jobs_json(&snap)[0]["wall_seconds"], 318.4);
         assert!(jobs_json(&snap)[1]["wall_seconds"].is_null());
+    }
+
+    #[test]
+    fn a_quarantined_worker_gets_a_line_and_a_json_entry() {
+        let mut snap = snapshot(2, None);
+        snap.quarantined.push(crate::query::snapshot::QuarantinedWorker {
+            id: crate::model::ids::WorkerId("w-9".into()),
+            hostname: "node9".into(),
+            for_ms: 545_000,
+            reason: "3 faults of its own within 10 min; the last: disk full".into(),
+        });
+        let text = status_text(&snap);
+        assert!(
+            text.ends_with(
+                "worker w-9 (node9) quarantined for 0h09m05s: 3 faults of its own within 10 min; the last: disk full\n"
+            ),
+            "{text}"
+        );
+        let json = to_json(&snap);
+        assert_eq!(json["quarantined"][0]["worker_id"], "w-9");
+        assert_eq!(json["quarantined"][0]["seconds_left"], 545.0);
     }
 }

@@ -117,6 +117,21 @@ pub struct Snapshot {
     pub eta_seconds: Option<f64>,
     /// For a page of jobs: the last job listed, when more follow.
     pub next_page: Option<JobId>,
+    /// Workers quarantined now, after faults of their own.
+    pub quarantined: Vec<QuarantinedWorker>,
+}
+
+/// A worker held back from leases after faults of its own.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuarantinedWorker {
+    /// Its id.
+    pub id: WorkerId,
+    /// Its hostname.
+    pub hostname: String,
+    /// Milliseconds until the quarantine ends.
+    pub for_ms: Millis,
+    /// Why.
+    pub reason: String,
 }
 
 impl Snapshot {
@@ -179,5 +194,5 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         listed.push(SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name, note });
     }
     let sweeps = listed;
-    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None })
+    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None, quarantined: vec![] })
 }

@@ -7,12 +7,13 @@ use tonic::Status;
 
 use crate::analysis::aggregate::{Run, RunState};
 use crate::error::CoordError;
+use crate::model::attempts::Blame;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
-use crate::model::jobs::TableError;
+use crate::model::jobs::{Failure, TableError};
 use crate::model::quoted::bounded;
 use crate::model::worker_keys::SessionError;
 use crate::query::runs::{RunData, SweepData};
-use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
+use crate::query::snapshot::{JobStatus, QuarantinedWorker, Snapshot, SweepStatus};
 use crate::sched::live::EpisodeEnd;
 use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Revised, Submitted};
 use crate::sched::scheduler::Retried;
@@ -104,6 +105,21 @@ pub fn pb_ref(worker: &WorkerId, job: &JobId, attempt: Attempt) -> pb::JobRef {
     pb::JobRef { worker_id: worker.0.clone(), job_id: job.0.clone(), attempt: attempt.0 }
 }
 
+/// A worker's failure report, its fault named ([`Blame`]); a fault this
+/// build does not know is refused.
+pub fn failure(r: pb::FailRequest) -> Result<(LeaseRef, Failure), Status> {
+    let blame = match pb::Fault::try_from(r.fault) {
+        Ok(pb::Fault::Job) => Blame::Job,
+        Ok(pb::Fault::Worker) => Blame::Worker,
+        Ok(pb::Fault::Coordinator) => Blame::Coordinator,
+        Err(_) => return Err(Status::invalid_argument(format!("`fault` {} is none this coordinator knows", r.fault))),
+    };
+    if r.diverged && blame != Blame::Job {
+        return Err(Status::invalid_argument("a divergence is the job's result: `fault` must be FAULT_JOB"));
+    }
+    Ok((lease_ref(r.job)?, Failure { reason: r.reason, diverged: r.diverged, blame }))
+}
+
 /// A lease answer on the wire.
 pub fn lease_reply(worker: &WorkerId, reply: LeaseReply) -> Result<pb::LeaseResponse, Status> {
     use pb::lease_response::Reply;
@@ -115,6 +131,7 @@ pub fn lease_reply(worker: &WorkerId, reply: LeaseReply) -> Result<pb::LeaseResp
         }),
         LeaseReply::Wait => Reply::Wait(pb::Empty {}),
         LeaseReply::Done => Reply::Done(pb::Empty {}),
+        LeaseReply::Quarantined { for_ms, reason } => Reply::Quarantined(pb::Quarantined { for_ms, reason }),
     };
     Ok(pb::LeaseResponse { reply: Some(reply) })
 }
@@ -206,6 +223,16 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
         workers_alive: s.workers_alive,
         eta_seconds: s.eta_seconds.unwrap_or(-1.0),
         next_page_token: s.next_page.as_ref().map(|j| j.0.clone()).unwrap_or_default(),
+        quarantined: s
+            .quarantined
+            .iter()
+            .map(|q| pb::QuarantinedWorker {
+                worker_id: q.id.0.clone(),
+                hostname: q.hostname.clone(),
+                for_ms: q.for_ms,
+                reason: q.reason.clone(),
+            })
+            .collect(),
     }
 }
 
@@ -238,7 +265,17 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
         .collect::<Result<_, CoordError>>()?;
     let eta_seconds = (s.eta_seconds >= 0.0).then_some(s.eta_seconds);
     let next_page = (!s.next_page_token.is_empty()).then_some(JobId(s.next_page_token));
-    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds, next_page })
+    let quarantined = s
+        .quarantined
+        .into_iter()
+        .map(|q| QuarantinedWorker {
+            id: WorkerId(q.worker_id),
+            hostname: q.hostname,
+            for_ms: q.for_ms,
+            reason: q.reason,
+        })
+        .collect();
+    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds, next_page, quarantined })
 }
 
 fn to_json<T: serde::Serialize>(v: &T, empty: bool) -> String {
@@ -350,6 +387,12 @@ mod tests {
             workers_alive: 1,
             eta_seconds: None,
             next_page: Some(JobId("s-0000".into())),
+            quarantined: vec![QuarantinedWorker {
+                id: WorkerId("w-9".into()),
+                hostname: "node9".into(),
+                for_ms: 540_000,
+                reason: "3 faults of its own within 10 min; the last: disk full".into(),
+            }],
         };
         assert_eq!(status_from_pb(status_to_pb(&snap)).unwrap(), snap);
         let mut wire = status_to_pb(&snap);

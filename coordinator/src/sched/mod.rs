@@ -1,12 +1,14 @@
 //! The scheduler: the job table in memory, written through to the store in
 //! the order its transitions happened ([`write_order`]), with the pace of
 //! each lease ([`pace`]), live training curves ([`live`]), the plausibility
-//! of reports ([`plausible`]) and the requests it answers ([`requests`]).
+//! of reports ([`plausible`]), the workers held back after faults of their
+//! own ([`quarantine`]) and the requests it answers ([`requests`]).
 //! Names no protobuf or tonic type.
 
 pub mod live;
 pub mod pace;
 pub mod plausible;
+pub mod quarantine;
 pub mod requests;
 pub mod scheduler;
 mod write_order;

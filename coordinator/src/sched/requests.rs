@@ -3,7 +3,7 @@
 
 use worker::JobSpec;
 
-use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
+use crate::model::ids::{Attempt, JobId, Millis, SweepId, WorkerId};
 use crate::model::jobs::Job;
 use crate::sched::live::EpisodeEnd;
 
@@ -23,6 +23,13 @@ pub enum LeaseReply {
     Wait,
     /// Every job is final.
     Done,
+    /// This worker is quarantined ([`crate::sched::quarantine`]).
+    Quarantined {
+        /// Milliseconds until it ends.
+        for_ms: Millis,
+        /// Why.
+        reason: String,
+    },
 }
 
 /// One progress report inside a heartbeat.

@@ -253,6 +253,7 @@ async fn workers(State(web): State<Web>, Extension(csrf): Extension<Csrf>) -> Re
             leases: w.leases,
             seen_ago: now.saturating_sub(w.record.last_seen) as f64 / 1000.0,
             alive: w.alive,
+            quarantined: w.quarantined.map(|q| (q.until.saturating_sub(now) as f64 / 1000.0, q.reason)),
         })
         .collect();
     Ok(Html(pages::workers(&frame(&web, csrf), &rows)))

@@ -66,6 +66,7 @@ pub struct Metrics {
     calls: Family<Call, Histogram>,
     runs: Family<SweepState, Gauge>,
     workers: Gauge,
+    quarantined: Gauge,
     leases: Gauge,
     pace: Family<PhaseLabel, Gauge<f64, std::sync::atomic::AtomicU64>>,
     store_bytes: Gauge,
@@ -82,6 +83,7 @@ impl Default for Metrics {
             calls,
             runs: Family::default(),
             workers: Gauge::default(),
+            quarantined: Gauge::default(),
             leases: Gauge::default(),
             pace: Family::default(),
             store_bytes: Gauge::default(),
@@ -91,6 +93,11 @@ impl Default for Metrics {
         r.register("request_seconds", "Requests by method and code (gRPC status, or HTTP status)", m.calls.clone());
         r.register("runs", "Runs by sweep and state", m.runs.clone());
         r.register("workers_alive", "Workers heard from within three lease times", m.workers.clone());
+        r.register(
+            "workers_quarantined",
+            "Workers held back from leases after faults of their own",
+            m.quarantined.clone(),
+        );
         r.register("leases", "Jobs leased to a worker now", m.leases.clone());
         r.register("job_steps_per_second", "One job's pace by phase, from heartbeats", m.pace.clone());
         r.register("store_bytes", "Bytes the store's databases take on disk", m.store_bytes.clone());
@@ -112,6 +119,7 @@ impl Metrics {
             }
         }
         self.workers.set(i64::from(snap.workers_alive));
+        self.quarantined.set(snap.quarantined.len() as i64);
         self.leases.set(snap.jobs.iter().filter(|j| j.phase == Phase::Leased).count() as i64);
         self.pace.clear();
         let (train, test) = state.pace();

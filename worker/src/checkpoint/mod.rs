@@ -193,8 +193,25 @@ fn flat(v: &[f32]) -> candle_core::Result<Tensor> {
     Tensor::from_slice(v, v.len(), &Device::Cpu)
 }
 
+/// Writes `map` to `path`. A failed write is an I/O error (a full disk,
+/// say), which is the worker's fault, not the checkpoint's: safetensors
+/// wraps it, so it is found in the error's chain.
 fn save_tensors(map: &HashMap<String, Tensor>, path: &Path) -> Result<(), CheckpointError> {
-    candle_core::safetensors::save(map, path).map_err(|e| corrupt(path, e))
+    candle_core::safetensors::save(map, path).map_err(|e| match io_in(&e) {
+        Some(source) => CheckpointError::Io { path: path.to_owned(), source },
+        None => corrupt(path, e),
+    })
+}
+
+/// The I/O error inside `e`, if any, as one of our own.
+fn io_in(e: &candle_core::Error) -> Option<std::io::Error> {
+    use candle_core::Error as E;
+    let own = |io: &std::io::Error| Some(std::io::Error::new(io.kind(), io.to_string()));
+    match e {
+        E::Io(io) | E::SafeTensor(safetensors::SafeTensorError::IoError(io)) => own(io),
+        E::Context { inner, .. } | E::WithPath { inner, .. } | E::WithBacktrace { inner, .. } => io_in(inner),
+        _ => None,
+    }
 }
 
 fn column(map: &HashMap<String, Tensor>, name: &str, path: &Path) -> Result<Vec<f32>, CheckpointError> {

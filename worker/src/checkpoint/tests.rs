@@ -51,3 +51,16 @@ fn install_writes_the_files_points_latest_and_refuses_foreign_names() {
     assert_eq!(fs::read_to_string(dir.join(LATEST)).unwrap(), "ckpt-000000000040", "refusals change nothing");
     assert!(!tmp.path().join("x.safetensors").exists());
 }
+
+/// A write that finds the disk full is an I/O error, the worker's fault,
+/// not a corrupt checkpoint: `/dev/full` answers every write with ENOSPC.
+#[test]
+fn a_full_disk_is_an_io_error_not_a_corrupt_checkpoint() {
+    let mut map = HashMap::new();
+    map.insert("x".to_owned(), flat(&[1.0; 4096]).unwrap());
+    let e = save_tensors(&map, Path::new("/dev/full")).unwrap_err();
+    match &e {
+        CheckpointError::Io { source, .. } => assert_eq!(source.kind(), std::io::ErrorKind::StorageFull, "{e}"),
+        other => panic!("{other}"),
+    }
+}

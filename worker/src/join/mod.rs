@@ -7,7 +7,10 @@
 //! is away, training goes on and every RPC is retried with exponential
 //! backoff and jitter. A revoked lease (expired, superseded, cancelled)
 //! stops its job. On shutdown every job checkpoints, uploads, and releases
-//! its lease.
+//! its lease. A job that fails through a fault of this worker's own (a full
+//! disk, a local I/O error) is reported as such, charged to no job, and the
+//! slot waits before it leases again ([`faults`]); a quarantined worker
+//! waits as the coordinator says.
 //!
 //! Checkpoint bytes go on a connection of their own ([`Clients`]), so that
 //! no heartbeat waits behind them.
@@ -28,10 +31,12 @@ use tonic::{Code, Status};
 
 use crate::checkpoint;
 use crate::retry::{retry, Patience};
-use crate::runner::{run_job_with, JobError, Progress, Threads, ThreadsPerJob};
-use crate::JobOutput;
+use crate::runner::ThreadsPerJob;
 use crate::JobSpec;
+use faults::Backoff;
 use held::Held;
+use report::{fail, report, report_of, Report};
+use trainer::Trainer;
 
 /// How to join.
 #[derive(Debug, Clone)]
@@ -58,7 +63,10 @@ pub struct JoinOptions {
     pub threads_per_job: ThreadsPerJob,
 }
 
+mod faults;
 mod held;
+mod report;
+mod trainer;
 mod transfer;
 
 use transfer::{download, upload_loop};
@@ -206,7 +214,8 @@ async fn heartbeats(client: Client, worker_id: String, leases: Leases, every: Du
     }
 }
 
-/// One job slot: lease, run, report, repeat.
+/// One job slot: lease, run, report, repeat; after a fault of this
+/// worker's own, wait ([`Backoff`]) before the next lease.
 async fn slot(
     clients: Clients,
     worker_id: String,
@@ -214,6 +223,7 @@ async fn slot(
     opts: JoinOptions,
     shutdown: watch::Receiver<bool>,
 ) -> anyhow::Result<()> {
+    let mut backoff = Backoff::default();
     loop {
         if *shutdown.borrow() {
             return Ok(());
@@ -229,12 +239,37 @@ async fn slot(
             Err(_) if *shutdown.borrow() => return Ok(()),
             Err(s) => return Err(anyhow::Error::new(s).context("leasing a job")),
         };
-        match reply.reply {
-            Some(pb::lease_response::Reply::Job(job)) => run_leased(&clients, &leases, &opts, &shutdown, job).await?,
+        let wait = match reply.reply {
+            Some(pb::lease_response::Reply::Job(job)) => {
+                match run_leased(&clients, &leases, &opts, &shutdown, job).await? {
+                    Ran::Ended => {
+                        backoff.reset();
+                        continue;
+                    }
+                    Ran::Faulted => backoff.fault(),
+                }
+            }
             Some(pb::lease_response::Reply::Done(_)) if !opts.wait => return Ok(()),
-            _ => tokio::time::sleep(Duration::from_millis(500)).await,
+            Some(pb::lease_response::Reply::Quarantined(q)) => {
+                tracing::warn!(for_ms = q.for_ms, "quarantined by the coordinator: {}", q.reason);
+                Duration::from_millis(q.for_ms.clamp(500, 30_000))
+            }
+            _ => Duration::from_millis(500),
+        };
+        let mut stop = shutdown.clone();
+        tokio::select! {
+            () = tokio::time::sleep(wait) => {}
+            _ = stop.wait_for(|s| *s) => {}
         }
     }
+}
+
+/// How a leased job went, for the slot's backoff.
+enum Ran {
+    /// Reported (or handed on): lease the next.
+    Ended,
+    /// Failed through a fault of this worker's own, reported as such.
+    Faulted,
 }
 
 async fn run_leased(
@@ -243,7 +278,7 @@ async fn run_leased(
     opts: &JoinOptions,
     shutdown: &watch::Receiver<bool>,
     leased: pb::LeasedJob,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Ran> {
     let job = leased.job.context("lease without a job reference")?;
     // A spec this worker cannot run fails its job, not the worker: every
     // other worker would lease it next and die the same way.
@@ -251,24 +286,76 @@ async fn run_leased(
         Ok(spec) => spec,
         Err(reason) => {
             tracing::error!(job = %job.job_id, "refusing the job: {reason}");
-            return report(&clients.calls, shutdown, &job, fail(&job, reason, false)).await.map(drop);
+            report(&clients.calls, shutdown, &job, fail(&job, reason, false, pb::Fault::Job)).await?;
+            return Ok(Ran::Ended);
         }
     };
     let attempt_dir = opts.work_dir.join(format!("{}-a{}", job.job_id, job.attempt));
-    let dir = attempt_dir.join("checkpoints");
+    let request = match train(clients, leases, opts, shutdown, &job, spec, leased.has_checkpoint).await {
+        Ok(Some(request)) => request,
+        // Shutting down before the checkpoint arrived: the lease expires
+        // and the job goes to another worker.
+        Ok(None) => return Ok(Ran::Ended),
+        Err(e) => {
+            let fault = faults::of_local_error(&e);
+            tracing::error!(job = %job.job_id, ?fault, "the job failed around its training: {e:#}");
+            lock(leases).remove(&job.job_id);
+            report(&clients.calls, shutdown, &job, fail(&job, format!("{e:#}"), false, fault).within(&opts.work_dir))
+                .await?;
+            remove_attempt_dir(&job, &attempt_dir, opts).await;
+            return Ok(if fault == pb::Fault::Worker { Ran::Faulted } else { Ran::Ended });
+        }
+    };
+    let faulted = matches!(&request, Report::Fail(f) if f.fault() == pb::Fault::Worker);
+    if let Report::Fail(f) = &request {
+        tracing::error!(job = %job.job_id, fault = ?f.fault(), "the job failed: {}", f.reason);
+    }
+    // Once the coordinator has this attempt's end (or has moved on from
+    // it), nothing reads its directory again: a later attempt downloads
+    // the coordinator's checkpoint into a directory of its own.
+    if report(&clients.calls, shutdown, &job, request.within(&opts.work_dir)).await? {
+        remove_attempt_dir(&job, &attempt_dir, opts).await;
+    }
+    Ok(if faulted { Ran::Faulted } else { Ran::Ended })
+}
+
+async fn remove_attempt_dir(job: &pb::JobRef, attempt_dir: &Path, opts: &JoinOptions) {
+    if opts.keep_work {
+        return;
+    }
+    if let Err(e) = tokio::fs::remove_dir_all(attempt_dir).await {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            tracing::warn!(job = %job.job_id, "removing {}: {e}", attempt_dir.display());
+        }
+    }
+}
+
+/// Prepares a leased job's directory, fetches its checkpoint, trains it
+/// and uploads its checkpoints as they come; what to report of its end
+/// (`None`: shutting down before it could start). An error is a fault
+/// around the job rather than of it ([`faults::of_local_error`]).
+async fn train(
+    clients: &Clients,
+    leases: &Leases,
+    opts: &JoinOptions,
+    shutdown: &watch::Receiver<bool>,
+    job: &pb::JobRef,
+    spec: JobSpec,
+    has_checkpoint: bool,
+) -> anyhow::Result<Option<Report>> {
+    let dir = opts.work_dir.join(format!("{}-a{}", job.job_id, job.attempt)).join("checkpoints");
     tokio::fs::create_dir_all(&dir).await.with_context(|| format!("creating {}", dir.display()))?;
-    if leased.has_checkpoint {
-        match download(&clients.bytes, shutdown, &job, &dir).await {
+    if has_checkpoint {
+        match download(&clients.bytes, shutdown, job, &dir).await {
             Ok(()) => {}
-            // The lease expires and the job goes to another worker.
             Err(e) if *shutdown.borrow() => {
                 tracing::warn!(job = %job.job_id, "shutting down before the checkpoint arrived: {e:#}");
-                return Ok(());
+                return Ok(None);
             }
             Err(e) => return Err(e),
         }
     }
-    tracing::info!(job = %job.job_id, attempt = job.attempt, w_j = spec.w_j, seed = spec.seed, resume = leased.has_checkpoint, "running job");
+    tracing::info!(job = %job.job_id, attempt = job.attempt, w_j = spec.w_j, seed = spec.seed, resume = has_checkpoint, "running job");
 
     let stop = Arc::new(AtomicBool::new(false));
     lock(leases).insert(job.job_id.clone(), Held::new(job.clone(), spec.train_steps + spec.test_steps, stop.clone()));
@@ -283,29 +370,19 @@ async fn run_leased(
     ));
     let trainer =
         Trainer { leases: leases.clone(), id: job.job_id.clone(), dir: dir.clone(), spec, stop: stop.clone() }.spawn(
-            leased.has_checkpoint,
+            has_checkpoint,
             opts.threads_per_job,
             ckpt_tx,
         )?;
     let outcome = tokio::task::spawn_blocking(move || trainer.join())
         .await?
-        .map_err(|_| anyhow::anyhow!("training thread panicked"))?;
+        .map_err(|_| faults::LocalFault("training thread panicked".into()))?;
     // The trainer dropped its sender: the uploader drains and ends.
     if let Err(s) = uploader.await? {
         tracing::warn!(job = %job.job_id, "last checkpoint not stored: {}", s.message());
     }
     lock(leases).remove(&job.job_id);
-
-    let request = report_of(&job, outcome)?;
-    // Once the coordinator has this attempt's end (or has moved on from
-    // it), nothing reads its directory again: a later attempt downloads
-    // the coordinator's checkpoint into a directory of its own.
-    if report(&clients.calls, shutdown, &job, request).await? && !opts.keep_work {
-        if let Err(e) = tokio::fs::remove_dir_all(&attempt_dir).await {
-            tracing::warn!(job = %job.job_id, "removing {}: {e}", attempt_dir.display());
-        }
-    }
-    Ok(())
+    report_of(job, outcome).map(Some)
 }
 
 /// The job a lease names, if this worker can run it; else why not.
@@ -313,119 +390,4 @@ fn spec_of(json: &str) -> Result<JobSpec, String> {
     let spec = serde_json::from_str::<JobSpec>(json).map_err(|e| format!("unreadable job spec: {e}"))?;
     spec.validate().map_err(|e| e.to_string())?;
     Ok(spec)
-}
-
-/// One leased job's training, on a thread of its own: its progress goes
-/// to the job's entry in `leases`, its checkpoints to the uploader.
-struct Trainer {
-    leases: Leases,
-    id: String,
-    dir: PathBuf,
-    spec: JobSpec,
-    stop: Arc<AtomicBool>,
-}
-
-impl Trainer {
-    fn spawn(
-        self,
-        resume: bool,
-        threads_per_job: ThreadsPerJob,
-        ckpt_tx: mpsc::UnboundedSender<(u64, u64)>,
-    ) -> std::io::Result<std::thread::JoinHandle<Result<JobOutput, JobError>>> {
-        let Self { leases, id, dir, spec, stop } = self;
-        std::thread::Builder::new().name(format!("train-{id}")).spawn(move || {
-            let train_steps = spec.train_steps;
-            let mut on_progress = |p: Progress| {
-                if let (Progress::Train { records, .. }, Some(h)) = (p, lock(&leases).get_mut(&id)) {
-                    h.trained(records);
-                }
-                let done = match p {
-                    Progress::Train { step, .. } => Some(step),
-                    Progress::Test { step, .. } => Some(train_steps + step),
-                    Progress::Checkpointed { step, replay_pushed } => {
-                        let _ = ckpt_tx.send((step, replay_pushed));
-                        None
-                    }
-                };
-                if let (Some(done), Some(h)) = (done, lock(&leases).get_mut(&id)) {
-                    h.progress.0 = done;
-                }
-            };
-            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-            let share = || cores / lock(&leases).len().max(1);
-            let threads = match threads_per_job {
-                ThreadsPerJob::Fixed(n) => Threads::fixed(n),
-                ThreadsPerJob::Auto => Threads { max: cores, now: Some(&share) },
-            };
-            run_job_with(&spec, Some(&dir), resume, &mut on_progress, &stop, &threads)
-        })
-    }
-}
-
-/// What to tell the coordinator of a job's end.
-fn report_of(job: &pb::JobRef, outcome: Result<JobOutput, JobError>) -> anyhow::Result<Report> {
-    Ok(match outcome {
-        Ok(out) => Report::Complete(pb::CompleteRequest {
-            job: Some(job.clone()),
-            metrics_json: serde_json::to_string(&out.metrics)?,
-            records_json: serde_json::to_string(&out.records)?,
-            traces_json: serde_json::to_string(&out.traces)?,
-        }),
-        // Stopped by shutdown or revocation; a revoked lease refuses the
-        // release, which is fine.
-        Err(JobError::Stopped { step }) => {
-            tracing::info!(job = %job.job_id, step, "stopped; releasing the lease");
-            Report::Release(job.clone())
-        }
-        Err(e) => fail(job, e.to_string(), matches!(e, JobError::Diverged { .. })),
-    })
-}
-
-/// What a job slot tells the coordinator at the end of a job.
-enum Report {
-    Complete(pb::CompleteRequest),
-    Fail(pb::FailRequest),
-    Release(pb::JobRef),
-}
-
-fn fail(job: &pb::JobRef, reason: String, diverged: bool) -> Report {
-    Report::Fail(pb::FailRequest { job: Some(job.clone()), reason, diverged })
-}
-
-/// Sends `request`, retrying while the coordinator is away. A refusal
-/// because the attempt was superseded is no error: another worker owns the
-/// job now. Returns whether the coordinator answered (accepted or refused);
-/// false when it could not be reached before exiting.
-async fn report(
-    client: &Client,
-    shutdown: &watch::Receiver<bool>,
-    job: &pb::JobRef,
-    request: Report,
-) -> anyhow::Result<bool> {
-    let sent = retry("report", Patience::new(shutdown, true), || {
-        let (mut c, request) = (client.clone(), &request);
-        async move {
-            match request {
-                Report::Complete(r) => c.complete(r.clone()).await.map(|_| ()),
-                Report::Fail(r) => c.fail(r.clone()).await.map(|_| ()),
-                Report::Release(j) => c.release(j.clone()).await.map(|_| ()),
-            }
-        }
-    })
-    .await;
-    match sent {
-        Ok(()) => Ok(true),
-        // Superseded, or its sweep deleted: another worker owns the job,
-        // or nobody does.
-        Err(s) if matches!(s.code(), Code::FailedPrecondition | Code::NotFound) => {
-            tracing::warn!(job = %job.job_id, "report refused: {}", s.message());
-            Ok(true)
-        }
-        // Shutting down with the coordinator away: the lease will expire.
-        Err(s) if *shutdown.borrow() => {
-            tracing::warn!(job = %job.job_id, "not reported before exiting: {}", s.message());
-            Ok(false)
-        }
-        Err(s) => Err(anyhow::anyhow!("reporting job {}: {}", job.job_id, s.message())),
-    }
 }

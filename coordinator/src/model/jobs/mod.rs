@@ -14,12 +14,40 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::attempts::{self, Attempted, Ending, LegacyRan};
+use crate::model::attempts::{self, Attempted, Blame, Ended, Ending, LegacyRan};
 use crate::model::ids::{Attempt, JobId, Millis, SweepId, WorkerId};
 
 /// The clock, for the callers of this time-passed-in state machine.
 pub fn now_ms() -> Millis {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// A failure a worker reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Failure {
+    /// Why, in the worker's words.
+    pub reason: String,
+    /// Training diverged: the seed's result, final.
+    pub diverged: bool,
+    /// Whose fault it was.
+    pub blame: Blame,
+}
+
+impl Failure {
+    /// A failure of the job's own.
+    pub fn job(reason: impl Into<String>) -> Self {
+        Self { reason: reason.into(), diverged: false, blame: Blame::Job }
+    }
+
+    /// A divergence: the seed's result.
+    pub fn diverged(reason: impl Into<String>) -> Self {
+        Self { reason: reason.into(), diverged: true, blame: Blame::Job }
+    }
+
+    /// A fault of the worker's own.
+    pub fn worker(reason: impl Into<String>) -> Self {
+        Self { reason: reason.into(), diverged: false, blame: Blame::Worker }
+    }
 }
 
 /// Where a job is in its lifecycle.

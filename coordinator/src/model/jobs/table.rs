@@ -138,9 +138,28 @@ impl JobTable {
         self.jobs.get_mut(id).ok_or_else(|| TableError::UnknownJob(id.clone()))
     }
 
-    /// Leases the first queued job to `worker` until `now + ttl`.
-    pub fn lease(&mut self, worker: &WorkerId, now: Millis, ttl: Millis) -> Option<Job> {
-        let (_, id) = self.queued.first()?.clone();
+    /// Leases the first queued job to `worker` until `now + ttl`; but not a
+    /// job whose latest attempt failed on this worker while `others_alive()`
+    /// says another could take it (asked only when such a job comes first).
+    pub fn lease(
+        &mut self,
+        worker: &WorkerId,
+        now: Millis,
+        ttl: Millis,
+        others_alive: impl FnOnce() -> bool,
+    ) -> Option<Job> {
+        let failed_here =
+            |id: &JobId| self.jobs.get(id).and_then(|j| j.history.last()).is_some_and(|a| a.failed_on(worker));
+        let id = match self.queued.iter().position(|(_, id)| !failed_here(id)) {
+            Some(0) => self.queued.first()?.1.clone(),
+            // Jobs this worker failed come first: another worker should
+            // take them, unless none is there.
+            first_other => match (first_other, others_alive()) {
+                (Some(i), true) => self.queued.iter().nth(i)?.1.clone(),
+                (None, true) => return None,
+                (_, false) => self.queued.first()?.1.clone(),
+            },
+        };
         let job = self.jobs.get_mut(&id)?;
         job.attempt = Attempt(job.attempt.0 + 1);
         job.state = JobState::Leased { worker: worker.clone(), attempt: job.attempt, lease_until: now + ttl };
@@ -209,29 +228,51 @@ impl JobTable {
     }
 
     /// A failure reported at `now`. Divergence is final (it is the seed's
-    /// result); anything else is retried until `max_attempts` failures.
+    /// result); any other failure of the job's is retried until
+    /// `max_attempts` failures; a worker's or the coordinator's fault
+    /// queues the job again with no failure counted, until it has faulted
+    /// on `max_attempts` different workers: then the job is the common
+    /// cause, and that counts.
     pub fn fail(
         &mut self,
         id: &JobId,
         worker: &WorkerId,
         attempt: Attempt,
-        reason: &str,
-        diverged: bool,
+        failure: &Failure,
         now: Millis,
     ) -> Result<(), TableError> {
         self.check(id, worker, attempt)?;
         let job = self.job_mut(id)?;
-        job.reasons.push(format!("attempt {attempt} on {worker}: {reason}"));
-        let reason = reason.to_owned();
-        let how = if diverged { Ending::Diverged { reason } } else { Ending::Failed { reason } };
+        let reason = failure.reason.clone();
+        let how = match (failure.diverged, failure.blame) {
+            (true, _) => Ending::Diverged { reason },
+            (false, Blame::Job) => Ending::Failed { reason },
+            (false, by) => Ending::Faulted { by, reason },
+        };
+        let shown = if matches!(how, Ending::Faulted { .. }) { how.describe() } else { failure.reason.clone() };
+        job.reasons.push(format!("attempt {attempt} on {worker}: {shown}"));
+        let faulted = matches!(how, Ending::Faulted { .. });
         attempts::end(&mut job.history, attempt, now, how);
-        if diverged {
+        if failure.diverged {
             job.state = JobState::Failed { diverged: true };
+        } else if faulted && Self::faulted_workers(job) < job.max_attempts as usize {
+            job.state = JobState::Queued;
         } else {
             Self::count_failure(job);
         }
         self.reindex(id);
         Ok(())
+    }
+
+    /// How many different workers a job faulted on.
+    fn faulted_workers(job: &Job) -> usize {
+        let on: BTreeSet<&WorkerId> = job
+            .history
+            .iter()
+            .filter(|a| matches!(&a.ended, Some(Ended { how: Ending::Faulted { .. }, .. })))
+            .map(|a| &a.worker)
+            .collect();
+        on.len()
     }
 
     /// The worker gives the job back at `now` (e.g. on SIGTERM): queued

@@ -249,6 +249,8 @@ pub struct WorkerRow {
     pub seen_ago: f64,
     /// Whether it counts as alive.
     pub alive: bool,
+    /// Its quarantine, if it is in one: seconds left, and why.
+    pub quarantined: Option<(f64, String)>,
 }
 
 /// The workers.
@@ -256,15 +258,22 @@ pub fn workers(frame: &Frame, rows: &[WorkerRow]) -> String {
     let body: String = rows
         .iter()
         .map(|w| {
+            let state = match (&w.quarantined, w.alive) {
+                (Some((left, why)), _) => format!(
+                    r#"<span class="state failed" title="{}">quarantined, {:.0} s left</span>"#,
+                    esc(why),
+                    left
+                ),
+                (None, true) => r#"<span class="state leased">alive</span>"#.to_owned(),
+                (None, false) => r#"<span class="state failed">gone</span>"#.to_owned(),
+            };
             format!(
-                r#"<tr><td class="id">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.0} s ago</td><td><span class="state {}">{}</span></td></tr>"#,
+                r#"<tr><td class="id">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.0} s ago</td><td>{state}</td></tr>"#,
                 esc(&w.id),
                 esc(&w.host),
                 w.slots,
                 w.leases,
                 w.seen_ago,
-                if w.alive { "leased" } else { "failed" },
-                if w.alive { "alive" } else { "gone" }
             )
         })
         .collect();

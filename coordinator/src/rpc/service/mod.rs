@@ -175,9 +175,9 @@ impl Rpc for Service {
     async fn fail(&self, req: Request<pb::FailRequest>) -> Result<Response<pb::Ack>, Status> {
         let key = session_of(&req);
         let r = req.into_inner();
-        let (by, reason, diverged) = (convert::lease_ref(r.job)?, r.reason, r.diverged);
+        let (by, failure) = convert::failure(r)?;
         self.as_worker(&key, &by.worker)?;
-        self.call(move |s| s.fail(&by, &reason, diverged, now_ms())).await?;
+        self.call(move |s| s.fail(&by, &failure, now_ms())).await?;
         Ok(Response::new(pb::Ack {}))
     }
 

@@ -126,7 +126,19 @@ impl Scheduler {
     pub fn lease_in_memory(&self, worker: &WorkerId, now: Millis) -> Result<LeaseReply, CoordError> {
         let mut inner = self.lock();
         Self::touch(&mut inner, worker, now)?;
-        let Some(job) = inner.table.lease(worker, now, self.lease_ttl) else {
+        if let Some(held) = inner.quarantine.of(worker, now) {
+            return Ok(LeaseReply::Quarantined { for_ms: held.until - now, reason: held.reason.clone() });
+        }
+        let horizon = 3 * self.lease_ttl;
+        let Inner { table, workers, quarantine, .. } = &mut *inner;
+        // Whether another worker could take a job this one failed: one
+        // heard from lately and not quarantined.
+        let others_alive = || {
+            workers.values().any(|w| {
+                w.id != *worker && now.saturating_sub(w.last_seen) <= horizon && quarantine.of(&w.id, now).is_none()
+            })
+        };
+        let Some(job) = table.lease(worker, now, self.lease_ttl, others_alive) else {
             return Ok(if inner.table.any_open() { LeaseReply::Wait } else { LeaseReply::Done });
         };
         let spec = inner.specs.get(&job.id).cloned().map(Box::new).ok_or_else(|| not_found("job spec", &job.id.0));
@@ -185,18 +197,32 @@ impl Scheduler {
     }
 
     /// Records a failed attempt, at `now`.
-    pub fn fail(&self, by: &LeaseRef, reason: &str, diverged: bool, now: Millis) -> Result<(), CoordError> {
-        let reason = truncate(reason, MAX_REASON_BYTES);
+    pub fn fail(&self, by: &LeaseRef, failure: &Failure, now: Millis) -> Result<(), CoordError> {
+        let reason = truncate(&failure.reason, MAX_REASON_BYTES);
+        let diverged = failure.diverged;
         let kept = if diverged { self.keep_final_nets(by)? } else { KeptNets::default() };
         let mut inner = self.lock();
-        inner.table.fail(&by.job, &by.worker, by.attempt, &reason, diverged, now)?;
+        inner.table.fail(&by.job, &by.worker, by.attempt, &Failure { reason: reason.clone(), ..*failure }, now)?;
         let row = inner.table.get(&by.job).cloned();
         // A divergence is the seed's result: the run is over, and its
         // checkpoints retire with its row. Any other failure keeps the
         // newest checkpoint, for the retry or for `gc`.
         let over = row.as_ref().is_some_and(|r| matches!(r.state, JobState::Failed { diverged: true }));
         let freed = over && inner.heads.remove(&by.job).is_some();
-        let event = format!("job {} attempt {} failed: {reason}", by.job, by.attempt);
+        let event = match failure.blame {
+            Blame::Job => format!("job {} attempt {} failed: {reason}", by.job, by.attempt),
+            by_whom => {
+                format!("job {} attempt {} failed, the {}'s fault: {reason}", by.job, by.attempt, by_whom.as_str())
+            }
+        };
+        let mut quarantined = None;
+        if failure.blame == Blame::Worker && !diverged {
+            if let Some(held) = inner.quarantine.fault(&by.worker, &reason, now) {
+                let minutes = (held.until - now) / 60_000;
+                tracing::warn!(worker = %by.worker, "quarantined: {}", held.reason);
+                quarantined = Some(format!("worker {} quarantined for {minutes} min: {}", by.worker, held.reason));
+            }
+        }
         let finished = row.as_ref().is_some_and(|r| r.state.is_final());
         let grow = if finished { inner.adaptive_holders(&by.job) } else { Vec::new() };
         self.write_behind(inner, |s| {
@@ -204,7 +230,8 @@ impl Scheduler {
                 (Some(row), true) => s.retire(row, kept)?,
                 _ => s.put_jobs(row.as_ref())?,
             }
-            s.event(&event)
+            s.event(&event)?;
+            quarantined.as_deref().map_or(Ok(()), |q| s.event(q))
         })?;
         self.store.flush()?;
         if freed {

@@ -31,9 +31,10 @@ use std::sync::{Mutex, MutexGuard};
 use worker::JobSpec;
 
 use crate::error::CoordError;
+use crate::model::attempts::Blame;
 use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, JobId, RunKey, SweepId, WorkerId};
-use crate::model::jobs::{now_ms, Completion, Job, JobState, JobTable, CANCELLED};
+use crate::model::jobs::{now_ms, Completion, Failure, Job, JobState, JobTable, CANCELLED};
 use crate::model::sweep_file::Sweep;
 use crate::model::worker_keys::{self, SessionKey, Sessions};
 use crate::query::run_files;
@@ -42,6 +43,7 @@ use crate::query::snapshot::{Snapshot, SweepStatus};
 use crate::sched::live::{self, LiveCurve};
 use crate::sched::pace::{OpenJob, Pace};
 use crate::sched::plausible;
+use crate::sched::quarantine::Quarantine;
 use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use crate::sched::write_order::WriteOrder;
 use crate::store::{CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, WorkerRecord};
@@ -102,6 +104,8 @@ struct Inner {
     pace: Pace,
     /// Running jobs' training curves, from heartbeats.
     live: HashMap<JobId, LiveCurve>,
+    /// Workers held back after faults of their own.
+    quarantine: Quarantine,
 }
 
 /// The scheduler's state.
@@ -177,6 +181,7 @@ impl Scheduler {
             dirty: HashSet::new(),
             pace: Pace::default(),
             live: HashMap::new(),
+            quarantine: Quarantine::default(),
         };
         let mut inner = inner;
         for sweep in &stored {

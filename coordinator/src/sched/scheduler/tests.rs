@@ -279,7 +279,7 @@ fn a_long_failure_reason_is_cut() {
     c.submit(SWEEP).unwrap();
     let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
-    c.fail(&by(&w, &job), &"é".repeat(100_000), false, 5).unwrap();
+    c.fail(&by(&w, &job), &Failure::job("é".repeat(100_000)), 5).unwrap();
     let detail = &c.snapshot(None, 2).unwrap().jobs[0].detail;
     assert!(detail.len() < 2100 && detail.ends_with('…'), "{} bytes", detail.len());
 }
@@ -384,4 +384,38 @@ fn registrations_and_heartbeats_past_their_bounds_are_refused_and_change_nothing
     assert_eq!(c.job(&job.id).unwrap().progress.0, 0, "a refused heartbeat moves nothing");
     assert!(c.heartbeat(&w, &[beat(110, 110)], 3).unwrap().is_empty());
     assert_eq!(c.job(&job.id).unwrap().progress.0, 110);
+}
+
+#[test]
+fn a_worker_failing_jobs_with_faults_of_its_own_is_quarantined_and_the_others_work_on() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (bad, _) = c.register("bad-node", 1, 0).unwrap();
+    let (good, _) = c.register("good-node", 1, 0).unwrap();
+    for i in 0..crate::sched::quarantine::FAULTS as u64 {
+        let LeaseReply::Job { job, .. } = c.lease(&bad, 10 + i).unwrap() else { panic!("no job for fault {i}") };
+        c.fail(&by(&bad, &job), &Failure::worker("checkpoint I/O: No space left on device"), 10 + i).unwrap();
+        assert_eq!(c.job(&job.id).unwrap().failures, 0, "charged to no job");
+    }
+    let LeaseReply::Quarantined { for_ms, reason } = c.lease(&bad, 20).unwrap() else {
+        panic!("leased while quarantined")
+    };
+    assert!(for_ms > 0 && reason.contains("No space left"), "{for_ms} {reason}");
+    let snap = c.snapshot(None, 20).unwrap();
+    assert_eq!(snap.quarantined.len(), 1);
+    assert_eq!((snap.quarantined[0].id.clone(), snap.quarantined[0].hostname.as_str()), (bad.clone(), "bad-node"));
+    let events = c.store().events().unwrap();
+    assert!(events.iter().any(|e| e.starts_with(&format!("worker {bad} quarantined for 10 min"))), "{events:?}");
+    assert!(events.iter().any(|e| e.contains("failed, the worker's fault")), "{events:?}");
+    // The healthy worker runs every job, the faulted ones included.
+    let mut ran = 0;
+    while let LeaseReply::Job { job, .. } = c.lease(&good, 30).unwrap() {
+        c.complete(&by(&good, &job), &result(0.0), 31).unwrap();
+        ran += 1;
+    }
+    assert_eq!(ran, 4);
+    // Registering again is a new worker, with no quarantine.
+    let (again, _) = c.register("bad-node", 1, 40).unwrap();
+    assert!(!matches!(c.lease(&again, 41).unwrap(), LeaseReply::Quarantined { .. }));
 }

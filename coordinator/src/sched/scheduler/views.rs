@@ -11,7 +11,7 @@ use crate::error::CoordError;
 use crate::model::ids::Millis;
 use crate::model::ids::{JobId, WorkerId};
 use crate::model::jobs::{Job, JobState};
-use crate::query::snapshot::JobStatus;
+use crate::query::snapshot::{JobStatus, QuarantinedWorker};
 use crate::sched::live::LiveCurve;
 use crate::store::WorkerRecord;
 
@@ -24,6 +24,8 @@ pub struct WorkerView {
     pub leases: usize,
     /// Heard from within three lease times of `now`.
     pub alive: bool,
+    /// Its quarantine, if it is in one: until when, and why.
+    pub quarantined: Option<crate::sched::quarantine::Held>,
 }
 
 impl Scheduler {
@@ -74,6 +76,7 @@ impl Scheduler {
                 record: w.clone(),
                 leases: leases.get(&w.id).copied().unwrap_or(0),
                 alive: now.saturating_sub(w.last_seen) <= horizon,
+                quarantined: inner.quarantine.of(&w.id, now).cloned(),
             })
             .collect();
         out.sort_by(|a, b| a.record.id.cmp(&b.record.id));
@@ -153,6 +156,17 @@ impl Scheduler {
             leased: matches!(j.state, JobState::Leased { .. }),
         });
         let eta_seconds = inner.pace.eta(open);
-        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page })
+        let quarantined = inner
+            .quarantine
+            .all(now)
+            .into_iter()
+            .map(|(id, held)| QuarantinedWorker {
+                hostname: inner.workers.get(&id).map(|w| w.hostname.clone()).unwrap_or_default(),
+                id,
+                for_ms: held.until.saturating_sub(now),
+                reason: held.reason,
+            })
+            .collect();
+        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page, quarantined })
     }
 }

@@ -198,8 +198,8 @@ fn a_finished_run_keeps_only_its_final_nets_and_a_failed_one_keeps_its_checkpoin
     }
     let (done, diverged, failed) = (&jobs[0], &jobs[1], &jobs[2]);
     c.complete(&by(&w, done), &result(0.25), 9).unwrap();
-    c.fail(&by(&w, diverged), "nan", true, 5).unwrap();
-    c.fail(&by(&w, failed), "oom", false, 5).unwrap();
+    c.fail(&by(&w, diverged), &Failure::diverged("nan"), 5).unwrap();
+    c.fail(&by(&w, failed), &Failure::job("oom"), 5).unwrap();
     drop(c);
 
     // After a restart: the finished runs' replay and checkpoints are gone,
@@ -254,7 +254,7 @@ fn the_checkpoint_database_shrinks_by_itself_once_runs_retire_and_keeps_their_ne
     assert_eq!(current(), "gen-000001\n");
     // Then the others: only the nets are live, and the file shrinks to them.
     c.complete(&by(&w, &jobs[1]), &result(0.5), 9).unwrap();
-    c.fail(&by(&w, &jobs[2]), "nan", true, 5).unwrap();
+    c.fail(&by(&w, &jobs[2]), &Failure::diverged("nan"), 5).unwrap();
     assert_eq!(current(), "gen-000002\n");
     let names: Vec<_> = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name()).collect();
     assert_eq!(names.len(), 2, "CURRENT and the one generation: {names:?}");

@@ -4,7 +4,7 @@
 use super::super::tests::{by, dir, open, result, SWEEP};
 use super::*;
 use crate::model::ids::WorkerId;
-use crate::model::jobs::{Completion, Phase};
+use crate::model::jobs::{Completion, Failure, Phase};
 use crate::query::runs::Detail;
 use crate::sched::requests::{LeaseReply, Revised};
 
@@ -129,8 +129,8 @@ fn retry_queues_cancelled_and_failed_runs_afresh_and_diverged_ones_only_when_ask
         other => panic!("no job: {other:?}"),
     };
     let (a, b) = (lease(1), lease(1));
-    c.fail(&by(&w, &a), "NaN in the critic", true, 2).unwrap();
-    c.fail(&by(&w, &b), "out of memory", false, 2).unwrap();
+    c.fail(&by(&w, &a), &Failure::diverged("NaN in the critic"), 2).unwrap();
+    c.fail(&by(&w, &b), &Failure::job("out of memory"), 2).unwrap();
     let done = lease(3);
     c.complete(&by(&w, &done), &result(0.0), 3).unwrap();
     assert_eq!(c.cancel(&s, 4).unwrap(), 1);
