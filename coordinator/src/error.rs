@@ -53,4 +53,12 @@ pub enum CoordError {
     /// The store failed.
     #[error(transparent)]
     Store(#[from] StoreError),
+    /// Too many requests of a kind at once: ask again later.
+    #[error("too many {what} at once: ask again in {retry_ms} ms")]
+    Busy {
+        /// What kind of request.
+        what: &'static str,
+        /// When one is free.
+        retry_ms: u64,
+    },
 }

@@ -30,6 +30,8 @@ pub fn status_of(e: CoordError) -> Status {
         CoordError::Table(TableError::UnknownJob(_)) | CoordError::NotFound { .. } => Code::NotFound,
         CoordError::Session(_) => Code::Unauthenticated,
         CoordError::Store(_) | CoordError::Panicked(_) => Code::Internal,
+        // Workers retry `unavailable` with backoff.
+        CoordError::Busy { .. } => Code::Unavailable,
     };
     let msg = match &e {
         CoordError::Session(SessionError::Missing) => {

@@ -2,13 +2,15 @@
 //! the order its transitions happened ([`write_order`]), with the pace of
 //! each lease ([`pace`]), live training curves ([`live`]), the plausibility
 //! of reports ([`plausible`]), the workers held back after faults of their
-//! own ([`quarantine`]) and the requests it answers ([`requests`]).
+//! own ([`quarantine`]), the rate registrations are taken at
+//! ([`registrations`]) and the requests it answers ([`requests`]).
 //! Names no protobuf or tonic type.
 
 pub mod live;
 pub mod pace;
 pub mod plausible;
 pub mod quarantine;
+pub mod registrations;
 pub mod requests;
 pub mod scheduler;
 mod write_order;

@@ -16,6 +16,9 @@ pub(crate) struct JobTable {
     jobs: BTreeMap<JobId, Job>,
     queued: BTreeSet<(u64, JobId)>,
     leased: BTreeSet<JobId>,
+    /// Who holds each leased job, and how many each worker holds.
+    holders: HashMap<JobId, WorkerId>,
+    held: HashMap<WorkerId, usize>,
     /// No lease ends before this ([`JobTable::expire`] skips its scan until
     /// then): lowered wherever a lease's end is set, raised only by a scan.
     /// The lease ticker runs four times a second under the scheduler's lock,
@@ -88,17 +91,37 @@ impl JobTable {
     fn reindex(&mut self, id: &JobId) {
         let rank = self.ranks.get(id).copied().unwrap_or(u64::MAX);
         self.queued.remove(&(rank, id.clone()));
-        self.leased.remove(id);
+        self.unlease(id);
         match self.jobs.get(id).map(|j| &j.state) {
             Some(JobState::Queued) => {
                 self.queued.insert((rank, id.clone()));
             }
-            Some(JobState::Leased { lease_until, .. }) => {
+            Some(JobState::Leased { lease_until, worker, .. }) => {
                 self.expiry_floor = self.expiry_floor.min(*lease_until);
                 self.leased.insert(id.clone());
+                *self.held.entry(worker.clone()).or_default() += 1;
+                self.holders.insert(id.clone(), worker.clone());
             }
             _ => {}
         }
+    }
+
+    /// Takes `id` out of the leased index.
+    fn unlease(&mut self, id: &JobId) {
+        self.leased.remove(id);
+        if let Some(w) = self.holders.remove(id) {
+            if let Some(n) = self.held.get_mut(&w) {
+                *n -= 1;
+                if *n == 0 {
+                    self.held.remove(&w);
+                }
+            }
+        }
+    }
+
+    /// How many jobs `worker` holds now.
+    pub fn held_by(&self, worker: &WorkerId) -> usize {
+        self.held.get(worker).copied().unwrap_or(0)
     }
 
     /// A job.
@@ -118,7 +141,7 @@ impl JobTable {
             .filter_map(|id| {
                 let rank = self.ranks.remove(id).unwrap_or(u64::MAX);
                 self.queued.remove(&(rank, id.clone()));
-                self.leased.remove(id);
+                self.unlease(id);
                 self.jobs.remove(id)
             })
             .collect()

@@ -29,6 +29,9 @@ impl Scheduler {
             let reason = "holds a control or bidirectional control character".into();
             return Err(CoordError::Invalid { field: "hostname".into(), reason });
         }
+        lock(&self.registrations)
+            .admit(now)
+            .map_err(|retry_ms| CoordError::Busy { what: "registrations", retry_ms })?;
         // Random, so ids never collide across restarts; the session key,
         // not the id, is what lets a client act as the worker.
         let id = WorkerId(format!("w-{:032x}-{}", rand::random::<u128>(), sanitize(hostname)));
@@ -128,6 +131,12 @@ impl Scheduler {
         Self::touch(&mut inner, worker, now)?;
         if let Some(held) = inner.quarantine.of(worker, now) {
             return Ok(LeaseReply::Quarantined { for_ms: held.until - now, reason: held.reason.clone() });
+        }
+        // A worker asks for a job per free slot; one that asks past its
+        // slots (a bug, or a client that is no worker) gets none.
+        let slots = inner.workers.get(worker).map_or(0, |w| w.slots as usize);
+        if inner.table.held_by(worker) >= slots {
+            return Ok(LeaseReply::Wait);
         }
         let horizon = 3 * self.lease_ttl;
         let Inner { table, workers, quarantine, .. } = &mut *inner;

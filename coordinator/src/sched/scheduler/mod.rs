@@ -44,6 +44,7 @@ use crate::sched::live::{self, LiveCurve};
 use crate::sched::pace::{OpenJob, Pace};
 use crate::sched::plausible;
 use crate::sched::quarantine::Quarantine;
+use crate::sched::registrations::Registrations;
 use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use crate::sched::write_order::WriteOrder;
 use crate::store::{CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, WorkerRecord};
@@ -121,6 +122,8 @@ pub struct Scheduler {
     /// sweep growing): each reads the record, decides, and writes it back
     /// in its turn, so none decides from a record another is changing.
     growing: Mutex<()>,
+    /// The rate workers may register at.
+    registrations: Mutex<Registrations>,
     /// Lease time to live, ms.
     pub lease_ttl: Millis,
     /// When the checkpoint database is compacted.
@@ -200,7 +203,9 @@ impl Scheduler {
         let compaction = Compaction::default();
         let growing = Mutex::new(());
         let writes = WriteOrder::default();
-        let state = Self { store, inner: Mutex::new(inner), sessions, writes, growing, lease_ttl, compaction };
+        let registrations = Mutex::default();
+        let state =
+            Self { store, inner: Mutex::new(inner), sessions, writes, growing, registrations, lease_ttl, compaction };
         state.shrink();
         // A crash may fall between a result and the decision after it:
         // every adaptive sweep decides again, from what is stored.

@@ -419,3 +419,22 @@ fn a_worker_failing_jobs_with_faults_of_its_own_is_quarantined_and_the_others_wo
     let (again, _) = c.register("bad-node", 1, 40).unwrap();
     assert!(!matches!(c.lease(&again, 41).unwrap(), LeaseReply::Quarantined { .. }));
 }
+
+#[test]
+fn a_worker_gets_no_more_jobs_than_its_slots_and_registrations_are_rate_bounded() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (one, _) = c.register("one-slot", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&one, 1).unwrap() else { panic!("no job") };
+    assert_eq!(c.lease(&one, 2).unwrap(), LeaseReply::Wait, "a slots = 1 worker holds one job");
+    c.complete(&by(&one, &job), &result(0.0), 3).unwrap();
+    assert!(matches!(c.lease(&one, 4).unwrap(), LeaseReply::Job { .. }), "its slot is free again");
+
+    *lock(&c.registrations) = crate::sched::registrations::Registrations::drained(10);
+    let before = c.store().workers().unwrap().len();
+    let e = c.register("flood", 1, 10).unwrap_err();
+    assert!(matches!(e, CoordError::Busy { what: "registrations", retry_ms: 10 }), "{e}");
+    assert_eq!(c.store().workers().unwrap().len(), before, "nothing stored");
+    assert!(c.register("later", 1, 20).is_ok(), "a moment later it is taken");
+}
