@@ -15,6 +15,7 @@ mod access;
 mod chaos;
 mod clients;
 mod dashboard;
+mod drain;
 mod faults;
 mod http;
 mod intake;

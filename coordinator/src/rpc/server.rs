@@ -98,9 +98,14 @@ pub async fn run(
     };
     let (reflection, reflection_v1alpha) = (described().build_v1()?, described().build_v1alpha()?);
 
+    // The coordinator's own downtime must never expire a lease: each
+    // lease's time counts again from the first tick (a store may take a
+    // while to open), and the ticker stops the moment shutdown begins,
+    // since workers cannot renew while the server drains.
     let ticker = {
         let state = state.clone();
         tokio::spawn(async move {
+            state.regrace(now_ms());
             let mut every = tokio::time::interval(Duration::from_millis(250));
             loop {
                 every.tick().await;
@@ -142,15 +147,21 @@ pub async fn run(
         .fallback(move |req| crate::web::fallback(req, tls_on))
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer))
         .layer(axum::middleware::from_fn(with_peer));
+    let stop_ticking = ticker.abort_handle();
+    let shutdown = async move {
+        shutdown.await;
+        stop_ticking.abort();
+    };
     let result = builder
         .accept_http1(true)
         .add_routes(tonic::service::Routes::from(all))
         .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits, tls), shutdown)
         .await;
     ticker.abort();
-    // The rows of leases and renewals since the last tick, then a flush.
+    // The rows of leases and renewals since the last tick, then a flush;
+    // no expiry, which the next start's first tick decides.
     tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
-        state.tick(now_ms())?;
+        state.write_renewals()?;
         Ok(state.store().flush()?)
     })
     .await??;

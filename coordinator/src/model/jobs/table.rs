@@ -346,8 +346,8 @@ impl JobTable {
     /// After a coordinator restart: every live lease gets `ttl` from now,
     /// so workers that are still training can reconnect and renew.
     pub fn regrace(&mut self, now: Millis, ttl: Millis) {
-        for job in self.jobs.values_mut() {
-            if let JobState::Leased { lease_until, .. } = &mut job.state {
+        for id in &self.leased {
+            if let Some(JobState::Leased { lease_until, .. }) = self.jobs.get_mut(id).map(|j| &mut j.state) {
                 *lease_until = now + ttl;
             }
         }

@@ -250,6 +250,34 @@ impl Scheduler {
         Ok(())
     }
 
+    /// Writes the rows heartbeats and leases changed in memory since the
+    /// last write, expiring nothing (without a flush): what a tick writes,
+    /// and what a stopping coordinator writes last.
+    pub fn write_renewals(&self) -> Result<(), CoordError> {
+        let dirty = {
+            let mut inner = self.lock();
+            // Swapped out whole (as many again will come by the next tick).
+            let room = HashSet::with_capacity(inner.dirty.len());
+            std::mem::replace(&mut inner.dirty, room)
+        };
+        let dirty: Vec<JobId> = dirty.into_iter().collect();
+        // Heartbeat-renewed rows only carry progress for status readers, and
+        // there can be thousands: a few at a time, each row as it is now.
+        for batch in dirty.chunks(DIRTY_BATCH) {
+            let inner = self.lock();
+            let rows: Vec<Job> = batch.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
+            self.write_behind(inner, |s| s.put_jobs(&rows))?;
+        }
+        Ok(())
+    }
+
+    /// Gives every lease its full time from `now`: the first tick after an
+    /// open, so that neither the coordinator's downtime nor the time it took
+    /// to open expires a lease its worker would have renewed.
+    pub fn regrace(&self, now: Millis) {
+        self.lock().table.regrace(now, self.lease_ttl);
+    }
+
     /// The holder gives a job back, at `now`.
     pub fn release(&self, by: &LeaseRef, now: Millis) -> Result<(), CoordError> {
         let mut inner = self.lock();
@@ -291,22 +319,12 @@ impl Scheduler {
         // Inside the lock, only what cannot wait: heartbeats queue on it.
         let mut inner = self.lock();
         let touched = inner.table.expire(now);
-        // Swapped out whole (as many again will come by the next tick).
-        let room = HashSet::with_capacity(inner.dirty.len());
-        let dirty = std::mem::replace(&mut inner.dirty, room);
         let rows: Vec<Job> = touched.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         self.write_behind(inner, |s| {
             s.put_jobs(&rows)?;
             touched.iter().try_for_each(|id| s.event(&format!("job {id}: lease expired")))
         })?;
-        let dirty: Vec<JobId> = dirty.into_iter().filter(|id| !touched.contains(id)).collect();
-        // Heartbeat-renewed rows only carry progress for status readers, and
-        // there can be thousands: a few at a time, each row as it is now.
-        for batch in dirty.chunks(DIRTY_BATCH) {
-            let inner = self.lock();
-            let rows: Vec<Job> = batch.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
-            self.write_behind(inner, |s| s.put_jobs(&rows))?;
-        }
+        self.write_renewals()?;
         if !touched.is_empty() {
             self.store.flush()?;
         }

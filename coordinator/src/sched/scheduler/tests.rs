@@ -438,3 +438,17 @@ fn a_worker_gets_no_more_jobs_than_its_slots_and_registrations_are_rate_bounded(
     assert_eq!(c.store().workers().unwrap().len(), before, "nothing stored");
     assert!(c.register("later", 1, 20).is_ok(), "a moment later it is taken");
 }
+
+#[test]
+fn the_first_tick_after_an_open_gives_every_lease_its_full_time_again() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    c.submit(SWEEP).unwrap();
+    let (w, _) = c.register("h", 1, 0).unwrap();
+    let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+    // The store took 5 s to open, say: the lease's 1 s ran out meanwhile.
+    c.regrace(5_000);
+    assert_eq!(c.tick(5_500).unwrap(), 0, "no lease expires for the coordinator's own time");
+    assert_eq!(c.job(&job.id).unwrap().attempt, job.attempt);
+    assert_eq!(c.tick(6_001).unwrap(), 1, "a lease its worker does not renew still expires");
+}
