@@ -20,8 +20,8 @@
 //!
 //! [`store_open`]: crate::store::open
 
-mod blob_sync;
 pub(crate) mod bulk;
+mod durable;
 pub mod file_bytes;
 pub mod fsync_times;
 mod migrate;
@@ -36,8 +36,8 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use crate::model::ids::{JobId, SweepId, WorkerId};
 use crate::model::jobs::Job;
 use crate::model::sweep_file::Sweep;
-use crate::store::blob_sync::BlobSync;
 use crate::store::bulk::Bulk;
+use crate::store::durable::Durable;
 use open::Seal;
 
 /// What this build writes in `meta/format`. Format 1 stores are upgraded
@@ -166,9 +166,9 @@ struct Durability {
     flushing: Mutex<u64>,
     /// How long each fsync of the store took.
     times: crate::store::fsync_times::FsyncTimes,
-    /// The blob files each flush makes durable too, which sled does not
-    /// ([`crate::store::blob_sync`]).
-    blobs: BlobSync,
+    /// What makes each flush durable, which sled's is not
+    /// ([`crate::store::durable`]).
+    files: Durable,
 }
 
 /// The store.
@@ -406,9 +406,9 @@ impl Store {
         self.db.flush()?;
         // Before the flush counts: the log it made durable may point at them.
         self.sync
-            .blobs
+            .files
             .sync()
-            .map_err(|e| StoreError::Access { path: "the store's blob files".into(), reason: e.to_string() })?;
+            .map_err(|e| StoreError::Access { path: "the store's files (fsync)".into(), reason: e.to_string() })?;
         self.sync.times.observe(start.elapsed());
         *seq += 1;
         if let Some(seal) = &self.seal {

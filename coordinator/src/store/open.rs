@@ -21,8 +21,8 @@ use std::path::Path;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 
-use super::blob_sync::BlobSync;
 use super::bulk::Bulk;
+use super::durable::Durable;
 use super::{migrate, Durability, Store, StoreError, FORMAT};
 
 /// The seal file, beside sled's own files.
@@ -208,7 +208,7 @@ impl Store {
     /// [`migrate`] upgrades. Only a `new` store gets the marker.
     fn open_db(at: &Path, dir: &Path, new: bool) -> Result<(Self, bool), StoreError> {
         let path = dir.display().to_string();
-        let db = sled::open(at).map_err(|e| open_error(&path, e))?;
+        let db = super::durable::config(at).open().map_err(|e| open_error(&path, e))?;
         let meta = db.open_tree("meta")?;
         let recovered = match meta.get("seq")? {
             Some(v) => u64::from_be_bytes(v.as_ref().try_into().map_err(|_| StoreError::Damaged {
@@ -241,7 +241,7 @@ impl Store {
             durable: AtomicU64::default(),
             flushing: Mutex::new(recovered),
             times: Default::default(),
-            blobs: BlobSync::new(at),
+            files: Durable::open(at).map_err(|e| access(dir, &e))?,
         };
         let store = Self {
             sync: Arc::new(sync),

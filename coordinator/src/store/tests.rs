@@ -262,10 +262,9 @@ fn a_flush_makes_the_blob_of_a_big_result_durable_too() {
     let r = JobResult { metrics: Default::default(), records, traces_json: "[]".into() };
     s.put_result(&job(), &Store::encode_result(&r), KeptNets::default()).unwrap();
     s.flush().unwrap();
-    let blobs = &s.sync.blobs;
     let on_disk = std::fs::read_dir(d.path().join("blobs")).unwrap().count();
     assert!(on_disk > 0, "the records made no blob file: the test tests nothing");
-    assert_eq!(blobs.unsynced(), Vec::<std::ffi::OsString>::new(), "a flushed store left blob files unsynced");
+    assert_eq!(s.sync.files.unsynced(), Vec::<std::ffi::OsString>::new(), "a flushed store left files unsynced");
     assert_eq!(s.result(&job().id).unwrap(), Some(r));
 }
 

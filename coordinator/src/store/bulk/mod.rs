@@ -44,6 +44,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard, TryLockError};
 
+use crate::store::durable::Durable;
 use crate::store::file_bytes::{for_each_piece, FileBytes};
 use crate::store::StoreError;
 use layout::Generation;
@@ -110,12 +111,17 @@ struct Live {
     generation: Generation,
     db: sled::Db,
     pieces: sled::Tree,
+    /// What makes its flushes durable ([`crate::store::durable`]).
+    durable: Durable,
 }
 
 impl Live {
     fn open(root: &Path, generation: Generation) -> Result<Self, StoreError> {
-        let db = sled::Config::new().path(generation.path(root)).segment_size(SEGMENT).cache_capacity(CACHE).open()?;
-        Ok(Self { generation, pieces: db.open_tree("pieces")?, db })
+        let at = generation.path(root);
+        let db = crate::store::durable::config(&at).segment_size(SEGMENT).cache_capacity(CACHE).open()?;
+        let durable = Durable::open(&at)
+            .map_err(|e| StoreError::Access { path: at.display().to_string(), reason: e.to_string() })?;
+        Ok(Self { generation, pieces: db.open_tree("pieces")?, db, durable })
     }
 }
 
@@ -249,7 +255,12 @@ impl Bulk {
 
     /// Makes every write so far durable.
     pub(super) fn flush(&self) -> Result<(), StoreError> {
-        self.live().db.flush()?;
+        let live = self.live();
+        live.db.flush()?;
+        live.durable.sync().map_err(|e| StoreError::Access {
+            path: "the checkpoint database (fsync)".into(),
+            reason: e.to_string(),
+        })?;
         Ok(())
     }
 

@@ -9,7 +9,7 @@ use crate::query::runs::Detail;
 use crate::sched::requests::{LeaseReply, Revised};
 
 fn worker(c: &Scheduler) -> WorkerId {
-    c.register("h", 1, 0).unwrap().0
+    c.register("h", 4, 0).unwrap().0
 }
 
 /// Leases and completes every queued job; returns their ids in order.
