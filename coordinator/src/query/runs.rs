@@ -39,6 +39,9 @@ pub struct RunData {
     pub traces: Traces,
     /// Its budgets, settings, attempts, worker, host and wall time.
     pub info: RunInfo,
+    /// Why part of it was left out (what is stored of it does not
+    /// decode); empty when nothing was.
+    pub note: String,
 }
 
 /// A sweep's runs.
@@ -64,6 +67,11 @@ impl SweepData {
         let report = aggregate::report(&self.id.0, &self.name, &self.grid, &self.plain_runs(), boot);
         let targets = self.adaptive.as_ref().map(|a| adaptive::targets(a, &report));
         (report, targets)
+    }
+
+    /// What was left out of which run, one line each.
+    pub fn notes(&self) -> impl Iterator<Item = String> + '_ {
+        self.runs.iter().filter(|r| !r.note.is_empty()).map(|r| format!("run {}: {}", r.job_id, r.note))
     }
 
     /// The runs alone, for [`crate::analysis::aggregate::report`].
@@ -103,6 +111,38 @@ fn run_state(state: &JobState) -> RunState {
     }
 }
 
+/// What was read of one succeeded run.
+#[derive(Default)]
+struct Read {
+    metrics: Option<sim_core::RunMetrics>,
+    records: Vec<EpisodeRecord>,
+    traces: Traces,
+}
+
+/// Reads a succeeded run's result, as much as decodes: a run whose
+/// result is unreadable is left out (no metrics), one whose traces alone
+/// are unreadable keeps its metrics; the note says which. So no query
+/// fails as a whole because one stored run is bad.
+fn readable(store: &Store, job: &JobId, detail: Detail) -> (Read, String) {
+    let unreadable = |what: &str, e: &dyn std::fmt::Display| {
+        crate::model::quoted::bounded(format!("its stored {what} do not decode ({e}): left out"))
+    };
+    if detail == Detail::Metrics {
+        return match store.metrics(job) {
+            Ok(metrics) => (Read { metrics, ..Read::default() }, String::new()),
+            Err(e) => (Read::default(), unreadable("metrics", &e)),
+        };
+    }
+    match store.result(job) {
+        Ok(Some(r)) => match serde_json::from_str(&r.traces_json) {
+            Ok(traces) => (Read { metrics: Some(r.metrics), records: r.records, traces }, String::new()),
+            Err(e) => (Read { metrics: Some(r.metrics), records: r.records, traces: vec![] }, unreadable("traces", &e)),
+        },
+        Ok(None) => (Read::default(), String::new()),
+        Err(e) => (Read::default(), unreadable("results", &e)),
+    }
+}
+
 /// Reads `sweep`'s runs; `jobs` gives their current states (the live table
 /// when a coordinator serves, the stored rows otherwise).
 pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Result<SweepData, CoordError> {
@@ -112,22 +152,16 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
     for (job_id, spec) in sweep.current() {
         let row = rows.get(&job_id).copied();
         let mut state = row.map_or(RunState::Pending, |j| run_state(&j.state));
-        let (metrics, records, traces) = match (state, detail) {
-            (RunState::Succeeded, Detail::Metrics) => (store.metrics(&job_id)?, vec![], vec![]),
-            (RunState::Succeeded, Detail::Full) => match store.result(&job_id)? {
-                Some(r) => {
-                    let traces = serde_json::from_str(&r.traces_json).map_err(|e| CoordError::Invalid {
-                        field: format!("traces of {job_id}"),
-                        reason: e.to_string(),
-                    })?;
-                    (Some(r.metrics), r.records, traces)
-                }
-                None => (None, vec![], vec![]),
-            },
-            _ => (None, vec![], vec![]),
+        let (read, mut note) = match state {
+            RunState::Succeeded => readable(store, &job_id, detail),
+            _ => (Read::default(), String::new()),
         };
+        let Read { metrics, records, traces } = read;
         if metrics.is_none() && state == RunState::Succeeded {
             state = RunState::Pending;
+            if note.is_empty() {
+                note = "succeeded, but no result is stored: left out".into();
+            }
         }
         let info = RunInfo::of(spec, row, &hosts);
         runs.push(RunData {
@@ -136,6 +170,7 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
             records,
             traces,
             info,
+            note,
         });
     }
     // Refined weights in the order they were added, as the adaptive rule

@@ -305,6 +305,7 @@ pub fn runs_to_pb(data: &SweepData) -> Vec<pb::RunResult> {
             traces_json: to_json(&r.traces, r.traces.is_empty()),
             info_json: to_json(&r.info, false),
             adaptive_json: data.adaptive.as_ref().map(|a| to_json(a, false)).unwrap_or_default(),
+            note: r.note.clone(),
         })
         .collect()
 }
@@ -335,6 +336,7 @@ pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
             info: json("run info", &m.job_id, &m.info_json)?,
             job_id: JobId(m.job_id),
             run: Run { w_j: m.w_j, seed: m.seed, state, metrics },
+            note: m.note,
         });
     }
     Ok(SweepData { id, name, grid, runs, adaptive })
@@ -409,6 +411,7 @@ mod tests {
             run: Run { w_j: 0.5, seed: 1, state, metrics },
             records: vec![],
             traces: vec![],
+            note: "its stored traces do not decode (x): left out".into(),
             info: RunInfo {
                 train_steps: 3000,
                 attempts: 2,

@@ -17,6 +17,7 @@ use coordinator::query::runs::{self, Detail, SweepData};
 use coordinator::query::snapshot::{self, Snapshot};
 use coordinator::rpc::client;
 use coordinator::store::Store;
+use std::io::Write as _;
 
 use crate::args::{BootArgs, Conn};
 
@@ -183,12 +184,18 @@ pub fn write_files(out: &Path, files: &[(String, Vec<u8>)]) -> anyhow::Result<()
     Ok(())
 }
 
-/// A sweep's runs, from `--data` or over gRPC.
+/// A sweep's runs, from `--data` or over gRPC; a note on stderr for each
+/// run left out because what is stored of it does not decode.
 pub async fn sweep_data(conn: &Conn, sweep: Option<&SweepId>, detail: Detail) -> anyhow::Result<SweepData> {
-    if let Some(dir) = &conn.data {
-        return Ok(runs::from_store(&read_store(dir)?, sweep, detail)?);
+    let data = match &conn.data {
+        Some(dir) => runs::from_store(&read_store(dir)?, sweep, detail)?,
+        None => client::sweep_data(&mut connect(conn).await?, sweep, detail).await?,
+    };
+    let mut err = std::io::stderr().lock();
+    for note in data.notes() {
+        let _ = writeln!(err, "note: {note}");
     }
-    Ok(client::sweep_data(&mut connect(conn).await?, sweep, detail).await?)
+    Ok(data)
 }
 
 /// A request refused as given (exit 2), for what the binary checks itself.

@@ -452,3 +452,23 @@ fn the_first_tick_after_an_open_gives_every_lease_its_full_time_again() {
     assert_eq!(c.job(&job.id).unwrap().attempt, job.attempt);
     assert_eq!(c.tick(6_001).unwrap(), 1, "a lease its worker does not renew still expires");
 }
+
+#[test]
+fn a_query_leaves_out_what_of_a_stored_run_does_not_decode_and_names_it() {
+    let d = dir();
+    let c = open(d.path(), 0);
+    let (w, jobs) = three_leased(&c);
+    // A result stored before the door checked traces (older builds).
+    let bad = JobResult { traces_json: "{this is not json".into(), ..result(0.0) };
+    c.complete(&by(&w, &jobs[0]), &bad, 2).unwrap();
+    c.complete(&by(&w, &jobs[1]), &result(0.25), 2).unwrap();
+    let full = c.results(None, Detail::Full).unwrap();
+    let notes: Vec<String> = full.notes().collect();
+    assert_eq!(notes.len(), 1, "{notes:?}");
+    assert!(notes[0].starts_with(&format!("run {}: its stored traces do not decode", jobs[0].id)), "{notes:?}");
+    let run = full.runs.iter().find(|r| r.job_id == jobs[0].id).unwrap();
+    assert_eq!(run.run.state, RunState::Succeeded, "its metrics still count");
+    assert!(run.run.metrics.is_some() && run.traces.is_empty());
+    assert_eq!(full.runs.iter().filter(|r| r.run.state == RunState::Succeeded).count(), 2);
+    assert_eq!(c.results(None, Detail::Metrics).unwrap().notes().count(), 0, "metrics alone decode");
+}
