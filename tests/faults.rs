@@ -4,8 +4,11 @@
 //! its jobs fail with faults of its own, charged to no job, it backs off,
 //! is quarantined (status, `--json`, `/metrics`), and the healthy worker
 //! finishes every run, bit-identical to `worker train`. Reasons name files
-//! relative to the work directory. Mounting needs root: elsewhere the test
-//! says so and passes, except under CI=true.
+//! relative to the work directory. And a coordinator whose disk runs
+//! low, then full: checkpoint bytes are refused below `--min-free-mb`
+//! while results land, and a full disk makes `serve` exit 75 for its
+//! supervisor (here the test) to restart it, with nothing lost. Mounting
+//! needs root: elsewhere the tests say so and pass, except under CI=true.
 
 use std::process::Command;
 use std::time::Duration;
@@ -17,10 +20,10 @@ use crate::util::{
 };
 
 /// A tmpfs of `size` mounted on `at`, unmounted when dropped.
-struct Tmpfs(std::path::PathBuf);
+pub struct Tmpfs(std::path::PathBuf);
 
 impl Tmpfs {
-    fn mount(at: &std::path::Path, size: &str) -> Option<Self> {
+    pub fn mount(at: &std::path::Path, size: &str) -> Option<Self> {
         std::fs::create_dir_all(at).unwrap();
         let o = Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"]).arg(at).output();
         match o {
@@ -36,11 +39,16 @@ impl Tmpfs {
     }
 
     /// Fills it: a file that grows until the disk says no more.
-    fn fill(&self) {
+    pub fn fill(&self) {
+        self.fill_leaving("filler", 0);
+    }
+
+    /// Fills it with file `name` until at most `leave` bytes are free.
+    pub fn fill_leaving(&self, name: &str, leave: u64) {
         use std::io::Write;
-        let mut f = std::fs::File::create(self.0.join("filler")).unwrap();
+        let mut f = std::fs::File::create(self.0.join(name)).unwrap();
         let block = vec![0u8; 64 * 1024];
-        loop {
+        while self.free() > leave {
             match f.write(&block) {
                 Ok(0) => break,
                 Ok(_) => {}
@@ -51,6 +59,22 @@ impl Tmpfs {
             }
         }
         let _ = f.sync_all();
+    }
+}
+
+impl Tmpfs {
+    /// Bytes free on it.
+    pub fn free(&self) -> u64 {
+        let c = std::ffi::CString::new(self.0.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: statvfs fills the struct we own from a valid C path.
+        let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+        assert_eq!(unsafe { libc::statvfs(c.as_ptr(), &mut st) }, 0);
+        st.f_bavail * st.f_frsize
+    }
+
+    /// Removes file `name` from it.
+    pub fn remove(&self, name: &str) {
+        std::fs::remove_file(self.0.join(name)).unwrap();
     }
 }
 
@@ -131,4 +155,79 @@ fn a_worker_with_a_full_disk_is_quarantined_and_charges_no_job_while_a_healthy_o
 
 fn log(dir: &std::path::Path, name: &str) -> String {
     std::fs::read_to_string(dir.join(name)).unwrap_or_default()
+}
+
+#[test]
+fn a_coordinator_disk_that_runs_low_refuses_checkpoints_keeps_results_and_a_full_one_exits_75_for_a_restart() {
+    let tmp_dir = tmp("coord-disk");
+    let dir = tmp_dir.path();
+    let Some(disk) = Tmpfs::mount(&dir.join("small"), "64M") else { return };
+    let data = dir.join("small/data");
+    let flags = ["--lease-ttl", "3s", "--min-free-mb", "16"];
+    let c = Coordinator::start(&data, 0, &flags);
+    let o = c.cli(&["submit", root().join("examples/ci.toml").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // Low: 8 MB free, under the 16 the coordinator keeps. Checkpoints are
+    // refused, the jobs go on, and every result lands.
+    disk.fill_leaving("low", 8 << 20);
+    let mut w = join(&c.url, &dir.join("work"), &dir.join("w.log"));
+    exited_ok(&mut w, Duration::from_secs(300));
+    let status = c.status();
+    assert_eq!(status["counts"]["succeeded"], 4, "{status}\n{}", log(dir, "w.log"));
+    let wlog = log(dir, "w.log");
+    assert!(wlog.contains("checkpoint not taken") && wlog.contains("below --min-free-mb 16"), "{wlog}");
+
+    // Full: the next write that needs room fails, and the coordinator
+    // exits 75 rather than failing every request from then on.
+    disk.fill_leaving("full", 0);
+    let big = dir.join("big.toml");
+    let seeds =
+        "w_j = [0.0, 0.001, 0.002, 0.003]\nseeds = 500\ntrain_steps = 10\ntest_steps = 10\ncheckpoint_every = 10\n";
+    std::fs::write(&big, format!("name = \"big\"\n{seeds}")).unwrap();
+    let o = c.cli(&["submit", big.to_str().unwrap()]);
+    assert!(!o.status.success(), "a sweep stored on a full disk: {}", String::from_utf8_lossy(&o.stdout));
+    let mut c = c;
+    let mut code = None;
+    wait_until("serve to exit on its full disk", Duration::from_secs(30), || {
+        code = c.child.try_wait().unwrap().map(|s| s.code());
+        code.is_some()
+    });
+    assert_eq!(code, Some(Some(75)), "the exit code a supervisor restarts on");
+
+    // The supervisor's part: space freed, the same command again. Nothing
+    // acknowledged was lost, and the store writes again.
+    disk.remove("full");
+    disk.remove("low");
+    let (data, _) = c.kill();
+    let c = Coordinator::start(&data, 0, &flags);
+    let status = c.status();
+    assert_eq!(status["counts"]["succeeded"], 4, "{status}");
+    let ci = status["sweeps"][0]["sweep_id"].as_str().unwrap().to_owned();
+    let o = c.cli(&["submit", big.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (data, _) = c.kill();
+    let rows = export_sweep(&data, &ci);
+    assert_eq!(rows.len(), 4);
+    for (w_j, seed, metrics) in rows {
+        assert_eq!(metrics, reference(&w_j.to_string(), &seed.to_string(), CI_BUDGETS), "w_j {w_j} seed {seed}");
+    }
+    drop(disk);
+}
+
+/// Stored results of sweep `id`, from a stopped coordinator's store.
+fn export_sweep(data: &std::path::Path, id: &str) -> Vec<(f64, u64, Value)> {
+    let o = Command::new(crate::util::COORDINATOR)
+        .args(["export", "--format", "json", "--sweep", id, "--data"])
+        .arg(data)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Value = serde_json::from_slice(&o.stdout).unwrap();
+    rows.as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| !r["metrics"].is_null())
+        .map(|r| (r["w_j"].as_f64().unwrap(), r["seed"].as_u64().unwrap(), r["metrics"].clone()))
+        .collect()
 }

@@ -109,6 +109,7 @@ async fn main() -> anyhow::Result<()> {
             checkpoint_mb_per_s: budget,
             background: coordinator::runtime::priority::Demotion::DEDICATED,
             hosts: coordinator::web::AllowedHosts::defaults(),
+            min_free_mb: 0,
         };
         let task = tokio::spawn(server::run(listener, state, opts, async {
             let _ = stop_rx.await;

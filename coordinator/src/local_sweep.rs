@@ -96,6 +96,7 @@ pub async fn run_local(
         // The workers train in this process, on every CPU.
         background: crate::runtime::priority::Demotion::SHARED,
         hosts: crate::web::AllowedHosts::defaults(),
+        min_free_mb: crate::rpc::server::DEFAULT_MIN_FREE_MB,
     };
     let server = tokio::spawn(server::run(listener, state.clone(), server_opts, async {
         let _ = server_stop_rx.await;

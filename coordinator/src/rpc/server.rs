@@ -22,6 +22,11 @@ use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
 use crate::web::{Access, AllowedHosts, Peer};
 
+/// The default headroom a store's disk keeps beyond checkpoint bytes, MB
+/// (our choice): room for some thousands of results and the store's own
+/// log segments, where one study's checkpoints take hundreds of MB each.
+pub const DEFAULT_MIN_FREE_MB: u64 = 512;
+
 /// Server options.
 #[derive(Debug, Clone)]
 pub struct Options {
@@ -40,7 +45,19 @@ pub struct Options {
     pub background: Demotion,
     /// The `Host` names the HTTP routes answer ([`crate::web::hosts`]).
     pub hosts: AllowedHosts,
+    /// Checkpoint bytes are refused while the store's disk has less free,
+    /// MB; 0 is no limit.
+    pub min_free_mb: u64,
 }
+
+/// The exit code of a coordinator whose store failed (sysexits'
+/// `EX_TEMPFAIL`): a supervisor that restarts it mends it.
+pub const STORE_FAILED_EXIT: u8 = 75;
+
+/// Why `serve` stopped by itself: its store can write no more.
+#[derive(Debug, thiserror::Error)]
+#[error("the store can write no more ({0}): exiting with code 75 for a supervisor to restart the coordinator")]
+pub struct StoreFailed(pub String);
 
 /// Checks `authorization: Bearer <token>` in constant time.
 #[derive(Clone)]
@@ -102,6 +119,9 @@ pub async fn run(
     // lease's time counts again from the first tick (a store may take a
     // while to open), and the ticker stops the moment shutdown begins,
     // since workers cannot renew while the server drains.
+    // A store that can write no more (its disk filled) stops the server:
+    // only a new process mends it ([`crate::store::Store::failed`]).
+    let (failed_tx, mut failed_rx) = tokio::sync::watch::channel(None::<String>);
     let ticker = {
         let state = state.clone();
         tokio::spawn(async move {
@@ -115,6 +135,10 @@ pub async fn run(
                     Ok(Err(e)) => tracing::error!(error = %e, "lease expiry failed"),
                     _ => {}
                 }
+                if let Some(why) = state.store().failed() {
+                    let _ = failed_tx.send(Some(why));
+                    return;
+                }
             }
         })
     };
@@ -123,7 +147,9 @@ pub async fn run(
     let tls = acceptor(&opts)?;
     let auth = Auth(opts.token.map(|t| Arc::new(t.into_bytes())));
     let intake = Intake::new(opts.checkpoint_mb_per_s).map_err(anyhow::Error::msg)?;
-    let svc = CoordinatorServer::new(Service::new(state.clone(), opts.heartbeat_ms, intake, opts.background.bulk)?)
+    let svc = Service::new(state.clone(), opts.heartbeat_ms, intake, opts.background.bulk)?
+        .with_min_free_mb(opts.min_free_mb);
+    let svc = CoordinatorServer::new(svc)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     // HTTP/2 pings find peers that vanished without closing.
@@ -149,7 +175,10 @@ pub async fn run(
         .layer(axum::middleware::from_fn(with_peer));
     let stop_ticking = ticker.abort_handle();
     let shutdown = async move {
-        shutdown.await;
+        tokio::select! {
+            () = shutdown => {}
+            _ = failed_rx.wait_for(Option::is_some) => tracing::error!("the store failed: shutting down"),
+        }
         stop_ticking.abort();
     };
     let result = builder
@@ -158,6 +187,13 @@ pub async fn run(
         .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits, tls), shutdown)
         .await;
     ticker.abort();
+    if let Some(why) = state.store().failed() {
+        // Never dropped: sled's drop flushes, and after an I/O error of its
+        // write path that flush waits for ever. Everything acknowledged is
+        // durable already, and the process is about to exit.
+        std::mem::forget(state);
+        return Err(StoreFailed(why).into());
+    }
     // The rows of leases and renewals since the last tick, then a flush;
     // no expiry, which the next start's first tick decides.
     tokio::task::spawn_blocking(move || -> anyhow::Result<()> {

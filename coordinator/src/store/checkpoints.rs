@@ -215,7 +215,7 @@ impl Store {
         // Pieces of an earlier copy that was never committed.
         bulk.remove(key.as_bytes())?;
         let pointer = bulk.put(key.as_bytes(), &bytes)?;
-        bulk.flush()?;
+        self.watched(bulk.flush())?;
         Ok(KeptNets(Some((key, IVec::from(pointer)))))
     }
 

@@ -79,6 +79,17 @@ impl Durable {
         self.files.sync()?;
         Ok(())
     }
+
+    /// Bytes free to unprivileged writers on the file system of the log.
+    pub(super) fn free_bytes(&self) -> io::Result<u64> {
+        use std::os::fd::AsRawFd;
+        // SAFETY: fstatvfs fills the struct we own from an fd we hold open.
+        let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+        if unsafe { libc::fstatvfs(self.log.as_raw_fd(), &mut st) } != 0 {
+            return Err(io::Error::last_os_error());
+        }
+        Ok(st.f_bavail.saturating_mul(st.f_frsize))
+    }
 }
 
 /// sled's configuration for a database at `path` whose flushes this module

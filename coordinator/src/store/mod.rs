@@ -166,6 +166,8 @@ struct Durability {
     flushing: Mutex<u64>,
     /// How long each fsync of the store took.
     times: crate::store::fsync_times::FsyncTimes,
+    /// Why the store can write no more ([`Store::failed`]).
+    failed: Mutex<Option<String>>,
     /// What makes each flush durable, which sled's is not
     /// ([`crate::store::durable`]).
     files: Durable,
@@ -388,9 +390,48 @@ impl Store {
         self.db.size_on_disk().unwrap_or(0) + bulk
     }
 
+    /// Bytes free on the store's file system, for the headroom checkpoint
+    /// bytes must leave (`serve --min-free-mb`).
+    pub fn free_bytes(&self) -> Result<u64, StoreError> {
+        self.sync
+            .files
+            .free_bytes()
+            .map_err(|e| StoreError::Access { path: "the store's disk".into(), reason: e.to_string() })
+    }
+
     /// Makes every write so far durable (fsync), sharing one flush among
-    /// concurrent callers.
+    /// concurrent callers. A flush that fails leaves the store failed for
+    /// good ([`Store::failed`]).
     pub fn flush(&self) -> Result<(), StoreError> {
+        let flushed = self.flush_once();
+        self.watched(flushed)
+    }
+
+    /// Why the store can write no more, if a flush failed: sled 0.34.7
+    /// keeps the first I/O error of its write path (a full disk) and fails
+    /// every later write with it, and a failed fsync leaves the state of
+    /// the page cache unknown. Only a new process mends either: `serve`
+    /// exits then, with a code of its own, for its supervisor to restart
+    /// it (docs/operations.md, "Exit codes").
+    pub fn failed(&self) -> Option<String> {
+        self.sync.failed.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// `r`, recording an I/O error as the store's failure
+    /// ([`Store::failed`]).
+    pub(crate) fn watched<T>(&self, r: Result<T, StoreError>) -> Result<T, StoreError> {
+        let io = matches!(&r, Err(StoreError::Sled(sled::Error::Io(_)) | StoreError::Access { .. }));
+        if let (true, Err(e)) = (io, &r) {
+            let mut failed = self.sync.failed.lock().unwrap_or_else(|p| p.into_inner());
+            if failed.is_none() {
+                tracing::error!("the store failed: {e}");
+                *failed = Some(e.to_string());
+            }
+        }
+        r
+    }
+
+    fn flush_once(&self) -> Result<(), StoreError> {
         let target = self.sync.written.load(Ordering::SeqCst);
         if self.sync.durable.load(Ordering::SeqCst) >= target {
             return Ok(());

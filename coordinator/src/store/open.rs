@@ -241,6 +241,7 @@ impl Store {
             durable: AtomicU64::default(),
             flushing: Mutex::new(recovered),
             times: Default::default(),
+            failed: Mutex::default(),
             files: Durable::open(at).map_err(|e| access(dir, &e))?,
         };
         let store = Self {

@@ -96,7 +96,8 @@ impl Store {
     /// [`Store::commit_checkpoint`].
     pub(crate) fn stage_finish(&self, mut st: Staging) -> Result<(), StoreError> {
         self.close(&mut st)?;
-        self.bulk()?.flush()?;
+        let flushed = self.bulk()?.flush();
+        self.watched(flushed)?;
         let mut c = Change::default();
         for (name, key, pointer) in &st.done {
             let tree = if is_replay(name) { Tree::Replay } else { Tree::Checkpoints };

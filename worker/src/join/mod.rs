@@ -31,12 +31,16 @@ use tonic::{Code, Status};
 
 use crate::checkpoint;
 use crate::retry::{retry, Patience};
-use crate::runner::ThreadsPerJob;
+use crate::runner::{JobError, ThreadsPerJob};
 use crate::JobSpec;
 use faults::Backoff;
 use held::Held;
 use report::{fail, report, report_of, Report};
 use trainer::Trainer;
+
+/// How long a run that ended waits for its last checkpoint's upload
+/// before it reports anyway (our choice).
+const LAST_UPLOAD_WAIT: Duration = Duration::from_secs(10);
 
 /// How to join.
 #[derive(Debug, Clone)]
@@ -377,9 +381,29 @@ async fn train(
     let outcome = tokio::task::spawn_blocking(move || trainer.join())
         .await?
         .map_err(|_| faults::LocalFault("training thread panicked".into()))?;
-    // The trainer dropped its sender: the uploader drains and ends.
-    if let Err(s) = uploader.await? {
-        tracing::warn!(job = %job.job_id, "last checkpoint not stored: {}", s.message());
+    // The trainer dropped its sender: the uploader drains and ends. A job
+    // stopped mid-run is handed on from its last checkpoint, so that one
+    // is waited for (its retries end with the shutdown's grace); a run
+    // that ended has its result, which must not wait behind an upload the
+    // coordinator refuses or cannot take (its disk full, say): the upload
+    // gets a short while, then the report goes first.
+    let handed_on = matches!(outcome, Err(JobError::Stopped { .. }));
+    let uploaded = if handed_on {
+        Ok(uploader.await?)
+    } else {
+        let abort = uploader.abort_handle();
+        let waited = tokio::time::timeout(LAST_UPLOAD_WAIT, uploader).await;
+        if waited.is_err() {
+            abort.abort();
+        }
+        waited.map(|joined| joined.ok().unwrap_or(Ok(())))
+    };
+    match uploaded {
+        Ok(Err(s)) => tracing::warn!(job = %job.job_id, "last checkpoint not stored: {}", s.message()),
+        Err(_) => {
+            tracing::warn!(job = %job.job_id, "last checkpoint not stored within {LAST_UPLOAD_WAIT:?}: reporting first")
+        }
+        Ok(Ok(())) => {}
     }
     lock(leases).remove(&job.job_id);
     report_of(job, outcome).map(Some)

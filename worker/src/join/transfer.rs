@@ -20,7 +20,7 @@ fn newest<T>(first: T, rx: &mut mpsc::UnboundedReceiver<T>) -> T {
 
 /// Uploads each checkpoint as it appears: the replay chunks not sent yet,
 /// then the nets and state. A refused upload (superseded attempt) stops
-/// the job.
+/// the job; one the coordinator has no room for is skipped.
 pub(super) async fn upload_loop(
     client: Client,
     patience: Patience,
@@ -45,6 +45,12 @@ pub(super) async fn upload_loop(
                 .await;
         match sent {
             Ok(()) => sent_until = pushed,
+            // The coordinator cannot take checkpoint bytes now (its disk is
+            // low, say): the job goes on, and the next upload carries every
+            // replay row since the last one stored.
+            Err(s) if s.code() == Code::ResourceExhausted => {
+                tracing::warn!(job = %job.job_id, step, "checkpoint not taken: {}", s.message());
+            }
             Err(s) => {
                 tracing::warn!(job = %job.job_id, "checkpoint upload refused: {}", s.message());
                 stop.store(true, Ordering::Relaxed);

@@ -389,6 +389,11 @@ pub struct ServeArgs {
     /// (421), which stops DNS rebinding; gRPC is not checked.
     #[arg(long, value_name = "NAME")]
     pub allowed_host: Vec<String>,
+    /// Refuse checkpoint bytes (resource_exhausted; the jobs go on) while
+    /// the data directory's disk has less than this many MB free, so that
+    /// results, which are small, keep landing; 0 is no limit.
+    #[arg(long, default_value_t = coordinator::rpc::server::DEFAULT_MIN_FREE_MB)]
+    pub min_free_mb: u64,
 }
 
 #[cfg(test)]

@@ -67,6 +67,9 @@ async fn main() -> ExitCode {
 /// bad flags too), 1 when it could not be carried out (unreachable,
 /// damaged, I/O, anything else). 0 and 130 (interrupted) are not failures.
 fn exit_code(e: &anyhow::Error) -> u8 {
+    if e.chain().any(|c| c.is::<server::StoreFailed>()) {
+        return server::STORE_FAILED_EXIT;
+    }
     let refused = e.chain().any(|c| {
         let status = c.downcast_ref::<tonic::Status>().or_else(|| match c.downcast_ref::<ClientError>() {
             Some(ClientError::Rpc(s)) => Some(s),
@@ -224,6 +227,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
         checkpoint_mb_per_s: a.checkpoint_mb_per_s,
         background: if a.shares_machine { Demotion::SHARED } else { Demotion::DEDICATED },
         hosts: AllowedHosts::new(&a.allowed_host).map_err(|e| Refused(e.to_string()))?,
+        min_free_mb: a.min_free_mb,
     };
     // Everything that can be refused is refused before the store is
     // touched or "listening" is printed.

@@ -33,6 +33,8 @@ pub struct Service {
     bulk: BulkPool,
     /// How fast uploads are taken in.
     intake: Intake,
+    /// Free bytes the store's disk must keep beyond checkpoint bytes.
+    min_free_bytes: u64,
 }
 
 impl Service {
@@ -41,7 +43,30 @@ impl Service {
     /// on a thread of class `bulk`.
     pub fn new(state: Arc<Scheduler>, heartbeat_ms: u64, intake: Intake, bulk: ThreadClass) -> std::io::Result<Self> {
         let threads = BulkThreads { class: bulk, ..BulkThreads::default() };
-        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(threads)?, intake })
+        Ok(Self { state, heartbeat_ms, bulk: BulkPool::start(threads)?, intake, min_free_bytes: 0 })
+    }
+
+    /// The same, refusing checkpoint bytes while the store's disk has less
+    /// than `mb` MB free (`serve --min-free-mb`): results, which are small,
+    /// keep landing when checkpoints no longer do.
+    pub fn with_min_free_mb(mut self, mb: u64) -> Self {
+        self.min_free_bytes = mb.saturating_mul(1 << 20);
+        self
+    }
+
+    /// `resource_exhausted` while the store's disk is below its headroom.
+    fn headroom(&self) -> Result<(), Status> {
+        if self.min_free_bytes == 0 {
+            return Ok(());
+        }
+        let free = self.state.store().free_bytes().map_err(|e| status_of(e.into()))?;
+        if free < self.min_free_bytes {
+            let (free_mb, min_mb) = (free >> 20, self.min_free_bytes >> 20);
+            return Err(Status::resource_exhausted(format!(
+                "coordinator disk: {free_mb} MB free, below --min-free-mb {min_mb}: checkpoint refused, the job goes on"
+            )));
+        }
+        Ok(())
     }
 
     /// Runs scheduler work that moves checkpoint bytes on the bulk threads,

@@ -69,6 +69,7 @@ impl Service {
                 let by = convert::lease_ref(chunk.job.clone())?;
                 self.as_worker(&key, &by.worker)?;
                 self.state.holds(&by).map_err(status_of)?;
+                self.headroom()?;
                 *upload = Some(self.state.stage_begin(&by, chunk.step));
             }
             // Until the budget has room, the stream is not read on. Taken

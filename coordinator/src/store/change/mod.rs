@@ -133,6 +133,11 @@ impl Writing<'_> {
     /// Applies `change` atomically (module docs). A change of one operation
     /// is that write alone.
     pub(super) fn apply(&self, change: &Change) -> Result<(), StoreError> {
+        let applied = self.apply_once(change);
+        self.store.watched(applied)
+    }
+
+    fn apply_once(&self, change: &Change) -> Result<(), StoreError> {
         let store = self.store;
         // A change whose writes failed half-way is finished first: its
         // record would be overwritten.
