@@ -16,7 +16,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 use crate::util::{
-    exited_ok, export, get_with, join, reference, root, tmp, under_ci, wait_until, Coordinator, CI_BUDGETS,
+    exited_ok, export, export_of, get_with, join, reference, root, tmp, under_ci, wait_until, Coordinator, CI_BUDGETS,
 };
 
 /// A tmpfs of `size` mounted on `at`, unmounted when dropped.
@@ -207,27 +207,10 @@ fn a_coordinator_disk_that_runs_low_refuses_checkpoints_keeps_results_and_a_full
     let o = c.cli(&["submit", big.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (data, _) = c.kill();
-    let rows = export_sweep(&data, &ci);
+    let rows = export_of(&data, Some(&ci));
     assert_eq!(rows.len(), 4);
     for (w_j, seed, metrics) in rows {
         assert_eq!(metrics, reference(&w_j.to_string(), &seed.to_string(), CI_BUDGETS), "w_j {w_j} seed {seed}");
     }
     drop(disk);
-}
-
-/// Stored results of sweep `id`, from a stopped coordinator's store.
-fn export_sweep(data: &std::path::Path, id: &str) -> Vec<(f64, u64, Value)> {
-    let o = Command::new(crate::util::COORDINATOR)
-        .args(["export", "--format", "json", "--sweep", id, "--data"])
-        .arg(data)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let rows: Value = serde_json::from_slice(&o.stdout).unwrap();
-    rows.as_array()
-        .unwrap()
-        .iter()
-        .filter(|r| !r["metrics"].is_null())
-        .map(|r| (r["w_j"].as_f64().unwrap(), r["seed"].as_u64().unwrap(), r["metrics"].clone()))
-        .collect()
 }

@@ -192,8 +192,14 @@ pub fn reference(w_j: &str, seed: &str, budgets: [&str; 3]) -> Value {
 
 /// Stored results by `(w_j, seed)`, read from a stopped coordinator's store.
 pub fn export(data: &Path) -> Vec<(f64, u64, Value)> {
+    export_of(data, None)
+}
+
+/// The same, of sweep `sweep` when the store holds several.
+pub fn export_of(data: &Path, sweep: Option<&str>) -> Vec<(f64, u64, Value)> {
     let o = Command::new(COORDINATOR)
         .args(["export", "--format", "json", "--data", data.to_str().unwrap()])
+        .args(sweep.map(|s| ["--sweep", s]).into_iter().flatten())
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
