@@ -14,6 +14,7 @@ use serde_json::Value;
 mod access;
 mod chaos;
 mod clients;
+mod crowds;
 mod dashboard;
 mod drain;
 mod faults;
@@ -571,56 +572,6 @@ fn delete_removes_a_sweep_and_an_unknown_one_is_refused() {
     let again = c.cli(&["delete", &id]);
     assert_eq!(again.status.code(), Some(2), "{}", String::from_utf8_lossy(&again.stderr));
     assert!(String::from_utf8_lossy(&again.stderr).contains(&format!("unknown sweep `{id}`")));
-}
-
-/// User plus system CPU seconds of process `pid` so far.
-fn cpu_seconds(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    // Fields after the parenthesised name; utime and stime are 14 and 15.
-    let rest = &stat[stat.rfind(')').unwrap() + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
-    // SAFETY: sysconf has no preconditions.
-    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
-}
-
-#[test]
-fn idle_connections_past_the_fd_limit_neither_spin_the_coordinator_nor_lock_out_status() {
-    use std::os::unix::process::CommandExt;
-    let tmp_dir = tmp("idle");
-    let dir = tmp_dir.path();
-    let mut serve = Command::new(COORDINATOR);
-    serve
-        .args(["serve", "--listen", "127.0.0.1:0", "--data", dir.join("data").to_str().unwrap()])
-        .env("RUST_LOG", "error")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    // SAFETY: setrlimit is async-signal-safe; the struct lives on this stack.
-    unsafe {
-        serve.pre_exec(|| {
-            let lim = libc::rlimit { rlim_cur: 256, rlim_max: 256 };
-            if libc::setrlimit(libc::RLIMIT_NOFILE, &lim) == 0 {
-                Ok(())
-            } else {
-                Err(std::io::Error::last_os_error())
-            }
-        });
-    }
-    let mut child = serve.spawn().unwrap();
-    let addr = announced(child.stderr.take().unwrap(), "listening on ");
-    // More idle connections than the process has file descriptors.
-    let idle: Vec<std::net::TcpStream> = (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
-    assert!(idle.len() >= 250, "only {} connections opened", idle.len());
-    let (cpu0, t0) = (cpu_seconds(child.id()), std::time::Instant::now());
-    let o = Command::new(COORDINATOR).args(["status", "--coordinator", &format!("http://{addr}")]).output().unwrap();
-    let waited = t0.elapsed().as_secs_f64();
-    let cpu = cpu_seconds(child.id()) - cpu0;
-    let _ = child.kill();
-    let _ = child.wait();
-    assert!(o.status.success(), "status failed after {waited:.1} s: {}", String::from_utf8_lossy(&o.stderr));
-    assert!(waited < 30.0, "status took {waited:.1} s");
-    assert!(cpu < 0.5 * waited + 0.5, "the coordinator spun: {cpu:.2} s of CPU in {waited:.2} s");
-    drop(idle);
 }
 
 /// Inputs read without a bound, or refused as a failure rather than as

@@ -1,8 +1,10 @@
 //! Network partitions between real hosts: the coordinator and each worker
 //! in a Linux network namespace of its own, joined by veth pairs with
 //! addresses only inside them, made and torn down by the test. A link is
-//! cut with `ip link set ... down` on the coordinator's end, so the worker
-//! sees silence, not refusals.
+//! cut with `ip link set ... down` on the coordinator's end, or its
+//! packets dropped by an nftables rule in the worker's namespace with the
+//! link up (a black hole, as a firewall or a dead switch makes), so the
+//! worker sees silence, not refusals.
 //!
 //! Without the rights to make namespaces (not root) the tests skip, saying
 //! so; under `CI=true` they must run.
@@ -77,6 +79,37 @@ impl Hosts {
     /// The coordinator's end of worker `n`'s link (1-based).
     fn link(&self, n: usize) -> String {
         format!("{}c{n}", self.coordinator.trim_end_matches('c'))
+    }
+
+    /// Drops (`true`) every packet between worker `n` and the coordinator,
+    /// its link up, or lets them pass again.
+    fn black_hole(&self, n: usize, on: bool) {
+        let worker = &self.workers[n - 1];
+        let nft = |rules: &str| {
+            let o = Command::new("ip")
+                .args(["netns", "exec", worker, "nft", "-f", "-"])
+                .stdin(Stdio::piped())
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .and_then(|mut c| {
+                    use std::io::Write;
+                    c.stdin.take().unwrap().write_all(rules.as_bytes())?;
+                    c.wait_with_output()
+                })
+                .expect("the nft command (nftables)");
+            assert!(o.status.success(), "nft: {}", String::from_utf8_lossy(&o.stderr));
+        };
+        let peer = format!("10.213.{n}.1");
+        if on {
+            nft(&format!(
+                "table inet hole {{\n\
+                 chain drop_in {{ type filter hook input priority 0; ip saddr {peer} drop; }}\n\
+                 chain drop_out {{ type filter hook output priority 0; ip daddr {peer} drop; }}\n}}\n"
+            ));
+        } else {
+            nft("delete table inet hole\n");
+        }
     }
 
     /// Cuts (`false`) or restores worker `n`'s link.
@@ -209,10 +242,40 @@ fn mid_training(budgets: [&str; 3]) -> String {
     (every + (train - every) / 8).to_string()
 }
 
+/// How a test cuts a worker off.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Cut {
+    /// Its link down.
+    Link,
+    /// Its packets dropped, its link up.
+    BlackHole,
+}
+
+impl Cut {
+    fn apply(self, hosts: &Hosts, n: usize, cut: bool) {
+        match self {
+            Cut::Link => hosts.set_link(n, !cut),
+            Cut::BlackHole => hosts.black_hole(n, cut),
+        }
+    }
+}
+
 #[test]
 fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_identically() {
-    let Some(hosts) = Hosts::new("p", 2) else { return };
-    let tmp_dir = tmp("partition-worker");
+    cut_off_worker("p", Cut::Link);
+}
+
+/// Without HTTP/2 pings of its own, a worker whose packets vanish would
+/// learn of it only when TCP gives up, some 15 minutes on: here its
+/// heartbeats fail within the pings' ten seconds, while the link is up.
+#[test]
+fn a_black_holed_worker_finds_its_connection_dead_by_its_pings_and_its_job_resumes_elsewhere() {
+    cut_off_worker("h", Cut::BlackHole);
+}
+
+fn cut_off_worker(tag: &str, how: Cut) {
+    let Some(hosts) = Hosts::new(tag, 2) else { return };
+    let tmp_dir = tmp(&format!("partition-worker-{tag}"));
     let dir = tmp_dir.path();
     let s = serve(&hosts, &dir.join("data"));
     let sweep = dir.join("long.toml");
@@ -235,7 +298,14 @@ fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_i
     wait_until("a checkpoint stored", Duration::from_secs(300), || {
         committed_checkpoint(&run_page(&hosts, &s, &run)) >= Some(every)
     });
-    hosts.set_link(1, false);
+    how.apply(&hosts, 1, true);
+    if how == Cut::BlackHole {
+        let w1 = || std::fs::read_to_string(dir.join("w1.log")).unwrap();
+        let before = w1().matches("heartbeat failed").count();
+        wait_until("worker 1 to find its connection dead", Duration::from_secs(25), || {
+            w1().matches("heartbeat failed").count() > before
+        });
+    }
     // Past the 3 s lease: the coordinator requeues the job, attempt 2.
     wait_until("the lease to expire", Duration::from_secs(60), || {
         let st = status(&hosts, &s);
@@ -245,7 +315,7 @@ fn a_worker_cut_off_past_its_lease_is_fenced_and_its_job_resumes_elsewhere_bit_i
     wait_until("worker 2 to take attempt 2", Duration::from_secs(60), || attempt(&status(&hosts, &s)) >= 2);
     // Worker 1 comes back while worker 2 runs the job: its heartbeats and
     // uploads for attempt 1 are refused, and it stops.
-    hosts.set_link(1, true);
+    how.apply(&hosts, 1, false);
     let refused = |log: &str| log.contains("lease revoked") || log.contains("refused");
     wait_until("worker 1's attempt refused", Duration::from_secs(120), || {
         refused(&std::fs::read_to_string(dir.join("w1.log")).unwrap())

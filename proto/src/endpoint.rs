@@ -3,6 +3,8 @@
 //! `https://` (a given CA, else the system's roots), and the failures that
 //! retrying cannot mend told apart from those it can.
 
+use std::time::Duration;
+
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
 /// Why an endpoint could not be made.
@@ -25,14 +27,34 @@ pub enum EndpointError {
     Tls(#[source] tonic::transport::Error),
 }
 
+/// How often a client pings an HTTP/2 connection, idle or not, and how
+/// long it waits for the answer (our choice). A connection whose packets
+/// are dropped (a firewall, a dead switch port) sends no reset: without
+/// pings, a call on it waits for TCP to give up, some 15 minutes, while
+/// its leases expire. With them, it is found dead within ten seconds, its
+/// calls fail and are retried on a new connection. A ping is a few bytes:
+/// a thousand workers' two connections make 400 a second.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(5);
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// The longest a worker's lease calls (register, heartbeat, lease,
+/// complete, fail, release) may take before they fail and are retried
+/// (our choice): far above a completion's, well below a lease's default.
+pub const CALL_TIMEOUT: Duration = Duration::from_secs(30);
+
 /// The endpoint of the coordinator at `url`. An `https://` URL is reached
 /// over TLS, trusting `ca_pem` (a PEM CA certificate) when given and the
-/// system's roots otherwise.
+/// system's roots otherwise. Its connections are pinged
+/// ([`KEEPALIVE_INTERVAL`]).
 pub fn endpoint(url: &str, ca_pem: Option<&[u8]>) -> Result<Endpoint, EndpointError> {
     // A bare `host:port` is what people type: it means plaintext gRPC.
     let url = &with_scheme(url);
     let endpoint =
         Endpoint::from_shared(url.to_owned()).map_err(|source| EndpointError::Url { url: url.to_owned(), source })?;
+    let endpoint = endpoint
+        .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+        .keep_alive_while_idle(true);
     if !url.starts_with("https://") {
         return match ca_pem {
             Some(_) => Err(EndpointError::CaWithoutTls(url.to_owned())),
@@ -68,9 +90,10 @@ pub struct Channels {
 }
 
 impl Channels {
-    /// Two connections to `endpoint`.
+    /// Two connections to `endpoint`; calls on the first time out after
+    /// [`CALL_TIMEOUT`] (uploads, on the second, take as long as they take).
     pub fn lazy(endpoint: &Endpoint) -> Self {
-        Self { calls: endpoint.connect_lazy(), bytes: endpoint.connect_lazy() }
+        Self { calls: endpoint.clone().timeout(CALL_TIMEOUT).connect_lazy(), bytes: endpoint.connect_lazy() }
     }
 }
 

@@ -1,12 +1,15 @@
 //! One accepted connection ([`Conn`]), holding its slot of the server's
-//! connection limit until it closes: closed when its client stays silent
-//! too long, with TCP keepalive and no Nagle delay, reading at most
-//! [`READ_SLICE`] bytes a turn before it lets the other connections go
-//! first. The plain and the TLS listener both serve it.
+//! connection limit until it closes: closed when it makes no proven
+//! request in time, when [`super::admission`] closes it to make room, or
+//! when its client stays silent too long; with TCP keepalive and no Nagle
+//! delay, reading at most [`READ_SLICE`] bytes a turn before it lets the
+//! other connections go first. The plain and the TLS listener both serve
+//! it, and its standing travels with each request ([`ConnInfo`]).
 
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Duration;
 
@@ -15,6 +18,8 @@ use tokio::net::TcpStream;
 use tokio::sync::OwnedSemaphorePermit;
 use tokio::time::{Instant, Sleep};
 use tonic::transport::server::{Connected, TcpConnectInfo};
+
+use super::admission::Standing;
 
 /// Bytes a connection reads in one turn on an async thread before it
 /// yields to the others (our choice). The async threads run the
@@ -26,14 +31,25 @@ use tonic::transport::server::{Connected, TcpConnectInfo};
 /// which a worker across a WAN needs large.
 pub const READ_SLICE: usize = 64 * 1024;
 
+/// What a request knows of its connection: the peer's address, and the
+/// standing that a request with the token proves.
+#[derive(Clone)]
+pub struct ConnInfo {
+    pub tcp: TcpConnectInfo,
+    pub standing: Arc<Standing>,
+}
+
 /// One accepted connection, holding its slot until it closes.
 pub struct Conn {
     inner: TcpStream,
     _slot: OwnedSemaphorePermit,
-    /// Fires at the latest time the client may stay silent, or earlier:
-    /// re-armed lazily from `heard` when it fires, so that a read costs a
-    /// clock read rather than a timer-wheel update.
+    standing: Arc<Standing>,
+    /// Fires at the latest time the connection may live unproven, then at
+    /// the latest its client may stay silent, or earlier: re-armed lazily
+    /// from `heard` when it fires, so that a read costs a clock read
+    /// rather than a timer-wheel update.
     deadline: Pin<Box<Sleep>>,
+    born: Instant,
     heard: Option<Instant>,
     idle: Duration,
     /// Bytes read in this turn, against [`READ_SLICE`].
@@ -41,40 +57,58 @@ pub struct Conn {
 }
 
 impl Conn {
-    pub(super) fn new(inner: TcpStream, slot: OwnedSemaphorePermit, first_byte: Duration, idle: Duration) -> Self {
+    /// A connection that must be proven within `first_request` and then
+    /// speak at least every `idle`.
+    pub(super) fn new(
+        inner: TcpStream,
+        slot: OwnedSemaphorePermit,
+        standing: Standing,
+        first_request: Duration,
+        idle: Duration,
+    ) -> Self {
         // Without TCP_NODELAY, a small response that follows another waits
         // out the peer's delayed ACK (some 40 ms).
         let _ = inner.set_nodelay(true);
         let keepalive = socket2::TcpKeepalive::new().with_time(Duration::from_secs(60));
         let _ = socket2::SockRef::from(&inner).set_tcp_keepalive(&keepalive);
-        let deadline = Box::pin(tokio::time::sleep(first_byte));
-        Self { inner, _slot: slot, deadline, heard: None, idle, this_turn: 0 }
+        let deadline = Box::pin(tokio::time::sleep(first_request));
+        let standing = Arc::new(standing);
+        Self { inner, _slot: slot, standing, deadline, born: Instant::now(), heard: None, idle, this_turn: 0 }
     }
 
-    /// Whether the client has been silent too long; re-arms the timer when
-    /// it fired early.
-    fn silent_too_long(&mut self, cx: &mut Context<'_>) -> bool {
+    /// Whether the connection is past its time: still unproven when the
+    /// first deadline fires, or silent too long; re-arms the timer when it
+    /// fired early.
+    fn past_its_time(&mut self, cx: &mut Context<'_>) -> bool {
         loop {
             if self.deadline.as_mut().poll(cx).is_pending() {
                 return false;
             }
-            match self.heard {
-                Some(at) if at + self.idle > Instant::now() => self.deadline.as_mut().reset(at + self.idle),
-                _ => return true,
+            if !self.standing.is_proven() {
+                return true;
             }
+            let since = self.heard.unwrap_or(self.born);
+            if since + self.idle <= Instant::now() {
+                return true;
+            }
+            self.deadline.as_mut().reset(since + self.idle);
         }
     }
 }
 
 impl Connected for Conn {
-    type ConnectInfo = TcpConnectInfo;
-    fn connect_info(&self) -> TcpConnectInfo {
-        self.inner.connect_info()
+    type ConnectInfo = ConnInfo;
+    fn connect_info(&self) -> ConnInfo {
+        ConnInfo { tcp: self.inner.connect_info(), standing: self.standing.clone() }
     }
 }
 
 impl AsyncRead for Conn {
     fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        // Only an unproven connection is ever told to close.
+        if !self.standing.is_proven() && self.standing.closed(cx.waker()) {
+            return Poll::Ready(Err(io::Error::new(io::ErrorKind::ConnectionAborted, "closed to make room")));
+        }
         if self.this_turn >= READ_SLICE {
             // Its slice is used: to the back of the queue, woken at once.
             self.this_turn = 0;
@@ -90,8 +124,8 @@ impl AsyncRead for Conn {
             }
             Poll::Pending => {
                 self.this_turn = 0;
-                if self.silent_too_long(cx) {
-                    Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "client silent")))
+                if self.past_its_time(cx) {
+                    Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, "no proven request, or silent")))
                 } else {
                     Poll::Pending
                 }
@@ -138,6 +172,7 @@ mod tests {
     use tokio::sync::Semaphore;
 
     use super::*;
+    use crate::rpc::admission::{Admission, Quota};
 
     /// A waker that counts its wakes.
     struct Count(AtomicUsize);
@@ -163,7 +198,8 @@ mod tests {
         };
         let (stream, _) = listener.accept().await.unwrap();
         let slot = Arc::new(Semaphore::new(1)).acquire_owned().await.unwrap();
-        let mut conn = Conn::new(stream, slot, Duration::from_secs(30), Duration::from_secs(30));
+        let standing = Admission::new(Quota::of(4)).admit(addr.ip());
+        let mut conn = Conn::new(stream, slot, standing, Duration::from_secs(30), Duration::from_secs(30));
         let count = Arc::new(Count(AtomicUsize::new(0)));
         let waker = Waker::from(count.clone());
         let mut cx = Context::from_waker(&waker);
@@ -194,5 +230,76 @@ mod tests {
         assert_eq!(got.len(), sent.len());
         assert!(got == sent, "the bytes came out changed or out of order");
         assert!(yields >= 3, "{yields} yields for {} bytes", sent.len());
+    }
+
+    /// A connection accepted from a client on loopback, admitted by
+    /// `admission`, with the client's end.
+    async fn accepted(admission: &Admission, first_request: Duration) -> (Conn, TcpStream) {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let client = TcpStream::connect(listener.local_addr().unwrap()).await.unwrap();
+        let (stream, peer) = listener.accept().await.unwrap();
+        let slot = Arc::new(Semaphore::new(1)).acquire_owned().await.unwrap();
+        let standing = admission.admit(peer.ip());
+        (Conn::new(stream, slot, standing, first_request, Duration::from_secs(30)), client)
+    }
+
+    /// Reads `conn` to its end: the bytes, or the error that ended it.
+    async fn drain(mut conn: Conn) -> Result<usize, io::Error> {
+        use tokio::io::AsyncReadExt;
+        let (mut n, mut buf) = (0, [0u8; 64]);
+        loop {
+            match conn.read(&mut buf).await? {
+                0 => return Ok(n),
+                k => n += k,
+            }
+        }
+    }
+
+    /// A byte every 20 ms for `for_ms`, then the end.
+    async fn trickle(mut client: TcpStream, for_ms: u64) {
+        let until = Instant::now() + Duration::from_millis(for_ms);
+        while Instant::now() < until {
+            if client.write_all(b"x").await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let _ = client.shutdown().await;
+    }
+
+    #[tokio::test]
+    async fn an_unproven_connection_ends_at_its_deadline_though_its_client_trickles() {
+        let admission = Admission::new(Quota::of(8));
+        let (conn, client) = accepted(&admission, Duration::from_millis(300)).await;
+        let writer = tokio::spawn(trickle(client, 5_000));
+        let start = Instant::now();
+        let err = drain(conn).await.expect_err("an unproven connection must end");
+        assert_eq!(err.kind(), io::ErrorKind::TimedOut);
+        let took = start.elapsed();
+        assert!(took >= Duration::from_millis(290) && took < Duration::from_secs(3), "ended after {took:?}");
+        writer.abort();
+    }
+
+    #[tokio::test]
+    async fn a_proven_connection_outlives_that_deadline() {
+        let admission = Admission::new(Quota::of(8));
+        let (conn, client) = accepted(&admission, Duration::from_millis(100)).await;
+        conn.connect_info().standing.prove();
+        let writer = tokio::spawn(trickle(client, 600));
+        let n = drain(conn).await.expect("a proven connection reads on to its end");
+        assert!(n >= 10, "{n} bytes");
+        writer.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_connection_closed_to_make_room_ends_its_pending_read() {
+        let admission = Admission::new(Quota { unproven: 8, per_peer: 1 });
+        let (conn, _client) = accepted(&admission, Duration::from_secs(60)).await;
+        let reader = tokio::spawn(drain(conn));
+        tokio::task::yield_now().await;
+        // A second connection from the same peer, past its share of one.
+        let (_newer, _newer_client) = accepted(&admission, Duration::from_secs(60)).await;
+        let ended = tokio::time::timeout(Duration::from_secs(5), reader).await.expect("the read ends at once");
+        assert_eq!(ended.unwrap().expect_err("closed").kind(), io::ErrorKind::ConnectionAborted);
     }
 }

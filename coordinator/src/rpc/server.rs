@@ -7,11 +7,13 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
+use axum::extract::State;
+
 use proto::v1::coordinator_server::CoordinatorServer;
 use tokio::net::TcpListener;
-use tonic::transport::server::TcpConnectInfo;
 use tonic::{Request, Status};
 
+use super::conn::ConnInfo;
 use super::incoming::{self, Limits};
 use super::intake::Intake;
 use super::service::Service;
@@ -20,7 +22,7 @@ use crate::model::jobs::now_ms;
 use crate::runtime::priority::Demotion;
 use crate::sched::scheduler::Scheduler;
 use crate::web::metrics::Metrics;
-use crate::web::{Access, AllowedHosts, Peer};
+use crate::web::{Access, AllowedHosts, Peer, Vouched};
 
 /// The default headroom a store's disk keeps beyond checkpoint bytes, MB
 /// (our choice): room for some thousands of results and the store's own
@@ -88,13 +90,34 @@ fn check_bearer(authorization: Option<&[u8]>, token: &[u8]) -> Result<(), String
 }
 
 /// Names the peer's address in a request's extensions as the web reads it
-/// ([`Peer`]), from the connection information tonic puts there.
-async fn with_peer(mut req: axum::extract::Request, next: axum::middleware::Next) -> axum::response::Response {
-    let addr = req.extensions().get::<TcpConnectInfo>().and_then(TcpConnectInfo::remote_addr);
-    if let Some(addr) = addr {
+/// ([`Peer`]), from the connection's information ([`ConnInfo`]); and
+/// proves the connection ([`super::admission`]) when the request carries
+/// the token (or no token is set), or the web vouches for it (a logged-in
+/// browser).
+async fn admit(
+    State(token): State<Option<Arc<Vec<u8>>>>,
+    mut req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let conn = req.extensions().get::<ConnInfo>().cloned();
+    let Some(conn) = conn else { return next.run(req).await };
+    if let Some(addr) = conn.tcp.remote_addr() {
         req.extensions_mut().insert(Peer(addr.ip()));
     }
-    next.run(req).await
+    // A bool, not a closure over `req`: the body is not `Sync`, and a
+    // borrow held across the await below would make the future not `Send`.
+    let carries_token = token.as_deref().is_none_or(|want| {
+        let got = req.headers().get(axum::http::header::AUTHORIZATION).map(|v| v.as_bytes());
+        check_bearer(got, want).is_ok()
+    });
+    if carries_token {
+        conn.standing.prove();
+    }
+    let resp = next.run(req).await;
+    if resp.extensions().get::<Vouched>().is_some() {
+        conn.standing.prove();
+    }
+    resp
 }
 
 /// Serves until `shutdown` resolves.
@@ -172,7 +195,7 @@ pub async fn run(
         .merge(crate::web::router(state.clone(), access, metrics.clone())?)
         .fallback(move |req| crate::web::fallback(req, tls_on))
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer))
-        .layer(axum::middleware::from_fn(with_peer));
+        .layer(axum::middleware::from_fn_with_state(auth.0.clone(), admit));
     let stop_ticking = ticker.abort_handle();
     let shutdown = async move {
         tokio::select! {

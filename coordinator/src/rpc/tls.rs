@@ -17,9 +17,9 @@ use tokio_rustls::rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio_rustls::rustls::{self, ServerConfig};
 use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
-use tonic::transport::server::{Connected, TcpConnectInfo};
+use tonic::transport::server::Connected;
 
-use super::conn::Conn;
+use super::conn::{Conn, ConnInfo};
 
 /// Why a certificate and key make no TLS server.
 #[derive(Debug, thiserror::Error)]
@@ -69,8 +69,8 @@ pub enum Stream {
 }
 
 impl Connected for Stream {
-    type ConnectInfo = TcpConnectInfo;
-    fn connect_info(&self) -> TcpConnectInfo {
+    type ConnectInfo = ConnInfo;
+    fn connect_info(&self) -> ConnInfo {
         match self {
             Stream::Plain(c) => c.connect_info(),
             Stream::Tls(t) => t.get_ref().0.connect_info(),

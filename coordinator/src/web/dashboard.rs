@@ -15,7 +15,7 @@ use axum::{Form, Router};
 use serde::Deserialize;
 
 use super::login::{Csrf, Login};
-use super::{call, ApiError, Peer, Web};
+use super::{call, ApiError, Peer, Vouched, Web};
 use crate::analysis::aggregate::METRICS;
 use crate::model::ids::{JobId, SweepId};
 use crate::model::jobs::now_ms;
@@ -89,7 +89,9 @@ async fn secure_headers(mut resp: Response) -> Response {
 async fn logged_in(State(web): State<Web>, mut req: Request, next: Next) -> Response {
     if let Some(csrf) = web.gate.admits(req.headers(), Instant::now()) {
         req.extensions_mut().insert(csrf);
-        return next.run(req).await;
+        let mut resp = next.run(req).await;
+        resp.extensions_mut().insert(Vouched);
+        return resp;
     }
     if req.method() == Method::GET {
         return Redirect::to("/login").into_response();
@@ -114,6 +116,7 @@ async fn login(State(web): State<Web>, peer: Option<Extension<Peer>>, Form(form)
             if let Ok(v) = HeaderValue::from_str(&cookie) {
                 resp.headers_mut().insert(header::SET_COOKIE, v);
             }
+            resp.extensions_mut().insert(Vouched);
             resp
         }
         // No token set: nothing to log in to.

@@ -42,6 +42,12 @@ pub use hosts::AllowedHosts;
 #[derive(Debug, Clone, Copy)]
 pub struct Peer(pub std::net::IpAddr);
 
+/// Put in a response's extensions when the request came from a logged-in
+/// browser: `rpc` then counts its connection as proven, as it does one that
+/// carried the token ([`crate::rpc`]'s connection admission).
+#[derive(Debug, Clone, Copy)]
+pub struct Vouched;
+
 /// Who may reach the routes, and how.
 #[derive(Clone)]
 pub struct Access {
