@@ -62,7 +62,7 @@ fn figures_tag(page: &[u8]) -> Option<String> {
 /// shown: the status line's code and the body.
 pub async fn fetch(conn: &mut BufReader<TcpStream>, path: &str, tag: Option<&str>) -> anyhow::Result<(u16, Vec<u8>)> {
     let shown = tag.map(|t| format!("X-Mergesweep-Figures: {t}\r\n")).unwrap_or_default();
-    let req = format!("GET {path} HTTP/1.1\r\nHost: bench\r\n{shown}\r\n");
+    let req = format!("GET {path} HTTP/1.1\r\nHost: localhost\r\n{shown}\r\n");
     conn.get_mut().write_all(req.as_bytes()).await?;
     let mut head = Vec::new();
     while !head.ends_with(b"\r\n\r\n") {

@@ -10,21 +10,15 @@ data="$(mktemp -d)"
 cargo bench -p worker --bench train >"$OUT/train.txt" 2>&1
 cargo bench -p sim-core >"$OUT/sim-core.txt" 2>&1
 cargo bench -p coordinator --bench pareto >"$OUT/pareto.txt" 2>&1
-# Two builds of `coordinator` alternated under one load generator (built
-# by `cargo bench ... --no-run`), which starts target/release/coordinator:
-# BEFORE and NOW are copies of that binary from the two builds. The stores
-# go to $TMPDIR (here /tmp, on the machine's disk).
+# The load benchmark, without and with uploads alternated, three rounds.
+# Its generator starts target/release/coordinator; the stores go to
+# $TMPDIR (here /tmp, on the machine's disk, where fsync is not free).
 LOAD=$(cargo bench -p coordinator --bench load --no-run 2>&1 | sed -n 's/.*Executable.*(\(.*\))/\1/p')
-BIN=target/release/coordinator
-for round in 1 2; do
+for round in 1 2 3; do
   for mode in plain uploads; do
-    for build in before now; do
-      if [ $build = before ]; then cp "$BEFORE" $BIN; else cp "$NOW" $BIN; fi
-      extra=; [ $mode = uploads ] && extra=--uploads
-      "$LOAD" 1000 60 --bench $extra >"$OUT/load-$mode-$build-$round.txt" 2>&1
-    done
+    extra=; [ $mode = uploads ] && extra=--uploads
+    "$LOAD" 1000 60 --bench $extra >"$OUT/load-$mode-$round.txt" 2>&1
   done
 done
-cp "$NOW" $BIN
 cargo bench -p coordinator --bench adaptive >"$OUT/adaptive.txt" 2>&1
 echo "raw output in $OUT"
