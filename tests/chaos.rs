@@ -11,6 +11,15 @@
 //! phase, result and report, where kills land too) until the kills are
 //! done. So the sweep cannot finish before its kills on however fast a
 //! CPU, and on a slow one the kills wait for the steps they chose.
+//!
+//! Two faults of a real cluster run beside the kills, where tmpfs mounts
+//! (root): a worker whose disk is full, never killed, which fails every
+//! job it takes with faults of its own, charged to none, until the
+//! coordinator quarantines it; and the coordinator's own disk, filled to
+//! the last byte at one point while training goes on, then freed. Full,
+//! the coordinator refuses checkpoint bytes and, at the first write that
+//! finds no room, exits 75, and the test restarts it as a supervisor
+//! would: the sweep still ends with nothing lost.
 
 use std::collections::HashSet;
 use std::path::Path;
@@ -21,6 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
 
+use crate::tmpfs::Tmpfs;
 use crate::util::{export, join_with, reference, signal, tmp, wait_until, Coordinator, Pauses, COORDINATOR};
 
 /// Sixteen checkpoints a job: kills land before, during and after them,
@@ -33,6 +43,8 @@ const RELEASES: std::ops::RangeInclusive<usize> = 2..=8;
 const MAY_FINISH: usize = 3;
 const WORKER_KILLS: usize = 20;
 const COORDINATOR_KILLS: usize = 5;
+/// The coordinator kill that the full disk of the coordinator replaces.
+const DISK_FILL_AT: usize = 2;
 
 /// Status as JSON, or `None` while the coordinator is down.
 fn try_status(url: &str) -> Option<Value> {
@@ -86,13 +98,34 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
         ),
     )
     .unwrap();
-    let ttl = ["--lease-ttl", "2s"];
-    let mut c = Coordinator::start(&dir.join("data"), 0, &ttl);
+    // Room to spare for the sweep's checkpoints, 16 MB of headroom kept.
+    let disk = Tmpfs::mount(&dir.join("disk"), "256M");
+    let data = if disk.is_some() { dir.join("disk/data") } else { dir.join("data") };
+    let ttl = ["--lease-ttl", "2s", "--min-free-mb", "16"];
+    let mut c = Coordinator::start(&data, 0, &ttl);
     assert!(c.cli(&["submit", sweep.to_str().unwrap()]).status.success());
     let url = c.url.clone();
     let train: u64 = BUDGETS[0].parse().unwrap();
     let pauses = Pauses::new(dir);
     let mut spawned = 0;
+    // The worker with a full disk, alone at first, never killed: it fails
+    // the jobs it takes with faults of its own until it is quarantined.
+    let full = Tmpfs::mount(&dir.join("full"), "4M");
+    let mut bad = full.as_ref().map(|f| {
+        std::fs::create_dir_all(dir.join("full/work")).unwrap();
+        f.fill();
+        join_with(&url, &dir.join("full/work"), &dir.join("bad.log"), &[])
+    });
+    if let Some(b) = bad.as_mut() {
+        let mut status = Value::Null;
+        wait_until("the full-disk worker to be quarantined", Duration::from_secs(120), || {
+            assert!(b.try_wait().unwrap().is_none(), "the full-disk worker exited: {}", log(dir, "bad.log"));
+            status = c.status();
+            status["quarantined"].as_array().is_some_and(|q| !q.is_empty())
+        });
+        let why = status["quarantined"][0]["reason"].as_str().unwrap_or_default();
+        assert!(why.contains("No space left on device"), "{status}");
+    }
     let mut workers: Vec<Child> = (0..2)
         .map(|_| {
             spawned += 1;
@@ -106,6 +139,8 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
     let mut last = 0;
     let mut finishing = HashSet::new();
     let mut finished = 0;
+    // Whether the coordinator's disk was filled (and it restarted).
+    let mut filled = false;
     while worker_kills < WORKER_KILLS || coordinator_kills < COORDINATOR_KILLS {
         assert!(start.elapsed() < Duration::from_secs(400), "chaos did not finish its kills in time");
         // A random point: some more training done since the last kill,
@@ -132,6 +167,13 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
             worker_kills += 1;
             spawned += 1;
             workers.push(spawn_worker(&url, dir, spawned, &pauses));
+        } else if let (Some(disk), DISK_FILL_AT, false) = (&disk, coordinator_kills, filled) {
+            fill_and_free(disk, &mut c, dir, &pauses, &mut rng, train, &mut finishing);
+            filled = true;
+            let (data, port) = c.kill();
+            c = Coordinator::start(&data, port, &ttl);
+            // Refused, so not stored: only the chaos sweep is.
+            assert_eq!(c.status()["sweeps"].as_array().map(Vec::len), Some(1), "the refused sweep was stored");
         } else {
             let (data, port) = c.kill();
             coordinator_kills += 1;
@@ -141,13 +183,19 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
     pauses.release_all();
     // How far the sweep had come at the last kill.
     let budget = 4 * train;
-    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers, {last} of {budget} training steps and {finished} of 4 jobs done at the last kill, {:.0} s", start.elapsed().as_secs_f64());
+    eprintln!("chaos: {worker_kills} worker and {coordinator_kills} coordinator SIGKILLs, {spawned} workers, {last} of {budget} training steps and {finished} of 4 jobs done at the last kill, the coordinator's disk filled and its exit 75 restarted: {filled}, {:.0} s", start.elapsed().as_secs_f64());
+    assert!(disk.is_none() || filled, "the coordinator's disk was never filled");
     wait_until("every job to succeed", Duration::from_secs(300), || {
         try_status(&url).is_some_and(|s| s["counts"]["succeeded"].as_u64() == Some(4))
     });
     for mut w in workers {
         let _ = w.kill();
         let _ = w.wait();
+    }
+    if let Some(b) = bad.as_mut() {
+        assert!(b.try_wait().unwrap().is_none(), "the full-disk worker exited: {}", log(dir, "bad.log"));
+        let _ = b.kill();
+        let _ = b.wait();
     }
     let (data, _) = c.kill();
 
@@ -162,6 +210,11 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
     let jobs: Value = serde_json::from_slice(&jobs.stdout).unwrap();
     let ids: Vec<&str> = jobs.as_array().unwrap().iter().map(|j| j["job_id"].as_str().unwrap()).collect();
     assert_eq!(ids.len(), 4);
+    if bad.is_some() {
+        // The full-disk worker's faults were its own: it was quarantined
+        // (above, and in the log), and no job failed for them.
+        assert!(events.contains("quarantined for") && events.contains("the worker's fault"), "{events}");
+    }
     for id in ids {
         let n = events.lines().filter(|l| l.starts_with(&format!("job {id} ")) && l.ends_with(" succeeded")).count();
         assert_eq!(n, 1, "job {id} completed {n} times:\n{events}");
@@ -189,4 +242,38 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
     let after = du(&data);
     assert_eq!((values(&after, "orphans"), values(&after, "final nets")), (0, 4), "{after}");
     assert_eq!(export(&data).len(), 4, "gc kept every result");
+}
+
+/// Fills the coordinator's `disk` to the last byte while some training
+/// goes on, and makes it write: a submission of 2,000 runs, which must be
+/// refused, after which `serve` must exit 75 (a full disk's code, which a
+/// supervisor restarts on). Then frees the disk.
+fn fill_and_free(
+    disk: &Tmpfs,
+    c: &mut Coordinator,
+    dir: &Path,
+    pauses: &Pauses,
+    rng: &mut ChaCha8Rng,
+    train: u64,
+    finishing: &mut HashSet<String>,
+) {
+    disk.fill_leaving("filler", 0);
+    release_some(pauses, rng, 4, train, finishing);
+    let probe = dir.join("probe.toml");
+    let runs =
+        "w_j = [0.0, 0.001, 0.002, 0.003]\nseeds = 500\ntrain_steps = 10\ntest_steps = 10\ncheckpoint_every = 10\n";
+    std::fs::write(&probe, format!("name = \"probe\"\n{runs}")).unwrap();
+    let o = c.cli(&["submit", probe.to_str().unwrap()]);
+    assert!(!o.status.success(), "a sweep stored on a full disk: {}", String::from_utf8_lossy(&o.stdout));
+    let mut code = None;
+    wait_until("serve to exit on its full disk", Duration::from_secs(30), || {
+        code = c.child.try_wait().unwrap().map(|s| s.code());
+        code.is_some()
+    });
+    assert_eq!(code, Some(Some(75)), "a full disk's exit code, which a supervisor restarts on");
+    disk.remove("filler");
+}
+
+fn log(dir: &Path, name: &str) -> String {
+    std::fs::read_to_string(dir.join(name)).unwrap_or_default()
 }

@@ -26,6 +26,7 @@ mod power_loss;
 mod queries;
 mod sessions;
 mod sweeps;
+mod tmpfs;
 mod util;
 
 use util::*;
