@@ -44,7 +44,7 @@ pub struct Peer(pub std::net::IpAddr);
 
 /// Put in a response's extensions when the request came from a logged-in
 /// browser: `rpc` then counts its connection as proven, as it does one that
-/// carried the token ([`crate::rpc`]'s connection admission).
+/// carried the token (its connection admission).
 #[derive(Debug, Clone, Copy)]
 pub struct Vouched;
 
