@@ -251,6 +251,36 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
     }
 }
 
+/// A reader that stops early (`coordinator sweep FILE | head -2`) used to
+/// make `print!` panic (exit 101) at the table, before the figures. Now
+/// the output ends quietly: the sweep stores every result, draws its
+/// figures and exits 0, and so does a query into a closed pipe.
+#[test]
+fn a_local_sweep_whose_reader_closes_the_pipe_still_finishes_and_exits_0() {
+    let tmp_dir = tmp("closed-pipe");
+    let data = tmp_dir.path().join("data");
+    let ci = root().join("examples/ci.toml");
+    let (mut child, _) = local_sweep(ci.to_str().unwrap(), &data, &[]);
+    drop(child.stdout.take());
+    let done = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "exit {:?}: {err}", done.status);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(data.join("plots/pareto.svg").exists(), "no figures: {err}");
+    assert_eq!(export(&data).len(), 4);
+
+    let mut jobs = Command::new(COORDINATOR)
+        .args(["jobs", "--data"])
+        .arg(&data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(jobs.stdout.take());
+    let o = jobs.wait_with_output().unwrap();
+    assert!(o.status.success(), "jobs into a closed pipe: {:?} {}", o.status, String::from_utf8_lossy(&o.stderr));
+}
+
 /// The ids that `download --help` and the docs' examples name are those
 /// `examples/ci.toml` really gets (ids are content hashes, the same on every
 /// machine), so that a user can paste them.

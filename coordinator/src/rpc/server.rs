@@ -56,6 +56,11 @@ pub struct Options {
 /// `EX_TEMPFAIL`): a supervisor that restarts it mends it.
 pub const STORE_FAILED_EXIT: u8 = 75;
 
+/// How long the calls in flight may take to end once the store failed
+/// (our choice): those that can end do so within it, and the rest are
+/// stuck in the failed store.
+const STORE_FAILED_DRAIN: Duration = Duration::from_secs(5);
+
 /// Why `serve` stopped by itself: its store can write no more.
 #[derive(Debug, thiserror::Error)]
 #[error("the store can write no more ({0}): exiting with code 75 for a supervisor to restart the coordinator")]
@@ -197,6 +202,7 @@ pub async fn run(
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer))
         .layer(axum::middleware::from_fn_with_state(auth.0.clone(), admit));
     let stop_ticking = ticker.abort_handle();
+    let mut failed_watch = failed_rx.clone();
     let shutdown = async move {
         tokio::select! {
             () = shutdown => {}
@@ -204,11 +210,25 @@ pub async fn run(
         }
         stop_ticking.abort();
     };
-    let result = builder
+    let serve = builder
         .accept_http1(true)
         .add_routes(tonic::service::Routes::from(all))
-        .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits, tls), shutdown)
-        .await;
+        .serve_with_incoming_shutdown(incoming::incoming(listener, opts.limits, tls), shutdown);
+    // A failed store may never answer the calls in flight (sled's writers
+    // wait for ever after an I/O error of its log: an upload staging a
+    // part when the disk filled), so their drain is bounded; what they
+    // would have stored was never acknowledged.
+    let stuck = async move {
+        let _ = failed_watch.wait_for(Option::is_some).await;
+        tokio::time::sleep(STORE_FAILED_DRAIN).await;
+        tracing::error!(
+            "calls in flight did not end {STORE_FAILED_DRAIN:?} after the store failed: exiting without them"
+        );
+    };
+    let result = tokio::select! {
+        r = serve => r,
+        () = stuck => Ok(()),
+    };
     ticker.abort();
     if let Some(why) = state.store().failed() {
         // Never dropped: sled's drop flushes, and after an I/O error of its

@@ -30,13 +30,18 @@ pub async fn submit(file: &Path, new_revision: bool, conn: &Conn) -> anyhow::Res
         n => format!(" ({n} of them shared with other sweeps, trained once)"),
     };
     match (&r.revised, r.created) {
-        (Some(v), _) => println!(
+        (Some(v), _) => outln!(
             "sweep {} revised (revision {}): {} added{shared}, {} kept, {} dropped: {} jobs",
-            r.sweep, v.number, v.added, v.kept, v.dropped, r.jobs
+            r.sweep,
+            v.number,
+            v.added,
+            v.kept,
+            v.dropped,
+            r.jobs
         ),
-        (None, true) => println!("sweep {} submitted: {} jobs{shared}", r.sweep, r.jobs),
+        (None, true) => outln!("sweep {} submitted: {} jobs{shared}", r.sweep, r.jobs),
         (None, false) => {
-            println!("sweep {} already stored (resubmission is idempotent): {} jobs", r.sweep, r.jobs)
+            outln!("sweep {} already stored (resubmission is idempotent): {} jobs", r.sweep, r.jobs)
         }
     }
     Ok(ExitCode::SUCCESS)
@@ -45,7 +50,7 @@ pub async fn submit(file: &Path, new_revision: bool, conn: &Conn) -> anyhow::Res
 /// `retry`: queues a sweep's failed and cancelled runs again.
 pub async fn retry(sweep: &str, diverged: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
     let (id, r) = client::retry(&mut connect(conn).await?, sweep, diverged).await?;
-    println!(
+    outln!(
         "sweep {id}: {} runs queued again ({} failed, {} cancelled, {} diverged)",
         r.total(),
         r.failed,
@@ -59,9 +64,9 @@ pub async fn retry(sweep: &str, diverged: bool, conn: &Conn) -> anyhow::Result<E
 pub async fn jobs(sweep: Option<&str>, json: bool, conn: &Conn) -> anyhow::Result<ExitCode> {
     let s = status(conn, sweep).await?;
     if json {
-        println!("{}", view::jobs_json(&s));
+        outln!("{}", view::jobs_json(&s));
     } else {
-        print!("{}", view::jobs_text(&s));
+        out!("{}", view::jobs_text(&s));
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -84,7 +89,7 @@ pub async fn compare(
     };
     let (x, y) = (sample(a)?, sample(b)?);
     let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
-    println!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
+    outln!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
     Ok(ExitCode::SUCCESS)
 }
 
@@ -94,7 +99,7 @@ pub fn du(data: &Path) -> anyhow::Result<ExitCode> {
     let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
     // The checkpoint database is counted too: a writable open.
     let usage = open_store(&dir)?.usage(&dir).context("reading the store")?;
-    print!("{}", disk::du(&usage));
+    out!("{}", disk::du(&usage));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -102,7 +107,7 @@ pub fn du(data: &Path) -> anyhow::Result<ExitCode> {
 pub fn gc(data: &Path) -> anyhow::Result<ExitCode> {
     let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
     let done = open_store(&dir)?.collect_garbage().context("collecting")?;
-    println!("{}", disk::collected(&done));
+    outln!("{}", disk::collected(&done));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -110,7 +115,7 @@ pub fn gc(data: &Path) -> anyhow::Result<ExitCode> {
 pub fn migrate(data: &Path) -> anyhow::Result<ExitCode> {
     let dir = Store::locate(data).with_context(|| format!("opening data directory {}", data.display()))?;
     let store = open_store(&dir)?;
-    println!("{}", disk::upgraded(&dir, store.upgraded()));
+    outln!("{}", disk::upgraded(&dir, store.upgraded()));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -119,13 +124,13 @@ pub async fn watch_status(sweep: Option<&str>, json: bool, watch: bool, conn: &C
     loop {
         let s = status(conn, sweep).await?;
         if json {
-            println!("{}", view::to_json(&s));
+            outln!("{}", view::to_json(&s));
         } else {
             // Watching in a terminal redraws in place: home, then clear.
             if watch && std::io::IsTerminal::is_terminal(&std::io::stdout()) {
-                print!("\x1b[H\x1b[2J");
+                out!("\x1b[H\x1b[2J");
             }
-            print!("{}", view::status_text(&s));
+            out!("{}", view::status_text(&s));
         }
         if !watch || !s.any_open() {
             return Ok(ExitCode::SUCCESS);
@@ -179,7 +184,7 @@ pub fn write_files(out: &Path, files: &[(String, Vec<u8>)]) -> anyhow::Result<()
     for (name, bytes) in files {
         let path = out.join(name);
         std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
-        println!("{}", path.display());
+        outln!("{}", path.display());
     }
     Ok(())
 }

@@ -5,6 +5,8 @@
 //! `COORDINATOR_URL`) or read a stopped one's store (`--data DIR`). Flags
 //! are in [`args`]; everything else is the library's.
 
+#[macro_use]
+mod out;
 mod args;
 mod commands;
 
@@ -56,7 +58,13 @@ async fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {}", explain::describe(e.as_ref(), client::fault(e.as_ref())));
-            ExitCode::from(exit_code(&e))
+            let code = exit_code(&e);
+            if code == server::STORE_FAILED_EXIT {
+                // Now, not through the runtime's drop, which would wait for
+                // threads stuck in the failed store for ever.
+                std::process::exit(code.into());
+            }
+            ExitCode::from(code)
         }
     }
 }
@@ -106,7 +114,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Jobs { sweep, json, conn } => jobs(sweep.as_deref(), json, &conn).await,
         Command::Export { sweep, format, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            print!("{}", report::export(&data, format.into())?);
+            out!("{}", report::export(&data, format.into())?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Download { run, out, conn } => {
@@ -121,14 +129,14 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let table = TableView::new(&metrics, width)?;
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
             let (report, targets) = aggregate(&data, &boot);
-            print!("{}", report::pareto(&report, targets.as_ref(), format.into(), &table)?);
+            out!("{}", report::pareto(&report, targets.as_ref(), format.into(), &table)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { sweep, metric, a, b, conn } => compare(sweep, metric, a, b, &conn).await,
         Command::Plot { sweep, out, boot, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
             for f in plot::plot_all(&data, &aggregate(&data, &boot).0, &out)? {
-                println!("{}", f.display());
+                outln!("{}", f.display());
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -140,23 +148,23 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Migrate { data } => migrate(&data),
         Command::Events { data } => {
             for e in read_store(&data)?.events()? {
-                println!("{e}");
+                outln!("{e}");
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Health { conn } => {
             no_data(&conn)?;
-            println!("{}", client::health(&conn.endpoint()).await?);
+            outln!("{}", client::health(&conn.endpoint()).await?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Delete { sweep, force, conn } => {
             let n = client::delete(&mut connect(&conn).await?, &SweepId(sweep.clone()), force).await?;
-            println!("sweep {sweep} deleted: {n} jobs");
+            outln!("sweep {sweep} deleted: {n} jobs");
             Ok(ExitCode::SUCCESS)
         }
         Command::Cancel { sweep, conn } => {
             client::cancel(&mut connect(&conn).await?, &SweepId(sweep.clone())).await?;
-            println!("sweep {sweep} cancelled");
+            outln!("sweep {sweep} cancelled");
             Ok(ExitCode::SUCCESS)
         }
     }
@@ -187,7 +195,7 @@ async fn local_sweep(
     let outcome = local_sweep::run_local(&text, &opts, stop).await?;
     let runs = outcome.results;
     let (report, targets) = aggregate(&runs, boot);
-    print!(
+    out!(
         "{}{}",
         report::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() }),
         targets.as_ref().map(report::targets_text).unwrap_or_default()
