@@ -509,10 +509,21 @@ pub(crate) fn once_released<T>(open: impl Fn() -> Result<T, StoreError>) -> Resu
     let start = std::time::Instant::now();
     loop {
         match open() {
-            Err(StoreError::Locked { .. }) if start.elapsed() < std::time::Duration::from_secs(10) => {
+            // `Locked` from a store's open; sled's own error from a bare
+            // database's (`bulk`).
+            Err(e) if held(&e) && start.elapsed() < std::time::Duration::from_secs(10) => {
                 std::thread::sleep(std::time::Duration::from_millis(20));
             }
             other => return other,
         }
+    }
+}
+
+#[cfg(test)]
+fn held(e: &StoreError) -> bool {
+    match e {
+        StoreError::Locked { .. } => true,
+        StoreError::Sled(sled::Error::Io(io)) => io.to_string().contains("could not acquire lock"),
+        _ => false,
     }
 }

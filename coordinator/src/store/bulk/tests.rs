@@ -142,7 +142,7 @@ fn compaction_shrinks_the_file_and_keeps_every_live_byte() {
     let q = Pointer::decode(&b.put(b"k/a000001/nets", &b"after"[..]).unwrap()).unwrap();
     b.flush().unwrap();
     drop(b);
-    let b = Bulk::open(d.path()).unwrap();
+    let b = crate::store::once_released(|| Bulk::open(d.path())).unwrap();
     assert_eq!(b.get(b"j/final/nets", p).unwrap(), kept);
     assert_eq!(b.get(b"k/a000001/nets", q).unwrap(), b"after");
 }
