@@ -30,7 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
 
-use crate::tmpfs::Tmpfs;
+use crate::tmpfs::{a_refused_sweep_makes_serve_exit_75, Tmpfs};
 use crate::util::{export, join_with, reference, signal, tmp, wait_until, Coordinator, Pauses, COORDINATOR};
 
 /// Sixteen checkpoints a job: kills land before, during and after them,
@@ -259,18 +259,7 @@ fn fill_and_free(
 ) {
     disk.fill_leaving("filler", 0);
     release_some(pauses, rng, 4, train, finishing);
-    let probe = dir.join("probe.toml");
-    let runs =
-        "w_j = [0.0, 0.001, 0.002, 0.003]\nseeds = 500\ntrain_steps = 10\ntest_steps = 10\ncheckpoint_every = 10\n";
-    std::fs::write(&probe, format!("name = \"probe\"\n{runs}")).unwrap();
-    let o = c.cli(&["submit", probe.to_str().unwrap()]);
-    assert!(!o.status.success(), "a sweep stored on a full disk: {}", String::from_utf8_lossy(&o.stdout));
-    let mut code = None;
-    wait_until("serve to exit on its full disk", Duration::from_secs(30), || {
-        code = c.child.try_wait().unwrap().map(|s| s.code());
-        code.is_some()
-    });
-    assert_eq!(code, Some(Some(75)), "a full disk's exit code, which a supervisor restarts on");
+    a_refused_sweep_makes_serve_exit_75(c, dir, "probe");
     disk.remove("filler");
 }
 

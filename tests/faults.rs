@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use crate::tmpfs::Tmpfs;
+use crate::tmpfs::{a_refused_sweep_makes_serve_exit_75, Tmpfs};
 use crate::util::{
     exited_ok, export, export_of, get_with, join, reference, root, tmp, wait_until, Coordinator, CI_BUDGETS,
 };
@@ -117,19 +117,8 @@ fn a_coordinator_disk_that_runs_low_refuses_checkpoints_keeps_results_and_a_full
     // Full: the next write that needs room fails, and the coordinator
     // exits 75 rather than failing every request from then on.
     disk.fill_leaving("full", 0);
-    let big = dir.join("big.toml");
-    let seeds =
-        "w_j = [0.0, 0.001, 0.002, 0.003]\nseeds = 500\ntrain_steps = 10\ntest_steps = 10\ncheckpoint_every = 10\n";
-    std::fs::write(&big, format!("name = \"big\"\n{seeds}")).unwrap();
-    let o = c.cli(&["submit", big.to_str().unwrap()]);
-    assert!(!o.status.success(), "a sweep stored on a full disk: {}", String::from_utf8_lossy(&o.stdout));
     let mut c = c;
-    let mut code = None;
-    wait_until("serve to exit on its full disk", Duration::from_secs(30), || {
-        code = c.child.try_wait().unwrap().map(|s| s.code());
-        code.is_some()
-    });
-    assert_eq!(code, Some(Some(75)), "the exit code a supervisor restarts on");
+    let big = a_refused_sweep_makes_serve_exit_75(&mut c, dir, "big");
 
     // The supervisor's part: space freed, the same command again. Nothing
     // acknowledged was lost, and the store writes again.

@@ -3,9 +3,11 @@
 //! needs root: elsewhere [`Tmpfs::mount`] says so and the caller skips,
 //! except under CI=true, which must be able to.
 
+use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::Duration;
 
-use crate::util::under_ci;
+use crate::util::{under_ci, wait_until, Coordinator};
 
 /// A tmpfs of `size` mounted on `at`, unmounted when dropped.
 pub struct Tmpfs(std::path::PathBuf);
@@ -70,4 +72,24 @@ impl Drop for Tmpfs {
     fn drop(&mut self) {
         let _ = Command::new("umount").arg("-l").arg(&self.0).status();
     }
+}
+
+/// On a coordinator whose disk is full: submits sweep `name` of 2,000
+/// runs (written into `dir`), which must be refused, after which `serve`
+/// must exit 75, the code a supervisor restarts on. Returns the sweep
+/// file, for a test to submit again once there is room.
+pub fn a_refused_sweep_makes_serve_exit_75(c: &mut Coordinator, dir: &Path, name: &str) -> PathBuf {
+    let file = dir.join(format!("{name}.toml"));
+    let runs =
+        "w_j = [0.0, 0.001, 0.002, 0.003]\nseeds = 500\ntrain_steps = 10\ntest_steps = 10\ncheckpoint_every = 10\n";
+    std::fs::write(&file, format!("name = \"{name}\"\n{runs}")).unwrap();
+    let o = c.cli(&["submit", file.to_str().unwrap()]);
+    assert!(!o.status.success(), "a sweep stored on a full disk: {}", String::from_utf8_lossy(&o.stdout));
+    let mut code = None;
+    wait_until("serve to exit on its full disk", Duration::from_secs(30), || {
+        code = c.child.try_wait().unwrap().map(|s| s.code());
+        code.is_some()
+    });
+    assert_eq!(code, Some(Some(75)), "a full disk's exit code, which a supervisor restarts on");
+    file
 }
