@@ -11,11 +11,12 @@
 //! - one job's training throughput with its products on 1, 2 and 4
 //!   threads (its own pool, whatever `RAYON_NUM_THREADS` says);
 //! - test throughput: deterministic batch-1 policy plus env;
-//! - checkpoint write time and size with a full 1.5M-transition replay.
+//! - checkpoint write time and size with a full 1.5M-transition replay;
+//! - TD3 against DDPG, alternated: one update, and whole training steps.
 //!
-//! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the last,
-//! `-- --update-only` to time only the update, on the kernel that ships, for
-//! a profiler).
+//! Run: `cargo bench -p worker` (add `-- --skip-checkpoint` to skip the
+//! checkpoint, `-- --update-only` to time only the update, on the kernel
+//! that ships, for a profiler, `-- --td3-only` for TD3 against DDPG alone).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -73,6 +74,10 @@ fn main() {
     unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     let args: Vec<String> = std::env::args().collect();
     let full = args.iter().any(|a| a == "--bench");
+    if args.iter().any(|a| a == "--td3-only") {
+        td3_against_ddpg(full);
+        return;
+    }
 
     // One update, in isolation, on a replay of random-looking transitions.
     let env_cfg = EnvConfig::default();
@@ -180,6 +185,58 @@ fn main() {
     if full && !args.iter().any(|a| a == "--skip-checkpoint") {
         checkpoint_bench();
     }
+    td3_against_ddpg(full);
+}
+
+/// An agent of `algorithm` with the study's settings on a replay of
+/// 10,000 random-looking transitions.
+fn filled_agent(algorithm: worker::Algorithm) -> Ddpg {
+    let cfg = DdpgConfig { algorithm, ..DdpgConfig::default() };
+    let mut agent = Ddpg::new(cfg, &EnvConfig::default(), 1);
+    for k in 0..10_000 {
+        let x = (k as f32 * 0.013).sin();
+        let s = std::array::from_fn(|i| x * (i as f32 + 1.0) * 0.1);
+        let terminated = f32::from(u8::from(k % 80 == 0));
+        agent.replay.push(&Transition { s, u: x, r: -0.01 * x, terminated, s_next: s });
+    }
+    agent
+}
+
+/// TD3's update and training step against DDPG's, alternated over three
+/// rounds so that both see the machine alike (goal: TD3 at most 1.6x).
+fn td3_against_ddpg(full: bool) {
+    use worker::Algorithm::{Ddpg as D, Td3 as T};
+    let (n, steps) = if full { (5000, 20_000) } else { (50, 500) };
+    let mut agents = [filled_agent(D), filled_agent(T)];
+    let mut wss: Vec<Workspace> = agents.iter().map(Workspace::new).collect();
+    for (a, ws) in agents.iter_mut().zip(&mut wss) {
+        for _ in 0..n / 10 {
+            a.update(ws).expect("update");
+        }
+    }
+    let mut times = [[0.0f64; 2]; 2]; // [update us, training steps/s] per algorithm, summed
+    for round in 1..=3 {
+        for (k, algorithm) in [D, T].into_iter().enumerate() {
+            let t = Instant::now();
+            for _ in 0..n {
+                agents[k].update(&mut wss[k]).expect("update");
+            }
+            let update_us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+            let mut spec = JobSpec { train_steps: steps, test_steps: 1, checkpoint_every: steps, ..JobSpec::study(0.0, 1) };
+            spec.ddpg.algorithm = algorithm;
+            let t = Instant::now();
+            run_job(&spec, None, false, &mut |_| {}).expect("job");
+            let rate = steps as f64 / t.elapsed().as_secs_f64();
+            println!("round {round}, {algorithm}: update {update_us:.1} us, training {rate:.0} steps/s");
+            times[k][0] += update_us;
+            times[k][1] += rate;
+        }
+    }
+    println!(
+        "td3 / ddpg: update {:.2}x, training step {:.2}x (goal: at most 1.6x)",
+        times[1][0] / times[0][0],
+        times[0][1] / times[1][1]
+    );
 }
 
 /// Times `n` updates, then `n` more with the products timed from inside

@@ -1,7 +1,8 @@
 //! The DDPG agent (spec section 7): actor, critic, their targets, two Adam
 //! optimizers, the replay memory and the agent's own RNG; its update, and
 //! `observe`, which runs it, are in the `update` module, which builds on
-//! this one.
+//! this one. A TD3 agent is the same with a [`Twin`]: a second critic,
+//! its target and its optimizer.
 //!
 //! Actions live in the actor's tanh space `u in [-1, 1]`; the env gets
 //! `a = mid + half * u`, so `u = ±1` are exactly `a_max` and `a_min`.
@@ -12,7 +13,7 @@ use rand_distr::{Distribution, Normal};
 use sim_core::{EnvConfig, STATE_DIM};
 
 use crate::adam::{Adam, AdamParams};
-use crate::config::DdpgConfig;
+use crate::config::{Algorithm, DdpgConfig};
 use crate::mlp::Mlp;
 use crate::replay::Replay;
 
@@ -33,10 +34,22 @@ pub enum AgentError {
 /// Losses of one update.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct UpdateStats {
-    /// Mean squared TD error.
+    /// Mean squared TD error (TD3: the mean of its two critics').
     pub critic_loss: f32,
-    /// `-mean Q(s, mu(s))`.
-    pub actor_loss: f32,
+    /// `-mean Q(s, mu(s))`, where the actor stepped (TD3's delay skips it
+    /// on most updates).
+    pub actor_loss: Option<f32>,
+}
+
+/// TD3's second critic (`Q2`), with its target and optimizer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Twin {
+    /// The second value network `(s, u) -> Q2`.
+    pub critic: Mlp,
+    /// Its target.
+    pub critic_target: Mlp,
+    /// Its optimizer, which steps with the first critic's.
+    pub critic_opt: Adam,
 }
 
 /// The agent and everything an exact checkpoint needs from it.
@@ -62,10 +75,14 @@ pub struct Ddpg {
     pub rng: ChaCha8Rng,
     /// `(a_max + a_min) / 2` and `(a_max - a_min) / 2` of the merging vehicle.
     pub action_map: (f64, f64),
+    /// TD3's second critic; `None` for DDPG.
+    pub twin: Option<Twin>,
 }
 
 impl Ddpg {
-    /// A fresh agent; every weight comes from `seed`, drawn in a fixed order.
+    /// A fresh agent; every weight comes from `seed`, drawn in a fixed
+    /// order: the actor, the critic, then (TD3) the second critic, so that
+    /// a TD3 agent's first three nets are its DDPG twin's.
     pub fn new(cfg: DdpgConfig, env: &EnvConfig, seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let [h1, h2] = cfg.hidden;
@@ -73,8 +90,13 @@ impl Ddpg {
         let critic = Mlp::init([STATE_DIM + 1, h1, h2, 1], FINAL_INIT, &mut rng);
         let adam =
             |lr| AdamParams { lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: cfg.weight_decay };
+        let twin = (cfg.algorithm == Algorithm::Td3).then(|| {
+            let critic = Mlp::init([STATE_DIM + 1, h1, h2, 1], FINAL_INIT, &mut rng);
+            Twin { critic_opt: Adam::new(adam(cfg.critic_lr), critic.params().len()), critic_target: critic.clone(), critic }
+        });
         let m = &env.merger;
         Self {
+            twin,
             actor_opt: Adam::new(adam(cfg.actor_lr), actor.params().len()),
             critic_opt: Adam::new(adam(cfg.critic_lr), critic.params().len()),
             actor_target: actor.clone(),

@@ -39,7 +39,66 @@ pub enum SpecError {
     Env(#[from] sim_core::ConfigError),
 }
 
-/// DDPG hyperparameters (spec 7).
+/// The learning algorithm of a run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// DDPG (spec section 7), the study's.
+    #[default]
+    Ddpg,
+    /// TD3 (Fujimoto, van Hoof and Meger, 2018): DDPG with twin critics,
+    /// target policy smoothing and delayed actor and target updates.
+    Td3,
+}
+
+impl Algorithm {
+    /// Its name in sweep files, `ddpg` or `td3`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ddpg => "ddpg",
+            Self::Td3 => "td3",
+        }
+    }
+
+    fn is_ddpg(&self) -> bool {
+        *self == Self::Ddpg
+    }
+}
+
+impl std::fmt::Display for Algorithm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// TD3's own values (the paper's; our choice for this scenario), in the
+/// actor's tanh space.
+pub mod td3 {
+    /// Std of the Gaussian noise on the target action.
+    pub const TARGET_NOISE: f64 = 0.2;
+    /// That noise is clipped to `[-TARGET_NOISE_CLIP, TARGET_NOISE_CLIP]`.
+    pub const TARGET_NOISE_CLIP: f64 = 0.5;
+    /// Critic updates per actor and target update.
+    pub const POLICY_DELAY: u32 = 2;
+    /// The longest delay a spec may ask for.
+    pub const MAX_POLICY_DELAY: u32 = 1000;
+}
+
+fn is_target_noise(v: &f64) -> bool {
+    v.to_bits() == td3::TARGET_NOISE.to_bits()
+}
+
+fn is_target_noise_clip(v: &f64) -> bool {
+    v.to_bits() == td3::TARGET_NOISE_CLIP.to_bits()
+}
+
+fn is_policy_delay(v: &u32) -> bool {
+    *v == td3::POLICY_DELAY
+}
+
+/// DDPG hyperparameters (spec 7), and TD3's three on top of them. A key at
+/// its default is not serialised, so the content (and the run ids) of
+/// every spec written before TD3 existed stays what it was.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DdpgConfig {
@@ -67,6 +126,18 @@ pub struct DdpgConfig {
     pub replay_capacity: usize,
     /// Std of the Gaussian exploration noise in the actor's [-1, 1] output space (0.02).
     pub noise_std: f64,
+    /// DDPG (default) or TD3.
+    #[serde(skip_serializing_if = "Algorithm::is_ddpg")]
+    pub algorithm: Algorithm,
+    /// TD3: std of the target policy smoothing noise (0.2).
+    #[serde(skip_serializing_if = "is_target_noise")]
+    pub target_noise: f64,
+    /// TD3: the clip of that noise (0.5).
+    #[serde(skip_serializing_if = "is_target_noise_clip")]
+    pub target_noise_clip: f64,
+    /// TD3: critic updates per actor and target update (2).
+    #[serde(skip_serializing_if = "is_policy_delay")]
+    pub policy_delay: u32,
 }
 
 impl Default for DdpgConfig {
@@ -84,6 +155,10 @@ impl Default for DdpgConfig {
             batch_size: 128,
             replay_capacity: 1_500_000,
             noise_std: 0.02,
+            algorithm: Algorithm::Ddpg,
+            target_noise: td3::TARGET_NOISE,
+            target_noise_clip: td3::TARGET_NOISE_CLIP,
+            policy_delay: td3::POLICY_DELAY,
         }
     }
 }
@@ -143,7 +218,31 @@ impl DdpgConfig {
         if !(self.noise_std.is_finite() && self.noise_std >= 0.0) {
             return Err(invalid("ddpg.noise_std", self.noise_std, "must not be negative"));
         }
+        for (field, v) in [("ddpg.target_noise", self.target_noise), ("ddpg.target_noise_clip", self.target_noise_clip)]
+        {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(field, v, "must be a finite number >= 0"));
+            }
+        }
+        if self.policy_delay == 0 || self.policy_delay > td3::MAX_POLICY_DELAY {
+            return Err(invalid("ddpg.policy_delay", self.policy_delay, "must be from 1 to 1000"));
+        }
         Ok(())
+    }
+
+    /// This config as it bears on training: TD3's keys do nothing to a
+    /// DDPG run, so they are put back to their defaults there, and two
+    /// DDPG specs differing only in them are one run.
+    pub fn effective(&self) -> Self {
+        match self.algorithm {
+            Algorithm::Td3 => self.clone(),
+            Algorithm::Ddpg => Self {
+                target_noise: td3::TARGET_NOISE,
+                target_noise_clip: td3::TARGET_NOISE_CLIP,
+                policy_delay: td3::POLICY_DELAY,
+                ..self.clone()
+            },
+        }
     }
 }
 
@@ -239,6 +338,26 @@ mod tests {
     }
 
     #[test]
+    fn td3_keys_default_to_the_papers_values_and_leave_a_ddpg_specs_content_as_it_was() {
+        let d = DdpgConfig::default();
+        assert_eq!((d.algorithm, d.target_noise, d.target_noise_clip, d.policy_delay), (Algorithm::Ddpg, 0.2, 0.5, 2));
+        // Keys at their defaults are not written: a DDPG spec serialises
+        // as before TD3 existed (run ids and sweep ids hash this form).
+        let json = serde_json::to_string(&d).unwrap();
+        assert!(!json.contains("algorithm") && !json.contains("target_noise") && !json.contains("delay"), "{json}");
+        let td3: DdpgConfig = serde_json::from_str(r#"{"algorithm": "td3", "policy_delay": 3}"#).unwrap();
+        assert_eq!((td3.algorithm, td3.policy_delay, td3.target_noise), (Algorithm::Td3, 3, 0.2));
+        let json = serde_json::to_string(&td3).unwrap();
+        assert!(json.contains(r#""algorithm":"td3""#) && json.contains(r#""policy_delay":3"#), "{json}");
+        assert_eq!(serde_json::from_str::<DdpgConfig>(&json).unwrap(), td3);
+        assert!(serde_json::from_str::<DdpgConfig>(r#"{"algorithm": "sac"}"#).is_err());
+        // TD3's keys do nothing to DDPG, so they do not make it another run.
+        let odd = DdpgConfig { target_noise: 0.7, policy_delay: 5, ..DdpgConfig::default() };
+        assert_eq!(odd.effective(), DdpgConfig::default());
+        assert_eq!(td3.effective(), td3);
+    }
+
+    #[test]
     fn bad_specs_name_the_field() {
         let field = |j: JobSpec| match j.validate() {
             Err(SpecError::Invalid { field, .. }) => field.to_string(),
@@ -255,6 +374,20 @@ mod tests {
         let mut j = JobSpec::study(0.0, 1);
         j.env.dt = -0.1;
         assert_eq!(field(j), "dt");
+        for (f, name) in [
+            (|j: &mut JobSpec| j.ddpg.target_noise = -0.1) as fn(&mut JobSpec),
+            |j| j.ddpg.target_noise = f64::INFINITY,
+            |j| j.ddpg.target_noise_clip = f64::NAN,
+            |j| j.ddpg.policy_delay = 0,
+            |j| j.ddpg.policy_delay = 1001,
+        ]
+        .into_iter()
+        .zip(["ddpg.target_noise", "ddpg.target_noise", "ddpg.target_noise_clip", "ddpg.policy_delay", "ddpg.policy_delay"])
+        {
+            let mut j = JobSpec::study(0.0, 1);
+            f(&mut j);
+            assert_eq!(field(j), name);
+        }
     }
 
     #[test]

@@ -22,7 +22,8 @@ use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 use sim_core::STATE_DIM;
 
-use crate::config::JobSpec;
+use crate::checkpoint::{CRITIC2, CRITIC2_TARGET};
+use crate::config::{Algorithm, JobSpec};
 use crate::mlp::{param_count, Dims, Mlp};
 
 /// The `format` metadata value of these files.
@@ -32,6 +33,15 @@ pub const FORMAT: &str = "mergesweep.nets/1";
 /// file's stem; `true` for the actor's nets, whose output goes through tanh.
 pub const NETS: [(&str, bool); 4] =
     [("actor", true), ("critic", false), ("actor_target", true), ("critic_target", false)];
+
+/// The nets TD3 adds to [`NETS`]: its second critic and that critic's target.
+pub const TD3_NETS: [(&str, bool); 2] = [(CRITIC2, false), (CRITIC2_TARGET, false)];
+
+/// The nets a run of `spec` has, as [`NETS`].
+pub fn nets_of(spec: &JobSpec) -> Vec<(&'static str, bool)> {
+    let twin: &[(&str, bool)] = if spec.ddpg.algorithm == Algorithm::Td3 { &TD3_NETS } else { &[] };
+    NETS.iter().chain(twin).copied().collect()
+}
 
 /// Why a checkpoint's nets could not be exported.
 #[derive(Debug, thiserror::Error)]
@@ -96,6 +106,7 @@ fn metadata(spec: &JobSpec, step: u64, net: &str, actor: bool) -> HashMap<String
         ("format", FORMAT.to_owned()),
         ("spec_version", env!("CARGO_PKG_VERSION").to_owned()),
         ("net", net.to_owned()),
+        ("algorithm", spec.ddpg.algorithm.name().to_owned()),
         ("layers", layers),
         ("input", input.to_owned()),
         ("w_j", format!("{:?}", spec.w_j)),
@@ -112,8 +123,9 @@ fn metadata(spec: &JobSpec, step: u64, net: &str, actor: bool) -> HashMap<String
 pub fn pytorch_files(nets: &[u8], spec: &JobSpec, step: u64) -> Result<Vec<(String, Vec<u8>)>, ExportError> {
     let bad = |e: &dyn std::fmt::Display| ExportError::Damaged(e.to_string());
     let tensors = candle_core::safetensors::load_buffer(nets, &Device::Cpu).map_err(|e| bad(&e))?;
-    let mut files = Vec::with_capacity(NETS.len());
-    for (net, actor) in NETS {
+    let nets = nets_of(spec);
+    let mut files = Vec::with_capacity(nets.len());
+    for (net, actor) in nets {
         let d = dims(spec, actor);
         let flat = tensors.get(net).ok_or_else(|| bad(&format!("no tensor `{net}`")))?;
         let params: Vec<f32> = flat.flatten_all().and_then(|t| t.to_vec1()).map_err(|e| bad(&e))?;
@@ -176,6 +188,38 @@ mod tests {
         let mut own = [0f32];
         net.forward_one(&x, &mut own);
         assert!((h[0] - own[0]).abs() <= 1e-6 * own[0].abs().max(1.0), "{} vs {}", h[0], own[0]);
+    }
+
+    #[test]
+    fn a_td3_run_exports_its_second_critic_too() {
+        let mut spec = JobSpec { train_steps: 300, test_steps: 10, checkpoint_every: 300, ..JobSpec::study(0.0, 2) };
+        spec.ddpg.algorithm = Algorithm::Td3;
+        let dir = tempfile::tempdir().unwrap();
+        crate::run_job(&spec, Some(dir.path()), false, &mut |_| {}).unwrap();
+        let nets = std::fs::read(dir.path().join(crate::checkpoint::FileKind::Nets { step: 300 }.name())).unwrap();
+        let files = pytorch_files(&nets, &spec, 300).unwrap();
+        let names: Vec<&str> = files.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "actor.safetensors",
+                "critic.safetensors",
+                "actor_target.safetensors",
+                "critic_target.safetensors",
+                "critic2.safetensors",
+                "critic2_target.safetensors"
+            ]
+        );
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&files[4].1).unwrap();
+        let meta = meta.metadata().clone().unwrap();
+        assert_eq!((meta["net"].as_str(), meta["algorithm"].as_str()), ("critic2", "td3"));
+        // The two critics are two nets, not one written twice.
+        assert_ne!(files[1].1, files[4].1);
+        let (agent, _) = crate::checkpoint::load(dir.path()).unwrap();
+        let twin = agent.twin.expect("a TD3 checkpoint restores its twin");
+        assert_eq!(named(&twin.critic)[0].2.len(), 64 * (STATE_DIM + 1));
+        // A DDPG spec exports the four nets it has.
+        assert_eq!(nets_of(&JobSpec::study(0.0, 1)).len(), 4);
     }
 
     #[test]

@@ -39,6 +39,6 @@ pub mod simd;
 pub mod tanh;
 pub mod update;
 
-pub use config::{DdpgConfig, JobSpec, SpecError, RESULT_VERSION};
+pub use config::{Algorithm, DdpgConfig, JobSpec, SpecError, RESULT_VERSION};
 pub use record::{EpisodeRecord, Traces};
 pub use runner::{run_job, run_job_until, run_job_with, JobError, JobOutput, Progress, Threads, ThreadsPerJob};

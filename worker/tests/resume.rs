@@ -175,3 +175,35 @@ fn the_thread_count_does_not_change_the_bits() {
     }
     assert!(calls.into_inner() >= 2, "the count was asked for again as the job ran");
 }
+
+fn td3(w_j: f64, seed: u64) -> JobSpec {
+    let mut s = spec(w_j, seed);
+    s.ddpg.algorithm = worker::Algorithm::Td3;
+    s
+}
+
+/// TD3 keeps DDPG's guarantees: resumed from any checkpoint (its second
+/// critic, that critic's target and moments in them) and at any thread
+/// count it gives the uninterrupted single-threaded bits; and it is not
+/// DDPG's run.
+#[test]
+fn td3_resumes_bit_identically_at_any_thread_count() {
+    let s = td3(0.005, 4);
+    let full_tmp = tmp("td3-full");
+    let full = run(&s, Some(full_tmp.path()), false);
+    assert!(full.metrics.episodes > 10);
+    assert_ne!(digest(&full), digest(&run(&spec(0.005, 4), None, false)), "TD3 trains otherwise than DDPG");
+    for k in [500u64, 1500] {
+        let dir_tmp = tmp(&format!("td3-from-{k}"));
+        copy_dir(full_tmp.path(), dir_tmp.path());
+        fs::write(dir_tmp.path().join("LATEST"), format!("ckpt-{k:012}")).unwrap();
+        assert_eq!(run(&s, Some(dir_tmp.path()), true), full, "TD3 resumed from step {k}");
+    }
+    let stop = AtomicBool::new(false);
+    let got = run_job_with(&s, None, false, &mut |_| {}, &stop, &Threads::fixed(3)).expect("job runs");
+    assert_eq!((got.metrics, digest(&got)), (full.metrics.clone(), digest(&full)));
+    // A DDPG checkpoint does not resume as TD3: the spec differs.
+    let ddpg_tmp = tmp("td3-ddpg");
+    run(&spec(0.005, 4), Some(ddpg_tmp.path()), false);
+    assert!(run_job(&s, Some(ddpg_tmp.path()), true, &mut |_| {}).is_err());
+}

@@ -129,12 +129,12 @@ impl JobId {
 /// What a run's key hashes: everything that decides its result, and
 /// nothing else (`checkpoint_every` does not, as resume is bit-identical).
 #[derive(Serialize)]
-struct Content<'a> {
+struct Content {
     version: u32,
     seed: u64,
     train_steps: u64,
     test_steps: u64,
-    ddpg: &'a DdpgConfig,
+    ddpg: DdpgConfig,
     env: sim_core::EnvConfig,
 }
 
@@ -148,7 +148,7 @@ pub fn run_key(spec: &JobSpec, version: u32) -> RunKey {
         seed: spec.seed,
         train_steps: spec.train_steps,
         test_steps: spec.test_steps,
-        ddpg: &spec.ddpg,
+        ddpg: spec.ddpg.effective(),
         env,
     };
     // Plain structs of numbers and strings: serialising cannot fail.

@@ -6,7 +6,8 @@
 //!   rows added since the previous one; the replay is rebuilt by replaying
 //!   the chunks in order.
 //! - `ckpt-<step>/nets.safetensors`: the four networks and both optimizers'
-//!   moments, as flat `f32` tensors.
+//!   moments, as flat `f32` tensors (TD3 adds its second critic, its
+//!   target and their moments).
 //! - `ckpt-<step>/state.json`: everything else (spec, counters, Adam steps,
 //!   the agent's RNG, the whole env with its RNG, the current observation,
 //!   the training records), with floats written to round-trip exactly.
@@ -46,6 +47,10 @@ pub const STATE_FILE: &str = "state.json";
 /// The tensor of a replay chunk that lists the rows whose next state is
 /// stored (`u32`); the other rows' next state is the following row's state.
 const NEXT_ROWS: &str = "s_next_rows";
+/// TD3's second critic and its target, in the nets file.
+pub const CRITIC2: &str = "critic2";
+/// See [`CRITIC2`].
+pub const CRITIC2_TARGET: &str = "critic2_target";
 /// The prefix of replay chunk files.
 const REPLAY_PREFIX: &str = "replay-";
 
@@ -244,7 +249,7 @@ pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), C
     let ckpt = dir.join(ckpt_dir_name(state.step));
     fs::create_dir_all(&ckpt).map_err(io(&ckpt))?;
     let nets = ckpt.join(NETS_FILE);
-    let map: candle_core::Result<HashMap<String, Tensor>> = [
+    let mut tensors: Vec<(&str, &[f32])> = vec![
         ("actor", agent.actor.params()),
         ("critic", agent.critic.params()),
         ("actor_target", agent.actor_target.params()),
@@ -253,10 +258,17 @@ pub fn save(dir: &Path, agent: &Ddpg, state: &State, since: u64) -> Result<(), C
         ("actor_adam_v", &agent.actor_opt.v),
         ("critic_adam_m", &agent.critic_opt.m),
         ("critic_adam_v", &agent.critic_opt.v),
-    ]
-    .into_iter()
-    .map(|(k, v)| Ok((k.to_owned(), flat(v)?)))
-    .collect();
+    ];
+    if let Some(twin) = &agent.twin {
+        tensors.extend([
+            (CRITIC2, twin.critic.params()),
+            (CRITIC2_TARGET, twin.critic_target.params()),
+            ("critic2_adam_m", &twin.critic_opt.m),
+            ("critic2_adam_v", &twin.critic_opt.v),
+        ]);
+    }
+    let map: candle_core::Result<HashMap<String, Tensor>> =
+        tensors.into_iter().map(|(k, v)| Ok((k.to_owned(), flat(v)?))).collect();
     save_tensors(&map.map_err(|e| corrupt(&nets, e))?, &nets)?;
     let state_path = ckpt.join(STATE_FILE);
     let json = serde_json::to_vec(state).map_err(|e| corrupt(&state_path, e))?;
@@ -399,6 +411,14 @@ pub fn load(dir: &Path) -> Result<(Ddpg, State), CheckpointError> {
     agent.critic_opt.v = moments("critic_adam_v", agent.critic.params().len())?;
     agent.actor_opt.t = state.actor_adam_t;
     agent.critic_opt.t = state.critic_adam_t;
+    if let Some(twin) = &mut agent.twin {
+        twin.critic = net(CRITIC2, &twin.critic)?;
+        twin.critic_target = net(CRITIC2_TARGET, &twin.critic)?;
+        twin.critic_opt.m = moments("critic2_adam_m", twin.critic.params().len())?;
+        twin.critic_opt.v = moments("critic2_adam_v", twin.critic.params().len())?;
+        // The two critics step together.
+        twin.critic_opt.t = state.critic_adam_t;
+    }
     agent.rng = state.agent_rng.clone();
 
     for (path, start, end) in replay_chunks(dir)? {

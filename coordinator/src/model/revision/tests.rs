@@ -49,6 +49,14 @@ fn a_key_is_what_decides_the_result_and_nothing_else() {
         assert_ne!(run_key(&other, 1), k, "{other:?}");
     }
     assert_ne!(run_key(&base, 2), k, "a new result version is a new run");
+    // TD3's keys do nothing to a DDPG run; TD3 itself is another run, and
+    // so is each of its settings.
+    let ddpg = |d: DdpgConfig| JobSpec { ddpg: d, ..base.clone() };
+    assert_eq!(run_key(&ddpg(DdpgConfig { target_noise: 0.9, policy_delay: 7, ..base.ddpg.clone() }), 1), k);
+    let td3 = DdpgConfig { algorithm: worker::Algorithm::Td3, ..base.ddpg.clone() };
+    let t = run_key(&ddpg(td3.clone()), 1);
+    assert_ne!(t, k);
+    assert_ne!(run_key(&ddpg(DdpgConfig { policy_delay: 3, ..td3 }), 1), t);
 }
 
 #[test]

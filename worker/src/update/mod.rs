@@ -11,11 +11,14 @@
 
 use sim_core::STATE_DIM;
 
-use crate::adam::NonFinite;
+use crate::adam::{Adam, NonFinite};
 use crate::agent::{AgentError, Ddpg, UpdateStats};
+use crate::mlp::Mlp;
 use crate::pass::{Backward, Pass};
 use crate::replay::{Batch, Transition};
 use crate::tanh::tanh_into;
+
+mod td3;
 
 /// The buffers of an update, sized for one agent's nets and batch.
 #[derive(Debug, Clone)]
@@ -91,15 +94,38 @@ impl Ddpg {
         self.update(ws).map(Some)
     }
 
-    /// One gradient update of critic and actor, then the soft updates.
+    /// One gradient update of critic and actor, then the soft updates
+    /// (TD3's, with its twin critic, in [`td3`]).
     pub fn update(&mut self, ws: &mut Workspace) -> Result<UpdateStats, AgentError> {
         if !ws.fits(self) {
             *ws = Workspace { threads: ws.threads, ..Workspace::new(self) };
         }
-        let (n, t) = (self.cfg.batch_size, ws.threads);
-        let nf = n as f32;
+        self.sample(ws);
+        if self.twin.is_some() {
+            return self.update_td3(ws);
+        }
+        let t = ws.threads;
         let tau = self.cfg.tau as f32;
-        // Each state straight into the passes that read it.
+
+        // Critic target, forward only: y = Q'(s', tanh mu'(s')) * discount + r.
+        ws.actor_next.forward(&self.actor_target, t);
+        tanh_into(&mut ws.u, ws.actor_next.out());
+        ws.critic_next.set_input_column(STATE_DIM, &ws.u);
+        ws.critic_next.forward(&self.critic_target, t);
+        let b = &ws.batch;
+        for (r, y) in ws.y.iter_mut().enumerate() {
+            *y = ws.critic_next.out()[r] * b.discount[r] + b.r[r];
+        }
+
+        let critic_loss = critic_step(&mut self.critic, &mut self.critic_opt, self.critic_target.params_mut(), tau, ws)?;
+        let actor_loss = self.actor_step(ws, tau)?;
+        Ok(UpdateStats { critic_loss, actor_loss: Some(actor_loss) })
+    }
+
+    /// Samples a batch and copies each state straight into the passes
+    /// that read it; the critic's action column is the batch's `u`.
+    fn sample(&mut self, ws: &mut Workspace) {
+        let n = self.cfg.batch_size;
         let (actor, critic, actor_next, critic_next) =
             (&mut ws.actor, &mut ws.critic, &mut ws.actor_next, &mut ws.critic_next);
         self.replay.sample_into(n, self.cfg.gamma as f32, &mut self.rng, &mut ws.batch, |r, s, s_next| {
@@ -108,34 +134,14 @@ impl Ddpg {
             actor.input_row(r).copy_from_slice(s);
             critic.input_row(r)[..STATE_DIM].copy_from_slice(s);
         });
-        let b = &ws.batch;
-        ws.critic.set_input_column(STATE_DIM, &b.u);
+        ws.critic.set_input_column(STATE_DIM, &ws.batch.u);
+    }
 
-        // Critic target, forward only: y = Q'(s', tanh mu'(s')) * discount + r.
-        ws.actor_next.forward(&self.actor_target, t);
-        tanh_into(&mut ws.u, ws.actor_next.out());
-        ws.critic_next.set_input_column(STATE_DIM, &ws.u);
-        ws.critic_next.forward(&self.critic_target, t);
-        for (r, y) in ws.y.iter_mut().enumerate() {
-            *y = ws.critic_next.out()[r] * b.discount[r] + b.r[r];
-        }
-
-        // Critic step on the mean squared TD error.
-        ws.critic.forward(&self.critic, t);
-        for ((td, q), y) in ws.td.iter_mut().zip(ws.critic.out()).zip(&ws.y) {
-            *td = q - y;
-        }
-        let critic_loss = ws.td.iter().map(|e| e * e).sum::<f32>() / nf;
-        finite("critic loss", critic_loss)?;
-        for (d, e) in ws.d.iter_mut().zip(&ws.td) {
-            *d = 2.0 * e / nf;
-        }
-        ws.critic_bw.param_grads(&self.critic, &ws.critic, &ws.d, &mut ws.critic_grad, t);
-        self.critic_opt
-            .step_tracked(self.critic.params_mut(), &ws.critic_grad, self.critic_target.params_mut(), tau)
-            .map_err(|e| diverged("critic gradient", e))?;
-
-        // Actor step: maximise Q(s, tanh(actor(s))) through the new critic.
+    /// The actor's step: maximise `Q(s, tanh(actor(s)))` through the
+    /// freshly updated (first) critic; the actor's target follows by `tau`
+    /// in the same pass. Leaves the critic pass on `(s, tanh mu(s))`.
+    fn actor_step(&mut self, ws: &mut Workspace, tau: f32) -> Result<f32, AgentError> {
+        let (t, nf) = (ws.threads, self.cfg.batch_size as f32);
         ws.actor.forward(&self.actor, t);
         tanh_into(&mut ws.u, ws.actor.out());
         ws.critic.set_input_column(STATE_DIM, &ws.u);
@@ -153,8 +159,34 @@ impl Ddpg {
         self.actor_opt
             .step_tracked(self.actor.params_mut(), &ws.actor_grad, self.actor_target.params_mut(), tau)
             .map_err(|e| diverged("actor gradient", e))?;
-        Ok(UpdateStats { critic_loss, actor_loss })
+        Ok(actor_loss)
     }
+}
+
+/// One critic's step on the mean squared TD error against `ws.y`, its
+/// input `(s, u)` of the batch already in the critic pass; `target`
+/// follows by `tau` in the same pass unless it is empty. Returns the loss.
+fn critic_step(
+    critic: &mut Mlp,
+    opt: &mut Adam,
+    target: &mut [f32],
+    tau: f32,
+    ws: &mut Workspace,
+) -> Result<f32, AgentError> {
+    let t = ws.threads;
+    let nf = ws.y.len() as f32;
+    ws.critic.forward(critic, t);
+    for ((td, q), y) in ws.td.iter_mut().zip(ws.critic.out()).zip(&ws.y) {
+        *td = q - y;
+    }
+    let critic_loss = ws.td.iter().map(|e| e * e).sum::<f32>() / nf;
+    finite("critic loss", critic_loss)?;
+    for (d, e) in ws.d.iter_mut().zip(&ws.td) {
+        *d = 2.0 * e / nf;
+    }
+    ws.critic_bw.param_grads(critic, &ws.critic, &ws.d, &mut ws.critic_grad, t);
+    opt.step_tracked(critic.params_mut(), &ws.critic_grad, target, tau).map_err(|e| diverged("critic gradient", e))?;
+    Ok(critic_loss)
 }
 
 fn finite(what: &str, v: f32) -> Result<(), AgentError> {
@@ -201,7 +233,7 @@ mod tests {
         }
         let before = (a.actor_target.clone(), a.critic.clone());
         let stats = a.observe(&transition(3, true), &mut ws).unwrap().expect("a batch is available");
-        assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_finite());
+        assert!(stats.critic_loss.is_finite() && stats.actor_loss.is_some_and(f32::is_finite));
         assert_ne!(a.critic, before.1);
         // target' = (1 - tau) target + tau actor'.
         let (t0, t1, online) = (before.0.params()[5], a.actor_target.params()[5], a.actor.params()[5]);
