@@ -209,6 +209,7 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
         info_json: r#"{"train_steps":3000,"test_steps":1000,"attempts":1,"worker":"w-1","host":"h","wall_seconds":2.5,"settings":{}}"#.into(),
         adaptive_json: String::new(),
         note: String::new(),
+        grid_json: String::new(),
     }
     };
     let runs = [run(1), run(2)];

@@ -1,8 +1,9 @@
 //! Pure statistics over runs: per-`w_j` summaries, fronts, attainment
-//! surfaces and hypervolumes. Depends on nothing else in the crate.
+//! surfaces and hypervolumes, and setting groups compared. Depends on nothing else in the crate.
 
 pub mod adaptive;
 pub mod aggregate;
 pub mod bootstrap;
+pub mod compare;
 pub mod pareto;
 pub mod stats;

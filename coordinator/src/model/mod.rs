@@ -4,6 +4,7 @@
 //! [`jobs::now_ms`].
 
 pub mod attempts;
+pub mod grid;
 pub mod ids;
 pub mod jobs;
 pub mod quoted;

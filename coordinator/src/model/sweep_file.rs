@@ -1,5 +1,6 @@
-//! Sweep files (TOML): a `w_j` list times seeds, budgets and optional
-//! `[ddpg]` / `[env]` overrides. The whole file is validated before anything
+//! Sweep files (TOML): a `w_j` list times seeds, budgets, optional
+//! `[ddpg]` / `[env]` overrides and an optional `[grid]` of other settings
+//! crossed with them ([`crate::model::grid`]). The whole file is validated before anything
 //! is stored; every error names the field.
 //!
 //! Resubmission is idempotent: the sweep id is a hash of the canonical
@@ -14,6 +15,7 @@ use sha2::{Digest, Sha256};
 use crate::analysis::adaptive::Adaptive;
 use worker::{DdpgConfig, JobSpec};
 
+use crate::model::grid::Grid;
 use crate::model::ids::run_key;
 use crate::model::ids::{hex, JobId, RunKey, SweepId};
 use crate::model::quoted;
@@ -76,6 +78,10 @@ pub struct SweepFile {
     /// without it as they were.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adaptive: Option<Adaptive>,
+    /// Settings crossed with `w_j` and seeds, one setting group per
+    /// combination. Absent, it leaves the canonical form as it was.
+    #[serde(default, skip_serializing_if = "Grid::is_empty")]
+    pub grid: Grid,
 }
 
 fn default_max_attempts() -> u32 {
@@ -123,11 +129,16 @@ pub struct Sweep {
     /// runs keep their ids).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub content_ids: bool,
+    /// Each run's setting group (an index of [`SweepFile::grid`]), as
+    /// `jobs`; empty in a sweep without a grid, where every run is of
+    /// group 0.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub groups: Vec<u32>,
 }
 
 /// The most bytes of sweep file read: real files are well under a KiB.
 pub const MAX_FILE_BYTES: usize = 1 << 20;
-/// The most runs (`w_j` values x seeds) in one sweep.
+/// The most runs (setting groups x `w_j` values x seeds) in one sweep.
 pub const MAX_RUNS: usize = 100_000;
 /// The longest sweep name, in bytes.
 pub const MAX_NAME_BYTES: usize = 200;
@@ -149,6 +160,21 @@ impl SweepFile {
         // silently dropped. Only a file that parsed gets this far.
         let table: toml::Table = toml::from_str(text).map_err(|e| SweepError::Parse(quoted::toml_error(&e, text)))?;
         let in_env = table.get("env").and_then(|e| e.get("reward")).and_then(|r| r.get("w_j"));
+        for key in file.grid.keys() {
+            let set = key.rsplit_once('.').and_then(|(parent, last)| {
+                let mut t = Some(&table);
+                for part in parent.split('.') {
+                    t = t.and_then(|t| t.get(part)).and_then(toml::Value::as_table);
+                }
+                t.and_then(|t| t.get(last))
+            });
+            if set.is_some() {
+                return Err(invalid(
+                    format!("grid.\"{key}\""),
+                    format!("`{key}` is also set in its own table: a gridded key takes its values from [grid] alone"),
+                ));
+            }
+        }
         if let Some(w) = in_env {
             return Err(invalid(
                 "env.reward.w_j",
@@ -182,7 +208,8 @@ impl SweepFile {
         }
     }
 
-    /// The spec of run `(w_j, seed)` of this file.
+    /// The spec of run `(w_j, seed)` of this file, without its grid's
+    /// settings (a sweep's runs are [`Sweep::jobs`]).
     pub fn spec(&self, w_j: f64, seed: u64) -> JobSpec {
         JobSpec {
             w_j,
@@ -233,14 +260,20 @@ impl SweepFile {
             }
         }
         self.check_seeds()?;
-        let runs = (self.w_j.len() as u64).saturating_mul(self.seed_count());
+        if !self.grid.is_empty() && self.adaptive.is_some() {
+            let reason = "an adaptive sweep cannot have a [grid] yet: submit one sweep per setting, or a fixed grid";
+            return Err(invalid("grid", reason));
+        }
+        let groups = self.grid.groups();
+        let runs = (self.w_j.len() as u64).saturating_mul(self.seed_count()).saturating_mul(groups);
         if runs > MAX_RUNS as u64 {
+            let of_grid = if self.grid.is_empty() { String::new() } else { format!(" x {groups} setting groups") };
             let reason = format!(
-                "{} w_j values x {} seeds is {runs} runs; the limit is {MAX_RUNS}",
+                "{} w_j values x {} seeds{of_grid} is {runs} runs; the limit is {MAX_RUNS}",
                 self.w_j.len(),
                 self.seed_count()
             );
-            return Err(invalid("w_j/seeds", reason));
+            return Err(invalid(if self.grid.is_empty() { "w_j/seeds" } else { "w_j/seeds/grid" }, reason));
         }
         let seeds = self.seed_list();
         if self.w_j.is_empty() || seeds.is_empty() {
@@ -258,30 +291,68 @@ impl SweepFile {
         if self.max_attempts == 0 {
             return Err(invalid("max_attempts", "must be at least 1"));
         }
-        let spec = |w_j: f64, seed: u64| self.spec(w_j, seed);
-        // A spec's validity depends on its w_j, not its seed: one check per w_j.
-        for &w_j in &self.w_j {
-            spec(w_j, seeds[0]).validate().map_err(|e| match e {
-                worker::SpecError::Invalid { field, value, reason } => invalid(field, format!("{value}: {reason}")),
-                worker::SpecError::Env(e) => invalid(format!("env.{}", e.field), format!("{}: {}", e.value, e.reason)),
-            })?;
+        let grid_error = |e: crate::model::grid::GridError| invalid(e.field, e.reason);
+        self.grid.check_keys(&self.ddpg, &self.env).map_err(grid_error)?;
+        let configs = self.grid.configs(&self.ddpg, &self.env).map_err(grid_error)?;
+        let in_group = |g: usize| if self.grid.is_empty() { String::new() } else { format!(" (group {})", self.grid.label(g)) };
+        // A spec's validity depends on its w_j, not its seed: one check per
+        // group and w_j.
+        for (g, (ddpg, env)) in configs.iter().enumerate() {
+            for &w_j in &self.w_j {
+                let spec = JobSpec { ddpg: ddpg.clone(), env: env.clone(), ..self.spec(w_j, seeds[0]) };
+                spec.validate().map_err(|e| match e {
+                    worker::SpecError::Invalid { field, value, reason } => {
+                        invalid(field, format!("{value}: {reason}{}", in_group(g)))
+                    }
+                    worker::SpecError::Env(e) => {
+                        invalid(format!("env.{}", e.field), format!("{}: {}{}", e.value, e.reason, in_group(g)))
+                    }
+                })?;
+            }
         }
-        let mut seen = std::collections::HashSet::with_capacity(runs as usize);
-        let mut jobs = Vec::with_capacity(runs as usize);
+        let mut seen = std::collections::HashSet::with_capacity(self.w_j.len() * seeds.len());
         for &w_j in &self.w_j {
             for &seed in &seeds {
                 // `+ 0.0` makes -0 and 0 one weight, as `==` has it.
                 if !seen.insert(((w_j + 0.0).to_bits(), seed)) {
                     return Err(invalid("w_j/seeds", format!("duplicate pair (w_j {w_j}, seed {seed})")));
                 }
-                jobs.push(spec(w_j, seed));
+            }
+        }
+        let mut jobs = Vec::with_capacity(runs as usize);
+        let mut group_of = Vec::with_capacity(if self.grid.is_empty() { 0 } else { runs as usize });
+        for (g, (ddpg, env)) in configs.iter().enumerate() {
+            for &w_j in &self.w_j {
+                for &seed in &seeds {
+                    jobs.push(JobSpec { ddpg: ddpg.clone(), env: env.clone(), ..self.spec(w_j, seed) });
+                    if !self.grid.is_empty() {
+                        group_of.push(g as u32);
+                    }
+                }
             }
         }
         let canonical = serde_json::to_vec(&self).map_err(|e| SweepError::Parse(e.to_string()))?;
         let hash = Sha256::digest(&canonical);
         let id = SweepId(hex(&hash[..6]));
-        let keys = jobs.iter().map(|j| run_key(j, worker::RESULT_VERSION)).collect();
+        let keys: Vec<RunKey> = jobs.iter().map(|j| run_key(j, worker::RESULT_VERSION)).collect();
+        if !self.grid.is_empty() {
+            let per_group = self.w_j.len() * seeds.len();
+            let mut first: std::collections::HashMap<&RunKey, usize> = std::collections::HashMap::new();
+            for (i, k) in keys.iter().enumerate() {
+                if let Some(&j) = first.get(k) {
+                    let reason = format!(
+                        "groups `{}` and `{}` make the same runs (a setting that does nothing here, such as a TD3 \
+                         key under DDPG): grid it where it counts",
+                        self.grid.label(j / per_group),
+                        self.grid.label(i / per_group)
+                    );
+                    return Err(invalid("grid", reason));
+                }
+                first.insert(k, i);
+            }
+        }
         Ok(Sweep {
+            groups: group_of,
             id,
             file: self,
             jobs,

@@ -32,6 +32,13 @@ pub struct RunInfo {
     /// by dotted path (`ddpg.actor_lr`, `env.traffic.…`); `w_j` has its
     /// own column and is left out.
     pub settings: BTreeMap<String, Value>,
+    /// Its setting group in its sweep's `[grid]` (0 without one).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub group: u32,
+}
+
+fn is_zero(g: &u32) -> bool {
+    *g == 0
 }
 
 impl RunInfo {
@@ -48,6 +55,7 @@ impl RunInfo {
             worker,
             wall_seconds: ran.and_then(|r| r.seconds(None)),
             settings: non_defaults(spec),
+            group: 0,
         }
     }
 }

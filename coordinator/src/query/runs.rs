@@ -13,6 +13,7 @@ use crate::analysis::bootstrap::Bootstrap;
 use crate::error::CoordError;
 use crate::model::ids::{JobId, SweepId, WorkerId};
 use crate::model::jobs::{Job, JobState, Phase};
+use crate::model::grid::Grid;
 use crate::model::sweep_file::Sweep;
 use crate::query::run_info::RunInfo;
 use crate::store::Store;
@@ -58,6 +59,8 @@ pub struct SweepData {
     pub runs: Vec<RunData>,
     /// Its `[adaptive]` table, if it has one: the targets `pareto` notes.
     pub adaptive: Option<Adaptive>,
+    /// Its `[grid]`: what each run's `info.group` stands for.
+    pub settings: Grid,
 }
 
 impl SweepData {
@@ -149,7 +152,8 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
     let rows: HashMap<&JobId, &Job> = jobs.iter().map(|j| (&j.id, j)).collect();
     let hosts: HashMap<WorkerId, String> = store.workers()?.into_iter().map(|w| (w.id, w.hostname)).collect();
     let mut runs = Vec::with_capacity(sweep.jobs.len());
-    for (job_id, spec) in sweep.current() {
+    for i in sweep.members() {
+        let (job_id, spec) = (sweep.run_id(i), &sweep.jobs[i]);
         let row = rows.get(&job_id).copied();
         let mut state = row.map_or(RunState::Pending, |j| run_state(&j.state));
         let (read, mut note) = match state {
@@ -163,7 +167,7 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
                 note = "succeeded, but no result is stored: left out".into();
             }
         }
-        let info = RunInfo::of(spec, row, &hosts);
+        let info = RunInfo { group: sweep.group(i), ..RunInfo::of(spec, row, &hosts) };
         runs.push(RunData {
             job_id,
             run: Run { w_j: spec.w_j, seed: spec.seed, state, metrics },
@@ -177,7 +181,8 @@ pub fn collect(store: &Store, sweep: &Sweep, jobs: &[Job], detail: Detail) -> Re
     // has them: a weight's bootstrap stream is its place in this list.
     let grid = sweep.file.w_j.iter().chain(&sweep.refined).copied().collect();
     let adaptive = sweep.file.adaptive.clone();
-    Ok(SweepData { id: sweep.id.clone(), name: sweep.file.name.clone(), grid, runs, adaptive })
+    let settings = sweep.file.grid.clone();
+    Ok(SweepData { id: sweep.id.clone(), name: sweep.file.name.clone(), grid, runs, adaptive, settings })
 }
 
 /// Reads a stopped coordinator's store.

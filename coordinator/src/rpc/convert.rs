@@ -11,7 +11,9 @@ use crate::model::attempts::Blame;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::model::jobs::{Failure, TableError};
 use crate::model::quoted::bounded;
+use crate::model::grid::Grid;
 use crate::model::worker_keys::SessionError;
+use crate::query::run_info::RunInfo;
 use crate::query::runs::{RunData, SweepData};
 use crate::query::snapshot::{JobStatus, QuarantinedWorker, Snapshot, SweepStatus};
 use crate::sched::live::EpisodeEnd;
@@ -305,6 +307,7 @@ pub fn runs_to_pb(data: &SweepData) -> Vec<pb::RunResult> {
             traces_json: to_json(&r.traces, r.traces.is_empty()),
             info_json: to_json(&r.info, false),
             adaptive_json: data.adaptive.as_ref().map(|a| to_json(a, false)).unwrap_or_default(),
+            grid_json: to_json(&data.settings, data.settings.is_empty()),
             note: r.note.clone(),
         })
         .collect()
@@ -324,22 +327,31 @@ pub fn runs_from_pb(msgs: Vec<pb::RunResult>) -> Result<SweepData, CoordError> {
     let adaptive = (!first.adaptive_json.is_empty())
         .then(|| serde_json::from_str(&first.adaptive_json).map_err(|e| invalid("adaptive_json", e)))
         .transpose()?;
+    let settings: Grid = (!first.grid_json.is_empty())
+        .then(|| serde_json::from_str(&first.grid_json).map_err(|e| invalid("grid_json", e)))
+        .transpose()?
+        .unwrap_or_default();
     let mut runs = Vec::with_capacity(msgs.len());
     for m in msgs {
         let state: RunState = m.state.parse().map_err(|e| invalid("state", e))?;
         let metrics = (!m.metrics_json.is_empty())
             .then(|| serde_json::from_str(&m.metrics_json).map_err(|e| invalid(format!("metrics of {}", m.job_id), e)))
             .transpose()?;
+        let info: RunInfo = json("run info", &m.job_id, &m.info_json)?;
+        if u64::from(info.group) >= settings.groups() {
+            let reason = format!("group {} of a grid of {} groups", info.group, settings.groups());
+            return Err(invalid(format!("run info of {}", m.job_id), reason));
+        }
         runs.push(RunData {
             records: json("records", &m.job_id, &m.records_json)?,
             traces: json("traces", &m.job_id, &m.traces_json)?,
-            info: json("run info", &m.job_id, &m.info_json)?,
+            info,
             job_id: JobId(m.job_id),
             run: Run { w_j: m.w_j, seed: m.seed, state, metrics },
             note: m.note,
         });
     }
-    Ok(SweepData { id, name, grid, runs, adaptive })
+    Ok(SweepData { id, name, grid, runs, adaptive, settings })
 }
 
 #[cfg(test)]
@@ -429,8 +441,17 @@ mod tests {
             grid: vec![0.5],
             runs: vec![run(RunState::Succeeded, Some(m)), run(RunState::Pending, None)],
             adaptive: None,
+            settings: Default::default(),
         };
         assert_eq!(runs_from_pb(runs_to_pb(&data)).unwrap(), data);
+        // A grid travels, and a run's group must be one of it.
+        let grid = Grid([("ddpg.algorithm".to_owned(), vec![serde_json::json!("ddpg"), serde_json::json!("td3")])].into());
+        let mut gridded = SweepData { settings: grid, ..data.clone() };
+        gridded.runs[1].info.group = 1;
+        assert_eq!(runs_from_pb(runs_to_pb(&gridded)).unwrap(), gridded);
+        gridded.runs[1].info.group = 2;
+        let e = runs_from_pb(runs_to_pb(&gridded)).unwrap_err();
+        assert!(matches!(&e, CoordError::Invalid { reason, .. } if reason.contains("group 2 of a grid of 2")), "{e:?}");
         let adaptive = crate::analysis::adaptive::Adaptive {
             min_seeds: 2,
             max_seeds: 5,

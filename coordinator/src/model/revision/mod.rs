@@ -47,6 +47,11 @@ impl Sweep {
         }
     }
 
+    /// Its run `i`'s setting group (0 in a sweep without a grid).
+    pub fn group(&self, i: usize) -> u32 {
+        self.groups.get(i).copied().unwrap_or(0)
+    }
+
     /// Whether its run `i` is its own, stored under its id (not shared).
     pub fn owns(&self, i: usize) -> bool {
         !self.shared.contains_key(&(i as u32))
@@ -101,6 +106,8 @@ fn same_runs(stored: &Sweep, next: &Sweep) -> Result<(), SweepError> {
         Some(("ddpg", "its settings differ from the stored revision's".to_owned()))
     } else if a.env != b.env {
         Some(("env", "its settings differ from the stored revision's".to_owned()))
+    } else if a.grid != b.grid {
+        Some(("grid", "its setting groups differ from the stored revision's".to_owned()))
     } else {
         None
     };
@@ -145,9 +152,14 @@ pub fn revise(
         return Err(SweepError::Invalid { field: "w_j/seeds".into(), reason });
     }
     let (mut jobs, mut shared) = (stored.jobs.clone(), stored.shared.clone());
+    // Groups are the new file's: a run both revisions hold takes its group
+    // there (the same one unless the grid changed, which --new-revision
+    // allows).
+    let mut groups: Vec<u32> = (0..jobs.len()).map(|i| stored.group(i)).collect();
+    let next_groups: Vec<u32> = (0..next.jobs.len()).map(|i| next.group(i)).collect();
     let (mut members, mut added, mut kept) = (Vec::with_capacity(next.jobs.len()), vec![], vec![]);
     let before: HashSet<usize> = stored.members().into_iter().collect();
-    for (spec, key) in next.jobs.into_iter().zip(next.keys) {
+    for ((spec, key), group) in next.jobs.into_iter().zip(next.keys).zip(next_groups) {
         let (i, fresh) = match by_key.get(&key) {
             Some(&i) => (i, false),
             None => {
@@ -156,9 +168,11 @@ pub fn revise(
                 }
                 jobs.push(spec);
                 keys.push(key);
+                groups.push(0);
                 (jobs.len() as u32 - 1, true)
             }
         };
+        groups[i as usize] = group;
         // A run an older revision held and the last one dropped comes
         // back into the views: added, though not new.
         if !fresh && before.contains(&(i as usize)) {
@@ -185,6 +199,7 @@ pub fn revise(
         revisions,
         shared,
         content_ids: stored.content_ids,
+        groups: if groups.iter().all(|&g| g == 0) { vec![] } else { groups },
     };
     Ok((sweep, revision))
 }
