@@ -182,6 +182,7 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             total: 9,
             detail: String::new(),
             wall_seconds: Some(3.5),
+            group: String::new(),
         }],
         workers_alive: 1,
         eta_seconds: 12.5,

@@ -511,6 +511,79 @@ max_runs = 200
         assert_eq!(SweepFile::parse(&most).unwrap().into_sweep().unwrap().jobs.len(), MAX_RUNS);
     }
 
+    const GRID: &str = r#"
+name = "g"
+w_j = [0.0, 0.015]
+seeds = 3
+train_steps = 1000
+test_steps = 500
+checkpoint_every = 250
+
+[grid]
+"ddpg.algorithm" = ["ddpg", "td3"]
+"ddpg.hidden" = [[64, 64], [32, 32]]
+"#;
+
+    #[test]
+    fn a_grid_crosses_its_settings_with_the_weights_and_seeds() {
+        let s = SweepFile::parse(GRID).unwrap().into_sweep().unwrap();
+        assert_eq!(s.jobs.len(), 2 * 2 * 2 * 3);
+        assert_eq!(s.groups.len(), 24);
+        // Group-major (algorithm, then hidden), then w_j, then seed.
+        let at = |i: usize| (s.group(i), s.jobs[i].ddpg.algorithm, s.jobs[i].ddpg.hidden, s.jobs[i].w_j, s.jobs[i].seed);
+        use worker::Algorithm::{Ddpg, Td3};
+        assert_eq!(at(0), (0, Ddpg, [64, 64], 0.0, 1));
+        assert_eq!(at(5), (0, Ddpg, [64, 64], 0.015, 3));
+        assert_eq!(at(6), (1, Ddpg, [32, 32], 0.0, 1));
+        assert_eq!(at(12), (2, Td3, [64, 64], 0.0, 1));
+        assert_eq!(at(23), (3, Td3, [32, 32], 0.015, 3));
+        assert_eq!(s.file.grid.label(2), "ddpg.algorithm=td3, ddpg.hidden=[64,64]");
+        // Group 0's runs are those of the same file without a grid: their
+        // ids are shared with it, so a grid over a finished sweep trains
+        // only what is new.
+        let plain = SweepFile::parse(GRID.split("[grid]").next().unwrap()).unwrap().into_sweep().unwrap();
+        assert_eq!(plain.keys[..], s.keys[..6]);
+        assert!(plain.groups.is_empty() && plain.file.grid.is_empty());
+        // Resubmitting is idempotent, and another grid is another sweep.
+        assert_eq!(SweepFile::parse(GRID).unwrap().into_sweep().unwrap().id, s.id);
+        let other = SweepFile::parse(&GRID.replace("[32, 32]", "[16, 16]")).unwrap().into_sweep().unwrap();
+        assert_ne!(other.id, s.id);
+    }
+
+    #[test]
+    fn bad_grids_are_refused_naming_the_key() {
+        let with = |grid: &str| format!("{}[grid]\n{grid}\n", GRID.split("[grid]").next().unwrap());
+        for (grid, want) in [
+            ("\"ddpg.hiden\" = [[1, 1]]", "grid.\"ddpg.hiden\""),
+            ("\"ddpg.hidden\" = [\"wide\"]", "grid.\"ddpg.hidden\""),
+            ("\"ddpg.algorithm\" = [\"sac\"]", "unknown variant `sac`"),
+            ("\"w_j\" = [0.1]", "cannot be gridded"),
+            ("\"seed\" = [1, 2]", "cannot be gridded"),
+            ("\"env.reward.w_j\" = [0.1]", "cannot be gridded"),
+            ("\"ddpg.tau\" = []", "the list is empty"),
+            ("\"ddpg.tau\" = [0.1, 0.1]", "listed twice"),
+            ("\"train_steps\" = [1, 2]", "dotted path into [ddpg] or [env]"),
+            ("\"ddpg.tau\" = [0.1, 5.0]", "`ddpg.tau`"),
+            ("\"ddpg.target_noise\" = [0.1, 0.3]", "make the same runs"),
+        ] {
+            let e = err(&with(grid));
+            assert!(e.contains(want), "{grid}: {e}");
+        }
+        // Out of range in one group: the group is named.
+        let e = err(&with("\"ddpg.tau\" = [0.1, 5.0]"));
+        assert!(e.contains("group ddpg.tau=5.0"), "{e}");
+        // Set both in its table and in the grid.
+        let e = err(&format!("{}\n[ddpg]\ntau = 0.5\n", with("\"ddpg.tau\" = [0.1, 0.2]")));
+        assert!(e.contains("grid.\"ddpg.tau\"") && e.contains("also set in its own table"), "{e}");
+        // The run limit counts the whole product, before expanding it.
+        let e = err(&with("\"ddpg.batch_size\" = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17]")
+            .replace("seeds = 3", "seeds = 3000"));
+        assert!(e.contains("`w_j/seeds/grid`") && e.contains("17 setting groups") && e.contains("102000 runs"), "{e}");
+        // An adaptive sweep cannot have a grid yet.
+        let adaptive = format!("{ADAPTIVE}\n[grid]\n\"ddpg.tau\" = [0.1, 0.2]\n");
+        assert!(err(&adaptive).contains("`grid`: an adaptive sweep cannot have a [grid]"), "{}", err(&adaptive));
+    }
+
     /// Every key a sweep file takes, as a path (`ddpg.hidden`,
     /// `env.road.entry_d`), from the types serde reads it into.
     fn config_keys() -> Vec<String> {

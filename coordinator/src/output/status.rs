@@ -27,8 +27,9 @@ pub fn status_text(s: &Snapshot) -> String {
     };
     let mut out = String::new();
     for sw in &s.sweeps {
-        let jobs = s.jobs.iter().filter(|j| j.in_sweep(&sw.id)).collect();
+        let jobs: Vec<&JobStatus> = s.jobs.iter().filter(|j| j.in_sweep(&sw.id)).collect();
         out += &format!("sweep {} ({}){}\n", sw.id, sw.name, if sw.cancelled { " [cancelled]" } else { "" });
+        out += &groups_text(&jobs, &sw.id);
         out += &block(jobs);
         if !sw.note.is_empty() {
             out += &format!("  {}\n", sw.note);
@@ -63,16 +64,30 @@ pub fn hms(seconds: f64) -> String {
 pub fn jobs_text(s: &Snapshot) -> String {
     let worker = |j: &JobStatus| j.worker.as_ref().map_or("", |w| w.0.as_str()).to_owned();
     let ww = s.jobs.iter().map(|j| worker(j).len()).max().unwrap_or(0).max("worker".len());
+    // A group column only where some run has one (a sweep with a [grid]).
+    let gw = s.jobs.iter().map(|j| j.group.len()).max().unwrap_or(0);
+    let gw = if gw == 0 { 0 } else { gw.max("group".len()) + 1 };
+    let group = |g: &str| if gw == 0 { String::new() } else { format!("{g:<w$}", w = gw) };
     let mut out = format!(
-        "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<ww$} {:>9} {}\n",
-        "job", "w_j", "seed", "state", "attempt", "progress", "worker", "wall", "detail"
+        "{:<20} {:>9} {:>5} {}{:<10} {:>7} {:>17} {:<ww$} {:>9} {}\n",
+        "job",
+        "w_j",
+        "seed",
+        group("group"),
+        "state",
+        "attempt",
+        "progress",
+        "worker",
+        "wall",
+        "detail"
     );
     for j in &s.jobs {
         let line = format!(
-            "{:<20} {:>9} {:>5} {:<10} {:>7} {:>17} {:<ww$} {:>9} {}",
+            "{:<20} {:>9} {:>5} {}{:<10} {:>7} {:>17} {:<ww$} {:>9} {}",
             j.id,
             j.w_j,
             j.seed,
+            group(&j.group),
             j.phase,
             j.attempt,
             format!("{}/{}", j.step, j.total),
@@ -86,6 +101,21 @@ pub fn jobs_text(s: &Snapshot) -> String {
     out
 }
 
+/// A sweep with a [grid]: one line of counts per setting group, in the
+/// order its runs are listed (empty without one).
+fn groups_text(jobs: &[&JobStatus], sweep: &crate::model::ids::SweepId) -> String {
+    let mut labels: Vec<&str> = vec![];
+    for j in jobs.iter().filter(|j| &j.sweep == sweep && !j.group.is_empty()) {
+        if !labels.contains(&j.group.as_str()) {
+            labels.push(&j.group);
+        }
+    }
+    labels
+        .iter()
+        .map(|l| format!("  group {l}: {}\n", counts(jobs.iter().copied().filter(|j| j.group == *l))))
+        .collect()
+}
+
 /// The jobs as a JSON array, for `jobs --json`.
 pub fn jobs_json(s: &Snapshot) -> serde_json::Value {
     s.jobs
@@ -94,7 +124,7 @@ pub fn jobs_json(s: &Snapshot) -> serde_json::Value {
             serde_json::json!({
                 "job_id": j.id, "sweep_id": j.sweep, "also_in": j.also, "w_j": j.w_j, "seed": j.seed, "state": j.phase.as_str(),
                 "attempt": j.attempt, "worker_id": j.worker.as_ref().map_or("", |w| w.0.as_str()),
-                "step": j.step, "total": j.total, "wall_seconds": j.seconds, "detail": j.detail,
+                "step": j.step, "total": j.total, "wall_seconds": j.seconds, "detail": j.detail, "group": j.group,
             })
         })
         .collect()
@@ -134,6 +164,7 @@ mod tests {
             total: 100,
             seconds: None,
             detail: String::new(),
+            group: String::new(),
         }
     }
 

@@ -55,6 +55,9 @@ pub struct JobStatus {
     pub total: u64,
     /// The reason of its latest failed attempt, if any.
     pub detail: String,
+    /// Its setting group in the sweep it is listed under, as one line
+    /// (`ddpg.algorithm=td3`); empty when that sweep has no `[grid]`.
+    pub group: String,
 }
 
 impl JobStatus {
@@ -84,6 +87,7 @@ impl JobStatus {
             step: job.progress.0,
             total: job.progress.1,
             detail: job.reasons.last().cloned().unwrap_or_default(),
+            group: String::new(),
         }
     }
 }
@@ -95,6 +99,12 @@ impl JobStatus {
             self.sweep = holders[0].clone();
         }
         self.also = holders.iter().filter(|s| **s != self.sweep).cloned().collect();
+        self
+    }
+
+    /// The same, in setting group `label` of the sweep it is listed under.
+    pub fn in_group(mut self, label: String) -> Self {
+        self.group = label;
         self
     }
 
@@ -160,8 +170,14 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
     // Only the runs of each sweep's current revision are in its views, and
     // a shared run is in each of its sweeps'.
     let (mut points, mut holders) = (HashMap::new(), HashMap::<JobId, Vec<SweepId>>::new());
+    // Each gridded run's group label, by the sweep that shows it.
+    let mut groups: HashMap<JobId, HashMap<SweepId, String>> = HashMap::new();
     for s in &sweeps {
-        for (id, spec) in s.current() {
+        for i in s.members() {
+            let (id, spec) = (s.run_id(i), &s.jobs[i]);
+            if !s.file.grid.is_empty() {
+                groups.entry(id.clone()).or_insert_with(|| HashMap::new()).insert(s.id.clone(), s.file.grid.label(s.group(i) as usize));
+            }
             holders.entry(id.clone()).or_default().push(s.id.clone());
             points.insert(id, (spec.w_j, spec.seed));
         }
@@ -180,7 +196,9 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         }
         if sweep.is_none_or(|id| held.contains(id)) {
             let (w_j, seed) = points.get(&j.id).copied().unwrap_or((f64::NAN, 0));
-            jobs.push(JobStatus::of(j, w_j, seed, None).shown_in(held));
+            let status = JobStatus::of(j, w_j, seed, None).shown_in(held);
+            let label = groups.get(&j.id).and_then(|g| g.get(&status.sweep)).cloned().unwrap_or_default();
+            jobs.push(status.in_group(label));
         }
     }
     let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);

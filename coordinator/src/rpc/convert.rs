@@ -222,6 +222,7 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
                 total: j.total,
                 detail: j.detail.clone(),
                 wall_seconds: j.seconds,
+                group: j.group.clone(),
             })
             .collect(),
         workers_alive: s.workers_alive,
@@ -264,6 +265,7 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
                 total: j.total,
                 detail: j.detail,
                 seconds: j.wall_seconds.filter(|s| s.is_finite() && *s >= 0.0),
+                group: j.group,
             })
         })
         .collect::<Result<_, CoordError>>()?;
@@ -399,6 +401,7 @@ mod tests {
                 total: 10,
                 seconds: Some(12.5),
                 detail: "attempt 1 on w0: lease expired".into(),
+                group: "ddpg.algorithm=td3".into(),
             }],
             workers_alive: 1,
             eta_seconds: None,

@@ -12,6 +12,17 @@ use coordinator::rpc::client::Endpoint;
 use coordinator::rpc::intake;
 
 /// A metric's name, checked against the metric table.
+/// `A,B`: two setting group indices.
+fn group_pair(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("`{s}` is not two group numbers A,B (such as 1,0)");
+    let (a, b) = s.split_once(',').ok_or_else(bad)?;
+    let (a, b) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+    if a == b {
+        return Err(format!("`{s}` names one group twice"));
+    }
+    Ok((a, b))
+}
+
 fn metric_name(s: &str) -> Result<&'static str, UnknownMetric> {
     sim_core::metric(s).map(|m| m.name).ok_or_else(|| UnknownMetric(s.to_owned()))
 }
@@ -181,9 +192,10 @@ pub enum Command {
         conn: Conn,
     },
     /// Mann–Whitney probability that a metric is lower at w_j A than at B:
-    /// P(X < Y) + P(X = Y) / 2 over seeds.
+    /// P(X < Y) + P(X = Y) / 2 over seeds; or, with --groups, two setting
+    /// groups' fronts compared (hypervolume difference with its CI).
     #[command(
-        after_help = "Examples:\n  coordinator compare 0 0.00075 --data mergesweep-data\n  coordinator compare --metric collision_rate 0.00075 0.015 --data mergesweep-data"
+        after_help = "Examples:\n  coordinator compare 0 0.00075 --data mergesweep-data\n  coordinator compare --metric collision_rate 0.00075 0.015 --data mergesweep-data\n  coordinator compare --groups 1,0 --data mergesweep-data"
     )]
     Compare {
         /// The sweep (default: the only one stored).
@@ -192,10 +204,22 @@ pub enum Command {
         /// A metric name, e.g. avg_jerk or collision_rate.
         #[arg(long, default_value = "avg_jerk", value_parser = metric_name)]
         metric: &'static str,
+        /// The setting group whose weights are compared, in a sweep with a
+        /// [grid] (`pareto` lists them).
+        #[arg(long, default_value_t = 0, conflicts_with = "groups")]
+        group: usize,
+        /// Two setting groups `A,B` of a sweep with a [grid]: A's front
+        /// against B's.
+        #[arg(long, value_parser = group_pair, conflicts_with_all = ["a", "b"])]
+        groups: Option<(usize, usize)>,
         /// w_j of X.
-        a: f64,
+        #[arg(required_unless_present = "groups")]
+        a: Option<f64>,
         /// w_j of Y.
-        b: f64,
+        #[arg(required_unless_present = "groups")]
+        b: Option<f64>,
+        #[command(flatten)]
+        boot: BootArgs,
         #[command(flatten)]
         conn: Conn,
     },

@@ -11,7 +11,7 @@ use coordinator::analysis::adaptive::Targets;
 use coordinator::analysis::aggregate::Report;
 use coordinator::analysis::stats;
 use coordinator::model::ids::SweepId;
-use coordinator::output::report::UnknownMetric;
+use coordinator::output::report::{self, Format, TableView, UnknownMetric};
 use coordinator::output::{disk, status as view};
 use coordinator::query::runs::{self, Detail, SweepData};
 use coordinator::query::snapshot::{self, Snapshot};
@@ -71,25 +71,51 @@ pub async fn jobs(sweep: Option<&str>, json: bool, conn: &Conn) -> anyhow::Resul
     Ok(ExitCode::SUCCESS)
 }
 
-/// `compare`: P(metric at `a` < at `b`) over the seeds of both.
-pub async fn compare(
-    sweep: Option<String>,
-    metric: &'static str,
-    a: f64,
-    b: f64,
-    conn: &Conn,
-) -> anyhow::Result<ExitCode> {
-    let read = sim_core::metric(metric).map(|m| m.read).ok_or_else(|| UnknownMetric(metric.into()))?;
+/// What `compare` compares: two weights of one setting group, or two
+/// setting groups' fronts.
+pub enum Compared {
+    /// P(metric at `a` < at `b`) within `group`.
+    Weights { metric: &'static str, group: usize, a: f64, b: f64 },
+    /// Group `a`'s front against group `b`'s.
+    Groups(usize, usize),
+}
+
+/// `compare`: two weights' metric, or two setting groups' fronts.
+pub async fn compare(sweep: Option<String>, what: Compared, boot: &BootArgs, conn: &Conn) -> anyhow::Result<ExitCode> {
     let data = sweep_data(conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-    let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
-        if !data.grid.contains(&w) {
-            bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
+    let groups = data.group_count();
+    let known = |g: usize| -> anyhow::Result<()> {
+        if g >= groups {
+            let listed: Vec<String> = (0..groups).map(|g| format!("{g}: {}", data.settings.label(g))).collect();
+            bail!("sweep {} has no setting group {g} (it has {groups}: {})", data.id, listed.join("; "));
         }
-        Ok(data.runs.iter().filter(|r| r.run.w_j == w).filter_map(|r| r.run.metrics.as_ref().map(read)).collect())
+        Ok(())
     };
-    let (x, y) = (sample(a)?, sample(b)?);
-    let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
-    outln!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
+    match what {
+        Compared::Groups(a, b) => {
+            known(a)?;
+            known(b)?;
+            let reports = data.group_reports(boot.bootstrap());
+            let c = data
+                .compare_groups(&reports, a, b, &boot.bootstrap())
+                .context("both groups need at least one seed with a finished front")?;
+            out!("{}", coordinator::output::report::comparison_text(&[c]));
+        }
+        Compared::Weights { metric, group, a, b } => {
+            known(group)?;
+            let read = sim_core::metric(metric).map(|m| m.read).ok_or_else(|| UnknownMetric(metric.into()))?;
+            let data = data.group(group);
+            let sample = |w: f64| -> anyhow::Result<Vec<f64>> {
+                if !data.grid.contains(&w) {
+                    bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
+                }
+                Ok(data.runs.iter().filter(|r| r.run.w_j == w).filter_map(|r| r.run.metrics.as_ref().map(read)).collect())
+            };
+            let (x, y) = (sample(a)?, sample(b)?);
+            let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;
+            outln!("P({metric} at w_j {a} < at w_j {b}) = {p:.3} over {} x {} seeds", x.len(), y.len());
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -141,6 +167,33 @@ pub async fn watch_status(sweep: Option<&str>, json: bool, watch: bool, conn: &C
 
 pub fn aggregate(data: &SweepData, boot: &BootArgs) -> (Report, Option<Targets>) {
     data.report(boot.bootstrap())
+}
+
+/// The figures of a sweep into `out`; a sweep with a [grid] gets each
+/// setting group's in `out/group-<n>`.
+pub fn plots(data: &SweepData, boot: &BootArgs, out: &Path) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    if data.settings.is_empty() {
+        return Ok(coordinator::output::plot::plot_all(data, &aggregate(data, boot).0, out)?);
+    }
+    let mut files = Vec::new();
+    for g in 0..data.group_count() {
+        let group = SweepData { name: format!("{} [{}]", data.name, data.settings.label(g)), ..data.group(g) };
+        let dir = out.join(format!("group-{g}"));
+        files.extend(coordinator::output::plot::plot_all(&group, &aggregate(&group, boot).0, &dir)?);
+    }
+    Ok(files)
+}
+
+/// `pareto`'s output: the report, or, for a sweep with a [grid], each
+/// setting group's and the hypervolume difference of each against the first.
+pub fn pareto_text(data: &SweepData, boot: &BootArgs, format: Format, table: &TableView) -> anyhow::Result<String> {
+    if data.settings.is_empty() {
+        let (report, targets) = aggregate(data, boot);
+        return Ok(report::pareto(&report, targets.as_ref(), format, table)?);
+    }
+    let reports = data.group_reports(boot.bootstrap());
+    let comparisons = data.comparisons(&reports, &boot.bootstrap());
+    Ok(report::pareto_groups(&reports, &comparisons, format, table)?)
 }
 
 pub fn open_store(dir: &Path) -> anyhow::Result<Store> {

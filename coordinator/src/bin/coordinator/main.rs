@@ -27,7 +27,7 @@ use coordinator::model::ids::{JobId, SweepId};
 use coordinator::model::jobs::now_ms;
 use coordinator::model::sweep_file::SweepError;
 use coordinator::output::report::TableView;
-use coordinator::output::{explain, plot, report, terminal};
+use coordinator::output::{explain, report, terminal};
 use coordinator::query::runs::Detail;
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
@@ -128,14 +128,21 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let width = width.map(usize::from).or_else(terminal::stdout_columns);
             let table = TableView::new(&metrics, width)?;
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Metrics).await?;
-            let (report, targets) = aggregate(&data, &boot);
-            out!("{}", report::pareto(&report, targets.as_ref(), format.into(), &table)?);
+            out!("{}", pareto_text(&data, &boot, format.into(), &table)?);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Compare { sweep, metric, a, b, conn } => compare(sweep, metric, a, b, &conn).await,
+        Command::Compare { sweep, metric, group, groups, a, b, boot, conn } => {
+            let what = match (groups, a, b) {
+                (Some((a, b)), _, _) => Compared::Groups(a, b),
+                (None, Some(a), Some(b)) => Compared::Weights { metric, group, a, b },
+                // clap requires A and B unless --groups is given.
+                _ => anyhow::bail!("give two weights A B, or --groups A,B"),
+            };
+            compare(sweep, what, &boot, &conn).await
+        }
         Command::Plot { sweep, out, boot, conn } => {
             let data = sweep_data(&conn, sweep.map(SweepId).as_ref(), Detail::Full).await?;
-            for f in plot::plot_all(&data, &aggregate(&data, &boot).0, &out)? {
+            for f in plots(&data, &boot, &out)? {
                 outln!("{}", f.display());
             }
             Ok(ExitCode::SUCCESS)
@@ -194,14 +201,10 @@ async fn local_sweep(
     };
     let outcome = local_sweep::run_local(&text, &opts, stop).await?;
     let runs = outcome.results;
-    let (report, targets) = aggregate(&runs, boot);
-    out!(
-        "{}{}",
-        report::pareto_table(&report, &TableView { width: terminal::stdout_columns(), ..TableView::default() }),
-        targets.as_ref().map(report::targets_text).unwrap_or_default()
-    );
+    let table = TableView { width: terminal::stdout_columns(), ..TableView::default() };
+    out!("{}", pareto_text(&runs, boot, report::Format::Table, &table)?);
     let out = data.join("plots");
-    let files = plot::plot_all(&runs, &report, &out)?;
+    let files = plots(&runs, boot, &out)?;
     eprintln!("{} figures in {}", files.len() / 2, out.display());
     if outcome.complete {
         Ok(ExitCode::SUCCESS)

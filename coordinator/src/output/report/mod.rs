@@ -2,16 +2,18 @@
 //! JSON, and `export`'s one row per run. Column layouts are documented in
 //! the README and kept stable.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
 use worker::EpisodeRecord;
 
 mod columns;
+mod groups;
 use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::{Report, RunState, METRICS};
 use crate::analysis::stats::Summary;
-use crate::query::runs::SweepData;
+use crate::query::runs::{RunData, SweepData};
 pub use columns::{pareto_table, TableView, UnknownMetric};
+pub use groups::{comparison_text, pareto_groups, GROUP_SCHEMA};
 
 /// Why an output could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -124,49 +126,52 @@ pub fn pareto(r: &Report, targets: Option<&Targets>, format: Format, table: &Tab
             Ok(serde_json::to_string_pretty(&with).unwrap_or_default() + "\n")
         }
         Format::Table => Ok(pareto_table(r, table) + &targets.map(targets_text).unwrap_or_default()),
-        Format::Csv => {
-            let mut rows = Vec::new();
-            for g in &r.groups {
-                for name in METRICS.iter().map(|m| m.name) {
-                    let s = g.metric(name);
-                    let f = |get: fn(&Summary) -> f64| s.map(|s| get(s).to_string()).unwrap_or_default();
-                    rows.push(vec![
-                        "summary".into(),
-                        g.w_j.to_string(),
-                        name.into(),
-                        g.succeeded.to_string(),
-                        f(|s| s.mean),
-                        f(|s| s.mean_ci.lo),
-                        f(|s| s.mean_ci.hi),
-                        f(|s| s.median),
-                        f(|s| s.iqm),
-                        f(|s| s.iqm_ci.lo),
-                        f(|s| s.iqm_ci.hi),
-                        opt(s.and_then(|s| s.std)),
-                        f(|s| s.min),
-                        f(|s| s.max),
-                        g.on_front.to_string(),
-                        g.diverged.to_string(),
-                        g.failed.to_string(),
-                        g.pending.to_string(),
-                        String::new(),
-                        String::new(),
-                        String::new(),
-                    ]);
-                }
-            }
-            for s in &r.attainment {
-                for p in &s.points {
-                    let mut row = vec![String::new(); PARETO_COLUMNS.len()];
-                    row[0] = "attainment".into();
-                    row[18] = s.name.clone();
-                    (row[19], row[20]) = (p.x.to_string(), p.y.to_string());
-                    rows.push(row);
-                }
-            }
-            csv_text(&PARETO_COLUMNS, rows)
+        Format::Csv => csv_text(&PARETO_COLUMNS, pareto_rows(r)),
+    }
+}
+
+/// The rows of `pareto --format csv` of one report, as [`PARETO_COLUMNS`].
+fn pareto_rows(r: &Report) -> Vec<Vec<String>> {
+    let mut rows = Vec::new();
+    for g in &r.groups {
+        for name in METRICS.iter().map(|m| m.name) {
+            let s = g.metric(name);
+            let f = |get: fn(&Summary) -> f64| s.map(|s| get(s).to_string()).unwrap_or_default();
+            rows.push(vec![
+                "summary".into(),
+                g.w_j.to_string(),
+                name.into(),
+                g.succeeded.to_string(),
+                f(|s| s.mean),
+                f(|s| s.mean_ci.lo),
+                f(|s| s.mean_ci.hi),
+                f(|s| s.median),
+                f(|s| s.iqm),
+                f(|s| s.iqm_ci.lo),
+                f(|s| s.iqm_ci.hi),
+                opt(s.and_then(|s| s.std)),
+                f(|s| s.min),
+                f(|s| s.max),
+                g.on_front.to_string(),
+                g.diverged.to_string(),
+                g.failed.to_string(),
+                g.pending.to_string(),
+                String::new(),
+                String::new(),
+                String::new(),
+            ]);
         }
     }
+    for s in &r.attainment {
+        for p in &s.points {
+            let mut row = vec![String::new(); PARETO_COLUMNS.len()];
+            row[0] = "attainment".into();
+            row[18] = s.name.clone();
+            (row[19], row[20]) = (p.x.to_string(), p.y.to_string());
+            rows.push(row);
+        }
+    }
+    rows
 }
 
 /// Every run's metrics and how it ran, one row per `(w_j, seed)`,
@@ -179,10 +184,14 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
                 .iter()
                 .map(|r| {
                     let i = &r.info;
-                    serde_json::json!({"sweep_id": data.id.0, "job_id": r.job_id.0, "w_j": r.run.w_j, "seed": r.run.seed,
-                        "state": state(r.run.state), "train_steps": i.train_steps, "test_steps": i.test_steps,
-                        "attempts": i.attempts, "worker": i.worker, "host": i.host, "wall_seconds": i.wall_seconds,
-                        "settings": i.settings, "metrics": r.run.metrics})
+                    let mut row = serde_json::json!({"sweep_id": data.id.0, "job_id": r.job_id.0, "w_j": r.run.w_j,
+                        "seed": r.run.seed, "state": state(r.run.state), "train_steps": i.train_steps,
+                        "test_steps": i.test_steps, "attempts": i.attempts, "worker": i.worker, "host": i.host,
+                        "wall_seconds": i.wall_seconds, "settings": settings_of(data, r), "metrics": r.run.metrics});
+                    if !data.settings.is_empty() {
+                        row["group"] = i.group.into();
+                    }
+                    row
                 })
                 .collect(),
         )
@@ -190,11 +199,13 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
             + "\n"),
         Format::Table => Err(OutputError::Format("export writes csv or json, not a table")),
         Format::Csv => {
-            let settings: BTreeSet<&String> = data.runs.iter().flat_map(|r| r.info.settings.keys()).collect();
+            let all: Vec<BTreeMap<String, serde_json::Value>> = data.runs.iter().map(|r| settings_of(data, r)).collect();
+            let settings: BTreeSet<&String> = all.iter().flat_map(|s| s.keys()).collect();
             let rows = data
                 .runs
                 .iter()
-                .map(|r| {
+                .zip(&all)
+                .map(|(r, own)| {
                     let i = &r.info;
                     let mut row = vec![
                         data.id.0.clone(),
@@ -216,7 +227,7 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
                         }
                         None => row.resize(EXPORT_KEYS.len() + sim_core::METRICS.len(), String::new()),
                     }
-                    row.extend(settings.iter().map(|k| i.settings.get(*k).map(setting_text).unwrap_or_default()));
+                    row.extend(settings.iter().map(|k| own.get(*k).map(setting_text).unwrap_or_default()));
                     row
                 })
                 .collect();
@@ -225,6 +236,14 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
             csv_text(&header, rows)
         }
     }
+}
+
+/// A run's settings that differ from the defaults, and, in a sweep with a
+/// [grid], every gridded key's value for its group, default or not.
+fn settings_of(data: &SweepData, r: &RunData) -> BTreeMap<String, serde_json::Value> {
+    let mut out = r.info.settings.clone();
+    out.extend(data.settings.setting(r.info.group as usize).into_iter().filter(|_| !data.settings.is_empty()));
+    out
 }
 
 /// Columns of a run's `records.csv`: one row per training episode.

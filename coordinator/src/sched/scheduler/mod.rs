@@ -68,6 +68,11 @@ struct SweepEntry {
     /// Whether it has an `[adaptive]` table: only then does a finish
     /// read its record to decide.
     adaptive: bool,
+    /// Each run's setting group, as an index into `labels`; empty
+    /// without a `[grid]`.
+    groups: HashMap<JobId, u32>,
+    /// Each setting group's label.
+    labels: Vec<String>,
 }
 
 impl SweepEntry {
@@ -78,6 +83,14 @@ impl SweepEntry {
             current: sweep.current_id().clone(),
             members: sweep.current().map(|(id, _)| id).collect(),
             adaptive: sweep.file.adaptive.is_some(),
+            groups: match sweep.file.grid.is_empty() {
+                true => HashMap::new(),
+                false => sweep.members().into_iter().map(|i| (sweep.run_id(i), sweep.group(i))).collect(),
+            },
+            labels: (0..sweep.file.grid.groups().min(crate::model::sweep_file::MAX_RUNS as u64))
+                .filter(|_| !sweep.file.grid.is_empty())
+                .map(|g| sweep.file.grid.label(g as usize))
+                .collect(),
         }
     }
 }

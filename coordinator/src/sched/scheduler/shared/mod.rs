@@ -115,7 +115,10 @@ impl Inner {
     pub(super) fn status(&self, job: &Job, now: u64) -> JobStatus {
         let (w_j, seed) = self.specs.get(&job.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
         let held = self.holders.get(&job.id).map_or(&[][..], Vec::as_slice);
-        JobStatus::of(job, w_j, seed, Some(now)).shown_in(held)
+        let status = JobStatus::of(job, w_j, seed, Some(now)).shown_in(held);
+        let entry = self.sweeps.get(&status.sweep);
+        let label = entry.and_then(|e| Some(e.labels.get(*e.groups.get(&job.id)? as usize)?.clone()));
+        status.in_group(label.unwrap_or_default())
     }
 
     /// Refuses deleting `sweep` while another sweep shows one of its runs,
