@@ -19,6 +19,7 @@ mod dashboard;
 mod deploy;
 mod drain;
 mod faults;
+mod grids;
 mod http;
 mod intake;
 mod lazyfs;

@@ -180,8 +180,14 @@ pub fn exited_ok(child: &mut Child, limit: Duration) {
 
 /// `worker train` for `(w_j, seed)` with the budgets of `sweep`.
 pub fn reference(w_j: &str, seed: &str, budgets: [&str; 3]) -> Value {
+    reference_of("ddpg", w_j, seed, budgets)
+}
+
+/// [`reference`] with the learner `algorithm` (`ddpg` or `td3`).
+pub fn reference_of(algorithm: &str, w_j: &str, seed: &str, budgets: [&str; 3]) -> Value {
     let o = Command::new(worker_bin())
-        .args(["train", "--wj", w_j, "--seed", seed, "--train-steps", budgets[0], "--test-steps", budgets[1]])
+        .args(["train", "--algorithm", algorithm, "--wj", w_j, "--seed", seed])
+        .args(["--train-steps", budgets[0], "--test-steps", budgets[1]])
         .args(["--checkpoint-every", budgets[2], "--json"])
         .env("RAYON_NUM_THREADS", "1")
         .output()

@@ -222,7 +222,8 @@ fn td3_against_ddpg(full: bool) {
                 agents[k].update(&mut wss[k]).expect("update");
             }
             let update_us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
-            let mut spec = JobSpec { train_steps: steps, test_steps: 1, checkpoint_every: steps, ..JobSpec::study(0.0, 1) };
+            let mut spec =
+                JobSpec { train_steps: steps, test_steps: 1, checkpoint_every: steps, ..JobSpec::study(0.0, 1) };
             spec.ddpg.algorithm = algorithm;
             let t = Instant::now();
             run_job(&spec, None, false, &mut |_| {}).expect("job");

@@ -92,7 +92,11 @@ impl Ddpg {
             |lr| AdamParams { lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: cfg.weight_decay };
         let twin = (cfg.algorithm == Algorithm::Td3).then(|| {
             let critic = Mlp::init([STATE_DIM + 1, h1, h2, 1], FINAL_INIT, &mut rng);
-            Twin { critic_opt: Adam::new(adam(cfg.critic_lr), critic.params().len()), critic_target: critic.clone(), critic }
+            Twin {
+                critic_opt: Adam::new(adam(cfg.critic_lr), critic.params().len()),
+                critic_target: critic.clone(),
+                critic,
+            }
         });
         let m = &env.merger;
         Self {

@@ -382,8 +382,13 @@ mod tests {
             |j| j.ddpg.policy_delay = 1001,
         ]
         .into_iter()
-        .zip(["ddpg.target_noise", "ddpg.target_noise", "ddpg.target_noise_clip", "ddpg.policy_delay", "ddpg.policy_delay"])
-        {
+        .zip([
+            "ddpg.target_noise",
+            "ddpg.target_noise",
+            "ddpg.target_noise_clip",
+            "ddpg.policy_delay",
+            "ddpg.policy_delay",
+        ]) {
             let mut j = JobSpec::study(0.0, 1);
             f(&mut j);
             assert_eq!(field(j), name);

@@ -96,6 +96,14 @@ struct TrainArgs {
     /// Print the metrics as one JSON object.
     #[arg(long)]
     json: bool,
+    /// The learner: ddpg (the study's) or td3, with the study's settings.
+    #[arg(long, default_value = "ddpg", value_parser = algorithm)]
+    algorithm: worker::Algorithm,
+}
+
+fn algorithm(s: &str) -> Result<worker::Algorithm, String> {
+    serde_json::from_value(serde_json::Value::String(s.to_owned()))
+        .map_err(|_| format!("`{s}` is no algorithm: ddpg or td3"))
 }
 
 fn main() -> ExitCode {
@@ -203,6 +211,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         checkpoint_every: args.checkpoint_every,
         ..JobSpec::study(args.w_j, args.seed)
     };
+    let spec = JobSpec { ddpg: worker::DdpgConfig { algorithm: args.algorithm, ..spec.ddpg.clone() }, ..spec };
     let out = args.resume.clone().or(args.out.clone());
     let checkpoints = out.as_ref().map(|d| d.join("checkpoints"));
     let bar = ProgressBar::new(spec.train_steps + spec.test_steps);

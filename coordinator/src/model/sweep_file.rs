@@ -294,7 +294,8 @@ impl SweepFile {
         let grid_error = |e: crate::model::grid::GridError| invalid(e.field, e.reason);
         self.grid.check_keys(&self.ddpg, &self.env).map_err(grid_error)?;
         let configs = self.grid.configs(&self.ddpg, &self.env).map_err(grid_error)?;
-        let in_group = |g: usize| if self.grid.is_empty() { String::new() } else { format!(" (group {})", self.grid.label(g)) };
+        let in_group =
+            |g: usize| if self.grid.is_empty() { String::new() } else { format!(" (group {})", self.grid.label(g)) };
         // A spec's validity depends on its w_j, not its seed: one check per
         // group and w_j.
         for (g, (ddpg, env)) in configs.iter().enumerate() {
@@ -530,7 +531,8 @@ checkpoint_every = 250
         assert_eq!(s.jobs.len(), 2 * 2 * 2 * 3);
         assert_eq!(s.groups.len(), 24);
         // Group-major (algorithm, then hidden), then w_j, then seed.
-        let at = |i: usize| (s.group(i), s.jobs[i].ddpg.algorithm, s.jobs[i].ddpg.hidden, s.jobs[i].w_j, s.jobs[i].seed);
+        let at =
+            |i: usize| (s.group(i), s.jobs[i].ddpg.algorithm, s.jobs[i].ddpg.hidden, s.jobs[i].w_j, s.jobs[i].seed);
         use worker::Algorithm::{Ddpg, Td3};
         assert_eq!(at(0), (0, Ddpg, [64, 64], 0.0, 1));
         assert_eq!(at(5), (0, Ddpg, [64, 64], 0.015, 3));

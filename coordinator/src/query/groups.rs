@@ -53,7 +53,13 @@ impl SweepData {
         (0..self.group_count())
             .map(|g| {
                 let (report, adaptive) = self.group(g).report(boot);
-                GroupReport { group: g, setting: self.settings.setting(g), label: self.settings.label(g), report, adaptive }
+                GroupReport {
+                    group: g,
+                    setting: self.settings.setting(g),
+                    label: self.settings.label(g),
+                    report,
+                    adaptive,
+                }
             })
             .collect()
     }

@@ -55,8 +55,9 @@ pub struct JobStatus {
     pub total: u64,
     /// The reason of its latest failed attempt, if any.
     pub detail: String,
-    /// Its setting group in the sweep it is listed under, as one line
-    /// (`ddpg.algorithm=td3`); empty when that sweep has no `[grid]`.
+    /// Its setting group as one line (`ddpg.algorithm=td3`): in the sweep
+    /// it is listed under, else in the first other sweep with a `[grid]`
+    /// that shows it; empty when none has one.
     pub group: String,
 }
 
@@ -176,7 +177,10 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         for i in s.members() {
             let (id, spec) = (s.run_id(i), &s.jobs[i]);
             if !s.file.grid.is_empty() {
-                groups.entry(id.clone()).or_insert_with(|| HashMap::new()).insert(s.id.clone(), s.file.grid.label(s.group(i) as usize));
+                groups
+                    .entry(id.clone())
+                    .or_insert_with(|| HashMap::new())
+                    .insert(s.id.clone(), s.file.grid.label(s.group(i) as usize));
             }
             holders.entry(id.clone()).or_default().push(s.id.clone());
             points.insert(id, (spec.w_j, spec.seed));
@@ -197,7 +201,11 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         if sweep.is_none_or(|id| held.contains(id)) {
             let (w_j, seed) = points.get(&j.id).copied().unwrap_or((f64::NAN, 0));
             let status = JobStatus::of(j, w_j, seed, None).shown_in(held);
-            let label = groups.get(&j.id).and_then(|g| g.get(&status.sweep)).cloned().unwrap_or_default();
+            // As a served listing has it: the listed sweep's group, else
+            // that of another sweep with a [grid] that shows it.
+            let of = groups.get(&j.id);
+            let label = std::iter::once(&status.sweep).chain(&status.also).find_map(|s| of?.get(s)).cloned();
+            let label = label.unwrap_or_default();
             jobs.push(status.in_group(label));
         }
     }

@@ -8,10 +8,10 @@ use tonic::Status;
 use crate::analysis::aggregate::{Run, RunState};
 use crate::error::CoordError;
 use crate::model::attempts::Blame;
+use crate::model::grid::Grid;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
 use crate::model::jobs::{Failure, TableError};
 use crate::model::quoted::bounded;
-use crate::model::grid::Grid;
 use crate::model::worker_keys::SessionError;
 use crate::query::run_info::RunInfo;
 use crate::query::runs::{RunData, SweepData};
@@ -448,7 +448,8 @@ mod tests {
         };
         assert_eq!(runs_from_pb(runs_to_pb(&data)).unwrap(), data);
         // A grid travels, and a run's group must be one of it.
-        let grid = Grid([("ddpg.algorithm".to_owned(), vec![serde_json::json!("ddpg"), serde_json::json!("td3")])].into());
+        let grid =
+            Grid([("ddpg.algorithm".to_owned(), vec![serde_json::json!("ddpg"), serde_json::json!("td3")])].into());
         let mut gridded = SweepData { settings: grid, ..data.clone() };
         gridded.runs[1].info.group = 1;
         assert_eq!(runs_from_pb(runs_to_pb(&gridded)).unwrap(), gridded);

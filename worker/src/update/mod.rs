@@ -117,7 +117,8 @@ impl Ddpg {
             *y = ws.critic_next.out()[r] * b.discount[r] + b.r[r];
         }
 
-        let critic_loss = critic_step(&mut self.critic, &mut self.critic_opt, self.critic_target.params_mut(), tau, ws)?;
+        let critic_loss =
+            critic_step(&mut self.critic, &mut self.critic_opt, self.critic_target.params_mut(), tau, ws)?;
         let actor_loss = self.actor_step(ws, tau)?;
         Ok(UpdateStats { critic_loss, actor_loss: Some(actor_loss) })
     }

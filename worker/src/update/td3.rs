@@ -163,7 +163,10 @@ mod tests {
         moved(&a.critic, &before.critic, -1.0);
         let (twin, was) = (a.twin.as_ref().unwrap(), before.twin.as_ref().unwrap());
         moved(&twin.critic, &was.critic, 1.0);
-        assert_eq!((&a.actor, &a.actor_target, &a.critic_target), (&before.actor, &before.actor_target, &before.critic_target));
+        assert_eq!(
+            (&a.actor, &a.actor_target, &a.critic_target),
+            (&before.actor, &before.actor_target, &before.critic_target)
+        );
         assert_eq!(twin.critic_target, was.critic_target);
         assert_eq!((a.actor_opt.t, a.critic_opt.t, twin.critic_opt.t), (0, 1, 1));
 

@@ -109,7 +109,12 @@ pub async fn compare(sweep: Option<String>, what: Compared, boot: &BootArgs, con
                 if !data.grid.contains(&w) {
                     bail!("w_j {w} is not in sweep {} (grid: {:?})", data.id, data.grid);
                 }
-                Ok(data.runs.iter().filter(|r| r.run.w_j == w).filter_map(|r| r.run.metrics.as_ref().map(read)).collect())
+                Ok(data
+                    .runs
+                    .iter()
+                    .filter(|r| r.run.w_j == w)
+                    .filter_map(|r| r.run.metrics.as_ref().map(read))
+                    .collect())
             };
             let (x, y) = (sample(a)?, sample(b)?);
             let p = stats::prob_less(&x, &y).context("both weights need at least one finished run")?;

@@ -30,7 +30,13 @@ pub fn pareto_groups(
     let (sweep_id, name) = reports.first().map_or(("", ""), |g| (g.report.sweep_id.as_str(), g.report.name.as_str()));
     match format {
         Format::Json => {
-            let doc = Grouped { schema: GROUP_SCHEMA, sweep_id, name, setting_groups: reports, hypervolume_difference: comparisons };
+            let doc = Grouped {
+                schema: GROUP_SCHEMA,
+                sweep_id,
+                name,
+                setting_groups: reports,
+                hypervolume_difference: comparisons,
+            };
             Ok(serde_json::to_string_pretty(&doc).unwrap_or_default() + "\n")
         }
         Format::Table => {

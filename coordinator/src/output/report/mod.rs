@@ -199,7 +199,8 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
             + "\n"),
         Format::Table => Err(OutputError::Format("export writes csv or json, not a table")),
         Format::Csv => {
-            let all: Vec<BTreeMap<String, serde_json::Value>> = data.runs.iter().map(|r| settings_of(data, r)).collect();
+            let all: Vec<BTreeMap<String, serde_json::Value>> =
+                data.runs.iter().map(|r| settings_of(data, r)).collect();
             let settings: BTreeSet<&String> = all.iter().flat_map(|s| s.keys()).collect();
             let rows = data
                 .runs

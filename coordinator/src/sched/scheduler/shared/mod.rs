@@ -116,8 +116,13 @@ impl Inner {
         let (w_j, seed) = self.specs.get(&job.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
         let held = self.holders.get(&job.id).map_or(&[][..], Vec::as_slice);
         let status = JobStatus::of(job, w_j, seed, Some(now)).shown_in(held);
-        let entry = self.sweeps.get(&status.sweep);
-        let label = entry.and_then(|e| Some(e.labels.get(*e.groups.get(&job.id)? as usize)?.clone()));
+        // Its group in the sweep it is listed under, else in the first
+        // other sweep with a [grid] that shows it.
+        let label_in = |s: &SweepId| {
+            let e = self.sweeps.get(s)?;
+            Some(e.labels.get(*e.groups.get(&job.id)? as usize)?.clone())
+        };
+        let label = std::iter::once(&status.sweep).chain(&status.also).find_map(label_in);
         status.in_group(label.unwrap_or_default())
     }
 
