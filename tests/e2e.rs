@@ -23,6 +23,7 @@ mod grids;
 mod http;
 mod intake;
 mod lazyfs;
+mod oracle;
 mod partition;
 mod power_loss;
 mod queries;

@@ -9,6 +9,9 @@
 //!   a seed of B (Mann–Whitney, as `stats::prob_less`).
 //! - Per weight both hold, `P(A's metric < B's)` for each objective (lower
 //!   is better for both).
+//! - Where on the plane A's seeds attain more often than B's: the EAF
+//!   difference of their seeds' fronts ([`super::eaf`]), and the shares of
+//!   the hypervolume's reference box where each side attains more.
 //!
 //! Pure: it reads two [`Report`]s and the runs they came from.
 
@@ -16,8 +19,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::aggregate::{Report, Run, RunState, OBJECTIVES};
+use super::aggregate::{Report, Run, RunState, OBJECTIVES, REFERENCE};
 use super::bootstrap::{Bootstrap, Interval};
+use super::eaf::{self, DiffRect};
+use super::pareto::Point;
 use super::stats;
 
 /// The bootstrap stream of comparisons, apart from the report's.
@@ -61,6 +66,12 @@ pub struct Comparison {
     pub p_a_greater: f64,
     /// Per weight both groups hold, in A's order.
     pub per_weight: Vec<WeightComparison>,
+    /// `EAF_A - EAF_B` of the seeds' fronts, where it is not 0.
+    pub attainment_difference: Vec<DiffRect>,
+    /// The share of the reference box where A attains more often than B.
+    pub area_a_more: f64,
+    /// The share where B attains more often than A.
+    pub area_b_more: f64,
 }
 
 /// A against B, or `None` until both have a seed with a front.
@@ -93,7 +104,15 @@ pub fn compare(
             }
         })
         .collect();
+    let fronts = |r: &Report| -> Vec<Vec<Point>> {
+        r.seed_fronts.iter().map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }).collect()).collect()
+    };
+    let attainment_difference = eaf::difference(&fronts(ra), &fronts(rb));
+    let (area_a_more, area_b_more) = eaf::areas(&attainment_difference, REFERENCE);
     Some(Comparison {
+        attainment_difference,
+        area_a_more,
+        area_b_more,
         a,
         b,
         a_label: a_label.to_owned(),

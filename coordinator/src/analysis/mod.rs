@@ -5,5 +5,6 @@ pub mod adaptive;
 pub mod aggregate;
 pub mod bootstrap;
 pub mod compare;
+pub mod eaf;
 pub mod pareto;
 pub mod stats;

@@ -52,12 +52,12 @@ pub fn pareto_groups(
         Format::Csv => {
             let mut header = vec!["group"];
             header.extend(PARETO_COLUMNS);
-            header.push("p_a_better");
+            header.extend(EXTRA);
             let mut rows = Vec::new();
             for g in reports {
                 for mut row in pareto_rows(&g.report) {
                     row.insert(0, g.label.clone());
-                    row.push(String::new());
+                    row.extend(EXTRA.map(|_| String::new()));
                     rows.push(row);
                 }
             }
@@ -69,17 +69,23 @@ pub fn pareto_groups(
     }
 }
 
+/// The columns a sweep with a grid adds after [`PARETO_COLUMNS`].
+const EXTRA: [&str; 4] = ["p_a_better", "eaf_diff", "x_hi", "y_hi"];
+
 /// A comparison's CSV rows: `hypervolume_difference` (the IQM difference
-/// and its CI in the iqm columns, P(HV_A > HV_B) in `p_a_better`), then
-/// one `p_a_better` row per weight and objective.
+/// and its CI in the iqm columns, P(HV_A > HV_B) in `p_a_better`), one
+/// `p_a_better` row per weight and objective, then one
+/// `attainment_difference` row per rectangle (`x`, `y` to `x_hi`, `y_hi`,
+/// empty for an open edge, its `eaf_diff`).
 fn comparison_rows(c: &Comparison, width: usize) -> Vec<Vec<String>> {
     let pair = format!("{} vs {}", c.a_label, c.b_label);
     let row = |section: &str, w_j: String, metric: &str, p: Option<f64>| {
         let mut r = vec![String::new(); width];
         (r[0], r[1], r[2], r[3]) = (pair.clone(), section.into(), w_j, metric.into());
-        r[width - 1] = p.map(|p| p.to_string()).unwrap_or_default();
+        r[width - 4] = p.map(|p| p.to_string()).unwrap_or_default();
         r
     };
+    let edge = |v: f64| if v.is_finite() { v.to_string() } else { String::new() };
     let mut hv = row("hypervolume_difference", String::new(), "hypervolume", Some(c.p_a_greater));
     hv[4] = format!("{}/{}", c.seeds.0, c.seeds.1);
     (hv[9], hv[10], hv[11]) = (c.difference.to_string(), c.ci.lo.to_string(), c.ci.hi.to_string());
@@ -87,6 +93,12 @@ fn comparison_rows(c: &Comparison, width: usize) -> Vec<Vec<String>> {
     for w in &c.per_weight {
         rows.push(row("p_a_better", w.w_j.to_string(), "collision_rate", w.collision_rate));
         rows.push(row("p_a_better", w.w_j.to_string(), "avg_jerk", w.avg_jerk));
+    }
+    for d in &c.attainment_difference {
+        let mut r = row("attainment_difference", String::new(), "", None);
+        (r[width - 6], r[width - 5]) = (d.x_lo.to_string(), d.y_lo.to_string());
+        (r[width - 3], r[width - 2], r[width - 1]) = (d.diff.to_string(), edge(d.x_hi), edge(d.y_hi));
+        rows.push(r);
     }
     rows
 }
@@ -115,6 +127,12 @@ pub fn comparison_text(comparisons: &[Comparison]) -> String {
             c.seeds.0,
             c.seeds.1,
             if c.paired { " (paired)" } else { "" }
+        );
+        out += &format!(
+            "    attains more often (EAF difference of the seeds' fronts): A over {:.1}% of the reference box, \
+             B over {:.1}%\n",
+            100.0 * c.area_a_more,
+            100.0 * c.area_b_more
         );
         let show = |p: Option<f64>| p.map_or("-".into(), |p| format!("{p:.2}"));
         for w in &c.per_weight {
