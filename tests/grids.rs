@@ -95,6 +95,18 @@ fn a_grid_of_ddpg_and_td3_trains_each_run_once_and_compares_the_fronts() {
     assert!(csv.starts_with("group,section,") && csv.contains(",hypervolume_difference,"), "{csv}");
     let compared = ok(&c.cli(&["compare", "--groups", "1,0", "--sweep", &id]));
     assert!(compared.contains("A: ddpg.algorithm=td3") && compared.contains("B: ddpg.algorithm=ddpg"), "{compared}");
+    // The API answers with the CLI's bytes, and the page overlays the
+    // groups, the EAF difference shaded.
+    let api: Value = serde_json::from_str(&http_get(c.port, &format!("/api/v1/sweeps/{id}/pareto"))).unwrap();
+    assert_eq!(api, json);
+    let page = http_get(c.port, &format!("/sweeps/{id}"));
+    assert!(page.contains(r#"<section id="setting-groups">"#) && page.contains("Pareto front of setting group 0"));
+    let shaded = page.matches(r#"<rect class="eafdiff""#).count();
+    assert_eq!(shaded > 0, !json["hypervolume_difference"][0]["attainment_difference"].as_array().unwrap().is_empty());
+    assert!(page.contains("<th>Group</th>") && page.contains("<td><code>ddpg.algorithm=td3</code></td>"));
+    let ids: Vec<&str> = page.match_indices(" id=\"").map(|(i, _)| page[i + 5..].split('"').next().unwrap()).collect();
+    let unique: std::collections::HashSet<&&str> = ids.iter().collect();
+    assert_eq!(unique.len(), ids.len(), "element ids are unique: {ids:?}");
     let o = c.cli(&["compare", "--groups", "1,2", "--sweep", &id]);
     assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no setting group 2"));

@@ -394,6 +394,9 @@ mod tests {
         assert_eq!(paper.jobs.len(), 100);
         assert!(paper.jobs.iter().all(|j| j.train_steps == 1_500_000 && j.test_steps == 1_500_000));
         assert_eq!(load("ci.toml").jobs.len(), 4);
+        let td3 = load("td3-vs-ddpg.toml");
+        assert_eq!((td3.jobs.len(), td3.file.grid.groups()), (18, 2));
+        assert!(td3.jobs[9..].iter().all(|j| j.ddpg.algorithm == worker::Algorithm::Td3 && j.train_steps == 1_500_000));
     }
 
     const OK: &str = r#"

@@ -128,7 +128,12 @@ async fn pareto_json(State(web): State<Web>, Path(id): Path<String>) -> Result<R
     let reports = web.reports.clone();
     let text = call(&web, move |s| {
         let a = reports.get(s, &id, &s.snapshot(Some(&id), now_ms())?)?;
-        Ok(report::pareto(&a.report, a.targets.as_ref().as_ref(), Format::Json, &TableView::default()))
+        // The bytes of `pareto --format json`: a sweep with a [grid] gives
+        // each setting group's report and the comparisons.
+        Ok(match a.groups.is_empty() {
+            true => report::pareto(&a.report, a.targets.as_ref().as_ref(), Format::Json, &TableView::default()),
+            false => report::pareto_groups(&a.groups, &a.comparisons, Format::Json, &TableView::default()),
+        })
     })
     .await?;
     Ok(body("application/json", rendered(text)?))

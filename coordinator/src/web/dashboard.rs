@@ -196,7 +196,7 @@ async fn sweep(
     let html = call(&web, move |s| {
         let snap = s.snapshot(Some(&id), now_ms())?;
         let a = reports.get(s, &id, &snap)?;
-        let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.data));
+        let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.shown, &a.groups, &a.comparisons));
         let recent = s.recent_returns(snap.jobs.iter().map(|j| &j.id));
         let shown = pages::Shown { figures, tag: &a.tag, kept: has.as_deref() == Some(&*a.tag) };
         Ok(pages::sweep(&f, &snap, &a.report, &a.data, &shown, &recent))

@@ -12,10 +12,12 @@ use std::sync::{Arc, Mutex, OnceLock};
 use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::Report;
 use crate::analysis::bootstrap::Bootstrap;
+use crate::analysis::compare::Comparison;
 use crate::error::CoordError;
 use crate::model::ids::{JobId, SweepId};
 use crate::model::jobs::Phase;
 use crate::output::pages::Figures;
+use crate::query::groups::GroupReport;
 use crate::query::runs::{Detail, SweepData};
 use crate::query::snapshot::Snapshot;
 use crate::sched::scheduler::Scheduler;
@@ -36,6 +38,14 @@ pub struct Aggregated {
     pub report: Arc<Report>,
     /// Where an adaptive sweep's targets stand against it.
     pub targets: Arc<Option<Targets>>,
+    /// A sweep with a `[grid]`: each setting group's report (`report` is
+    /// the first group's), and each group against the first; empty
+    /// without one.
+    pub groups: Arc<Vec<GroupReport>>,
+    /// See `groups`.
+    pub comparisons: Arc<Vec<Comparison>>,
+    /// The runs `report` is of: `data`, or its first group's.
+    pub shown: Arc<SweepData>,
     /// The sweep page's figures of them, drawn by the first view that
     /// needs them.
     pub figures: Arc<OnceLock<Figures>>,
@@ -77,9 +87,25 @@ impl Reports {
             }
         }
         let data = s.results(Some(sweep), Detail::Metrics)?;
-        let (report, targets) = data.report(Bootstrap::default());
+        let boot = Bootstrap::default();
+        let (groups, comparisons) = match data.settings.is_empty() {
+            true => (vec![], vec![]),
+            false => {
+                let groups = data.group_reports(boot);
+                let comparisons = data.comparisons(&groups, &boot);
+                (groups, comparisons)
+            }
+        };
+        let shown = Arc::new(data.group(0));
+        let (report, targets) = match groups.first() {
+            Some(g) => (g.report.clone(), g.adaptive.clone()),
+            None => data.report(boot),
+        };
         let tag = tag(sweep, &key);
         let a = Aggregated {
+            groups: Arc::new(groups),
+            comparisons: Arc::new(comparisons),
+            shown,
             data: Arc::new(data),
             report: Arc::new(report),
             targets: Arc::new(targets),

@@ -154,6 +154,23 @@ impl Chart {
         }
     }
 
+    /// A rectangle between data corners `a` and `b`, clipped to the frame
+    /// (an infinite corner reaches its edge), filled at `opacity`.
+    pub fn rect(&mut self, a: (f64, f64), b: (f64, f64), class: &str, colour: &str, opacity: f64) {
+        let clip = |v: f64, lo: f64, hi: f64| v.clamp(lo, hi);
+        let (x0, x1) = (clip(a.0, self.x.lo, self.x.hi), clip(b.0, self.x.lo, self.x.hi));
+        let (y0, y1) = (clip(a.1, self.y.lo, self.y.hi), clip(b.1, self.y.lo, self.y.hi));
+        if !([x0, x1, y0, y1].iter().all(|v| v.is_finite()) && x1 > x0 && y1 > y0) {
+            return;
+        }
+        let (px, py) = (self.px(x0), self.py(y1));
+        let (w, h) = (self.px(x1) - px, self.py(y0) - py);
+        let _ = write!(
+            self.body,
+            r#"<rect class="{class}" x="{px:.1}" y="{py:.1}" width="{w:.1}" height="{h:.1}" fill="{colour}" fill-opacity="{opacity:.2}"/>"#
+        );
+    }
+
     /// A line segment in data coordinates.
     pub fn segment(&mut self, a: (f64, f64), b: (f64, f64), class: &str, colour: &str) {
         if [a.0, a.1, b.0, b.1].iter().all(|v| v.is_finite()) {

@@ -7,6 +7,7 @@
 //! Content-Security-Policy holds. `web` serves them.
 
 pub mod chart;
+mod groups;
 mod run;
 mod sweep;
 

@@ -9,10 +9,12 @@ use std::fmt::Write;
 use super::chart::{Axis, Chart, Mark};
 use super::{esc, num, page, progress, seed_colour, weight, Frame};
 use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
+use crate::analysis::compare::Comparison;
 use crate::model::ids::JobId;
 use crate::model::jobs::Phase;
 use crate::output::plot::staircase;
 use crate::output::status::hms;
+use crate::query::groups::GroupReport;
 use crate::query::runs::SweepData;
 use crate::query::snapshot::{JobStatus, Snapshot};
 
@@ -89,13 +91,25 @@ fn seeds(s: &Snapshot) -> Vec<u64> {
 pub struct Figures {
     pareto: String,
     panels: String,
+    groups: String,
 }
 
 /// The figures of the sweep whose snapshot is `s`, aggregate `report` and
-/// runs `data`.
-pub fn figures(s: &Snapshot, report: &Report, data: &SweepData) -> Figures {
+/// runs `data` (for a sweep with a [grid], its first setting group's), and
+/// its setting groups' reports and comparisons (none without a grid).
+pub fn figures(
+    s: &Snapshot,
+    report: &Report,
+    data: &SweepData,
+    groups: &[GroupReport],
+    comparisons: &[Comparison],
+) -> Figures {
     let seeds = seeds(s);
-    Figures { pareto: pareto_plot(report, data, &seeds), panels: panels(report, data, &seeds) }
+    Figures {
+        pareto: pareto_plot(report, data, &seeds),
+        panels: panels(report, data, &seeds),
+        groups: super::groups::groups_section(groups, comparisons),
+    }
 }
 
 /// Where a sweep page's figures come from.
@@ -171,9 +185,11 @@ fn figures_div(shown: &Shown<'_>, hv: &str, seeds: &[u64]) -> String {
     if shown.kept {
         return format!(r#"<div id="figures" data-tag="{tag}" data-keep="1"></div>"#);
     }
+    let of = if shown.figures.groups.is_empty() { "" } else { " of setting group 0" };
     format!(
-        r#"<div id="figures" data-tag="{tag}"><section><h2>Pareto front</h2><p class="note">{hv}</p>{pareto}</section>
-<section><h2>Metrics by w<sub>j</sub></h2><p class="note">IQM line, its 95% bootstrap band, and one dot per seed. {legend}</p><div class="panels">{panels}</div></section></div>"#,
+        r#"<div id="figures" data-tag="{tag}">{groups}<section><h2>Pareto front{of}</h2><p class="note">{hv}</p>{pareto}</section>
+<section><h2>Metrics by w<sub>j</sub>{of}</h2><p class="note">IQM line, its 95% bootstrap band, and one dot per seed. {legend}</p><div class="panels">{panels}</div></section></div>"#,
+        groups = shown.figures.groups,
         pareto = shown.figures.pareto,
         legend = legend(seeds),
         panels = shown.figures.panels,
@@ -346,16 +362,19 @@ fn panel_unit(m: &sim_core::Metric) -> String {
 /// The run table: one row per run, grid order.
 fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64], recent: &HashMap<JobId, f64>) -> String {
     let mut rows = String::new();
-    let mut last_w = None;
+    // Each weight's anchor on its first row only: ids are unique.
+    let mut anchored = std::collections::HashSet::new();
+    let gridded = s.jobs.iter().any(|j| !j.group.is_empty());
     for j in &s.jobs {
         let run = data.runs.iter().find(|r| r.job_id == j.id);
         let test = run.and_then(|r| r.run.metrics.as_ref()).map(|m| m.avg_return);
         let training = recent.get(&j.id).copied().filter(|_| j.phase.is_open());
-        let anchor_attr = if last_w != Some(j.w_j) { format!(r#" id="wj-{}""#, anchor(j.w_j)) } else { String::new() };
-        last_w = Some(j.w_j);
+        let anchor_attr =
+            if anchored.insert(anchor(j.w_j)) { format!(r#" id="wj-{}""#, anchor(j.w_j)) } else { String::new() };
+        let group = if gridded { format!("<td><code>{}</code></td>", esc(&j.group)) } else { String::new() };
         let _ = write!(
             rows,
-            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td><td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{train}</td><td>{test}</td><td class="why">{why}</td></tr>"#,
+            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td>{group}<td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{train}</td><td>{test}</td><td class="why">{why}</td></tr>"#,
             id = esc(&j.id.0),
             w = weight(j.w_j),
             c = colour_of(seeds, j.seed),
@@ -369,7 +388,8 @@ fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64], recent: &HashMap<Job
             why = esc(&j.detail),
         );
     }
+    let group = if gridded { "<th>Group</th>" } else { "" };
     format!(
-        "<table class=\"runs\"><thead><tr><th>Run</th><th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th title=\"mean training return of the last 50 episodes, while it runs\">Recent return</th><th>Test return</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
+        "<table class=\"runs\"><thead><tr><th>Run</th>{group}<th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th title=\"mean training return of the last 50 episodes, while it runs\">Recent return</th><th>Test return</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
     )
 }
