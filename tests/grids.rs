@@ -111,3 +111,41 @@ fn a_grid_of_ddpg_and_td3_trains_each_run_once_and_compares_the_fronts() {
     assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no setting group 2"));
 }
+
+const ADAPTIVE: &str = "name = \"adaptive grid\"\nw_j = [0.0]\ntrain_steps = 3000\ntest_steps = 1000\n\
+    checkpoint_every = 1000\n[adaptive]\nmin_seeds = 2\nmax_seeds = 3\nci_width = { avg_jerk = 0.001 }\n\
+    refine_front = 0\nmax_runs = 3\n[grid]\n\"ddpg.algorithm\" = [\"ddpg\", \"td3\"]\n";
+
+/// Each setting group of an adaptive sweep grows on its own: its targets
+/// per (group, w_j), its own max_runs.
+#[test]
+fn an_adaptive_grid_grows_each_setting_group_to_its_own_cap() {
+    let tmp_dir = tmp("adaptive-grid");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let file = dir.join("a.toml");
+    std::fs::write(&file, ADAPTIVE).unwrap();
+    let id = ok(&c.cli(&["submit", file.to_str().unwrap()])).split_whitespace().nth(1).unwrap().to_owned();
+    let mut w = join(&c.url, &dir.join("w1"), &dir.join("w1.log"));
+    exited_ok(&mut w, Duration::from_secs(300));
+    let jobs: Vec<Value> = serde_json::from_str(&ok(&c.cli(&["jobs", "--json", "--sweep", &id]))).unwrap();
+    let mut got: Vec<(String, u64)> =
+        jobs.iter().map(|j| (j["group"].as_str().unwrap().to_owned(), j["seed"].as_u64().unwrap())).collect();
+    got.sort();
+    let want: Vec<(String, u64)> = ["ddpg.algorithm=ddpg", "ddpg.algorithm=td3"]
+        .iter()
+        .flat_map(|g| (1..=3).map(move |s| (g.to_string(), s)))
+        .collect();
+    assert_eq!(got, want, "three seeds in each group, no more: {jobs:?}");
+    let status: Value = serde_json::from_str(&ok(&c.cli(&["status", "--json", "--sweep", &id]))).unwrap();
+    let note = status["sweeps"][0]["note"].as_str().unwrap();
+    assert!(note.starts_with("adaptive, done, per setting group"), "{note}");
+    assert!(note.contains("group ddpg.algorithm=td3: adaptive, done, 3 of at most 3 runs"), "{note}");
+    // The TD3 group's added seed trains as `worker train` does.
+    let rows: Vec<Value> = serde_json::from_str(&ok(&c.cli(&["export", "--format", "json", "--sweep", &id]))).unwrap();
+    let third = rows.iter().find(|r| r["group"] == 1 && r["seed"] == 3).unwrap();
+    assert_eq!(third["metrics"], reference_of("td3", "0", "3", CI_BUDGETS));
+    let json: Value = serde_json::from_str(&ok(&c.cli(&["pareto", "--format", "json", "--sweep", &id]))).unwrap();
+    let targets = &json["setting_groups"][1]["adaptive"]["targets"];
+    assert_eq!(targets.as_array().map(Vec::len), Some(1), "{json}");
+}

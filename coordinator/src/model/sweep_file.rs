@@ -222,6 +222,12 @@ impl SweepFile {
         }
     }
 
+    /// Each setting group's `[ddpg]` and `[env]` (the file's own, once,
+    /// without a grid), for the runs an adaptive sweep adds later.
+    pub fn group_configs(&self) -> Result<Vec<(DdpgConfig, sim_core::EnvConfig)>, SweepError> {
+        self.grid.configs(&self.ddpg, &self.env).map_err(|e| invalid(e.field, e.reason))
+    }
+
     /// `seeds` is for fixed grids, `[adaptive]` draws its own.
     fn check_seeds(&self) -> Result<(), SweepError> {
         match (&self.seeds, &self.adaptive) {
@@ -260,11 +266,22 @@ impl SweepFile {
             }
         }
         self.check_seeds()?;
-        if !self.grid.is_empty() && self.adaptive.is_some() {
-            let reason = "an adaptive sweep cannot have a [grid] yet: submit one sweep per setting, or a fixed grid";
-            return Err(invalid("grid", reason));
-        }
         let groups = self.grid.groups();
+        if let (false, Some(a)) = (self.grid.is_empty(), &self.adaptive) {
+            // Each setting group grows as an adaptive sweep of its own.
+            if a.refine_front > 0 {
+                let reason = "front refinement cannot refine each setting group's front yet: set it to 0 with a [grid]";
+                return Err(invalid("adaptive.refine_front", reason));
+            }
+            let most = (a.max_runs as u64).saturating_mul(groups);
+            if most > MAX_RUNS as u64 {
+                let reason = format!(
+                    "{} (per setting group) x {groups} groups is {most} runs; the limit is {MAX_RUNS}",
+                    a.max_runs
+                );
+                return Err(invalid("adaptive.max_runs", reason));
+            }
+        }
         let runs = (self.w_j.len() as u64).saturating_mul(self.seed_count()).saturating_mul(groups);
         if runs > MAX_RUNS as u64 {
             let of_grid = if self.grid.is_empty() { String::new() } else { format!(" x {groups} setting groups") };
@@ -584,9 +601,16 @@ checkpoint_every = 250
         let e = err(&with("\"ddpg.batch_size\" = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17]")
             .replace("seeds = 3", "seeds = 3000"));
         assert!(e.contains("`w_j/seeds/grid`") && e.contains("17 setting groups") && e.contains("102000 runs"), "{e}");
-        // An adaptive sweep cannot have a grid yet.
+        // An adaptive sweep grows each group on its own: not by refining
+        // fronts (yet), and its max_runs counts per group.
         let adaptive = format!("{ADAPTIVE}\n[grid]\n\"ddpg.tau\" = [0.1, 0.2]\n");
-        assert!(err(&adaptive).contains("`grid`: an adaptive sweep cannot have a [grid]"), "{}", err(&adaptive));
+        assert!(err(&adaptive).contains("`adaptive.refine_front`"), "{}", err(&adaptive));
+        let fixed = adaptive.replace("refine_front = 4", "refine_front = 0");
+        let s = SweepFile::parse(&fixed).unwrap().into_sweep().unwrap();
+        assert_eq!(s.jobs.len(), 2 * 2 * 3, "min_seeds of each (group, w_j) first");
+        let over = fixed.replace("max_runs = 200", "max_runs = 60000").replace("max_seeds = 20", "max_seeds = 10000");
+        let e = err(&over);
+        assert!(e.contains("`adaptive.max_runs`") && e.contains("x 2 groups is 120000 runs"), "{e}");
     }
 
     /// Every key a sweep file takes, as a path (`ddpg.hidden`,

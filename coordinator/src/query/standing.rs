@@ -4,7 +4,7 @@
 //! serves (`status --data`) shows the same note from it, as both read the
 //! same stored results.
 
-use crate::analysis::adaptive::{self, Plan};
+use crate::analysis::adaptive::{self, Added, Plan};
 use crate::analysis::bootstrap::Bootstrap;
 
 use crate::error::CoordError;
@@ -37,9 +37,26 @@ pub fn standing(store: &Store, sweep: &Sweep, rows: &[Job]) -> Result<Option<Sta
     }
     // The runs as `pareto` reads them, so the rule decides from the very
     // inputs of the intervals it reports.
-    let runs = runs::collect(store, sweep, rows, Detail::Metrics)?.plain_runs();
+    let data = runs::collect(store, sweep, rows, Detail::Metrics)?;
     let weights: Vec<f64> = sweep.file.w_j.iter().chain(&sweep.refined).copied().collect();
-    let plan = adaptive::decide(cfg, sweep.file.w_j.len(), &weights, &runs, Bootstrap::default());
-    let note = plan.summary(cfg);
-    Ok(Some(Standing { plan: Some(plan), note }))
+    if sweep.file.grid.is_empty() {
+        let plan = adaptive::decide(cfg, sweep.file.w_j.len(), &weights, &data.plain_runs(), Bootstrap::default());
+        let note = plan.summary(cfg);
+        return Ok(Some(Standing { plan: Some(plan), note }));
+    }
+    // With a [grid], each setting group grows as an adaptive sweep of its
+    // own (front refinement is refused there, so the weights are the
+    // file's): its targets per (group, w_j), its own max_runs.
+    let mut plan = Plan { add: vec![], weights: weights.clone(), groups: vec![], done: true };
+    let mut notes = Vec::with_capacity(data.group_count());
+    for g in 0..data.group_count() {
+        let runs = data.group(g).plain_runs();
+        let p = adaptive::decide(cfg, weights.len(), &weights, &runs, Bootstrap::default());
+        notes.push(format!("group {}: {}", sweep.file.grid.label(g), p.summary(cfg)));
+        plan.add.extend(p.add.into_iter().map(|a| Added { group: g as u32, ..a }));
+        plan.groups.extend(p.groups);
+        plan.done &= p.done;
+    }
+    let head = if plan.done { "adaptive, done, per setting group" } else { "adaptive, per setting group" };
+    Ok(Some(Standing { plan: Some(plan), note: format!("{head}: {}", notes.join(" | ")) }))
 }

@@ -121,6 +121,9 @@ pub struct Added {
     /// The decision, in words, e.g. `w_j 0.015: collision_rate IQM CI
     /// width 0.062 > 0.01 → seed 4`.
     pub reason: String,
+    /// Its setting group, in a sweep with a `[grid]` (0 otherwise).
+    #[serde(default)]
+    pub group: u32,
 }
 
 /// Where a weight stands.
@@ -326,7 +329,7 @@ pub fn decide(cfg: &Adaptive, grid: usize, weights: &[f64], runs: &[Run], boot: 
     {
         if let Some((w_j, why)) = refinement(&report.iqm_front, &weights) {
             for seed in 1..=u64::from(cfg.min_seeds) {
-                add.push(Added { w_j, seed, reason: format!("{why} → w_j {w_j}, seed {seed}") });
+                add.push(Added { w_j, seed, reason: format!("{why} → w_j {w_j}, seed {seed}"), group: 0 });
             }
             weights.push(w_j);
             groups.push(Group {
@@ -351,7 +354,7 @@ fn grant<'a>(
 ) {
     let seed = members.map(|r| r.seed).max().unwrap_or(0) + 1;
     let why = ask.map_or_else(String::new, |a| a.reason);
-    add.push(Added { w_j: group.w_j, seed, reason: format!("{why} → seed {seed}") });
+    add.push(Added { w_j: group.w_j, seed, reason: format!("{why} → seed {seed}"), group: 0 });
     group.seeds += 1;
     group.standing = Standing::Running;
     *total += 1;

@@ -61,8 +61,12 @@ fn a_wide_interval_asks_for_the_next_seed_and_a_tight_one_is_met() {
     assert_eq!(plan.groups[0].standing, Standing::Met);
     assert_eq!(plan.groups[0].widths["collision_rate"], Some(0.0));
     assert_eq!(plan.groups[1].widths["collision_rate"], Some(0.1));
-    let want =
-        Added { w_j: 0.015, seed: 3, reason: "w_j 0.015: collision_rate IQM CI width 0.1000 > 0.01 → seed 3".into() };
+    let want = Added {
+        w_j: 0.015,
+        seed: 3,
+        reason: "w_j 0.015: collision_rate IQM CI width 0.1000 > 0.01 → seed 3".into(),
+        group: 0,
+    };
     assert_eq!(plan.add, vec![want]);
     assert_eq!((plan.groups[1].seeds, &plan.groups[1].standing), (3, &Standing::Running));
     assert!(!plan.done);

@@ -83,12 +83,31 @@ impl Scheduler {
         next.refined = plan.weights[grid..].to_vec();
         let by_key: HashMap<RunKey, usize> = next.keys.iter().enumerate().map(|(i, k)| (k.clone(), i)).collect();
         let mut members: Vec<u32> = next.members().into_iter().map(|i| i as u32).collect();
-        let specs: Vec<_> = plan.add.iter().map(|a| next.file.spec(a.w_j, a.seed)).collect();
+        // Each added run in its setting group (the file's own settings
+        // without a grid).
+        let configs = next.file.group_configs().map_err(|e| CoordError::Invalid {
+            field: "grid".into(),
+            reason: format!("the stored sweep's grid no longer expands: {e}"),
+        })?;
+        let mut specs = Vec::with_capacity(plan.add.len());
+        for a in &plan.add {
+            let Some((ddpg, env)) = configs.get(a.group as usize) else {
+                return Err(CoordError::Invalid {
+                    field: "grid".into(),
+                    reason: format!("no setting group {}", a.group),
+                });
+            };
+            specs.push(worker::JobSpec { ddpg: ddpg.clone(), env: env.clone(), ..next.file.spec(a.w_j, a.seed) });
+        }
+        let gridded = !next.file.grid.is_empty();
+        if gridded {
+            next.groups = (0..next.jobs.len()).map(|i| next.group(i)).collect();
+        }
         let keys: Vec<RunKey> = specs.iter().map(|s| run_key(s, worker::RESULT_VERSION)).collect();
         // A run another sweep stored is shared, not trained again.
         let elsewhere = self.lock().elsewhere(keys.iter().filter(|k| !by_key.contains_key(k)), sweep);
         let (mut fresh, mut back) = (vec![], vec![]);
-        for (spec, key) in specs.into_iter().zip(keys) {
+        for ((spec, key), group) in specs.into_iter().zip(keys).zip(plan.add.iter().map(|a| a.group)) {
             let i = match by_key.get(&key) {
                 Some(&i) if members.contains(&(i as u32)) => continue,
                 Some(&i) => {
@@ -106,6 +125,9 @@ impl Scheduler {
                     }
                     next.jobs.push(spec);
                     next.keys.push(key);
+                    if gridded {
+                        next.groups.push(group);
+                    }
                     i
                 }
             };
