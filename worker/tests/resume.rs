@@ -201,7 +201,7 @@ fn td3_resumes_bit_identically_at_any_thread_count() {
     }
     let stop = AtomicBool::new(false);
     let got = run_job_with(&s, None, false, &mut |_| {}, &stop, &Threads::fixed(3)).expect("job runs");
-    assert_eq!((got.metrics, digest(&got)), (full.metrics.clone(), digest(&full)));
+    assert_eq!((got.metrics, digest(&got)), (full.metrics, digest(&full)));
     // A DDPG checkpoint does not resume as TD3: the spec differs.
     let ddpg_tmp = tmp("td3-ddpg");
     run(&spec(0.005, 4), Some(ddpg_tmp.path()), false);

@@ -76,6 +76,9 @@ fn reach(fronts: &[Vec<Point>], x: f64) -> Vec<f64> {
     fronts.iter().map(|f| f.iter().filter(|p| p.x <= x).map(|p| p.y).fold(f64::INFINITY, f64::min)).collect()
 }
 
+/// One step of a column: `(y_lo, y_hi, diff)`.
+type Step = (f64, f64, f64);
+
 /// The difference of `a`'s and `b`'s EAFs as rectangles with a nonzero
 /// difference, column by column (ascending x), each column bottom to top;
 /// adjacent columns whose steps are the same are merged.
@@ -85,14 +88,14 @@ pub fn difference(a: &[Vec<Point>], b: &[Vec<Point>]) -> Vec<DiffRect> {
     xs.sort_by(f64::total_cmp);
     xs.dedup();
     let mut out: Vec<DiffRect> = Vec::new();
-    let mut previous: Option<(usize, Vec<(f64, f64, f64)>)> = None;
+    // Where the previous column's rectangles start in `out`, and its steps.
+    let mut previous: Option<(usize, Vec<Step>)> = None;
     for (i, &x) in xs.iter().enumerate() {
         let (ra, rb) = (reach(a, x), reach(b, x));
         let mut ys: Vec<f64> = ra.iter().chain(&rb).copied().filter(|y| y.is_finite()).collect();
         ys.sort_by(f64::total_cmp);
         ys.dedup();
-        // (y_lo, y_hi, diff) of this column.
-        let steps: Vec<(f64, f64, f64)> = ys
+        let steps: Vec<Step> = ys
             .iter()
             .enumerate()
             .map(|(j, &y)| {

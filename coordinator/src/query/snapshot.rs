@@ -177,10 +177,7 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
         for i in s.members() {
             let (id, spec) = (s.run_id(i), &s.jobs[i]);
             if !s.file.grid.is_empty() {
-                groups
-                    .entry(id.clone())
-                    .or_insert_with(|| HashMap::new())
-                    .insert(s.id.clone(), s.file.grid.label(s.group(i) as usize));
+                groups.entry(id.clone()).or_default().insert(s.id.clone(), s.file.grid.label(s.group(i) as usize));
             }
             holders.entry(id.clone()).or_default().push(s.id.clone());
             points.insert(id, (spec.w_j, spec.seed));

@@ -46,7 +46,7 @@ impl Ddpg {
         let l1 = critic_step(&mut self.critic, &mut self.critic_opt, &mut [], 0.0, ws)?;
         let l2 = critic_step(&mut twin.critic, &mut twin.critic_opt, &mut [], 0.0, ws)?;
         let critic_loss = (l1 + l2) / 2.0;
-        if self.critic_opt.t % u64::from(self.cfg.policy_delay) != 0 {
+        if !self.critic_opt.t.is_multiple_of(u64::from(self.cfg.policy_delay)) {
             return Ok(UpdateStats { critic_loss, actor_loss: None });
         }
         let actor_loss = self.actor_step(ws, tau)?;

@@ -243,7 +243,8 @@ pub fn export(data: &SweepData, format: Format) -> Result<String, OutputError> {
 /// [grid], every gridded key's value for its group, default or not.
 fn settings_of(data: &SweepData, r: &RunData) -> BTreeMap<String, serde_json::Value> {
     let mut out = r.info.settings.clone();
-    out.extend(data.settings.setting(r.info.group as usize).into_iter().filter(|_| !data.settings.is_empty()));
+    // Without a grid, a group's setting is empty.
+    out.extend(data.settings.setting(r.info.group as usize));
     out
 }
 

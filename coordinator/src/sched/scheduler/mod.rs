@@ -87,10 +87,11 @@ impl SweepEntry {
                 true => HashMap::new(),
                 false => sweep.members().into_iter().map(|i| (sweep.run_id(i), sweep.group(i))).collect(),
             },
-            labels: (0..sweep.file.grid.groups().min(crate::model::sweep_file::MAX_RUNS as u64))
-                .filter(|_| !sweep.file.grid.is_empty())
-                .map(|g| sweep.file.grid.label(g as usize))
-                .collect(),
+            // A validated grid has at most MAX_RUNS groups.
+            labels: match sweep.file.grid.is_empty() {
+                true => vec![],
+                false => (0..sweep.file.grid.groups() as usize).map(|g| sweep.file.grid.label(g)).collect(),
+            },
         }
     }
 }
