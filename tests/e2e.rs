@@ -280,7 +280,7 @@ fn bad_input_is_refused_and_changes_nothing() {
     let o = c.cli(&["submit", bad.to_str().unwrap(), &token[0], &token[1]]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        err.lines().any(|l| l.starts_with("error: Client specified an invalid argument: sweep file: `w_j[1]`")),
+        err.lines().any(|l| l.starts_with("error: sweep file: `w_j[1]`")),
         "{err}"
     );
     assert!(!err.contains("message: \""), "{err}");
@@ -426,6 +426,8 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
         .output()
         .unwrap();
     assert!(!plain.status.success());
+    let said = String::from_utf8_lossy(&plain.stderr);
+    assert!(said.contains("hint: the server there does not speak plaintext HTTP/2") && said.contains("https://"), "{said}");
 
     // The standard health service answers without a token (for probes).
     let health =

@@ -375,3 +375,34 @@ fn status_and_jobs_gather_every_page_of_a_sweep_at_the_run_limit() {
     let jobs: Vec<Value> = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(jobs.len(), 100_000);
 }
+
+#[test]
+fn a_local_sweep_listens_where_asked_on_loopback_only() {
+    let tmp_dir = tmp("listen");
+    let dir = tmp_dir.path();
+    let ci = root().join("examples/ci.toml");
+    let run = |listen: &str| {
+        Command::new(COORDINATOR)
+            .args(["sweep", ci.to_str().unwrap(), "--listen", listen, "--reps", "200", "--data"])
+            .arg(dir.join("data"))
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .unwrap()
+    };
+    let o = run("0.0.0.0:0");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is not a loopback address"), "{o:?}");
+    // A port in use is named.
+    let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let taken = busy.local_addr().unwrap().to_string();
+    let o = run(&taken);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains(&format!("binding --listen {taken}")), "{o:?}");
+    // A free port, asked for: the coordinator and its dashboard are there.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let o = run(&format!("127.0.0.1:{port}"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("dashboard on http://127.0.0.1:{port}/")), "{err}");
+    drop(busy);
+}

@@ -38,6 +38,8 @@ pub struct LocalOptions {
     pub lease_ttl_ms: u64,
     /// Draw progress bars (they hide themselves when stderr is no terminal).
     pub progress: bool,
+    /// Where the loopback coordinator listens (port 0: any free one).
+    pub listen: std::net::SocketAddr,
 }
 
 /// How a local sweep ended.
@@ -81,7 +83,9 @@ pub async fn run_local(
         }
     }
 
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.context("binding a loopback port")?;
+    let listener = tokio::net::TcpListener::bind(opts.listen)
+        .await
+        .with_context(|| format!("binding --listen {}", opts.listen))?;
     let url = format!("http://{}", listener.local_addr()?);
     // Other terminals can watch it: `coordinator status --coordinator URL`.
     eprintln!("local coordinator on {url}");

@@ -59,9 +59,12 @@ pub enum ClientError {
         #[source]
         source: tonic::transport::Error,
     },
-    /// The coordinator refused the request: its code, and its message as
-    /// it wrote it (tonic's own display escapes newlines and quotes it).
-    #[error("{}: {}", .0.code().description(), .0.message())]
+    /// The coordinator refused the request: its message as it wrote it
+    /// (tonic's own display escapes newlines and quotes it), after its code
+    /// where the code says more than the message (the coordinator is
+    /// unavailable, the token was refused); a refusal of what was asked
+    /// (a bad sweep file, an unknown run) is its message alone.
+    #[error("{}", rpc_text(.0))]
     Rpc(tonic::Status),
     /// The answer does not convert.
     #[error(transparent)]
@@ -69,6 +72,16 @@ pub enum ClientError {
     /// A file stream was cut short or passed its limit.
     #[error("the run's files arrived damaged")]
     Chunks(#[from] proto::ChunkError),
+}
+
+fn rpc_text(s: &tonic::Status) -> String {
+    use tonic::Code::*;
+    match s.code() {
+        InvalidArgument | NotFound | AlreadyExists | FailedPrecondition | OutOfRange if !s.message().is_empty() => {
+            s.message().to_owned()
+        }
+        code => format!("{}: {}", code.description(), s.message()),
+    }
 }
 
 impl From<tonic::Status> for ClientError {
@@ -200,6 +213,8 @@ pub fn fault(err: &(dyn std::error::Error + 'static)) -> Fault {
         Fault::Refused
     } else if proto::endpoint::is_tls_failure(err) {
         Fault::Tls
+    } else if std::iter::successors(Some(err), |e| e.source()).any(|e| e.to_string().contains("h2 protocol error")) {
+        Fault::Plaintext
     } else {
         Fault::Other
     }
@@ -217,8 +232,12 @@ mod tests {
     fn a_refusal_says_its_code_and_the_message_as_the_coordinator_wrote_it() {
         let msg = "sweep file: `w_j[1]`\n  |\n6 | w_j = [0.0, -0.015]";
         let e = ClientError::from(tonic::Status::invalid_argument(msg));
-        assert_eq!(e.to_string(), format!("Client specified an invalid argument: {msg}"));
+        assert_eq!(e.to_string(), msg, "a refusal is its message alone");
         assert!(std::error::Error::source(&e).is_none(), "the status is not said twice");
+        let e = ClientError::from(tonic::Status::unauthenticated("bad token"));
+        assert_eq!(e.to_string(), "The request does not have valid authentication credentials: bad token");
+        let e = ClientError::from(tonic::Status::not_found("unknown sweep `x`"));
+        assert_eq!(e.to_string(), "unknown sweep `x`");
     }
 
     #[test]
@@ -230,5 +249,7 @@ mod tests {
             Link("connecting".into(), Some(Box::new(Link("invalid peer certificate: UnknownIssuer".into(), None))));
         assert_eq!(fault(&tls), Fault::Tls);
         assert_eq!(fault(&Link("sweep file: w_j[1]".into(), None)), Fault::Other);
+        let h2 = ClientError::from(tonic::Status::unknown("h2 protocol error: http2 error"));
+        assert_eq!(fault(&h2), Fault::Plaintext);
     }
 }

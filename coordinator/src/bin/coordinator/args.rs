@@ -12,6 +12,20 @@ use coordinator::rpc::client::Endpoint;
 use coordinator::rpc::intake;
 
 /// A metric's name, checked against the metric table.
+/// A loopback socket address: a local sweep serves no token, so it
+/// listens for this machine alone.
+fn loopback(s: &str) -> Result<std::net::SocketAddr, String> {
+    let addr: std::net::SocketAddr =
+        s.parse().map_err(|_| format!("`{s}` is not an address such as 127.0.0.1:8080 or [::1]:8080"))?;
+    if !addr.ip().is_loopback() {
+        return Err(format!(
+            "`{s}` is not a loopback address: a local sweep has no token, so it listens on this machine alone \
+             (use `coordinator serve --token-file` to serve others)"
+        ));
+    }
+    Ok(addr)
+}
+
 /// `A,B`: two setting group indices.
 fn group_pair(s: &str) -> Result<(usize, usize), String> {
     let bad = || format!("`{s}` is not two group numbers A,B (such as 1,0)");
@@ -269,6 +283,10 @@ pub enum Command {
         /// Lease time to live, e.g. 15s.
         #[arg(long, default_value = "15s", value_parser = proto::cli::parse_duration)]
         lease_ttl: Duration,
+        /// Where the local coordinator and its dashboard listen: a loopback
+        /// address (it has no token), e.g. 127.0.0.1:8080; port 0 picks one.
+        #[arg(long, default_value = "127.0.0.1:0", value_parser = loopback)]
+        listen: std::net::SocketAddr,
         #[command(flatten)]
         boot: BootArgs,
     },

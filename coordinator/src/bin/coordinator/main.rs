@@ -147,8 +147,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Sweep { file, local_workers, data, lease_ttl, boot } => {
-            local_sweep(&file, local_workers, &data, lease_ttl, &boot).await
+        Command::Sweep { file, local_workers, data, lease_ttl, listen, boot } => {
+            local_sweep(&file, local_workers, &data, (lease_ttl, listen), &boot).await
         }
         Command::Du { data } => du(&data),
         Command::Gc { data } => gc(&data),
@@ -181,7 +181,7 @@ async fn local_sweep(
     file: &Path,
     workers: Option<usize>,
     data: &Path,
-    lease_ttl: Duration,
+    (lease_ttl, listen): (Duration, std::net::SocketAddr),
     boot: &BootArgs,
 ) -> anyhow::Result<ExitCode> {
     let text = read_sweep_file(file)?;
@@ -195,6 +195,7 @@ async fn local_sweep(
         workers,
         lease_ttl_ms: (lease_ttl.as_millis() as u64).max(100),
         progress: true,
+        listen,
     };
     let stop = async {
         let _ = tokio::signal::ctrl_c().await;
