@@ -21,4 +21,10 @@ for round in 1 2 3; do
   done
 done
 cargo bench -p coordinator --bench adaptive >"$OUT/adaptive.txt" 2>&1
+# TD3 against DDPG: three runs of three alternated rounds each.
+for run in 1 2 3; do
+  cargo bench -p worker --bench train -- --td3-only --bench >"$OUT/train-td3-$run.txt" 2>&1
+done
+# The TD3 study: 18 runs at the study's budgets (about half an hour).
+target/release/coordinator sweep examples/td3-vs-ddpg.toml --data "$data/td3" >"$OUT/td3-vs-ddpg.stdout.txt"
 echo "raw output in $OUT"
