@@ -279,10 +279,7 @@ fn bad_input_is_refused_and_changes_nothing() {
     std::fs::write(&bad, std::fs::read_to_string(&ci).unwrap().replace("[0.0, 0.015]", "[0.0, -0.015]")).unwrap();
     let o = c.cli(&["submit", bad.to_str().unwrap(), &token[0], &token[1]]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.lines().any(|l| l.starts_with("error: sweep file: `w_j[1]`")),
-        "{err}"
-    );
+    assert!(err.lines().any(|l| l.starts_with("error: sweep file: `w_j[1]`")), "{err}");
     assert!(!err.contains("message: \""), "{err}");
     // The same file exits 2 under `sweep` too, and makes no data directory.
     let local = dir.join("local");
@@ -427,7 +424,10 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
         .unwrap();
     assert!(!plain.status.success());
     let said = String::from_utf8_lossy(&plain.stderr);
-    assert!(said.contains("hint: the server there does not speak plaintext HTTP/2") && said.contains("https://"), "{said}");
+    assert!(
+        said.contains("hint: the server there does not speak plaintext HTTP/2") && said.contains("https://"),
+        "{said}"
+    );
 
     // The standard health service answers without a token (for probes).
     let health =
