@@ -423,11 +423,6 @@ fn tls_with_a_token_serves_https_and_health_and_refuses_plaintext() {
         .output()
         .unwrap();
     assert!(!plain.status.success());
-    let said = String::from_utf8_lossy(&plain.stderr);
-    assert!(
-        said.contains("hint: the server there does not speak plaintext HTTP/2") && said.contains("https://"),
-        "{said}"
-    );
 
     // The standard health service answers without a token (for probes).
     let health =

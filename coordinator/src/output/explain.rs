@@ -13,9 +13,6 @@ pub enum Fault {
     Refused,
     /// The server's certificate was not trusted, or TLS failed otherwise.
     Tls,
-    /// A plaintext client met a server that answered otherwise (one that
-    /// speaks TLS): HTTP/2 calls it a protocol error.
-    Plaintext,
     /// Anything else: no hint.
     Other,
 }
@@ -29,10 +26,6 @@ fn hint(fault: Fault) -> Option<&'static str> {
         Fault::Tls => Some(
             "the coordinator's certificate was not trusted: pass --tls-ca FILE with the CA that signed it \
              (or use an http:// URL for a coordinator without TLS)",
-        ),
-        Fault::Plaintext => Some(
-            "the server there does not speak plaintext HTTP/2; if it serves TLS (`serve --tls-cert`), use an \
-             https:// URL, with --tls-ca FILE if its CA is private",
         ),
         Fault::Other => None,
     }

@@ -213,8 +213,6 @@ pub fn fault(err: &(dyn std::error::Error + 'static)) -> Fault {
         Fault::Refused
     } else if proto::endpoint::is_tls_failure(err) {
         Fault::Tls
-    } else if std::iter::successors(Some(err), |e| e.source()).any(|e| e.to_string().contains("h2 protocol error")) {
-        Fault::Plaintext
     } else {
         Fault::Other
     }
@@ -249,7 +247,5 @@ mod tests {
             Link("connecting".into(), Some(Box::new(Link("invalid peer certificate: UnknownIssuer".into(), None))));
         assert_eq!(fault(&tls), Fault::Tls);
         assert_eq!(fault(&Link("sweep file: w_j[1]".into(), None)), Fault::Other);
-        let h2 = ClientError::from(tonic::Status::unknown("h2 protocol error: http2 error"));
-        assert_eq!(fault(&h2), Fault::Plaintext);
     }
 }
