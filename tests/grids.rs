@@ -12,11 +12,6 @@ use crate::util::*;
 const PLAIN: &str = "name = \"plain\"\nw_j = [0.0, 0.015]\nseeds = 2\ntrain_steps = 3000\ntest_steps = 1000\n\
     checkpoint_every = 1000\n";
 
-fn ok(o: &std::process::Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8(o.stdout.clone()).unwrap()
-}
-
 #[test]
 fn a_grid_of_ddpg_and_td3_trains_each_run_once_and_compares_the_fronts() {
     let tmp_dir = tmp("grid");

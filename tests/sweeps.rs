@@ -10,11 +10,6 @@ use crate::util::*;
 const TWO_SEEDS: &str =
     "name = \"grow\"\nw_j = [0.0]\nseeds = 2\ntrain_steps = 3000\ntest_steps = 1000\ncheckpoint_every = 1000\n";
 
-fn ok(o: &std::process::Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8(o.stdout.clone()).unwrap()
-}
-
 fn jobs(c: &Coordinator, sweep: &str) -> Vec<Value> {
     let out = ok(&c.cli(&["jobs", "--json", "--sweep", sweep]));
     serde_json::from_str::<Value>(&out).unwrap().as_array().unwrap().clone()

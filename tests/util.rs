@@ -169,6 +169,12 @@ pub fn join_with(url: &str, work: &Path, log: &Path, env: &[(&str, String)]) -> 
         .unwrap()
 }
 
+/// The stdout of a command that must have succeeded (its stderr shown if not).
+pub fn ok(o: &Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout.clone()).unwrap()
+}
+
 pub fn exited_ok(child: &mut Child, limit: Duration) {
     let mut status = None;
     wait_until("a worker to exit", limit, || {
