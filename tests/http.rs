@@ -7,6 +7,7 @@ use std::net::TcpStream;
 use std::time::Duration;
 
 use coordinator::fixture::{self, Fixture};
+use coordinator::sched::live::{EpisodeEnd, LiveCurve};
 use serde_json::Value;
 
 use crate::util::{exited_ok, get_with, join_with, tmp, wait_until, Coordinator, Pauses};
@@ -263,4 +264,56 @@ fn serve_keeps_serving_when_nobody_reads_its_stderr() {
     });
     assert_eq!(get(port, "/api/v1/sweeps", None), (200, "[]\n".into()));
     assert!(child.0.try_wait().unwrap().is_none(), "serve exited after answering");
+}
+
+/// The live curve holds every training episode, however many finish
+/// between two heartbeats (hundreds here, in one 10 s heartbeat period):
+/// at the end of training it is, point for point, the curve of the
+/// records the result stores.
+#[test]
+fn the_live_curve_is_the_stored_curve_episode_for_episode() {
+    let tmp_dir = tmp("http-curve");
+    let dir = tmp_dir.path();
+    let c = Coordinator::start(&dir.join("data"), 0, &[]);
+    let sweep = dir.join("sweep.toml");
+    let text =
+        "name = \"curve\"\nw_j = [0.0]\nseeds = 1\ntrain_steps = 30000\ntest_steps = 1000\ncheckpoint_every = 10000\n";
+    std::fs::write(&sweep, text).unwrap();
+    let o = c.cli(&["submit", sweep.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
+    let run = c.run_ids(&id, &[]).remove(0);
+    let curve_path = format!("/api/v1/runs/{run}/curve.json");
+    // Held after its last training step, every training episode finished.
+    let pauses = Pauses::new(dir);
+    let mut worker = join_with(&c.url, &dir.join("work"), &dir.join("worker.log"), &pauses.env("30000"));
+    let held = pauses.wait("the job held after training", 1).remove(0);
+    // More than one heartbeat carried before (the newest 256), all of
+    // them finished within one heartbeat period.
+    assert!(held.episodes > 256, "{} episodes", held.episodes);
+    let mut live = Value::Null;
+    wait_until("the live curve to hold every episode", Duration::from_secs(120), || {
+        let (code, body) = get(c.port, &curve_path, None);
+        live = serde_json::from_str(&body).unwrap_or(Value::Null);
+        code == 200 && live["episodes"].as_u64() == Some(held.episodes)
+    });
+    pauses.release_all();
+    exited_ok(&mut worker, Duration::from_secs(300));
+
+    let (code, body) = get(c.port, &format!("/api/v1/runs/{run}/records.json"), None);
+    assert_eq!(code, 200, "{body}");
+    let records: Value = serde_json::from_str(&body).unwrap();
+    let stored: Vec<EpisodeEnd> = records
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| EpisodeEnd {
+            end_step: r["end_step"].as_u64().unwrap(),
+            episode_return: r["episode_return"].as_f64().unwrap(),
+        })
+        .collect();
+    assert_eq!(stored.len() as u64, held.episodes);
+    let want = LiveCurve::of(stored);
+    assert_eq!(live["points"], serde_json::to_value(want.points()).unwrap());
+    assert_eq!(live["recent_return"].as_f64(), want.recent_return());
 }

@@ -282,6 +282,8 @@ pub struct Paused {
     pub step: u64,
     /// Its job, as `w_j=W seed=N`.
     pub job: String,
+    /// The training episodes it had finished.
+    pub episodes: u64,
     path: PathBuf,
 }
 
@@ -314,8 +316,13 @@ impl Pauses {
                 let field = |key: &str| {
                     text.split_whitespace().find_map(|f| f.strip_prefix(key)?.strip_prefix('=')?.parse::<u64>().ok())
                 };
-                let job = text.split_whitespace().filter(|f| !f.starts_with("step=")).collect::<Vec<_>>().join(" ");
-                Some((seq.parse().ok()?, Paused { pid: pid.parse().ok()?, step: field("step")?, job, path }))
+                let job = text
+                    .split_whitespace()
+                    .filter(|f| f.starts_with("w_j=") || f.starts_with("seed="))
+                    .collect::<Vec<_>>()
+                    .join(" ");
+                let (step, episodes) = (field("step")?, field("episodes")?);
+                Some((seq.parse().ok()?, Paused { pid: pid.parse().ok()?, step, job, episodes, path }))
             })
             .collect();
         held.sort_by_key(|(seq, p)| (p.pid, *seq));

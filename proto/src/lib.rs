@@ -32,11 +32,12 @@ pub const PROTOCOL_VERSION: u32 = 2;
 /// call it makes as that worker.
 pub const SESSION_HEADER: &str = "x-mergesweep-session";
 
-/// Most training episodes one heartbeat delivers for one lease (4 KiB).
-/// Far more than finish between two heartbeats at study speeds; should more
-/// finish, the worker sends the newest and the live curve has a gap (the
-/// records stored with the result are always complete).
-pub const MAX_EPISODES_PER_BEAT: usize = 256;
+/// Most training episodes one heartbeat delivers for one lease (64 KiB):
+/// more than finish between two heartbeats at any speed a worker reaches
+/// (a 10 s heartbeat at 400 episodes a second). Should more finish (a
+/// stall, a coordinator restart), the worker sends the oldest the
+/// coordinator lacks, and the next heartbeats catch up.
+pub const MAX_EPISODES_PER_BEAT: usize = 4096;
 
 /// The encoded file descriptor set, for gRPC reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/descriptor.bin"));

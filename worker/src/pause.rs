@@ -14,7 +14,7 @@
 //!
 //! At such a step, after its progress report and before its checkpoint,
 //! the trainer writes `<pid>-<n>.paused` into the directory (`step=S
-//! w_j=W seed=N`) and waits until the test removes that file (a release),
+//! w_j=W seed=N episodes=E`) and waits until the test removes that file (a release),
 //! until `released` exists in the directory (every pause from then on
 //! passes at once), or until the job is asked to stop, which then goes on
 //! exactly as it would have without the pause. Pausing only waits: the
@@ -84,14 +84,15 @@ impl At {
 }
 
 /// Called by the trainer after training step `step` (`reported`: a
-/// progress report fell on it); returns once the pause, if any, ends.
-pub fn at(step: u64, reported: bool, spec: &JobSpec, stop: &AtomicBool) {
+/// progress report fell on it), `episodes` training episodes finished;
+/// returns once the pause, if any, ends.
+pub fn at(step: u64, reported: bool, episodes: usize, spec: &JobSpec, stop: &AtomicBool) {
     if let Some(p) = configured().filter(|p| p.at.holds(step, reported)) {
-        hold(&p.dir, step, spec, stop);
+        hold(&p.dir, (step, episodes), spec, stop);
     }
 }
 
-fn hold(dir: &Path, step: u64, spec: &JobSpec, stop: &AtomicBool) {
+fn hold(dir: &Path, (step, episodes): (u64, usize), spec: &JobSpec, stop: &AtomicBool) {
     static SEQ: AtomicU64 = AtomicU64::new(0);
     if dir.join(RELEASED).exists() {
         return;
@@ -99,7 +100,7 @@ fn hold(dir: &Path, step: u64, spec: &JobSpec, stop: &AtomicBool) {
     let name = format!("{}-{}.paused", std::process::id(), SEQ.fetch_add(1, Ordering::Relaxed));
     let (path, partial) = (dir.join(&name), dir.join(format!("{name}.partial")));
     // Renamed into place, so that a test never reads half a file.
-    let what = format!("step={step} w_j={} seed={}\n", spec.w_j, spec.seed);
+    let what = format!("step={step} w_j={} seed={} episodes={episodes}\n", spec.w_j, spec.seed);
     if let Err(e) = std::fs::write(&partial, what).and_then(|()| std::fs::rename(&partial, &path)) {
         panic!("{DIR_VAR}: writing {}: {e}", path.display());
     }
@@ -130,7 +131,7 @@ mod tests {
         let spec = JobSpec::study(0.5, 7);
         let stop = AtomicBool::new(false);
         std::thread::scope(|s| {
-            let held = s.spawn(|| hold(dir.path(), 3000, &spec, &stop));
+            let held = s.spawn(|| hold(dir.path(), (3000, 7), &spec, &stop));
             let file = loop {
                 let found = std::fs::read_dir(dir.path())
                     .unwrap()
@@ -142,18 +143,18 @@ mod tests {
                 }
                 std::thread::sleep(Duration::from_millis(1));
             };
-            assert_eq!(std::fs::read_to_string(&file).unwrap(), "step=3000 w_j=0.5 seed=7\n");
+            assert_eq!(std::fs::read_to_string(&file).unwrap(), "step=3000 w_j=0.5 seed=7 episodes=7\n");
             assert!(!held.is_finished(), "held while the file is there");
             std::fs::remove_file(&file).unwrap();
             held.join().unwrap();
         });
         // A stop ends a pause and leaves no file behind.
         stop.store(true, Ordering::Relaxed);
-        hold(dir.path(), 4000, &spec, &stop);
+        hold(dir.path(), (4000, 9), &spec, &stop);
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
         // Once released, nothing pauses.
         std::fs::write(dir.path().join(RELEASED), "").unwrap();
         stop.store(false, Ordering::Relaxed);
-        hold(dir.path(), 5000, &spec, &stop);
+        hold(dir.path(), (5000, 11), &spec, &stop);
     }
 }

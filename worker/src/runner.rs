@@ -282,7 +282,13 @@ fn run(
             progress(Progress::Train { step: st.step, total: spec.train_steps, records: &st.records, recent_return });
         }
         #[cfg(feature = "test-hooks")]
-        crate::pause::at(st.step, st.step % PROGRESS_EVERY == 0 || st.step == spec.train_steps, spec, stop);
+        crate::pause::at(
+            st.step,
+            st.step % PROGRESS_EVERY == 0 || st.step == spec.train_steps,
+            st.records.len(),
+            spec,
+            stop,
+        );
         let stopping = stop.load(Ordering::Relaxed);
         if let Some(dir) = checkpoints {
             if stopping || st.step % spec.checkpoint_every == 0 || st.step == spec.train_steps {

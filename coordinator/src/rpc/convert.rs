@@ -101,7 +101,20 @@ pub fn progress(l: pb::LeaseProgress, worker: &WorkerId) -> Result<LeaseProgress
         .iter()
         .map(|e| EpisodeEnd { end_step: e.end_step, episode_return: e.episode_return })
         .collect();
-    Ok(LeaseProgress { job: by.job, attempt: by.attempt, step: l.step, total: l.total, episodes: l.episodes, recent })
+    // Before `first_episode`, workers sent the newest: the last is `episodes`.
+    let first = match l.first_episode {
+        0 => (l.episodes + 1).saturating_sub(l.recent_episodes.len() as u64).max(1),
+        n => n,
+    };
+    Ok(LeaseProgress {
+        job: by.job,
+        attempt: by.attempt,
+        step: l.step,
+        total: l.total,
+        episodes: l.episodes,
+        recent,
+        first,
+    })
 }
 
 /// A job reference on the wire.

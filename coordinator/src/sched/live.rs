@@ -51,11 +51,11 @@ pub struct LiveCurve {
 }
 
 impl LiveCurve {
-    /// Takes in `episodes`, the last of which is episode number `last`.
-    /// Episodes it has already are skipped: a resumed attempt replays them
-    /// bit for bit. A gap (episodes no heartbeat delivered) starts a new point.
-    pub fn add(&mut self, last: u64, episodes: &[EpisodeEnd]) {
-        let first = (last + 1).saturating_sub(episodes.len() as u64);
+    /// Takes in `episodes`, the first of which is episode number `first`
+    /// (1-based). Episodes it has already are skipped: a resumed attempt
+    /// replays them bit for bit. A gap (episodes no heartbeat delivered, as
+    /// from workers that sent only the newest) starts a new point.
+    pub fn add(&mut self, first: u64, episodes: &[EpisodeEnd]) {
         for (n, e) in (first..).zip(episodes) {
             if n <= self.last {
                 continue;
@@ -114,19 +114,37 @@ impl LiveCurve {
         &self.points
     }
 
+    /// The number of the last episode taken in (0 before any): the
+    /// heartbeat's answer, from which the worker sends on.
+    pub fn episodes(&self) -> u64 {
+        self.last
+    }
+
+    /// The curve that heartbeats delivering every one of `episodes` draw:
+    /// that of a run's stored records, which a live curve equals when no
+    /// episode was left out.
+    pub fn of(episodes: impl IntoIterator<Item = EpisodeEnd>) -> Self {
+        let mut c = Self::default();
+        for (n, e) in (1..).zip(episodes) {
+            c.take(n, &e);
+        }
+        c
+    }
+
     /// The mean return of the newest [`RECENT`] contiguous episodes.
     pub fn recent_return(&self) -> Option<f64> {
         (!self.recent.is_empty()).then(|| self.recent.iter().sum::<f64>() / self.recent.len() as f64)
     }
 }
 
-/// Checks a heartbeat's episodes before anything of them is kept: no more
-/// than were finished, in step order within the run's training budget,
-/// with finite returns.
-pub fn check(episodes: u64, recent: &[EpisodeEnd], train_steps: u64) -> Result<(), CoordError> {
+/// Checks a heartbeat's episodes, numbered from `first` on, before
+/// anything of them is kept: none past the `episodes` finished, in step
+/// order within the run's training budget, with finite returns.
+pub fn check(episodes: u64, first: u64, recent: &[EpisodeEnd], train_steps: u64) -> Result<(), CoordError> {
     let refuse = |reason: String| CoordError::Invalid { field: "leases.recent_episodes".into(), reason };
-    if recent.len() as u64 > episodes {
-        return Err(refuse(format!("{} episodes, but only {episodes} finished", recent.len())));
+    let last = first.saturating_add(recent.len() as u64).saturating_sub(1);
+    if !recent.is_empty() && (first == 0 || last > episodes) {
+        return Err(refuse(format!("{} episodes from number {first}, but only {episodes} finished", recent.len())));
     }
     let mut before = 0;
     for e in recent {
@@ -152,9 +170,9 @@ mod tests {
     #[test]
     fn duplicates_are_skipped_and_a_gap_starts_a_new_point() {
         let mut c = LiveCurve::default();
-        c.add(3, &eps(1..=3));
-        c.add(4, &eps(2..=4)); // 2 and 3 again: a resumed attempt's replay
-        c.add(8, &eps(7..=8)); // 5 and 6 were never delivered
+        c.add(1, &eps(1..=3));
+        c.add(2, &eps(2..=4)); // 2 and 3 again: a resumed attempt's replay
+        c.add(7, &eps(7..=8)); // 5 and 6 were never delivered
         let got: Vec<(u64, u64, u64, f64)> =
             c.points().iter().map(|p| (p.first, p.episodes, p.end_step, p.mean_return)).collect();
         assert_eq!(
@@ -170,8 +188,7 @@ mod tests {
         let mut c = LiveCurve::default();
         let n = 10 * MAX_POINTS as u64 + 7;
         for chunk in eps(1..=n).chunks(200) {
-            let last = (chunk.last().unwrap().end_step) / 10;
-            c.add(last, chunk);
+            c.add(chunk[0].end_step / 10, chunk);
         }
         let pts = c.points();
         assert!(pts.len() <= MAX_POINTS && pts.len() > MAX_POINTS / 2, "{} points", pts.len());
@@ -184,17 +201,37 @@ mod tests {
         assert_eq!(pts.last().unwrap().end_step, 10 * n);
         // The newest 50 returns are n-49 ..= n: their mean is n - 24.5.
         assert_eq!(c.recent_return(), Some(n as f64 - 24.5));
+        // Delivered in other pieces (and some twice), the same curve as the
+        // stored records draw, point for point.
+        let mut d = LiveCurve::default();
+        let all = eps(1..=n);
+        let mut at = 0;
+        for len in [1usize, 4096, 3, 700].iter().cycle() {
+            if at >= all.len() {
+                break;
+            }
+            let to = (at + len).min(all.len());
+            d.add(at as u64 + 1, &all[at..to]);
+            let back = at.saturating_sub(2);
+            d.add(back as u64 + 1, &all[back..to]);
+            at = to;
+        }
+        assert_eq!(d, LiveCurve::of(all.iter().copied()));
+        assert_eq!((d.episodes(), d.points()), (n, c.points()));
     }
 
     #[test]
     fn implausible_episodes_are_refused() {
-        assert!(check(3, &eps(1..=3), 30).is_ok());
-        assert!(check(2, &eps(1..=3), 30).unwrap_err().to_string().contains("only 2 finished"));
-        assert!(check(3, &eps(1..=3), 29).is_err(), "past the budget");
+        assert!(check(3, 1, &eps(1..=3), 30).is_ok());
+        assert!(check(5, 2, &eps(2..=4), 40).is_ok(), "the oldest undelivered, more finished since");
+        assert!(check(2, 1, &eps(1..=3), 30).unwrap_err().to_string().contains("only 2 finished"));
+        assert!(check(3, 2, &eps(2..=4), 40).unwrap_err().to_string().contains("from number 2"));
+        assert!(check(3, 0, &eps(1..=3), 30).is_err(), "numbers start at 1");
+        assert!(check(3, 1, &eps(1..=3), 29).is_err(), "past the budget");
         let mut back = eps(1..=3);
         back.swap(0, 2);
-        assert!(check(3, &back, 30).is_err(), "out of order");
+        assert!(check(3, 1, &back, 30).is_err(), "out of order");
         let nan = [EpisodeEnd { end_step: 1, episode_return: f64::NAN }];
-        assert!(check(1, &nan, 30).unwrap_err().to_string().contains("not finite"));
+        assert!(check(1, 1, &nan, 30).unwrap_err().to_string().contains("not finite"));
     }
 }

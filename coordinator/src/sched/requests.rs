@@ -45,8 +45,19 @@ pub struct LeaseProgress {
     pub total: u64,
     /// Training episodes finished so far.
     pub episodes: u64,
-    /// The newest of them, undelivered till now; the last is `episodes`.
+    /// Some of them in order, from episode number `first` (1-based) on.
     pub recent: Vec<EpisodeEnd>,
+    /// The number of `recent`'s first episode.
+    pub first: u64,
+}
+
+/// A heartbeat's answer.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Beat {
+    /// The leases the worker must stop: expired, superseded or cancelled.
+    pub revoked: Vec<(JobId, Attempt)>,
+    /// For each lease renewed, the episodes its live curve holds.
+    pub held: Vec<(JobId, u64)>,
 }
 
 /// What a submission did.

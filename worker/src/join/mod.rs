@@ -182,29 +182,32 @@ async fn heartbeats(client: Client, worker_id: String, leases: Leases, every: Du
         tick.tick().await;
         let reports: Vec<pb::LeaseProgress> = lock(&leases)
             .values()
-            .map(|h| pb::LeaseProgress {
-                job: Some(h.job.clone()),
-                step: h.progress.0,
-                total: h.progress.1,
-                episodes: h.episodes,
-                recent_episodes: h.undelivered.clone(),
-                ..Default::default()
+            .map(|h| {
+                let (first_episode, recent) = h.undelivered();
+                pb::LeaseProgress {
+                    job: Some(h.job.clone()),
+                    step: h.progress.0,
+                    total: h.progress.1,
+                    episodes: h.finished(),
+                    recent_episodes: recent.to_vec(),
+                    first_episode,
+                    ..Default::default()
+                }
             })
             .collect();
-        let sent: Vec<(String, u64)> =
-            reports.iter().filter_map(|r| Some((r.job.as_ref()?.job_id.clone(), r.episodes))).collect();
         let mut c = client.clone();
         let req = pb::HeartbeatRequest { worker_id: worker_id.clone(), leases: reports };
         match c.heartbeat(req).await {
             Ok(r) => {
+                let r = r.into_inner();
                 let mut held = lock(&leases);
-                for (id, episodes) in sent {
-                    if let Some(h) = held.get_mut(&id) {
-                        h.delivered(episodes);
+                for e in &r.held {
+                    if let Some(h) = held.get_mut(&e.job_id) {
+                        h.held(e.episodes);
                     }
                 }
                 drop(held);
-                for gone in r.into_inner().revoked {
+                for gone in r.revoked {
                     if let Some(h) = lock(&leases).get(&gone.job_id) {
                         if h.job.attempt == gone.attempt {
                             tracing::warn!(job = %gone.job_id, attempt = gone.attempt, "lease revoked; stopping the job");

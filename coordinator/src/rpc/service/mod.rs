@@ -139,9 +139,10 @@ impl Rpc for Service {
         self.as_worker(&key, &worker)?;
         let leases = r.leases.into_iter().map(|l| convert::progress(l, &worker)).collect::<Result<Vec<_>, _>>()?;
         // Memory only (the table lock is never held over I/O): inline.
-        let revoked = self.state.heartbeat(&worker, &leases, now_ms()).map_err(status_of)?;
-        let revoked = revoked.iter().map(|(j, a)| convert::pb_ref(&worker, j, *a)).collect();
-        Ok(Response::new(pb::HeartbeatResponse { revoked }))
+        let beat = self.state.heartbeat(&worker, &leases, now_ms()).map_err(status_of)?;
+        let revoked = beat.revoked.iter().map(|(j, a)| convert::pb_ref(&worker, j, *a)).collect();
+        let held = beat.held.into_iter().map(|(j, episodes)| pb::EpisodesHeld { job_id: j.0, episodes }).collect();
+        Ok(Response::new(pb::HeartbeatResponse { revoked, held }))
     }
 
     async fn lease(&self, req: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseResponse>, Status> {

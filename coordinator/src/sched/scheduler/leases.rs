@@ -63,20 +63,16 @@ impl Scheduler {
         Ok(())
     }
 
-    /// Renews the worker's leases; returns those it must stop. Only memory
-    /// changes: the renewed rows are written by the next [`Scheduler::tick`].
-    pub fn heartbeat(
-        &self,
-        worker: &WorkerId,
-        leases: &[LeaseProgress],
-        now: Millis,
-    ) -> Result<Vec<(JobId, Attempt)>, CoordError> {
+    /// Renews the worker's leases; returns those it must stop, and how many
+    /// episodes each renewed one's live curve holds. Only memory changes:
+    /// the renewed rows are written by the next [`Scheduler::tick`].
+    pub fn heartbeat(&self, worker: &WorkerId, leases: &[LeaseProgress], now: Millis) -> Result<Beat, CoordError> {
         let mut inner = self.lock();
         Self::touch(&mut inner, worker, now)?;
         // All or nothing: a report that cannot be true renews no lease.
         for l in leases {
             let train_steps = inner.specs.get(&l.job).map_or(u64::MAX, |s| s.train_steps);
-            live::check(l.episodes, &l.recent, train_steps)?;
+            live::check(l.episodes, l.first, &l.recent, train_steps)?;
             if let Some(s) = inner.specs.get(&l.job) {
                 let budget = s.train_steps + s.test_steps;
                 if l.step > budget || l.total > budget {
@@ -85,31 +81,36 @@ impl Scheduler {
                 }
             }
         }
-        let mut revoked = Vec::new();
+        let mut beat = Beat::default();
         for l in leases {
             match inner.table.heartbeat(&l.job, worker, l.attempt, (l.step, l.total), now, self.lease_ttl) {
                 Ok(()) => {
                     inner.dirty.insert(l.job.clone());
                     let train_steps = inner.specs.get(&l.job).map_or(0, |s| s.train_steps);
                     inner.pace.observe(&l.job, l.attempt, l.step, train_steps, now);
-                    if !l.recent.is_empty() {
-                        Self::plot(&mut inner, l);
-                    }
+                    beat.held.push((l.job.clone(), Self::plot(&mut inner, l)));
                 }
-                Err(_) => revoked.push((l.job.clone(), l.attempt)),
+                Err(_) => beat.revoked.push((l.job.clone(), l.attempt)),
             }
         }
-        Ok(revoked)
+        Ok(beat)
     }
 
-    /// Adds a heartbeat's episodes to the job's live curve; forgets the
-    /// curves of finished jobs once they outnumber the leased ones.
-    fn plot(inner: &mut Inner, l: &LeaseProgress) {
-        inner.live.entry(l.job.clone()).or_default().add(l.episodes, &l.recent);
+    /// Adds a heartbeat's episodes to the job's live curve and returns how
+    /// many it holds; forgets the curves of finished jobs once they
+    /// outnumber the leased ones.
+    fn plot(inner: &mut Inner, l: &LeaseProgress) -> u64 {
+        if l.recent.is_empty() {
+            return inner.live.get(&l.job).map_or(0, LiveCurve::episodes);
+        }
+        let curve = inner.live.entry(l.job.clone()).or_default();
+        curve.add(l.first, &l.recent);
+        let held = curve.episodes();
         if inner.live.len() > 2 * inner.table.leased_count() + 16 {
             let table = &inner.table;
             inner.live.retain(|id, _| table.get(id).is_some_and(|j| !j.state.is_final()));
         }
+        held
     }
 
     /// Leases the next queued job to `worker`.

@@ -45,7 +45,7 @@ use crate::sched::pace::{OpenJob, Pace};
 use crate::sched::plausible;
 use crate::sched::quarantine::Quarantine;
 use crate::sched::registrations::Registrations;
-use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Submitted};
+use crate::sched::requests::{Beat, LeaseProgress, LeaseRef, LeaseReply, Submitted};
 use crate::sched::write_order::WriteOrder;
 use crate::store::{CheckpointHead, Compaction, JobResult, KeptNets, Store, StoreError, WorkerRecord};
 

@@ -94,8 +94,9 @@ fn cancel_closes_open_jobs_revokes_leases_and_keeps_results() {
         total: 110,
         episodes: 0,
         recent: vec![],
+        first: 1,
     };
-    assert_eq!(c.heartbeat(&w, &[progress], 3).unwrap(), vec![(running.id.clone(), running.attempt)]);
+    assert_eq!(c.heartbeat(&w, &[progress], 3).unwrap().revoked, vec![(running.id.clone(), running.attempt)]);
     assert_eq!(c.lease(&w, 4).unwrap(), LeaseReply::Done);
     let late = c.complete(&by(&w, &running), &result(0.5), 9);
     assert!(late.is_err(), "a cancelled attempt cannot report");
@@ -182,8 +183,9 @@ fn heartbeats_and_snapshots_wait_neither_for_store_writes_nor_for_transitions_wa
             total: 110,
             episodes: 0,
             recent: vec![],
+            first: 1,
         };
-        let revoked = c2.heartbeat(&w, &[beat], 2).unwrap();
+        let revoked = c2.heartbeat(&w, &[beat], 2).unwrap().revoked;
         let step = c2.snapshot(None, 3).unwrap().jobs.iter().map(|j| j.step).max();
         let _ = tx.send((revoked, step));
     });
@@ -260,8 +262,9 @@ fn delete_is_refused_while_jobs_run_unless_forced_and_removes_everything_of_the_
         total: 110,
         episodes: 0,
         recent: vec![],
+        first: 1,
     };
-    assert_eq!(c.heartbeat(&w, &[beat], 3).unwrap().len(), 1, "its worker is told to stop");
+    assert_eq!(c.heartbeat(&w, &[beat], 3).unwrap().revoked.len(), 1, "its worker is told to stop");
     assert!(matches!(c.release(&by(&w, &running), 5), Err(CoordError::Table(TableError::UnknownJob(_)))));
     assert_eq!(c.store().result(&first.id).unwrap(), None);
     assert_eq!(c.store().checkpoint(&first.id).unwrap(), None);
@@ -297,6 +300,7 @@ fn the_eta_follows_the_reported_pace_of_each_phase() {
         total: 110,
         episodes: 0,
         recent: vec![],
+        first: 1,
     };
     c.heartbeat(&w, &[beat(0)], 500).unwrap();
     c.heartbeat(&w, &[beat(25)], 1_000).unwrap();
@@ -316,16 +320,23 @@ fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_
     let (w, _) = c.register("h", 1, 0).unwrap();
     let LeaseReply::Job { job, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
     let ep = |end_step, r| EpisodeEnd { end_step, episode_return: r };
-    let beat = |episodes, recent: Vec<EpisodeEnd>| LeaseProgress {
+    let beat = |episodes, first, recent: Vec<EpisodeEnd>| LeaseProgress {
         job: job.id.clone(),
         attempt: job.attempt,
         step: 60,
         total: 110,
         episodes,
         recent,
+        first,
     };
-    c.heartbeat(&w, &[beat(2, vec![ep(20, -3.0), ep(45, -1.0)])], 2).unwrap();
-    c.heartbeat(&w, &[beat(3, vec![ep(60, 1.0)])], 3).unwrap();
+    let held = |b: Beat| b.held;
+    assert_eq!(
+        held(c.heartbeat(&w, &[beat(3, 1, vec![ep(20, -3.0), ep(45, -1.0)])], 2).unwrap()),
+        [(job.id.clone(), 2)]
+    );
+    // The third again with the second: the answer says from where to send.
+    let again = beat(3, 2, vec![ep(45, -1.0), ep(60, 1.0)]);
+    assert_eq!(held(c.heartbeat(&w, &[again], 3).unwrap()), [(job.id.clone(), 3)]);
     let curve = c.live_curve(&job.id).unwrap();
     assert_eq!(curve.points().iter().map(|p| p.end_step).collect::<Vec<_>>(), [20, 45, 60]);
     assert_eq!(c.recent_returns([&job.id]).get(&job.id), Some(&-1.0), "(-3 - 1 + 1) / 3");
@@ -337,7 +348,7 @@ fn heartbeats_draw_a_live_curve_until_the_result_and_implausible_episodes_renew_
         other => panic!("{other:?}"),
     };
     let before = lease_until(&c);
-    let e = c.heartbeat(&w, &[beat(4, vec![ep(101, 0.0)])], 500).unwrap_err();
+    let e = c.heartbeat(&w, &[beat(4, 4, vec![ep(101, 0.0)])], 500).unwrap_err();
     assert!(e.to_string().contains("leases.recent_episodes"), "{e}");
     assert_eq!((lease_until(&c), c.live_curve(&job.id).unwrap().points().len()), (before, 3));
 
@@ -375,6 +386,7 @@ fn registrations_and_heartbeats_past_their_bounds_are_refused_and_change_nothing
         total,
         episodes: 0,
         recent: vec![],
+        first: 1,
     };
     // SWEEP's runs have 100 + 10 steps.
     for (step, total) in [(1_000_000_000_000_000, 110), (111, 110), (5, 111)] {
@@ -382,7 +394,7 @@ fn registrations_and_heartbeats_past_their_bounds_are_refused_and_change_nothing
         assert!(matches!(&e, CoordError::Invalid { field, .. } if field == "leases.step"), "{e}");
     }
     assert_eq!(c.job(&job.id).unwrap().progress.0, 0, "a refused heartbeat moves nothing");
-    assert!(c.heartbeat(&w, &[beat(110, 110)], 3).unwrap().is_empty());
+    assert!(c.heartbeat(&w, &[beat(110, 110)], 3).unwrap().revoked.is_empty());
     assert_eq!(c.job(&job.id).unwrap().progress.0, 110);
 }
 
