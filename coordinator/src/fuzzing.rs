@@ -168,6 +168,7 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             name: "ci".into(),
             cancelled: false,
             note: String::new(),
+            ..Default::default()
         }],
         jobs: vec![pb::JobStatus {
             also_in: vec![],
@@ -193,6 +194,8 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             for_ms: 60_000,
             reason: "3 faults of its own".into(),
         }],
+        eta_low_seconds: 6.0,
+        eta_high_seconds: 40.0,
     };
     out.push(("convert", "status".into(), tagged(2, &|v| status.encode(v).expect("encodes"))));
     let run = |seed: u64| {

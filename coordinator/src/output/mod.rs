@@ -2,6 +2,7 @@
 //! JSON), plots, the dashboard's pages, errors with hints, and a store's
 //! disk use, collection and upgrade.
 
+pub mod clock;
 pub mod disk;
 pub mod explain;
 pub mod pages;

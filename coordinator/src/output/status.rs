@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 
 use crate::model::jobs::Phase;
+use crate::output::clock::iso;
 use crate::query::snapshot::{JobStatus, Snapshot};
 
 /// Jobs per phase, every phase named.
@@ -34,6 +35,16 @@ pub fn status_text(s: &Snapshot) -> String {
         if !sw.note.is_empty() {
             out += &format!("  {}\n", sw.note);
         }
+        if let Some(o) = sw.outlook.filter(|o| o.most > 0) {
+            out += &format!("  runs to come: likely {}, at most {}\n", o.likely, o.most);
+        }
+        match (sw.started, sw.ended) {
+            (Some(a), Some(b)) => {
+                out += &format!("  started {}, took {}\n", iso(a), hms((b - a.min(b)) as f64 / 1000.0))
+            }
+            (Some(a), None) => out += &format!("  started {}\n", iso(a)),
+            _ => {}
+        }
     }
     if s.sweeps.is_empty() && !s.jobs.is_empty() {
         out += &block(s.jobs.iter().collect());
@@ -42,7 +53,12 @@ pub fn status_text(s: &Snapshot) -> String {
     if s.any_open() {
         match s.eta_seconds {
             _ if s.workers_alive == 0 => out += "; no workers, so no eta: open jobs wait for `worker join`",
-            Some(eta) => out += &format!("; eta {}", hms(eta)),
+            Some(eta) => match s.eta_range {
+                Some((lo, hi)) => {
+                    out += &format!("; eta {} (range {} to {}: adaptive runs to come)", hms(eta), hms(lo), hms(hi))
+                }
+                None => out += &format!("; eta {}", hms(eta)),
+            },
             None => out += "; eta once workers report progress",
         }
     }
@@ -174,6 +190,9 @@ mod tests {
             name: name.into(),
             cancelled: false,
             note: String::new(),
+            outlook: None,
+            started: None,
+            ended: None,
         };
         Snapshot {
             sweeps: vec![sweep("aaa", "one"), sweep("bbb", "two")],
@@ -185,6 +204,7 @@ mod tests {
             ],
             workers_alive,
             eta_seconds,
+            eta_range: None,
             next_page: None,
             quarantined: vec![],
         }

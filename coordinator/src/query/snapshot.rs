@@ -5,6 +5,7 @@
 
 use std::collections::{HashMap, HashSet};
 
+use crate::analysis::adaptive::outlook::Outlook;
 use crate::error::CoordError;
 use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, JobId, SweepId, WorkerId};
@@ -22,8 +23,14 @@ pub struct SweepStatus {
     /// Whether it was cancelled.
     pub cancelled: bool,
     /// An adaptive sweep's standing from its latest decision; empty
-    /// otherwise, and in a store no coordinator serves.
+    /// otherwise.
     pub note: String,
+    /// An adaptive sweep's runs to come, from the same decision.
+    pub outlook: Option<Outlook>,
+    /// When its first run was first leased (of the attempts kept).
+    pub started: Option<Millis>,
+    /// When its last run ended, once none is open.
+    pub ended: Option<Millis>,
 }
 
 /// One job in a snapshot.
@@ -124,8 +131,12 @@ pub struct Snapshot {
     pub jobs: Vec<JobStatus>,
     /// Workers heard from within three lease times.
     pub workers_alive: u32,
-    /// Seconds to finish at the rate seen since the coordinator started.
+    /// Seconds to finish at the rate seen since the coordinator started:
+    /// the open runs, and the runs adaptive sweeps likely add.
     pub eta_seconds: Option<f64>,
+    /// The range of it: the open runs alone, and with every run adaptive
+    /// sweeps may add.
+    pub eta_range: Option<(f64, f64)>,
     /// For a page of jobs: the last job listed, when more follow.
     pub next_page: Option<JobId>,
     /// Workers quarantined now, after faults of their own.
@@ -213,9 +224,42 @@ pub fn from_store(store: &Store, sweep: Option<&SweepId>) -> Result<Snapshot, Co
     let rows: Vec<Job> = if adaptive { table.jobs().cloned().collect() } else { vec![] };
     let mut listed = Vec::new();
     for s in sweeps.into_iter().filter(|s| wanted(&s.id)) {
-        let note = standing::standing(store, &s, &rows)?.map(|st| st.note).unwrap_or_default();
-        listed.push(SweepStatus { cancelled: closed.contains(&s.id), id: s.id, name: s.file.name, note });
+        let standing = standing::standing(store, &s, &rows)?;
+        let (started, ended) = span(s.current().filter_map(|(id, _)| table.get(&id)));
+        listed.push(SweepStatus {
+            cancelled: closed.contains(&s.id),
+            id: s.id,
+            name: s.file.name,
+            note: standing.as_ref().map(|st| st.note.clone()).unwrap_or_default(),
+            outlook: standing.map(|st| st.outlook),
+            started,
+            ended,
+        });
     }
     let sweeps = listed;
-    Ok(Snapshot { sweeps, jobs, workers_alive: 0, eta_seconds: None, next_page: None, quarantined: vec![] })
+    Ok(Snapshot {
+        sweeps,
+        jobs,
+        workers_alive: 0,
+        eta_seconds: None,
+        eta_range: None,
+        next_page: None,
+        quarantined: vec![],
+    })
+}
+
+/// When the first of `jobs` was first leased (of the attempts kept), and,
+/// once none is open, when the last ended.
+pub fn span<'a>(jobs: impl IntoIterator<Item = &'a Job>) -> (Option<Millis>, Option<Millis>) {
+    let (mut started, mut ended, mut open) = (None::<Millis>, None::<Millis>, false);
+    for j in jobs {
+        open |= !j.state.is_final();
+        for a in &j.history {
+            started = Some(started.map_or(a.started, |s| s.min(a.started)));
+            if let Some(e) = &a.ended {
+                ended = Some(ended.map_or(e.at, |x| x.max(e.at)));
+            }
+        }
+    }
+    (started, ended.filter(|_| !open && started.is_some()))
 }

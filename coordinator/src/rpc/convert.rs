@@ -5,6 +5,7 @@
 use proto::v1 as pb;
 use tonic::Status;
 
+use crate::analysis::adaptive::outlook::Outlook;
 use crate::analysis::aggregate::{Run, RunState};
 use crate::error::CoordError;
 use crate::model::attempts::Blame;
@@ -217,6 +218,10 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
                 name: w.name.clone(),
                 cancelled: w.cancelled,
                 note: w.note.clone(),
+                more_runs_likely: w.outlook.map(|o| o.likely),
+                more_runs_most: w.outlook.map(|o| o.most),
+                started_ms: w.started.unwrap_or(0),
+                ended_ms: w.ended.unwrap_or(0),
             })
             .collect(),
         jobs: s
@@ -240,6 +245,8 @@ pub fn status_to_pb(s: &Snapshot) -> pb::StatusResponse {
             .collect(),
         workers_alive: s.workers_alive,
         eta_seconds: s.eta_seconds.unwrap_or(-1.0),
+        eta_low_seconds: s.eta_range.map_or(-1.0, |r| r.0),
+        eta_high_seconds: s.eta_range.map_or(-1.0, |r| r.1),
         next_page_token: s.next_page.as_ref().map(|j| j.0.clone()).unwrap_or_default(),
         quarantined: s
             .quarantined
@@ -259,7 +266,15 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
     let sweeps = s
         .sweeps
         .into_iter()
-        .map(|w| SweepStatus { id: SweepId(w.sweep_id), name: w.name, cancelled: w.cancelled, note: w.note })
+        .map(|w| SweepStatus {
+            id: SweepId(w.sweep_id),
+            name: w.name,
+            cancelled: w.cancelled,
+            note: w.note,
+            outlook: w.more_runs_likely.zip(w.more_runs_most).map(|(likely, most)| Outlook { likely, most }),
+            started: (w.started_ms > 0).then_some(w.started_ms),
+            ended: (w.ended_ms > 0).then_some(w.ended_ms),
+        })
         .collect();
     let jobs = s
         .jobs
@@ -294,7 +309,9 @@ pub fn status_from_pb(s: pb::StatusResponse) -> Result<Snapshot, CoordError> {
             reason: q.reason,
         })
         .collect();
-    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds, next_page, quarantined })
+    let known = |x: f64| x.is_finite() && x >= 0.0;
+    let eta_range = Some((s.eta_low_seconds, s.eta_high_seconds)).filter(|&(lo, hi)| known(lo) && known(hi) && hi > lo);
+    Ok(Snapshot { sweeps, jobs, workers_alive: s.workers_alive, eta_seconds, eta_range, next_page, quarantined })
 }
 
 fn to_json<T: serde::Serialize>(v: &T, empty: bool) -> String {
@@ -400,6 +417,9 @@ mod tests {
                 name: "n".into(),
                 cancelled: true,
                 note: "adaptive, 4 of at most 8 runs".into(),
+                outlook: Some(Outlook { likely: 2, most: 4 }),
+                started: Some(1_798_104_234_099),
+                ended: None,
             }],
             jobs: vec![JobStatus {
                 also: vec![SweepId("5beb16f83e32".into())],
@@ -417,7 +437,8 @@ mod tests {
                 group: "ddpg.algorithm=td3".into(),
             }],
             workers_alive: 1,
-            eta_seconds: None,
+            eta_seconds: Some(90.0),
+            eta_range: Some((60.0, 240.0)),
             next_page: Some(JobId("s-0000".into())),
             quarantined: vec![QuarantinedWorker {
                 id: WorkerId("w-9".into()),

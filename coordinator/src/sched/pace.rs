@@ -48,6 +48,9 @@ pub struct OpenJob {
     pub total: u64,
     /// Whether a worker runs it now.
     pub leased: bool,
+    /// How many such jobs (runs an adaptive sweep may add come as one
+    /// entry); 1 for a job of the table.
+    pub runs: u64,
 }
 
 fn average(old: Option<f64>, sample: f64) -> Option<f64> {
@@ -106,8 +109,10 @@ impl Pace {
             let train_left = j.train_steps.saturating_sub(step);
             let test_left = j.total.saturating_sub(step.max(j.train_steps));
             let secs = train_left as f64 / train + test_left as f64 / test;
-            total += secs;
-            longest = longest.max(secs);
+            total += secs * j.runs as f64;
+            if j.runs > 0 {
+                longest = longest.max(secs);
+            }
             running += usize::from(j.leased);
         }
         Some(longest.max(total / running.max(1) as f64))
@@ -123,7 +128,7 @@ mod tests {
     }
 
     fn open(step: u64, leased: bool) -> OpenJob {
-        OpenJob { step, train_steps: 1000, total: 1500, leased }
+        OpenJob { step, train_steps: 1000, total: 1500, leased, runs: 1 }
     }
 
     #[test]

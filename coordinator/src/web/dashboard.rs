@@ -199,7 +199,8 @@ async fn sweep(
         let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.shown, &a.groups, &a.comparisons));
         let recent = s.recent_returns(snap.jobs.iter().map(|j| &j.id));
         let shown = pages::Shown { figures, tag: &a.tag, kept: has.as_deref() == Some(&*a.tag) };
-        Ok(pages::sweep(&f, &snap, &a.report, &a.data, &shown, &recent))
+        let targets = a.targets.as_ref().as_ref();
+        Ok(pages::sweep(&f, &snap, (&a.report, targets), &a.data, &shown, (&recent, now_ms())))
     })
     .await?;
     // The answer depends on the header: no cache may give one for the other.

@@ -31,6 +31,8 @@ use serde::{Deserialize, Serialize};
 use super::aggregate::{self, Run, RunState, METRICS};
 use super::bootstrap::Bootstrap;
 
+pub mod outlook;
+
 /// The fewest seeds a group starts with: one seed's CI is a point.
 pub const MIN_SEEDS: u32 = 2;
 /// The most seeds a group may get.

@@ -9,6 +9,7 @@
 pub mod chart;
 mod groups;
 mod run;
+mod standing;
 mod sweep;
 
 pub use run::{events, run, workers, RunPage, WorkerRow};

@@ -41,22 +41,6 @@ pub struct RunPage<'a> {
     pub now: Option<Millis>,
 }
 
-fn when(ms: Millis) -> String {
-    let secs = ms / 1000;
-    let (d, s) = (secs / 86_400, secs % 86_400);
-    // Days since the epoch to a civil date (Howard Hinnant's algorithm).
-    let z = d as i64 + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02} UTC", s / 3600, s / 60 % 60, s % 60)
-}
-
 /// One run.
 pub fn run(frame: &Frame, p: &RunPage) -> String {
     let j = p.status;
@@ -171,7 +155,7 @@ fn attempts(p: &RunPage) -> String {
         .iter()
         .map(|a| {
             let (end, how) = match &a.ended {
-                Some(e) => (when(e.at), e.how.describe()),
+                Some(e) => (crate::output::clock::iso(e.at), e.how.describe()),
                 None => ("—".to_owned(), "running".to_owned()),
             };
             let secs = a.seconds(p.now).map(|s| format!("{s:.0} s")).unwrap_or_default();
@@ -179,7 +163,7 @@ fn attempts(p: &RunPage) -> String {
                 r#"<tr><td>{}</td><td class="id">{}</td><td>{}</td><td>{}</td><td>{secs}</td><td class="why">{}</td></tr>"#,
                 a.attempt,
                 esc(&a.worker.0),
-                when(a.started),
+                crate::output::clock::iso(a.started),
                 esc(&end),
                 esc(&how)
             )
@@ -300,17 +284,4 @@ pub fn events(frame: &Frame, lines: &[String], sweep: Option<&str>, sweeps: &[(S
         r#"<h1>Events</h1><form method="get" action="/events" class="filter"><label for="sweep">Sweep</label> <select id="sweep" name="sweep"><option value="">all</option>{options}</select> <button>Filter</button></form><ol class="events">{items}</ol>"#
     );
     page(frame, "Events", &main, true)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn dates_by_hand() {
-        assert_eq!(when(0), "1970-01-01 00:00:00 UTC");
-        // 2026-12-16 07:58:12 UTC is 1_797_407_892 s after the epoch.
-        assert_eq!(when(1_797_407_892_000), "2026-12-16 07:58:12 UTC");
-        assert_eq!(when(951_782_400_000), "2000-02-29 00:00:00 UTC");
-    }
 }

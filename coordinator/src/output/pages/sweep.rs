@@ -8,29 +8,23 @@ use std::fmt::Write;
 
 use super::chart::{Axis, Chart, Mark};
 use super::{esc, num, page, progress, seed_colour, weight, Frame};
+use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
 use crate::analysis::compare::Comparison;
 use crate::model::ids::JobId;
+use crate::model::ids::Millis;
 use crate::model::jobs::Phase;
 use crate::output::plot::staircase;
-use crate::output::status::hms;
 use crate::query::groups::GroupReport;
 use crate::query::runs::SweepData;
-use crate::query::snapshot::{JobStatus, Snapshot};
+use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
 
 /// The grey of dominated IQM points and of the attainment band.
 const GREY: &str = "#9aa0a6";
 /// The IQM's colour: near-black, so that it is no seed's.
 const IQM: &str = "#202124";
 
-fn eta(s: &Snapshot) -> String {
-    match (s.workers_alive, s.eta_seconds) {
-        (_, _) if !s.any_open() => "done".to_owned(),
-        (0, _) => "no workers alive".to_owned(),
-        (_, Some(e)) => hms(e),
-        (_, None) => "after the first run ends".to_owned(),
-    }
-}
+use super::standing::{self, eta};
 
 fn counts(jobs: &[&JobStatus]) -> String {
     Phase::ALL
@@ -47,12 +41,22 @@ fn done(jobs: &[&JobStatus]) -> (u64, u64) {
     jobs.iter().fold((0, 0), |(a, b), j| (a + j.step.min(j.total), b + j.total))
 }
 
+/// Steps done of those known and likely to come: an adaptive sweep's runs
+/// it likely adds count too, so that its progress does not fall back each
+/// time the rule adds one.
+fn done_of(sw: Option<&SweepStatus>, jobs: &[&JobStatus]) -> (u64, u64) {
+    let (step, total) = done(jobs);
+    let per_run = jobs.first().map_or(0, |j| j.total);
+    let likely = sw.and_then(|w| w.outlook).map_or(0, |o| o.likely);
+    (step, total + likely.saturating_mul(per_run))
+}
+
 /// Every sweep, with its progress and runs by state.
 pub fn sweeps(frame: &Frame, s: &Snapshot) -> String {
     let mut rows = String::new();
     for w in &s.sweeps {
         let jobs: Vec<&JobStatus> = s.jobs.iter().filter(|j| j.in_sweep(&w.id)).collect();
-        let (step, total) = done(&jobs);
+        let (step, total) = done_of(Some(w), &jobs);
         let _ = write!(
             rows,
             r#"<tr><td><a href="/sweeps/{id}">{name}</a>{cancelled}</td><td class="id">{id}</td><td>{n}</td><td>{bar}</td><td>{counts}</td></tr>"#,
@@ -125,19 +129,20 @@ pub struct Shown<'a> {
 
 /// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs,
 /// `shown` their figures, `recent` the recent training return of its
-/// running jobs. The figures, which change only when a run's state does,
-/// are in `<div id="figures" data-tag="TAG">`, or, when `shown.kept`, that
-/// element empty with `data-keep`.
+/// running jobs, `now` the time. The figures, which change only when a
+/// run's state does, are in `<div id="figures" data-tag="TAG">`, or, when
+/// `shown.kept`, that element empty with `data-keep`.
 pub fn sweep(
     frame: &Frame,
     s: &Snapshot,
-    report: &Report,
+    (report, targets): (&Report, Option<&Targets>),
     data: &SweepData,
     shown: &Shown<'_>,
-    recent: &HashMap<JobId, f64>,
+    (recent, now): (&HashMap<JobId, f64>, Millis),
 ) -> String {
     let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
-    let (step, total) = done(&jobs);
+    let sw = s.sweeps.first();
+    let (step, total) = done_of(sw, &jobs);
     let seeds = seeds(s);
     let cancelled = s.sweeps.first().is_some_and(|w| w.cancelled);
     let id = esc(&data.id.0);
@@ -160,17 +165,20 @@ pub fn sweep(
         ),
         None => "hypervolume: once a seed has a finished run".to_owned(),
     };
+    let timing = sw.map(|w| standing::timing(w, now)).filter(|t| !t.is_empty());
     let mut main = format!(
-        r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} runs · {bar} · {counts} · {alive} workers alive · eta {eta}{state}</p>{cancel}
-<p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
+        r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} · {bar} · {counts} · {alive} workers alive · eta {eta}{state}</p>{timing}{cancel}
+{adaptive}<p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
 {figures}
 <section><h2>Runs</h2>{table}</section>"#,
         name = esc(&data.name),
-        n = jobs.len(),
+        n = sw.map_or_else(|| format!("{} runs", jobs.len()), |w| standing::runs(w, jobs.len())),
         bar = progress(step, total),
         counts = counts(&jobs),
         alive = s.workers_alive,
         eta = esc(&eta(s)),
+        timing = timing.map(|t| format!(r#"<p class="timing">{}</p>"#, esc(&t))).unwrap_or_default(),
+        adaptive = sw.map(|w| standing::adaptive(w, targets, data)).unwrap_or_default(),
         state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },
         figures = figures_div(shown, &hv, &seeds),
         table = run_table(s, data, &seeds, recent),

@@ -30,6 +30,7 @@ use std::sync::{Mutex, MutexGuard};
 
 use worker::JobSpec;
 
+use crate::analysis::adaptive::outlook::Outlook;
 use crate::error::CoordError;
 use crate::model::attempts::Blame;
 use crate::model::ids::Millis;
@@ -108,8 +109,9 @@ struct Inner {
     holders: HashMap<JobId, Vec<SweepId>>,
     /// Every sweep's own runs by key, for later sweeps to share.
     by_key: HashMap<RunKey, JobId>,
-    /// Where each adaptive sweep stands, from its latest decision.
-    notes: HashMap<SweepId, String>,
+    /// Where each adaptive sweep stands, from its latest decision, and
+    /// the runs it may still add.
+    notes: HashMap<SweepId, (String, Outlook)>,
     /// Each job's committed checkpoint.
     heads: HashMap<JobId, CheckpointHead>,
     workers: HashMap<WorkerId, WorkerRecord>,

@@ -11,7 +11,7 @@ use crate::error::CoordError;
 use crate::model::ids::Millis;
 use crate::model::ids::{JobId, WorkerId};
 use crate::model::jobs::{Job, JobState};
-use crate::query::snapshot::{JobStatus, QuarantinedWorker};
+use crate::query::snapshot::{span, JobStatus, QuarantinedWorker};
 use crate::sched::live::LiveCurve;
 use crate::store::WorkerRecord;
 
@@ -125,11 +125,18 @@ impl Scheduler {
                 .sweeps
                 .iter()
                 .filter(|(id, _)| wanted(id))
-                .map(|(id, e)| SweepStatus {
-                    id: id.clone(),
-                    name: e.name.clone(),
-                    cancelled: inner.cancelled(e),
-                    note: inner.notes.get(id).cloned().unwrap_or_default(),
+                .map(|(id, e)| {
+                    let (note, outlook) = inner.notes.get(id).cloned().unzip();
+                    let (started, ended) = span(e.members.iter().filter_map(|j| inner.table.get(j)));
+                    SweepStatus {
+                        id: id.clone(),
+                        name: e.name.clone(),
+                        cancelled: inner.cancelled(e),
+                        note: note.unwrap_or_default(),
+                        outlook,
+                        started,
+                        ended,
+                    }
                 })
                 .collect(),
         };
@@ -149,13 +156,22 @@ impl Scheduler {
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
             inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
-        let open = inner.table.jobs().filter(|j| !j.state.is_final()).map(|j| OpenJob {
-            step: j.progress.0,
-            train_steps: inner.specs.get(&j.id).map_or(0, |s| s.train_steps),
-            total: j.progress.1,
-            leased: matches!(j.state, JobState::Leased { .. }),
-        });
-        let eta_seconds = inner.pace.eta(open);
+        let open: Vec<OpenJob> = inner
+            .table
+            .jobs()
+            .filter(|j| !j.state.is_final())
+            .map(|j| OpenJob {
+                step: j.progress.0,
+                train_steps: inner.specs.get(&j.id).map_or(0, |s| s.train_steps),
+                total: j.progress.1,
+                leased: matches!(j.state, JobState::Leased { .. }),
+                runs: 1,
+            })
+            .collect();
+        let (likely, most) = inner.runs_to_come();
+        let eta = |more: &[OpenJob]| inner.pace.eta(open.iter().chain(more).copied());
+        let eta_seconds = eta(&likely);
+        let eta_range = eta(&[]).zip(eta(&most)).filter(|(lo, hi)| hi > lo);
         let quarantined = inner
             .quarantine
             .all(now)
@@ -167,6 +183,23 @@ impl Scheduler {
                 reason: held.reason,
             })
             .collect();
-        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, next_page, quarantined })
+        Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, eta_range, next_page, quarantined })
+    }
+}
+
+impl Inner {
+    /// The runs adaptive sweeps that are not cancelled likely add, and may
+    /// add at most, as queued jobs of their sweeps' budgets.
+    fn runs_to_come(&self) -> (Vec<OpenJob>, Vec<OpenJob>) {
+        let (mut likely, mut most) = (vec![], vec![]);
+        for (id, (_, outlook)) in &self.notes {
+            let Some(e) = self.sweeps.get(id).filter(|e| !self.cancelled(e)) else { continue };
+            let Some(spec) = e.members.first().and_then(|j| self.specs.get(j)) else { continue };
+            let (train_steps, total) = (spec.train_steps, spec.train_steps + spec.test_steps);
+            let run = |runs| OpenJob { step: 0, train_steps, total, leased: false, runs };
+            likely.push(run(outlook.likely));
+            most.push(run(outlook.most));
+        }
+        (likely, most)
     }
 }

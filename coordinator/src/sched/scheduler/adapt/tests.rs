@@ -121,3 +121,33 @@ fn a_front_gap_gets_a_new_weight_whose_runs_the_views_show() {
     assert_eq!(data.runs.len(), 6);
     assert!(c.snapshot(Some(&s), 3).unwrap().sweeps[0].note.starts_with("adaptive, done, 6 of at most 10 runs"));
 }
+
+#[test]
+fn the_runs_the_rule_may_add_are_in_the_outlook_and_widen_the_eta_into_a_range() {
+    use crate::analysis::adaptive::outlook::Outlook;
+    let d = dir();
+    let c = open(d.path(), 0);
+    let s = c.submit(&ADAPTIVE.replace("max_seeds = 3", "max_seeds = 6")).unwrap().sweep;
+    let w = c.register("h", 1, 0).unwrap().0;
+    // The first four runs, each leased at 1 ms and done at 2 ms: 110 steps
+    // a millisecond. w_j 0.01's CI (width 0.25 against 0.01) asks for seed 3.
+    for _ in 0..4 {
+        let LeaseReply::Job { job, spec, .. } = c.lease(&w, 1).unwrap() else { panic!("no job") };
+        c.complete(&by(&w, &job), &result(if spec.w_j == 0.01 && spec.seed == 2 { 0.25 } else { 0.0 }), 2).unwrap();
+    }
+    let snap = c.snapshot(Some(&s), 3).unwrap();
+    let sw = &snap.sweeps[0];
+    // At 3 seeds, 3 x (0.25 / 0.01)^2 is past max_seeds: 3 more likely, 3
+    // at most (max_runs 10 would allow 5).
+    assert_eq!(sw.outlook, Some(Outlook { likely: 3, most: 3 }));
+    assert_eq!((sw.started, sw.ended), (Some(1), None));
+    // Seed 3 queued (1 ms of work), then 3 more: 1 ms to 4 ms.
+    let (lo, hi) = snap.eta_range.expect("a range");
+    let eta = snap.eta_seconds.unwrap();
+    assert!((lo - 0.001).abs() < 1e-9 && (hi - 0.004).abs() < 1e-9 && (eta - hi).abs() < 1e-9, "{lo} {eta} {hi}");
+    // Once it is done: no range, and its span closes.
+    finish(&c, &w, |_, _| 0.0);
+    let snap = c.snapshot(Some(&s), 9).unwrap();
+    assert_eq!(snap.eta_range, None);
+    assert_eq!((snap.sweeps[0].started, snap.sweeps[0].ended), (Some(1), Some(2)));
+}

@@ -1,0 +1,123 @@
+//! How many runs an adaptive sweep may still add, from the rule's last
+//! decision: at most (what its caps allow) and likely (what its CIs
+//! suggest). The ETA counts them as work to come, so that it says how
+//! long the sweep may still run instead of jumping each time the rule
+//! adds a seed.
+
+use serde::{Deserialize, Serialize};
+
+use super::{Adaptive, Plan, Standing};
+
+/// Runs an adaptive sweep may still add.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Outlook {
+    /// The runs it likely adds: each open weight's CI shrinks as
+    /// `1/sqrt(seeds)` until its widest target is met (up to `max_seeds`;
+    /// a weight with no finished seed yet is taken halfway to
+    /// `max_seeds`), and each refinement weight left gets `min_seeds`.
+    pub likely: u64,
+    /// The runs it may add at most: each open weight to `max_seeds`, each
+    /// refinement weight left to `max_seeds`, all within `max_runs`.
+    pub most: u64,
+}
+
+impl std::ops::Add for Outlook {
+    type Output = Outlook;
+    fn add(self, o: Outlook) -> Outlook {
+        Outlook { likely: self.likely + o.likely, most: self.most + o.most }
+    }
+}
+
+/// The seeds `seeds` would need for a CI of width `width` to shrink to
+/// `target`, if it shrinks as `1/sqrt(seeds)`, within `seeds..=max`.
+fn needed(seeds: u64, width: f64, target: f64, max: u64) -> u64 {
+    if width <= target || target <= 0.0 {
+        return seeds;
+    }
+    let n = (seeds as f64 * (width / target).powi(2)).ceil();
+    if n.is_finite() {
+        (n as u64).clamp(seeds, max)
+    } else {
+        max
+    }
+}
+
+/// The runs the sweep decided by `plan` under `cfg` may still add;
+/// `given` is the number of its file's weights (the rest were refined).
+pub fn outlook(plan: &Plan, cfg: &Adaptive, given: usize) -> Outlook {
+    if plan.done {
+        return Outlook::default();
+    }
+    let (max, min) = (u64::from(cfg.max_seeds), u64::from(cfg.min_seeds));
+    let runs: u64 = plan.groups.iter().map(|g| g.seeds as u64).sum();
+    let (mut likely, mut most) = (0u64, 0u64);
+    for g in plan.groups.iter().filter(|g| matches!(g.standing, Standing::Running | Standing::Waiting)) {
+        let seeds = g.seeds as u64;
+        let widest = cfg
+            .ci_width
+            .iter()
+            .map(|(metric, &target)| match g.widths.get(metric).copied().flatten() {
+                Some(w) => needed(seeds, w, target, max),
+                None => seeds + max.saturating_sub(seeds).div_ceil(2),
+            })
+            .max()
+            .unwrap_or(seeds);
+        likely += widest.saturating_sub(seeds);
+        most += max.saturating_sub(seeds);
+    }
+    let refined = plan.weights.len().saturating_sub(given) as u64;
+    let weights_left = u64::from(cfg.refine_front).saturating_sub(refined);
+    likely += weights_left * min;
+    most += weights_left * max;
+    let most = most.min(u64::from(cfg.max_runs).saturating_sub(runs));
+    Outlook { likely: likely.min(most), most }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::*;
+    use crate::analysis::adaptive::Group;
+
+    fn group(w_j: f64, seeds: usize, standing: Standing, width: Option<f64>) -> Group {
+        Group { w_j, seeds, standing, widths: BTreeMap::from([("collision_rate".to_owned(), width)]) }
+    }
+
+    fn cfg(max_runs: u32, refine_front: u32) -> Adaptive {
+        Adaptive {
+            min_seeds: 3,
+            max_seeds: 10,
+            ci_width: BTreeMap::from([("collision_rate".to_owned(), 0.02)]),
+            refine_front,
+            max_runs,
+        }
+    }
+
+    #[test]
+    fn open_weights_grow_as_their_widths_say_within_the_caps() {
+        let plan = Plan {
+            add: vec![],
+            weights: vec![0.0, 0.5, 1.0],
+            groups: vec![
+                // 4 seeds at width 0.04: 4 x (0.04 / 0.02)^2 = 16, capped at 10.
+                group(0.0, 4, Standing::Running, Some(0.04)),
+                group(0.5, 3, Standing::Met, Some(0.01)),
+                // No finished seed: halfway from 3 to 10, 3.5 rounded up.
+                group(1.0, 3, Standing::Running, None),
+            ],
+            done: false,
+        };
+        assert_eq!(outlook(&plan, &cfg(30, 0), 3), Outlook { likely: 6 + 4, most: 6 + 7 });
+        // max_runs 20 leaves 10 of them; likely is within most.
+        assert_eq!(outlook(&plan, &cfg(20, 0), 3), Outlook { likely: 10, most: 10 });
+        // Width 0.03 at 4 seeds: 4 x 2.25 = 9 seeds, 5 more.
+        let mut near = plan.clone();
+        near.groups[0].widths.insert("collision_rate".into(), Some(0.03));
+        assert_eq!(outlook(&near, &cfg(30, 0), 3).likely, 5 + 4);
+        // Two refinement weights to come: min_seeds likely, max_seeds most.
+        assert_eq!(outlook(&plan, &cfg(100, 2), 3), Outlook { likely: 10 + 6, most: 13 + 20 });
+        let done = Plan { done: true, ..plan };
+        assert_eq!(outlook(&done, &cfg(30, 2), 3), Outlook::default());
+    }
+}
