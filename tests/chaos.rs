@@ -216,7 +216,7 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
         assert!(events.contains("quarantined for") && events.contains("the worker's fault"), "{events}");
     }
     for id in ids {
-        let n = events.lines().filter(|l| l.starts_with(&format!("job {id} ")) && l.ends_with(" succeeded")).count();
+        let n = events.lines().filter(|l| l.contains(&format!(" job {id} ")) && l.ends_with(" succeeded")).count();
         assert_eq!(n, 1, "job {id} completed {n} times:\n{events}");
     }
 

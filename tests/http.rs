@@ -73,6 +73,31 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
     assert_eq!(runs.as_array().map(Vec::len), Some(4));
     assert_eq!(runs[0]["job_id"], jobs[0]["job_id"]);
 
+    // Each sweep's counts and progress; the event log in pages, with
+    // times, the lines `events` prints over gRPC.
+    assert_eq!((sweeps[0]["counts"]["succeeded"].as_u64(), sweeps[0]["steps"].as_u64().is_some()), (Some(3), true));
+    let mut texts = vec![];
+    let mut since = String::new();
+    loop {
+        let page: Value = serde_json::from_str(&ok(&format!("/api/v1/events?limit=1{since}"))).unwrap();
+        let list = page["events"].as_array().unwrap();
+        assert!(list.len() <= 1, "{page}");
+        for e in list {
+            let time = e["time"].as_str().unwrap();
+            assert!(time.len() == 20 && time.ends_with('Z') && time.as_bytes()[10] == b'T', "{e}");
+            texts.push(format!("{time} {}", e["text"].as_str().unwrap()));
+        }
+        match page["next"].as_u64() {
+            Some(n) => since = format!("&since={n}"),
+            None => break,
+        }
+    }
+    assert!(texts.len() >= 2 && texts.iter().any(|t| t.ends_with(" coordinator started")), "{texts:?}");
+    let printed = cli(&["events"]);
+    assert_eq!(printed.lines().collect::<Vec<_>>(), texts.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(get(c.port, "/api/v1/events?limit=0", Some("s3cret")).0, 400);
+    assert_eq!(get(c.port, "/api/v1/events?limit=1001", Some("s3cret")).0, 400);
+
     // A run's training records and traces, as data.
     // A finished run and the pending one, found by state.
     let with = |state: &str| {

@@ -219,7 +219,7 @@ fn assert_results_exact_and_counted_once(data: &Path, budgets: [&str; 3], n: usi
     let events = String::from_utf8_lossy(&events.stdout);
     for r in rows {
         let id = r["job_id"].as_str().unwrap();
-        let done = events.lines().filter(|l| l.starts_with(&format!("job {id} ")) && l.ends_with(" succeeded")).count();
+        let done = events.lines().filter(|l| l.contains(&format!(" job {id} ")) && l.ends_with(" succeeded")).count();
         assert_eq!(done, 1, "job {id} completed {done} times:\n{events}");
     }
 }

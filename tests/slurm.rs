@@ -128,7 +128,7 @@ fn a_slurm_array_of_workers_hands_on_a_preempted_job_and_ends_with_the_sweep() {
     }
     for j in jobs.as_array().unwrap() {
         let id = j["job_id"].as_str().unwrap();
-        let n = events.lines().filter(|l| l.starts_with(&format!("job {id} ")) && l.ends_with(" succeeded")).count();
+        let n = events.lines().filter(|l| l.contains(&format!(" job {id} ")) && l.ends_with(" succeeded")).count();
         assert_eq!(n, 1, "job {id} completed {n} times:\n{events}");
     }
     let log = log0();

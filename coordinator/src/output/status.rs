@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use crate::model::jobs::Phase;
 use crate::output::clock::iso;
-use crate::query::snapshot::{JobStatus, Snapshot};
+use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
 
 /// Jobs per phase, every phase named.
 fn counts<'a>(jobs: impl Iterator<Item = &'a JobStatus> + Clone) -> String {
@@ -149,14 +149,30 @@ pub fn jobs_json(s: &Snapshot) -> serde_json::Value {
 /// One JSON object per snapshot, for `status --json`.
 pub fn to_json(s: &Snapshot) -> serde_json::Value {
     serde_json::json!({
-        "sweeps": s.sweeps.iter().map(|w| serde_json::json!({"sweep_id": w.id, "name": w.name, "cancelled": w.cancelled, "note": w.note})).collect::<Vec<_>>(),
+        "sweeps": s.sweeps.iter().map(|w| sweep_json(s, w)).collect::<Vec<_>>(),
         "counts": s.counts().into_iter().map(|(p, c)| (p.as_str(), c)).collect::<HashMap<_, _>>(),
         "workers_alive": s.workers_alive,
         "eta_seconds": s.eta_seconds,
+        "eta_range_seconds": s.eta_range.map(|(lo, hi)| [lo, hi]),
         "quarantined": s.quarantined.iter().map(|q| serde_json::json!({
             "worker_id": q.id, "hostname": q.hostname, "seconds_left": q.for_ms as f64 / 1000.0, "reason": q.reason,
         })).collect::<Vec<_>>(),
         "jobs": jobs_json(s),
+    })
+}
+
+/// One sweep in [`to_json`]: its standing, its runs by phase and its
+/// steps done, its times.
+fn sweep_json(s: &Snapshot, w: &SweepStatus) -> serde_json::Value {
+    let jobs = s.jobs.iter().filter(|j| j.in_sweep(&w.id));
+    let counts: HashMap<&str, usize> =
+        Phase::ALL.iter().map(|&p| (p.as_str(), jobs.clone().filter(|j| j.phase == p).count())).collect();
+    let (done, total) = jobs.fold((0u64, 0u64), |(d, t), j| (d + j.step.min(j.total), t + j.total));
+    serde_json::json!({
+        "sweep_id": w.id, "name": w.name, "cancelled": w.cancelled, "note": w.note,
+        "counts": counts, "steps_done": done, "steps": total,
+        "runs_to_come": w.outlook.map(|o| serde_json::json!({"likely": o.likely, "most": o.most})),
+        "started": w.started.map(iso), "ended": w.ended.map(iso),
     })
 }
 

@@ -17,6 +17,7 @@ use crate::query::runs::{Detail, SweepData};
 use crate::query::snapshot::Snapshot;
 use crate::sched::requests::Submitted;
 use crate::sched::scheduler::Retried;
+use crate::store::Event;
 
 /// Where a coordinator is and how to reach it.
 #[derive(Debug, Clone)]
@@ -190,6 +191,22 @@ pub async fn retry(client: &mut Client, sweep: &str, diverged: bool) -> Result<(
 pub async fn cancel(client: &mut Client, sweep: &SweepId) -> Result<(), ClientError> {
     client.cancel_sweep(pb::CancelRequest { sweep_id: sweep.0.clone() }).await?;
     Ok(())
+}
+
+/// The whole event log over the `Events` RPC, a page at a time, oldest
+/// first.
+pub async fn events(client: &mut Client) -> Result<Vec<Event>, ClientError> {
+    let mut all: Vec<Event> = Vec::new();
+    loop {
+        let since = all.last().map(|e| e.id);
+        let r = client.events(pb::EventsRequest { since, limit: 0 }).await?.into_inner();
+        let (page, more) = convert::events_from_pb(r);
+        let empty = page.is_empty();
+        all.extend(page);
+        if !more || empty {
+            return Ok(all);
+        }
+    }
 }
 
 /// The standard health service's answer for the coordinator service, by

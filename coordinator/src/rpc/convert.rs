@@ -20,6 +20,7 @@ use crate::query::snapshot::{JobStatus, QuarantinedWorker, Snapshot, SweepStatus
 use crate::sched::live::EpisodeEnd;
 use crate::sched::requests::{LeaseProgress, LeaseRef, LeaseReply, Revised, Submitted};
 use crate::sched::scheduler::Retried;
+use crate::store::Event;
 use crate::store::JobResult;
 
 /// Maps every coordinator error to its gRPC status, its message bounded
@@ -116,6 +117,34 @@ pub fn progress(l: pb::LeaseProgress, worker: &WorkerId) -> Result<LeaseProgress
         recent,
         first,
     })
+}
+
+/// Most events an `Events` answer holds.
+pub const EVENTS_PAGE: u32 = 1000;
+
+/// An `Events` request's limit: 0 is a full page.
+pub fn events_limit(limit: u32) -> Result<usize, Status> {
+    match limit {
+        0 => Ok(EVENTS_PAGE as usize),
+        n if n <= EVENTS_PAGE => Ok(n as usize),
+        n => Err(Status::invalid_argument(format!("`limit` {n} is not in 1..={EVENTS_PAGE}"))),
+    }
+}
+
+/// A page of events on the wire, from `page` (up to one more than `limit`,
+/// which says that more follow).
+pub fn events_to_pb(mut page: Vec<Event>, limit: usize) -> pb::EventsResponse {
+    let more = page.len() > limit;
+    page.truncate(limit);
+    let events = page.into_iter().map(|e| pb::Event { id: e.id, at_ms: e.at.unwrap_or(0), text: e.text }).collect();
+    pb::EventsResponse { events, more }
+}
+
+/// Events from the wire.
+pub fn events_from_pb(r: pb::EventsResponse) -> (Vec<Event>, bool) {
+    let events =
+        r.events.into_iter().map(|e| Event { id: e.id, at: (e.at_ms > 0).then_some(e.at_ms), text: e.text }).collect();
+    (events, r.more)
 }
 
 /// A job reference on the wire.

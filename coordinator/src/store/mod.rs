@@ -145,6 +145,25 @@ pub(crate) struct EncodedResult {
     traces: Vec<u8>,
 }
 
+/// One event of the log.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Event {
+    /// Its number: later events have larger ones (`event_log`'s `after`).
+    pub id: u64,
+    /// When it was logged (Unix milliseconds); `None` for events logged
+    /// before their times were kept.
+    pub at: Option<crate::model::ids::Millis>,
+    /// What happened.
+    pub text: String,
+}
+
+/// An event as stored.
+#[derive(Serialize, Deserialize)]
+struct StoredEvent {
+    at: crate::model::ids::Millis,
+    text: String,
+}
+
 /// The result of a finished job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JobResult {
@@ -357,17 +376,36 @@ impl Store {
             .map(|m| m.metrics))
     }
 
-    /// Appends to the event log.
+    /// Appends to the event log, with the time now.
     pub(crate) fn event(&self, text: &str) -> Result<(), StoreError> {
         let id = self.db.generate_id()?;
-        self.events.insert(id.to_be_bytes(), text.as_bytes())?;
+        let stored = StoredEvent { at: crate::model::jobs::now_ms(), text: text.to_owned() };
+        self.events.insert(id.to_be_bytes(), serde_json::to_vec(&stored).unwrap_or_default())?;
         self.wrote();
         Ok(())
     }
 
-    /// The event log, oldest first.
+    /// The event log's texts, oldest first.
     pub fn events(&self) -> Result<Vec<String>, StoreError> {
-        self.events.iter().values().map(|v| Ok(String::from_utf8_lossy(&v?).into_owned())).collect()
+        Ok(self.event_log(None, usize::MAX)?.into_iter().map(|e| e.text).collect())
+    }
+
+    /// At most `limit` events after event `after` (from the first without
+    /// it), oldest first.
+    pub fn event_log(&self, after: Option<u64>, limit: usize) -> Result<Vec<Event>, StoreError> {
+        let from = after.map_or(0, |a| a.saturating_add(1));
+        let mut out = Vec::new();
+        for kv in self.events.range(from.to_be_bytes()..).take(limit) {
+            let (k, v) = kv?;
+            let id = k.as_ref().try_into().map(u64::from_be_bytes).unwrap_or(0);
+            // Events before their times were kept are the bare text.
+            let (at, text) = match serde_json::from_slice::<StoredEvent>(&v) {
+                Ok(e) => (Some(e.at), e.text),
+                Err(_) => (None, String::from_utf8_lossy(&v).into_owned()),
+            };
+            out.push(Event { id, at, text });
+        }
+        Ok(out)
     }
 
     fn wrote(&self) {

@@ -2,7 +2,7 @@
 //! --json`, `jobs --json`, `pareto --format json`, `export`), and a run's
 //! records and traces, so that `pandas.read_csv(URL)` reads a sweep.
 
-use axum::extract::{Path, State};
+use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -13,7 +13,7 @@ use crate::error::CoordError;
 use crate::model::ids::{JobId, SweepId};
 use crate::model::jobs::now_ms;
 use crate::output::report::{self, Format, TableView};
-use crate::output::status;
+use crate::output::{clock, status};
 use crate::query::runs::{Detail, SweepData};
 use crate::store::JobResult;
 
@@ -31,6 +31,35 @@ pub(super) fn routes() -> Router<Web> {
         .route("/api/v1/runs/{id}/traces.json", get(traces_json))
         .route("/api/v1/runs/{id}/curve.json", get(curve_json))
         .route("/api/v1/runs/{id}/attempts.json", get(attempts_json))
+        .route("/api/v1/events", get(events))
+}
+
+/// Most events one `/api/v1/events` page holds.
+const EVENTS_PAGE: usize = 1000;
+
+#[derive(serde::Deserialize)]
+struct EventQuery {
+    /// Events after this one (its `id`); from the first without it.
+    since: Option<u64>,
+    /// At most this many, up to [`EVENTS_PAGE`].
+    limit: Option<usize>,
+}
+
+/// The event log, a page at a time, oldest first: each with its `id`, its
+/// time (RFC 3339, `null` for events logged before times were kept) and
+/// its text; `next` is the `since` of the next page (`null` on the last).
+async fn events(State(web): State<Web>, Query(q): Query<EventQuery>) -> Result<Response, ApiError> {
+    let limit = q.limit.unwrap_or(EVENTS_PAGE);
+    if !(1..=EVENTS_PAGE).contains(&limit) {
+        return Err(ApiError(StatusCode::BAD_REQUEST, format!("`limit` {limit} is not in 1..={EVENTS_PAGE}")));
+    }
+    let page = call(&web, move |s| Ok(s.store().event_log(q.since, limit + 1)?)).await?;
+    let more = page.len() > limit;
+    let page = &page[..page.len().min(limit)];
+    let list: Vec<_> =
+        page.iter().map(|e| serde_json::json!({"id": e.id, "time": e.at.map(clock::iso), "text": e.text})).collect();
+    let next = page.last().filter(|_| more).map(|e| e.id);
+    Ok(json(serde_json::json!({"events": list, "next": next})))
 }
 
 /// A running job's live training curve, from its heartbeats.

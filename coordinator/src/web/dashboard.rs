@@ -278,9 +278,9 @@ async fn events(
     let f = frame(&web, csrf);
     let html = call(&web, move |s| {
         let sweeps: Vec<(String, String)> = s.store().sweeps()?.into_iter().map(|s| (s.id.0, s.file.name)).collect();
-        let all = s.store().events()?;
-        let mut lines: Vec<String> =
-            all.into_iter().filter(|l| filter.as_ref().is_none_or(|id| l.contains(&id.0))).collect();
+        let all = s.store().event_log(None, usize::MAX)?;
+        let mut lines: Vec<_> =
+            all.into_iter().filter(|e| filter.as_ref().is_none_or(|id| e.text.contains(&id.0))).collect();
         let skip = lines.len().saturating_sub(MAX_EVENTS);
         lines.drain(..skip);
         Ok(pages::events(&f, &lines, filter.as_ref().map(|s| s.0.as_str()), &sweeps))

@@ -315,12 +315,13 @@ pub enum Command {
         #[arg(long)]
         data: PathBuf,
     },
-    /// The coordinator's event log, oldest first.
-    #[command(after_help = "Examples:\n  coordinator events --data mergesweep-data | tail")]
+    /// The coordinator's event log, oldest first, each with its time (UTC).
+    #[command(
+        after_help = "Examples:\n  coordinator events --coordinator https://10.0.0.5:50051 --token-file token | tail\n  coordinator events --data mergesweep-data | grep adaptive"
+    )]
     Events {
-        /// The data directory of a stopped coordinator.
-        #[arg(long)]
-        data: PathBuf,
+        #[command(flatten)]
+        conn: Conn,
     },
     /// Ask the standard gRPC health service (no token needed).
     #[command(after_help = "Examples:\n  coordinator health --coordinator 10.0.0.5:50051")]

@@ -153,9 +153,17 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Du { data } => du(&data),
         Command::Gc { data } => gc(&data),
         Command::Migrate { data } => migrate(&data),
-        Command::Events { data } => {
-            for e in read_store(&data)?.events()? {
-                outln!("{e}");
+        Command::Events { conn } => {
+            let events = match &conn.data {
+                Some(data) => read_store(data)?.event_log(None, usize::MAX)?,
+                None => client::events(&mut connect(&conn).await?).await?,
+            };
+            for e in events {
+                // Events before their times were kept have none.
+                match e.at {
+                    Some(at) => outln!("{} {}", coordinator::output::clock::iso(at), e.text),
+                    None => outln!("{}", e.text),
+                }
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -14,6 +14,7 @@ use crate::model::jobs::Phase;
 use crate::output::plot::{smooth, SMOOTHING};
 use crate::query::snapshot::JobStatus;
 use crate::sched::live::LiveCurve;
+use crate::store::Event;
 
 /// Most episodes drawn as dots on a training curve (the moving average
 /// uses them all).
@@ -271,7 +272,7 @@ pub fn workers(frame: &Frame, rows: &[WorkerRow]) -> String {
 }
 
 /// The event log, newest first; `sweep` is the filter applied, if any.
-pub fn events(frame: &Frame, lines: &[String], sweep: Option<&str>, sweeps: &[(String, String)]) -> String {
+pub fn events(frame: &Frame, lines: &[Event], sweep: Option<&str>, sweeps: &[(String, String)]) -> String {
     let options: String = sweeps
         .iter()
         .map(|(id, name)| {
@@ -279,7 +280,15 @@ pub fn events(frame: &Frame, lines: &[String], sweep: Option<&str>, sweeps: &[(S
             format!(r#"<option value="{id}"{sel}>{name} ({id})</option>"#, id = esc(id), name = esc(name))
         })
         .collect();
-    let items: String = lines.iter().rev().map(|l| format!("<li>{}</li>", esc(l))).collect();
+    let items: String = lines
+        .iter()
+        .rev()
+        .map(|e| {
+            let at = e.at.map(|t| format!(r#"<time datetime="{0}">{0}</time> "#, crate::output::clock::iso(t)));
+            format!("<li>{}{}</li>", at.unwrap_or_default(), esc(&e.text))
+        })
+        .collect();
+    let items = if items.is_empty() { r#"<li class="empty">No events yet.</li>"#.to_owned() } else { items };
     let main = format!(
         r#"<h1>Events</h1><form method="get" action="/events" class="filter"><label for="sweep">Sweep</label> <select id="sweep" name="sweep"><option value="">all</option>{options}</select> <button>Filter</button></form><ol class="events">{items}</ol>"#
     );

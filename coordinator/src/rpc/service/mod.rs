@@ -268,6 +268,13 @@ impl Rpc for Service {
         Ok(Response::new(pb::Ack {}))
     }
 
+    async fn events(&self, req: Request<pb::EventsRequest>) -> Result<Response<pb::EventsResponse>, Status> {
+        let r = req.into_inner();
+        let limit = convert::events_limit(r.limit)?;
+        let page = self.call(move |s| Ok(s.store().event_log(r.since, limit + 1)?)).await?;
+        Ok(Response::new(convert::events_to_pb(page, limit)))
+    }
+
     type DownloadRunStream = ChunkStream;
 
     async fn download_run(&self, req: Request<pb::DownloadRunRequest>) -> Result<Response<ChunkStream>, Status> {

@@ -215,7 +215,7 @@ impl Scheduler {
                 .iter(),
         );
         inner.rebuild_holders();
-        store.event(&format!("coordinator started at {now}"))?;
+        store.event("coordinator started")?;
         let compaction = Compaction::default();
         let growing = Mutex::new(());
         let writes = WriteOrder::default();
