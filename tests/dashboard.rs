@@ -124,7 +124,8 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
     let sweep = dir.join("sweep.toml");
     let name = format!("{XSS} demo");
     let text = format!(
-        "name = {name:?}\nw_j = [0.0, 0.015]\nseeds = 2\ntrain_steps = 6000\ntest_steps = 1000\ncheckpoint_every = 2000\n"
+        "name = {name:?}\nw_j = [0.0, 0.015]\ntrain_steps = 6000\ntest_steps = 1000\ncheckpoint_every = 2000\n\
+         [adaptive]\nmin_seeds = 2\nmax_seeds = 3\nci_width = {{ collision_rate = 1.0 }}\nmax_runs = 6\n"
     );
     std::fs::write(&sweep, text).unwrap();
     let o = c.cli(&["submit", sweep.to_str().unwrap(), "--token-file", token_file.to_str().unwrap()]);
@@ -166,8 +167,32 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         // element, which the coordinator did not send again.
         b.js("window.fig = document.querySelector('#figures'); document.querySelector('main h1').dataset.old = '1'; return true").await;
         b.until("a refresh", long, "return document.querySelector('main h1').dataset.old === undefined").await;
-        let kept = "const f = document.querySelectorAll('#figures'); return f.length === 1 && f[0] === window.fig && f[0].dataset.keep === undefined && f[0].querySelector('svg') !== null";
+        let kept = "const f = document.querySelectorAll('#figures'); return f.length === 1 && f[0] === window.fig && f[0].dataset.keep === undefined && f[0].querySelector('p.empty') !== null";
         assert_eq!(b.js(kept).await, json!(true), "the figures were kept in place");
+        // Before any result: a placeholder, not empty panels; the adaptive
+        // standing, each weight with its seeds and target; runs that may
+        // still come.
+        assert_eq!(b.js("return document.querySelectorAll('.panels figure').length").await, json!(0));
+        assert_eq!(b.js("return document.querySelector('#figures p.empty') !== null").await, json!(true));
+        assert_eq!(b.js("return document.querySelectorAll('#adaptive table.standing tbody tr').length").await, json!(2));
+        let summary = b.js("return document.querySelector('p.summary').textContent").await;
+        assert!(summary.as_str().unwrap().contains("at most 6"), "{summary}");
+        // A queued run's page links to no data it does not have yet.
+        let first = c.run_ids(&id, &["--token-file", token_file.to_str().unwrap()]).remove(0);
+        b.client.goto(&format!("{base}/runs/{first}")).await.unwrap();
+        b.until("the queued run's page", long, "return document.querySelector('p.links') !== null").await;
+        assert_eq!(b.js("return document.querySelectorAll('a[href*=\"/api/v1/runs/\"]').length").await, json!(0));
+        // Cancel asks first; "no" leaves the sweep as it was.
+        b.client.goto(&format!("{base}/sweeps/{id}")).await.unwrap();
+        b.until("the cancel link", long, "return document.querySelector('a.button') !== null").await;
+        b.client.find(Locator::Css("a.button")).await.unwrap().click().await.unwrap();
+        b.until("the confirmation", long, "return document.querySelector('button.danger') !== null").await;
+        assert_eq!(b.path().await, format!("/sweeps/{id}/cancel"));
+        b.client.find(Locator::LinkText("No, back to the sweep")).await.unwrap().click().await.unwrap();
+        b.until("the sweep again", long, "return document.querySelectorAll('table.runs tbody tr').length === 4").await;
+        assert_eq!(b.js("return document.querySelector('p.summary').textContent.includes('cancelled')").await, json!(false));
+        assert_eq!(b.js("return document.querySelector('link[rel=icon]').getAttribute('href')").await, json!("/static/favicon.svg"));
+        b.js("window.notReloaded = true; return true").await;
         // The worker holds its first job at its first progress report, so
         // that the page shows a run in progress however fast it trains.
         let pauses = Pauses::new(dir);
@@ -199,8 +224,8 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         let cell = b.client.find(Locator::Css("table.runs tbody tr:first-child td:nth-child(2)")).await.unwrap();
         cell.click().await.unwrap();
         b.until("the run page", long, "return document.querySelector('svg[aria-label=\"training curve\"] path.moving-average') !== null").await;
-        let first = c.run_ids(&id, &["--token-file", token_file.to_str().unwrap()]).remove(0);
         assert_eq!(b.path().await, format!("/runs/{first}"));
+        assert_eq!(b.js("return document.querySelectorAll('a[href$=\"records.csv\"]').length").await, json!(1));
 
         // Forms need the session and the CSRF token.
         let cookie = b.client.get_named_cookie("mergesweep_session").await.unwrap();

@@ -252,6 +252,11 @@ impl Store {
         Ok(())
     }
 
+    /// Whether `job` kept final networks (reads no bytes).
+    pub fn has_final_nets(&self, job: &JobId) -> Result<bool, StoreError> {
+        Ok(self.checkpoints.scan_prefix(final_prefix(job).as_bytes()).next().transpose()?.is_some())
+    }
+
     /// A finished run's final networks: its step and the nets file.
     pub fn final_nets(&self, job: &JobId) -> Result<Option<(u64, Vec<u8>)>, StoreError> {
         let prefix = final_prefix(job);

@@ -18,7 +18,7 @@ use super::login::{Csrf, Login};
 use super::{call, ApiError, Peer, Vouched, Web};
 use crate::analysis::aggregate::METRICS;
 use crate::model::ids::{JobId, SweepId};
-use crate::model::jobs::now_ms;
+use crate::model::jobs::{now_ms, Phase};
 use crate::output::pages::{self, Frame, RunPage, WorkerRow};
 
 /// The header in which `live.js` names the figures its sweep page shows
@@ -34,6 +34,7 @@ const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-
                    form-action 'self'; frame-ancestors 'none'; base-uri 'none'";
 const STYLE: &str = include_str!("assets/style.css");
 const SCRIPT: &str = include_str!("assets/live.js");
+const FAVICON: &str = include_str!("assets/favicon.svg");
 
 /// Why a page failed: an HTML page with the status.
 struct PageError(ApiError);
@@ -57,7 +58,7 @@ pub(super) fn routes(web: Web) -> Router<Web> {
     let guarded = Router::new()
         .route("/", get(sweeps))
         .route("/sweeps/{id}", get(sweep))
-        .route("/sweeps/{id}/cancel", post(cancel))
+        .route("/sweeps/{id}/cancel", get(confirm_cancel).post(cancel))
         .route("/runs/{id}", get(run))
         .route("/workers", get(workers))
         .route("/events", get(events))
@@ -67,6 +68,8 @@ pub(super) fn routes(web: Web) -> Router<Web> {
         .route("/login", get(|| async { Html(pages::login(None)) }).post(login))
         .route("/static/style.css", get(|| async { asset("text/css; charset=utf-8", STYLE) }))
         .route("/static/live.js", get(|| async { asset("text/javascript; charset=utf-8", SCRIPT) }))
+        .route("/static/favicon.svg", get(|| async { asset("image/svg+xml", FAVICON) }))
+        .route("/favicon.ico", get(|| async { Redirect::permanent("/static/favicon.svg") }))
         .merge(guarded)
         .layer(DefaultBodyLimit::max(MAX_FORM_BYTES))
         .layer(middleware::map_response(secure_headers))
@@ -175,6 +178,16 @@ async fn cancel(
     Ok(Redirect::to(&target).into_response())
 }
 
+async fn confirm_cancel(
+    State(web): State<Web>,
+    Extension(csrf): Extension<Csrf>,
+    Path(id): Path<String>,
+) -> Result<Html<String>, PageError> {
+    let id = SweepId::from_client("sweep", id)?;
+    let snap = call(&web, move |s| s.snapshot(Some(&id), now_ms())).await?;
+    Ok(Html(pages::confirm_cancel(&frame(&web, csrf), &snap)))
+}
+
 async fn sweeps(State(web): State<Web>, Extension(csrf): Extension<Csrf>) -> Result<Html<String>, PageError> {
     let snap = call(&web, |s| s.snapshot(None, now_ms())).await?;
     Ok(Html(pages::sweeps(&frame(&web, csrf), &snap)))
@@ -236,6 +249,7 @@ async fn run(
             records: result.as_ref().map_or(&[], |r| r.records.as_slice()),
             traces: &traces,
             checkpoint: s.checkpoint_step(&id),
+            final_nets: status.phase == Phase::Succeeded && s.store().has_final_nets(&id)?,
             now: Some(now_ms()),
         };
         Ok(pages::run(&f, &page))

@@ -13,7 +13,7 @@ mod standing;
 mod sweep;
 
 pub use run::{events, run, workers, RunPage, WorkerRow};
-pub use sweep::{figures, sweep, sweeps, Figures, Shown};
+pub use sweep::{confirm_cancel, figures, sweep, sweeps, Figures, Shown};
 
 /// What every page shares: where it sits, and the CSRF token its forms
 /// carry.
@@ -67,7 +67,7 @@ pub fn page(frame: &Frame, title: &str, main: &str, live: bool) -> String {
     format!(
         r#"<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
-<title>{title} · mergesweep</title><link rel="stylesheet" href="/static/style.css"><script src="/static/live.js" defer></script></head>
+<title>{title} · mergesweep</title><link rel="icon" href="/static/favicon.svg" type="image/svg+xml"><link rel="stylesheet" href="/static/style.css"><script src="/static/live.js" defer></script></head>
 <body><header><a class="brand" href="/">mergesweep</a><nav><a href="/">Sweeps</a><a href="/workers">Workers</a><a href="/events">Events</a></nav>{logout}</header>
 <main data-live="{live}" data-csrf="{csrf}">{main}</main></body></html>
 "#,

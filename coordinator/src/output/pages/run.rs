@@ -38,6 +38,8 @@ pub struct RunPage<'a> {
     pub traces: &'a Traces,
     /// The training step of its committed checkpoint, if any.
     pub checkpoint: Option<u64>,
+    /// Whether it kept final networks (`coordinator download` has them).
+    pub final_nets: bool,
     /// The time now, for a running attempt's time so far.
     pub now: Option<Millis>,
 }
@@ -50,13 +52,14 @@ pub fn run(frame: &Frame, p: &RunPage) -> String {
     let mut main = format!(
         r#"<p class="crumbs"><a href="/sweeps/{sweep}">{name}</a> › run</p><h1>Run {id}</h1>
 <p class="summary">w<sub>j</sub> {w} · seed {seed} · <span class="state {st}">{st}</span> · attempt {att} · {bar}</p>
-<p class="links">Data: <a href="/api/v1/runs/{id}/records.csv">records.csv</a> · <a href="/api/v1/runs/{id}/records.json">records.json</a> · <a href="/api/v1/runs/{id}/traces.json">traces.json</a></p>"#,
+{links}"#,
         name = esc(p.sweep_name),
         w = weight(j.w_j),
         seed = j.seed,
         st = j.phase.as_str(),
         att = j.attempt,
         bar = progress(j.step, j.total),
+        links = data_links(&id, j.phase, !p.records.is_empty()),
     );
     let curve = match (p.records, p.live) {
         ([], Some(live)) if !live.points().is_empty() => live_curve(live),
@@ -74,16 +77,28 @@ pub fn run(frame: &Frame, p: &RunPage) -> String {
         let _ = write!(main, r#"<section><h2>Test metrics</h2><table class="metrics">{rows}</table></section>"#);
     }
     let _ = write!(main, "<section><h2>Attempts</h2>{}</section>", attempts(p));
-    let download =
-        format!("<code>coordinator download {id} --out DIR</code> fetches its networks, with PyTorch-named weights");
-    let ck = match (p.checkpoint, j.phase) {
-        (_, Phase::Succeeded) => format!("final networks stored; {download}"),
-        (Some(step), _) => format!("committed at training step {step}; {download}"),
-        (None, _) => "none committed yet".to_owned(),
+    let download = format!("<code>coordinator download {id} --out DIR</code> fetches them, with PyTorch-named weights");
+    let ck = match (p.checkpoint, j.phase, p.final_nets) {
+        (_, Phase::Succeeded, true) => format!("final networks stored; {download}"),
+        (_, Phase::Succeeded, false) => "no final networks kept (the run ended before they were kept)".to_owned(),
+        (Some(step), _, _) => format!("committed at training step {step}"),
+        (None, _, _) => "none committed yet".to_owned(),
     };
     let _ = write!(main, r#"<section><h2>Checkpoint</h2><p>{ck}</p></section>"#);
     let _ = write!(main, "<section><h2>Representative episodes</h2>{}</section>", episodes(p.traces));
     page(frame, &format!("Run {}", j.id), &main, j.phase.is_open())
+}
+
+/// The links to a run's stored data: only a run whose result is stored has
+/// any (the routes answer 404 before).
+fn data_links(id: &str, phase: Phase, stored: bool) -> String {
+    if !stored {
+        let when = if phase.is_open() { "once it has succeeded" } else { "none: it did not succeed" };
+        return format!(r#"<p class="links">Data: {when}</p>"#);
+    }
+    format!(
+        r#"<p class="links">Data: <a href="/api/v1/runs/{id}/records.csv">records.csv</a> · <a href="/api/v1/runs/{id}/records.json">records.json</a> · <a href="/api/v1/runs/{id}/traces.json">traces.json</a></p>"#
+    )
 }
 
 fn curve(records: &[EpisodeRecord]) -> String {

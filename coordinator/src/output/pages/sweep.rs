@@ -81,6 +81,28 @@ pub fn sweeps(frame: &Frame, s: &Snapshot) -> String {
     page(frame, "Sweeps", &main, s.any_open())
 }
 
+/// The confirmation before a sweep is cancelled: what stops, and the form
+/// that cancels it.
+pub fn confirm_cancel(frame: &Frame, s: &Snapshot) -> String {
+    let Some(w) = s.sweeps.first() else { return page(frame, "Cancel", "<p>No such sweep.</p>", false) };
+    let id = esc(&w.id.0);
+    let open = s.jobs.iter().filter(|j| j.phase.is_open()).count();
+    let main = if open == 0 || w.cancelled {
+        format!(
+            r#"<h1>Cancel {}</h1><p>Nothing to cancel: no run of it is open. <a href="/sweeps/{id}">Back to the sweep</a></p>"#,
+            esc(&w.name)
+        )
+    } else {
+        format!(
+            r#"<h1>Cancel {name}?</h1><p>Its {open} open runs stop: queued ones are not leased, running ones are told to stop at their next heartbeat. Finished runs and their results stay; <code>coordinator retry {id}</code> queues the cancelled ones again.</p>
+<form method="post" action="/sweeps/{id}/cancel" class="action"><input type="hidden" name="csrf" value="{csrf}"><button class="danger">Yes, cancel the sweep</button> <a href="/sweeps/{id}">No, back to the sweep</a></form>"#,
+            name = esc(&w.name),
+            csrf = esc(&frame.csrf),
+        )
+    };
+    page(frame, &format!("Cancel {}", w.name), &main, false)
+}
+
 /// The sorted seeds of a sweep, whose index picks each seed's colour.
 fn seeds(s: &Snapshot) -> Vec<u64> {
     let mut v: Vec<u64> = s.jobs.iter().map(|j| j.seed).collect();
@@ -146,11 +168,9 @@ pub fn sweep(
     let seeds = seeds(s);
     let cancelled = s.sweeps.first().is_some_and(|w| w.cancelled);
     let id = esc(&data.id.0);
+    // A link to a confirmation page: one click never cancels a sweep.
     let cancel = if s.any_open() && !cancelled {
-        format!(
-            r#"<form method="post" action="/sweeps/{id}/cancel" class="action"><input type="hidden" name="csrf" value="{}"><button>Cancel sweep</button></form>"#,
-            esc(&frame.csrf)
-        )
+        format!(r#"<p class="action"><a class="button" href="/sweeps/{id}/cancel">Cancel sweep…</a></p>"#)
     } else {
         String::new()
     };
@@ -303,6 +323,9 @@ fn anchor(w: f64) -> String {
 
 /// One small panel per metric: IQM line and band over the grid, seed dots.
 fn panels(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
+    if data.runs.iter().all(|r| r.run.metrics.is_none()) {
+        return r#"<p class="empty">The panels appear once a run has finished.</p>"#.to_owned();
+    }
     let names: Vec<String> = report.groups.iter().map(|g| weight(g.w_j)).collect();
     let mut out = String::new();
     for m in METRICS.iter() {

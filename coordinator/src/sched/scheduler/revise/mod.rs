@@ -70,8 +70,10 @@ impl Scheduler {
             self.submit_in_turn(sweep, new_revision, now)?
         };
         // A revision may leave an adaptive sweep's decision open (its kept
-        // runs all finished): it decides now, not at a finish to come.
-        if done.revised.is_some() {
+        // runs all finished): it decides now, not at a finish to come. A
+        // new adaptive sweep decides too, so that its standing and the runs
+        // it may add are known from the start.
+        if done.revised.is_some() || done.created {
             self.grow(&done.sweep)?;
         }
         Ok(done)
