@@ -35,6 +35,8 @@ pub struct Pace {
     test: Option<f64>,
     whole: Option<f64>,
     last: HashMap<JobId, Seen>,
+    /// Each followed job's steps per second between its last two heartbeats.
+    now: HashMap<JobId, f64>,
 }
 
 /// What the estimate needs of one open job.
@@ -68,6 +70,7 @@ impl Pace {
             return;
         }
         let rate = (step - prev.step) as f64 / ((now - prev.at) as f64 / 1000.0);
+        self.now.insert(job.clone(), rate);
         if step <= train_steps {
             self.train = average(self.train, rate);
         } else if prev.step >= train_steps {
@@ -92,6 +95,12 @@ impl Pace {
     /// Stops following `job` (it finished, or left the table).
     pub fn forget(&mut self, job: &JobId) {
         self.last.remove(job);
+        self.now.remove(job);
+    }
+
+    /// `job`'s steps per second between its last two heartbeats.
+    pub fn of(&self, job: &JobId) -> Option<f64> {
+        self.now.get(job).copied()
     }
 
     /// Seconds until the open jobs are done, if the pace is known: the

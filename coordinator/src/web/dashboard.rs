@@ -268,7 +268,7 @@ async fn workers(State(web): State<Web>, Extension(csrf): Extension<Csrf>) -> Re
             id: w.record.id.0,
             host: w.record.hostname,
             slots: w.record.slots,
-            leases: w.leases,
+            jobs: w.jobs.into_iter().map(|(id, progress, rate)| (id.0, progress, rate)).collect(),
             seen_ago: now.saturating_sub(w.record.last_seen) as f64 / 1000.0,
             alive: w.alive,
             quarantined: w.quarantined.map(|q| (q.until.saturating_sub(now) as f64 / 1000.0, q.reason)),

@@ -243,8 +243,9 @@ pub struct WorkerRow {
     pub host: String,
     /// Jobs it runs at once.
     pub slots: u32,
-    /// Jobs leased to it now.
-    pub leases: usize,
+    /// The jobs leased to it now: id, (steps done, in all), steps per
+    /// second lately.
+    pub jobs: Vec<(String, (u64, u64), Option<f64>)>,
     /// Seconds since it was last heard from.
     pub seen_ago: f64,
     /// Whether it counts as alive.
@@ -267,12 +268,20 @@ pub fn workers(frame: &Frame, rows: &[WorkerRow]) -> String {
                 (None, true) => r#"<span class="state leased">alive</span>"#.to_owned(),
                 (None, false) => r#"<span class="state failed">gone</span>"#.to_owned(),
             };
+            let jobs: Vec<String> = w
+                .jobs
+                .iter()
+                .map(|(id, (step, total), rate)| {
+                    let pace = rate.map(|r| format!(" · {r:.0} steps/s")).unwrap_or_default();
+                    format!(r#"<a href="/runs/{id}">{id}</a> {}{pace}"#, progress(*step, *total), id = esc(id))
+                })
+                .collect();
+            let jobs = if jobs.is_empty() { "—".to_owned() } else { jobs.join("<br>") };
             format!(
-                r#"<tr><td class="id">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.0} s ago</td><td>{state}</td></tr>"#,
+                r#"<tr><td class="id">{}</td><td>{}</td><td>{}</td><td>{jobs}</td><td>{:.0} s ago</td><td>{state}</td></tr>"#,
                 esc(&w.id),
                 esc(&w.host),
                 w.slots,
-                w.leases,
                 w.seen_ago,
             )
         })
@@ -281,7 +290,7 @@ pub fn workers(frame: &Frame, rows: &[WorkerRow]) -> String {
         "<h1>Workers</h1><p>No worker has registered: start one with <code>worker join --coordinator URL</code>.</p>"
             .to_owned()
     } else {
-        format!("<h1>Workers</h1><table><thead><tr><th>Worker</th><th>Host</th><th>Slots</th><th>Leases</th><th>Last heartbeat</th><th>State</th></tr></thead><tbody>{body}</tbody></table>")
+        format!("<h1>Workers</h1><table><thead><tr><th>Worker</th><th>Host</th><th>Slots</th><th>Running</th><th>Last heartbeat</th><th>State</th></tr></thead><tbody>{body}</tbody></table>")
     };
     page(frame, "Workers", &main, true)
 }

@@ -187,7 +187,7 @@ pub fn sweep(
     };
     let timing = sw.map(|w| standing::timing(w, now)).filter(|t| !t.is_empty());
     let mut main = format!(
-        r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} · {bar} · {counts} · {alive} workers alive · eta {eta}{state}</p>{timing}{cancel}
+        r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} · {bar} · {counts}{alive}{state}</p>{timing}{cancel}
 {adaptive}<p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
 {figures}
 <section><h2>Runs</h2>{table}</section>"#,
@@ -195,8 +195,13 @@ pub fn sweep(
         n = sw.map_or_else(|| format!("{} runs", jobs.len()), |w| standing::runs(w, jobs.len())),
         bar = progress(step, total),
         counts = counts(&jobs),
-        alive = s.workers_alive,
-        eta = esc(&eta(s)),
+        // Only while runs are open: a finished page stops refreshing, and a
+        // count it showed then would disagree with `status` later.
+        alive = if s.any_open() {
+            format!(" · {} workers alive · eta {}", s.workers_alive, esc(&eta(s)))
+        } else {
+            " · done".to_owned()
+        },
         timing = timing.map(|t| format!(r#"<p class="timing">{}</p>"#, esc(&t))).unwrap_or_default(),
         adaptive = sw.map(|w| standing::adaptive(w, targets, data)).unwrap_or_default(),
         state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },

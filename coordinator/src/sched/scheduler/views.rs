@@ -15,13 +15,18 @@ use crate::query::snapshot::{span, JobStatus, QuarantinedWorker};
 use crate::sched::live::LiveCurve;
 use crate::store::WorkerRecord;
 
+/// A job a worker holds: its id, (steps done, steps in all), and its steps
+/// per second between its last two heartbeats.
+pub type HeldJob = (JobId, (u64, u64), Option<f64>);
+
 /// A worker with the jobs leased to it now.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WorkerView {
     /// As registered, with its last heartbeat.
     pub record: WorkerRecord,
-    /// Jobs it holds.
-    pub leases: usize,
+    /// The jobs it holds, each with its steps done, in all, and its steps
+    /// per second between its last two heartbeats.
+    pub jobs: Vec<HeldJob>,
     /// Heard from within three lease times of `now`.
     pub alive: bool,
     /// Its quarantine, if it is in one: until when, and why.
@@ -62,10 +67,10 @@ impl Scheduler {
     /// Every registered worker, by id, as seen at `now`.
     pub fn workers(&self, now: Millis) -> Vec<WorkerView> {
         let inner = lock(&self.inner);
-        let mut leases: HashMap<&WorkerId, usize> = HashMap::new();
+        let mut held: HashMap<&WorkerId, Vec<HeldJob>> = HashMap::new();
         for j in inner.table.jobs() {
             if let JobState::Leased { worker, .. } = &j.state {
-                *leases.entry(worker).or_default() += 1;
+                held.entry(worker).or_default().push((j.id.clone(), j.progress, inner.pace.of(&j.id)));
             }
         }
         let horizon = 3 * self.lease_ttl;
@@ -74,7 +79,7 @@ impl Scheduler {
             .values()
             .map(|w| WorkerView {
                 record: w.clone(),
-                leases: leases.get(&w.id).copied().unwrap_or(0),
+                jobs: held.remove(&w.id).unwrap_or_default(),
                 alive: now.saturating_sub(w.last_seen) <= horizon,
                 quarantined: inner.quarantine.of(&w.id, now).cloned(),
             })
