@@ -227,6 +227,18 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         assert_eq!(b.path().await, format!("/runs/{first}"));
         assert_eq!(b.js("return document.querySelectorAll('a[href$=\"records.csv\"]').length").await, json!(1));
 
+        // The run table filters and sorts on the server: seed 2 of each
+        // weight, the larger w_j first, each with its collision rate and a
+        // sparkline of its training return.
+        b.client.goto(&format!("{base}/sweeps/{id}?seed=2&sort=w_j&desc=1")).await.unwrap();
+        b.until("the filtered table", long, "return document.querySelectorAll('table.runs tbody tr').length === 2").await;
+        let w = "return Array.from(document.querySelectorAll('table.runs tbody tr')).map(r => r.children[1].textContent)";
+        assert_eq!(b.js(w).await, json!(["0.015", "0"]));
+        assert_eq!(b.js("return document.querySelectorAll('table.runs svg.spark').length").await, json!(2));
+        assert_eq!(b.js("return document.querySelector('#f-sort').value").await, json!("w_j"));
+        let pager = b.js("return document.querySelector('p.pager').textContent").await;
+        assert_eq!(pager, json!("runs 1–2 of 2 that match (4 in all)"));
+
         // Forms need the session and the CSRF token.
         let cookie = b.client.get_named_cookie("mergesweep_session").await.unwrap();
         assert!(cookie.http_only().unwrap_or(false), "the session cookie is HttpOnly");
@@ -236,6 +248,11 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         let csrf = b.js("return document.querySelector('main').dataset.csrf").await;
         let ok = post(c.port, &format!("/sweeps/{id}/cancel"), &session, &format!("csrf={}", csrf.as_str().unwrap()));
         assert_eq!(ok, 303, "with both, the action runs and redirects to the sweep");
+        // A view the table cannot show is refused, naming the field.
+        b.client.goto(&format!("{base}/sweeps/{id}?sort=colour")).await.unwrap();
+        b.until("the refusal", long, "return document.querySelector('h1')?.textContent.startsWith('400') === true").await;
+        let why = b.js("return document.querySelector('main p').textContent").await;
+        assert!(why.as_str().unwrap().starts_with("`sort`: \"colour\" is none of"), "{why}");
         b.client.clone().close().await.unwrap();
         let _ = worker.kill();
         let _ = worker.wait();

@@ -148,7 +148,8 @@ pub fn get_with(port: u16, path: &str, extra: &str) -> (u16, String, String) {
 /// it: uploads go on beside training, and a loaded machine stores them
 /// late.
 pub fn committed_checkpoint(run_page: &str) -> Option<u64> {
-    run_page.split("committed at training step ").nth(1)?.split(';').next()?.trim().parse().ok()
+    let after = run_page.split("committed at training step ").nth(1)?;
+    after.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok()
 }
 
 pub fn join(url: &str, work: &Path, log: &Path) -> Child {

@@ -52,7 +52,7 @@ pub fn store(dir: &Path) -> anyhow::Result<String> {
 }
 
 /// The `data-tag` of the figures in a sweep page.
-fn figures_tag(page: &[u8]) -> Option<String> {
+pub fn figures_tag(page: &[u8]) -> Option<String> {
     let text = std::str::from_utf8(page).ok()?;
     let rest = text.split(r#"<div id="figures" data-tag=""#).nth(1)?;
     Some(rest.split('"').next()?.to_owned())

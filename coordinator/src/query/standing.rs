@@ -4,7 +4,7 @@
 //! serves (`status --data`) shows the same note from it, as both read the
 //! same stored results.
 
-use crate::analysis::adaptive::outlook::{outlook, Outlook};
+use crate::analysis::adaptive::outlook::{outlook_by_weight, Outlook, WeightOutlook};
 use crate::analysis::adaptive::{self, Added, Plan};
 use crate::analysis::bootstrap::Bootstrap;
 
@@ -25,6 +25,8 @@ pub struct Standing {
     pub note: String,
     /// The runs it may still add (none while paused).
     pub outlook: Outlook,
+    /// Each open weight's.
+    pub weights: Vec<WeightOutlook>,
 }
 
 /// Where `sweep` stands, `rows` giving its current runs' states; `None`
@@ -36,7 +38,8 @@ pub fn standing(store: &Store, sweep: &Sweep, rows: &[Job]) -> Result<Option<Sta
         rows.iter().filter(|j| ids.contains(&j.id)).collect()
     };
     if current.iter().any(|j| j.state == JobState::Cancelled) {
-        return Ok(Some(Standing { plan: None, note: PAUSED.to_owned(), outlook: Outlook::default() }));
+        let (note, outlook) = (PAUSED.to_owned(), Outlook::default());
+        return Ok(Some(Standing { plan: None, note, outlook, weights: vec![] }));
     }
     // The runs as `pareto` reads them, so the rule decides from the very
     // inputs of the intervals it reports.
@@ -45,25 +48,28 @@ pub fn standing(store: &Store, sweep: &Sweep, rows: &[Job]) -> Result<Option<Sta
     if sweep.file.grid.is_empty() {
         let given = sweep.file.w_j.len();
         let plan = adaptive::decide(cfg, given, &weights, &data.plain_runs(), Bootstrap::default());
-        let (note, outlook) = (plan.summary(cfg), outlook(&plan, cfg, given));
-        return Ok(Some(Standing { plan: Some(plan), note, outlook }));
+        let (outlook, by_weight) = outlook_by_weight(&plan, cfg, given, 0);
+        let note = plan.summary(cfg);
+        return Ok(Some(Standing { plan: Some(plan), note, outlook, weights: by_weight }));
     }
     // With a [grid], each setting group grows as an adaptive sweep of its
     // own (front refinement is refused there, so the weights are the
     // file's): its targets per (group, w_j), its own max_runs.
     let mut plan = Plan { add: vec![], weights: weights.clone(), groups: vec![], done: true };
     let mut notes = Vec::with_capacity(data.group_count());
-    let mut more = Outlook::default();
+    let (mut more, mut by_weight) = (Outlook::default(), vec![]);
     for g in 0..data.group_count() {
         let runs = data.group(g).plain_runs();
         let p = adaptive::decide(cfg, weights.len(), &weights, &runs, Bootstrap::default());
         notes.push(format!("group {}: {}", sweep.file.grid.label(g), p.summary(cfg)));
-        more = more + outlook(&p, cfg, weights.len());
+        let (o, w) = outlook_by_weight(&p, cfg, weights.len(), g as u32);
+        more = more + o;
+        by_weight.extend(w);
         plan.add.extend(p.add.into_iter().map(|a| Added { group: g as u32, ..a }));
         plan.groups.extend(p.groups);
         plan.done &= p.done;
     }
     let head = if plan.done { "adaptive, done, per setting group" } else { "adaptive, per setting group" };
     let note = format!("{head}: {}", notes.join(" | "));
-    Ok(Some(Standing { plan: Some(plan), note, outlook: more }))
+    Ok(Some(Standing { plan: Some(plan), note, outlook: more, weights: by_weight }))
 }

@@ -34,6 +34,9 @@ pub struct Pace {
     train: Option<f64>,
     test: Option<f64>,
     whole: Option<f64>,
+    /// The slowest and the fastest whole job seen, steps per second.
+    slowest: Option<f64>,
+    fastest: Option<f64>,
     last: HashMap<JobId, Seen>,
     /// Each followed job's steps per second between its last two heartbeats.
     now: HashMap<JobId, f64>,
@@ -82,7 +85,10 @@ impl Pace {
     /// its attempt, then stops following it.
     pub fn finished(&mut self, job: &JobId, steps: u64, seconds: f64) {
         if steps > 0 && seconds > 0.0 {
-            self.whole = average(self.whole, steps as f64 / seconds);
+            let rate = steps as f64 / seconds;
+            self.whole = average(self.whole, rate);
+            self.slowest = Some(self.slowest.map_or(rate, |s| s.min(rate)));
+            self.fastest = Some(self.fastest.map_or(rate, |f| f.max(rate)));
         }
         self.forget(job);
     }
@@ -96,6 +102,19 @@ impl Pace {
     pub fn forget(&mut self, job: &JobId) {
         self.last.remove(job);
         self.now.remove(job);
+    }
+
+    /// How much faster and slower than the average the fastest and the
+    /// slowest job seen ran, as factors on a time (at most 1, at least 1):
+    /// an ETA range widened by them holds for jobs as fast and as slow as
+    /// those seen. `(1, 1)` before a job has finished.
+    pub fn spread(&self) -> (f64, f64) {
+        match (self.whole, self.fastest, self.slowest) {
+            (Some(avg), Some(fast), Some(slow)) if fast > 0.0 && slow > 0.0 => {
+                ((avg / fast).min(1.0), (avg / slow).max(1.0))
+            }
+            _ => (1.0, 1.0),
+        }
     }
 
     /// `job`'s steps per second between its last two heartbeats.

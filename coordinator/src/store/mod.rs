@@ -229,6 +229,27 @@ pub struct Store {
 #[derive(Serialize, Deserialize)]
 struct StoredResult {
     metrics: sim_core::RunMetrics,
+    /// The training curve in [`SPARK_POINTS`] blocks of episodes, each its
+    /// mean return: what the run table's sparkline draws without reading
+    /// the records. Absent in results stored before it was kept.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    spark: Vec<f32>,
+}
+
+/// Points of a stored result's sparkline.
+pub const SPARK_POINTS: usize = 24;
+
+/// `records`' returns in at most [`SPARK_POINTS`] consecutive blocks of
+/// (nearly) equal size, each its mean.
+pub fn spark(records: &[worker::EpisodeRecord]) -> Vec<f32> {
+    let n = records.len();
+    let blocks = n.min(SPARK_POINTS);
+    (0..blocks)
+        .map(|b| {
+            let block = &records[b * n / blocks..(b + 1) * n / blocks];
+            (block.iter().map(|r| r.episode_return).sum::<f64>() / block.len() as f64) as f32
+        })
+        .collect()
 }
 
 fn enc<T: Serialize>(v: &T) -> Vec<u8> {
@@ -323,7 +344,7 @@ impl Store {
     /// Encodes a result for [`Store::put_result`].
     pub(crate) fn encode_result(result: &JobResult) -> EncodedResult {
         EncodedResult {
-            metrics: enc(&StoredResult { metrics: result.metrics }),
+            metrics: enc(&StoredResult { metrics: result.metrics, spark: spark(&result.records) }),
             records: records::pack(&result.records),
             traces: result.traces_json.as_bytes().to_vec(),
         }
@@ -364,6 +385,17 @@ impl Store {
             None => String::new(),
         };
         Ok(Some(JobResult { metrics: stored.metrics, records, traces_json }))
+    }
+
+    /// A finished job's sparkline points ([`spark`]); empty for results
+    /// stored before they were kept.
+    pub fn spark(&self, job: &JobId) -> Result<Vec<f32>, StoreError> {
+        Ok(self
+            .results
+            .get(job.0.as_bytes())?
+            .map(|v| dec::<StoredResult>("results", &v))
+            .transpose()?
+            .map_or(vec![], |r| r.spark))
     }
 
     /// A job's test metrics alone: what aggregation reads.

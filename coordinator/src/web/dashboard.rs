@@ -4,6 +4,7 @@
 //! carries a Content-Security-Policy that allows only this origin's own
 //! script and style files.
 
+use std::collections::HashMap;
 use std::time::Instant;
 
 use axum::extract::{DefaultBodyLimit, Extension, Path, Query, Request, State};
@@ -19,6 +20,7 @@ use super::{call, ApiError, Peer, Vouched, Web};
 use crate::analysis::aggregate::METRICS;
 use crate::model::ids::{JobId, SweepId};
 use crate::model::jobs::{now_ms, Phase};
+use crate::output::pages::runs::{self, RunsQuery, RunsView};
 use crate::output::pages::{self, Frame, RunPage, WorkerRow};
 
 /// The header in which `live.js` names the figures its sweep page shows
@@ -197,9 +199,11 @@ async fn sweep(
     State(web): State<Web>,
     Extension(csrf): Extension<Csrf>,
     Path(id): Path<String>,
+    Query(q): Query<RunsQuery>,
     headers: HeaderMap,
 ) -> Result<Response, PageError> {
     let id = SweepId::from_client("sweep", id)?;
+    let view = RunsView::parse(&q).map_err(|e| ApiError(StatusCode::BAD_REQUEST, e.to_string()))?;
     // The tag of the figures the browser shows, if `live.js` names one;
     // longer than a tag is none.
     let has: Option<String> =
@@ -210,10 +214,18 @@ async fn sweep(
         let snap = s.snapshot(Some(&id), now_ms())?;
         let a = reports.get(s, &id, &snap)?;
         let figures = a.figures.get_or_init(|| pages::figures(&snap, &a.report, &a.shown, &a.groups, &a.comparisons));
-        let recent = s.recent_returns(snap.jobs.iter().map(|j| &j.id));
         let shown = pages::Shown { figures, tag: &a.tag, kept: has.as_deref() == Some(&*a.tag) };
         let targets = a.targets.as_ref().as_ref();
-        Ok(pages::sweep(&f, &snap, (&a.report, targets), &a.data, &shown, (&recent, now_ms())))
+        // Only the page's rows: a 100,000-run sweep renders 100 of them.
+        let metrics = a.data.runs.iter().filter_map(|r| Some((&r.job_id, r.run.metrics.as_ref()?))).collect();
+        let (rows, kept) = runs::select(&view, &snap.jobs, &metrics);
+        let recent = s.recent_returns(rows.iter().map(|j| &j.id));
+        let mut sparks = HashMap::new();
+        for j in rows.iter().filter(|j| j.phase == Phase::Succeeded) {
+            sparks.insert(j.id.clone(), s.store().spark(&j.id)?);
+        }
+        let table = pages::Table { view: &view, rows, kept, recent: &recent, sparks: &sparks, metrics: &metrics };
+        Ok(pages::sweep(&f, &snap, (&a.report, targets), &a.data, &shown, (&table, now_ms())))
     })
     .await?;
     // The answer depends on the header: no cache may give one for the other.

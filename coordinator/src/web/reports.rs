@@ -14,8 +14,7 @@ use crate::analysis::aggregate::Report;
 use crate::analysis::bootstrap::Bootstrap;
 use crate::analysis::compare::Comparison;
 use crate::error::CoordError;
-use crate::model::ids::{JobId, SweepId};
-use crate::model::jobs::Phase;
+use crate::model::ids::SweepId;
 use crate::output::pages::Figures;
 use crate::query::groups::GroupReport;
 use crate::query::runs::{Detail, SweepData};
@@ -26,8 +25,10 @@ use crate::sched::scheduler::Scheduler;
 /// query and an aggregation to rebuild, nothing more).
 const MAX_SWEEPS: usize = 64;
 
-/// The states an entry was computed from.
-type Key = Vec<(JobId, Phase)>;
+/// The states an entry was computed from, as a digest of each run's id
+/// and phase: a 100,000-run sweep's key is then 16 bytes, not a copy of
+/// every id per view.
+type Key = Arc<str>;
 
 /// A sweep's runs and their aggregate.
 #[derive(Clone)]
@@ -60,16 +61,13 @@ pub struct Reports {
     entries: Mutex<HashMap<SweepId, (Key, Aggregated)>>,
 }
 
+/// The key of `sweep`'s runs in `snap`, which is also its figures' tag:
+/// the same for the same states, in any process (a browser keeps its
+/// figures across a coordinator restart when nothing changed).
 fn key(snap: &Snapshot, sweep: &SweepId) -> Key {
-    snap.jobs.iter().filter(|j| j.in_sweep(sweep)).map(|j| (j.id.clone(), j.phase)).collect()
-}
-
-/// A key's tag: the same for the same states, in any process (a browser
-/// keeps its figures across a coordinator restart when nothing changed).
-fn tag(sweep: &SweepId, key: &Key) -> Arc<str> {
     let mut parts: Vec<&[u8]> = vec![sweep.0.as_bytes()];
-    for (id, phase) in key {
-        parts.extend([id.0.as_bytes(), phase.as_str().as_bytes()]);
+    for j in snap.jobs.iter().filter(|j| j.in_sweep(sweep)) {
+        parts.extend([j.id.0.as_bytes(), j.phase.as_str().as_bytes()]);
     }
     super::login::digest(&parts)[..16].into()
 }
@@ -101,7 +99,7 @@ impl Reports {
             Some(g) => (g.report.clone(), g.adaptive.clone()),
             None => data.report(boot),
         };
-        let tag = tag(sweep, &key);
+        let tag = key.clone();
         let a = Aggregated {
             groups: Arc::new(groups),
             comparisons: Arc::new(comparisons),

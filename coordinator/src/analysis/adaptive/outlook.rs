@@ -8,6 +8,22 @@ use serde::{Deserialize, Serialize};
 
 use super::{Adaptive, Plan, Standing};
 
+/// Runs one weight may still add. The rule adds a weight's seeds one
+/// decision at a time, each after the weight's runs so far have finished,
+/// so they run one after another: a chain that more workers do not
+/// shorten, which the ETA counts as such.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WeightOutlook {
+    /// The weight.
+    pub w_j: f64,
+    /// Its setting group (0 without a `[grid]`).
+    pub group: u32,
+    /// The seeds it likely adds.
+    pub likely: u64,
+    /// The seeds it may add at most.
+    pub most: u64,
+}
+
 /// Runs an adaptive sweep may still add.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Outlook {
@@ -45,9 +61,16 @@ fn needed(seeds: u64, width: f64, target: f64, max: u64) -> u64 {
 /// The runs the sweep decided by `plan` under `cfg` may still add;
 /// `given` is the number of its file's weights (the rest were refined).
 pub fn outlook(plan: &Plan, cfg: &Adaptive, given: usize) -> Outlook {
+    outlook_by_weight(plan, cfg, given, 0).0
+}
+
+/// [`outlook`], and each open weight's own (of setting group `group`),
+/// each within what the sweep's caps leave.
+pub fn outlook_by_weight(plan: &Plan, cfg: &Adaptive, given: usize, group: u32) -> (Outlook, Vec<WeightOutlook>) {
     if plan.done {
-        return Outlook::default();
+        return (Outlook::default(), vec![]);
     }
+    let mut weights = vec![];
     let (max, min) = (u64::from(cfg.max_seeds), u64::from(cfg.min_seeds));
     let runs: u64 = plan.groups.iter().map(|g| g.seeds as u64).sum();
     let (mut likely, mut most) = (0u64, 0u64);
@@ -64,13 +87,23 @@ pub fn outlook(plan: &Plan, cfg: &Adaptive, given: usize) -> Outlook {
             .unwrap_or(seeds);
         likely += widest.saturating_sub(seeds);
         most += max.saturating_sub(seeds);
+        weights.push(WeightOutlook {
+            w_j: g.w_j,
+            group,
+            likely: widest.saturating_sub(seeds),
+            most: max.saturating_sub(seeds),
+        });
     }
     let refined = plan.weights.len().saturating_sub(given) as u64;
     let weights_left = u64::from(cfg.refine_front).saturating_sub(refined);
     likely += weights_left * min;
     most += weights_left * max;
     let most = most.min(u64::from(cfg.max_runs).saturating_sub(runs));
-    Outlook { likely: likely.min(most), most }
+    for w in &mut weights {
+        w.most = w.most.min(most);
+        w.likely = w.likely.min(w.most);
+    }
+    (Outlook { likely: likely.min(most), most }, weights)
 }
 
 #[cfg(test)]

@@ -9,11 +9,12 @@
 pub mod chart;
 mod groups;
 mod run;
+pub mod runs;
 mod standing;
 mod sweep;
 
 pub use run::{events, run, workers, RunPage, WorkerRow};
-pub use sweep::{confirm_cancel, figures, sweep, sweeps, Figures, Shown};
+pub use sweep::{confirm_cancel, figures, sweep, sweeps, Figures, Shown, Table};
 
 /// What every page shares: where it sits, and the CSRF token its forms
 /// carry.

@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use std::fmt::Write;
 
 use super::chart::{Axis, Chart, Mark};
+use super::runs::{controls, sparkline, RunsView};
 use super::{esc, num, page, progress, seed_colour, weight, Frame};
 use crate::analysis::adaptive::Targets;
 use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
@@ -18,11 +19,20 @@ use crate::output::plot::staircase;
 use crate::query::groups::GroupReport;
 use crate::query::runs::SweepData;
 use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
+use sim_core::RunMetrics;
 
 /// The grey of dominated IQM points and of the attainment band.
 const GREY: &str = "#9aa0a6";
 /// The IQM's colour: near-black, so that it is no seed's.
 const IQM: &str = "#202124";
+/// Most runs whose points the figures draw one by one (our choice): past
+/// it, a dot per run is unreadable and each costs bytes (0.2 KB a dot,
+/// in twelve figures), so a 100,000-run sweep's page would be megabytes.
+/// The IQM points, CIs and surfaces stay.
+pub const MAX_DOTS: usize = 2_000;
+/// Most seeds whose own fronts the Pareto plot draws (our choice), and
+/// the legend names.
+pub const MAX_SEED_LINES: usize = 60;
 
 use super::standing::{self, eta};
 
@@ -149,18 +159,34 @@ pub struct Shown<'a> {
     pub kept: bool,
 }
 
+/// The run table's page of a sweep page.
+pub struct Table<'a> {
+    /// The view (filters, sort, page).
+    pub view: &'a RunsView,
+    /// The page's rows.
+    pub rows: Vec<&'a JobStatus>,
+    /// The rows the view keeps, over all pages.
+    pub kept: usize,
+    /// The recent training return of the page's running jobs.
+    pub recent: &'a HashMap<JobId, f64>,
+    /// The sparkline points of the page's finished runs.
+    pub sparks: &'a HashMap<JobId, Vec<f32>>,
+    /// Each finished run's metrics.
+    pub metrics: &'a HashMap<&'a JobId, &'a RunMetrics>,
+}
+
 /// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs,
-/// `shown` their figures, `recent` the recent training return of its
-/// running jobs, `now` the time. The figures, which change only when a
-/// run's state does, are in `<div id="figures" data-tag="TAG">`, or, when
-/// `shown.kept`, that element empty with `data-keep`.
+/// `shown` their figures, `table` its run table's page, `now` the time.
+/// The figures, which change only when a run's state does, are in `<div
+/// id="figures" data-tag="TAG">`, or, when `shown.kept`, that element empty
+/// with `data-keep`.
 pub fn sweep(
     frame: &Frame,
     s: &Snapshot,
     (report, targets): (&Report, Option<&Targets>),
     data: &SweepData,
     shown: &Shown<'_>,
-    (recent, now): (&HashMap<JobId, f64>, Millis),
+    (table, now): (&Table<'_>, Millis),
 ) -> String {
     let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
     let sw = s.sweeps.first();
@@ -206,7 +232,7 @@ pub fn sweep(
         adaptive = sw.map(|w| standing::adaptive(w, targets, data)).unwrap_or_default(),
         state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },
         figures = figures_div(shown, &hv, &seeds),
-        table = run_table(s, data, &seeds, recent),
+        table = run_table(s, data, &seeds, table),
     );
     main.push('\n');
     page(frame, &data.name, &main, s.any_open())
@@ -230,8 +256,11 @@ fn figures_div(shown: &Shown<'_>, hv: &str, seeds: &[u64]) -> String {
 }
 
 fn legend(seeds: &[u64]) -> String {
+    let more = seeds.len().saturating_sub(MAX_SEED_LINES);
+    let rest = if more > 0 { format!(" … and {more} more seeds") } else { String::new() };
     seeds
         .iter()
+        .take(MAX_SEED_LINES)
         .enumerate()
         .map(|(i, seed)| {
             format!(
@@ -241,6 +270,7 @@ fn legend(seeds: &[u64]) -> String {
         })
         .collect::<Vec<_>>()
         .join(" ")
+        + &rest
 }
 
 fn colour_of(seeds: &[u64], seed: u64) -> &'static str {
@@ -281,14 +311,15 @@ fn pareto_plot(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
         band.extend(staircase(q75, xe, ye).into_iter().rev());
         c.area(&band, "band", GREY);
     }
-    for f in &report.seed_fronts {
+    let dots = data.runs.len() <= MAX_DOTS;
+    for f in report.seed_fronts.iter().filter(|_| report.seed_fronts.len() <= MAX_SEED_LINES) {
         let pts: Vec<_> = f.front.iter().map(|p| crate::analysis::pareto::Point { x: p.x, y: p.y }).collect();
         c.line(&staircase(&pts, xe, ye), "front", colour_of(seeds, f.seed));
     }
     if let Some(median) = surface("median") {
         c.line(&staircase(median, xe, ye), "median", "#5f6368");
     }
-    for r in &data.runs {
+    for r in data.runs.iter().filter(|_| dots) {
         if let Some(m) = &r.run.metrics {
             let title = format!(
                 "run {} · w_j {} · seed {}\ncollision rate {:.4} · avg jerk {:.3} m/s³",
@@ -319,7 +350,17 @@ fn pareto_plot(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
         c.dot((x.iqm, y.iqm), 6.0, if g.on_front { "iqm" } else { "iqm dominated" }, colour, &mark);
     }
     let key = r##"<p class="key"><span class="k iqm"></span> IQM per w<sub>j</sub>, 95% CI whiskers (grey: dominated) · <span class="k dot"></span> a run · thin lines: each seed's front · <span class="k median"></span> median attainment surface · <span class="k band"></span> 25–75% band</p>"##;
-    format!("{}{key}", c.finish("Pareto plot: collision rate against average jerk"))
+    let mut left_out = vec![];
+    if !dots {
+        left_out.push(format!("{} runs: their own points are left out past {MAX_DOTS}", data.runs.len()));
+    }
+    if report.seed_fronts.len() > MAX_SEED_LINES {
+        left_out
+            .push(format!("{} seeds: their own fronts are left out past {MAX_SEED_LINES}", report.seed_fronts.len()));
+    }
+    let note =
+        if left_out.is_empty() { String::new() } else { format!(r#"<p class="note">{}</p>"#, left_out.join("; ")) };
+    format!("{}{key}{note}", c.finish("Pareto plot: collision rate against average jerk"))
 }
 
 fn anchor(w: f64) -> String {
@@ -362,7 +403,7 @@ fn panels(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
         let line: Vec<_> =
             report.groups.iter().enumerate().filter_map(|(i, g)| g.metrics.get(m.name).map(|s| at(i, s.iqm))).collect();
         c.line(&line, "iqm-line", IQM);
-        for r in &data.runs {
+        for r in data.runs.iter().filter(|_| data.runs.len() <= MAX_DOTS) {
             let (Some(x), Some(i)) = (&r.run.metrics, report.groups.iter().position(|g| g.w_j == r.run.w_j)) else {
                 continue;
             };
@@ -395,22 +436,23 @@ fn panel_unit(m: &sim_core::Metric) -> String {
     }
 }
 
-/// The run table: one row per run, grid order.
-fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64], recent: &HashMap<JobId, f64>) -> String {
+/// The run table: the page of rows `t` holds, with its filters and pager.
+fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64], t: &Table<'_>) -> String {
     let mut rows = String::new();
     // Each weight's anchor on its first row only: ids are unique.
     let mut anchored = std::collections::HashSet::new();
     let gridded = s.jobs.iter().any(|j| !j.group.is_empty());
-    for j in &s.jobs {
-        let run = data.runs.iter().find(|r| r.job_id == j.id);
-        let test = run.and_then(|r| r.run.metrics.as_ref()).map(|m| m.avg_return);
-        let training = recent.get(&j.id).copied().filter(|_| j.phase.is_open());
+    for j in &t.rows {
+        let m = t.metrics.get(&j.id).copied();
+        let test = m.map(|m| m.avg_return);
+        let training = t.recent.get(&j.id).copied().filter(|_| j.phase.is_open());
+        let spark = t.sparks.get(&j.id).map(|p| sparkline(&p.iter().map(|&v| f64::from(v)).collect::<Vec<_>>()));
         let anchor_attr =
             if anchored.insert(anchor(j.w_j)) { format!(r#" id="wj-{}""#, anchor(j.w_j)) } else { String::new() };
         let group = if gridded { format!("<td><code>{}</code></td>", esc(&j.group)) } else { String::new() };
         let _ = write!(
             rows,
-            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td>{group}<td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{train}</td><td>{test}</td><td class="why">{why}</td></tr>"#,
+            r#"<tr{anchor_attr} class="run" data-href="/runs/{id}"><td><a href="/runs/{id}">{id}</a></td>{group}<td>{w}</td><td><span class="swatch" data-colour="{c}"><svg width="10" height="10"><circle cx="5" cy="5" r="4" fill="{c}"/></svg></span> {seed}</td><td><span class="state {st}">{st}</span></td><td>{att}</td><td>{worker}</td><td>{bar}</td><td>{train}</td><td>{test}{spark}</td><td>{collisions}</td><td>{jerk}</td><td class="why">{why}</td></tr>"#,
             id = esc(&j.id.0),
             w = weight(j.w_j),
             c = colour_of(seeds, j.seed),
@@ -421,11 +463,15 @@ fn run_table(s: &Snapshot, data: &SweepData, seeds: &[u64], recent: &HashMap<Job
             bar = progress(j.step, j.total),
             train = num(training, 2),
             test = num(test, 2),
+            spark = spark.map(|s| format!(" {s}")).unwrap_or_default(),
+            collisions = num(m.map(|m| m.collision_rate), 4),
+            jerk = num(m.map(|m| m.avg_jerk), 3),
             why = esc(&j.detail),
         );
     }
+    let controls = controls(t.view, &data.grid, (t.rows.len(), t.kept, s.jobs.len()));
     let group = if gridded { "<th>Group</th>" } else { "" };
     format!(
-        "<table class=\"runs\"><thead><tr><th>Run</th>{group}<th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th title=\"mean training return of the last 50 episodes, while it runs\">Recent return</th><th>Test return</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
+        "{controls}<table class=\"runs\"><thead><tr><th>Run</th>{group}<th>w<sub>j</sub></th><th>Seed</th><th>State</th><th>Attempt</th><th>Worker</th><th>Progress</th><th title=\"mean training return of the last 50 episodes, while it runs\">Recent return</th><th title=\"the test return, and the training curve in 24 blocks of episodes\">Test return</th><th>Collision rate</th><th>Avg jerk (m/s³)</th><th>Last failure</th></tr></thead><tbody>{rows}</tbody></table>"
     )
 }

@@ -30,7 +30,7 @@ use std::sync::{Mutex, MutexGuard};
 
 use worker::JobSpec;
 
-use crate::analysis::adaptive::outlook::Outlook;
+use crate::analysis::adaptive::outlook::{Outlook, WeightOutlook};
 use crate::error::CoordError;
 use crate::model::attempts::Blame;
 use crate::model::ids::Millis;
@@ -59,6 +59,17 @@ pub const MAX_SWEEPS: usize = 10_000;
 const DIRTY_BATCH: usize = 32;
 
 /// A stored sweep, as memory keeps it.
+/// An adaptive sweep's latest decision, as the views need it.
+#[derive(Debug, Clone, Default)]
+struct Decided {
+    /// What `status` says of it.
+    note: String,
+    /// The runs it may still add.
+    outlook: Outlook,
+    /// Each open weight's.
+    weights: Vec<WeightOutlook>,
+}
+
 struct SweepEntry {
     name: String,
     /// Its current revision's content id.
@@ -111,7 +122,7 @@ struct Inner {
     by_key: HashMap<RunKey, JobId>,
     /// Where each adaptive sweep stands, from its latest decision, and
     /// the runs it may still add.
-    notes: HashMap<SweepId, (String, Outlook)>,
+    notes: HashMap<SweepId, Decided>,
     /// Each job's committed checkpoint.
     heads: HashMap<JobId, CheckpointHead>,
     workers: HashMap<WorkerId, WorkerRecord>,

@@ -131,12 +131,14 @@ impl Scheduler {
                 .iter()
                 .filter(|(id, _)| wanted(id))
                 .map(|(id, e)| {
-                    let (note, outlook) = inner.notes.get(id).cloned().unzip();
-                    let (started, ended) = span(e.members.iter().filter_map(|j| inner.table.get(j)));
+                    let (note, outlook) = inner.notes.get(id).map(|d| (d.note.clone(), d.outlook)).unzip();
+                    // One pass over its runs for both (a sweep may have 100,000).
+                    let rows: Vec<&Job> = e.members.iter().filter_map(|j| inner.table.get(j)).collect();
+                    let (started, ended) = span(rows.iter().copied());
                     SweepStatus {
                         id: id.clone(),
                         name: e.name.clone(),
-                        cancelled: inner.cancelled(e),
+                        cancelled: rows.iter().any(|j| j.state == JobState::Cancelled),
                         note: note.unwrap_or_default(),
                         outlook,
                         started,
@@ -174,9 +176,13 @@ impl Scheduler {
             })
             .collect();
         let (likely, most) = inner.runs_to_come();
-        let eta = |more: &[OpenJob]| inner.pace.eta(open.iter().chain(more).copied());
-        let eta_seconds = eta(&likely);
-        let eta_range = eta(&[]).zip(eta(&most)).filter(|(lo, hi)| hi > lo);
+        let (chain_likely, chain_most) = inner.chains();
+        let eta = |more: &[OpenJob], chain| inner.pace.eta(open.iter().chain(more).copied()).map(|e| e.max(chain));
+        let eta_seconds = eta(&likely, chain_likely);
+        // Widened by how much faster and slower than the average jobs ran.
+        let (fast, slow) = inner.pace.spread();
+        let eta_range = eta(&[], 0.0).zip(eta(&most, chain_most)).map(|(lo, hi)| (lo * fast, hi * slow));
+        let eta_range = eta_range.filter(|(lo, hi)| hi > lo);
         let quarantined = inner
             .quarantine
             .all(now)
@@ -197,13 +203,50 @@ impl Inner {
     /// add at most, as queued jobs of their sweeps' budgets.
     fn runs_to_come(&self) -> (Vec<OpenJob>, Vec<OpenJob>) {
         let (mut likely, mut most) = (vec![], vec![]);
-        for (id, (_, outlook)) in &self.notes {
+        for (id, Decided { outlook, .. }) in &self.notes {
             let Some(e) = self.sweeps.get(id).filter(|e| !self.cancelled(e)) else { continue };
             let Some(spec) = e.members.first().and_then(|j| self.specs.get(j)) else { continue };
             let (train_steps, total) = (spec.train_steps, spec.train_steps + spec.test_steps);
             let run = |runs| OpenJob { step: 0, train_steps, total, leased: false, runs };
             likely.push(run(outlook.likely));
             most.push(run(outlook.most));
+        }
+        (likely, most)
+    }
+
+    /// The longest chain of runs an adaptive weight may still run one
+    /// after another, likely and at most, in seconds at the pace seen:
+    /// its open runs' time left, then one fresh run per seed it may add
+    /// (the rule adds a weight's next seed only once its runs so far have
+    /// finished, so more workers do not shorten this).
+    fn chains(&self) -> (f64, f64) {
+        let (mut likely, mut most) = (0.0f64, 0.0f64);
+        for (id, d) in &self.notes {
+            let Some(e) = self.sweeps.get(id).filter(|e| !self.cancelled(e)) else { continue };
+            if d.weights.is_empty() {
+                continue;
+            }
+            // Each weight's open runs' longest time left, and a fresh run's time.
+            let mut open: HashMap<(u64, u32), f64> = HashMap::new();
+            let mut fresh = None;
+            for j in e.members.iter().filter_map(|j| self.table.get(j)) {
+                let Some(spec) = self.specs.get(&j.id) else { continue };
+                let total = spec.train_steps + spec.test_steps;
+                let run = |step| OpenJob { step, train_steps: spec.train_steps, total, leased: false, runs: 1 };
+                fresh = fresh.or_else(|| self.pace.eta([run(0)]));
+                if !j.state.is_final() {
+                    let left = self.pace.eta([run(j.progress.0)]).unwrap_or(0.0);
+                    let group = e.groups.get(&j.id).copied().unwrap_or(0);
+                    let at = open.entry((spec.w_j.to_bits(), group)).or_default();
+                    *at = at.max(left);
+                }
+            }
+            let Some(fresh) = fresh else { continue };
+            for w in &d.weights {
+                let now = open.get(&(w.w_j.to_bits(), w.group)).copied().unwrap_or(0.0);
+                likely = likely.max(now + w.likely as f64 * fresh);
+                most = most.max(now + w.most as f64 * fresh);
+            }
         }
         (likely, most)
     }

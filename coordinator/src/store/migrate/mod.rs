@@ -132,7 +132,7 @@ fn split_results(store: &Store) -> Result<usize, StoreError> {
         if let Some(t) = whole.traces_json.filter(|_| !store.traces.contains_key(&key).unwrap_or(false)) {
             c.put(Tree::Traces, &key, t.into_bytes());
         }
-        c.put(Tree::Results, &key, enc(&StoredResult { metrics: whole.metrics }));
+        c.put(Tree::Results, &key, enc(&StoredResult { metrics: whole.metrics, spark: vec![] }));
         store.apply(&c)?;
         n += 1;
     }

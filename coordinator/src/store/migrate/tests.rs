@@ -40,7 +40,7 @@ fn result() -> JobResult {
 fn write_format_1(d: &Path) {
     let s = Store::open(d).unwrap();
     let r = result();
-    let stored = enc(&StoredResult { metrics: r.metrics });
+    let stored = enc(&StoredResult { metrics: r.metrics, spark: vec![] });
     s.results.insert("json-0000", stored.clone()).unwrap();
     s.records.insert("json-0000", serde_json::to_vec(&r.records).unwrap()).unwrap();
     s.traces.insert("json-0000", r.traces_json.as_bytes()).unwrap();

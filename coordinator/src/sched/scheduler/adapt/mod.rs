@@ -70,11 +70,12 @@ impl Scheduler {
             let inner = self.lock();
             stored.current().filter_map(|(id, _)| inner.table.get(&id).cloned()).collect()
         };
-        let Some(Standing { plan, note, outlook }) = standing::standing(&self.store, &stored, &rows)? else {
+        let Some(Standing { plan, note, outlook, weights }) = standing::standing(&self.store, &stored, &rows)? else {
             return Ok(0);
         };
+        let decided = super::Decided { note, outlook, weights };
         let Some(plan) = plan.filter(|p| !p.add.is_empty()) else {
-            self.lock().notes.insert(sweep.clone(), (note, outlook));
+            self.lock().notes.insert(sweep.clone(), decided);
             return Ok(0);
         };
         let grid = stored.file.w_j.len();
@@ -154,7 +155,7 @@ impl Scheduler {
         let members = entry.members.clone();
         inner.sweeps.insert(sweep.clone(), entry);
         inner.hold(sweep, &members);
-        inner.notes.insert(sweep.clone(), (note, outlook));
+        inner.notes.insert(sweep.clone(), decided);
         let rows: Vec<_> = changed.iter().filter_map(|id| inner.table.get(id).cloned()).collect();
         let events: Vec<String> = plan.add.iter().map(|a| format!("sweep {sweep} adaptive: {}", a.reason)).collect();
         self.write_behind(inner, |s| {
