@@ -122,4 +122,44 @@ fn grpcio_reflects_both_versions_with_health_and_opens_a_runs_downloaded_nets() 
     assert_eq!(family("mergesweep_store_fsync_seconds")["type"], "histogram", "{scraped}");
     assert!(family("mergesweep_store_fsync_seconds")["count"].as_f64() >= Some(1.0), "a run was stored: {scraped}");
     assert_eq!(family("mergesweep_store_bytes")["samples"], 1, "{scraped}");
+
+    // The same files from the stopped coordinator's data directory, which
+    // the offline download leaves as it was.
+    let (data, _) = c.kill();
+    let before = files_under(&data);
+    let offline = dir.path().join("nets-offline");
+    let download = |run: &str| {
+        Command::new(crate::util::COORDINATOR)
+            .args(["download", run, "--out", offline.to_str().unwrap(), "--data", data.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    let o = download(&run);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (name, bytes) in files_under(&out) {
+        let got = std::fs::read(offline.join(&name)).unwrap_or_default();
+        assert!(got == std::fs::read(out.join(&name)).unwrap() && bytes.0 > 0, "{name} differs offline");
+    }
+    let refused = download(&format!("{id}-0001"));
+    assert_eq!(refused.status.code(), Some(2), "{}", String::from_utf8_lossy(&refused.stderr));
+    assert_eq!(files_under(&data), before, "the offline download changed the store");
+}
+
+/// Every file under `dir` by its relative path, with its length and
+/// modification time.
+fn files_under(dir: &std::path::Path) -> std::collections::BTreeMap<String, (u64, std::time::SystemTime)> {
+    let mut found = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_owned()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let meta = e.metadata().unwrap();
+            if meta.is_dir() {
+                todo.push(e.path());
+            } else {
+                let name = e.path().strip_prefix(dir).unwrap().display().to_string();
+                found.insert(name, (meta.len(), meta.modified().unwrap()));
+            }
+        }
+    }
+    found
 }

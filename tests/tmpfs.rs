@@ -85,8 +85,10 @@ pub fn a_refused_sweep_makes_serve_exit_75(c: &mut Coordinator, dir: &Path, name
     std::fs::write(&file, format!("name = \"{name}\"\n{runs}")).unwrap();
     let o = c.cli(&["submit", file.to_str().unwrap()]);
     assert!(!o.status.success(), "a sweep stored on a full disk: {}", String::from_utf8_lossy(&o.stdout));
+    let why = String::from_utf8_lossy(&o.stderr).trim().to_owned();
+    eprintln!("refused on a full disk: {why}");
     let mut code = None;
-    wait_until("serve to exit on its full disk", Duration::from_secs(30), || {
+    wait_until(&format!("serve to exit on its full disk, after {why:?}"), Duration::from_secs(30), || {
         code = c.child.try_wait().unwrap().map(|s| s.code());
         code.is_some()
     });

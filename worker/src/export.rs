@@ -15,7 +15,7 @@
 //! acceleration. The checkpoint's own layout ([`crate::checkpoint`]) stays
 //! flat: it also carries the optimizers, and resumes bit-exactly.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 
 use candle_core::Device;
 use safetensors::tensor::TensorView;
@@ -77,7 +77,7 @@ pub fn named(net: &Mlp) -> Vec<(String, Vec<usize>, Vec<f32>)> {
     out
 }
 
-fn metadata(spec: &JobSpec, step: u64, net: &str, actor: bool) -> HashMap<String, String> {
+fn metadata(spec: &JobSpec, step: u64, net: &str, actor: bool) -> BTreeMap<String, String> {
     let d = dims(spec, actor);
     let layers = format!(
         "Linear({}, {}) ReLU Linear({}, {}) ReLU Linear({}, {}){}",
@@ -142,10 +142,34 @@ pub fn pytorch_files(nets: &[u8], spec: &JobSpec, step: u64) -> Result<Vec<(Stri
             .map(|(n, shape, b)| TensorView::new(Dtype::F32, shape.clone(), b).map(|v| (n.clone(), v)))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| bad(&e))?;
-        let file = safetensors::serialize(views, Some(metadata(spec, step, net, actor))).map_err(|e| bad(&e))?;
+        let file = safetensors::serialize(views, None).map_err(|e| bad(&e))?;
+        let file = with_metadata(&file, &metadata(spec, step, net, actor)).ok_or_else(|| bad(&"a header"))?;
         files.push((format!("{net}.safetensors"), file));
     }
     Ok(files)
+}
+
+/// `file` (safetensors, no metadata) with `meta` as its `__metadata__`,
+/// keys in order. safetensors takes metadata as a `HashMap`, whose order
+/// differs between maps, so the same nets downloaded twice would differ
+/// in their header's bytes; written so, they are the same bytes every time.
+fn with_metadata(file: &[u8], meta: &BTreeMap<String, String>) -> Option<Vec<u8>> {
+    let n = usize::try_from(u64::from_le_bytes(file.get(..8)?.try_into().ok()?)).ok()?;
+    let (header, data) = (file.get(8..8usize.checked_add(n)?)?, file.get(8 + n..)?);
+    // First, as safetensors writes it: `{"__metadata__":{..},` then the
+    // tensors' entries as it wrote them (a header of at least one tensor).
+    let tensors = header.trim_ascii_end().strip_prefix(b"{").filter(|t| t.len() > 1)?;
+    let mut header = b"{\"__metadata__\":".to_vec();
+    header.extend_from_slice(&serde_json::to_vec(meta).ok()?);
+    header.push(b',');
+    header.extend_from_slice(tensors);
+    // The format's alignment of the data that follows: 8 bytes.
+    header.resize(header.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + header.len() + data.len());
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(&header);
+    out.extend_from_slice(data);
+    Some(out)
 }
 
 #[cfg(test)]
@@ -215,6 +239,13 @@ mod tests {
         assert_eq!((meta["net"].as_str(), meta["algorithm"].as_str()), ("critic2", "td3"));
         // The two critics are two nets, not one written twice.
         assert_ne!(files[1].1, files[4].1);
+        // The same nets are the same bytes every time (each map of
+        // metadata would order its keys its own way).
+        assert_eq!(pytorch_files(&nets, &spec, 300).unwrap(), files);
+        let header = String::from_utf8_lossy(&files[0].1[8..40]).into_owned();
+        assert!(header.starts_with(r#"{"__metadata__":{"action":"a = "#), "keys in order: {header}");
+        let read = safetensors::SafeTensors::deserialize(&files[0].1).unwrap();
+        assert_eq!(read.tensor("4.bias").unwrap().shape(), [1]);
         let (agent, _) = crate::checkpoint::load(dir.path()).unwrap();
         let twin = agent.twin.expect("a TD3 checkpoint restores its twin");
         assert_eq!(named(&twin.critic)[0].2.len(), 64 * (STATE_DIM + 1));

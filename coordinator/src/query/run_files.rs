@@ -1,12 +1,14 @@
 //! A finished run as files for others (`coordinator download`): its final
 //! networks as PyTorch-named safetensors ([`worker::export`]) and its
 //! `metrics.json`, built from the store (the nets from its checkpoint
-//! database, which only a serving coordinator opens).
+//! database, which a serving coordinator holds open and `download --data`
+//! reads a copy of).
 
 use worker::config::JobSpec;
 use worker::export;
 
 use crate::error::CoordError;
+use crate::model::ids::JobId;
 use crate::model::jobs::{Job, Phase};
 use crate::store::Store;
 
@@ -39,4 +41,15 @@ pub fn run_files(store: &Store, job: &Job, spec: &JobSpec) -> Result<Vec<(String
     });
     files.push((METRICS_FILE.to_owned(), serde_json::to_vec_pretty(&about).unwrap_or_default()));
     Ok(files)
+}
+
+/// The files of run `id` from a stopped coordinator's store, opened with
+/// its nets ([`Store::open_existing_with_nets`]): its row, and its spec
+/// from the sweep that owns it.
+pub fn from_store(store: &Store, id: &JobId) -> Result<Vec<(String, Vec<u8>)>, CoordError> {
+    let missing = || CoordError::NotFound { what: "run", id: id.0.clone() };
+    let job = store.job(id)?.ok_or_else(missing)?;
+    let sweep = store.sweep(&job.sweep)?.ok_or_else(missing)?;
+    let i = (0..sweep.jobs.len()).find(|&i| sweep.owns(i) && sweep.run_id(i) == *id).ok_or_else(missing)?;
+    run_files(store, &job, &sweep.jobs[i])
 }

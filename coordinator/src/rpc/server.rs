@@ -61,6 +61,10 @@ pub const STORE_FAILED_EXIT: u8 = 75;
 /// stuck in the failed store.
 const STORE_FAILED_DRAIN: Duration = Duration::from_secs(5);
 
+/// How often leases are expired and the store's failure looked for (our
+/// choice).
+const TICK: Duration = Duration::from_millis(250);
+
 /// Why `serve` stopped by itself: its store can write no more.
 #[derive(Debug, thiserror::Error)]
 #[error("the store can write no more ({0}): exiting with code 75 for a supervisor to restart the coordinator")]
@@ -147,14 +151,11 @@ pub async fn run(
     // lease's time counts again from the first tick (a store may take a
     // while to open), and the ticker stops the moment shutdown begins,
     // since workers cannot renew while the server drains.
-    // A store that can write no more (its disk filled) stops the server:
-    // only a new process mends it ([`crate::store::Store::failed`]).
-    let (failed_tx, mut failed_rx) = tokio::sync::watch::channel(None::<String>);
     let ticker = {
         let state = state.clone();
         tokio::spawn(async move {
             state.regrace(now_ms());
-            let mut every = tokio::time::interval(Duration::from_millis(250));
+            let mut every = tokio::time::interval(TICK);
             loop {
                 every.tick().await;
                 let s = state.clone();
@@ -163,6 +164,20 @@ pub async fn run(
                     Ok(Err(e)) => tracing::error!(error = %e, "lease expiry failed"),
                     _ => {}
                 }
+            }
+        })
+    };
+    // A store that can write no more (its disk filled) stops the server:
+    // only a new process mends it ([`crate::store::Store::failed`]). It is
+    // watched apart from the ticks: a tick that writes after sled's I/O
+    // error waits in sled for ever, and would hide the failure.
+    let (failed_tx, mut failed_rx) = tokio::sync::watch::channel(None::<String>);
+    let watcher = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(TICK);
+            loop {
+                every.tick().await;
                 if let Some(why) = state.store().failed() {
                     let _ = failed_tx.send(Some(why));
                     return;
@@ -201,7 +216,7 @@ pub async fn run(
         .fallback(move |req| crate::web::fallback(req, tls_on))
         .layer(axum::middleware::from_fn_with_state(metrics, Metrics::layer))
         .layer(axum::middleware::from_fn_with_state(auth.0.clone(), admit));
-    let stop_ticking = ticker.abort_handle();
+    let (stop_ticking, stop_watching) = (ticker.abort_handle(), watcher.abort_handle());
     let mut failed_watch = failed_rx.clone();
     let shutdown = async move {
         tokio::select! {
@@ -209,6 +224,7 @@ pub async fn run(
             _ = failed_rx.wait_for(Option::is_some) => tracing::error!("the store failed: shutting down"),
         }
         stop_ticking.abort();
+        stop_watching.abort();
     };
     let serve = builder
         .accept_http1(true)
@@ -230,6 +246,7 @@ pub async fn run(
         () = stuck => Ok(()),
     };
     ticker.abort();
+    watcher.abort();
     if let Some(why) = state.store().failed() {
         // Never dropped: sled's drop flushes, and after an I/O error of its
         // write path that flush waits for ever. Everything acknowledged is

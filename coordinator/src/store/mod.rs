@@ -313,6 +313,11 @@ impl Store {
         self.sweeps.iter().values().map(|v| dec("sweeps", &v?)).collect()
     }
 
+    /// A job row.
+    pub fn job(&self, id: &JobId) -> Result<Option<Job>, StoreError> {
+        self.jobs.get(id.0.as_bytes())?.map(|v| dec("jobs", &v)).transpose()
+    }
+
     /// Every job row.
     pub fn jobs(&self) -> Result<Vec<Job>, StoreError> {
         self.jobs.iter().values().map(|v| dec("jobs", &v?)).collect()

@@ -21,7 +21,7 @@ use std::path::Path;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 
-use super::bulk::Bulk;
+use super::bulk::{self, Bulk};
 use super::durable::Durable;
 use super::{migrate, Durability, Store, StoreError, FORMAT};
 
@@ -145,6 +145,24 @@ impl Store {
             return Err(StoreError::Outdated { path: found.display().to_string(), found: migrate::FORMAT_1 });
         }
         store._scratch = Some(Arc::new(scratch));
+        Ok(store)
+    }
+
+    /// [`Store::open_existing`], with a scratch copy of the checkpoint
+    /// database too, for `download --data`: the final nets live there.
+    /// The copy costs the database's size on disk (a finished sweep's is
+    /// mostly its final nets), paid only by the command that needs it.
+    pub fn open_existing_with_nets(dir: &Path) -> Result<Self, StoreError> {
+        let mut store = Self::open_existing(dir)?;
+        let found = Self::locate(dir)?;
+        let scratch = store._scratch.clone().ok_or_else(|| StoreError::Access {
+            path: found.display().to_string(),
+            reason: "a read-only open made no scratch copy".into(),
+        })?;
+        // Beside the copy of the metadata store, as in the store itself.
+        if bulk::layout::copy_live(&found.join(bulk::DIR), &scratch.path().join(bulk::DIR))? {
+            store.bulk = Some(Arc::new(Bulk::open(scratch.path())?));
+        }
         Ok(store)
     }
 

@@ -239,9 +239,10 @@ pub enum Command {
     },
     /// Write a succeeded run's final networks (actor, critic and their
     /// targets, as PyTorch-named safetensors) and its metrics.json, from a
-    /// running coordinator (`coordinator sweep` prints its URL).
+    /// running coordinator (`coordinator sweep` prints its URL) or a
+    /// stopped one's `--data` directory.
     #[command(
-        after_help = "Examples:\n  coordinator download dcefc7a51ac19535 --out nets\n  coordinator download 486c4590f3412e36 --out nets-2 --coordinator 10.0.0.5:50051\n\nA run id is as `jobs` lists it (these two are runs of examples/ci.toml).\n\nIn Python:\n  actor = nn.Sequential(nn.Linear(11, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1), nn.Tanh())\n  actor.load_state_dict(safetensors.torch.load_file(\"nets/actor.safetensors\"))"
+        after_help = "Examples:\n  coordinator download dcefc7a51ac19535 --out nets\n  coordinator download 486c4590f3412e36 --out nets-2 --coordinator 10.0.0.5:50051\n  coordinator download dcefc7a51ac19535 --out nets --data mergesweep-data\n\nA run id is as `jobs` lists it (these two are runs of examples/ci.toml).\n\nIn Python:\n  actor = nn.Sequential(nn.Linear(11, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1), nn.Tanh())\n  actor.load_state_dict(safetensors.torch.load_file(\"nets/actor.safetensors\"))"
     )]
     Download {
         /// The run: its job id, as `jobs` lists it.

@@ -210,10 +210,15 @@ pub fn read_store(dir: &Path) -> anyhow::Result<Store> {
     Store::open_existing(dir).with_context(|| format!("opening data directory {}", dir.display()))
 }
 
+/// [`read_store`] with its checkpoint database, for `download`.
+pub fn read_store_with_nets(dir: &Path) -> anyhow::Result<Store> {
+    Store::open_existing_with_nets(dir).with_context(|| format!("opening data directory {}", dir.display()))
+}
+
 /// Refuses `--data` for the subcommands that need a running coordinator.
 pub fn no_data(conn: &Conn) -> anyhow::Result<()> {
     if conn.data.is_some() {
-        bail!("this command needs a running coordinator; --data serves status, jobs, pareto, export, compare and plot");
+        bail!("this command needs a running coordinator; --data serves status, jobs, events, pareto, export, compare, plot and download");
     }
     Ok(())
 }

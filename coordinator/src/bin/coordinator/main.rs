@@ -28,6 +28,7 @@ use coordinator::model::jobs::now_ms;
 use coordinator::model::sweep_file::SweepError;
 use coordinator::output::report::TableView;
 use coordinator::output::{explain, report, terminal};
+use coordinator::query::run_files;
 use coordinator::query::runs::Detail;
 use coordinator::rpc::client::{self, ClientError};
 use coordinator::rpc::incoming::Limits;
@@ -118,9 +119,11 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Download { run, out, conn } => {
-            // Over gRPC only: the nets live in the checkpoint database,
-            // which a stopped store's read-only open leaves unopened.
-            let files = client::run_files(&mut connect(&conn).await?, &JobId(run)).await?;
+            let run = JobId(run);
+            let files = match &conn.data {
+                Some(dir) => run_files::from_store(&read_store_with_nets(dir)?, &run)?,
+                None => client::run_files(&mut connect(&conn).await?, &run).await?,
+            };
             write_files(&out, &files)?;
             Ok(ExitCode::SUCCESS)
         }

@@ -56,7 +56,17 @@ fn access(path: &Path, e: &std::io::Error) -> StoreError {
 /// interrupted or finished compaction left is removed.
 pub(super) fn settle(root: &Path) -> Result<(Generation, bool), StoreError> {
     std::fs::create_dir_all(root).map_err(|e| access(root, &e))?;
-    let live = match std::fs::read_to_string(root.join(CURRENT)) {
+    // No pointer: a new database (perhaps made before a crash, its first
+    // generation not yet pointed at).
+    let live = current(root)?.map_or((Generation(1), true), |g| (g, false));
+    cleanup(root, live.0)?;
+    Ok(live)
+}
+
+/// The generation `CURRENT` under `root` names, checked to be there;
+/// `None` when there is no `CURRENT` (no database yet). Reads only.
+pub(super) fn current(root: &Path) -> Result<Option<Generation>, StoreError> {
+    match std::fs::read_to_string(root.join(CURRENT)) {
         Ok(text) => {
             let g = Generation::parse(text.trim()).ok_or_else(|| StoreError::Damaged {
                 path: root.display().to_string(),
@@ -66,21 +76,37 @@ pub(super) fn settle(root: &Path) -> Result<(Generation, bool), StoreError> {
                 let reason = format!("{CURRENT} names {}, which is missing", g.name());
                 return Err(StoreError::Damaged { path: root.display().to_string(), reason });
             }
-            (g, false)
+            Ok(Some(g))
         }
         // sled's files in the root itself: a database of format 1 that was
         // not upgraded. Removing them as leftovers would lose it.
         Err(e) if e.kind() == std::io::ErrorKind::NotFound && root.join("conf").is_file() => {
             let reason = "its sled database is not in a generation (a store of format 1 not upgraded)".into();
-            return Err(StoreError::Damaged { path: root.display().to_string(), reason });
+            Err(StoreError::Damaged { path: root.display().to_string(), reason })
         }
-        // No pointer: a new database (perhaps made before a crash, its
-        // first generation not yet pointed at).
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => (Generation(1), true),
-        Err(e) => return Err(access(root, &e)),
-    };
-    cleanup(root, live.0)?;
-    Ok(live)
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(access(root, &e)),
+    }
+}
+
+/// Copies the live generation under `root`, if any, and its `CURRENT` into
+/// `to` (a scratch directory), reading `root` only: a read-only command
+/// opens the copy, whose recovery writes to it alone.
+pub(crate) fn copy_live(root: &Path, to: &Path) -> Result<bool, StoreError> {
+    let Some(g) = current(root)? else { return Ok(false) };
+    let (from, into) = (g.path(root), g.path(to));
+    std::fs::create_dir_all(&into).map_err(|e| access(to, &e))?;
+    for entry in std::fs::read_dir(&from).map_err(|e| access(&from, &e))? {
+        let entry = entry.map_err(|e| access(&from, &e))?;
+        let name = entry.file_name();
+        let text = name.to_string_lossy();
+        // sled's files; its lock is taken on `db`, so a copy holds no lock.
+        if text == "conf" || text == "db" || text.starts_with("snap.") {
+            std::fs::copy(entry.path(), into.join(&name)).map_err(|e| access(&from, &e))?;
+        }
+    }
+    std::fs::write(to.join(CURRENT), format!("{}\n", g.name())).map_err(|e| access(to, &e))?;
+    Ok(true)
 }
 
 /// Makes `g` the live generation, durably.
