@@ -133,6 +133,9 @@ fn the_api_serves_the_clis_bytes_behind_the_token_and_health_without_it() {
         Some(&*format!("mergesweep_runs{{sweep=\"{id}\",state=\"succeeded\"}} 3"))
     );
     assert!(line("mergesweep_leases ").is_some() && line("mergesweep_workers_alive ").is_some(), "{m}");
+    // Per sweep, and nothing of it runs now.
+    let pace = line(&format!("mergesweep_sweep_steps_per_second{{sweep=\"{id}\"}} ")).unwrap_or_default();
+    assert_eq!(pace.rsplit(' ').next().and_then(|v| v.parse::<f64>().ok()), Some(0.0), "{m}");
     let bytes: u64 = line("mergesweep_store_bytes ").unwrap().rsplit(' ').next().unwrap().parse().unwrap();
     assert!(bytes > 0, "the store takes room on disk: {m}");
     // Only reads so far, so no fsync yet, but the histogram is there.

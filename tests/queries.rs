@@ -10,8 +10,8 @@ use coordinator::output::report::{export_columns, PARETO_COLUMNS};
 use serde_json::Value;
 
 use crate::util::{
-    announced, export, in_a_terminal, reference, root, signal, tmp, wait_until, Coordinator, Pauses, CI_BUDGETS,
-    COORDINATOR,
+    announced_and_kept, export, in_a_terminal, reference, root, signal, tmp, wait_until, Coordinator, Pauses,
+    CI_BUDGETS, COORDINATOR,
 };
 
 fn ok(args: &[&str]) -> String {
@@ -190,7 +190,13 @@ fn status_shows_each_sweep_and_watching_in_a_terminal_redraws_in_place() {
 
 /// Starts `coordinator sweep` with `env` added (a [`Pauses::env`]),
 /// returning the child and its coordinator URL.
-fn local_sweep(file: &str, data: &std::path::Path, env: &[(&str, String)]) -> (std::process::Child, String) {
+/// A local sweep of `file` on `data`: the child, its coordinator's URL,
+/// and its stderr once it exits.
+fn local_sweep(
+    file: &str,
+    data: &std::path::Path,
+    env: &[(&str, String)],
+) -> (std::process::Child, String, std::thread::JoinHandle<String>) {
     let mut child = Command::new(COORDINATOR)
         .args(["sweep", file, "--local-workers", "2", "--lease-ttl", "2s", "--reps", "2000", "--data"])
         .arg(data)
@@ -201,8 +207,8 @@ fn local_sweep(file: &str, data: &std::path::Path, env: &[(&str, String)]) -> (s
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let url = announced(child.stderr.take().unwrap(), "local coordinator on ");
-    (child, url)
+    let (url, stderr) = announced_and_kept(child.stderr.take().unwrap(), "local coordinator on ");
+    (child, url, stderr)
 }
 
 #[test]
@@ -217,7 +223,7 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
     // workers hold their jobs at their first progress report (the stop
     // ends the pause), so the sweep is mid-way however fast they train.
     let pauses = Pauses::new(dir);
-    let (child, url) = local_sweep(ci, &data, &pauses.env("every"));
+    let (child, url, _) = local_sweep(ci, &data, &pauses.env("every"));
     let held = pauses.wait("a job held mid-training", 1).remove(0).step;
     wait_until("a job to pass its first checkpoint", Duration::from_secs(300), || {
         let o = Command::new(COORDINATOR).args(["status", "--json", "--coordinator", &url]).output().unwrap();
@@ -230,7 +236,7 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
     // 130: interrupted (held mid-way, the sweep cannot have finished).
     assert_eq!(code, Some(130), "exit {code:?}");
 
-    let (child, _) = local_sweep(ci, &data, &[]);
+    let (child, _, _) = local_sweep(ci, &data, &[]);
     let done = child.wait_with_output().unwrap();
     assert!(done.status.success(), "exit {:?}", done.status);
     let table = String::from_utf8(done.stdout).unwrap();
@@ -239,7 +245,7 @@ fn the_local_sweep_runs_ci_toml_stops_on_ctrl_c_and_resumes_to_the_same_results(
         assert!(data.join("plots").join(f).exists(), "{f} missing");
     }
     // A third run has nothing left to do and prints the same table.
-    let (child, _) = local_sweep(ci, &data, &[]);
+    let (child, _, _) = local_sweep(ci, &data, &[]);
     let again = child.wait_with_output().unwrap();
     assert_eq!(String::from_utf8(again.stdout).unwrap(), table);
 
@@ -260,14 +266,20 @@ fn a_local_sweep_whose_reader_closes_the_pipe_still_finishes_and_exits_0() {
     let tmp_dir = tmp("closed-pipe");
     let data = tmp_dir.path().join("data");
     let ci = root().join("examples/ci.toml");
-    let (mut child, _) = local_sweep(ci.to_str().unwrap(), &data, &[]);
+    let (mut child, _, stderr) = local_sweep(ci.to_str().unwrap(), &data, &[]);
     drop(child.stdout.take());
     let done = child.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&done.stderr);
+    let err = stderr.join().unwrap();
     assert!(done.status.success(), "exit {:?}: {err}", done.status);
     assert!(!err.contains("panicked"), "{err}");
     assert!(data.join("plots/pareto.svg").exists(), "no figures: {err}");
     assert_eq!(export(&data).len(), 4);
+    // Its stderr is no terminal either: lines of progress instead of bars,
+    // one as it starts and one as it ends (30 s apart by default).
+    let lines: Vec<&str> = err.lines().filter(|l| l.contains(" runs done, ")).collect();
+    let (first, last) = (lines.first().copied().unwrap_or_default(), lines.last().copied().unwrap_or_default());
+    assert!(first.starts_with("20") && first.contains("Z sweep ") && first.contains(": 0/4 runs done"), "{err}");
+    assert!(last.contains(": 4/4 runs done, 0 running; 100.0% of ") && last.ends_with(" steps/s; done"), "{err}");
 
     let mut jobs = Command::new(COORDINATOR)
         .args(["jobs", "--data"])

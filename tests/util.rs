@@ -51,15 +51,25 @@ pub fn wait_until(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
 /// The rest of the first line of `stderr` that starts with `prefix` (an
 /// address a process announces); stderr keeps being drained afterwards.
 pub fn announced(stderr: ChildStderr, prefix: &'static str) -> String {
+    announced_and_kept(stderr, prefix).0
+}
+
+/// [`announced`], and all of stderr, once the child closes it.
+pub fn announced_and_kept(stderr: ChildStderr, prefix: &'static str) -> (String, std::thread::JoinHandle<String>) {
     let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
+    let kept = std::thread::spawn(move || {
+        let mut all = String::new();
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             if let Some(rest) = line.strip_prefix(prefix) {
                 let _ = tx.send(rest.to_owned());
             }
+            all += &line;
+            all.push('\n');
         }
+        all
     });
-    rx.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no `{prefix}` line within 60 s"))
+    let found = rx.recv_timeout(Duration::from_secs(60)).unwrap_or_else(|_| panic!("no `{prefix}` line within 60 s"));
+    (found, kept)
 }
 
 pub struct Coordinator {

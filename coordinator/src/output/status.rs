@@ -4,6 +4,7 @@
 
 use std::collections::HashMap;
 
+use crate::model::ids::{Millis, SweepId};
 use crate::model::jobs::Phase;
 use crate::output::clock::iso;
 use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
@@ -51,16 +52,8 @@ pub fn status_text(s: &Snapshot) -> String {
     }
     out += &format!("workers alive: {}", s.workers_alive);
     if s.any_open() {
-        match s.eta_seconds {
-            _ if s.workers_alive == 0 => out += "; no workers, so no eta: open jobs wait for `worker join`",
-            Some(eta) => match s.eta_range {
-                Some((lo, hi)) => {
-                    out += &format!("; eta {} (range {} to {}: adaptive runs to come)", hms(eta), hms(lo), hms(hi))
-                }
-                None => out += &format!("; eta {}", hms(eta)),
-            },
-            None => out += "; eta once workers report progress",
-        }
+        out += "; ";
+        out += &eta_words(s);
     }
     out += "\n";
     for q in &s.quarantined {
@@ -74,6 +67,49 @@ pub fn status_text(s: &Snapshot) -> String {
 pub fn hms(seconds: f64) -> String {
     let secs = seconds.max(0.0).round() as u64;
     format!("{}h{:02}m{:02}s", secs / 3600, secs / 60 % 60, secs % 60)
+}
+
+/// When the open jobs should end, in words.
+fn eta_words(s: &Snapshot) -> String {
+    match s.eta_seconds {
+        _ if s.workers_alive == 0 => "no workers, so no eta: open jobs wait for `worker join`".to_owned(),
+        Some(eta) => match s.eta_range {
+            Some((lo, hi)) => format!("eta {} (range {} to {}: adaptive runs to come)", hms(eta), hms(lo), hms(hi)),
+            None => format!("eta {}", hms(eta)),
+        },
+        None => "eta once workers report progress".to_owned(),
+    }
+}
+
+/// One line of a sweep's progress, for a log (a local sweep whose stderr
+/// is no terminal): the time, its runs done, running and to come, its
+/// steps done, the pace `steps_per_s` seen since the last line, and the
+/// ETA.
+pub fn progress_line(s: &Snapshot, sweep: &SweepId, steps_per_s: Option<f64>, now: Millis) -> String {
+    let jobs = || s.jobs.iter().filter(|j| j.in_sweep(sweep));
+    let (n, done) = (jobs().count(), jobs().filter(|j| !j.phase.is_open()).count());
+    let running = jobs().filter(|j| j.phase == Phase::Leased).count();
+    let (steps, total) = jobs().fold((0u64, 0u64), |(d, t), j| (d + j.step.min(j.total), t + j.total));
+    let mut line = format!("{} sweep {sweep}: {done}/{n} runs done, {running} running", iso(now));
+    if let Some(o) = s.sweeps.iter().find(|sw| &sw.id == sweep).and_then(|sw| sw.outlook).filter(|o| o.most > 0) {
+        line += &format!(", likely {} more (at most {})", o.likely, o.most);
+    }
+    if total > 0 {
+        line += &format!("; {:.1}% of {total} steps", 100.0 * steps as f64 / total as f64);
+    }
+    if let Some(rate) = steps_per_s {
+        line += &format!(", {rate:.0} steps/s");
+    }
+    let eta = if !s.any_open() {
+        "done".to_owned()
+    } else if s.workers_alive == 0 {
+        // Workers not yet heard from, or none left: a log's reader knows
+        // whether it started any.
+        "no eta until workers report progress".to_owned()
+    } else {
+        eta_words(s)
+    };
+    format!("{line}; {eta}")
 }
 
 /// The `jobs` table; the worker column is as wide as its widest id.
@@ -234,6 +270,25 @@ mod tests {
              sweep bbb (two)\n  jobs: queued 1, leased 1, succeeded 0, failed 0, diverged 0\n  progress: 25.0% of 200 steps\n\
              workers alive: 2; eta 1h02m05s\n"
         );
+    }
+
+    #[test]
+    fn a_progress_line_says_runs_steps_pace_and_eta_for_a_log() {
+        let mut snap = snapshot(2, Some(3725.0));
+        let (bbb, at) = (SweepId("bbb".into()), 1_798_104_234_099);
+        // 50 of 200 steps; one leased, one queued.
+        assert_eq!(
+            progress_line(&snap, &bbb, Some(1234.4), at),
+            "2026-12-24T09:23:54Z sweep bbb: 0/2 runs done, 1 running; 25.0% of 200 steps, 1234 steps/s; eta 1h02m05s"
+        );
+        snap.sweeps[1].outlook = Some(crate::analysis::adaptive::outlook::Outlook { likely: 2, most: 6 });
+        let line = progress_line(&snap, &bbb, None, at);
+        assert!(line.contains("1 running, likely 2 more (at most 6); 25.0%") && !line.contains("steps/s"), "{line}");
+        for j in &mut snap.jobs {
+            j.phase = Phase::Succeeded;
+        }
+        let line = progress_line(&snap, &SweepId("aaa".into()), None, at);
+        assert!(line.ends_with("2/2 runs done, 0 running; 100.0% of 200 steps; done"), "{line}");
     }
 
     #[test]

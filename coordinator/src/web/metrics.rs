@@ -1,7 +1,7 @@
 //! `/metrics` in the Prometheus text format (prometheus-client): runs by
-//! state per sweep, workers alive, leases, the pace of a job's steps, the
-//! store's bytes on disk and its fsync times, read at each scrape; and every request's count and
-//! latency by method and code, recorded by [`Metrics::layer`] around all
+//! state per sweep, workers alive, leases, the pace of a job's steps and of
+//! each sweep's, the store's bytes on disk and its fsync times, read at
+//! each scrape; and every request's count and latency by method and code, recorded by [`Metrics::layer`] around all
 //! routes, gRPC and HTTP alike.
 
 use std::sync::Arc;
@@ -42,6 +42,11 @@ struct SweepState {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct SweepLabel {
+    sweep: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct PhaseLabel {
     phase: String,
 }
@@ -69,6 +74,7 @@ pub struct Metrics {
     quarantined: Gauge,
     leases: Gauge,
     pace: Family<PhaseLabel, Gauge<f64, std::sync::atomic::AtomicU64>>,
+    sweep_pace: Family<SweepLabel, Gauge<f64, std::sync::atomic::AtomicU64>>,
     store_bytes: Gauge,
     fsyncs: Arc<Fsyncs>,
 }
@@ -86,6 +92,7 @@ impl Default for Metrics {
             quarantined: Gauge::default(),
             leases: Gauge::default(),
             pace: Family::default(),
+            sweep_pace: Family::default(),
             store_bytes: Gauge::default(),
             fsyncs: Arc::default(),
         };
@@ -100,6 +107,11 @@ impl Default for Metrics {
         );
         r.register("leases", "Jobs leased to a worker now", m.leases.clone());
         r.register("job_steps_per_second", "One job's pace by phase, from heartbeats", m.pace.clone());
+        r.register(
+            "sweep_steps_per_second",
+            "A sweep's steps per second: its running jobs' paces between their last two heartbeats, summed",
+            m.sweep_pace.clone(),
+        );
         r.register("store_bytes", "Bytes the store's databases take on disk", m.store_bytes.clone());
         r.register_collector(Box::new(m.fsyncs.clone()));
         m
@@ -111,12 +123,16 @@ impl Metrics {
     pub fn render(&self, state: &Scheduler) -> Result<String, CoordError> {
         let snap = state.snapshot(None, now_ms())?;
         self.runs.clear();
+        self.sweep_pace.clear();
+        let paces = state.running_paces();
         for sweep in &snap.sweeps {
             for phase in Phase::ALL {
                 let n = snap.jobs.iter().filter(|j| j.in_sweep(&sweep.id) && j.phase == phase).count();
                 let labels = SweepState { sweep: sweep.id.0.clone(), state: phase.as_str().to_owned() };
                 self.runs.get_or_create(&labels).set(n as i64);
             }
+            let pace = snap.jobs.iter().filter(|j| j.in_sweep(&sweep.id)).filter_map(|j| paces.get(&j.id)).sum();
+            self.sweep_pace.get_or_create(&SweepLabel { sweep: sweep.id.0.clone() }).set(pace);
         }
         self.workers.set(i64::from(snap.workers_alive));
         self.quarantined.set(snap.quarantined.len() as i64);

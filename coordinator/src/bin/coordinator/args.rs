@@ -288,6 +288,11 @@ pub enum Command {
         /// address (it has no token), e.g. 127.0.0.1:8080; port 0 picks one.
         #[arg(long, default_value = "127.0.0.1:0", value_parser = loopback)]
         listen: std::net::SocketAddr,
+        /// Where stderr is no terminal (a log file, nohup, a batch job),
+        /// a line of progress this often, e.g. 30s; 0s writes none. On a
+        /// terminal, progress bars instead.
+        #[arg(long, default_value = "30s", value_parser = proto::cli::parse_duration)]
+        progress_every: Duration,
         #[command(flatten)]
         boot: BootArgs,
     },

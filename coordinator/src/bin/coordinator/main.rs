@@ -150,8 +150,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Sweep { file, local_workers, data, lease_ttl, listen, boot } => {
-            local_sweep(&file, local_workers, &data, (lease_ttl, listen), &boot).await
+        Command::Sweep { file, local_workers, data, lease_ttl, listen, progress_every, boot } => {
+            local_sweep(&file, local_workers, &data, (lease_ttl, listen, progress_every), &boot).await
         }
         Command::Du { data } => du(&data),
         Command::Gc { data } => gc(&data),
@@ -192,7 +192,7 @@ async fn local_sweep(
     file: &Path,
     workers: Option<usize>,
     data: &Path,
-    (lease_ttl, listen): (Duration, std::net::SocketAddr),
+    (lease_ttl, listen, progress_every): (Duration, std::net::SocketAddr, Duration),
     boot: &BootArgs,
 ) -> anyhow::Result<ExitCode> {
     let text = read_sweep_file(file)?;
@@ -206,6 +206,7 @@ async fn local_sweep(
         workers,
         lease_ttl_ms: (lease_ttl.as_millis() as u64).max(100),
         progress: true,
+        progress_every,
         listen,
     };
     let stop = async {

@@ -303,7 +303,9 @@ fn the_eta_follows_the_reported_pace_of_each_phase() {
         first: 1,
     };
     c.heartbeat(&w, &[beat(0)], 500).unwrap();
+    assert!(c.running_paces().is_empty(), "no pace from one heartbeat");
     c.heartbeat(&w, &[beat(25)], 1_000).unwrap();
+    assert_eq!(c.running_paces(), HashMap::from([(jobs[0].id.clone(), 50.0)]), "25 steps in 0.5 s");
     // 50 steps/s, the test phase taken at the same rate: the running job
     // has 75 + 10 steps left (1.7 s), the other three 110 each (2.2 s);
     // 8.3 s of work over the three running jobs.

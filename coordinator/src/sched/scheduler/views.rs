@@ -111,6 +111,14 @@ impl Scheduler {
         self.lock().pace.rates()
     }
 
+    /// Each running job's steps per second between its last two
+    /// heartbeats (one heartbeat yet: none).
+    pub fn running_paces(&self) -> HashMap<JobId, f64> {
+        let inner = self.lock();
+        let running = inner.table.jobs().filter(|j| matches!(j.state, JobState::Leased { .. }));
+        running.filter_map(|j| Some((j.id.clone(), inner.pace.of(&j.id)?))).collect()
+    }
+
     /// A page of [`Scheduler::snapshot`]: at most `limit` jobs after
     /// `after`; the first page (`after` is `None`) alone lists the sweeps.
     pub fn snapshot_page(

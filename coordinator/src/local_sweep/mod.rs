@@ -1,20 +1,19 @@
 //! `coordinator sweep`: the whole product on one machine. A coordinator on a
 //! loopback port and `N` in-process workers (the real gRPC path, so a local
-//! sweep behaves exactly like a distributed one), with progress bars.
+//! sweep behaves exactly like a distributed one), with its progress
+//! ([`progress`]).
 //!
 //! The data directory holds the sled store (`store/`), the workers' job
 //! directories (`work/`) and the figures (`plots/`). Running the same file
 //! again on the same directory resumes: finished runs stay finished, and
 //! interrupted ones continue from their last checkpoint.
 
-use std::collections::HashMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use tokio::sync::watch;
 use worker::join::{join, JoinOptions};
 
@@ -26,6 +25,7 @@ use crate::rpc::server::{self, Options};
 use crate::sched::requests::LeaseRef;
 use crate::sched::scheduler::Scheduler;
 use crate::store::Store;
+use progress::Progress;
 
 /// How to run a local sweep.
 #[derive(Debug, Clone)]
@@ -36,8 +36,12 @@ pub struct LocalOptions {
     pub workers: usize,
     /// Lease time to live, ms.
     pub lease_ttl_ms: u64,
-    /// Draw progress bars (they hide themselves when stderr is no terminal).
+    /// Show progress on stderr: bars on a terminal, else a line every
+    /// `progress_every` ([`progress`]).
     pub progress: bool,
+    /// How often a line of progress is written where stderr is no
+    /// terminal (a log file, `nohup`, a batch job).
+    pub progress_every: Duration,
     /// Where the loopback coordinator listens (port 0: any free one).
     pub listen: std::net::SocketAddr,
 }
@@ -52,6 +56,8 @@ pub struct LocalOutcome {
     /// Its runs as stored at the end, records and traces included.
     pub results: SweepData,
 }
+
+mod progress;
 
 /// Where the store of a local sweep lives.
 fn store_dir(data: &Path) -> PathBuf {
@@ -119,7 +125,7 @@ pub async fn run_local(
         threads_per_job: Default::default(),
     };
     let mut workers = tokio::spawn(join(join_opts, shutdown_rx));
-    let mut bars = Bars::new(opts.progress);
+    let mut shown = Progress::new(opts.progress, opts.progress_every);
     let mut stop = Box::pin(stop);
     let mut tick = tokio::time::interval(Duration::from_millis(500));
     let joined = loop {
@@ -130,11 +136,10 @@ pub async fn run_local(
                 let _ = shutdown_tx.send(true);
                 break (&mut workers).await;
             }
-            _ = tick.tick() => bars.update(&state, &sweep),
+            _ = tick.tick() => shown.update(&state, &sweep),
         }
     };
-    bars.update(&state, &sweep);
-    bars.finish();
+    shown.finish(&state, &sweep);
     let _ = server_stop_tx.send(());
     let served = server.await;
     joined.context("worker task panicked")?.context("local workers")?;
@@ -143,65 +148,4 @@ pub async fn run_local(
     let complete = !state.snapshot(Some(&sweep), now_ms())?.any_open();
     let results = state.results(Some(&sweep), Detail::Full)?;
     Ok(LocalOutcome { sweep, complete, results })
-}
-
-/// One bar for the whole sweep and one per running job.
-struct Bars {
-    multi: MultiProgress,
-    total: ProgressBar,
-    jobs: HashMap<String, ProgressBar>,
-}
-
-impl Bars {
-    fn new(visible: bool) -> Self {
-        let multi = MultiProgress::new();
-        if !visible {
-            multi.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-        }
-        let style = ProgressStyle::with_template("{prefix:>22} [{bar:40}] {percent:>3}% {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> ");
-        let total = multi.add(ProgressBar::new(0).with_style(style).with_prefix("sweep"));
-        Self { multi, total, jobs: HashMap::new() }
-    }
-
-    fn update(&mut self, state: &Scheduler, sweep: &SweepId) {
-        let Ok(snap) = state.snapshot(Some(sweep), now_ms()) else { return };
-        let (mut done, mut all, mut finished) = (0, 0, 0);
-        let jobs = &mut self.jobs;
-        for job in &snap.jobs {
-            let (step, total) = (job.step, job.total);
-            done += step.min(total);
-            all += total;
-            finished += usize::from(!job.phase.is_open());
-            let leased = job.phase == Phase::Leased;
-            match (jobs.get(&job.id.0), leased) {
-                (Some(bar), true) => bar.set_position(step),
-                (None, true) => {
-                    let bar = self.multi.add(ProgressBar::new(total).with_style(self.total.style()));
-                    bar.set_prefix(format!("w_j={} seed={}", job.w_j, job.seed));
-                    bar.set_position(step);
-                    jobs.insert(job.id.0.clone(), bar);
-                }
-                (Some(_), false) => {
-                    if let Some(bar) = jobs.remove(&job.id.0) {
-                        bar.finish_and_clear();
-                        self.multi.remove(&bar);
-                    }
-                }
-                (None, false) => {}
-            }
-        }
-        self.total.set_length(all);
-        self.total.set_position(done);
-        let eta = snap.eta_seconds.map_or(String::new(), |s| format!(", eta {}m{:02}s", s as u64 / 60, s as u64 % 60));
-        self.total.set_message(format!("{finished}/{} runs done{eta}", snap.jobs.len()));
-    }
-
-    fn finish(&self) {
-        for bar in self.jobs.values() {
-            bar.finish_and_clear();
-        }
-        self.total.finish();
-    }
 }
