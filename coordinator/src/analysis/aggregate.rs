@@ -152,6 +152,20 @@ pub struct SeedFront {
     pub hypervolume: f64,
 }
 
+/// A seed left out of the per-seed fronts: it has runs at only some of
+/// the weights (an adaptive sweep adds seeds weight by weight), so its
+/// front would span fewer weights than the others' and its hypervolume
+/// would not compare with theirs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PartialSeed {
+    /// The seed.
+    pub seed: u64,
+    /// Weights it has a run at.
+    pub weights: usize,
+    /// Weights with runs.
+    pub of: usize,
+}
+
 /// One attainment surface.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Surface {
@@ -182,8 +196,12 @@ pub struct Report {
     pub groups: Vec<Group>,
     /// The front of the per-weight IQM points.
     pub iqm_front: Vec<FrontPoint>,
-    /// Per seed, in ascending seed order.
+    /// Per seed with a run at every weight that has runs, in ascending
+    /// seed order.
     pub seed_fronts: Vec<SeedFront>,
+    /// The seeds left out of `seed_fronts`, in ascending seed order.
+    #[serde(default)]
+    pub partial_seeds: Vec<PartialSeed>,
     /// Attainment surfaces across the seeds' fronts.
     pub attainment: Vec<Surface>,
     /// Hypervolume over seeds.
@@ -210,7 +228,8 @@ pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Boot
     let mut groups = groups(grid, runs, &boot);
     improvements(&mut groups, grid, runs);
     let iqm_front = mark_front(&mut groups);
-    let seed_fronts = seed_fronts(runs);
+    let (full, partial_seeds) = seeds_at_every_weight(grid, runs);
+    let seed_fronts = seed_fronts(runs, &full);
     let attainment = attainment(&seed_fronts);
     let hv: Vec<f64> = seed_fronts.iter().map(|s| s.hypervolume).collect();
     let hypervolume = summarise(&boot, HYPERVOLUME_STREAM, &[hv]).and_then(|mut v| v.pop());
@@ -224,6 +243,7 @@ pub fn report(sweep_id: &str, name: &str, grid: &[f64], runs: &[Run], boot: Boot
         groups,
         iqm_front,
         seed_fronts,
+        partial_seeds,
         attainment,
         hypervolume,
     }
@@ -293,13 +313,37 @@ fn mark_front(groups: &mut [Group]) -> Vec<FrontPoint> {
     tagged_front(&iqm_points)
 }
 
-/// Every seed's front over its finished weights, in ascending seed order.
-fn seed_fronts(runs: &[Run]) -> Vec<SeedFront> {
-    let mut seeds: Vec<u64> = runs.iter().filter(succeeded).map(|r| r.seed).collect();
-    seeds.sort_unstable();
-    seeds.dedup();
+/// The seeds with a run, in any state, at every weight of `grid` that has
+/// runs (a run still pending counts: its seed's front is provisional, as
+/// every front of a running sweep is), and the others.
+fn seeds_at_every_weight(grid: &[f64], runs: &[Run]) -> (Vec<u64>, Vec<PartialSeed>) {
+    let mut at: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for r in runs.iter().filter(|r| grid.contains(&r.w_j)) {
+        at.entry(r.seed).or_default().push(r.w_j);
+    }
+    let mut weights: Vec<f64> = runs.iter().map(|r| r.w_j).filter(|w| grid.contains(w)).collect();
+    weights.sort_by(f64::total_cmp);
+    weights.dedup();
+    let (mut full, mut partial) = (vec![], vec![]);
+    for (seed, mut ws) in at {
+        ws.sort_by(f64::total_cmp);
+        ws.dedup();
+        if ws.len() == weights.len() {
+            full.push(seed);
+        } else {
+            partial.push(PartialSeed { seed, weights: ws.len(), of: weights.len() });
+        }
+    }
+    (full, partial)
+}
+
+/// The front of each seed of `seeds` (ascending) that has succeeded at
+/// some weight, over its finished weights.
+fn seed_fronts(runs: &[Run], seeds: &[u64]) -> Vec<SeedFront> {
+    let done = |&&seed: &&u64| runs.iter().any(|r| r.seed == seed && succeeded(&r));
     seeds
         .iter()
+        .filter(done)
         .map(|&seed| {
             let points: Vec<FrontPoint> = runs
                 .iter()
@@ -437,6 +481,31 @@ mod tests {
         assert_eq!(levels, vec![("best", 1), ("q25", 1), ("median", 2), ("q75", 3), ("worst", 3)]);
         let median: Vec<(f64, f64)> = r.attainment[2].points.iter().map(|p| (p.x, p.y)).collect();
         assert_eq!(median, vec![(0.2, 6.0), (0.4, 3.0)]);
+    }
+
+    #[test]
+    fn a_seed_at_only_some_weights_is_named_and_left_out_of_the_fronts() {
+        let mut runs = vec![];
+        for (w, xy) in [(0.0, [(0.1, 5.0), (0.2, 6.0)]), (0.01, [(0.3, 2.0), (0.4, 3.0)])] {
+            runs.extend((1..=2).map(|seed| run(w, seed, RunState::Succeeded, Some(xy[seed as usize - 1]))));
+        }
+        // Seed 3, added at w_j 0 alone, as an adaptive rule would: its one
+        // point would give a front of one weight, far better than the rest.
+        runs.push(run(0.0, 3, RunState::Succeeded, Some((0.0, 1.0))));
+        // Seed 4 everywhere, one run pending and one diverged: it counts.
+        runs.push(run(0.0, 4, RunState::Pending, None));
+        runs.push(run(0.01, 4, RunState::Diverged, None));
+        let r = report("s", "t", &[0.0, 0.01], &runs, Bootstrap { reps: 200, level: 0.95, seed: 1 });
+        let seeds: Vec<u64> = r.seed_fronts.iter().map(|s| s.seed).collect();
+        assert_eq!(seeds, [1, 2], "seed 4 has no result yet, seed 3 only one weight");
+        assert_eq!(r.partial_seeds, [PartialSeed { seed: 3, weights: 1, of: 2 }]);
+        // Seed 1: 0.2 * (71 - 5) + 0.7 * (71 - 2); seed 2: 0.2 * 65 + 0.6 * 68.
+        let hv: Vec<f64> = r.seed_fronts.iter().map(|s| s.hypervolume).collect();
+        assert!((hv[0] - 61.5).abs() < 1e-9 && (hv[1] - 53.8).abs() < 1e-9, "{hv:?}");
+        let best: Vec<(f64, f64)> = r.attainment[0].points.iter().map(|p| (p.x, p.y)).collect();
+        assert_eq!(best, [(0.1, 5.0), (0.3, 2.0)], "seed 3's point is in no surface");
+        // Its run still counts at its weight.
+        assert_eq!(r.groups[0].succeeded, 3);
     }
 
     #[test]

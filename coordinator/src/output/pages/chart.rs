@@ -182,6 +182,50 @@ impl Chart {
         }
     }
 
+    /// A whisker from `a` to `b` (a CI on one axis), clipped to the frame:
+    /// an end cut off by it is marked with an arrowhead pointing on.
+    pub fn whisker(&mut self, a: (f64, f64), b: (f64, f64), class: &str, colour: &str) {
+        let clip = |(x, y): (f64, f64)| (x.clamp(self.x.lo, self.x.hi), y.clamp(self.y.lo, self.y.hi));
+        let (ca, cb) = (clip(a), clip(b));
+        self.segment(ca, cb, class, colour);
+        for (end, cut, other) in [(a, ca, cb), (b, cb, ca)] {
+            if end == cut || !(cut.0.is_finite() && cut.1.is_finite()) {
+                continue;
+            }
+            // A unit vector from the other end on, in pixels.
+            let (x, y, ox, oy) = (self.px(cut.0), self.py(cut.1), self.px(other.0), self.py(other.1));
+            let len = (x - ox).hypot(y - oy).max(1e-9);
+            let (ux, uy) = ((x - ox) / len, (y - oy) / len);
+            let (bx, by) = (x - 6.0 * ux, y - 6.0 * uy);
+            let _ = write!(
+                self.body,
+                r#"<path class="cut" d="M{:.1},{:.1}L{x:.1},{y:.1}L{:.1},{:.1}" fill="none" stroke="{colour}"/>"#,
+                bx - 4.0 * uy,
+                by + 4.0 * ux,
+                bx + 4.0 * uy,
+                by - 4.0 * ux,
+            );
+        }
+    }
+
+    /// Whether data point `(x, y)` lies inside the frame.
+    pub fn shows(&self, (x, y): (f64, f64)) -> bool {
+        (self.x.lo..=self.x.hi).contains(&x) && (self.y.lo..=self.y.hi).contains(&y)
+    }
+
+    /// `(x, y)` moved onto the frame's nearest edge if it lies beyond it.
+    pub fn onto_frame(&self, (x, y): (f64, f64)) -> (f64, f64) {
+        (x.clamp(self.x.lo, self.x.hi), y.clamp(self.y.lo, self.y.hi))
+    }
+
+    /// A text label just right of and above data point `(x, y)`.
+    pub fn label(&mut self, (x, y): (f64, f64), text: &str, class: &str) {
+        if x.is_finite() && y.is_finite() {
+            let (px, py) = (self.px(x) + 7.0, self.py(y) - 7.0);
+            let _ = write!(self.body, r#"<text class="{class}" x="{px:.1}" y="{py:.1}">{}</text>"#, esc(text));
+        }
+    }
+
     /// A dot of radius `r` at `(x, y)` with its tooltip and link.
     pub fn dot(&mut self, (x, y): (f64, f64), r: f64, class: &str, colour: &str, mark: &Mark) {
         if !(x.is_finite() && y.is_finite()) {
@@ -275,6 +319,30 @@ mod tests {
         let svg = c.finish("t");
         assert!(svg.contains("<title>&lt;b&gt;</title>") && svg.contains(r#"href="/runs/a?b&amp;c""#), "{svg}");
         assert_eq!(svg.matches("<circle").count(), 1, "the NaN point is skipped");
+    }
+
+    #[test]
+    fn a_whisker_past_the_frame_is_cut_there_and_marked() {
+        // y: 0..10 padded to -0.5..10.5.
+        let mut c = Chart::new(400.0, 300.0, Axis::linear("x", [0.0, 1.0], &[]), Axis::linear("y", [0.0, 10.0], &[]));
+        c.whisker((0.5, 2.0), (0.5, 70.0), "whisker", "#000");
+        c.whisker((0.2, 1.0), (0.8, 1.0), "whisker", "#000");
+        let svg = c.finish("t");
+        let top = c_py_of(&svg);
+        assert_eq!(top, ["12.0"], "the cut end is the frame's top: {svg}");
+        assert_eq!(svg.matches(r#"class="cut""#).count(), 1, "one end was cut: {svg}");
+    }
+
+    /// The `y2` of each vertical whisker in `svg`.
+    fn c_py_of(svg: &str) -> Vec<&str> {
+        svg.split(r#"<line class="whisker""#)
+            .skip(1)
+            .filter(|l| {
+                l.split(r#"x1=""#).nth(1).map(|r| r.split('"').next())
+                    == l.split(r#"x2=""#).nth(1).map(|r| r.split('"').next())
+            })
+            .filter_map(|l| l.split(r#"y2=""#).nth(1)?.split('"').next())
+            .collect()
     }
 
     #[test]

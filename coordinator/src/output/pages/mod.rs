@@ -8,6 +8,7 @@
 
 pub mod chart;
 mod groups;
+mod pareto;
 mod run;
 pub mod runs;
 mod standing;
@@ -97,6 +98,29 @@ fn num(v: Option<f64>, decimals: usize) -> String {
         Some(v) if v.is_finite() => format!("{v:.decimals$}"),
         _ => "—".to_owned(),
     }
+}
+
+/// The grey of dominated IQM points and of the attainment band.
+const GREY: &str = "#9aa0a6";
+/// The IQM's colour: near-black, so that it is no seed's.
+const IQM: &str = "#202124";
+/// Most runs whose points the figures draw one by one (our choice): past
+/// it, a dot per run is unreadable and each costs bytes (0.2 KB a dot,
+/// in twelve figures), so a 100,000-run sweep's page would be megabytes.
+/// The IQM points, CIs and surfaces stay.
+pub const MAX_DOTS: usize = 2_000;
+/// Most seeds whose own fronts the Pareto plot draws (our choice), and
+/// the legend names.
+pub const MAX_SEED_LINES: usize = 60;
+
+/// The colour of `seed` among `seeds`.
+fn colour_of(seeds: &[u64], seed: u64) -> &'static str {
+    seed_colour(seeds.iter().position(|&s| s == seed).unwrap_or(0))
+}
+
+/// A weight as an element id's part (`wj-0_0025`).
+fn anchor(w: f64) -> String {
+    weight(w).replace(['.', '-', '+'], "_")
 }
 
 /// `w_j` as the sweep file wrote it (shortest round-trip form).

@@ -8,31 +8,20 @@ use std::fmt::Write;
 
 use super::chart::{Axis, Chart, Mark};
 use super::runs::{controls, sparkline, RunsView};
-use super::{esc, num, page, progress, seed_colour, weight, Frame};
+use super::{
+    anchor, colour_of, esc, num, page, pareto, progress, seed_colour, weight, Frame, GREY, IQM, MAX_DOTS,
+    MAX_SEED_LINES,
+};
 use crate::analysis::adaptive::Targets;
-use crate::analysis::aggregate::{Group, Report, METRICS, OBJECTIVES};
+use crate::analysis::aggregate::{Report, METRICS};
 use crate::analysis::compare::Comparison;
 use crate::model::ids::JobId;
 use crate::model::ids::Millis;
 use crate::model::jobs::Phase;
-use crate::output::plot::staircase;
 use crate::query::groups::GroupReport;
 use crate::query::runs::SweepData;
 use crate::query::snapshot::{JobStatus, Snapshot, SweepStatus};
 use sim_core::RunMetrics;
-
-/// The grey of dominated IQM points and of the attainment band.
-const GREY: &str = "#9aa0a6";
-/// The IQM's colour: near-black, so that it is no seed's.
-const IQM: &str = "#202124";
-/// Most runs whose points the figures draw one by one (our choice): past
-/// it, a dot per run is unreadable and each costs bytes (0.2 KB a dot,
-/// in twelve figures), so a 100,000-run sweep's page would be megabytes.
-/// The IQM points, CIs and surfaces stay.
-pub const MAX_DOTS: usize = 2_000;
-/// Most seeds whose own fronts the Pareto plot draws (our choice), and
-/// the legend names.
-pub const MAX_SEED_LINES: usize = 60;
 
 use super::standing::{self, eta};
 
@@ -142,7 +131,7 @@ pub fn figures(
 ) -> Figures {
     let seeds = seeds(s);
     Figures {
-        pareto: pareto_plot(report, data, &seeds),
+        pareto: pareto::plot(report, data, &seeds),
         panels: panels(report, data, &seeds),
         groups: super::groups::groups_section(groups, comparisons),
     }
@@ -271,100 +260,6 @@ fn legend(seeds: &[u64]) -> String {
         .collect::<Vec<_>>()
         .join(" ")
         + &rest
-}
-
-fn colour_of(seeds: &[u64], seed: u64) -> &'static str {
-    seed_colour(seeds.iter().position(|&s| s == seed).unwrap_or(0))
-}
-
-/// The Pareto plot of collision rate against average jerk.
-fn pareto_plot(report: &Report, data: &SweepData, seeds: &[u64]) -> String {
-    let metric = |name| sim_core::metric(name).map(|m| m.axis_label()).unwrap_or_default();
-    let [xm, ym] = OBJECTIVES;
-    let iqm = Group::objectives;
-    let mut xs = vec![];
-    let mut ys = vec![];
-    for g in &report.groups {
-        if let Some((x, y)) = iqm(g) {
-            xs.extend([x.iqm_ci.lo, x.iqm_ci.hi, x.iqm]);
-            ys.extend([y.iqm_ci.lo, y.iqm_ci.hi, y.iqm]);
-        }
-    }
-    for r in data.runs.iter().filter_map(|r| r.run.metrics.as_ref()) {
-        xs.push(r.collision_rate);
-        ys.push(r.avg_jerk);
-    }
-    if xs.is_empty() {
-        return r#"<p class="empty">The plot appears once a run has finished.</p>"#.to_owned();
-    }
-    let mut c = Chart::new(
-        640.0,
-        420.0,
-        Axis::linear(&metric(xm), xs.iter().copied(), &[0.0]),
-        Axis::linear(&metric(ym), ys.iter().copied(), &[]),
-    );
-    // Staircases close at the frame's right and top edges.
-    let (xe, ye) = c.top_right();
-    let surface = |name: &str| report.attainment.iter().find(|s| s.name == name).map(|s| s.points.as_slice());
-    if let (Some(q25), Some(q75)) = (surface("q25"), surface("q75")) {
-        let mut band = staircase(q25, xe, ye);
-        band.extend(staircase(q75, xe, ye).into_iter().rev());
-        c.area(&band, "band", GREY);
-    }
-    let dots = data.runs.len() <= MAX_DOTS;
-    for f in report.seed_fronts.iter().filter(|_| report.seed_fronts.len() <= MAX_SEED_LINES) {
-        let pts: Vec<_> = f.front.iter().map(|p| crate::analysis::pareto::Point { x: p.x, y: p.y }).collect();
-        c.line(&staircase(&pts, xe, ye), "front", colour_of(seeds, f.seed));
-    }
-    if let Some(median) = surface("median") {
-        c.line(&staircase(median, xe, ye), "median", "#5f6368");
-    }
-    for r in data.runs.iter().filter(|_| dots) {
-        if let Some(m) = &r.run.metrics {
-            let title = format!(
-                "run {} · w_j {} · seed {}\ncollision rate {:.4} · avg jerk {:.3} m/s³",
-                r.job_id, r.run.w_j, r.run.seed, m.collision_rate, m.avg_jerk
-            );
-            let mark = Mark { title, href: Some(format!("/runs/{}", r.job_id)) };
-            c.dot((m.collision_rate, m.avg_jerk), 3.0, "seed-dot", colour_of(seeds, r.run.seed), &mark);
-        }
-    }
-    for g in &report.groups {
-        let Some((x, y)) = iqm(g) else { continue };
-        let colour = if g.on_front { IQM } else { GREY };
-        c.segment((x.iqm_ci.lo, y.iqm), (x.iqm_ci.hi, y.iqm), "whisker", colour);
-        c.segment((x.iqm, y.iqm_ci.lo), (x.iqm, y.iqm_ci.hi), "whisker", colour);
-        let title = format!(
-            "w_j {} · IQM of {} seeds{}\ncollision rate {:.4} [{:.4}, {:.4}]\navg jerk {:.3} [{:.3}, {:.3}] m/s³",
-            g.w_j,
-            g.succeeded,
-            if g.on_front { " · on the front" } else { " · dominated" },
-            x.iqm,
-            x.iqm_ci.lo,
-            x.iqm_ci.hi,
-            y.iqm,
-            y.iqm_ci.lo,
-            y.iqm_ci.hi
-        );
-        let mark = Mark { title, href: Some(format!("#wj-{}", anchor(g.w_j))) };
-        c.dot((x.iqm, y.iqm), 6.0, if g.on_front { "iqm" } else { "iqm dominated" }, colour, &mark);
-    }
-    let key = r##"<p class="key"><span class="k iqm"></span> IQM per w<sub>j</sub>, 95% CI whiskers (grey: dominated) · <span class="k dot"></span> a run · thin lines: each seed's front · <span class="k median"></span> median attainment surface · <span class="k band"></span> 25–75% band</p>"##;
-    let mut left_out = vec![];
-    if !dots {
-        left_out.push(format!("{} runs: their own points are left out past {MAX_DOTS}", data.runs.len()));
-    }
-    if report.seed_fronts.len() > MAX_SEED_LINES {
-        left_out
-            .push(format!("{} seeds: their own fronts are left out past {MAX_SEED_LINES}", report.seed_fronts.len()));
-    }
-    let note =
-        if left_out.is_empty() { String::new() } else { format!(r#"<p class="note">{}</p>"#, left_out.join("; ")) };
-    format!("{}{key}{note}", c.finish("Pareto plot: collision rate against average jerk"))
-}
-
-fn anchor(w: f64) -> String {
-    weight(w).replace(['.', '-', '+'], "_")
 }
 
 /// One small panel per metric: IQM line and band over the grid, seed dots.

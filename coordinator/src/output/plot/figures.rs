@@ -195,18 +195,33 @@ pub fn staircase(points: &[Point], xmax: f64, ymax: f64) -> Vec<(f64, f64)> {
     v
 }
 
-/// The Pareto plot's axis ranges: every seed's front and every IQM point
-/// with the ends of its whiskers, and collision rate 0.
+/// The Pareto plot's axis ranges: every seed's front and every IQM point,
+/// and collision rate 0, where the trade-off lies. A CI reaching past
+/// them (w_j = 0's jerk) is cut at the edge ([`clip`]) rather than
+/// stretching the view until the front is a corner.
 fn pareto_extent(r: &Report) -> ((f64, f64), (f64, f64)) {
-    let all: Vec<Point> =
-        r.seed_fronts
-            .iter()
-            .flat_map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }))
-            .chain(r.groups.iter().filter_map(Group::objectives).flat_map(|(x, y)| {
-                [Point { x: x.iqm_ci.lo, y: y.iqm_ci.lo }, Point { x: x.iqm_ci.hi, y: y.iqm_ci.hi }]
-            }))
-            .collect();
+    let all: Vec<Point> = r
+        .seed_fronts
+        .iter()
+        .flat_map(|s| s.front.iter().map(|p| Point { x: p.x, y: p.y }))
+        .chain(r.groups.iter().filter_map(Group::objectives).map(|(x, y)| Point { x: x.iqm, y: y.iqm }))
+        .collect();
     (span(all.iter().map(|p| p.x).chain([0.0])), span(all.iter().map(|p| p.y)))
+}
+
+/// Segment `a`–`b` clipped to the box `x` × `y`, and whether each end was
+/// cut.
+fn clip(a: (f64, f64), b: (f64, f64), x: (f64, f64), y: (f64, f64)) -> ([(f64, f64); 2], [bool; 2]) {
+    let c = |p: (f64, f64)| (p.0.clamp(x.0, x.1), p.1.clamp(y.0, y.1));
+    ([c(a), c(b)], [c(a) != a, c(b) != b])
+}
+
+/// An arrowhead at a cut whisker's end, pointing on along it: `dir` is
+/// the whisker's direction in pixels (y down), one of the four axes'.
+fn arrow(dir: (i32, i32)) -> Vec<(i32, i32)> {
+    let (dx, dy) = dir;
+    // Tip at the end, base 7 px back, 4 px either side.
+    vec![(0, 0), (-7 * dx - 4 * dy, -7 * dy - 4 * dx), (-7 * dx + 4 * dy, -7 * dy + 4 * dx)]
 }
 
 /// The first row at or past the merge point: its time.
@@ -277,12 +292,19 @@ impl Figure for Pareto<'_> {
                 .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(3)));
         }
         let style = |front: bool| if front { RED.stroke_width(2) } else { RGBColor(154, 160, 166).stroke_width(2) };
+        let view = ((x0.max(-0.01), x1), (y0, y1));
         for (x, y, g) in &iqm {
             let c = style(g.on_front);
-            chart.draw_series([
-                PathElement::new(vec![(x.iqm_ci.lo, y.iqm), (x.iqm_ci.hi, y.iqm)], c),
-                PathElement::new(vec![(x.iqm, y.iqm_ci.lo), (x.iqm, y.iqm_ci.hi)], c),
-            ])?;
+            let across = clip((x.iqm_ci.lo, y.iqm), (x.iqm_ci.hi, y.iqm), view.0, view.1);
+            let up = clip((x.iqm, y.iqm_ci.lo), (x.iqm, y.iqm_ci.hi), view.0, view.1);
+            chart.draw_series([PathElement::new(across.0.to_vec(), c), PathElement::new(up.0.to_vec(), c)])?;
+            // Left, right, down and up in pixels, y growing downwards.
+            let ends = [(across, [(-1, 0), (1, 0)]), (up, [(0, 1), (0, -1)])];
+            for ((at, cut), dirs) in ends {
+                for i in (0..2).filter(|&i| cut[i]) {
+                    chart.draw_series([EmptyElement::at(at[i]) + Polygon::new(arrow(dirs[i]), c.color.filled())])?;
+                }
+            }
         }
         for front in [true, false] {
             let these = iqm.iter().filter(|(_, _, g)| g.on_front == front);
@@ -482,7 +504,16 @@ mod tests {
     }
 
     #[test]
-    fn every_iqm_point_and_its_whiskers_lie_inside_the_pareto_axes() {
+    fn a_whisker_is_cut_at_the_view_and_its_arrow_points_on() {
+        let (ends, cut) = clip((0.5, 2.0), (0.5, 70.0), (0.0, 1.0), (0.0, 10.0));
+        assert_eq!((ends, cut), ([(0.5, 2.0), (0.5, 10.0)], [false, true]));
+        // Upwards (pixel y -1): the base lies 7 px below the tip.
+        assert_eq!(arrow((0, -1)), vec![(0, 0), (4, 7), (-4, 7)]);
+        assert_eq!(arrow((1, 0)), vec![(0, 0), (-7, -4), (-7, 4)]);
+    }
+
+    #[test]
+    fn every_iqm_point_lies_inside_the_pareto_axes_whose_y_its_ci_does_not_stretch() {
         use crate::analysis::aggregate::{report, Run};
         use crate::analysis::bootstrap::Bootstrap;
         // w_j = 0: collisions everywhere, and jerk far above the rest.
@@ -501,10 +532,14 @@ mod tests {
         let mut seen = 0;
         for (x, y) in r.groups.iter().filter_map(Group::objectives) {
             seen += 1;
-            assert!(x0 <= x.iqm_ci.lo && x.iqm_ci.hi <= x1, "x [{x0}, {x1}] against {:?}", x.iqm_ci);
-            assert!(y0 <= y.iqm_ci.lo && y.iqm_ci.hi <= y1, "y [{y0}, {y1}] against {:?}", y.iqm_ci);
+            assert!(x0 <= x.iqm && x.iqm <= x1, "x [{x0}, {x1}] against {}", x.iqm);
+            assert!(y0 <= y.iqm && y.iqm <= y1, "y [{y0}, {y1}] against {}", y.iqm);
         }
         assert_eq!(seen, 2);
+        // w_j 0's jerk CI reaches toward 90; every seed's front lies at
+        // 10 or below, so the view ends near w_j 0's IQM point.
+        let ci_top = r.groups[0].objectives().unwrap().1.iqm_ci.hi;
+        assert!(y1 < ci_top, "the view ends at {y1}, below the CI's {ci_top}");
         assert!(x0 <= 0.0, "collision rate 0 is in view");
     }
 

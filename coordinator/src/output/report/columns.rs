@@ -192,6 +192,9 @@ pub fn pareto_table(r: &Report, view: &TableView) -> String {
             out += &format!("  {:<6} (k={}): {}\n", s.name, s.k, points(s.points.iter().map(|p| (p.x, p.y))));
         }
     }
+    if let Some(note) = super::partial_seeds_note(r) {
+        out += &format!("{note}\n");
+    }
     if let Some(hv) = &r.hypervolume {
         out += &format!(
             "hypervolume vs ({}, {}): IQM {:.3} [{:.3}, {:.3}]; per seed: {}\n",
@@ -264,6 +267,26 @@ mod tests {
         // The first metric stays however narrow the terminal.
         let narrow = pareto_table(&sample(), &TableView { width: Some(10), ..TableView::default() });
         assert!(header(&narrow).contains("collision_rate") && !header(&narrow).contains("avg_jerk"), "{narrow}");
+    }
+
+    #[test]
+    fn the_seeds_left_out_of_the_fronts_are_named() {
+        use crate::analysis::aggregate::PartialSeed;
+        let mut r = sample();
+        assert_eq!(super::super::partial_seeds_note(&r), None);
+        r.partial_seeds = vec![PartialSeed { seed: 6, weights: 1, of: 11 }];
+        let table = pareto_table(&r, &TableView::default());
+        assert!(
+            table.contains(
+                "\nseed 6 (1 of 11 weights) has runs at only some weights: left out of the per-seed fronts, \
+                 attainment surfaces and hypervolume\nhypervolume"
+            ),
+            "{table}"
+        );
+        r.partial_seeds = (6..18).map(|seed| PartialSeed { seed, weights: 3, of: 11 }).collect();
+        let note = super::super::partial_seeds_note(&r).unwrap();
+        assert!(note.starts_with("seeds 6 (3 of 11 weights), 7 (3 of 11), "), "{note}");
+        assert!(note.contains(", 15 (3 of 11) and 2 more have runs at only some weights"), "{note}");
     }
 
     #[test]

@@ -93,6 +93,29 @@ struct WithTargets<'a> {
     adaptive: Option<&'a Targets>,
 }
 
+/// Seeds named in [`partial_seeds_note`] before the rest are counted.
+const NAMED_SEEDS: usize = 10;
+
+/// Which seeds the per-seed fronts leave out, in words, if any: "seeds 6 (1
+/// of 11 weights) and 7 (3 of 11) ran only some weights: ...".
+pub fn partial_seeds_note(r: &Report) -> Option<String> {
+    let (first, rest) = r.partial_seeds.split_at(r.partial_seeds.len().min(NAMED_SEEDS));
+    let one = first.first()?;
+    let mut named: Vec<String> = first.iter().map(|p| format!("{} ({} of {})", p.seed, p.weights, p.of)).collect();
+    named[0] = format!("{} ({} of {} weights)", one.seed, one.weights, one.of);
+    if !rest.is_empty() {
+        named.push(format!("{} more", rest.len()));
+    }
+    let list = match named.split_last() {
+        Some((last, init)) if !init.is_empty() => format!("seeds {} and {last}", init.join(", ")),
+        _ => format!("seed {}", named.join("")),
+    };
+    let verb = if r.partial_seeds.len() == 1 { "has runs" } else { "have runs" };
+    Some(format!(
+        "{list} {verb} at only some weights: left out of the per-seed fronts, attainment surfaces and hypervolume"
+    ))
+}
+
 /// Where an adaptive sweep's targets stand, for the table: one line per
 /// weight.
 pub fn targets_text(t: &Targets) -> String {
