@@ -239,6 +239,26 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         let pager = b.js("return document.querySelector('p.pager').textContent").await;
         assert_eq!(pager, json!("runs 1–2 of 2 that match (4 in all)"));
 
+        // The training curves: a panel per w_j, a line per finished run,
+        // each weight's mean over its seeds. Smoothing and the x axis
+        // change by the form, which keeps the table's view.
+        let o = c.cli(&["status", "--json", "--token-file", token_file.to_str().unwrap()]);
+        let status: Value = serde_json::from_slice(&o.stdout).unwrap();
+        let done = status["counts"]["succeeded"].as_u64().unwrap();
+        assert_eq!(b.js("return document.querySelectorAll('svg path.curve').length").await, json!(done));
+        let captions = "return Array.from(document.querySelectorAll('.curves-filter ~ .panels figcaption')).map(f => f.textContent)";
+        let captions = b.js(captions).await;
+        assert_eq!(captions.as_array().map(Vec::len), Some(2), "{captions}");
+        assert!(captions[0].as_str().unwrap().starts_with("w_j = 0 · "), "{captions}");
+        b.js("document.querySelector('#c-smooth').value = '0.9'; document.querySelector('#c-axis').value = 'wall'; document.querySelector('form.curves-filter button').click(); return true").await;
+        b.until("the redrawn curves", long, "return location.search.includes('smooth=0.9') && location.search.includes('axis=wall') && document.querySelector('#c-smooth')?.value === '0.9'").await;
+        assert_eq!(b.js("return document.querySelectorAll('table.runs tbody tr').length").await, json!(2), "seed=2 kept");
+        let label = "return Array.from(document.querySelectorAll('.curves-filter ~ .panels text.axis')).some(t => t.textContent === 'wall time (minutes)')";
+        assert_eq!(b.js(label).await, json!(true));
+        assert_eq!(b.js("return document.querySelectorAll('svg path.curve').length").await, json!(done));
+        let pager = "return Array.from(document.querySelectorAll('form.runs-filter input[type=hidden]')).map(i => i.name + '=' + i.value)";
+        assert_eq!(b.js(pager).await, json!(["smooth=0.9", "axis=wall"]), "the table's form keeps the curves' view");
+
         // Forms need the session and the CSRF token.
         let cookie = b.client.get_named_cookie("mergesweep_session").await.unwrap();
         assert!(cookie.http_only().unwrap_or(false), "the session cookie is HttpOnly");
@@ -253,6 +273,10 @@ fn the_dashboard_logs_in_updates_live_and_opens_runs_in_a_real_browser() {
         b.until("the refusal", long, "return document.querySelector('h1')?.textContent.startsWith('400') === true").await;
         let why = b.js("return document.querySelector('main p').textContent").await;
         assert!(why.as_str().unwrap().starts_with("`sort`: \"colour\" is none of"), "{why}");
+        b.client.goto(&format!("{base}/sweeps/{id}?smooth=2")).await.unwrap();
+        b.until("the refusal", long, "return document.querySelector('h1')?.textContent.startsWith('400') === true").await;
+        let why = b.js("return document.querySelector('main p').textContent").await;
+        assert!(why.as_str().unwrap().starts_with("`smooth`: \"2\" is none of"), "{why}");
         b.client.clone().close().await.unwrap();
         let _ = worker.kill();
         let _ = worker.wait();

@@ -5,6 +5,7 @@
 //! store, so that a live coordinator and a stored data directory answer
 //! alike.
 
+pub mod curves;
 pub mod groups;
 pub mod run_files;
 pub mod run_info;

@@ -16,12 +16,18 @@ use axum::{Form, Router};
 use serde::Deserialize;
 
 use super::login::{Csrf, Login};
+use super::reports::Reports;
 use super::{call, ApiError, Peer, Vouched, Web};
 use crate::analysis::aggregate::METRICS;
+use crate::error::CoordError;
 use crate::model::ids::{JobId, SweepId};
 use crate::model::jobs::{now_ms, Phase};
+use crate::output::pages::curves::{self, RunCurve};
 use crate::output::pages::runs::{self, RunsQuery, RunsView};
 use crate::output::pages::{self, Frame, RunPage, WorkerRow};
+use crate::query::runs::SweepData;
+use crate::query::snapshot::{JobStatus, Snapshot};
+use crate::sched::scheduler::Scheduler;
 
 /// The header in which `live.js` names the figures its sweep page shows
 /// (their `data-tag`), so that the refresh leaves them out when they are
@@ -225,11 +231,36 @@ async fn sweep(
             sparks.insert(j.id.clone(), s.store().spark(&j.id)?);
         }
         let table = pages::Table { view: &view, rows, kept, recent: &recent, sparks: &sparks, metrics: &metrics };
-        Ok(pages::sweep(&f, &snap, (&a.report, targets), &a.data, &shown, (&table, now_ms())))
+        let curves = training_curves(s, &reports, &snap, &a.shown, &view)?;
+        Ok(pages::sweep(&f, &snap, (&a.report, targets), &a.data, &shown, (&table, &curves, now_ms())))
     })
     .await?;
     // The answer depends on the header: no cache may give one for the other.
     Ok(([(header::VARY, FIGURES_HEADER), (header::CACHE_CONTROL, "no-store")], Html(html)).into_response())
+}
+
+/// The training curves' section of a sweep page, of the runs `data` shows
+/// (a sweep with a [grid]: its first setting group's).
+fn training_curves(
+    s: &Scheduler,
+    reports: &Reports,
+    snap: &Snapshot,
+    data: &SweepData,
+    view: &RunsView,
+) -> Result<String, CoordError> {
+    let status: HashMap<&JobId, &JobStatus> = snap.jobs.iter().map(|j| (&j.id, j)).collect();
+    let shown: Vec<(&JobStatus, u64)> =
+        data.runs.iter().filter_map(|r| Some((*status.get(&r.job_id)?, r.info.train_steps))).collect();
+    let runs: Vec<RunCurve> = shown
+        .iter()
+        .map(|(j, _)| RunCurve { id: &j.id, w_j: j.w_j, seed: j.seed, step: j.step, seconds: j.seconds })
+        .collect();
+    let binned = match runs.len() <= curves::MAX_CURVES {
+        true => reports.curves(s, &shown.iter().map(|(j, total)| (&j.id, j.phase, *total)).collect::<Vec<_>>())?,
+        false => HashMap::new(),
+    };
+    let seeds = pages::seeds(snap);
+    Ok(curves::section(&runs, &binned, (&data.grid, &seeds), &view.curves, &view.table_inputs()))
 }
 
 async fn run(

@@ -14,8 +14,10 @@ use crate::analysis::aggregate::Report;
 use crate::analysis::bootstrap::Bootstrap;
 use crate::analysis::compare::Comparison;
 use crate::error::CoordError;
-use crate::model::ids::SweepId;
+use crate::model::ids::{JobId, SweepId};
+use crate::model::jobs::Phase;
 use crate::output::pages::Figures;
+use crate::query::curves::{self, Binned};
 use crate::query::groups::GroupReport;
 use crate::query::runs::{Detail, SweepData};
 use crate::query::snapshot::Snapshot;
@@ -55,10 +57,17 @@ pub struct Aggregated {
     pub tag: Arc<str>,
 }
 
+/// Most runs whose binned training curves are kept (our choice): a page
+/// draws at most [`crate::output::pages::MAX_CURVES`]; past it, the cache
+/// starts afresh.
+const MAX_BINNED: usize = 4096;
+
 /// The cache, shared by the handlers.
 #[derive(Default)]
 pub struct Reports {
     entries: Mutex<HashMap<SweepId, (Key, Aggregated)>>,
+    /// Finished runs' binned training curves: their records never change.
+    binned: Mutex<HashMap<JobId, Arc<Binned>>>,
 }
 
 /// The key of `sweep`'s runs in `snap`, which is also its figures' tag:
@@ -116,5 +125,53 @@ impl Reports {
         }
         entries.insert(sweep.clone(), (key, a.clone()));
         Ok(a)
+    }
+
+    /// The binned training curves of `runs` (each its id, phase and
+    /// training budget): a running one's from its live curve, anew each
+    /// time; a finished one's from its stored records, read once. The lock
+    /// is never held over a read of the store.
+    pub fn curves(
+        &self,
+        s: &Scheduler,
+        runs: &[(&JobId, Phase, u64)],
+    ) -> Result<HashMap<JobId, Arc<Binned>>, CoordError> {
+        let lock = || self.binned.lock().unwrap_or_else(|p| p.into_inner());
+        let mut out = HashMap::new();
+        let mut missing = vec![];
+        {
+            let kept = lock();
+            for &(id, phase, total) in runs {
+                match (phase, kept.get(id)) {
+                    (Phase::Leased, _) => {
+                        if let Some(live) = s.live_curve(id) {
+                            let points = live.points().iter().map(|p| (p.end_step, p.mean_return, p.episodes));
+                            out.insert(id.clone(), Arc::new(curves::bin(points, total)));
+                        }
+                    }
+                    (Phase::Queued, _) => {}
+                    (_, Some(b)) => {
+                        out.insert(id.clone(), b.clone());
+                    }
+                    (_, None) => missing.push((id, total)),
+                }
+            }
+        }
+        let mut read = vec![];
+        for (id, total) in missing {
+            if let Some(r) = s.store().result(id)? {
+                let episodes = r.records.iter().map(|e| (e.end_step, e.episode_return, 1));
+                read.push((id.clone(), Arc::new(curves::bin(episodes, total))));
+            }
+        }
+        let mut kept = lock();
+        if kept.len() + read.len() > MAX_BINNED {
+            kept.clear();
+        }
+        for (id, b) in read {
+            kept.insert(id.clone(), b.clone());
+            out.insert(id, b);
+        }
+        Ok(out)
     }
 }

@@ -146,6 +146,24 @@ impl Chart {
         }
     }
 
+    /// [`Chart::line`] with a tooltip and a link, as a run's curve has.
+    pub fn titled_line(&mut self, points: &[(f64, f64)], class: &str, colour: &str, mark: &Mark) {
+        let d = self.path(points);
+        if d.is_empty() {
+            return;
+        }
+        let path = format!(
+            r#"<path class="{class}" d="{d}" fill="none" stroke="{colour}"><title>{}</title></path>"#,
+            esc(&mark.title)
+        );
+        match &mark.href {
+            Some(h) => {
+                let _ = write!(self.body, r#"<a href="{}">{path}</a>"#, esc(h));
+            }
+            None => self.body.push_str(&path),
+        }
+    }
+
     /// A closed area through `points`.
     pub fn area(&mut self, points: &[(f64, f64)], class: &str, colour: &str) {
         let d = self.path(points);

@@ -7,6 +7,7 @@
 //! Content-Security-Policy holds. `web` serves them.
 
 pub mod chart;
+pub mod curves;
 mod groups;
 mod pareto;
 mod run;
@@ -15,7 +16,7 @@ mod standing;
 mod sweep;
 
 pub use run::{events, run, workers, RunPage, WorkerRow};
-pub use sweep::{confirm_cancel, figures, sweep, sweeps, Figures, Shown, Table};
+pub use sweep::{confirm_cancel, figures, seeds, sweep, sweeps, Figures, Shown, Table};
 
 /// What every page shares: where it sits, and the CSRF token its forms
 /// carry.
@@ -110,7 +111,7 @@ const IQM: &str = "#202124";
 /// The IQM points, CIs and surfaces stay.
 pub const MAX_DOTS: usize = 2_000;
 /// Most seeds whose own fronts the Pareto plot draws (our choice), and
-/// the legend names.
+/// the legend names; and most seeds' curves in a training-curve panel.
 pub const MAX_SEED_LINES: usize = 60;
 
 /// The colour of `seed` among `seeds`.

@@ -11,6 +11,7 @@ use std::fmt::Write;
 
 use sim_core::RunMetrics;
 
+use super::curves::CurvesView;
 use super::{esc, num, weight};
 use crate::model::ids::JobId;
 use crate::model::jobs::Phase;
@@ -98,6 +99,10 @@ pub struct RunsQuery {
     pub seed: Option<String>,
     #[serde(default)]
     pub worker: Option<String>,
+    #[serde(default)]
+    pub smooth: Option<String>,
+    #[serde(default)]
+    pub axis: Option<String>,
 }
 
 /// A checked view of the run table.
@@ -112,6 +117,8 @@ pub struct RunsView {
     pub seed: Option<u64>,
     /// Rows whose worker id contains it.
     pub worker: Option<String>,
+    /// How the training curves above the table are drawn.
+    pub curves: CurvesView,
 }
 
 /// A query that names no view: the field and what is wrong.
@@ -158,7 +165,8 @@ impl RunsView {
         if worker.as_ref().is_some_and(|w| w.len() > MAX_WORKER_FILTER) {
             return Err(bad("worker", format!("longer than {MAX_WORKER_FILTER} bytes")));
         }
-        Ok(Self { page, sort, desc, state, w_j, seed, worker })
+        let curves = CurvesView::parse(given(&q.smooth), given(&q.axis)).map_err(|(f, why)| bad(f, why))?;
+        Ok(Self { page, sort, desc, state, w_j, seed, worker, curves })
     }
 
     fn keeps(&self, j: &JobStatus) -> bool {
@@ -170,6 +178,26 @@ impl RunsView {
 
     /// This view's query string with `page` set to `page`.
     fn link(&self, page: usize) -> String {
+        let mut parts = self.table_parts();
+        parts.extend(self.curves.query());
+        if page > 0 {
+            parts.push(format!("page={page}"));
+        }
+        format!("?{}", parts.join("&"))
+    }
+
+    /// The run table's filters and sort as hidden form inputs, for a form
+    /// that changes the rest of the view (the curves') and keeps them.
+    pub fn table_inputs(&self) -> String {
+        self.table_parts()
+            .iter()
+            .filter_map(|p| p.split_once('='))
+            .map(|(k, v)| format!(r#"<input type="hidden" name="{k}" value="{}">"#, esc(&unpercent(v))))
+            .collect()
+    }
+
+    /// The table's filters and sort as query-string parts (not its page).
+    fn table_parts(&self) -> Vec<String> {
         let mut parts = vec![];
         if self.sort != SortKey::Grid {
             parts.push(format!("sort={}", self.sort.as_str()));
@@ -189,11 +217,29 @@ impl RunsView {
         if let Some(w) = &self.worker {
             parts.push(format!("worker={}", percent(w)));
         }
-        if page > 0 {
-            parts.push(format!("page={page}"));
-        }
-        format!("?{}", parts.join("&"))
+        parts
     }
+}
+
+/// A value [`percent`] wrote, as it was.
+fn unpercent(v: &str) -> String {
+    let b = v.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = b.get(i + 1..i + 3).and_then(|h| u8::from_str_radix(std::str::from_utf8(h).ok()?, 16).ok());
+        match (b[i], hex) {
+            (b'%', Some(byte)) => {
+                out.push(byte);
+                i += 3;
+            }
+            (c, _) => {
+                out.push(c);
+                i += 1;
+            }
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }
 
 /// `text` safe inside a query string's value.
@@ -267,9 +313,16 @@ pub fn controls(view: &RunsView, weights: &[f64], (shown, kept, all): (usize, us
     let sorts: String = SortKey::ALL.iter().map(|k| option(k.as_str(), k.label(), view.sort == *k)).collect();
     let order = option("", "ascending", !view.desc) + &option("1", "descending", view.desc);
     let mut out = format!(
-        r#"<form method="get" class="filter runs-filter"><label for="f-state">State</label> <select id="f-state" name="state">{states}</select> <label for="f-wj">w<sub>j</sub></label> <select id="f-wj" name="w_j">{ws}</select> <label for="f-seed">Seed</label> <input id="f-seed" name="seed" size="6" value="{seed}"> <label for="f-worker">Worker</label> <input id="f-worker" name="worker" size="14" value="{worker}"> <label for="f-sort">Sort by</label> <select id="f-sort" name="sort">{sorts}</select> <select name="desc" aria-label="order">{order}</select> <button>Show</button></form>"#,
+        r#"<form method="get" class="filter runs-filter"><label for="f-state">State</label> <select id="f-state" name="state">{states}</select> <label for="f-wj">w<sub>j</sub></label> <select id="f-wj" name="w_j">{ws}</select> <label for="f-seed">Seed</label> <input id="f-seed" name="seed" size="6" value="{seed}"> <label for="f-worker">Worker</label> <input id="f-worker" name="worker" size="14" value="{worker}"> <label for="f-sort">Sort by</label> <select id="f-sort" name="sort">{sorts}</select> <select name="desc" aria-label="order">{order}</select>{curves} <button>Show</button></form>"#,
         seed = view.seed.map(|s| s.to_string()).unwrap_or_default(),
         worker = esc(view.worker.as_deref().unwrap_or("")),
+        curves = view
+            .curves
+            .query()
+            .iter()
+            .filter_map(|p| p.split_once('='))
+            .map(|(k, v)| format!(r#"<input type="hidden" name="{k}" value="{}">"#, esc(v)))
+            .collect::<String>(),
     );
     let first = view.page * PAGE_ROWS;
     let range = if shown == 0 { "no runs".to_owned() } else { format!("runs {}–{}", first + 1, first + shown) };

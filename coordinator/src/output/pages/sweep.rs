@@ -103,7 +103,8 @@ pub fn confirm_cancel(frame: &Frame, s: &Snapshot) -> String {
 }
 
 /// The sorted seeds of a sweep, whose index picks each seed's colour.
-fn seeds(s: &Snapshot) -> Vec<u64> {
+/// The seeds of a sweep's runs, ascending: a seed's colour is its place here.
+pub fn seeds(s: &Snapshot) -> Vec<u64> {
     let mut v: Vec<u64> = s.jobs.iter().map(|j| j.seed).collect();
     v.sort_unstable();
     v.dedup();
@@ -165,7 +166,8 @@ pub struct Table<'a> {
 }
 
 /// One sweep: `s` is its snapshot, `report` its aggregate, `data` its runs,
-/// `shown` their figures, `table` its run table's page, `now` the time.
+/// `shown` their figures, `table` its run table's page, `curves` its
+/// training curves' section ([`super::curves::section`]), `now` the time.
 /// The figures, which change only when a run's state does, are in `<div
 /// id="figures" data-tag="TAG">`, or, when `shown.kept`, that element empty
 /// with `data-keep`.
@@ -175,7 +177,7 @@ pub fn sweep(
     (report, targets): (&Report, Option<&Targets>),
     data: &SweepData,
     shown: &Shown<'_>,
-    (table, now): (&Table<'_>, Millis),
+    (table, curves, now): (&Table<'_>, &str, Millis),
 ) -> String {
     let jobs: Vec<&JobStatus> = s.jobs.iter().collect();
     let sw = s.sweeps.first();
@@ -205,6 +207,7 @@ pub fn sweep(
         r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} · {bar} · {counts}{alive}{state}</p>{timing}{cancel}
 {adaptive}<p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
 {figures}
+<section><h2>Training curves</h2>{curves}</section>
 <section><h2>Runs</h2>{table}</section>"#,
         name = esc(&data.name),
         n = sw.map_or_else(|| format!("{} runs", jobs.len()), |w| standing::runs(w, jobs.len())),
