@@ -206,14 +206,10 @@ fn a_running_job_draws_a_live_curve_and_every_attempt_is_data() {
     let tmp_dir = tmp("http-live");
     let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &["--lease-ttl", "3s"]);
-    let sweep = dir.join("sweep.toml");
     let text =
         "name = \"live\"\nw_j = [0.0]\nseeds = 1\ntrain_steps = 8000\ntest_steps = 1000\ncheckpoint_every = 2000\n";
-    std::fs::write(&sweep, text).unwrap();
-    let o = c.cli(&["submit", sweep.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
-    let run = c.run_ids(&id, &[]).remove(0);
+    let (_, runs) = c.submit(&dir.join("sweep.toml"), text);
+    let run = runs[0].clone();
     let curve_path = format!("/api/v1/runs/{run}/curve.json");
     assert_eq!(get(c.port, &curve_path, None).0, 404, "queued: no curve yet");
     // Held at step 2000 while the test reads what a watcher sees.
@@ -303,14 +299,10 @@ fn the_live_curve_is_the_stored_curve_episode_for_episode() {
     let tmp_dir = tmp("http-curve");
     let dir = tmp_dir.path();
     let c = Coordinator::start(&dir.join("data"), 0, &[]);
-    let sweep = dir.join("sweep.toml");
     let text =
         "name = \"curve\"\nw_j = [0.0]\nseeds = 1\ntrain_steps = 30000\ntest_steps = 1000\ncheckpoint_every = 10000\n";
-    std::fs::write(&sweep, text).unwrap();
-    let o = c.cli(&["submit", sweep.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
-    let run = c.run_ids(&id, &[]).remove(0);
+    let (_, runs) = c.submit(&dir.join("sweep.toml"), text);
+    let run = runs[0].clone();
     let curve_path = format!("/api/v1/runs/{run}/curve.json");
     // Held after its last training step, every training episode finished.
     let pauses = Pauses::new(dir);

@@ -98,6 +98,17 @@ impl Coordinator {
         Command::new(COORDINATOR).args(args).args(["--coordinator", &self.url]).output().unwrap()
     }
 
+    /// Writes `toml` to `file`, submits it, and returns the sweep's id and
+    /// its runs' ids (in grid order).
+    pub fn submit(&self, file: &Path, toml: &str) -> (String, Vec<String>) {
+        std::fs::write(file, toml).unwrap();
+        let o = self.cli(&["submit", file.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let id = String::from_utf8(o.stdout).unwrap().split_whitespace().nth(1).unwrap().to_owned();
+        let runs = self.run_ids(&id, &[]);
+        (id, runs)
+    }
+
     pub fn status(&self) -> Value {
         let o = self.cli(&["status", "--json"]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

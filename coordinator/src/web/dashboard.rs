@@ -248,6 +248,9 @@ fn training_curves(
     data: &SweepData,
     view: &RunsView,
 ) -> Result<String, CoordError> {
+    if data.runs.len() > curves::MAX_CURVES {
+        return Ok(curves::left_out(data.runs.len(), &view.curves, &view.table_inputs()));
+    }
     let status: HashMap<&JobId, &JobStatus> = snap.jobs.iter().map(|j| (&j.id, j)).collect();
     let shown: Vec<(&JobStatus, u64)> =
         data.runs.iter().filter_map(|r| Some((*status.get(&r.job_id)?, r.info.train_steps))).collect();
@@ -255,10 +258,7 @@ fn training_curves(
         .iter()
         .map(|(j, _)| RunCurve { id: &j.id, w_j: j.w_j, seed: j.seed, step: j.step, seconds: j.seconds })
         .collect();
-    let binned = match runs.len() <= curves::MAX_CURVES {
-        true => reports.curves(s, &shown.iter().map(|(j, total)| (&j.id, j.phase, *total)).collect::<Vec<_>>())?,
-        false => HashMap::new(),
-    };
+    let binned = reports.curves(s, &shown.iter().map(|(j, total)| (&j.id, j.phase, *total)).collect::<Vec<_>>())?;
     let seeds = pages::seeds(snap);
     Ok(curves::section(&runs, &binned, (&data.grid, &seeds), &view.curves, &view.table_inputs()))
 }

@@ -138,6 +138,28 @@ fn mean_band(lines: &[Line]) -> Vec<(f64, f64, f64, f64)> {
     out
 }
 
+/// The form that changes the smoothing and the x axis.
+fn controls(view: &CurvesView, hidden: &str) -> String {
+    let option = |value: String, label: &str, on: bool| {
+        format!(r#"<option value="{}"{}>{}</option>"#, esc(&value), if on { " selected" } else { "" }, esc(label))
+    };
+    let smooths: String = SMOOTHINGS.iter().map(|&s| option(s.to_string(), &s.to_string(), view.smooth == s)).collect();
+    let axes = option("step".into(), "training step", view.axis == XAxis::Step)
+        + &option("wall".into(), "wall time", view.axis == XAxis::Wall);
+    format!(
+        r#"<form method="get" class="filter curves-filter">{hidden}<label for="c-smooth">Smoothing</label> <select id="c-smooth" name="smooth">{smooths}</select> <label for="c-axis">x axis</label> <select id="c-axis" name="axis">{axes}</select> <button>Draw</button></form>"#
+    )
+}
+
+/// The section of a sweep of `runs` runs, past [`MAX_CURVES`]: its
+/// controls and a note, no curves (nothing of them is read).
+pub fn left_out(runs: usize, view: &CurvesView, hidden: &str) -> String {
+    controls(view, hidden)
+        + &format!(
+            r#"<p class="note">{runs} runs: the curves are left out past {MAX_CURVES}; each run's page draws its own.</p>"#
+        )
+}
+
 /// The section: its controls (`hidden` holds the rest of the page's view
 /// as hidden inputs), then a panel per weight of `grid`.
 pub fn section(
@@ -147,23 +169,10 @@ pub fn section(
     view: &CurvesView,
     hidden: &str,
 ) -> String {
-    let option = |value: String, label: &str, on: bool| {
-        format!(r#"<option value="{}"{}>{}</option>"#, esc(&value), if on { " selected" } else { "" }, esc(label))
-    };
-    let smooths: String = SMOOTHINGS.iter().map(|&s| option(s.to_string(), &s.to_string(), view.smooth == s)).collect();
-    let axes = option("step".into(), "training step", view.axis == XAxis::Step)
-        + &option("wall".into(), "wall time", view.axis == XAxis::Wall);
-    let mut out = format!(
-        r#"<form method="get" class="filter curves-filter">{hidden}<label for="c-smooth">Smoothing</label> <select id="c-smooth" name="smooth">{smooths}</select> <label for="c-axis">x axis</label> <select id="c-axis" name="axis">{axes}</select> <button>Draw</button></form>"#
-    );
     if runs.len() > MAX_CURVES {
-        let _ = write!(
-            out,
-            r#"<p class="note">{} runs: the curves are left out past {MAX_CURVES}; each run's page draws its own.</p>"#,
-            runs.len()
-        );
-        return out;
+        return left_out(runs.len(), view, hidden);
     }
+    let mut out = controls(view, hidden);
     let mut figures = String::new();
     let x_label = match view.axis {
         XAxis::Step => "training steps (thousands)",
@@ -202,7 +211,7 @@ pub fn section(
         let caption = format!("w_j = {} · {} seeds", weight(w), these.len());
         let _ = write!(figures, r#"<figure><figcaption>{}</figcaption>{}</figure>"#, esc(&caption), c.finish(&caption));
     }
-    let _ = write!(out, r#"<div class="panels">{figures}</div>"#);
+    let _ = write!(out, r#"<div class="panels curves">{figures}</div>"#);
     if panels == 0 {
         out += r#"<p class="empty">The curves appear once a run has reported its first episodes.</p>"#;
     } else if grid.len() > MAX_PANELS {

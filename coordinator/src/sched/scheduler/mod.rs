@@ -77,6 +77,9 @@ struct SweepEntry {
     /// Its current revision's runs, in grid order: its own and those it
     /// shares ([`Sweep::shared`]).
     members: Vec<JobId>,
+    /// Each member's `(w_j, seed)`, in the same order: a listing of
+    /// 100,000 runs reads them here, not from each run's spec.
+    at: Vec<(f64, u64)>,
     /// Whether it has an `[adaptive]` table: only then does a finish
     /// read its record to decide.
     adaptive: bool,
@@ -94,6 +97,7 @@ impl SweepEntry {
             name: sweep.file.name.clone(),
             current: sweep.current_id().clone(),
             members: sweep.current().map(|(id, _)| id).collect(),
+            at: sweep.current().map(|(_, spec)| (spec.w_j, spec.seed)).collect(),
             adaptive: sweep.file.adaptive.is_some(),
             groups: match sweep.file.grid.is_empty() {
                 true => HashMap::new(),

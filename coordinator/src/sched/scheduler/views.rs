@@ -132,6 +132,11 @@ impl Scheduler {
         let root = sweep.map(|id| Self::root(&inner, id)).transpose()?;
         let sweep = root.as_ref();
         let wanted = |s: &SweepId| sweep.is_none_or(|id| s == id);
+        let order = inner.listing(sweep);
+        // One sweep's first page: its rows, found once for its listing and
+        // its status (a sweep may have 100,000).
+        let whole: Option<Vec<(&Job, (f64, u64))>> = (sweep.is_some() && after.is_none())
+            .then(|| order.iter().filter_map(|(id, at)| Some((inner.table.get(id)?, *at))).collect());
         let sweeps = match after {
             Some(_) => vec![],
             None => inner
@@ -140,13 +145,16 @@ impl Scheduler {
                 .filter(|(id, _)| wanted(id))
                 .map(|(id, e)| {
                     let (note, outlook) = inner.notes.get(id).map(|d| (d.note.clone(), d.outlook)).unzip();
-                    // One pass over its runs for both (a sweep may have 100,000).
-                    let rows: Vec<&Job> = e.members.iter().filter_map(|j| inner.table.get(j)).collect();
+                    // One pass over its runs for both.
+                    let rows: Vec<&Job> = match &whole {
+                        Some(rows) => rows.iter().map(|(j, _)| *j).collect(),
+                        None => e.members.iter().filter_map(|j| inner.table.get(j)).collect(),
+                    };
                     let (started, ended) = span(rows.iter().copied());
                     SweepStatus {
                         id: id.clone(),
                         name: e.name.clone(),
-                        cancelled: rows.iter().any(|j| j.state == JobState::Cancelled),
+                        cancelled: super::shared::any_cancelled(rows.iter().copied()),
                         note: note.unwrap_or_default(),
                         outlook,
                         started,
@@ -155,19 +163,31 @@ impl Scheduler {
                 })
                 .collect(),
         };
-        let order = inner.listing(sweep);
         let start = match after {
             None => 0,
             Some(a) => {
-                1 + order.iter().position(|id| *id == a).ok_or_else(|| CoordError::Invalid {
+                1 + order.iter().position(|(id, _)| *id == a).ok_or_else(|| CoordError::Invalid {
                     field: "page_token".into(),
                     reason: format!("{a} is in no page of this listing (deleted since?): start from the first page"),
                 })?
             }
         };
-        let mut listed = order[start.min(order.len())..].iter().filter_map(|id| inner.table.get(id));
-        let jobs: Vec<JobStatus> = listed.by_ref().take(limit).map(|j| inner.status(j, now)).collect();
-        let next_page = listed.next().and(jobs.last().map(|j| j.id.clone()));
+        let (jobs, next_page) = match whole {
+            Some(rows) => {
+                let jobs: Vec<JobStatus> =
+                    rows.iter().take(limit).map(|(j, at)| inner.status_at(j, *at, now)).collect();
+                let next = (rows.len() > limit).then(|| jobs.last().map(|j| j.id.clone())).flatten();
+                (jobs, next)
+            }
+            None => {
+                let rest = order[start.min(order.len())..].iter();
+                let mut listed = rest.filter_map(|(id, at)| Some((inner.table.get(id)?, *at)));
+                let jobs: Vec<JobStatus> =
+                    listed.by_ref().take(limit).map(|(j, at)| inner.status_at(j, at, now)).collect();
+                let next = listed.next().and(jobs.last().map(|j| j.id.clone()));
+                (jobs, next)
+            }
+        };
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
             inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;

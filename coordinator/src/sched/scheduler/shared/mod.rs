@@ -45,12 +45,15 @@ impl Inner {
     /// The runs a listing shows, in order: one sweep's in its grid order
     /// (`None` if it is not stored), or every sweep's, sweep by sweep,
     /// each run once, where the first sweep that shows it lists it.
-    pub(super) fn listing(&self, sweep: Option<&SweepId>) -> Vec<&JobId> {
+    pub(super) fn listing(&self, sweep: Option<&SweepId>) -> Vec<(&JobId, (f64, u64))> {
+        fn of(e: &SweepEntry) -> impl Iterator<Item = (&JobId, (f64, u64))> {
+            e.members.iter().zip(e.at.iter().copied())
+        }
         match sweep {
-            Some(id) => self.sweeps.get(id).map(|e| e.members.iter().collect()).unwrap_or_default(),
+            Some(id) => self.sweeps.get(id).map(|e| of(e).collect()).unwrap_or_default(),
             None => {
                 let mut seen = HashSet::new();
-                self.sweeps.values().flat_map(|e| &e.members).filter(|id| seen.insert(*id)).collect()
+                self.sweeps.values().flat_map(of).filter(|(id, _)| seen.insert(*id)).collect()
             }
         }
     }
@@ -70,7 +73,7 @@ impl Inner {
     /// Whether a run `entry` shows is cancelled: the sweep is, as its
     /// status says, until it is retried.
     pub(super) fn cancelled(&self, entry: &SweepEntry) -> bool {
-        entry.members.iter().any(|id| self.table.get(id).is_some_and(|j| j.state == JobState::Cancelled))
+        any_cancelled(entry.members.iter().filter_map(|id| self.table.get(id)))
     }
 
     /// The stored runs, of sweeps other than `sweep`, that hold one of
@@ -113,13 +116,18 @@ impl Inner {
     /// `job`'s status, listed under the sweeps that show it: its own
     /// sweep first when that shows it, the others in `also`.
     pub(super) fn status(&self, job: &Job, now: u64) -> JobStatus {
-        let (w_j, seed) = self.specs.get(&job.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
+        let at = self.specs.get(&job.id).map_or((f64::NAN, 0), |s| (s.w_j, s.seed));
+        self.status_at(job, at, now)
+    }
+
+    /// [`Inner::status`] of a job whose `(w_j, seed)` the caller has.
+    pub(super) fn status_at(&self, job: &Job, (w_j, seed): (f64, u64), now: u64) -> JobStatus {
         let held = self.holders.get(&job.id).map_or(&[][..], Vec::as_slice);
         let status = JobStatus::of(job, w_j, seed, Some(now)).shown_in(held);
         // Its group in the sweep it is listed under, else in the first
         // other sweep with a [grid] that shows it.
         let label_in = |s: &SweepId| {
-            let e = self.sweeps.get(s)?;
+            let e = self.sweeps.get(s).filter(|e| !e.labels.is_empty())?;
             Some(e.labels.get(*e.groups.get(&job.id)? as usize)?.clone())
         };
         let label = std::iter::once(&status.sweep).chain(&status.also).find_map(label_in);
@@ -158,3 +166,9 @@ impl Inner {
 
 #[cfg(test)]
 mod tests;
+
+/// Whether a sweep whose runs are `rows` is cancelled: one of them is
+/// ([`Inner::cancelled`]; a snapshot that has the rows asks this).
+pub(super) fn any_cancelled<'a>(mut rows: impl Iterator<Item = &'a Job>) -> bool {
+    rows.any(|j| j.state == JobState::Cancelled)
+}
