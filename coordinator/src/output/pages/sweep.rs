@@ -207,7 +207,7 @@ pub fn sweep(
         r#"<h1>{name}</h1><p class="summary"><span class="id">{id}</span> · {n} · {bar} · {counts}{alive}{state}</p>{timing}{cancel}
 {adaptive}<p class="links">Data: <a href="/api/v1/sweeps/{id}/export.csv">export.csv</a> · <a href="/api/v1/sweeps/{id}/export.json">export.json</a> · <a href="/api/v1/sweeps/{id}/pareto">pareto JSON</a></p>
 {figures}
-<section><h2>Training curves</h2>{curves}</section>
+<section><h2>Training curves{of}</h2>{curves}</section>
 <section><h2>Runs</h2>{table}</section>"#,
         name = esc(&data.name),
         n = sw.map_or_else(|| format!("{} runs", jobs.len()), |w| standing::runs(w, jobs.len())),
@@ -224,6 +224,8 @@ pub fn sweep(
         adaptive = sw.map(|w| standing::adaptive(w, targets, data)).unwrap_or_default(),
         state = if cancelled { r#" · <span class="state failed">cancelled</span>"# } else { "" },
         figures = figures_div(shown, &hv, &seeds),
+        // The curves are of the runs the figures show.
+        of = if data.settings.is_empty() { "" } else { " of setting group 0" },
         table = run_table(s, data, &seeds, table),
     );
     main.push('\n');
