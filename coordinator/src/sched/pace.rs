@@ -129,6 +129,13 @@ impl Pace {
     /// most as much as training; with neither seen, both go at the pace of
     /// whole jobs. `None` before any sample.
     pub fn eta(&self, open: impl IntoIterator<Item = OpenJob>) -> Option<f64> {
+        self.eta_on(open, 0)
+    }
+
+    /// [`Pace::eta`] shared among at least `slots` job slots (those of the
+    /// workers alive): between one job's end and the next lease a worker
+    /// runs nothing, and the work left is no more its alone for that.
+    pub fn eta_on(&self, open: impl IntoIterator<Item = OpenJob>, slots: usize) -> Option<f64> {
         let train = self.train.or(self.test).or(self.whole)?;
         let test = self.test.unwrap_or(train);
         let (mut total, mut longest, mut running) = (0.0f64, 0.0f64, 0usize);
@@ -143,7 +150,7 @@ impl Pace {
             }
             running += usize::from(j.leased);
         }
-        Some(longest.max(total / running.max(1) as f64))
+        Some(longest.max(total / running.max(slots).max(1) as f64))
     }
 }
 
@@ -157,6 +164,19 @@ mod tests {
 
     fn open(step: u64, leased: bool) -> OpenJob {
         OpenJob { step, train_steps: 1000, total: 1500, leased, runs: 1 }
+    }
+
+    #[test]
+    fn the_work_left_is_shared_among_the_slots_alive_even_between_leases() {
+        let mut p = Pace::default();
+        p.observe(&job(1), Attempt(1), 100, 1000, 0);
+        p.observe(&job(1), Attempt(1), 200, 1000, 1_000);
+        // 100 steps/s: two fresh jobs of 1,000 training steps and 500 test
+        // steps are 15 s each, one leased, the other's worker between jobs.
+        let two = [open(0, true), open(0, false)];
+        assert_eq!(p.eta(two), Some(30.0), "one running: the work is its alone");
+        assert_eq!(p.eta_on(two, 2), Some(15.0), "two slots alive");
+        assert_eq!(p.eta_on(two, 8), Some(15.0), "no job runs faster than its own time left");
     }
 
     #[test]

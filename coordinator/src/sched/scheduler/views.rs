@@ -205,7 +205,15 @@ impl Scheduler {
             .collect();
         let (likely, most) = inner.runs_to_come();
         let (chain_likely, chain_most) = inner.chains();
-        let eta = |more: &[OpenJob], chain| inner.pace.eta(open.iter().chain(more).copied()).map(|e| e.max(chain));
+        // The slots of the workers alive and not held back.
+        let slots: usize = inner
+            .workers
+            .values()
+            .filter(|w| now.saturating_sub(w.last_seen) <= horizon && inner.quarantine.of(&w.id, now).is_none())
+            .map(|w| w.slots as usize)
+            .sum();
+        let eta =
+            |more: &[OpenJob], chain| inner.pace.eta_on(open.iter().chain(more).copied(), slots).map(|e| e.max(chain));
         let eta_seconds = eta(&likely, chain_likely);
         // Widened by how much faster and slower than the average jobs ran.
         let (fast, slow) = inner.pace.spread();
