@@ -11,7 +11,7 @@ use std::fmt::Write;
 use std::sync::Arc;
 
 use super::chart::{Axis, Chart, Mark};
-use super::{colour_of, esc, weight, GREY, IQM, MAX_SEED_LINES};
+use super::{colour_of, esc, option, weight, GREY, IQM, MAX_SEED_LINES};
 use crate::model::ids::JobId;
 use crate::query::curves::{smooth, Binned, BINS};
 
@@ -140,12 +140,10 @@ fn mean_band(lines: &[Line]) -> Vec<(f64, f64, f64, f64)> {
 
 /// The form that changes the smoothing and the x axis.
 fn controls(view: &CurvesView, hidden: &str) -> String {
-    let option = |value: String, label: &str, on: bool| {
-        format!(r#"<option value="{}"{}>{}</option>"#, esc(&value), if on { " selected" } else { "" }, esc(label))
-    };
-    let smooths: String = SMOOTHINGS.iter().map(|&s| option(s.to_string(), &s.to_string(), view.smooth == s)).collect();
-    let axes = option("step".into(), "training step", view.axis == XAxis::Step)
-        + &option("wall".into(), "wall time", view.axis == XAxis::Wall);
+    let smooths: String =
+        SMOOTHINGS.iter().map(|&s| option(&s.to_string(), &s.to_string(), view.smooth == s)).collect();
+    let axes = option("step", "training step", view.axis == XAxis::Step)
+        + &option("wall", "wall time", view.axis == XAxis::Wall);
     format!(
         r#"<form method="get" class="filter curves-filter">{hidden}<label for="c-smooth">Smoothing</label> <select id="c-smooth" name="smooth">{smooths}</select> <label for="c-axis">x axis</label> <select id="c-axis" name="axis">{axes}</select> <button>Draw</button></form>"#
     )

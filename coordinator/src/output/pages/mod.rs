@@ -124,6 +124,18 @@ fn anchor(w: f64) -> String {
     weight(w).replace(['.', '-', '+'], "_")
 }
 
+/// A `<select>`'s `<option>`, selected when `on`.
+fn option(value: &str, label: &str, on: bool) -> String {
+    format!(r#"<option value="{}"{}>{}</option>"#, esc(value), if on { " selected" } else { "" }, esc(label))
+}
+
+/// Hidden form inputs for query-string `parts` (`name=value`, each value
+/// as the form should send it): a form that changes one part of a view
+/// keeps the rest.
+fn hidden_inputs<'a>(parts: impl IntoIterator<Item = (&'a str, String)>) -> String {
+    parts.into_iter().map(|(k, v)| format!(r#"<input type="hidden" name="{}" value="{}">"#, esc(k), esc(&v))).collect()
+}
+
 /// `w_j` as the sweep file wrote it (shortest round-trip form).
 fn weight(w: f64) -> String {
     format!("{w}")

@@ -12,7 +12,7 @@ use std::fmt::Write;
 use sim_core::RunMetrics;
 
 use super::curves::CurvesView;
-use super::{esc, num, weight};
+use super::{esc, hidden_inputs, num, option, weight};
 use crate::model::ids::JobId;
 use crate::model::jobs::Phase;
 use crate::query::snapshot::JobStatus;
@@ -189,11 +189,8 @@ impl RunsView {
     /// The run table's filters and sort as hidden form inputs, for a form
     /// that changes the rest of the view (the curves') and keeps them.
     pub fn table_inputs(&self) -> String {
-        self.table_parts()
-            .iter()
-            .filter_map(|p| p.split_once('='))
-            .map(|(k, v)| format!(r#"<input type="hidden" name="{k}" value="{}">"#, esc(&unpercent(v))))
-            .collect()
+        let parts = self.table_parts();
+        hidden_inputs(parts.iter().filter_map(|p| p.split_once('=')).map(|(k, v)| (k, unpercent(v))))
     }
 
     /// The table's filters and sort as query-string parts (not its page).
@@ -301,9 +298,6 @@ pub fn select<'a>(
 /// sweep's, `shown` the rows on this page, `kept` those the view keeps of
 /// `all`.
 pub fn controls(view: &RunsView, weights: &[f64], (shown, kept, all): (usize, usize, usize)) -> String {
-    let option = |value: &str, label: &str, on: bool| {
-        format!(r#"<option value="{}"{}>{}</option>"#, esc(value), if on { " selected" } else { "" }, esc(label))
-    };
     let states: String = std::iter::once(option("", "any", view.state.is_none()))
         .chain(Phase::ALL.iter().map(|p| option(p.as_str(), p.as_str(), view.state == Some(*p))))
         .collect();
@@ -316,13 +310,10 @@ pub fn controls(view: &RunsView, weights: &[f64], (shown, kept, all): (usize, us
         r#"<form method="get" class="filter runs-filter"><label for="f-state">State</label> <select id="f-state" name="state">{states}</select> <label for="f-wj">w<sub>j</sub></label> <select id="f-wj" name="w_j">{ws}</select> <label for="f-seed">Seed</label> <input id="f-seed" name="seed" size="6" value="{seed}"> <label for="f-worker">Worker</label> <input id="f-worker" name="worker" size="14" value="{worker}"> <label for="f-sort">Sort by</label> <select id="f-sort" name="sort">{sorts}</select> <select name="desc" aria-label="order">{order}</select>{curves} <button>Show</button></form>"#,
         seed = view.seed.map(|s| s.to_string()).unwrap_or_default(),
         worker = esc(view.worker.as_deref().unwrap_or("")),
-        curves = view
-            .curves
-            .query()
-            .iter()
-            .filter_map(|p| p.split_once('='))
-            .map(|(k, v)| format!(r#"<input type="hidden" name="{k}" value="{}">"#, esc(v)))
-            .collect::<String>(),
+        curves = {
+            let parts = view.curves.query();
+            hidden_inputs(parts.iter().filter_map(|p| p.split_once('=')).map(|(k, v)| (k, v.to_owned())))
+        },
     );
     let first = view.page * PAGE_ROWS;
     let range = if shown == 0 { "no runs".to_owned() } else { format!("runs {}–{}", first + 1, first + shown) };
