@@ -193,9 +193,16 @@ fn a_sweep_under_random_worker_and_coordinator_kills_ends_bit_identical_with_one
         let _ = w.wait();
     }
     if let Some(b) = bad.as_mut() {
-        assert!(b.try_wait().unwrap().is_none(), "the full-disk worker exited: {}", log(dir, "bad.log"));
-        let _ = b.kill();
-        let _ = b.wait();
+        // Without `--wait` a worker leaves, with success, once it is told
+        // every sweep is done, which it may hear before it is killed here.
+        // Anything else is the full disk bringing it down.
+        match b.try_wait().unwrap() {
+            None => {
+                let _ = b.kill();
+                let _ = b.wait();
+            }
+            Some(exit) => assert!(exit.success(), "the full-disk worker exited {exit}: {}", log(dir, "bad.log")),
+        }
     }
     let (data, _) = c.kill();
 

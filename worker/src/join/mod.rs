@@ -256,7 +256,10 @@ async fn slot(
                     Ran::Faulted => backoff.fault(),
                 }
             }
-            Some(pb::lease_response::Reply::Done(_)) if !opts.wait => return Ok(()),
+            Some(pb::lease_response::Reply::Done(_)) if !opts.wait => {
+                tracing::info!("every sweep is finished: this slot leaves");
+                return Ok(());
+            }
             Some(pb::lease_response::Reply::Quarantined(q)) => {
                 tracing::warn!(for_ms = q.for_ms, "quarantined by the coordinator: {}", q.reason);
                 Duration::from_millis(q.for_ms.clamp(500, 30_000))
