@@ -6,6 +6,7 @@
 //! ([`registrations`]) and the requests it answers ([`requests`]).
 //! Names no protobuf or tonic type.
 
+pub mod forecast;
 pub mod live;
 pub mod pace;
 pub mod plausible;

@@ -1,23 +1,38 @@
-//! Pace: how fast one job moves through each phase, learnt from the steps
-//! its heartbeats report, and the time to finish that it implies for the
-//! open jobs.
+//! Pace: how fast jobs move through each phase, learnt from the steps
+//! their heartbeats report and from the runs that finished, and the time
+//! to finish that it implies for the open jobs.
 //!
-//! Why per phase: a training step takes gradient updates and a test step
-//! does not, so one rate over both (steps done ÷ time since start) makes an
-//! ETA that is far too long once the jobs reach their tests, and far too
-//! short while they are still in the random-action warm-up. Each phase's
-//! rate is a moving average of the samples that fall wholly inside it; a
-//! heartbeat that crosses from training to testing teaches nothing.
+//! Three things are learnt, each for what it predicts best:
+//! - **A fresh run** (not yet started) takes as long as the whole runs seen
+//!   took, on average, per step: warm-up, training, tests, uploads and all.
+//!   An average over every such run, not a moving one, because which runs
+//!   happen to be running says nothing of the runs to come, and run times
+//!   spread by a quarter either way.
+//! - **A running job** goes on at its own pace in the phase it is in. Jobs
+//!   differ by that much, and a job that has been slow stays slow.
+//! - **Each phase** (training, testing) has a rate of its own, a moving
+//!   average over all jobs: a training step takes gradient updates and a
+//!   test step does not, so one rate over both is far off at the switch. A
+//!   running job's phase to come goes at that phase's rate, scaled by how
+//!   fast the job is against the others in the phase it is in. A heartbeat
+//!   that crosses from training to testing teaches nothing.
 
 use std::collections::HashMap;
+
+use statrs::distribution::{ContinuousCDF, StudentsT};
 
 use crate::model::ids::Millis;
 use crate::model::ids::{Attempt, JobId};
 
-/// The weight of the newest sample in a phase's moving average: enough to
-/// follow a warm-up ending within a few heartbeats, little enough that one
-/// slow heartbeat (a checkpoint upload) does not swing the estimate.
+/// The weight of the newest sample in a moving average: enough to follow
+/// a change of pace within a few heartbeats, little enough that one slow
+/// heartbeat (a checkpoint upload) does not swing the estimate.
 pub const NEWEST_WEIGHT: f64 = 0.2;
+
+/// The coverage of the interval a run's time is taken to lie in, for the
+/// ETA's range (our choice): 90%, so that a range holds through the
+/// readings of a sweep rather than one in ten missing at each.
+pub const PREDICTION: f64 = 0.9;
 
 /// The last heartbeat seen of one job.
 #[derive(Debug, Clone, Copy)]
@@ -27,19 +42,51 @@ struct Seen {
     step: u64,
 }
 
-/// Steps per second of one job, in training and in testing, and over
-/// whole jobs (for jobs too short to heartbeat twice in a phase).
+/// One running job's own pace: steps per second in the phase it is in.
+#[derive(Debug, Clone, Copy)]
+struct Own {
+    testing: bool,
+    rate: f64,
+}
+
+/// Whole runs' seconds per step: count, mean and spread (Welford's
+/// running sums, so that none is kept).
+#[derive(Debug, Default, Clone, Copy)]
+struct Whole {
+    n: u64,
+    mean: f64,
+    m2: f64,
+    slowest: f64,
+    fastest: f64,
+}
+
+impl Whole {
+    fn add(&mut self, per_step: f64) {
+        self.n += 1;
+        let d = per_step - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (per_step - self.mean);
+        self.slowest = if self.n == 1 { per_step } else { self.slowest.max(per_step) };
+        self.fastest = if self.n == 1 { per_step } else { self.fastest.min(per_step) };
+    }
+
+    fn mean(&self) -> Option<f64> {
+        (self.n > 0).then_some(self.mean)
+    }
+}
+
+/// Steps per second of jobs in training and in testing, and seconds per
+/// step of whole runs.
 #[derive(Debug, Default)]
 pub struct Pace {
     train: Option<f64>,
     test: Option<f64>,
-    whole: Option<f64>,
-    /// The slowest and the fastest whole job seen, steps per second.
-    slowest: Option<f64>,
-    fastest: Option<f64>,
+    whole: Whole,
     last: HashMap<JobId, Seen>,
-    /// Each followed job's steps per second between its last two heartbeats.
-    now: HashMap<JobId, f64>,
+    own: HashMap<JobId, Own>,
+    /// The attempts leased without a checkpoint: the time such an attempt
+    /// takes to succeed is a whole run's.
+    fresh: HashMap<JobId, Attempt>,
 }
 
 /// What the estimate needs of one open job.
@@ -53,9 +100,16 @@ pub struct OpenJob {
     pub total: u64,
     /// Whether a worker runs it now.
     pub leased: bool,
-    /// How many such jobs (runs an adaptive sweep may add come as one
-    /// entry); 1 for a job of the table.
-    pub runs: u64,
+    /// Its own steps per second in the phase it is in, if it runs and has
+    /// been seen ([`Pace::of`]).
+    pub rate: Option<f64>,
+}
+
+impl OpenJob {
+    /// A job not started.
+    pub fn fresh(train_steps: u64, total: u64) -> OpenJob {
+        OpenJob { step: 0, train_steps, total, leased: false, rate: None }
+    }
 }
 
 fn average(old: Option<f64>, sample: f64) -> Option<f64> {
@@ -63,6 +117,15 @@ fn average(old: Option<f64>, sample: f64) -> Option<f64> {
 }
 
 impl Pace {
+    /// Learns that `attempt` of `job` was leased, from its checkpoint
+    /// (`resumes`) or from the start.
+    pub fn leased(&mut self, job: &JobId, attempt: Attempt, resumes: bool) {
+        self.forget(job);
+        if !resumes {
+            self.fresh.insert(job.clone(), attempt);
+        }
+    }
+
     /// Learns from a heartbeat saying `attempt` of `job` is at `step`.
     /// Samples are taken between heartbeats of the same attempt (a retry
     /// resumes from a checkpoint, so its steps go backwards).
@@ -73,27 +136,32 @@ impl Pace {
             return;
         }
         let rate = (step - prev.step) as f64 / ((now - prev.at) as f64 / 1000.0);
-        self.now.insert(job.clone(), rate);
-        if step <= train_steps {
+        let testing = if step <= train_steps {
             self.train = average(self.train, rate);
+            false
         } else if prev.step >= train_steps {
             self.test = average(self.test, rate);
-        }
+            true
+        } else {
+            // Across the switch: its pace in neither phase.
+            self.own.remove(job);
+            return;
+        };
+        let old = self.own.get(job).filter(|o| o.testing == testing).map(|o| o.rate);
+        self.own.insert(job.clone(), Own { testing, rate: average(old, rate).unwrap_or(rate) });
     }
 
-    /// Learns from a job that succeeded: `steps` in all in `seconds` of
-    /// its attempt, then stops following it.
-    pub fn finished(&mut self, job: &JobId, steps: u64, seconds: f64) {
-        if steps > 0 && seconds > 0.0 {
-            let rate = steps as f64 / seconds;
-            self.whole = average(self.whole, rate);
-            self.slowest = Some(self.slowest.map_or(rate, |s| s.min(rate)));
-            self.fastest = Some(self.fastest.map_or(rate, |f| f.max(rate)));
+    /// Learns from `attempt` of `job` succeeding: `steps` in all in
+    /// `seconds` of that attempt, a whole run's time if the attempt began
+    /// at the start; then stops following the job.
+    pub fn finished(&mut self, job: &JobId, attempt: Attempt, steps: u64, seconds: f64) {
+        if self.fresh.get(job) == Some(&attempt) && steps > 0 && seconds > 0.0 {
+            self.whole.add(seconds / steps as f64);
         }
         self.forget(job);
     }
 
-    /// One job's steps per second in training and in testing, once seen.
+    /// Jobs' steps per second in training and in testing, once seen.
     pub fn rates(&self) -> (Option<f64>, Option<f64>) {
         (self.train, self.test)
     }
@@ -101,56 +169,59 @@ impl Pace {
     /// Stops following `job` (it finished, or left the table).
     pub fn forget(&mut self, job: &JobId) {
         self.last.remove(job);
-        self.now.remove(job);
+        self.own.remove(job);
+        self.fresh.remove(job);
     }
 
-    /// How much faster and slower than the average the fastest and the
-    /// slowest job seen ran, as factors on a time (at most 1, at least 1):
-    /// an ETA range widened by them holds for jobs as fast and as slow as
-    /// those seen. `(1, 1)` before a job has finished.
+    /// How much faster and slower than the average a run may go, as
+    /// factors on a time (at most 1, at least 1): the fastest and slowest
+    /// whole run seen, widened to a [`PREDICTION`] prediction interval of
+    /// one more run's time, `mean ± t(n - 1) · sd · sqrt(1 + 1/n)`. The
+    /// interval matters while few runs have finished: the slowest of four
+    /// is no bound on the twelve to come. `(1, 1)` before a run has
+    /// finished; the runs seen alone before two have.
     pub fn spread(&self) -> (f64, f64) {
-        match (self.whole, self.fastest, self.slowest) {
-            (Some(avg), Some(fast), Some(slow)) if fast > 0.0 && slow > 0.0 => {
-                ((avg / fast).min(1.0), (avg / slow).max(1.0))
-            }
-            _ => (1.0, 1.0),
+        let w = &self.whole;
+        if w.n == 0 || w.mean <= 0.0 {
+            return (1.0, 1.0);
         }
+        let (mut fast, mut slow) = (w.fastest / w.mean, w.slowest / w.mean);
+        if let Some(t) = (w.n >= 2).then(|| StudentsT::new(0.0, 1.0, (w.n - 1) as f64).ok()).flatten() {
+            let sd = (w.m2 / (w.n - 1) as f64).sqrt();
+            let half = t.inverse_cdf(0.5 + PREDICTION / 2.0) * sd * (1.0 + 1.0 / w.n as f64).sqrt() / w.mean;
+            if half.is_finite() {
+                (fast, slow) = (fast.min(1.0 - half), slow.max(1.0 + half));
+            }
+        }
+        (fast.clamp(0.0, 1.0), slow.max(1.0))
     }
 
-    /// `job`'s steps per second between its last two heartbeats.
+    /// `job`'s own steps per second in the phase it is in.
     pub fn of(&self, job: &JobId) -> Option<f64> {
-        self.now.get(job).copied()
+        self.own.get(job).map(|o| o.rate)
     }
 
-    /// Seconds until the open jobs are done, if the pace is known: the
-    /// larger of the longest job's time left and the total time left shared
-    /// among as many workers as run jobs now (at least one). A phase not yet
-    /// seen is taken at the other's rate, so an unseen test phase costs at
-    /// most as much as training; with neither seen, both go at the pace of
-    /// whole jobs. `None` before any sample.
-    pub fn eta(&self, open: impl IntoIterator<Item = OpenJob>) -> Option<f64> {
-        self.eta_on(open, 0)
-    }
-
-    /// [`Pace::eta`] shared among at least `slots` job slots (those of the
-    /// workers alive): between one job's end and the next lease a worker
-    /// runs nothing, and the work left is no more its alone for that.
-    pub fn eta_on(&self, open: impl IntoIterator<Item = OpenJob>, slots: usize) -> Option<f64> {
-        let train = self.train.or(self.test).or(self.whole)?;
-        let test = self.test.unwrap_or(train);
-        let (mut total, mut longest, mut running) = (0.0f64, 0.0f64, 0usize);
-        for j in open {
-            let step = j.step.min(j.total);
-            let train_left = j.train_steps.saturating_sub(step);
-            let test_left = j.total.saturating_sub(step.max(j.train_steps));
-            let secs = train_left as f64 / train + test_left as f64 / test;
-            total += secs * j.runs as f64;
-            if j.runs > 0 {
-                longest = longest.max(secs);
-            }
-            running += usize::from(j.leased);
+    /// Seconds until one open job is done, if the pace is known (module
+    /// docs): a fresh one as whole runs went, once one has finished; else
+    /// each phase left at its rate, scaled by the job's own. A phase not
+    /// yet seen goes at the other's rate (an unseen test phase costs at
+    /// most as much as training); with neither seen, at whole runs' pace.
+    pub fn left(&self, j: &OpenJob) -> Option<f64> {
+        let step = j.step.min(j.total);
+        if let (0, Some(per_step)) = (step, self.whole.mean()) {
+            return Some(per_step * j.total as f64);
         }
-        Some(longest.max(total / running.max(slots).max(1) as f64))
+        let whole = self.whole.mean().filter(|&p| p > 0.0).map(|p| 1.0 / p);
+        let train = self.train.or(self.test).or(whole)?;
+        let test = self.test.unwrap_or(train);
+        let (train, test) = match j.rate.filter(|&r| r > 0.0) {
+            Some(r) if step >= j.train_steps => (train, r),
+            Some(r) => (r, test * r / train),
+            None => (train, test),
+        };
+        let train_left = j.train_steps.saturating_sub(step);
+        let test_left = j.total.saturating_sub(step.max(j.train_steps));
+        Some(train_left as f64 / train + test_left as f64 / test)
     }
 }
 
@@ -163,28 +234,15 @@ mod tests {
     }
 
     fn open(step: u64, leased: bool) -> OpenJob {
-        OpenJob { step, train_steps: 1000, total: 1500, leased, runs: 1 }
-    }
-
-    #[test]
-    fn the_work_left_is_shared_among_the_slots_alive_even_between_leases() {
-        let mut p = Pace::default();
-        p.observe(&job(1), Attempt(1), 100, 1000, 0);
-        p.observe(&job(1), Attempt(1), 200, 1000, 1_000);
-        // 100 steps/s: two fresh jobs of 1,000 training steps and 500 test
-        // steps are 15 s each, one leased, the other's worker between jobs.
-        let two = [open(0, true), open(0, false)];
-        assert_eq!(p.eta(two), Some(30.0), "one running: the work is its alone");
-        assert_eq!(p.eta_on(two, 2), Some(15.0), "two slots alive");
-        assert_eq!(p.eta_on(two, 8), Some(15.0), "no job runs faster than its own time left");
+        OpenJob { step, leased, ..OpenJob::fresh(1000, 1500) }
     }
 
     #[test]
     fn no_sample_no_eta() {
         let mut p = Pace::default();
-        assert_eq!(p.eta([open(0, true)]), None);
+        assert_eq!(p.left(&open(0, true)), None);
         p.observe(&job(0), Attempt(1), 100, 1000, 1_000);
-        assert_eq!(p.eta([open(100, true)]), None, "one heartbeat is not a rate");
+        assert_eq!(p.left(&open(100, true)), None, "one heartbeat is not a rate");
     }
 
     #[test]
@@ -198,7 +256,7 @@ mod tests {
         assert_eq!(p.train, Some(70.0));
         // An unseen test phase goes at the training rate: 500 train steps
         // and 500 test steps left = 1000 / 70 s.
-        assert_eq!(p.eta([open(500, true)]), Some(1000.0 / 70.0));
+        assert_eq!(p.left(&open(500, true)), Some(1000.0 / 70.0));
         // Crossing into the test phase teaches nothing; then 1000 test
         // steps/s, hand-worked: 250 steps in 0.25 s.
         p.observe(&job(0), Attempt(1), 1100, 1000, 5_000);
@@ -206,24 +264,67 @@ mod tests {
         p.observe(&job(0), Attempt(1), 1350, 1000, 5_250);
         assert_eq!(p.test, Some(1000.0));
         // 150 test steps left at 1000/s.
-        assert_eq!(p.eta([open(1350, true)]), Some(0.15));
+        assert_eq!(p.left(&open(1350, true)), Some(0.15));
     }
 
     #[test]
-    fn jobs_too_short_to_heartbeat_twice_teach_the_pace_of_whole_jobs() {
+    fn a_fresh_run_takes_the_mean_time_of_the_whole_runs_seen() {
         let mut p = Pace::default();
+        for i in 0..3 {
+            p.leased(&job(i), Attempt(1), false);
+        }
         p.observe(&job(0), Attempt(1), 100, 1000, 0);
-        // 1500 steps in 3 s, then 1500 in 5 s: 500, then 500 + 0.2 (300 - 500).
-        p.finished(&job(0), 1500, 3.0);
-        p.finished(&job(1), 1500, 5.0);
-        assert_eq!(p.whole, Some(460.0));
-        assert!(p.last.is_empty(), "a finished job is no longer followed");
-        // Two whole jobs left, one running: 3000 / 460 s.
-        assert_eq!(p.eta([open(0, true), open(0, false)]), Some(3000.0 / 460.0));
-        // A phase's own rate wins once seen.
-        p.observe(&job(2), Attempt(1), 0, 1000, 0);
-        p.observe(&job(2), Attempt(1), 100, 1000, 1_000);
-        assert_eq!(p.eta([open(0, true)]), Some(15.0));
+        // 1500 steps in 3 s, then in 5 s: 4 s a run on average (an EMA
+        // would say 3.4 s).
+        p.finished(&job(0), Attempt(1), 1500, 3.0);
+        p.finished(&job(1), Attempt(1), 1500, 5.0);
+        assert!(p.last.is_empty() && p.fresh.len() == 1, "a finished job is no longer followed");
+        let fresh = OpenJob::fresh(1000, 1500);
+        let near = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() < 1e-12);
+        assert!(near(p.left(&fresh), 4.0));
+        // Two runs, 3 s and 5 s: mean 4, sd sqrt(2); a 90% prediction
+        // interval of one more is 4 ± t(1, 0.95) sqrt(2) sqrt(1.5), with
+        // t = 6.3138: ± 10.94 s, past the 3 and 5 seen and past 0.
+        let (fast, slow) = p.spread();
+        let half = 6.313_751_514_675_05 * 2f64.sqrt() * 1.5f64.sqrt() / 4.0;
+        assert!(fast == 0.0 && (slow - (1.0 + half)).abs() < 1e-9, "{fast} {slow}");
+        // A resumed attempt's time is no whole run's.
+        p.leased(&job(2), Attempt(2), true);
+        p.finished(&job(2), Attempt(2), 1500, 0.5);
+        assert!(near(p.left(&fresh), 4.0));
+        // Nor is an attempt leased before this pace was (a restart).
+        p.finished(&job(7), Attempt(1), 1500, 0.5);
+        assert!(p.whole.n == 2 && near(p.left(&fresh), 4.0));
+        // A started run goes at the phases' rates, the whole runs' pace
+        // (375 steps/s) standing in for both before either is seen.
+        assert!(near(p.left(&open(750, true)), 2.0));
+    }
+
+    #[test]
+    fn a_running_job_goes_on_at_its_own_pace_and_its_tests_at_as_much_of_theirs() {
+        let mut p = Pace::default();
+        // Two jobs in training, at 100 and then 50 steps/s: the phase's
+        // moving average is 100 + 0.2 (50 - 100) = 90; each job's own is
+        // its own.
+        p.observe(&job(0), Attempt(1), 0, 1000, 0);
+        p.observe(&job(0), Attempt(1), 100, 1000, 1_000);
+        p.observe(&job(1), Attempt(1), 0, 1000, 0);
+        p.observe(&job(1), Attempt(1), 50, 1000, 1_000);
+        assert_eq!((p.train, p.of(&job(0)), p.of(&job(1))), (Some(90.0), Some(100.0), Some(50.0)));
+        // A job that tests at 450 steps/s: the test phase's rate.
+        p.observe(&job(2), Attempt(1), 1000, 1000, 0);
+        p.observe(&job(2), Attempt(1), 1450, 1000, 1_000);
+        assert_eq!(p.test, Some(450.0));
+        // The slow job, at step 50: 950 training steps at 50/s, then 500
+        // test steps at 450 x 50 / 90 = 250/s: 19 + 2 s.
+        let slow = OpenJob { step: 50, rate: p.of(&job(1)), ..open(50, true) };
+        assert_eq!(p.left(&slow), Some(21.0));
+        // In its tests, a job goes at its own test pace: 50 steps at 450/s.
+        let testing = OpenJob { step: 1450, rate: p.of(&job(2)), ..open(1450, true) };
+        assert!((p.left(&testing).unwrap() - 50.0 / 450.0).abs() < 1e-12);
+        // Across the switch, a job's own training pace no longer holds.
+        p.observe(&job(0), Attempt(1), 1100, 1000, 2_000);
+        assert_eq!(p.of(&job(0)), None);
     }
 
     #[test]
@@ -237,24 +338,5 @@ mod tests {
         p.forget(&job(0));
         p.observe(&job(0), Attempt(2), 600, 1000, 4_000);
         assert_eq!(p.train, None, "forgotten: the next heartbeat starts afresh");
-    }
-
-    #[test]
-    fn time_left_is_shared_among_the_running_jobs_but_never_below_the_longest() {
-        let mut p = Pace::default();
-        p.observe(&job(0), Attempt(1), 0, 1000, 0);
-        p.observe(&job(0), Attempt(1), 100, 1000, 1_000);
-        p.observe(&job(1), Attempt(1), 1000, 1000, 0);
-        p.observe(&job(1), Attempt(1), 1500, 1000, 1_000);
-        // 100 train steps/s, 500 test steps/s. Whole jobs: 10 s + 1 s.
-        let whole = || open(0, false);
-        // Four whole jobs, two running: 44 s of work over 2 = 22 s.
-        assert_eq!(p.eta([open(0, true), open(0, true), whole(), whole()]), Some(22.0));
-        // One running job with 11 s left and three nearly done: 11 s.
-        let nearly = || open(1499, true);
-        let eta = p.eta([open(0, true), nearly(), nearly(), nearly()]).unwrap();
-        assert!((eta - 11.0).abs() < 1e-12, "{eta}");
-        // Nobody running: as if one were.
-        assert_eq!(p.eta([whole(), whole()]), Some(22.0));
     }
 }

@@ -151,6 +151,9 @@ pub struct Group {
     pub w_j: f64,
     /// Its runs (seeds), those just added included.
     pub seeds: usize,
+    /// Its runs that finished with metrics: those its widths are of.
+    #[serde(default)]
+    pub succeeded: usize,
     /// Where it stands.
     pub standing: Standing,
     /// Each target's IQM CI width now; `None` while no seed has metrics.
@@ -284,7 +287,7 @@ pub fn decide(cfg: &Adaptive, grid: usize, weights: &[f64], runs: &[Run], boot: 
                 Some(a) => (Standing::Waiting, Some(a)),
             }
         };
-        groups.push(Group { w_j, seeds, standing, widths });
+        groups.push(Group { w_j, seeds, succeeded: g.succeeded, standing, widths });
         asks.push(a);
     }
     let open = |g: &Group| matches!(g.standing, Standing::Running | Standing::Waiting);
@@ -337,6 +340,7 @@ pub fn decide(cfg: &Adaptive, grid: usize, weights: &[f64], runs: &[Run], boot: 
             groups.push(Group {
                 w_j,
                 seeds: cfg.min_seeds as usize,
+                succeeded: 0,
                 standing: Standing::Running,
                 widths: cfg.ci_width.keys().map(|k| (k.clone(), None)).collect(),
             });

@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Adaptive, Plan, Standing};
+use super::{Adaptive, Group, Plan, Standing};
 
 /// Runs one weight may still add. The rule adds a weight's seeds one
 /// decision at a time, each after the weight's runs so far have finished,
@@ -22,15 +22,21 @@ pub struct WeightOutlook {
     pub likely: u64,
     /// The seeds it may add at most.
     pub most: u64,
+    /// Whether its next seed waits for the decisions of the weights still
+    /// running ([`Standing::Waiting`]).
+    #[serde(default)]
+    pub waiting: bool,
 }
 
 /// Runs an adaptive sweep may still add.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Outlook {
     /// The runs it likely adds: each open weight's CI shrinks as
-    /// `1/sqrt(seeds)` until its widest target is met (up to `max_seeds`;
-    /// a weight with no finished seed yet is taken halfway to
-    /// `max_seeds`), and each refinement weight left gets `min_seeds`.
+    /// `1/sqrt(seeds)` until its widest target is met (up to `max_seeds`);
+    /// a weight whose CI says nothing yet (fewer than [`EVIDENCE_SEEDS`]
+    /// finished) needs as many seeds as the weights whose CIs do, on
+    /// average, or with none such is taken halfway to `max_seeds`; each
+    /// refinement weight left gets `min_seeds`.
     pub likely: u64,
     /// The runs it may add at most: each open weight to `max_seeds`, each
     /// refinement weight left to `max_seeds`, all within `max_runs`.
@@ -44,6 +50,10 @@ impl std::ops::Add for Outlook {
     }
 }
 
+/// The fewest finished seeds whose CI says how many seeds a weight needs
+/// (our choice): one seed's CI has width 0 whatever the spread of seeds.
+pub const EVIDENCE_SEEDS: usize = 2;
+
 /// The seeds `seeds` would need for a CI of width `width` to shrink to
 /// `target`, if it shrinks as `1/sqrt(seeds)`, within `seeds..=max`.
 fn needed(seeds: u64, width: f64, target: f64, max: u64) -> u64 {
@@ -56,6 +66,21 @@ fn needed(seeds: u64, width: f64, target: f64, max: u64) -> u64 {
     } else {
         max
     }
+}
+
+/// The seeds `g` needs for its widest target, from its finished seeds'
+/// CIs (at least the seeds it has); `None` while they say nothing.
+fn evidence(g: &Group, cfg: &Adaptive) -> Option<u64> {
+    if g.succeeded < EVIDENCE_SEEDS {
+        return None;
+    }
+    let (max, done) = (u64::from(cfg.max_seeds), g.succeeded as u64);
+    let mut widest = g.seeds as u64;
+    for (metric, &target) in &cfg.ci_width {
+        let width = g.widths.get(metric).copied().flatten()?;
+        widest = widest.max(needed(done, width, target, max));
+    }
+    Some(widest.min(max.max(g.seeds as u64)))
 }
 
 /// The runs the sweep decided by `plan` under `cfg` may still add;
@@ -73,25 +98,24 @@ pub fn outlook_by_weight(plan: &Plan, cfg: &Adaptive, given: usize, group: u32) 
     let mut weights = vec![];
     let (max, min) = (u64::from(cfg.max_seeds), u64::from(cfg.min_seeds));
     let runs: u64 = plan.groups.iter().map(|g| g.seeds as u64).sum();
+    // What the weights whose CIs say something need, on average: the
+    // best guess for those whose CIs do not yet, as the weights of one
+    // sweep spread alike more often than not.
+    let known: Vec<u64> = plan.groups.iter().filter_map(|g| evidence(g, cfg)).collect();
+    let borrowed = (!known.is_empty()).then(|| known.iter().sum::<u64>().div_ceil(known.len() as u64));
     let (mut likely, mut most) = (0u64, 0u64);
     for g in plan.groups.iter().filter(|g| matches!(g.standing, Standing::Running | Standing::Waiting)) {
         let seeds = g.seeds as u64;
-        let widest = cfg
-            .ci_width
-            .iter()
-            .map(|(metric, &target)| match g.widths.get(metric).copied().flatten() {
-                Some(w) => needed(seeds, w, target, max),
-                None => seeds + max.saturating_sub(seeds).div_ceil(2),
-            })
-            .max()
-            .unwrap_or(seeds);
-        likely += widest.saturating_sub(seeds);
+        let halfway = seeds + max.saturating_sub(seeds).div_ceil(2);
+        let widest = evidence(g, cfg).or(borrowed).unwrap_or(halfway).clamp(seeds, max.max(seeds));
+        likely += widest - seeds;
         most += max.saturating_sub(seeds);
         weights.push(WeightOutlook {
             w_j: g.w_j,
             group,
-            likely: widest.saturating_sub(seeds),
+            likely: widest - seeds,
             most: max.saturating_sub(seeds),
+            waiting: g.standing == Standing::Waiting,
         });
     }
     let refined = plan.weights.len().saturating_sub(given) as u64;
@@ -111,10 +135,11 @@ mod tests {
     use std::collections::BTreeMap;
 
     use super::*;
-    use crate::analysis::adaptive::Group;
 
-    fn group(w_j: f64, seeds: usize, standing: Standing, width: Option<f64>) -> Group {
-        Group { w_j, seeds, standing, widths: BTreeMap::from([("collision_rate".to_owned(), width)]) }
+    /// A weight of `seeds` runs, `succeeded` of them finished, whose
+    /// collision-rate CI is `width`.
+    fn group(w_j: f64, seeds: usize, succeeded: usize, standing: Standing, width: Option<f64>) -> Group {
+        Group { w_j, seeds, succeeded, standing, widths: BTreeMap::from([("collision_rate".to_owned(), width)]) }
     }
 
     fn cfg(max_runs: u32, refine_front: u32) -> Adaptive {
@@ -134,23 +159,46 @@ mod tests {
             weights: vec![0.0, 0.5, 1.0],
             groups: vec![
                 // 4 seeds at width 0.04: 4 x (0.04 / 0.02)^2 = 16, capped at 10.
-                group(0.0, 4, Standing::Running, Some(0.04)),
-                group(0.5, 3, Standing::Met, Some(0.01)),
-                // No finished seed: halfway from 3 to 10, 3.5 rounded up.
-                group(1.0, 3, Standing::Running, None),
+                group(0.0, 4, 4, Standing::Running, Some(0.04)),
+                group(0.5, 3, 3, Standing::Met, Some(0.01)),
+                // No finished seed: as many seeds as the others need on
+                // average, (10 + 3) / 2 rounded up = 7.
+                group(1.0, 3, 0, Standing::Running, None),
             ],
             done: false,
         };
         assert_eq!(outlook(&plan, &cfg(30, 0), 3), Outlook { likely: 6 + 4, most: 6 + 7 });
         // max_runs 20 leaves 10 of them; likely is within most.
         assert_eq!(outlook(&plan, &cfg(20, 0), 3), Outlook { likely: 10, most: 10 });
-        // Width 0.03 at 4 seeds: 4 x 2.25 = 9 seeds, 5 more.
+        // Width 0.03 at 4 seeds: 4 x 2.25 = 9 seeds, 5 more; the weight
+        // with none then needs (9 + 3) / 2 = 6, 3 more.
         let mut near = plan.clone();
         near.groups[0].widths.insert("collision_rate".into(), Some(0.03));
-        assert_eq!(outlook(&near, &cfg(30, 0), 3).likely, 5 + 4);
+        assert_eq!(outlook(&near, &cfg(30, 0), 3).likely, 5 + 3);
         // Two refinement weights to come: min_seeds likely, max_seeds most.
         assert_eq!(outlook(&plan, &cfg(100, 2), 3), Outlook { likely: 10 + 6, most: 13 + 20 });
         let done = Plan { done: true, ..plan };
         assert_eq!(outlook(&done, &cfg(30, 2), 3), Outlook::default());
+    }
+
+    #[test]
+    fn a_ci_of_one_finished_seed_says_nothing_and_with_no_ci_that_says_something_a_weight_is_taken_halfway() {
+        // Width 0.04 from 2 finished seeds of 3: 2 x 4 = 8 seeds, 5 more;
+        // the weight whose one finished seed has a CI of width 0 needs as
+        // many: 8, 5 more.
+        let plan = Plan {
+            add: vec![],
+            weights: vec![0.0, 0.5],
+            groups: vec![
+                group(0.0, 3, 2, Standing::Running, Some(0.04)),
+                group(0.5, 3, 1, Standing::Running, Some(0.0)),
+            ],
+            done: false,
+        };
+        assert_eq!(outlook(&plan, &cfg(30, 0), 2), Outlook { likely: 5 + 5, most: 7 + 7 });
+        // Neither with two finished: each halfway from 3 to 10, 3.5 up.
+        let mut none = plan.clone();
+        none.groups[0].succeeded = 1;
+        assert_eq!(outlook(&none, &cfg(30, 0), 2), Outlook { likely: 4 + 4, most: 7 + 7 });
     }
 }

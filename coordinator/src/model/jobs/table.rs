@@ -134,6 +134,13 @@ impl JobTable {
         self.jobs.values()
     }
 
+    /// The open jobs: the leased ones, then the queued ones in the order
+    /// they will be leased.
+    pub fn open_in_order(&self) -> impl Iterator<Item = &Job> {
+        let leased = self.leased.iter();
+        leased.chain(self.queued.iter().map(|(_, id)| id)).filter_map(|id| self.jobs.get(id))
+    }
+
     /// Removes a sweep's jobs; returns them.
     pub fn remove_sweep(&mut self, sweep: &SweepId) -> Vec<Job> {
         let ids: Vec<JobId> = self.jobs.values().filter(|j| &j.sweep == sweep).map(|j| j.id.clone()).collect();

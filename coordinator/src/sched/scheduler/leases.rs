@@ -153,6 +153,7 @@ impl Scheduler {
         };
         let spec = inner.specs.get(&job.id).cloned().map(Box::new).ok_or_else(|| not_found("job spec", &job.id.0));
         let has_checkpoint = inner.heads.contains_key(&job.id);
+        inner.pace.leased(&job.id, job.attempt, has_checkpoint);
         // A lease is not flushed (module docs), so its row need not be
         // written now either: the next tick writes it, as it is then, like
         // a heartbeat's renewal. So a lease never waits on sled, whose
@@ -189,7 +190,7 @@ impl Scheduler {
             let freed = inner.heads.remove(&by.job).is_some();
             inner.live.remove(&by.job);
             let seconds = row.latest().and_then(|r| r.seconds(None)).unwrap_or(0.0);
-            inner.pace.finished(&by.job, row.progress.1, seconds);
+            inner.pace.finished(&by.job, by.attempt, row.progress.1, seconds);
             let event = format!("job {} attempt {} succeeded", by.job, by.attempt);
             let grow = inner.adaptive_holders(&by.job);
             self.write_behind(inner, |s| {

@@ -437,6 +437,8 @@ mod leases;
 pub use leases::{MAX_HOSTNAME_BYTES, MAX_SLOTS};
 mod views;
 
+mod eta;
+
 mod revise;
 
 mod adapt;

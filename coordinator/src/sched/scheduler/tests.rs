@@ -307,10 +307,10 @@ fn the_eta_follows_the_reported_pace_of_each_phase() {
     c.heartbeat(&w, &[beat(25)], 1_000).unwrap();
     assert_eq!(c.running_paces(), HashMap::from([(jobs[0].id.clone(), 50.0)]), "25 steps in 0.5 s");
     // 50 steps/s, the test phase taken at the same rate: the running job
-    // has 75 + 10 steps left (1.7 s), the other three 110 each (2.2 s);
-    // 8.3 s of work over the three running jobs.
+    // has 75 + 10 steps left (1.7 s), the other three 110 each (2.2 s):
+    // the queued one takes the first slot freed, at 1.7 s, and ends at 3.9.
     let eta = c.snapshot(None, 1_000).unwrap().eta_seconds.unwrap();
-    assert!((eta - 8.3 / 3.0).abs() < 1e-9, "{eta}");
+    assert!((eta - 3.9).abs() < 1e-9, "{eta}");
 }
 
 #[test]

@@ -191,20 +191,6 @@ impl Scheduler {
         let horizon = 3 * self.lease_ttl;
         let workers_alive =
             inner.workers.values().filter(|w| now.saturating_sub(w.last_seen) <= horizon).count() as u32;
-        let open: Vec<OpenJob> = inner
-            .table
-            .jobs()
-            .filter(|j| !j.state.is_final())
-            .map(|j| OpenJob {
-                step: j.progress.0,
-                train_steps: inner.specs.get(&j.id).map_or(0, |s| s.train_steps),
-                total: j.progress.1,
-                leased: matches!(j.state, JobState::Leased { .. }),
-                runs: 1,
-            })
-            .collect();
-        let (likely, most) = inner.runs_to_come();
-        let (chain_likely, chain_most) = inner.chains();
         // The slots of the workers alive and not held back.
         let slots: usize = inner
             .workers
@@ -212,13 +198,7 @@ impl Scheduler {
             .filter(|w| now.saturating_sub(w.last_seen) <= horizon && inner.quarantine.of(&w.id, now).is_none())
             .map(|w| w.slots as usize)
             .sum();
-        let eta =
-            |more: &[OpenJob], chain| inner.pace.eta_on(open.iter().chain(more).copied(), slots).map(|e| e.max(chain));
-        let eta_seconds = eta(&likely, chain_likely);
-        // Widened by how much faster and slower than the average jobs ran.
-        let (fast, slow) = inner.pace.spread();
-        let eta_range = eta(&[], 0.0).zip(eta(&most, chain_most)).map(|(lo, hi)| (lo * fast, hi * slow));
-        let eta_range = eta_range.filter(|(lo, hi)| hi > lo);
+        let (eta_seconds, eta_range) = inner.eta(slots);
         let quarantined = inner
             .quarantine
             .all(now)
@@ -231,59 +211,5 @@ impl Scheduler {
             })
             .collect();
         Ok(Snapshot { sweeps, jobs, workers_alive, eta_seconds, eta_range, next_page, quarantined })
-    }
-}
-
-impl Inner {
-    /// The runs adaptive sweeps that are not cancelled likely add, and may
-    /// add at most, as queued jobs of their sweeps' budgets.
-    fn runs_to_come(&self) -> (Vec<OpenJob>, Vec<OpenJob>) {
-        let (mut likely, mut most) = (vec![], vec![]);
-        for (id, Decided { outlook, .. }) in &self.notes {
-            let Some(e) = self.sweeps.get(id).filter(|e| !self.cancelled(e)) else { continue };
-            let Some(spec) = e.members.first().and_then(|j| self.specs.get(j)) else { continue };
-            let (train_steps, total) = (spec.train_steps, spec.train_steps + spec.test_steps);
-            let run = |runs| OpenJob { step: 0, train_steps, total, leased: false, runs };
-            likely.push(run(outlook.likely));
-            most.push(run(outlook.most));
-        }
-        (likely, most)
-    }
-
-    /// The longest chain of runs an adaptive weight may still run one
-    /// after another, likely and at most, in seconds at the pace seen:
-    /// its open runs' time left, then one fresh run per seed it may add
-    /// (the rule adds a weight's next seed only once its runs so far have
-    /// finished, so more workers do not shorten this).
-    fn chains(&self) -> (f64, f64) {
-        let (mut likely, mut most) = (0.0f64, 0.0f64);
-        for (id, d) in &self.notes {
-            let Some(e) = self.sweeps.get(id).filter(|e| !self.cancelled(e)) else { continue };
-            if d.weights.is_empty() {
-                continue;
-            }
-            // Each weight's open runs' longest time left, and a fresh run's time.
-            let mut open: HashMap<(u64, u32), f64> = HashMap::new();
-            let mut fresh = None;
-            for j in e.members.iter().filter_map(|j| self.table.get(j)) {
-                let Some(spec) = self.specs.get(&j.id) else { continue };
-                let total = spec.train_steps + spec.test_steps;
-                let run = |step| OpenJob { step, train_steps: spec.train_steps, total, leased: false, runs: 1 };
-                fresh = fresh.or_else(|| self.pace.eta([run(0)]));
-                if !j.state.is_final() {
-                    let left = self.pace.eta([run(j.progress.0)]).unwrap_or(0.0);
-                    let group = e.groups.get(&j.id).copied().unwrap_or(0);
-                    let at = open.entry((spec.w_j.to_bits(), group)).or_default();
-                    *at = at.max(left);
-                }
-            }
-            let Some(fresh) = fresh else { continue };
-            for w in &d.weights {
-                let now = open.get(&(w.w_j.to_bits(), w.group)).copied().unwrap_or(0.0);
-                likely = likely.max(now + w.likely as f64 * fresh);
-                most = most.max(now + w.most as f64 * fresh);
-            }
-        }
-        (likely, most)
     }
 }
