@@ -1,6 +1,7 @@
 //! The scheduler: the job table in memory, written through to the store in
 //! the order its transitions happened ([`write_order`]), with the pace of
-//! each lease ([`pace`]), live training curves ([`live`]), the plausibility
+//! each lease ([`pace`]) and the time the open work takes at it
+//! ([`forecast`]), live training curves ([`live`]), the plausibility
 //! of reports ([`plausible`]), the workers held back after faults of their
 //! own ([`quarantine`]), the rate registrations are taken at
 //! ([`registrations`]) and the requests it answers ([`requests`]).

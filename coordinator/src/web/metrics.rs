@@ -109,7 +109,7 @@ impl Default for Metrics {
         r.register("job_steps_per_second", "One job's pace by phase, from heartbeats", m.pace.clone());
         r.register(
             "sweep_steps_per_second",
-            "A sweep's steps per second: its running jobs' paces between their last two heartbeats, summed",
+            "A sweep's steps per second: its running jobs' paces (each a moving average of its heartbeats), summed",
             m.sweep_pace.clone(),
         );
         r.register("store_bytes", "Bytes the store's databases take on disk", m.store_bytes.clone());

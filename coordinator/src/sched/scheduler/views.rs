@@ -16,7 +16,7 @@ use crate::sched::live::LiveCurve;
 use crate::store::WorkerRecord;
 
 /// A job a worker holds: its id, (steps done, steps in all), and its steps
-/// per second between its last two heartbeats.
+/// per second in the phase it is in (a moving average of its heartbeats).
 pub type HeldJob = (JobId, (u64, u64), Option<f64>);
 
 /// A worker with the jobs leased to it now.
@@ -25,7 +25,7 @@ pub struct WorkerView {
     /// As registered, with its last heartbeat.
     pub record: WorkerRecord,
     /// The jobs it holds, each with its steps done, in all, and its steps
-    /// per second between its last two heartbeats.
+    /// per second in the phase it is in (a moving average of its heartbeats).
     pub jobs: Vec<HeldJob>,
     /// Heard from within three lease times of `now`.
     pub alive: bool,
