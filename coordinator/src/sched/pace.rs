@@ -161,6 +161,11 @@ impl Pace {
         self.forget(job);
     }
 
+    /// Whether anything has been learnt yet.
+    pub fn known(&self) -> bool {
+        self.train.is_some() || self.test.is_some() || self.whole.n > 0
+    }
+
     /// Jobs' steps per second in training and in testing, once seen.
     pub fn rates(&self) -> (Option<f64>, Option<f64>) {
         (self.train, self.test)

@@ -28,21 +28,51 @@ impl Adds {
     }
 }
 
+/// What each chain and each sweep of a [`Work`] may add, likely and at
+/// most: one walk over the open jobs serves all three forecasts.
+#[derive(Default)]
+struct Adding {
+    /// Each chain's runs.
+    chains: Vec<(u64, u64)>,
+    /// Each sweep's runs in all, and those of its chains.
+    sweeps: Vec<((u64, u64), (u64, u64))>,
+}
+
+impl Adding {
+    /// Sets `work` to add as `adds` says.
+    fn apply(&self, work: &mut Work, adds: Adds) {
+        for (c, &(likely, most)) in work.chains.iter_mut().zip(&self.chains) {
+            c.more = adds.of(likely, most);
+        }
+        for (s, &((likely, most), (chain_likely, chain_most))) in work.sweeps.iter_mut().zip(&self.sweeps) {
+            s.budget = adds.of(likely, most);
+            s.last = s.budget.saturating_sub(adds.of(chain_likely, chain_most));
+        }
+    }
+}
+
 impl Inner {
     /// Seconds until the open work is done on `slots` job slots, and the
     /// range it lies in; `None` before any pace is known.
     pub(super) fn eta(&self, slots: usize) -> (Option<f64>, Option<(f64, f64)>) {
-        let time = |adds| self.work(adds).map(|w| forecast::makespan(&w, slots));
+        let Some((mut work, adding)) = self.work() else { return (None, None) };
+        let mut time = |adds| {
+            adding.apply(&mut work, adds);
+            forecast::makespan(&work, slots)
+        };
         let point = time(Adds::Likely);
+        let (lo, hi) = (time(Adds::None), time(Adds::Most));
         let (fast, slow) = self.pace.spread();
-        let range = time(Adds::None).zip(time(Adds::Most)).map(|(lo, hi)| (lo * fast, hi * slow));
-        (point, range.filter(|(lo, hi)| hi > lo))
+        (Some(point), Some((lo * fast, hi * slow)).filter(|(lo, hi)| hi > lo))
     }
 
-    /// The open work, with the runs adaptive sweeps that are not cancelled
-    /// add as `adds` says.
-    fn work(&self, adds: Adds) -> Option<Work> {
-        let mut work = Work::default();
+    /// The open work, adding nothing yet, and what adaptive sweeps that
+    /// are not cancelled may add to it.
+    fn work(&self) -> Option<(Work, Adding)> {
+        if !self.pace.known() {
+            return None;
+        }
+        let (mut work, mut adding) = (Work::default(), Adding::default());
         // Each open run's chain: its adaptive sweep's weight, if open.
         let mut chain_of: HashMap<&JobId, usize> = HashMap::new();
         for (id, d) in &self.notes {
@@ -50,13 +80,13 @@ impl Inner {
             let Some(spec) = e.members.first().and_then(|j| self.specs.get(j)) else { continue };
             let secs = self.pace.left(&OpenJob::fresh(spec.train_steps, spec.train_steps + spec.test_steps))?;
             let sweep = work.sweeps.len();
-            let mut chained = 0;
             let mut chains: HashMap<(u64, u32), usize> = HashMap::new();
+            let mut chained = (0, 0);
             for w in &d.weights {
-                let more = adds.of(w.likely, w.most);
-                chained += more;
+                chained = (chained.0 + w.likely, chained.1 + w.most);
                 chains.insert((w.w_j.to_bits(), w.group), work.chains.len());
-                work.chains.push(Chain { more, secs, sweep, waiting: w.waiting });
+                work.chains.push(Chain { more: 0, secs, sweep, waiting: w.waiting });
+                adding.chains.push((w.likely, w.most));
             }
             for (j, &(w_j, _)) in e.members.iter().zip(&e.at) {
                 let group = e.groups.get(j).copied().unwrap_or(0);
@@ -64,8 +94,8 @@ impl Inner {
                     chain_of.entry(j).or_insert(c);
                 }
             }
-            let budget = adds.of(d.outlook.likely, d.outlook.most);
-            work.sweeps.push(forecast::Sweep { budget, last: budget.saturating_sub(chained), secs });
+            work.sweeps.push(forecast::Sweep { budget: 0, last: 0, secs });
+            adding.sweeps.push(((d.outlook.likely, d.outlook.most), chained));
         }
         for j in self.table.open_in_order() {
             let train_steps = self.specs.get(&j.id).map_or(0, |s| s.train_steps);
@@ -79,6 +109,6 @@ impl Inner {
             let secs = self.pace.left(&open)?;
             work.runs.push(Run { secs, leased: open.leased, chain: chain_of.get(&j.id).copied() });
         }
-        Some(work)
+        Some((work, adding))
     }
 }
